@@ -1,0 +1,1 @@
+//! Thin client library for the LaViRA navigation service.

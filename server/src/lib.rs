@@ -1,0 +1,2 @@
+//! The LaViRA navigation service.
+pub mod robot_action;

@@ -1,0 +1,1 @@
+//! Robot Action: geometry, mapping, planning, command forms.
