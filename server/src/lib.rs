@@ -1,2 +1,12 @@
 //! The LaViRA navigation service.
+pub mod config;
+pub mod episode_config;
+pub mod error;
+pub mod observation;
 pub mod robot_action;
+pub mod server;
+pub mod service;
+pub mod store;
+pub mod telemetry;
+pub mod tenants;
+pub mod transport;

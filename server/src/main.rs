@@ -1,1 +1,102 @@
-fn main() {}
+//! `lavira-server`: the LaViRA navigation service.
+use clap::{Parser, Subcommand};
+use lavira_server::config::{LogFormat, Settings};
+use lavira_server::server::RunningServer;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    name = "lavira-server",
+    version,
+    about = "The LaViRA navigation service (gRPC + HTTP)"
+)]
+struct Cli {
+    /// TOML configuration file.
+    #[arg(long, env = "LAVIRA_CONFIG", global = true)]
+    config: Option<PathBuf>,
+    /// gRPC listen address (default 127.0.0.1:50051).
+    #[arg(long, env = "LAVIRA_GRPC_ADDR", global = true)]
+    grpc_addr: Option<SocketAddr>,
+    /// HTTP listen address (default 127.0.0.1:8080).
+    #[arg(long, env = "LAVIRA_HTTP_ADDR", global = true)]
+    http_addr: Option<SocketAddr>,
+    /// Directory of the embedded store (default ./data).
+    #[arg(long, env = "LAVIRA_DATA_DIR", global = true)]
+    data_dir: Option<PathBuf>,
+    /// Log format (default pretty).
+    #[arg(long, env = "LAVIRA_LOG_FORMAT", value_enum, global = true)]
+    log_format: Option<LogFormat>,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Serve gRPC and HTTP (the default).
+    Serve,
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("lavira-server: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        None | Some(Command::Serve) => {
+            let mut settings = Settings::load(cli.config.as_deref(), std::env::vars())?;
+            if let Some(a) = cli.grpc_addr {
+                settings.grpc_addr = a;
+            }
+            if let Some(a) = cli.http_addr {
+                settings.http_addr = a;
+            }
+            if let Some(d) = cli.data_dir {
+                settings.data_dir = d;
+            }
+            if let Some(f) = cli.log_format {
+                settings.log_format = f;
+            }
+            let runtime = tokio::runtime::Runtime::new()?;
+            runtime.block_on(serve(settings))
+        }
+    }
+}
+
+async fn serve(settings: Settings) -> anyhow::Result<()> {
+    let _telemetry = lavira_server::telemetry::init(settings.log_format)?;
+    let server = RunningServer::start(settings).await?;
+    wait_for_signal().await;
+    tracing::info!("shutdown requested");
+    server.shutdown().await;
+    Ok(())
+}
+
+async fn wait_for_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = ctrl_c => {},
+                    _ = term.recv() => {},
+                }
+            }
+            Err(_) => {
+                let _ = ctrl_c.await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = ctrl_c.await;
+    }
+}

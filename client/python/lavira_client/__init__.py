@@ -1,0 +1,55 @@
+"""A small Python client for the LaViRA navigation service (gRPC, package lavira.v1)."""
+from __future__ import annotations
+
+import os
+import sys
+
+_GEN = os.path.join(os.path.dirname(__file__), "generated")
+if _GEN not in sys.path:
+    sys.path.insert(0, _GEN)
+
+import grpc  # noqa: E402
+
+from lavira.v1 import navigation_pb2 as pb  # noqa: E402
+from lavira.v1 import navigation_pb2_grpc as pb_grpc  # noqa: E402
+
+__all__ = ["NavigationClient", "pb"]
+
+
+class NavigationClient:
+    """Typed wrapper over the generated stub: carries the key on every call."""
+
+    def __init__(self, target: str, key: str, *, secure: bool = False, max_message_mb: int = 64):
+        options = [
+            ("grpc.max_send_message_length", max_message_mb << 20),
+            ("grpc.max_receive_message_length", max_message_mb << 20),
+        ]
+        if secure:
+            self.channel = grpc.secure_channel(target, grpc.ssl_channel_credentials(), options)
+        else:
+            self.channel = grpc.insecure_channel(target, options)
+        self.stub = pb_grpc.NavigationStub(self.channel)
+        self._metadata = (("authorization", f"Bearer {key}"),)
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def create_episode(self, instruction: str, **fields) -> "pb.Episode":
+        return self.stub.CreateEpisode(
+            pb.CreateEpisodeRequest(instruction=instruction, **fields), metadata=self._metadata
+        )
+
+    def get_episode(self, episode_id: str) -> "pb.Episode":
+        return self.stub.GetEpisode(pb.GetEpisodeRequest(id=episode_id), metadata=self._metadata)
+
+    def end_episode(self, episode_id: str) -> "pb.Episode":
+        return self.stub.EndEpisode(pb.EndEpisodeRequest(id=episode_id), metadata=self._metadata)
+
+    def observe(self, request: "pb.ObserveRequest") -> "pb.ObserveResponse":
+        return self.stub.Observe(request, metadata=self._metadata)
+
+    def trace(self, episode_id: str) -> "pb.Trace":
+        return self.stub.GetTrace(pb.GetTraceRequest(episode_id=episode_id), metadata=self._metadata)
+
+    def usage(self, episode_id: str = "") -> "pb.UsageReport":
+        return self.stub.GetUsage(pb.GetUsageRequest(episode_id=episode_id), metadata=self._metadata)

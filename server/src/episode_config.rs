@@ -1,0 +1,567 @@
+//! Validation of `CreateEpisodeRequest` and resolution of every default, so the stored
+//! configuration says exactly what the episode runs with.
+use crate::config::EpisodeDefaults;
+use crate::error::ServiceError;
+use lavira_proto::v1 as pb;
+use std::f64::consts::{FRAC_PI_2, PI};
+
+pub const DEFAULT_VIEWS: [(&str, f64); 4] = [
+    ("front", 0.0),
+    ("left", FRAC_PI_2),
+    ("right", -FRAC_PI_2),
+    ("back", PI),
+];
+pub const MAX_INSTRUCTION_BYTES: usize = 4096;
+pub const MAX_VIEWS: usize = 16;
+pub const MAX_IMAGE_SIDE: u32 = 4096;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DepthKind {
+    ZDepth,
+    RayDistance,
+}
+
+/// One camera view with every value resolved.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewSpec {
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub mount_height_m: f64,
+    pub yaw_offset_rad: f64,
+    pub pitch_rad: f64,
+    pub depth: DepthKind,
+    pub min_depth_m: f64,
+    pub max_depth_m: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CommandFormKind {
+    Discrete,
+    Velocity,
+    Waypoints,
+    Primitive,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct CommandSettings {
+    pub form: CommandFormKind,
+    pub forward_step_m: f64,
+    pub turn_angle_rad: f64,
+    pub max_linear_mps: f64,
+    pub max_angular_radps: f64,
+    pub max_linear_accel_mps2: f64,
+    pub control_period_s: f64,
+    pub waypoint_spacing_m: f64,
+    pub max_advance_m: f64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Limits {
+    pub max_decisions: u32,
+    pub max_steps: u32,
+    pub max_wall_time_s: f64,
+}
+
+/// The episode's configuration in domain types.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeConfig {
+    pub instruction: String,
+    pub views: Vec<ViewSpec>,
+    pub can_rotate_in_place: bool,
+    pub robot_radius_m: f64,
+    pub camera_height_m: f64,
+    pub command: CommandSettings,
+    pub language_profile: Option<String>,
+    pub vision_profile: Option<String>,
+    pub budget_usd: Option<f64>,
+    pub budget_tokens: Option<u64>,
+    pub limits: Limits,
+    pub ablation: pb::Ablation,
+    pub cache_mode: pb::CacheMode,
+    pub ground_truth: Option<pb::GroundTruth>,
+}
+
+impl EpisodeConfig {
+    pub fn view(&self, name: &str) -> Option<&ViewSpec> {
+        self.views.iter().find(|v| v.name == name)
+    }
+}
+
+fn finite_in(field: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ServiceError> {
+    if !v.is_finite() {
+        return Err(ServiceError::invalid(field, "must be a finite number"));
+    }
+    if v < lo || v > hi {
+        return Err(ServiceError::invalid(
+            field,
+            format!("{v} is out of range [{lo}, {hi}]"),
+        ));
+    }
+    Ok(v)
+}
+
+fn positive(field: &str, v: f64, hi: f64) -> Result<f64, ServiceError> {
+    let v = finite_in(field, v, 0.0, hi)?;
+    if v == 0.0 {
+        return Err(ServiceError::invalid(field, "must be greater than 0"));
+    }
+    Ok(v)
+}
+
+fn valid_view_name(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 32
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
+}
+
+/// Validates `req`, fills every default, and returns the resolved request (to store and to
+/// return to the client) with its domain form. Applying it to an already resolved request
+/// gives the same result, so a stored configuration is re-read with the same function.
+pub fn resolve(
+    mut req: pb::CreateEpisodeRequest,
+    defaults: &EpisodeDefaults,
+) -> Result<(pb::CreateEpisodeRequest, EpisodeConfig), ServiceError> {
+    let instruction = req.instruction.trim().to_string();
+    if instruction.is_empty() {
+        return Err(ServiceError::invalid("instruction", "must not be empty"));
+    }
+    if instruction.len() > MAX_INSTRUCTION_BYTES {
+        return Err(ServiceError::invalid(
+            "instruction",
+            format!("is longer than {MAX_INSTRUCTION_BYTES} bytes"),
+        ));
+    }
+    req.instruction = instruction.clone();
+
+    let robot = req.robot.get_or_insert_with(Default::default);
+    let robot_radius_m = positive("robot.radius_m", *robot.radius_m.get_or_insert(0.18), 2.0)?;
+    let camera_height_m = positive(
+        "robot.camera_height_m",
+        *robot.camera_height_m.get_or_insert(0.88),
+        3.0,
+    )?;
+
+    let rig = req.rig.get_or_insert_with(Default::default);
+    let can_rotate_in_place = *rig.can_rotate_in_place.get_or_insert(true);
+    if rig.views.is_empty() {
+        rig.views = DEFAULT_VIEWS
+            .iter()
+            .map(|(name, _)| pb::CameraView {
+                name: (*name).to_string(),
+                ..Default::default()
+            })
+            .collect();
+    }
+    if rig.views.len() > MAX_VIEWS {
+        return Err(ServiceError::invalid(
+            "rig.views",
+            format!("at most {MAX_VIEWS} views"),
+        ));
+    }
+    let mut views = Vec::with_capacity(rig.views.len());
+    for (i, v) in rig.views.iter_mut().enumerate() {
+        let f = |name: &str| format!("rig.views[{i}].{name}");
+        if !valid_view_name(&v.name) {
+            return Err(ServiceError::invalid(
+                f("name"),
+                "must be 1-32 characters of [a-z0-9_-]",
+            ));
+        }
+        if views.iter().any(|w: &ViewSpec| w.name == v.name) {
+            return Err(ServiceError::invalid(
+                f("name"),
+                format!("duplicate view name {:?}", v.name),
+            ));
+        }
+        let width = *v.width.get_or_insert(640);
+        let height = *v.height.get_or_insert(480);
+        if width == 0 || height == 0 || width > MAX_IMAGE_SIDE || height > MAX_IMAGE_SIDE {
+            return Err(ServiceError::invalid(
+                f("width"),
+                format!("image sides must be in 1..={MAX_IMAGE_SIDE}"),
+            ));
+        }
+        let given = [v.fx, v.fy, v.cx, v.cy];
+        let count = given.iter().filter(|x| x.is_some()).count();
+        if count != 0 && count != 4 {
+            return Err(ServiceError::invalid(
+                f("fx"),
+                "set all of fx, fy, cx, cy, or none of them (then hfov_deg is used)",
+            ));
+        }
+        let hfov = finite_in(&f("hfov_deg"), *v.hfov_deg.get_or_insert(90.0), 1.0, 179.0)?;
+        if count == 0 {
+            let fx = (f64::from(width) / 2.0) / (hfov.to_radians() / 2.0).tan();
+            v.fx = Some(fx);
+            v.fy = Some(fx);
+            v.cx = Some(f64::from(width) / 2.0);
+            v.cy = Some(f64::from(height) / 2.0);
+        }
+        let fx = positive(&f("fx"), v.fx.unwrap_or_default(), 1e5)?;
+        let fy = positive(&f("fy"), v.fy.unwrap_or_default(), 1e5)?;
+        let cx = finite_in(&f("cx"), v.cx.unwrap_or_default(), 0.0, f64::from(width))?;
+        let cy = finite_in(&f("cy"), v.cy.unwrap_or_default(), 0.0, f64::from(height))?;
+        let mount = positive(
+            &f("mount_height_m"),
+            *v.mount_height_m.get_or_insert(camera_height_m),
+            3.0,
+        )?;
+        let default_yaw = DEFAULT_VIEWS
+            .iter()
+            .find(|(n, _)| *n == v.name)
+            .map(|(_, y)| *y)
+            .unwrap_or(0.0);
+        let yaw = finite_in(
+            &f("yaw_offset_rad"),
+            *v.yaw_offset_rad.get_or_insert(default_yaw),
+            -2.0 * PI,
+            2.0 * PI,
+        )?;
+        let pitch = finite_in(&f("pitch_rad"), *v.pitch_rad.get_or_insert(0.0), -1.2, 1.2)?;
+        let depth = match pb::DepthSemantics::try_from(v.depth_semantics) {
+            Ok(pb::DepthSemantics::Unspecified | pb::DepthSemantics::ZDepth) => {
+                v.depth_semantics = pb::DepthSemantics::ZDepth as i32;
+                DepthKind::ZDepth
+            }
+            Ok(pb::DepthSemantics::RayDistance) => DepthKind::RayDistance,
+            Err(_) => {
+                return Err(ServiceError::invalid(
+                    f("depth_semantics"),
+                    format!("unknown depth semantics {}", v.depth_semantics),
+                ));
+            }
+        };
+        let min_d = finite_in(
+            &f("min_depth_m"),
+            *v.min_depth_m.get_or_insert(0.5),
+            0.0,
+            100.0,
+        )?;
+        let max_d = positive(&f("max_depth_m"), *v.max_depth_m.get_or_insert(5.0), 100.0)?;
+        if min_d >= max_d {
+            return Err(ServiceError::invalid(
+                f("max_depth_m"),
+                "must be greater than min_depth_m",
+            ));
+        }
+        views.push(ViewSpec {
+            name: v.name.clone(),
+            width,
+            height,
+            fx,
+            fy,
+            cx,
+            cy,
+            mount_height_m: mount,
+            yaw_offset_rad: yaw,
+            pitch_rad: pitch,
+            depth,
+            min_depth_m: min_d,
+            max_depth_m: max_d,
+        });
+    }
+
+    let c = req.command.get_or_insert_with(Default::default);
+    let form = match pb::CommandForm::try_from(c.form) {
+        Ok(pb::CommandForm::Unspecified | pb::CommandForm::Discrete) => {
+            c.form = pb::CommandForm::Discrete as i32;
+            CommandFormKind::Discrete
+        }
+        Ok(pb::CommandForm::Velocity) => CommandFormKind::Velocity,
+        Ok(pb::CommandForm::Waypoints) => CommandFormKind::Waypoints,
+        Ok(pb::CommandForm::Primitive) => CommandFormKind::Primitive,
+        Err(_) => {
+            return Err(ServiceError::invalid(
+                "command.form",
+                format!("unknown command form {}", c.form),
+            ));
+        }
+    };
+    let command = CommandSettings {
+        form,
+        forward_step_m: positive(
+            "command.forward_step_m",
+            *c.forward_step_m.get_or_insert(0.25),
+            5.0,
+        )?,
+        turn_angle_rad: positive(
+            "command.turn_angle_deg",
+            *c.turn_angle_deg.get_or_insert(15.0),
+            180.0,
+        )?
+        .to_radians(),
+        max_linear_mps: positive(
+            "command.max_linear_mps",
+            *c.max_linear_mps.get_or_insert(0.5),
+            5.0,
+        )?,
+        max_angular_radps: positive(
+            "command.max_angular_radps",
+            *c.max_angular_radps.get_or_insert(1.0),
+            10.0,
+        )?,
+        max_linear_accel_mps2: positive(
+            "command.max_linear_accel_mps2",
+            *c.max_linear_accel_mps2.get_or_insert(0.5),
+            20.0,
+        )?,
+        control_period_s: positive(
+            "command.control_period_s",
+            *c.control_period_s.get_or_insert(0.2),
+            10.0,
+        )?,
+        waypoint_spacing_m: positive(
+            "command.waypoint_spacing_m",
+            *c.waypoint_spacing_m.get_or_insert(0.5),
+            10.0,
+        )?,
+        max_advance_m: positive(
+            "command.max_advance_m",
+            *c.max_advance_m.get_or_insert(1.0),
+            10.0,
+        )?,
+    };
+
+    let profiles = req.profiles.get_or_insert_with(Default::default);
+    for (field, name) in [
+        ("profiles.language_action", &profiles.language_action),
+        ("profiles.vision_action", &profiles.vision_action),
+    ] {
+        if let Some(n) = name
+            && n.trim().is_empty()
+        {
+            return Err(ServiceError::invalid(field, "must not be empty when set"));
+        }
+    }
+    let language_profile = profiles.language_action.clone();
+    let vision_profile = profiles.vision_action.clone();
+
+    let (budget_usd, budget_tokens) = match &req.budget {
+        Some(b) => (
+            b.max_cost_usd
+                .map(|v| positive("budget.max_cost_usd", v, 1e6))
+                .transpose()?,
+            match b.max_tokens {
+                Some(0) => {
+                    return Err(ServiceError::invalid(
+                        "budget.max_tokens",
+                        "must be greater than 0",
+                    ));
+                }
+                t => t,
+            },
+        ),
+        None => (None, None),
+    };
+
+    let l = req.limits.get_or_insert_with(Default::default);
+    let max_decisions = *l.max_decisions.get_or_insert(defaults.max_decisions);
+    let max_steps = *l.max_steps.get_or_insert(defaults.max_steps);
+    if max_decisions == 0 {
+        return Err(ServiceError::invalid(
+            "limits.max_decisions",
+            "must be greater than 0",
+        ));
+    }
+    if max_steps == 0 {
+        return Err(ServiceError::invalid(
+            "limits.max_steps",
+            "must be greater than 0",
+        ));
+    }
+    let max_wall_time_s = positive(
+        "limits.max_wall_time_s",
+        *l.max_wall_time_s.get_or_insert(defaults.max_wall_time_s),
+        30.0 * 86400.0,
+    )?;
+
+    let ablation = req.ablation.get_or_insert_with(Default::default);
+    resolve_ablation(ablation)?;
+    let ablation = *ablation;
+
+    let cache_mode = pb::CacheMode::try_from(req.cache_mode).map_err(|_| {
+        ServiceError::invalid(
+            "cache_mode",
+            format!("unknown cache mode {}", req.cache_mode),
+        )
+    })?;
+
+    if let Some(gt) = &req.ground_truth {
+        let goal = gt.goal.as_ref().ok_or_else(|| {
+            ServiceError::invalid("ground_truth.goal", "is required with ground_truth")
+        })?;
+        finite_in("ground_truth.goal.x", goal.x, -1e6, 1e6)?;
+        finite_in("ground_truth.goal.y", goal.y, -1e6, 1e6)?;
+        for (i, p) in gt.reference_path.iter().enumerate() {
+            finite_in(
+                &format!("ground_truth.reference_path[{i}].x"),
+                p.x,
+                -1e6,
+                1e6,
+            )?;
+            finite_in(
+                &format!("ground_truth.reference_path[{i}].y"),
+                p.y,
+                -1e6,
+                1e6,
+            )?;
+        }
+    }
+    for (k, v) in &req.labels {
+        if k.len() > 128 || v.len() > 1024 {
+            return Err(ServiceError::invalid(
+                format!("labels.{k}"),
+                "keys are at most 128 bytes and values 1024",
+            ));
+        }
+    }
+    if req.labels.len() > 64 {
+        return Err(ServiceError::invalid("labels", "at most 64 labels"));
+    }
+
+    let config = EpisodeConfig {
+        instruction,
+        views,
+        can_rotate_in_place,
+        robot_radius_m,
+        camera_height_m,
+        command,
+        language_profile,
+        vision_profile,
+        budget_usd,
+        budget_tokens,
+        limits: Limits {
+            max_decisions,
+            max_steps,
+            max_wall_time_s,
+        },
+        ablation,
+        cache_mode,
+        ground_truth: req.ground_truth.clone(),
+    };
+    Ok((req, config))
+}
+
+fn resolve_ablation(a: &mut pb::Ablation) -> Result<(), ServiceError> {
+    fn check<E: TryFrom<i32>>(field: &str, v: &mut i32, default: i32) -> Result<(), ServiceError> {
+        if E::try_from(*v).is_err() {
+            return Err(ServiceError::invalid(field, format!("unknown value {v}")));
+        }
+        if *v == 0 {
+            *v = default;
+        }
+        Ok(())
+    }
+    check::<pb::LanguageActionMode>(
+        "ablation.language_action",
+        &mut a.language_action,
+        pb::LanguageActionMode::Model as i32,
+    )?;
+    check::<pb::VisionActionMode>(
+        "ablation.vision_action",
+        &mut a.vision_action,
+        pb::VisionActionMode::Model as i32,
+    )?;
+    check::<pb::HistoryMode>(
+        "ablation.history",
+        &mut a.history,
+        pb::HistoryMode::ImagesAndActions as i32,
+    )?;
+    check::<pb::BacktrackMode>(
+        "ablation.backtrack",
+        &mut a.backtrack,
+        pb::BacktrackMode::Any as i32,
+    )?;
+    check::<pb::PixelSelection>(
+        "ablation.pixel",
+        &mut a.pixel,
+        pb::PixelSelection::BottomCentre as i32,
+    )?;
+    Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn req(instruction: &str) -> pb::CreateEpisodeRequest {
+        pb::CreateEpisodeRequest {
+            instruction: instruction.into(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn defaults_are_resolved_and_idempotent() {
+        let (resolved, cfg) =
+            resolve(req("go to the fridge"), &EpisodeDefaults::default()).unwrap();
+        assert_eq!(cfg.views.len(), 4);
+        let left = cfg.view("left").unwrap();
+        assert!((left.yaw_offset_rad - FRAC_PI_2).abs() < 1e-12);
+        assert!(
+            (left.fx - 320.0).abs() < 1e-9,
+            "90° over 640 px gives fx = 320"
+        );
+        assert_eq!((left.width, left.height), (640, 480));
+        assert_eq!(cfg.command.form, CommandFormKind::Discrete);
+        assert!((cfg.command.turn_angle_rad - 15f64.to_radians()).abs() < 1e-12);
+        assert_eq!(cfg.robot_radius_m, 0.18);
+        assert_eq!(cfg.views[0].mount_height_m, 0.88);
+        assert_eq!(cfg.views[0].depth, DepthKind::ZDepth);
+        let (again, cfg2) = resolve(resolved.clone(), &EpisodeDefaults::default()).unwrap();
+        assert_eq!(again, resolved);
+        assert_eq!(cfg2, cfg);
+    }
+
+    #[test]
+    fn bad_fields_are_named() {
+        let d = EpisodeDefaults::default();
+        let err = |r| resolve(r, &d).unwrap_err().field().unwrap().to_string();
+        assert_eq!(err(req("  ")), "instruction");
+        let mut r = req("x");
+        r.command = Some(pb::CommandSpec {
+            form: 42,
+            ..Default::default()
+        });
+        assert_eq!(err(r), "command.form");
+        let mut r = req("x");
+        r.rig = Some(pb::CameraRig {
+            views: vec![
+                pb::CameraView {
+                    name: "front".into(),
+                    ..Default::default()
+                },
+                pb::CameraView {
+                    name: "front".into(),
+                    ..Default::default()
+                },
+            ],
+            can_rotate_in_place: None,
+        });
+        assert_eq!(err(r), "rig.views[1].name");
+        let mut r = req("x");
+        r.rig = Some(pb::CameraRig {
+            views: vec![pb::CameraView {
+                name: "front".into(),
+                fx: Some(300.0),
+                ..Default::default()
+            }],
+            can_rotate_in_place: None,
+        });
+        assert_eq!(err(r), "rig.views[0].fx");
+        let mut r = req("x");
+        r.robot = Some(pb::RobotBody {
+            radius_m: Some(f64::NAN),
+            camera_height_m: None,
+        });
+        assert_eq!(err(r), "robot.radius_m");
+    }
+}

@@ -1,0 +1,124 @@
+//! Starting and stopping the two listeners. Every server takes an address and reports the
+//! bound one, so tests bind `127.0.0.1:0`.
+use crate::config::Settings;
+use crate::service::{Core, ServiceMetrics};
+use crate::store::sqlite::SqliteStore;
+use crate::tenants::TenantRegistry;
+use crate::transport::{grpc::GrpcApi, http};
+use lavira_proto::v1::navigation_server::NavigationServer;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+
+pub struct RunningServer {
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    pub core: Arc<Core>,
+    shutdown: CancellationToken,
+    grace: Duration,
+    tasks: Vec<JoinHandle<()>>,
+}
+
+impl RunningServer {
+    /// Opens the store, binds both listeners and starts serving.
+    pub async fn start(settings: Settings) -> anyhow::Result<Self> {
+        let settings = Arc::new(settings);
+        let tenants = TenantRegistry::from_settings(&settings, &|v| std::env::var(v).ok())
+            .map_err(anyhow::Error::msg)?;
+        if tenants.development {
+            tracing::warn!(
+                "no tenants configured: development tenant `dev` with key `dev-key` (loopback only)"
+            );
+        }
+        let store = SqliteStore::open(&settings.data_dir.join("episodes.sqlite3"))?;
+        let mut registry = prometheus_client::registry::Registry::default();
+        let metrics = Arc::new(ServiceMetrics::register(&mut registry));
+        let core = Arc::new(Core::new(
+            settings.clone(),
+            Arc::new(tenants),
+            Arc::new(store),
+            metrics,
+        ));
+
+        let grpc_listener = tokio::net::TcpListener::bind(settings.grpc_addr).await?;
+        let http_listener = tokio::net::TcpListener::bind(settings.http_addr).await?;
+        let grpc_addr = grpc_listener.local_addr()?;
+        let http_addr = http_listener.local_addr()?;
+        let shutdown = CancellationToken::new();
+
+        let (health_reporter, health_service) = tonic_health::server::health_reporter();
+        health_reporter
+            .set_serving::<NavigationServer<GrpcApi>>()
+            .await;
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(lavira_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()?;
+        let max = settings.max_message_bytes;
+        let navigation = NavigationServer::new(GrpcApi::new(core.clone()))
+            .max_decoding_message_size(max)
+            .max_encoding_message_size(max);
+        let token = shutdown.clone();
+        let grpc_task = tokio::spawn(async move {
+            let result = tonic::transport::Server::builder()
+                .add_service(health_service)
+                .add_service(reflection)
+                .add_service(navigation)
+                .serve_with_incoming_shutdown(
+                    tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
+                    token.cancelled_owned(),
+                )
+                .await;
+            if let Err(e) = result {
+                tracing::error!(error = %e, "gRPC server failed");
+            }
+        });
+
+        let router = http::router(
+            http::HttpState {
+                core: core.clone(),
+                registry: Arc::new(registry),
+            },
+            max,
+        )
+        .layer(tower_http::trace::TraceLayer::new_for_http());
+        let token = shutdown.clone();
+        let http_task = tokio::spawn(async move {
+            let result = axum::serve(http_listener, router)
+                .with_graceful_shutdown(token.cancelled_owned())
+                .await;
+            if let Err(e) = result {
+                tracing::error!(error = %e, "HTTP server failed");
+            }
+        });
+        tracing::info!(%grpc_addr, %http_addr, data_dir = %settings.data_dir.display(), "serving");
+        Ok(Self {
+            grpc_addr,
+            http_addr,
+            core,
+            shutdown,
+            grace: Duration::from_secs_f64(settings.shutdown_grace_s.max(0.0)),
+            tasks: vec![grpc_task, http_task],
+        })
+    }
+
+    /// Stops accepting, lets in-flight requests finish for at most the grace period.
+    pub async fn shutdown(self) {
+        self.shutdown.cancel();
+        let grace = self.grace;
+        for task in self.tasks {
+            let abort = task.abort_handle();
+            if tokio::time::timeout(grace, task).await.is_err() {
+                tracing::warn!("in-flight requests outlived the grace period; aborting them");
+                abort.abort();
+            }
+        }
+        tracing::info!("server stopped");
+    }
+
+    pub fn shutdown_token(&self) -> CancellationToken {
+        self.shutdown.clone()
+    }
+}

@@ -1,0 +1,86 @@
+//! Persistence of episodes, their observations and decisions.
+//!
+//! The core talks to an [`EpisodeStore`] trait so a shared store for several replicas can be
+//! added without touching it; the embedded implementation is SQLite ([`sqlite::SqliteStore`]).
+pub mod sqlite;
+
+/// One episode row. `config` and `state` are opaque bytes to the store: the encoded
+/// `CreateEpisodeRequest` (defaults resolved) and the core's runtime snapshot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRecord {
+    pub id: String,
+    pub tenant: String,
+    pub status: i32,
+    pub end_reason: String,
+    pub config: Vec<u8>,
+    pub created_at: f64,
+    pub updated_at: f64,
+    pub steps: u32,
+    pub decisions: u32,
+    pub observations: u32,
+    pub last_pose: Option<[f64; 3]>,
+    pub path_length_m: f64,
+    pub state: Vec<u8>,
+}
+
+/// One acknowledged observation: what came in (pose, time) and the encoded response.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObservationRecord {
+    pub index: u32,
+    pub sequence: Option<u64>,
+    pub timestamp_s: f64,
+    pub pose: [f64; 3],
+    pub response: Vec<u8>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecisionRecord {
+    pub index: u32,
+    /// The encoded `lavira.v1.Decision`.
+    pub decision: Vec<u8>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("tenant {tenant} already has {limit} open episodes")]
+    OpenLimit { tenant: String, limit: u32 },
+    #[error("store failure: {0}")]
+    Backend(String),
+}
+
+pub struct Page {
+    pub episodes: Vec<EpisodeRecord>,
+    pub next_cursor: Option<i64>,
+}
+
+/// Synchronous by design: the core calls it from `spawn_blocking`.
+pub trait EpisodeStore: Send + Sync + 'static {
+    /// Inserts a new episode unless the tenant already has `max_open` active ones.
+    fn create_episode(&self, record: &EpisodeRecord, max_open: u32) -> Result<(), StoreError>;
+    /// The episode, only if it belongs to `tenant`.
+    fn get_episode(&self, tenant: &str, id: &str) -> Result<Option<EpisodeRecord>, StoreError>;
+    /// Newest first; `cursor` is the previous page's `next_cursor`.
+    fn list_episodes(
+        &self,
+        tenant: &str,
+        limit: u32,
+        cursor: Option<i64>,
+    ) -> Result<Page, StoreError>;
+    /// Replaces the episode row (status changes, state snapshots).
+    fn update_episode(&self, record: &EpisodeRecord) -> Result<(), StoreError>;
+    /// Atomically: the updated episode row, the observation, and the decision if one was taken.
+    fn commit_observation(
+        &self,
+        record: &EpisodeRecord,
+        observation: &ObservationRecord,
+        decision: Option<&DecisionRecord>,
+    ) -> Result<(), StoreError>;
+    /// The stored response to an earlier observation with this client sequence number.
+    fn observation_by_sequence(
+        &self,
+        episode: &str,
+        sequence: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError>;
+    fn observations(&self, episode: &str) -> Result<Vec<ObservationRecord>, StoreError>;
+    fn decisions(&self, episode: &str) -> Result<Vec<DecisionRecord>, StoreError>;
+}

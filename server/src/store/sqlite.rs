@@ -1,0 +1,405 @@
+//! SQLite in WAL mode with `synchronous = NORMAL`: a committed transaction survives a killed
+//! process without an fsync per observation (it may be lost only on power failure).
+use super::{DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, Page, StoreError};
+use rusqlite::{Connection, OptionalExtension, params};
+use std::path::Path;
+use std::sync::Mutex;
+
+pub struct SqliteStore {
+    conn: Mutex<Connection>,
+}
+
+const ACTIVE: i32 = 1;
+
+fn backend(e: impl std::fmt::Display) -> StoreError {
+    StoreError::Backend(e.to_string())
+}
+
+impl SqliteStore {
+    pub fn open(path: &Path) -> Result<Self, StoreError> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(backend)?;
+        }
+        let conn = Connection::open(path).map_err(backend)?;
+        conn.execute_batch(
+            "PRAGMA journal_mode = WAL;
+             PRAGMA synchronous = NORMAL;
+             PRAGMA foreign_keys = ON;
+             PRAGMA busy_timeout = 5000;
+             CREATE TABLE IF NOT EXISTS episodes (
+                 seq INTEGER PRIMARY KEY AUTOINCREMENT,
+                 id TEXT NOT NULL UNIQUE,
+                 tenant TEXT NOT NULL,
+                 status INTEGER NOT NULL,
+                 end_reason TEXT NOT NULL,
+                 config BLOB NOT NULL,
+                 created_at REAL NOT NULL,
+                 updated_at REAL NOT NULL,
+                 steps INTEGER NOT NULL,
+                 decisions INTEGER NOT NULL,
+                 observations INTEGER NOT NULL,
+                 last_pose TEXT,
+                 path_length_m REAL NOT NULL,
+                 state BLOB NOT NULL
+             );
+             CREATE INDEX IF NOT EXISTS episodes_tenant ON episodes (tenant, seq);
+             CREATE TABLE IF NOT EXISTS observations (
+                 episode_id TEXT NOT NULL REFERENCES episodes(id),
+                 idx INTEGER NOT NULL,
+                 sequence INTEGER,
+                 timestamp_s REAL NOT NULL,
+                 x REAL NOT NULL, y REAL NOT NULL, yaw REAL NOT NULL,
+                 response BLOB NOT NULL,
+                 PRIMARY KEY (episode_id, idx)
+             );
+             CREATE UNIQUE INDEX IF NOT EXISTS observations_sequence
+                 ON observations (episode_id, sequence) WHERE sequence IS NOT NULL;
+             CREATE TABLE IF NOT EXISTS decisions (
+                 episode_id TEXT NOT NULL REFERENCES episodes(id),
+                 idx INTEGER NOT NULL,
+                 decision BLOB NOT NULL,
+                 PRIMARY KEY (episode_id, idx)
+             );",
+        )
+        .map_err(backend)?;
+        Ok(Self {
+            conn: Mutex::new(conn),
+        })
+    }
+
+    fn with<T>(
+        &self,
+        f: impl FnOnce(&mut Connection) -> rusqlite::Result<T>,
+    ) -> Result<T, StoreError> {
+        let mut guard = self
+            .conn
+            .lock()
+            .map_err(|_| StoreError::Backend("store lock poisoned".into()))?;
+        f(&mut guard).map_err(backend)
+    }
+}
+
+fn pose_text(p: Option<[f64; 3]>) -> Option<String> {
+    p.map(|[x, y, yaw]| format!("{x:?},{y:?},{yaw:?}"))
+}
+
+fn parse_pose(text: Option<String>) -> Option<[f64; 3]> {
+    let text = text?;
+    let mut it = text.split(',').map(|s| s.parse::<f64>().ok());
+    Some([it.next()??, it.next()??, it.next()??])
+}
+
+const EPISODE_COLUMNS: &str = "id, tenant, status, end_reason, config, created_at, updated_at, \
+     steps, decisions, observations, last_pose, path_length_m, state, seq";
+
+fn row_to_episode(row: &rusqlite::Row<'_>) -> rusqlite::Result<(EpisodeRecord, i64)> {
+    Ok((
+        EpisodeRecord {
+            id: row.get(0)?,
+            tenant: row.get(1)?,
+            status: row.get(2)?,
+            end_reason: row.get(3)?,
+            config: row.get(4)?,
+            created_at: row.get(5)?,
+            updated_at: row.get(6)?,
+            steps: row.get(7)?,
+            decisions: row.get(8)?,
+            observations: row.get(9)?,
+            last_pose: parse_pose(row.get(10)?),
+            path_length_m: row.get(11)?,
+            state: row.get(12)?,
+        },
+        row.get(13)?,
+    ))
+}
+
+fn write_episode(tx: &Connection, r: &EpisodeRecord) -> rusqlite::Result<usize> {
+    tx.execute(
+        "UPDATE episodes SET status = ?2, end_reason = ?3, config = ?4, updated_at = ?5,
+             steps = ?6, decisions = ?7, observations = ?8, last_pose = ?9,
+             path_length_m = ?10, state = ?11
+         WHERE id = ?1",
+        params![
+            r.id,
+            r.status,
+            r.end_reason,
+            r.config,
+            r.updated_at,
+            r.steps,
+            r.decisions,
+            r.observations,
+            pose_text(r.last_pose),
+            r.path_length_m,
+            r.state
+        ],
+    )
+}
+
+impl EpisodeStore for SqliteStore {
+    fn create_episode(&self, r: &EpisodeRecord, max_open: u32) -> Result<(), StoreError> {
+        let inserted = self.with(|conn| {
+            let tx = conn.transaction()?;
+            let open: u32 = tx.query_row(
+                "SELECT COUNT(*) FROM episodes WHERE tenant = ?1 AND status = ?2",
+                params![r.tenant, ACTIVE],
+                |row| row.get(0),
+            )?;
+            if open >= max_open {
+                return Ok(false);
+            }
+            tx.execute(
+                "INSERT INTO episodes (id, tenant, status, end_reason, config, created_at,
+                     updated_at, steps, decisions, observations, last_pose, path_length_m, state)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)",
+                params![
+                    r.id,
+                    r.tenant,
+                    r.status,
+                    r.end_reason,
+                    r.config,
+                    r.created_at,
+                    r.updated_at,
+                    r.steps,
+                    r.decisions,
+                    r.observations,
+                    pose_text(r.last_pose),
+                    r.path_length_m,
+                    r.state
+                ],
+            )?;
+            tx.commit()?;
+            Ok(true)
+        })?;
+        if inserted {
+            Ok(())
+        } else {
+            Err(StoreError::OpenLimit {
+                tenant: r.tenant.clone(),
+                limit: max_open,
+            })
+        }
+    }
+
+    fn get_episode(&self, tenant: &str, id: &str) -> Result<Option<EpisodeRecord>, StoreError> {
+        self.with(|conn| {
+            conn.query_row(
+                &format!("SELECT {EPISODE_COLUMNS} FROM episodes WHERE id = ?1 AND tenant = ?2"),
+                params![id, tenant],
+                row_to_episode,
+            )
+            .optional()
+            .map(|o| o.map(|(r, _)| r))
+        })
+    }
+
+    fn list_episodes(
+        &self,
+        tenant: &str,
+        limit: u32,
+        cursor: Option<i64>,
+    ) -> Result<Page, StoreError> {
+        let rows = self.with(|conn| {
+            let mut stmt = conn.prepare_cached(&format!(
+                "SELECT {EPISODE_COLUMNS} FROM episodes WHERE tenant = ?1 AND seq < ?2
+                 ORDER BY seq DESC LIMIT ?3"
+            ))?;
+            let rows = stmt
+                .query_map(
+                    params![tenant, cursor.unwrap_or(i64::MAX), i64::from(limit) + 1],
+                    row_to_episode,
+                )?
+                .collect::<rusqlite::Result<Vec<_>>>()?;
+            Ok(rows)
+        })?;
+        let more = rows.len() > limit as usize;
+        let mut episodes = Vec::with_capacity(rows.len());
+        let mut last_seq = None;
+        for (r, seq) in rows.into_iter().take(limit as usize) {
+            last_seq = Some(seq);
+            episodes.push(r);
+        }
+        Ok(Page {
+            episodes,
+            next_cursor: if more { last_seq } else { None },
+        })
+    }
+
+    fn update_episode(&self, r: &EpisodeRecord) -> Result<(), StoreError> {
+        self.with(|conn| write_episode(conn, r).map(|_| ()))
+    }
+
+    fn commit_observation(
+        &self,
+        r: &EpisodeRecord,
+        o: &ObservationRecord,
+        d: Option<&DecisionRecord>,
+    ) -> Result<(), StoreError> {
+        self.with(|conn| {
+            let tx = conn.transaction()?;
+            write_episode(&tx, r)?;
+            tx.execute(
+                "INSERT INTO observations (episode_id, idx, sequence, timestamp_s, x, y, yaw, response)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+                params![
+                    r.id,
+                    o.index,
+                    o.sequence.map(|s| s as i64),
+                    o.timestamp_s,
+                    o.pose[0],
+                    o.pose[1],
+                    o.pose[2],
+                    o.response
+                ],
+            )?;
+            if let Some(d) = d {
+                tx.execute(
+                    "INSERT OR REPLACE INTO decisions (episode_id, idx, decision) VALUES (?1, ?2, ?3)",
+                    params![r.id, d.index, d.decision],
+                )?;
+            }
+            tx.commit()
+        })
+    }
+
+    fn observation_by_sequence(
+        &self,
+        episode: &str,
+        sequence: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError> {
+        self.with(|conn| {
+            conn.query_row(
+                "SELECT response FROM observations WHERE episode_id = ?1 AND sequence = ?2",
+                params![episode, sequence as i64],
+                |row| row.get(0),
+            )
+            .optional()
+        })
+    }
+
+    fn observations(&self, episode: &str) -> Result<Vec<ObservationRecord>, StoreError> {
+        self.with(|conn| {
+            let mut stmt = conn.prepare_cached(
+                "SELECT idx, sequence, timestamp_s, x, y, yaw, response FROM observations
+                 WHERE episode_id = ?1 ORDER BY idx",
+            )?;
+            let rows = stmt
+                .query_map(params![episode], |row| {
+                    Ok(ObservationRecord {
+                        index: row.get(0)?,
+                        sequence: row.get::<_, Option<i64>>(1)?.map(|s| s as u64),
+                        timestamp_s: row.get(2)?,
+                        pose: [row.get(3)?, row.get(4)?, row.get(5)?],
+                        response: row.get(6)?,
+                    })
+                })?
+                .collect::<rusqlite::Result<Vec<_>>>()?;
+            Ok(rows)
+        })
+    }
+
+    fn decisions(&self, episode: &str) -> Result<Vec<DecisionRecord>, StoreError> {
+        self.with(|conn| {
+            let mut stmt = conn.prepare_cached(
+                "SELECT idx, decision FROM decisions WHERE episode_id = ?1 ORDER BY idx",
+            )?;
+            let rows = stmt
+                .query_map(params![episode], |row| {
+                    Ok(DecisionRecord {
+                        index: row.get(0)?,
+                        decision: row.get(1)?,
+                    })
+                })?
+                .collect::<rusqlite::Result<Vec<_>>>()?;
+            Ok(rows)
+        })
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn record(id: &str, tenant: &str) -> EpisodeRecord {
+        EpisodeRecord {
+            id: id.into(),
+            tenant: tenant.into(),
+            status: ACTIVE,
+            end_reason: String::new(),
+            config: vec![1, 2, 3],
+            created_at: 1.0,
+            updated_at: 1.0,
+            steps: 0,
+            decisions: 0,
+            observations: 0,
+            last_pose: None,
+            path_length_m: 0.0,
+            state: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn tenant_scoping_paging_limits_and_reopen() {
+        let dir = std::env::temp_dir().join(format!("lavira-store-{}", uuid::Uuid::new_v4()));
+        let path = dir.join("episodes.sqlite3");
+        {
+            let store = SqliteStore::open(&path).unwrap();
+            for i in 0..5 {
+                store
+                    .create_episode(&record(&format!("e{i}"), "a"), 10)
+                    .unwrap();
+            }
+            store.create_episode(&record("other", "b"), 10).unwrap();
+            assert!(matches!(
+                store.create_episode(&record("e9", "b"), 1),
+                Err(StoreError::OpenLimit { .. })
+            ));
+            assert!(store.get_episode("a", "other").unwrap().is_none());
+            let p1 = store.list_episodes("a", 2, None).unwrap();
+            assert_eq!(
+                p1.episodes
+                    .iter()
+                    .map(|e| e.id.as_str())
+                    .collect::<Vec<_>>(),
+                ["e4", "e3"]
+            );
+            let p2 = store.list_episodes("a", 2, p1.next_cursor).unwrap();
+            let p3 = store.list_episodes("a", 2, p2.next_cursor).unwrap();
+            assert_eq!(p3.episodes.len(), 1);
+            assert!(p3.next_cursor.is_none());
+
+            let mut r = record("e0", "a");
+            r.steps = 1;
+            r.last_pose = Some([1.5, -2.0, 0.25]);
+            let obs = ObservationRecord {
+                index: 0,
+                sequence: Some(7),
+                timestamp_s: 3.0,
+                pose: [1.5, -2.0, 0.25],
+                response: vec![9],
+            };
+            store
+                .commit_observation(
+                    &r,
+                    &obs,
+                    Some(&DecisionRecord {
+                        index: 0,
+                        decision: vec![4],
+                    }),
+                )
+                .unwrap();
+            // The same sequence twice is refused by the unique index.
+            assert!(store.commit_observation(&r, &obs, None).is_err());
+        }
+        let store = SqliteStore::open(&path).unwrap();
+        let r = store.get_episode("a", "e0").unwrap().unwrap();
+        assert_eq!(r.steps, 1);
+        assert_eq!(r.last_pose, Some([1.5, -2.0, 0.25]));
+        assert_eq!(
+            store.observation_by_sequence("e0", 7).unwrap(),
+            Some(vec![9])
+        );
+        assert_eq!(store.observations("e0").unwrap().len(), 1);
+        assert_eq!(store.decisions("e0").unwrap()[0].decision, vec![4]);
+    }
+}

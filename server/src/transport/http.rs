@@ -1,0 +1,287 @@
+//! HTTP handlers (axum): health, readiness, metrics, the JSON mirror of the API under `/v1/`,
+//! and the OpenAPI document. Bodies are the proto messages in proto3 JSON form.
+use crate::error::ServiceError;
+use crate::service::Core;
+use crate::tenants::Tenant;
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, Path, Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use lavira_proto::v1 as pb;
+use prometheus_client::registry::Registry;
+use serde::Deserialize;
+use serde::de::DeserializeOwned;
+use std::sync::Arc;
+use tracing::Instrument;
+
+#[derive(Clone)]
+pub struct HttpState {
+    pub core: Arc<Core>,
+    pub registry: Arc<Registry>,
+}
+
+pub fn router(state: HttpState, max_body: usize) -> Router {
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .route("/openapi.json", get(openapi))
+        .route("/v1/episodes", post(create_episode).get(list_episodes))
+        .route("/v1/episodes/{id}", get(get_episode))
+        .route("/v1/episodes/{id}/observations", post(observe))
+        .route("/v1/episodes/{id}/end", post(end_episode))
+        .route("/v1/episodes/{id}/trace", get(trace))
+        .route("/v1/episodes/{id}/map.png", get(map_png))
+        .route("/v1/usage", get(usage))
+        .fallback(|| async { ServiceError::not_found("route").into_response() })
+        .layer(DefaultBodyLimit::max(max_body))
+        .with_state(state)
+}
+
+fn tenant(state: &HttpState, headers: &HeaderMap) -> Result<Tenant, ServiceError> {
+    let value = headers
+        .get(header::AUTHORIZATION)
+        .map(|v| v.to_str().unwrap_or_default());
+    state.core.authenticate(value)
+}
+
+/// Parses a JSON body into a proto message; the error names the JSON path that failed.
+fn parse_json<T: DeserializeOwned>(body: &Bytes) -> Result<T, ServiceError> {
+    if body.is_empty() {
+        return Err(ServiceError::invalid("body", "a JSON body is required"));
+    }
+    let mut de = serde_json::Deserializer::from_slice(body);
+    serde_path_to_error::deserialize(&mut de).map_err(|e| {
+        let path = e.path().to_string();
+        let field = if path == "." || path.is_empty() {
+            "body".to_string()
+        } else {
+            path
+        };
+        ServiceError::invalid(field, e.into_inner().to_string())
+    })
+}
+
+fn json_response<T: serde::Serialize>(value: &T) -> Response {
+    match serde_json::to_vec(value) {
+        Ok(bytes) => ([(header::CONTENT_TYPE, "application/json")], bytes).into_response(),
+        Err(e) => ServiceError::Internal(format!("encoding response: {e}")).into_response(),
+    }
+}
+
+/// Authenticates, runs `f` in a span, counts the outcome, and renders the result.
+async fn call<R, Fut>(
+    state: &HttpState,
+    headers: &HeaderMap,
+    method: &'static str,
+    episode: &str,
+    f: impl FnOnce(Arc<Core>, Tenant) -> Fut,
+) -> Response
+where
+    R: serde::Serialize,
+    Fut: std::future::Future<Output = Result<R, ServiceError>>,
+{
+    let result = match tenant(state, headers) {
+        Ok(t) => {
+            let span = tracing::info_span!("http", method, tenant = %t.id, episode = %episode);
+            f(state.core.clone(), t).instrument(span).await
+        }
+        Err(e) => Err(e),
+    };
+    match result {
+        Ok(v) => {
+            state.core.metrics.count("http", method, "OK");
+            json_response(&v)
+        }
+        Err(e) => {
+            state.core.metrics.count("http", method, e.code());
+            e.into_response()
+        }
+    }
+}
+
+async fn healthz() -> impl IntoResponse {
+    Json(serde_json::json!({ "status": "ok" }))
+}
+
+async fn readyz(State(state): State<HttpState>) -> Response {
+    match state.core.ready().await {
+        Ok(()) => Json(serde_json::json!({ "status": "ready" })).into_response(),
+        Err(e) => (
+            StatusCode::SERVICE_UNAVAILABLE,
+            Json(serde_json::json!({ "status": "not ready", "reason": e.to_string() })),
+        )
+            .into_response(),
+    }
+}
+
+async fn metrics(State(state): State<HttpState>) -> Response {
+    let mut text = String::new();
+    match prometheus_client::encoding::text::encode(&mut text, &state.registry) {
+        Ok(()) => (
+            [(
+                header::CONTENT_TYPE,
+                "application/openmetrics-text; version=1.0.0; charset=utf-8",
+            )],
+            text,
+        )
+            .into_response(),
+        Err(e) => ServiceError::Internal(format!("encoding metrics: {e}")).into_response(),
+    }
+}
+
+async fn openapi() -> Response {
+    json_response(&super::openapi::document())
+}
+
+async fn create_episode(State(s): State<HttpState>, headers: HeaderMap, body: Bytes) -> Response {
+    call(&s, &headers, "CreateEpisode", "", |core, t| async move {
+        let req: pb::CreateEpisodeRequest = parse_json(&body)?;
+        core.create_episode(&t, req).await
+    })
+    .await
+}
+
+#[derive(Deserialize)]
+struct ListQuery {
+    #[serde(default)]
+    page_size: u32,
+    #[serde(default)]
+    page_token: String,
+}
+
+async fn list_episodes(
+    State(s): State<HttpState>,
+    headers: HeaderMap,
+    query: Result<Query<ListQuery>, axum::extract::rejection::QueryRejection>,
+) -> Response {
+    call(&s, &headers, "ListEpisodes", "", |core, t| async move {
+        let Query(q) = query.map_err(|e| ServiceError::invalid("page_size", e.body_text()))?;
+        core.list_episodes(
+            &t,
+            pb::ListEpisodesRequest {
+                page_size: q.page_size,
+                page_token: q.page_token,
+            },
+        )
+        .await
+    })
+    .await
+}
+
+async fn get_episode(
+    State(s): State<HttpState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> Response {
+    call(
+        &s,
+        &headers,
+        "GetEpisode",
+        &id.clone(),
+        |core, t| async move { core.get_episode(&t, &id).await },
+    )
+    .await
+}
+
+async fn end_episode(
+    State(s): State<HttpState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> Response {
+    call(
+        &s,
+        &headers,
+        "EndEpisode",
+        &id.clone(),
+        |core, t| async move { core.end_episode(&t, &id).await },
+    )
+    .await
+}
+
+async fn observe(
+    State(s): State<HttpState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+    body: Bytes,
+) -> Response {
+    call(&s, &headers, "Observe", &id.clone(), |core, t| async move {
+        let mut req: pb::ObserveRequest = parse_json(&body)?;
+        if !req.episode_id.is_empty() && req.episode_id != id {
+            return Err(ServiceError::invalid(
+                "episode_id",
+                "differs from the episode id in the path",
+            ));
+        }
+        req.episode_id = id;
+        Core::observe_detached(core, t, req).await
+    })
+    .await
+}
+
+async fn trace(State(s): State<HttpState>, headers: HeaderMap, Path(id): Path<String>) -> Response {
+    call(
+        &s,
+        &headers,
+        "GetTrace",
+        &id.clone(),
+        |core, t| async move { core.trace(&t, &id).await },
+    )
+    .await
+}
+
+async fn map_png(
+    State(s): State<HttpState>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> Response {
+    let result = match tenant(&s, &headers) {
+        Ok(t) => s.core.map(&t, &id).await,
+        Err(e) => Err(e),
+    };
+    match result {
+        Ok(map) => {
+            s.core.metrics.count("http", "GetMap", "OK");
+            ([(header::CONTENT_TYPE, "image/png")], map.png).into_response()
+        }
+        Err(e) => {
+            s.core.metrics.count("http", "GetMap", e.code());
+            e.into_response()
+        }
+    }
+}
+
+#[derive(Deserialize)]
+struct UsageQuery {
+    #[serde(default)]
+    episode_id: String,
+    #[serde(default)]
+    tenant_id: String,
+    #[serde(default)]
+    since: f64,
+    #[serde(default)]
+    until: f64,
+}
+
+async fn usage(
+    State(s): State<HttpState>,
+    headers: HeaderMap,
+    query: Result<Query<UsageQuery>, axum::extract::rejection::QueryRejection>,
+) -> Response {
+    call(&s, &headers, "GetUsage", "", |core, t| async move {
+        let Query(q) = query.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
+        core.usage(
+            &t,
+            pb::GetUsageRequest {
+                episode_id: q.episode_id,
+                tenant_id: q.tenant_id,
+                since: q.since,
+                until: q.until,
+            },
+        )
+        .await
+    })
+    .await
+}

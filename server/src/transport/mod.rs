@@ -1,0 +1,4 @@
+//! The two transports. Each handler authenticates, translates, calls the core, translates back.
+pub mod grpc;
+pub mod http;
+pub mod openapi;
