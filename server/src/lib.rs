@@ -2,7 +2,9 @@
 pub mod config;
 pub mod episode_config;
 pub mod error;
+pub mod language_action;
 pub mod observation;
+pub mod prompts;
 pub mod robot_action;
 pub mod server;
 pub mod service;
@@ -10,3 +12,4 @@ pub mod store;
 pub mod telemetry;
 pub mod tenants;
 pub mod transport;
+pub mod vision_action;
