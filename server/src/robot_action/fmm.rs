@@ -1,0 +1,654 @@
+//! Fast Marching distance field on a 2-D traversability grid.
+//!
+//! Solves |∇T| = 1 from one or more source cells over the traversable cells, in units of
+//! cells (multiply by the cell size for metres). Semantics follow `skfmm.distance` on a
+//! masked array whose source cells hold 0 (the SemExp planner's call): sources are frozen
+//! at 0, blocked cells are masked, the neighbours of a source start from the upwind update
+//! (not from an interpolated interface), and the second-order scheme uses the one-sided
+//! stencil `(4·T₁ − T₂)/3` with weight 9/4 when the second upwind cell is frozen and not
+//! larger than the first. Unreachable and blocked cells are `+inf`.
+//!
+//! Speed comes from the layout: the grid is copied into a frame padded by two blocked
+//! cells on every side (no bounds tests in the stencil), values live in two flat `f32`
+//! arrays (`frozen`: final value or `+inf`; `tent`: tentative value, `-1` once frozen or
+//! blocked), and the queue is a radix heap over the bit patterns of non-negative `f32`
+//! keys, which is valid because Fast Marching pops values in non-decreasing order. Stale
+//! queue entries (a cell updated again) are skipped lazily by comparing bits. A
+//! [`FmmSolver`] keeps its buffers between calls, so replanning allocates nothing.
+
+use thiserror::Error;
+
+/// Accuracy order of the upwind scheme.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub enum FmmOrder {
+    /// First-order upwind differences.
+    First,
+    /// Second-order where the stencil allows it (scikit-fmm's default).
+    #[default]
+    Second,
+}
+
+/// Stop marching once a cell of interest is settled and the front has moved past it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EarlyStop {
+    /// The cell (row, col) that must be settled, usually the robot's.
+    pub cell: (usize, usize),
+    /// Keep marching until the front is this many cells beyond that cell's value, so the
+    /// cells around it (the short-term-goal ring) are settled too.
+    pub margin: f32,
+}
+
+/// Options of one solve.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct FmmOptions {
+    /// Scheme order.
+    pub order: FmmOrder,
+    /// Early termination; `None` computes the full field.
+    pub early_stop: Option<EarlyStop>,
+}
+
+/// What a solve did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FmmStats {
+    /// Cells whose value is final.
+    pub frozen: usize,
+    /// Whether the march ended early because of [`EarlyStop`].
+    pub stopped_early: bool,
+}
+
+/// Input errors of a solve.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum FmmError {
+    /// The grid slice does not have rows × cols cells.
+    #[error("grid has {actual} cells, expected {rows}×{cols}")]
+    GridSize {
+        /// Rows declared.
+        rows: usize,
+        /// Columns declared.
+        cols: usize,
+        /// Cells given.
+        actual: usize,
+    },
+    /// A source cell lies outside the grid.
+    #[error("source ({row}, {col}) is outside the {rows}×{cols} grid")]
+    SourceOutside {
+        /// Source row.
+        row: usize,
+        /// Source column.
+        col: usize,
+        /// Grid rows.
+        rows: usize,
+        /// Grid columns.
+        cols: usize,
+    },
+    /// No source given.
+    #[error("no source cell given")]
+    NoSource,
+    /// The grid is too large for 32-bit cell indices.
+    #[error("grid {rows}×{cols} is too large")]
+    TooLarge {
+        /// Grid rows.
+        rows: usize,
+        /// Grid columns.
+        cols: usize,
+    },
+}
+
+const PAD: usize = 2;
+/// `tent` marker of a cell that is frozen or blocked (never updated again).
+const CLOSED: f32 = -1.0;
+
+/// Reusable Fast Marching solver; holds the padded working buffers.
+#[derive(Debug, Default, Clone)]
+pub struct FmmSolver {
+    rows: usize,
+    cols: usize,
+    stride: usize,
+    frozen: Vec<f32>,
+    tent: Vec<f32>,
+    heap: RadixHeap,
+}
+
+impl FmmSolver {
+    /// An empty solver; buffers grow on the first solve.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Rows of the last solved grid.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Columns of the last solved grid.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// Distance (in cells) of (row, col) from the last solve; `+inf` if unreachable,
+    /// blocked, not settled before an early stop, or outside the grid.
+    #[inline]
+    pub fn distance(&self, row: usize, col: usize) -> f32 {
+        if row >= self.rows || col >= self.cols {
+            return f32::INFINITY;
+        }
+        let i = (row + PAD) * self.stride + col + PAD;
+        self.frozen.get(i).copied().unwrap_or(f32::INFINITY)
+    }
+
+    /// Distance at signed coordinates; `+inf` outside.
+    #[inline]
+    pub fn distance_at(&self, row: i64, col: i64) -> f32 {
+        if row < 0 || col < 0 {
+            return f32::INFINITY;
+        }
+        self.distance(row as usize, col as usize)
+    }
+
+    /// Copies the field (row-major, rows × cols, `+inf` where unreachable) into `out`.
+    pub fn field_into(&self, out: &mut Vec<f32>) {
+        out.clear();
+        out.reserve(self.rows * self.cols);
+        for r in 0..self.rows {
+            let start = (r + PAD) * self.stride + PAD;
+            if let Some(row) = self.frozen.get(start..start + self.cols) {
+                out.extend_from_slice(row);
+            }
+        }
+    }
+
+    /// The field as a new vector (row-major).
+    pub fn field(&self) -> Vec<f32> {
+        let mut out = Vec::new();
+        self.field_into(&mut out);
+        out
+    }
+
+    /// Solves the distance field over `traversable` (row-major, non-zero = traversable)
+    /// from `sources` (row, col). Sources count as traversable even if marked blocked.
+    pub fn solve(
+        &mut self,
+        rows: usize,
+        cols: usize,
+        traversable: &[u8],
+        sources: &[(usize, usize)],
+        options: &FmmOptions,
+    ) -> Result<FmmStats, FmmError> {
+        if traversable.len() != rows * cols {
+            return Err(FmmError::GridSize {
+                rows,
+                cols,
+                actual: traversable.len(),
+            });
+        }
+        if sources.is_empty() {
+            return Err(FmmError::NoSource);
+        }
+        for &(row, col) in sources {
+            if row >= rows || col >= cols {
+                return Err(FmmError::SourceOutside {
+                    row,
+                    col,
+                    rows,
+                    cols,
+                });
+            }
+        }
+        let stride = cols + 2 * PAD;
+        let total = (rows + 2 * PAD) * stride;
+        if total >= u32::MAX as usize {
+            return Err(FmmError::TooLarge { rows, cols });
+        }
+        self.rows = rows;
+        self.cols = cols;
+        self.stride = stride;
+        self.load(traversable);
+
+        let stop_index = options
+            .early_stop
+            .filter(|s| s.cell.0 < rows && s.cell.1 < cols)
+            .map(|s| ((s.cell.0 + PAD) * stride + s.cell.1 + PAD, s.margin.max(0.0)));
+        let second = options.order == FmmOrder::Second;
+        let mut frozen_count = 0usize;
+        self.heap.clear();
+
+        // Sources: frozen at 0, then their neighbours enter the band.
+        let mut source_idx = Vec::with_capacity(sources.len());
+        for &(row, col) in sources {
+            let i = (row + PAD) * stride + col + PAD;
+            if self.tent.get(i).copied() != Some(CLOSED) || self.frozen.get(i).copied() != Some(0.0)
+            {
+                self.set(i, 0.0);
+                frozen_count += 1;
+                source_idx.push(i);
+            }
+        }
+        for &i in &source_idx {
+            self.relax_around(i, 0.0, second);
+        }
+
+        let mut limit = f32::INFINITY;
+        let mut stopped_early = false;
+        if let Some((idx, margin)) = stop_index
+            && self.frozen.get(idx).is_some_and(|v| v.is_finite())
+        {
+            limit = margin;
+        }
+        while let Some((key, idx)) = self.heap.pop() {
+            let i = idx as usize;
+            let Some(&t) = self.tent.get(i) else { continue };
+            if t.to_bits() != key {
+                continue; // stale entry: the cell was updated or frozen since
+            }
+            if t > limit {
+                stopped_early = true;
+                break;
+            }
+            self.set(i, t);
+            frozen_count += 1;
+            if let Some((sidx, margin)) = stop_index
+                && sidx == i
+            {
+                limit = t + margin;
+            }
+            self.relax_around(i, t, second);
+        }
+        Ok(FmmStats {
+            frozen: frozen_count,
+            stopped_early,
+        })
+    }
+
+    /// Fills the padded buffers from the grid.
+    fn load(&mut self, traversable: &[u8]) {
+        let total = (self.rows + 2 * PAD) * self.stride;
+        self.frozen.clear();
+        self.frozen.resize(total, f32::INFINITY);
+        self.tent.clear();
+        self.tent.resize(total, CLOSED);
+        for (r, row) in traversable.chunks_exact(self.cols.max(1)).enumerate() {
+            let start = (r + PAD) * self.stride + PAD;
+            if let Some(dst) = self.tent.get_mut(start..start + self.cols) {
+                for (d, &s) in dst.iter_mut().zip(row) {
+                    *d = if s != 0 { f32::INFINITY } else { CLOSED };
+                }
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn set(&mut self, i: usize, value: f32) {
+        if let (Some(f), Some(t)) = (self.frozen.get_mut(i), self.tent.get_mut(i)) {
+            *f = value;
+            *t = CLOSED;
+        }
+    }
+
+    /// After freezing `p` at `value`: update its open neighbours, and (order 2) the open
+    /// cells two steps away whose second-order stencil now includes `p`.
+    #[inline(always)]
+    fn relax_around(&mut self, p: usize, value: f32, second: bool) {
+        let s = self.stride;
+        for (n, n2) in [(p - 1, p - 2), (p + 1, p + 2), (p - s, p - 2 * s), (p + s, p + 2 * s)] {
+            let tn = self.tent.get(n).copied().unwrap_or(CLOSED);
+            if tn >= 0.0 {
+                self.update(n, value, second);
+            } else if second && self.frozen.get(n).is_some_and(|v| v.is_finite()) {
+                let t2 = self.tent.get(n2).copied().unwrap_or(CLOSED);
+                if t2 >= 0.0 && t2 < f32::INFINITY {
+                    self.update(n2, value, second);
+                }
+            }
+        }
+    }
+
+    /// Recomputes the tentative value of open cell `i` from its frozen neighbours and
+    /// queues it if it changed. `floor` is the value just frozen: nothing still open can
+    /// be below it (clamping keeps the queue monotone despite rounding).
+    #[inline(always)]
+    fn update(&mut self, i: usize, floor: f32, second: bool) {
+        let s = self.stride;
+        let f = &self.frozen;
+        let axis = |step: usize| -> (f32, f32) {
+            let l1 = f.get(i - step).copied().unwrap_or(f32::INFINITY);
+            let r1 = f.get(i + step).copied().unwrap_or(f32::INFINITY);
+            let (v1, v2) = if l1 <= r1 {
+                (l1, f.get(i - 2 * step).copied().unwrap_or(f32::INFINITY))
+            } else {
+                (r1, f.get(i + 2 * step).copied().unwrap_or(f32::INFINITY))
+            };
+            if !v1.is_finite() {
+                (f32::INFINITY, 0.0)
+            } else if second && v2 <= v1 {
+                ((4.0 * v1 - v2) * (1.0 / 3.0), 9.0 / 4.0)
+            } else {
+                (v1, 1.0)
+            }
+        };
+        let (tx, kx) = axis(1);
+        let (ty, ky) = axis(s);
+        let d = solve_two(tx, kx, ty, ky);
+        if !d.is_finite() {
+            return;
+        }
+        let d = d.max(floor);
+        if let Some(t) = self.tent.get_mut(i)
+            && t.to_bits() != d.to_bits()
+        {
+            *t = d;
+            self.heap.push(d.to_bits(), i as u32);
+        }
+    }
+}
+
+/// Solves kx (T − tx)² + ky (T − ty)² = 1 for the upwind root; an axis with `t = +inf`
+/// is absent. Works in coordinates shifted by the smaller value, in f64, so large
+/// distances do not cancel catastrophically. Falls back to the best single axis when the
+/// quadratic has no real root.
+#[inline(always)]
+fn solve_two(tx: f32, kx: f32, ty: f32, ky: f32) -> f32 {
+    let one = |t: f32, k: f32| -> f32 {
+        if k >= 2.0 {
+            t + 2.0 / 3.0
+        } else {
+            t + 1.0
+        }
+    };
+    match (tx.is_finite(), ty.is_finite()) {
+        (false, false) => f32::INFINITY,
+        (true, false) => one(tx, kx),
+        (false, true) => one(ty, ky),
+        (true, true) => {
+            let m = tx.min(ty);
+            let ux = f64::from(tx - m);
+            let uy = f64::from(ty - m);
+            let (kx, ky) = (f64::from(kx), f64::from(ky));
+            let a = kx + ky;
+            let b = -2.0 * (kx * ux + ky * uy);
+            let c = kx * ux * ux + ky * uy * uy - 1.0;
+            let det = b * b - 4.0 * a * c;
+            if det > 0.0 {
+                m + ((-b + det.sqrt()) / (2.0 * a)) as f32
+            } else {
+                one(tx, kx as f32).min(one(ty, ky as f32))
+            }
+        }
+    }
+}
+
+/// Monotone priority queue keyed by u32 (bit patterns of non-negative f32 order like the
+/// floats). Bucket b > 0 holds keys whose highest bit differing from `last` is b − 1.
+#[derive(Debug, Clone)]
+struct RadixHeap {
+    buckets: Vec<Vec<(u32, u32)>>,
+    last: u32,
+    len: usize,
+}
+
+impl Default for RadixHeap {
+    fn default() -> Self {
+        Self {
+            buckets: (0..33).map(|_| Vec::new()).collect(),
+            last: 0,
+            len: 0,
+        }
+    }
+}
+
+impl RadixHeap {
+    fn clear(&mut self) {
+        for b in &mut self.buckets {
+            b.clear();
+        }
+        self.last = 0;
+        self.len = 0;
+    }
+
+    #[inline(always)]
+    fn bucket(key: u32, last: u32) -> usize {
+        (32 - (key ^ last).leading_zeros()) as usize
+    }
+
+    #[inline(always)]
+    fn push(&mut self, key: u32, value: u32) {
+        // Keys below `last` cannot occur (callers clamp); treat them as `last`.
+        let key = key.max(self.last);
+        let b = Self::bucket(key, self.last);
+        if let Some(bucket) = self.buckets.get_mut(b) {
+            bucket.push((key, value));
+            self.len += 1;
+        }
+    }
+
+    #[inline(always)]
+    fn pop(&mut self) -> Option<(u32, u32)> {
+        if self.len == 0 {
+            return None;
+        }
+        if self.buckets.first().is_some_and(|b| b.is_empty()) {
+            let i = self.buckets.iter().position(|b| !b.is_empty())?;
+            let mut moved = std::mem::take(self.buckets.get_mut(i)?);
+            let new_last = moved.iter().map(|e| e.0).min()?;
+            self.last = new_last;
+            for &(k, v) in &moved {
+                let b = Self::bucket(k, new_last);
+                if let Some(bucket) = self.buckets.get_mut(b) {
+                    bucket.push((k, v));
+                }
+            }
+            moved.clear();
+            if let Some(slot) = self.buckets.get_mut(i) {
+                *slot = moved; // keep the allocation
+            }
+        }
+        let e = self.buckets.first_mut()?.pop()?;
+        self.len -= 1;
+        Some(e)
+    }
+}
+
+/// Benchmark and test grid: random axis-aligned rectangles (sides 2 to 2 + min/24 cells)
+/// until `fraction` of the cells is blocked; 1 = traversable, the centre cell is kept free.
+/// Mirrors `server/tests/fixtures/fmm/grids.py` bit for bit (same SplitMix64 stream), so
+/// scikit-fmm can run on the very same grids.
+pub fn rectangle_obstacle_grid(rows: usize, cols: usize, fraction: f64, seed: u64) -> Vec<u8> {
+    let mut state = seed;
+    let mut next = || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    };
+    let mut grid = vec![1u8; rows * cols];
+    if rows == 0 || cols == 0 {
+        return grid;
+    }
+    let target = (fraction.clamp(0.0, 1.0) * (rows * cols) as f64) as usize;
+    let max_side = (rows.min(cols) / 24).max(2) as u64;
+    let mut blocked = 0usize;
+    while blocked < target {
+        let h = (2 + next() % max_side) as usize;
+        let w = (2 + next() % max_side) as usize;
+        let r = (next() % rows as u64) as usize;
+        let c = (next() % cols as u64) as usize;
+        for rr in r..(r + h).min(rows) {
+            for cc in c..(c + w).min(cols) {
+                if let Some(g) = grid.get_mut(rr * cols + cc) {
+                    blocked += usize::from(*g);
+                    *g = 0;
+                }
+            }
+        }
+    }
+    if let Some(g) = grid.get_mut(rows / 2 * cols + cols / 2) {
+        *g = 1;
+    }
+    grid
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+
+    fn solve(rows: usize, cols: usize, grid: &[u8], src: (usize, usize), order: FmmOrder) -> Vec<f32> {
+        let mut s = FmmSolver::new();
+        s.solve(
+            rows,
+            cols,
+            grid,
+            &[src],
+            &FmmOptions {
+                order,
+                early_stop: None,
+            },
+        )
+        .unwrap();
+        s.field()
+    }
+
+    #[test]
+    fn radix_heap_pops_in_order() {
+        let mut h = RadixHeap::default();
+        let vals = [3.5f32, 0.25, 7.0, 1.0, 1.0, 2.75, 100.0, 0.5];
+        for (i, v) in vals.iter().enumerate() {
+            h.push(v.to_bits(), i as u32);
+        }
+        let mut out = Vec::new();
+        while let Some((k, _)) = h.pop() {
+            out.push(f32::from_bits(k));
+            // monotone pushes in between still come out in order
+            if out.len() == 2 {
+                h.push(0.75f32.to_bits(), 99);
+            }
+        }
+        let mut sorted = out.clone();
+        sorted.sort_by(f32::total_cmp);
+        assert_eq!(out, sorted);
+        assert_eq!(out.len(), vals.len() + 1);
+    }
+
+    #[test]
+    fn empty_grid_is_euclidean_within_two_percent_order_two() {
+        let n = 201;
+        let grid = vec![1u8; n * n];
+        let f = solve(n, n, &grid, (100, 100), FmmOrder::Second);
+        let mut worst = 0.0f64;
+        for r in 0..n {
+            for c in 0..n {
+                let e = (((r as f64) - 100.0).powi(2) + ((c as f64) - 100.0).powi(2)).sqrt();
+                if e >= 10.0 {
+                    let rel = (f64::from(f[r * n + c]) - e).abs() / e;
+                    worst = worst.max(rel);
+                }
+            }
+        }
+        assert!(worst < 0.02, "worst relative error {worst}");
+    }
+
+    #[test]
+    fn first_order_is_less_accurate_but_close() {
+        let n = 101;
+        let grid = vec![1u8; n * n];
+        let f1 = solve(n, n, &grid, (50, 50), FmmOrder::First);
+        let f2 = solve(n, n, &grid, (50, 50), FmmOrder::Second);
+        let diag = (2.0f64 * 40.0 * 40.0).sqrt();
+        let i = 90 * n + 90;
+        let e1 = (f64::from(f1[i]) - diag).abs();
+        let e2 = (f64::from(f2[i]) - diag).abs();
+        assert!(e2 < e1, "order 2 error {e2} not below order 1 error {e1}");
+        assert!(e1 / diag < 0.08);
+        // axis-aligned cells are exact in both orders
+        assert!((f1[50 * n + 90] - 40.0).abs() < 1e-4);
+        assert!((f2[50 * n + 90] - 40.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn wall_makes_the_distance_geodesic() {
+        // Vertical wall at col 50 from row 0 to row 79; gap below. Source left, probe right.
+        let (rows, cols) = (101, 101);
+        let mut grid = vec![1u8; rows * cols];
+        for r in 0..80 {
+            grid[r * cols + 50] = 0;
+        }
+        let src = (20, 30);
+        let f = solve(rows, cols, &grid, src, FmmOrder::Second);
+        let probe = (20usize, 70usize);
+        // Geodesic: around the wall's end (80, 50) — corner cell centre offset.
+        let corner = (80.0f64, 50.0f64);
+        let d1 = ((corner.0 - src.0 as f64).powi(2) + (corner.1 - src.1 as f64).powi(2)).sqrt();
+        let d2 = ((corner.0 - probe.0 as f64).powi(2) + (corner.1 - probe.1 as f64).powi(2)).sqrt();
+        let geodesic = d1 + d2;
+        let got = f64::from(f[probe.0 * cols + probe.1]);
+        assert!(
+            (got - geodesic).abs() / geodesic < 0.03,
+            "got {got}, geodesic {geodesic}"
+        );
+        let straight = 40.0;
+        assert!(got > straight * 2.0);
+        // The wall itself is unreachable.
+        assert!(f[10 * cols + 50].is_infinite());
+    }
+
+    #[test]
+    fn enclosed_region_is_infinite() {
+        let n = 30;
+        let mut grid = vec![1u8; n * n];
+        for i in 10..20 {
+            grid[10 * n + i] = 0;
+            grid[19 * n + i] = 0;
+            grid[i * n + 10] = 0;
+            grid[i * n + 19] = 0;
+        }
+        let f = solve(n, n, &grid, (2, 2), FmmOrder::Second);
+        assert!(f[15 * n + 15].is_infinite());
+        assert!(f[25 * n + 25].is_finite());
+    }
+
+    #[test]
+    fn early_stop_settles_the_robot_cell_with_the_full_value() {
+        let n = 200;
+        let grid = vec![1u8; n * n];
+        let full = solve(n, n, &grid, (10, 10), FmmOrder::Second);
+        let mut s = FmmSolver::new();
+        let stats = s
+            .solve(
+                n,
+                n,
+                &grid,
+                &[(10, 10)],
+                &FmmOptions {
+                    order: FmmOrder::Second,
+                    early_stop: Some(EarlyStop {
+                        cell: (40, 40),
+                        margin: 6.0,
+                    }),
+                },
+            )
+            .unwrap();
+        assert!(stats.stopped_early);
+        assert!(stats.frozen < n * n / 4);
+        for (r, c) in [(40, 40), (45, 40), (40, 35), (36, 44)] {
+            assert_eq!(s.distance(r, c), full[r * n + c], "cell {r},{c}");
+        }
+        assert!(s.distance(190, 190).is_infinite());
+    }
+
+    #[test]
+    fn bad_inputs_are_errors() {
+        let mut s = FmmSolver::new();
+        let o = FmmOptions::default();
+        assert!(matches!(
+            s.solve(3, 3, &[1; 8], &[(0, 0)], &o),
+            Err(FmmError::GridSize { .. })
+        ));
+        assert!(matches!(
+            s.solve(3, 3, &[1; 9], &[(3, 0)], &o),
+            Err(FmmError::SourceOutside { .. })
+        ));
+        assert_eq!(s.solve(3, 3, &[1; 9], &[], &o), Err(FmmError::NoSource));
+        // zero-size grid with an (impossible) source is also an error, not a panic
+        assert!(s.solve(0, 0, &[], &[(0, 0)], &o).is_err());
+    }
+}

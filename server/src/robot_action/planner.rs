@@ -1,0 +1,421 @@
+//! Path planning on the occupancy map with the Fast Marching field.
+//!
+//! The geodesic field is computed from the goal over the planning mask (dilated obstacles
+//! and collision cells blocked; the robot's own 3×3 cells forced free, as SemExp does, so a
+//! robot grazing an inflated wall can still leave). March stops early once the robot's
+//! neighbourhood is settled. The path is a steepest descent on the field from the robot's
+//! cell (8-connected, no corner cutting), shortened by line-of-sight; the short-term goal
+//! is the first path cell at least `ring_cells` from the robot (5 cells = 25 cm), or the
+//! goal if nearer. An unreachable goal (blocked, outside the map, or disconnected) is
+//! replaced by the reachable cell nearest to it in a straight line, and the plan says so.
+//!
+//! Memory: the planner keeps a traversability copy (1 byte per cell) and the FMM buffers
+//! (8 bytes per padded cell): about 2.1 MB for a 480 × 480 map, reused on every replan.
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use super::fmm::{EarlyStop, FmmError, FmmOptions, FmmOrder, FmmSolver};
+use super::geometry::Pose2;
+use super::mapping::OccupancyMap;
+
+/// Planner parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PlannerConfig {
+    /// Radius of the short-term-goal ring (cells).
+    pub ring_cells: f64,
+    /// Fast Marching order.
+    pub order: FmmOrder,
+    /// Stop marching once the robot's neighbourhood is settled.
+    pub early_stop: bool,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            ring_cells: 5.0,
+            order: FmmOrder::Second,
+            early_stop: true,
+        }
+    }
+}
+
+/// Planning errors.
+#[derive(Debug, Error, PartialEq)]
+pub enum PlanError {
+    /// The robot is outside the map.
+    #[error("robot at ({0:.2}, {1:.2}) is outside the map")]
+    RobotOutside(f64, f64),
+    /// The goal is not a finite point.
+    #[error("goal is not finite")]
+    BadGoal,
+    /// Fast Marching rejected its input.
+    #[error(transparent)]
+    Fmm(#[from] FmmError),
+}
+
+/// A plan from the robot to a goal.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    /// Whether the requested goal itself is reachable.
+    pub reachable: bool,
+    /// The goal asked for.
+    pub requested_goal: [f64; 2],
+    /// The goal planned to: the requested one, or the nearest reachable cell toward it.
+    pub planned_goal: [f64; 2],
+    /// Next short-term goal (world).
+    pub short_term_goal: [f64; 2],
+    /// Simplified path (world), from the robot's position to `planned_goal`.
+    pub path: Vec<[f64; 2]>,
+    /// Geodesic length from the robot to `planned_goal` (m).
+    pub geodesic_distance: f64,
+}
+
+/// Reusable planner (owns its buffers).
+#[derive(Debug, Default, Clone)]
+pub struct Planner {
+    config: PlannerConfig,
+    fmm: FmmSolver,
+    grid: Vec<u8>,
+    cells: Vec<(usize, usize)>,
+}
+
+const NEIGHBOURS: [(i64, i64); 8] = [
+    (-1, 0),
+    (1, 0),
+    (0, -1),
+    (0, 1),
+    (-1, -1),
+    (-1, 1),
+    (1, -1),
+    (1, 1),
+];
+
+impl Planner {
+    /// A planner.
+    pub fn new(config: PlannerConfig) -> Self {
+        Self {
+            config,
+            ..Self::default()
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &PlannerConfig {
+        &self.config
+    }
+
+    /// The last solved field (cells), for pictures and diagnostics.
+    pub fn field(&self) -> &FmmSolver {
+        &self.fmm
+    }
+
+    /// Plans from `robot` to `goal` on `map`.
+    pub fn plan(
+        &mut self,
+        map: &OccupancyMap,
+        robot: &Pose2,
+        goal: [f64; 2],
+    ) -> Result<Plan, PlanError> {
+        if !(goal[0].is_finite() && goal[1].is_finite()) {
+            return Err(PlanError::BadGoal);
+        }
+        let (rows, cols) = (map.rows(), map.cols());
+        let rc = map
+            .world_to_cell([robot.x, robot.y])
+            .ok_or(PlanError::RobotOutside(robot.x, robot.y))?;
+        self.grid.clear();
+        self.grid
+            .extend(map.blocked_layer().iter().map(|&b| u8::from(b == 0)));
+        for dr in -1i64..=1 {
+            for dc in -1i64..=1 {
+                if let Some(i) = cell_index(rc.0 as i64 + dr, rc.1 as i64 + dc, rows, cols)
+                    && let Some(g) = self.grid.get_mut(i)
+                {
+                    *g = 1;
+                }
+            }
+        }
+        let margin = (self.config.ring_cells + 3.0) as f32;
+        let options = |early: bool| FmmOptions {
+            order: self.config.order,
+            early_stop: early.then_some(EarlyStop { cell: rc, margin }),
+        };
+        let early = self.config.early_stop;
+
+        let goal_cell = map
+            .world_to_cell(goal)
+            .filter(|&(r, c)| self.grid.get(r * cols + c).is_some_and(|&g| g != 0));
+        if let Some(gc) = goal_cell {
+            self.fmm
+                .solve(rows, cols, &self.grid, &[gc], &options(early))?;
+            if self.fmm.distance(rc.0, rc.1).is_finite() {
+                self.descend(rc, rows, cols);
+                let mut plan = self.finish(map, robot, goal, goal, true);
+                if let Some(last) = plan.path.last_mut() {
+                    *last = goal;
+                }
+                return Ok(plan);
+            }
+        }
+
+        // Unreachable: march from the robot, take the reachable cell nearest the goal.
+        self.fmm
+            .solve(rows, cols, &self.grid, &[rc], &options(false))?;
+        let (gr, gc) = map.world_to_cell_signed(goal);
+        let mut best = (f64::INFINITY, f32::INFINITY, rc);
+        for r in 0..rows {
+            for c in 0..cols {
+                let d = self.fmm.distance(r, c);
+                if d.is_finite() {
+                    let e = ((r as f64 - gr as f64).powi(2) + (c as f64 - gc as f64).powi(2))
+                        .sqrt();
+                    if e < best.0 || (e == best.0 && d < best.1) {
+                        best = (e, d, (r, c));
+                    }
+                }
+            }
+        }
+        let target = best.2;
+        // Path: descent from the chosen cell to the robot, reversed.
+        self.descend(target, rows, cols);
+        self.cells.reverse();
+        let planned = map.cell_to_world(target.0, target.1);
+        Ok(self.finish(map, robot, goal, planned, false))
+    }
+
+    /// Fills `self.cells` with the steepest-descent path from `start` on the current field.
+    fn descend(&mut self, start: (usize, usize), rows: usize, cols: usize) {
+        self.cells.clear();
+        self.cells.push(start);
+        let mut cur = start;
+        let mut value = self.fmm.distance(cur.0, cur.1);
+        for _ in 0..rows * cols {
+            if value <= 0.0 {
+                break;
+            }
+            let mut best: Option<((usize, usize), f32)> = None;
+            for (dr, dc) in NEIGHBOURS {
+                let (r, c) = (cur.0 as i64 + dr, cur.1 as i64 + dc);
+                let v = self.fmm.distance_at(r, c);
+                if !v.is_finite() {
+                    continue;
+                }
+                if dr != 0 && dc != 0 {
+                    // No corner cutting between two blocked orthogonal cells.
+                    let a = self.fmm.distance_at(cur.0 as i64 + dr, cur.1 as i64);
+                    let b = self.fmm.distance_at(cur.0 as i64, cur.1 as i64 + dc);
+                    if !a.is_finite() || !b.is_finite() {
+                        continue;
+                    }
+                }
+                // Steepest: largest drop per unit length.
+                let len = if dr != 0 && dc != 0 { std::f32::consts::SQRT_2 } else { 1.0 };
+                let slope = (value - v) / len;
+                if slope > 0.0 && best.is_none_or(|(_, s)| slope > s) {
+                    best = Some(((r as usize, c as usize), slope));
+                }
+            }
+            let Some((next, _)) = best else { break };
+            cur = next;
+            value = self.fmm.distance(cur.0, cur.1);
+            self.cells.push(cur);
+        }
+    }
+
+    /// Builds the plan from `self.cells` (robot → goal).
+    fn finish(
+        &self,
+        map: &OccupancyMap,
+        robot: &Pose2,
+        requested: [f64; 2],
+        planned: [f64; 2],
+        reachable: bool,
+    ) -> Plan {
+        let rc = self.cells.first().copied().unwrap_or((0, 0));
+        let ring = self.config.ring_cells;
+        let stg_cell = self
+            .cells
+            .iter()
+            .find(|&&(r, c)| {
+                ((r as f64 - rc.0 as f64).powi(2) + (c as f64 - rc.1 as f64).powi(2)).sqrt()
+                    >= ring
+            })
+            .or(self.cells.last())
+            .copied()
+            .unwrap_or(rc);
+        let short_term_goal = if self.cells.last() == Some(&stg_cell) {
+            planned
+        } else {
+            map.cell_to_world(stg_cell.0, stg_cell.1)
+        };
+        let path = self.simplify(map, robot, planned);
+        let geodesic_cells = if reachable {
+            f64::from(self.fmm.distance(rc.0, rc.1))
+        } else {
+            self.cells
+                .last()
+                .map(|&(r, c)| f64::from(self.fmm.distance(r, c)))
+                .unwrap_or(0.0)
+        };
+        Plan {
+            reachable,
+            requested_goal: requested,
+            planned_goal: planned,
+            short_term_goal,
+            path,
+            geodesic_distance: geodesic_cells * map.cell_size(),
+        }
+    }
+
+    /// Line-of-sight shortening of the cell path; starts at the robot's exact position.
+    fn simplify(&self, map: &OccupancyMap, robot: &Pose2, planned: [f64; 2]) -> Vec<[f64; 2]> {
+        let pts: Vec<[f64; 2]> = self
+            .cells
+            .iter()
+            .map(|&(r, c)| map.cell_to_world(r, c))
+            .collect();
+        let mut out = vec![[robot.x, robot.y]];
+        if pts.len() <= 1 {
+            if robot.distance_to(planned) > 1e-9 {
+                out.push(planned);
+            }
+            return out;
+        }
+        let mut anchor = [robot.x, robot.y];
+        let mut i = 1;
+        while i < pts.len() {
+            // Extend as far as the straight segment stays on free cells.
+            let mut j = i;
+            while j + 1 < pts.len()
+                && pts
+                    .get(j + 1)
+                    .is_some_and(|&p| line_free(map, &self.grid, anchor, p))
+            {
+                j += 1;
+            }
+            if let Some(&p) = pts.get(j) {
+                out.push(p);
+                anchor = p;
+            }
+            i = j + 1;
+        }
+        if let Some(last) = out.last_mut() {
+            *last = planned;
+        }
+        out
+    }
+}
+
+fn cell_index(r: i64, c: i64, rows: usize, cols: usize) -> Option<usize> {
+    (r >= 0 && c >= 0 && (r as usize) < rows && (c as usize) < cols)
+        .then(|| r as usize * cols + c as usize)
+}
+
+/// Whether the segment a→b crosses only traversable cells of `grid` (sampled at ¼ cell).
+pub(crate) fn line_free(map: &OccupancyMap, grid: &[u8], a: [f64; 2], b: [f64; 2]) -> bool {
+    let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+    let n = (len / (map.cell_size() / 4.0)).ceil().max(1.0) as usize;
+    (0..=n).all(|k| {
+        let t = k as f64 / n as f64;
+        let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+        map.world_to_cell(p)
+            .and_then(|(r, c)| grid.get(r * map.cols() + c))
+            .is_some_and(|&g| g != 0)
+    })
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use crate::robot_action::mapping::MapConfig;
+
+    fn map_with_wall() -> OccupancyMap {
+        let cfg = MapConfig {
+            initial_cells: 200,
+            edge_margin: 1.0,
+            ..MapConfig::default()
+        };
+        let mut map = OccupancyMap::new(cfg, [0.0, 0.0]).unwrap();
+        // Wall along world x = 0 (col 100) from y = -5 to y = 2.5 m.
+        for r in 0..150 {
+            map.set_obstacle(r, 100);
+        }
+        map
+    }
+
+    #[test]
+    fn plans_around_a_wall() {
+        let map = map_with_wall();
+        let mut p = Planner::new(PlannerConfig::default());
+        let robot = Pose2::new(-1.0, 0.0, 0.0);
+        let goal = [1.0, 0.0];
+        let plan = p.plan(&map, &robot, goal).unwrap();
+        assert!(plan.reachable);
+        // Must go around the wall end at y = 2.5 (+ dilation): ≥ 2·√(1² + 2.65²).
+        let around = 2.0 * (1.0f64 + 2.65f64.powi(2)).sqrt();
+        assert!(plan.geodesic_distance > around * 0.98, "{}", plan.geodesic_distance);
+        assert!(plan.geodesic_distance < around * 1.1, "{}", plan.geodesic_distance);
+        // Every path segment stays on free cells.
+        for w in plan.path.windows(2) {
+            assert!(line_free(&map, &p.grid, w[0], w[1]));
+        }
+        // The short-term goal is ~5 cells away, heading up (toward the gap).
+        let d = robot.distance_to(plan.short_term_goal);
+        assert!((0.2..0.4).contains(&d), "stg at {d}");
+        assert!(plan.short_term_goal[1] > 0.1);
+        assert_eq!(plan.path.last(), Some(&goal));
+    }
+
+    #[test]
+    fn unreachable_goal_gives_the_nearest_reachable_cell() {
+        let cfg = MapConfig {
+            initial_cells: 200,
+            edge_margin: 1.0,
+            ..MapConfig::default()
+        };
+        let mut map = OccupancyMap::new(cfg, [0.0, 0.0]).unwrap();
+        // A closed box around (2, 0).
+        for k in 70..=90 {
+            map.set_obstacle(k, 130);
+            map.set_obstacle(k, 150);
+            map.set_obstacle(70, k + 60);
+            map.set_obstacle(90, k + 60);
+        }
+        let mut p = Planner::new(PlannerConfig::default());
+        let plan = p.plan(&map, &Pose2::new(-1.0, -0.5, 0.0), [2.0, 0.0]).unwrap();
+        assert!(!plan.reachable);
+        // Nearest reachable is just outside the box's dilated wall, left of it.
+        let pg = plan.planned_goal;
+        assert!(pg[0] < 1.5 - 0.15 + 0.06 && pg[0] > 1.2, "{pg:?}");
+        assert!(map.traversable_at(pg));
+        assert!(plan.geodesic_distance > 2.0);
+    }
+
+    #[test]
+    fn goal_outside_the_map_is_unreachable_not_an_error() {
+        let map = map_with_wall();
+        let mut p = Planner::new(PlannerConfig::default());
+        let plan = p.plan(&map, &Pose2::new(-1.0, 0.0, 0.0), [-100.0, 0.0]).unwrap();
+        assert!(!plan.reachable);
+        assert!(plan.planned_goal[0] < -4.8);
+        assert!(p.plan(&map, &Pose2::new(100.0, 0.0, 0.0), [0.0, 0.0]).is_err());
+        assert!(p.plan(&map, &Pose2::new(0.0, 0.0, 0.0), [f64::NAN, 0.0]).is_err());
+    }
+
+    #[test]
+    fn early_stop_gives_the_same_plan() {
+        let map = map_with_wall();
+        let robot = Pose2::new(-1.0, 0.0, 0.0);
+        let mut a = Planner::new(PlannerConfig::default());
+        let mut b = Planner::new(PlannerConfig {
+            early_stop: false,
+            ..PlannerConfig::default()
+        });
+        let pa = a.plan(&map, &robot, [1.0, 0.0]).unwrap();
+        let pb = b.plan(&map, &robot, [1.0, 0.0]).unwrap();
+        assert_eq!(pa, pb);
+    }
+}
