@@ -118,7 +118,6 @@ pub struct UpdateStats {
 #[derive(Debug, Clone)]
 struct RayTable {
     camera: CameraModel,
-    step: (u32, u32),
     /// (pixel index into the depth image, ray in the camera frame).
     rays: Vec<(u32, [f32; 3])>,
 }
@@ -518,7 +517,6 @@ impl OccupancyMap {
         }
         self.rays.push(RayTable {
             camera: *cam,
-            step: (sw, sh),
             rays,
         });
         self.rays.len() - 1

@@ -377,7 +377,7 @@ mod tests {
             ..MapConfig::default()
         };
         let mut map = OccupancyMap::new(cfg, [0.0, 0.0]).unwrap();
-        // A closed box around (2, 0).
+        // A closed box around (2, -1).
         for k in 70..=90 {
             map.set_obstacle(k, 130);
             map.set_obstacle(k, 150);
@@ -385,7 +385,7 @@ mod tests {
             map.set_obstacle(90, k + 60);
         }
         let mut p = Planner::new(PlannerConfig::default());
-        let plan = p.plan(&map, &Pose2::new(-1.0, -0.5, 0.0), [2.0, 0.0]).unwrap();
+        let plan = p.plan(&map, &Pose2::new(-1.0, -0.5, 0.0), [2.0, -1.0]).unwrap();
         assert!(!plan.reachable);
         // Nearest reachable is just outside the box's dilated wall, left of it.
         let pg = plan.planned_goal;
