@@ -78,6 +78,17 @@ fn matches_scikit_fmm_fixtures_within_one_percent() {
     }
 }
 
+#[test]
+fn rust_grid_generator_matches_the_python_one() {
+    // The benches and `skfmm_side_by_side.py` rely on both producing identical grids.
+    for (name, rows, cols, seed) in [("rects64", 64, 64, 7), ("rects96x128", 96, 128, 11)] {
+        let (r, c, grid, _) = load(&format!("{name}_grid.npy"));
+        assert_eq!((r, c), (rows, cols));
+        let ours = lavira_server::robot_action::fmm::rectangle_obstacle_grid(rows, cols, 0.2, seed);
+        assert_eq!(ours, grid, "{name}");
+    }
+}
+
 // ---------------------------------------------------------------------------------------
 // Simulated world: a 5 cm ground-truth grid of 1 m tall obstacles, rendered to depth.
 

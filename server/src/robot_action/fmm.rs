@@ -224,7 +224,7 @@ impl FmmSolver {
             }
         }
         for &i in &source_idx {
-            self.relax_around(i, 0.0, second);
+            self.relax_around(i, second);
         }
 
         let mut limit = f32::INFINITY;
@@ -251,7 +251,7 @@ impl FmmSolver {
             {
                 limit = t + margin;
             }
-            self.relax_around(i, t, second);
+            self.relax_around(i, second);
         }
         Ok(FmmStats {
             frozen: frozen_count,
@@ -284,42 +284,54 @@ impl FmmSolver {
         }
     }
 
-    /// After freezing `p` at `value`: update its open neighbours, and (order 2) the open
+    /// After freezing `p`: update its open neighbours, and (order 2) the open
     /// cells two steps away whose second-order stencil now includes `p`.
     #[inline(always)]
-    fn relax_around(&mut self, p: usize, value: f32, second: bool) {
+    fn relax_around(&mut self, p: usize, second: bool) {
         let s = self.stride;
         for (n, n2) in [(p - 1, p - 2), (p + 1, p + 2), (p - s, p - 2 * s), (p + s, p + 2 * s)] {
             let tn = self.tent.get(n).copied().unwrap_or(CLOSED);
             if tn >= 0.0 {
-                self.update(n, value, second);
+                self.update(n, second);
             } else if second && self.frozen.get(n).is_some_and(|v| v.is_finite()) {
                 let t2 = self.tent.get(n2).copied().unwrap_or(CLOSED);
                 if t2 >= 0.0 && t2 < f32::INFINITY {
-                    self.update(n2, value, second);
+                    self.update(n2, second);
                 }
             }
         }
     }
 
     /// Recomputes the tentative value of open cell `i` from its frozen neighbours and
-    /// queues it if it changed. `floor` is the value just frozen: nothing still open can
-    /// be below it (clamping keeps the queue monotone despite rounding).
+    /// queues it if it changed (up or down, as scikit-fmm does).
     #[inline(always)]
-    fn update(&mut self, i: usize, floor: f32, second: bool) {
+    fn update(&mut self, i: usize, second: bool) {
         let s = self.stride;
         let f = &self.frozen;
         let axis = |step: usize| -> (f32, f32) {
             let l1 = f.get(i - step).copied().unwrap_or(f32::INFINITY);
             let r1 = f.get(i + step).copied().unwrap_or(f32::INFINITY);
-            let (v1, v2) = if l1 <= r1 {
-                (l1, f.get(i - 2 * step).copied().unwrap_or(f32::INFINITY))
-            } else {
-                (r1, f.get(i + 2 * step).copied().unwrap_or(f32::INFINITY))
-            };
+            let l2 = f.get(i - 2 * step).copied().unwrap_or(f32::INFINITY);
+            let r2 = f.get(i + 2 * step).copied().unwrap_or(f32::INFINITY);
+            // scikit-fmm's selection: the left side first, the right side only if strictly
+            // smaller; a second-order partner found on the left is kept even when the
+            // right side wins without one (matching its output, not just its idea).
+            let (mut v1, mut v2) = (f32::INFINITY, f32::INFINITY);
+            if l1 < f32::INFINITY {
+                v1 = l1;
+                if l2 <= l1 {
+                    v2 = l2;
+                }
+            }
+            if r1 < v1 {
+                v1 = r1;
+                if r2 <= r1 {
+                    v2 = r2;
+                }
+            }
             if !v1.is_finite() {
                 (f32::INFINITY, 0.0)
-            } else if second && v2 <= v1 {
+            } else if second && v2.is_finite() {
                 ((4.0 * v1 - v2) * (1.0 / 3.0), 9.0 / 4.0)
             } else {
                 (v1, 1.0)
@@ -327,11 +339,18 @@ impl FmmSolver {
         };
         let (tx, kx) = axis(1);
         let (ty, ky) = axis(s);
-        let d = solve_two(tx, kx, ty, ky);
+        let mut d = solve_two(tx, kx, ty, ky);
+        if d.is_nan() {
+            let current = self.tent.get(i).copied().unwrap_or(CLOSED);
+            if current < f32::INFINITY {
+                return;
+            }
+            let one = |t: f32, k: f32| if k >= 2.0 { t + 2.0 / 3.0 } else { t + 1.0 };
+            d = one(tx, kx).min(one(ty, ky));
+        }
         if !d.is_finite() {
             return;
         }
-        let d = d.max(floor);
         if let Some(t) = self.tent.get_mut(i)
             && t.to_bits() != d.to_bits()
         {
@@ -370,7 +389,10 @@ fn solve_two(tx: f32, kx: f32, ty: f32, ky: f32) -> f32 {
             if det > 0.0 {
                 m + ((-b + det.sqrt()) / (2.0 * a)) as f32
             } else {
-                one(tx, kx as f32).min(one(ty, ky as f32))
+                // No real root: scikit-fmm leaves the cell as it is (NaN = no update);
+                // the caller falls back to the best single axis only for a cell that has
+                // no value yet, so nothing reachable stays unreached.
+                f32::NAN
             }
         }
     }
@@ -411,9 +433,9 @@ impl RadixHeap {
 
     #[inline(always)]
     fn push(&mut self, key: u32, value: u32) {
-        // Keys below `last` cannot occur (callers clamp); treat them as `last`.
-        let key = key.max(self.last);
-        let b = Self::bucket(key, self.last);
+        // A key below `last` (rounding in the second-order update) orders as `last`; the
+        // raw key is kept so the caller can recognise the entry.
+        let b = Self::bucket(key.max(self.last), self.last);
         if let Some(bucket) = self.buckets.get_mut(b) {
             bucket.push((key, value));
             self.len += 1;
@@ -428,10 +450,11 @@ impl RadixHeap {
         if self.buckets.first().is_some_and(|b| b.is_empty()) {
             let i = self.buckets.iter().position(|b| !b.is_empty())?;
             let mut moved = std::mem::take(self.buckets.get_mut(i)?);
-            let new_last = moved.iter().map(|e| e.0).min()?;
+            let old_last = self.last;
+            let new_last = moved.iter().map(|e| e.0.max(old_last)).min()?;
             self.last = new_last;
             for &(k, v) in &moved {
-                let b = Self::bucket(k, new_last);
+                let b = Self::bucket(k.max(new_last), new_last);
                 if let Some(bucket) = self.buckets.get_mut(b) {
                     bucket.push((k, v));
                 }
