@@ -20,7 +20,7 @@ services:
     depends_on:
       - otel-collector
     healthcheck:
-      test: ["CMD", "/usr/local/bin/lavira-server", "--help"]
+      test: ["CMD", "/usr/local/bin/lavira-server", "health", "--http-addr", "127.0.0.1:8080"]
       interval: 30s
 
   otel-collector:

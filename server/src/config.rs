@@ -22,7 +22,7 @@ pub struct Settings {
     /// Model profiles and stage defaults; kept as raw TOML here and parsed by the model layer.
     pub profiles: toml::Table,
     pub stages: toml::Table,
-    pub budgets: toml::Table,
+    pub model_cache: toml::Table,
     /// Directory with prompt templates overriding the built-in ones.
     pub prompts_dir: Option<PathBuf>,
 }
@@ -41,7 +41,7 @@ impl Default for Settings {
             episode_defaults: EpisodeDefaults::default(),
             profiles: toml::Table::new(),
             stages: toml::Table::new(),
-            budgets: toml::Table::new(),
+            model_cache: toml::Table::new(),
             prompts_dir: None,
         }
     }
@@ -66,6 +66,11 @@ pub struct TenantConfig {
     /// Admins may read other tenants' usage.
     #[serde(default)]
     pub admin: bool,
+    /// Model spend limits (USD and tokens, per UTC day and in total).
+    pub daily_usd: Option<f64>,
+    pub daily_tokens: Option<u64>,
+    pub total_usd: Option<f64>,
+    pub total_tokens: Option<u64>,
 }
 
 /// Server-wide defaults for per-episode limits.

@@ -1,8 +1,11 @@
 //! The LaViRA navigation service.
 pub mod config;
+pub mod decision;
 pub mod episode_config;
 pub mod error;
 pub mod language_action;
+pub mod map_picture;
+pub mod model;
 pub mod observation;
 pub mod prompts;
 pub mod robot_action;

@@ -35,6 +35,10 @@ struct Cli {
 enum Command {
     /// Serve gRPC and HTTP (the default).
     Serve,
+    /// Fast Marching distance field of a .npy grid (diagnostics and comparisons).
+    Fmm(lavira_server::robot_action::FmmArgs),
+    /// Exit 0 when the server at --http-addr answers /healthz (for container health checks).
+    Health,
 }
 
 fn main() -> std::process::ExitCode {
@@ -66,6 +70,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             let runtime = tokio::runtime::Runtime::new()?;
             runtime.block_on(serve(settings))
+        }
+        Some(Command::Fmm(args)) => lavira_server::robot_action::run_fmm_command(&args),
+        Some(Command::Health) => {
+            let addr = match cli.http_addr {
+                Some(a) => a,
+                None => Settings::load(cli.config.as_deref(), std::env::vars())?.http_addr,
+            };
+            let runtime = tokio::runtime::Runtime::new()?;
+            runtime.block_on(async move {
+                let url = format!("http://{addr}/healthz");
+                let resp = reqwest::Client::new()
+                    .get(&url)
+                    .timeout(std::time::Duration::from_secs(3))
+                    .send()
+                    .await?;
+                anyhow::ensure!(resp.status().is_success(), "{url} answered {}", resp.status());
+                println!("ok");
+                Ok(())
+            })
         }
     }
 }

@@ -12,6 +12,22 @@ use std::time::Duration;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
+/// The model part of the settings (`[profiles.*]`, `[stages]`, `[model_cache]`).
+fn models_config(settings: &Settings) -> anyhow::Result<crate::model::ModelsConfig> {
+    let mut t = toml::Table::new();
+    for (k, v) in [
+        ("profiles", &settings.profiles),
+        ("stages", &settings.stages),
+        ("model_cache", &settings.model_cache),
+    ] {
+        if !v.is_empty() {
+            t.insert(k.into(), toml::Value::Table(v.clone()));
+        }
+    }
+    crate::model::ModelsConfig::from_toml_str(&toml::to_string(&t)?)
+        .map_err(|e| anyhow::anyhow!("model configuration: {e}"))
+}
+
 pub struct RunningServer {
     pub grpc_addr: SocketAddr,
     pub http_addr: SocketAddr,
@@ -35,11 +51,36 @@ impl RunningServer {
         let store = SqliteStore::open(&settings.data_dir.join("episodes.sqlite3"))?;
         let mut registry = prometheus_client::registry::Registry::default();
         let metrics = Arc::new(ServiceMetrics::register(&mut registry));
+        let models = crate::model::ModelLayer::open(
+            models_config(&settings)?,
+            &settings.data_dir,
+            &mut registry,
+        )
+        .map_err(|e| anyhow::anyhow!("model layer: {e}"))?;
+        for t in &settings.tenants {
+            models.set_tenant_budget(
+                &t.id,
+                crate::model::TenantBudget {
+                    daily: crate::model::BudgetLimits {
+                        usd: t.daily_usd,
+                        tokens: t.daily_tokens,
+                    },
+                    total: crate::model::BudgetLimits {
+                        usd: t.total_usd,
+                        tokens: t.total_tokens,
+                    },
+                },
+            );
+        }
+        let prompts = crate::prompts::PromptSet::load(settings.prompts_dir.as_deref())
+            .map_err(|e| anyhow::anyhow!("prompts: {e}"))?;
         let core = Arc::new(Core::new(
             settings.clone(),
             Arc::new(tenants),
             Arc::new(store),
             metrics,
+            models,
+            Arc::new(prompts),
         ));
 
         let grpc_listener = tokio::net::TcpListener::bind(settings.grpc_addr).await?;

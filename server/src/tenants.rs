@@ -177,6 +177,10 @@ mod tests {
                 api_key_env: None,
                 max_open_episodes: Some(3),
                 admin: false,
+                daily_usd: None,
+                daily_tokens: None,
+                total_usd: None,
+                total_tokens: None,
             },
             TenantConfig {
                 id: "b".into(),
@@ -184,6 +188,10 @@ mod tests {
                 api_key_env: Some("B_KEY".into()),
                 max_open_episodes: None,
                 admin: true,
+                daily_usd: None,
+                daily_tokens: None,
+                total_usd: None,
+                total_tokens: None,
             },
         ]);
         let reg =

@@ -26,6 +26,10 @@ fn settings(data_dir: &Path) -> Settings {
         api_key_env: None,
         max_open_episodes: Some(max),
         admin: false,
+        daily_usd: None,
+        daily_tokens: None,
+        total_usd: None,
+        total_tokens: None,
     };
     Settings {
         grpc_addr: "127.0.0.1:0".parse().unwrap(),

@@ -15,6 +15,7 @@ pub struct ServiceMetrics {
     pub episodes_created: Counter,
     pub requests: Family<RequestLabels, Counter>,
     pub observe_seconds: Histogram,
+    pub decision_server_seconds: Histogram,
 }
 
 impl ServiceMetrics {
@@ -43,6 +44,11 @@ impl ServiceMetrics {
             "lavira_observe_duration_seconds",
             "Server time per observation, model calls included",
             m.observe_seconds.clone(),
+        );
+        registry.register(
+            "lavira_decision_server_duration_seconds",
+            "Server time per decision, model calls excluded",
+            m.decision_server_seconds.clone(),
         );
         m
     }

@@ -5,6 +5,9 @@ use crate::episode_config::{self, EpisodeConfig};
 use crate::error::ServiceError;
 use crate::observation;
 use crate::store::{DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, StoreError};
+use crate::decision::{self, DecisionInput, Runtime};
+use crate::model::{ModelError, ModelLayer};
+use crate::prompts::PromptSet;
 use crate::tenants::{Tenant, TenantRegistry};
 use lavira_proto::v1 as pb;
 use prost::Message;
@@ -13,6 +16,7 @@ use std::sync::Arc;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 pub mod metrics;
+pub mod usage;
 
 pub use metrics::ServiceMetrics;
 
@@ -21,6 +25,7 @@ pub struct LiveEpisode {
     pub record: EpisodeRecord,
     pub config: EpisodeConfig,
     pub resolved: pb::CreateEpisodeRequest,
+    pub runtime: Runtime,
 }
 
 pub struct Core {
@@ -29,6 +34,8 @@ pub struct Core {
     store: Arc<dyn EpisodeStore>,
     live: std::sync::Mutex<HashMap<String, Arc<tokio::sync::Mutex<LiveEpisode>>>>,
     pub metrics: Arc<ServiceMetrics>,
+    pub models: ModelLayer,
+    pub prompts: Arc<PromptSet>,
 }
 
 pub fn now_s() -> f64 {
@@ -57,6 +64,8 @@ impl Core {
         tenants: Arc<TenantRegistry>,
         store: Arc<dyn EpisodeStore>,
         metrics: Arc<ServiceMetrics>,
+        models: ModelLayer,
+        prompts: Arc<PromptSet>,
     ) -> Self {
         Self {
             settings,
@@ -64,6 +73,8 @@ impl Core {
             store,
             live: std::sync::Mutex::new(HashMap::new()),
             metrics,
+            models,
+            prompts,
         }
     }
 
@@ -94,6 +105,7 @@ impl Core {
         req: pb::CreateEpisodeRequest,
     ) -> Result<pb::Episode, ServiceError> {
         let (resolved, config) = episode_config::resolve(req, &self.settings.episode_defaults)?;
+        self.check_profiles(&config)?;
         let now = now_s();
         let record = EpisodeRecord {
             id: uuid::Uuid::new_v4().simple().to_string(),
@@ -117,10 +129,12 @@ impl Core {
         self.metrics.episodes_created.inc();
         tracing::info!(episode = %record.id, tenant = %tenant.id, "episode created");
         let episode = to_pb_episode(&record, &resolved);
+        let runtime = Runtime::new(&config);
         self.insert_live(LiveEpisode {
             record,
             config,
             resolved,
+            runtime,
         });
         Ok(episode)
     }
@@ -173,6 +187,7 @@ impl Core {
                     record,
                     config,
                     resolved,
+                    runtime,
                 }))
             })
             .clone();
@@ -284,8 +299,8 @@ impl Core {
         req: pb::ObserveRequest,
     ) -> Result<pb::ObserveResponse, ServiceError> {
         let started = std::time::Instant::now();
-        let ep = self.episode(tenant, &req.episode_id).await?;
-        let mut ep = ep.lock().await;
+        let arc = self.episode(tenant, &req.episode_id).await?;
+        let mut ep = arc.lock().await;
         if let Some(seq) = req.sequence {
             let id = ep.record.id.clone();
             if let Some(bytes) = self
@@ -304,7 +319,9 @@ impl Core {
         }
         // Validate everything before touching the episode.
         let obs = observation::decode(&req, &ep.config)?;
+        let ep = &mut *ep;
 
+        // Phase 1, under the lock: pose bookkeeping, map update, rules, command.
         let mut record = ep.record.clone();
         if let Some([x, y, _]) = record.last_pose {
             record.path_length_m += ((obs.pose.x - x).powi(2) + (obs.pose.y - y).powi(2)).sqrt();
@@ -312,8 +329,275 @@ impl Core {
         record.last_pose = Some([obs.pose.x, obs.pose.y, obs.pose.yaw]);
         record.observations += 1;
         record.updated_at = now_s();
+        let pose2 = crate::robot_action::Pose2::new(obs.pose.x, obs.pose.y, obs.pose.yaw);
+        let mut cameras = Vec::with_capacity(obs.views.len());
+        for v in &obs.views {
+            let spec = ep
+                .config
+                .view(&v.name)
+                .ok_or_else(|| ServiceError::Internal(format!("view {} vanished", v.name)))?;
+            cameras.push((decision::camera_model(spec), decision::depth_image(v)));
+        }
+        let views: Vec<_> = cameras.iter().map(|(c, d)| (c.clone(), d)).collect();
+        let step = ep
+            .runtime
+            .robot
+            .observe(&pose2, &views)
+            .map_err(|e| ServiceError::invalid("views", e.to_string()))?;
+        for v in obs.views.iter() {
+            ep.runtime
+                .latest_views
+                .insert(v.name.clone(), Arc::new(v.clone()));
+        }
+        ep.runtime
+            .trajectory
+            .push([obs.pose.x as f32, obs.pose.y as f32]);
+        if let Some(plan) = &step.plan {
+            ep.runtime.last_path = plan.path.clone();
+        }
 
-        let outcome = self.step(&ep, &mut record, &obs);
+        use crate::robot_action::TargetStatus;
+        let wall = record.updated_at - record.created_at;
+        let outcome = if wall > ep.config.limits.max_wall_time_s {
+            Some(finish(&mut record, "max_wall_time", pb::EpisodeStatus::Failed))
+        } else if record.steps >= ep.config.limits.max_steps {
+            Some(finish(&mut record, "max_steps", pb::EpisodeStatus::Failed))
+        } else {
+            match &step.target_status {
+                TargetStatus::Active { recovering, .. } => {
+                    record.steps += 1;
+                    let reason = if *recovering { "recovery" } else { "follow path" };
+                    Some(StepOutcome {
+                        command: decision::to_pb_command(&step.command, reason),
+                        decision: None,
+                    })
+                }
+                TargetStatus::Stopped => Some(finish(&mut record, "stop", pb::EpisodeStatus::Stopped)),
+                TargetStatus::Ended {
+                    stop_episode: true, ..
+                } => Some(finish(
+                    &mut record,
+                    "vision stop target reached",
+                    pb::EpisodeStatus::Stopped,
+                )),
+                TargetStatus::NoTarget | TargetStatus::Ended { .. } => {
+                    if ep.runtime.deciding {
+                        Some(StepOutcome {
+                            command: decision::hold_command("decision in progress"),
+                            decision: None,
+                        })
+                    } else if record.decisions >= ep.config.limits.max_decisions {
+                        Some(finish(&mut record, "max_decisions", pb::EpisodeStatus::Failed))
+                    } else {
+                        None
+                    }
+                }
+            }
+        };
+        if let Some(outcome) = outcome {
+            ep.runtime.current_target = ep.runtime.robot.target().map(|t| t.point);
+            let response = self
+                .commit(ep, record, &obs, outcome, started)
+                .await?;
+            return Ok(response);
+        }
+
+        // Phase 2, without the lock: the model stages.
+        let input = DecisionInput {
+            tenant: tenant.id.clone(),
+            episode: record.id.clone(),
+            config: ep.config.clone(),
+            index: record.decisions,
+            step: record.steps,
+            pose: obs.pose,
+            views: ep
+                .config
+                .views
+                .iter()
+                .filter_map(|v| ep.runtime.latest_views.get(&v.name).cloned())
+                .collect(),
+            history: ep.runtime.history.clone(),
+            waypoints: ep.runtime.waypoints.clone(),
+            visited_targets: ep.runtime.visited_targets.clone(),
+        };
+        ep.runtime.deciding = true;
+        ep.record = record;
+        drop(ep);
+        let decision_started = std::time::Instant::now();
+        let result = decision::run_models(&self.models, &self.prompts, &input).await;
+
+        // Phase 3, under the lock again: apply the decision and answer.
+        let mut guard = arc.lock().await;
+        let ep = &mut *guard;
+        ep.runtime.deciding = false;
+        let mut record = ep.record.clone();
+        let mut out = match result {
+            Ok(out) => out,
+            Err(e) => {
+                let err = match e {
+                    decision::DecisionError::Model(m) => model_error(m),
+                    decision::DecisionError::Internal(m) => ServiceError::Internal(m),
+                };
+                if matches!(err, ServiceError::ResourceExhausted(_)) {
+                    record.status = pb::EpisodeStatus::Failed as i32;
+                    record.end_reason = format!("budget: {err}");
+                }
+                // Keep the map and counters of this observation; the client may retry it.
+                record.state = ep
+                    .runtime
+                    .to_bytes()
+                    .map_err(|e| ServiceError::Internal(format!("runtime state: {e}")))?;
+                let r = record.clone();
+                self.blocking(move |s| s.update_episode(&r)).await?;
+                ep.record = record;
+                return Err(err);
+            }
+        };
+        let robot_started = std::time::Instant::now();
+        let applied = decision::apply(&mut ep.runtime, &ep.config, &input, &mut out);
+        let waypoint_id = ep.runtime.waypoints.len() as u32;
+        ep.runtime.waypoints.push(crate::language_action::Waypoint {
+            id: waypoint_id,
+            x: input.pose.x,
+            y: input.pose.y,
+            description: if waypoint_id == 0 {
+                "start".to_string()
+            } else {
+                format!("decision {} position", input.index)
+            },
+        });
+        let action = decision::action_text(&out.language, &applied);
+        let front = input
+            .views
+            .iter()
+            .find(|v| v.name == "front")
+            .or(input.views.first());
+        ep.runtime.history.push(decision::HistoryRecord {
+            index: input.index,
+            step: input.step,
+            pose: [input.pose.x, input.pose.y, input.pose.yaw],
+            action: action.clone(),
+            target_description: applied.description.clone(),
+            thumbnail_jpeg_b64: front.and_then(|v| decision::thumbnail(&v.rgb)),
+        });
+        if !applied.description.is_empty() {
+            ep.runtime.visited_targets.push(applied.description.clone());
+        }
+        record.decisions += 1;
+        // Replan from the same pose so this answer already carries a motion.
+        let (command, path) = if applied.stop {
+            ep.runtime.robot.stop();
+            let o = finish(&mut record, "stop", pb::EpisodeStatus::Stopped);
+            (o.command, Vec::new())
+        } else {
+            let cameras: Vec<(crate::robot_action::CameraModel, &crate::robot_action::DepthImage)> =
+                Vec::new();
+            match ep.runtime.robot.observe(&pose2, &cameras) {
+                Ok(s2) => match &s2.target_status {
+                    TargetStatus::Active { .. } => {
+                        record.steps += 1;
+                        (
+                            decision::to_pb_command(&s2.command, "follow path"),
+                            s2.plan.map(|p| p.path).unwrap_or_default(),
+                        )
+                    }
+                    TargetStatus::Ended {
+                        stop_episode: true, ..
+                    } => {
+                        let o = finish(&mut record, "vision stop target reached", pb::EpisodeStatus::Stopped);
+                        (o.command, Vec::new())
+                    }
+                    _ => (decision::hold_command("target already reached; deciding again"), Vec::new()),
+                },
+                Err(e) => {
+                    out.fallbacks.push(format!("replanning failed: {e}"));
+                    (decision::hold_command("replanning failed"), Vec::new())
+                }
+            }
+        };
+        ep.runtime.last_path = path.clone();
+        ep.runtime.current_target = ep.runtime.robot.target().map(|t| t.point);
+        let robot_ms = robot_started.elapsed().as_secs_f64() * 1000.0;
+        let server_ms = (decision_started.elapsed().as_secs_f64() * 1000.0 - out.model_wait_ms).max(0.0);
+        self.metrics.decision_server_seconds.observe(server_ms / 1000.0);
+        let to_p2 = |p: [f64; 2]| pb::Point2 { x: p[0], y: p[1] };
+        let mut details = out.details.clone();
+        details["server_ms_excluding_models"] = serde_json::json!(server_ms);
+        let decision_pb = pb::Decision {
+            index: input.index,
+            time: now_s(),
+            pose: Some(pb::Pose {
+                x: input.pose.x,
+                y: input.pose.y,
+                yaw: input.pose.yaw,
+            }),
+            step: input.step,
+            views: input.views.iter().map(|v| v.name.clone()).collect(),
+            action: decision::action_name(&out.language.action).into(),
+            direction: match &out.language.action {
+                crate::language_action::LanguageAction::Navigate { direction } => direction.clone(),
+                _ => String::new(),
+            },
+            backtrack_waypoint: match &out.language.action {
+                crate::language_action::LanguageAction::Backtrack { waypoint_id } => Some(*waypoint_id),
+                _ => None,
+            },
+            progress: out.language.progress.clone(),
+            reasoning: out.language.reasoning.clone(),
+            bbox: out.pixel_box.map(|b| pb::BoundingBox {
+                x1: b.x1,
+                y1: b.y1,
+                x2: b.x2,
+                y2: b.y2,
+            }),
+            target_description: applied.description.clone(),
+            pixel: applied.pixel.map(to_p2),
+            pixel_depth_m: applied.depth,
+            target: applied.target.map(to_p2),
+            path: path.iter().map(|p| to_p2(*p)).collect(),
+            fallbacks: out.fallbacks.clone(),
+            usage: out.usage.clone(),
+            language_ms: out.language_ms,
+            vision_ms: out.vision_ms,
+            robot_ms,
+            details_json: details.to_string(),
+            waypoint_id: Some(waypoint_id),
+        };
+        tracing::info!(
+            episode = %record.id,
+            decision = input.index,
+            action = %action,
+            fallbacks = out.fallbacks.len(),
+            "decision"
+        );
+        let response = self
+            .commit(
+                ep,
+                record,
+                &obs,
+                StepOutcome {
+                    command,
+                    decision: Some(decision_pb),
+                },
+                started,
+            )
+            .await?;
+        Ok(response)
+    }
+
+    /// Persists the observation (with its decision, if any) and the runtime, then answers.
+    async fn commit(
+        &self,
+        ep: &mut LiveEpisode,
+        mut record: EpisodeRecord,
+        obs: &observation::Observation,
+        outcome: StepOutcome,
+        started: std::time::Instant,
+    ) -> Result<pb::ObserveResponse, ServiceError> {
+        record.state = ep
+            .runtime
+            .to_bytes()
+            .map_err(|e| ServiceError::Internal(format!("runtime state: {e}")))?;
         let response = pb::ObserveResponse {
             command: Some(outcome.command),
             decision: outcome.decision.clone(),
@@ -342,28 +626,30 @@ impl Core {
         Ok(response)
     }
 
-    /// Applies one validated observation to the episode's runtime and picks the command.
-    fn step(
-        &self,
-        ep: &LiveEpisode,
-        record: &mut EpisodeRecord,
-        _obs: &observation::Observation,
-    ) -> StepOutcome {
-        let wall = record.updated_at - record.created_at;
-        if wall > ep.config.limits.max_wall_time_s {
-            return finish(record, "max_wall_time", pb::EpisodeStatus::Failed);
+    fn check_profiles(&self, config: &EpisodeConfig) -> Result<(), ServiceError> {
+        for (field, name) in [
+            ("profiles.language_action", &config.language_profile),
+            ("profiles.vision_action", &config.vision_profile),
+        ] {
+            if let Some(n) = name
+                && !self.models.config().profiles.contains_key(n)
+            {
+                return Err(ServiceError::invalid(
+                    field,
+                    format!(
+                        "unknown model profile {n:?}; configured: {}",
+                        self.models
+                            .config()
+                            .profiles
+                            .keys()
+                            .cloned()
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ),
+                ));
+            }
         }
-        if record.steps >= ep.config.limits.max_steps {
-            return finish(record, "max_steps", pb::EpisodeStatus::Failed);
-        }
-        StepOutcome {
-            command: pb::Command {
-                kind: pb::CommandKind::Hold as i32,
-                body: None,
-                reason: "no target yet".into(),
-            },
-            decision: None,
-        }
+        Ok(())
     }
 
     pub async fn trace(&self, tenant: &Tenant, id: &str) -> Result<pb::Trace, ServiceError> {
@@ -395,10 +681,28 @@ impl Core {
     }
 
     pub async fn map(&self, tenant: &Tenant, id: &str) -> Result<pb::MapImage, ServiceError> {
-        let _ep = self.episode(tenant, id).await?;
-        Err(ServiceError::FailedPrecondition(format!(
-            "episode {id} has no map yet"
-        )))
+        let ep = self.episode(tenant, id).await?;
+        let ep = ep.lock().await;
+        let rt = &ep.runtime;
+        let map = rt.robot.map().ok_or_else(|| {
+            ServiceError::FailedPrecondition(format!("episode {id} has no map yet: send an observation"))
+        })?;
+        let waypoints: Vec<(u32, [f64; 2])> = rt.waypoints.iter().map(|w| (w.id, [w.x, w.y])).collect();
+        let overlay = crate::map_picture::Overlay {
+            trajectory: &rt.trajectory,
+            waypoints: &waypoints,
+            target: rt.current_target,
+            path: &rt.last_path,
+            robot: ep.record.last_pose,
+        };
+        let (png, width, height) =
+            crate::map_picture::draw(map, &overlay).map_err(ServiceError::Internal)?;
+        Ok(pb::MapImage {
+            png,
+            width,
+            height,
+            resolution_m: map.cell_size(),
+        })
     }
 
     pub async fn usage(
@@ -411,6 +715,11 @@ impl Core {
                 "tenant_id: only admin tenants may read another tenant's usage".into(),
             ));
         }
+        for (field, v) in [("since", req.since), ("until", req.until)] {
+            if !v.is_finite() || v < 0.0 {
+                return Err(ServiceError::invalid(field, "must be unix seconds >= 0"));
+            }
+        }
         if !req.episode_id.is_empty() {
             self.episode(tenant, &req.episode_id).await?;
         }
@@ -419,12 +728,34 @@ impl Core {
         } else {
             req.tenant_id.clone()
         };
-        Ok(pb::UsageReport {
-            tenant_id,
-            episode_id: req.episode_id,
-            totals: Some(pb::UsageTotals::default()),
-            groups: Vec::new(),
-        })
+        let to_time = |s: f64| {
+            (s > 0.0).then(|| std::time::UNIX_EPOCH + std::time::Duration::from_secs_f64(s))
+        };
+        let filter = crate::model::UsageFilter {
+            tenant: Some(tenant_id.clone()),
+            episode: (!req.episode_id.is_empty()).then(|| req.episode_id.clone()),
+            since: to_time(req.since),
+            until: to_time(req.until),
+        };
+        let models = self.models.clone();
+        let summary = tokio::task::spawn_blocking(move || models.usage(&filter))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("usage task: {e}")))?
+            .map_err(model_error)?;
+        Ok(crate::service::usage::to_pb(tenant_id, req.episode_id, &summary))
+    }
+}
+
+/// Maps a model-layer failure to the service boundary.
+pub fn model_error(e: ModelError) -> ServiceError {
+    use crate::model::ErrorKind;
+    let message = e.to_string();
+    match e.kind() {
+        ErrorKind::ResourceExhausted => ServiceError::ResourceExhausted(message),
+        ErrorKind::Unavailable => ServiceError::Unavailable(message),
+        ErrorKind::InvalidArgument => ServiceError::invalid("profiles", message),
+        ErrorKind::InvalidOutput => ServiceError::Unavailable(message),
+        ErrorKind::Internal => ServiceError::Internal(message),
     }
 }
 
