@@ -1,2 +1,3 @@
 //! The LaViRA navigation service.
+pub mod model;
 pub mod robot_action;

@@ -1,0 +1,339 @@
+//! Budgets per tenant (per UTC day and in total) and per episode, in USD and tokens.
+//!
+//! A call reserves its estimate before it is made and settles the real figure after
+//! (or releases the reservation when it fails without using tokens). A call is admitted
+//! while what is spent plus what is reserved stays under every applicable limit, so
+//! however many calls race, the overshoot is at most one reservation.
+//!
+//! Spend survives a restart: an account is seeded from the ledger the first time it is
+//! touched.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use serde::Deserialize;
+
+use super::error::ModelError;
+use super::ledger::{Ledger, UsageFilter};
+use super::usage::Cost;
+
+/// A limit in USD and/or tokens (input + output). `None`: unlimited.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BudgetLimits {
+    pub usd: Option<f64>,
+    pub tokens: Option<u64>,
+}
+
+impl BudgetLimits {
+    pub fn is_unlimited(&self) -> bool {
+        self.usd.is_none() && self.tokens.is_none()
+    }
+}
+
+/// A tenant's budgets.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TenantBudget {
+    pub daily: BudgetLimits,
+    pub total: BudgetLimits,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+enum Scope {
+    TenantDay { tenant: String, day: u64 },
+    TenantTotal { tenant: String },
+    Episode { tenant: String, episode: String },
+}
+
+impl Scope {
+    fn describe(&self, unit: &str) -> String {
+        match self {
+            Scope::TenantDay { tenant, .. } => format!("tenant {tenant:?} daily {unit} budget"),
+            Scope::TenantTotal { tenant } => format!("tenant {tenant:?} total {unit} budget"),
+            Scope::Episode { episode, .. } => format!("episode {episode:?} {unit} budget"),
+        }
+    }
+
+    fn filter(&self) -> UsageFilter {
+        match self {
+            Scope::TenantDay { tenant, day } => UsageFilter {
+                tenant: Some(tenant.clone()),
+                since: Some(UNIX_EPOCH + Duration::from_secs(day * 86_400)),
+                until: Some(UNIX_EPOCH + Duration::from_secs((day + 1) * 86_400)),
+                ..Default::default()
+            },
+            Scope::TenantTotal { tenant } => UsageFilter {
+                tenant: Some(tenant.clone()),
+                ..Default::default()
+            },
+            Scope::Episode { tenant, episode } => UsageFilter {
+                tenant: Some(tenant.clone()),
+                episode: Some(episode.clone()),
+                ..Default::default()
+            },
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Account {
+    spent_cost: u64,
+    spent_tokens: u64,
+    reserved_cost: u64,
+    reserved_tokens: u64,
+}
+
+struct Inner {
+    tenants: Mutex<HashMap<String, TenantBudget>>,
+    accounts: Mutex<HashMap<Scope, Account>>,
+    ledger: Ledger,
+}
+
+/// The budget book.
+#[derive(Clone)]
+pub struct Budgets {
+    inner: Arc<Inner>,
+}
+
+/// Reserved spend; settle it with the real figure, or drop it to release. Only the
+/// first settle or release counts.
+pub struct Reservation {
+    inner: Arc<Inner>,
+    scopes: Vec<Scope>,
+    cost: Cost,
+    tokens: u64,
+    done: bool,
+}
+
+fn today() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs() / 86_400)
+        .unwrap_or(0)
+}
+
+impl Budgets {
+    pub fn new(ledger: Ledger) -> Budgets {
+        Budgets {
+            inner: Arc::new(Inner {
+                tenants: Mutex::new(HashMap::new()),
+                accounts: Mutex::new(HashMap::new()),
+                ledger,
+            }),
+        }
+    }
+
+    pub fn set_tenant_budget(&self, tenant: &str, budget: TenantBudget) {
+        self.inner
+            .tenants
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(tenant.to_owned(), budget);
+    }
+
+    pub fn tenant_budget(&self, tenant: &str) -> TenantBudget {
+        self.inner
+            .tenants
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(tenant)
+            .copied()
+            .unwrap_or_default()
+    }
+
+    /// Reserves `cost` and `tokens` against every budget that applies, or names the first
+    /// budget already used up.
+    pub fn reserve(
+        &self,
+        tenant: &str,
+        episode: &str,
+        episode_limits: Option<BudgetLimits>,
+        cost: Cost,
+        tokens: u64,
+    ) -> Result<Reservation, ModelError> {
+        let tb = self.tenant_budget(tenant);
+        let day = today();
+        let mut scoped: Vec<(Scope, BudgetLimits)> = Vec::new();
+        if !tb.daily.is_unlimited() {
+            scoped.push((
+                Scope::TenantDay {
+                    tenant: tenant.to_owned(),
+                    day,
+                },
+                tb.daily,
+            ));
+        }
+        if !tb.total.is_unlimited() {
+            scoped.push((
+                Scope::TenantTotal {
+                    tenant: tenant.to_owned(),
+                },
+                tb.total,
+            ));
+        }
+        if let Some(l) = episode_limits.filter(|l| !l.is_unlimited()) {
+            scoped.push((
+                Scope::Episode {
+                    tenant: tenant.to_owned(),
+                    episode: episode.to_owned(),
+                },
+                l,
+            ));
+        }
+        let mut accounts = self.inner.accounts.lock().unwrap_or_else(|e| e.into_inner());
+        // Yesterday's daily accounts are done with.
+        accounts.retain(|s, _| !matches!(s, Scope::TenantDay { day: d, .. } if *d < day));
+        for (scope, limits) in &scoped {
+            if !accounts.contains_key(scope) {
+                let (spent_cost, spent_tokens) = self.inner.ledger.spent(&scope.filter())?;
+                accounts.insert(
+                    scope.clone(),
+                    Account {
+                        spent_cost: spent_cost.0,
+                        spent_tokens,
+                        ..Default::default()
+                    },
+                );
+            }
+            let a = accounts.get(scope).copied().unwrap_or_default();
+            if let Some(usd) = limits.usd {
+                let limit = Cost::from_usd(usd).0;
+                let committed = a.spent_cost.saturating_add(a.reserved_cost);
+                if committed >= limit {
+                    return Err(ModelError::BudgetExceeded {
+                        budget: scope.describe("USD"),
+                        limit: format!("${usd:.6}"),
+                        committed: format!("${:.6}", Cost(committed).usd()),
+                    });
+                }
+            }
+            if let Some(limit) = limits.tokens {
+                let committed = a.spent_tokens.saturating_add(a.reserved_tokens);
+                if committed >= limit {
+                    return Err(ModelError::BudgetExceeded {
+                        budget: scope.describe("token"),
+                        limit: format!("{limit} tokens"),
+                        committed: format!("{committed} tokens"),
+                    });
+                }
+            }
+        }
+        for (scope, _) in &scoped {
+            if let Some(a) = accounts.get_mut(scope) {
+                a.reserved_cost = a.reserved_cost.saturating_add(cost.0);
+                a.reserved_tokens = a.reserved_tokens.saturating_add(tokens);
+            }
+        }
+        Ok(Reservation {
+            inner: self.inner.clone(),
+            scopes: scoped.into_iter().map(|(s, _)| s).collect(),
+            cost,
+            tokens,
+            done: false,
+        })
+    }
+
+    /// Spent (settled) cost and tokens of a tenant's total account, if it is tracked.
+    pub fn tenant_spent(&self, tenant: &str) -> Option<(Cost, u64)> {
+        let accounts = self.inner.accounts.lock().unwrap_or_else(|e| e.into_inner());
+        accounts
+            .get(&Scope::TenantTotal {
+                tenant: tenant.to_owned(),
+            })
+            .map(|a| (Cost(a.spent_cost), a.spent_tokens))
+    }
+}
+
+impl Reservation {
+    pub fn estimate(&self) -> (Cost, u64) {
+        (self.cost, self.tokens)
+    }
+
+    /// Replaces the reservation by what was really spent. Unknown figures (the provider
+    /// did not report usage) are settled at the estimate.
+    pub fn settle(&mut self, cost: Option<Cost>, tokens: Option<u64>) {
+        let cost = cost.unwrap_or(self.cost).0;
+        let tokens = tokens.unwrap_or(self.tokens);
+        self.apply(cost, tokens);
+    }
+
+    /// Gives the reservation back (the call failed without using tokens).
+    pub fn release(&mut self) {
+        self.apply(0, 0);
+    }
+
+    fn apply(&mut self, cost: u64, tokens: u64) {
+        if self.done {
+            return;
+        }
+        self.done = true;
+        let mut accounts = self.inner.accounts.lock().unwrap_or_else(|e| e.into_inner());
+        for s in &self.scopes {
+            if let Some(a) = accounts.get_mut(s) {
+                a.reserved_cost = a.reserved_cost.saturating_sub(self.cost.0);
+                a.reserved_tokens = a.reserved_tokens.saturating_sub(self.tokens);
+                a.spent_cost = a.spent_cost.saturating_add(cost);
+                a.spent_tokens = a.spent_tokens.saturating_add(tokens);
+            }
+        }
+    }
+}
+
+impl Drop for Reservation {
+    fn drop(&mut self) {
+        self.apply(0, 0);
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use crate::model::database::ModelDb;
+
+    fn budgets() -> (tempfile::TempDir, Budgets) {
+        let dir = tempfile::tempdir().unwrap();
+        let b = Budgets::new(Ledger::new(ModelDb::open(dir.path()).unwrap()));
+        (dir, b)
+    }
+
+    #[test]
+    fn reserve_settle_and_exhaust() {
+        let (_d, b) = budgets();
+        b.set_tenant_budget(
+            "t",
+            TenantBudget {
+                total: BudgetLimits { usd: Some(1.0), tokens: None },
+                ..Default::default()
+            },
+        );
+        let mut r = b.reserve("t", "e", None, Cost::from_usd(0.6), 10).unwrap();
+        // 0.6 reserved, under 1.0: admitted.
+        let mut r2 = b.reserve("t", "e", None, Cost::from_usd(0.6), 10).unwrap();
+        // 1.2 committed: refused, naming the budget.
+        let err = b.reserve("t", "e", None, Cost::from_usd(0.6), 10).err().unwrap();
+        assert!(err.to_string().contains("tenant \"t\" total USD budget"), "{err}");
+        r.settle(Some(Cost::from_usd(0.1)), Some(5));
+        r2.release();
+        assert_eq!(b.tenant_spent("t"), Some((Cost::from_usd(0.1), 5)));
+        b.reserve("t", "e", None, Cost::from_usd(0.6), 10).unwrap().release();
+    }
+
+    #[test]
+    fn episode_token_budget_and_drop_releases() {
+        let (_d, b) = budgets();
+        let lim = Some(BudgetLimits { usd: None, tokens: Some(100) });
+        {
+            let _r = b.reserve("t", "e", lim, Cost::ZERO, 150).unwrap();
+            let err = b.reserve("t", "e", lim, Cost::ZERO, 1).err().unwrap();
+            assert!(err.to_string().contains("episode \"e\" token budget"), "{err}");
+        }
+        // Dropped unresolved: released.
+        b.reserve("t", "e", lim, Cost::ZERO, 1).unwrap().settle(None, Some(100));
+        assert!(b.reserve("t", "e", lim, Cost::ZERO, 1).is_err());
+        // Another episode has its own account.
+        assert!(b.reserve("t", "e2", lim, Cost::ZERO, 1).is_ok());
+    }
+}

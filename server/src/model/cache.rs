@@ -1,0 +1,382 @@
+//! Content-addressed response cache: an in-memory LRU in front of a SQLite table.
+//!
+//! The key is SHA-256 over every input that shapes the answer. Each field is written as
+//! (tag length, tag, value length, value), so fields cannot run together, and the
+//! request structs are destructured exhaustively: adding a field to [`ChatRequest`] (or
+//! its parts, or [`ModelProfile`]) fails to compile here until someone decides whether
+//! it belongs in the key.
+
+use std::num::NonZeroUsize;
+use std::sync::{Arc, Mutex};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use lru::LruCache;
+use rusqlite::{OptionalExtension, params};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use sha2::{Digest, Sha256};
+
+use super::database::ModelDb;
+use super::error::ModelError;
+use super::profile::{ModelProfile, Provider};
+use super::request::{ChatRequest, ImagePart, Message, Part, ResponseFormat, Sampling};
+use super::usage::Usage;
+
+/// Bumped when the key layout changes, so old entries stop matching.
+const KEY_LAYOUT_VERSION: &[u8] = b"lavira.model.cache.v1";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct CacheKey(pub [u8; 32]);
+
+impl CacheKey {
+    pub fn hex(&self) -> String {
+        hex::encode(self.0)
+    }
+}
+
+struct KeyWriter(Sha256);
+
+impl KeyWriter {
+    fn field(&mut self, tag: &str, value: &[u8]) {
+        self.0.update((tag.len() as u64).to_le_bytes());
+        self.0.update(tag.as_bytes());
+        self.0.update((value.len() as u64).to_le_bytes());
+        self.0.update(value);
+    }
+
+    fn opt_f64(&mut self, tag: &str, v: Option<f64>) {
+        match v {
+            // Bits, so 0.7 and 0.70000001 differ; -0.0 normalised to 0.0.
+            Some(x) => self.field(tag, &(x + 0.0).to_bits().to_le_bytes()),
+            None => self.field(tag, b"none"),
+        }
+    }
+
+    fn opt_u64(&mut self, tag: &str, v: Option<u64>) {
+        match v {
+            Some(x) => self.field(tag, &x.to_le_bytes()),
+            None => self.field(tag, b"none"),
+        }
+    }
+
+    /// JSON with object keys sorted, whatever serde_json's map ordering is.
+    fn json(&mut self, tag: &str, v: &Value) {
+        let mut out = Vec::new();
+        canonical_json(v, &mut out);
+        self.field(tag, &out);
+    }
+}
+
+fn canonical_json(v: &Value, out: &mut Vec<u8>) {
+    match v {
+        Value::Object(m) => {
+            let mut keys: Vec<&String> = m.keys().collect();
+            keys.sort();
+            out.push(b'{');
+            for (i, k) in keys.iter().enumerate() {
+                if i > 0 {
+                    out.push(b',');
+                }
+                out.extend(Value::String((*k).clone()).to_string().as_bytes());
+                out.push(b':');
+                if let Some(x) = m.get(*k) {
+                    canonical_json(x, out);
+                }
+            }
+            out.push(b'}');
+        }
+        Value::Array(a) => {
+            out.push(b'[');
+            for (i, x) in a.iter().enumerate() {
+                if i > 0 {
+                    out.push(b',');
+                }
+                canonical_json(x, out);
+            }
+            out.push(b']');
+        }
+        other => out.extend(other.to_string().as_bytes()),
+    }
+}
+
+/// The key of a *resolved* request (see [`ChatRequest::resolve`]) sent with `profile`.
+pub fn cache_key(profile: &ModelProfile, req: &ChatRequest) -> CacheKey {
+    let mut w = KeyWriter(Sha256::new());
+    w.field("layout", KEY_LAYOUT_VERSION);
+
+    let ModelProfile {
+        base_url,
+        model,
+        provider,
+        // Sampling defaults are resolved into the request's `sampling`, structured-output
+        // support into its `response_format`, image detail into each image part: hashed there.
+        temperature: _,
+        max_tokens: _,
+        structured_output: _,
+        image_policy: _,
+        // The key authenticates, it does not shape the answer.
+        api_key_env: _,
+        // How we parse boxes, pay, wait and retry does not change what the model says.
+        box_format: _,
+        prices: _,
+        timeout_s: _,
+        cache: _,
+        max_concurrency: _,
+        retry: _,
+        breaker: _,
+    } = profile;
+    w.field("provider", provider.as_str().as_bytes());
+    w.field("base_url", base_url.trim_end_matches('/').as_bytes());
+    w.field("model", model.as_bytes());
+
+    let ChatRequest {
+        messages,
+        sampling,
+        response_format,
+        user,
+        prompt_version,
+    } = req;
+    w.field("messages", &(messages.len() as u64).to_le_bytes());
+    for m in messages {
+        let Message { role, parts } = m;
+        w.field("role", role.as_str().as_bytes());
+        w.field("parts", &(parts.len() as u64).to_le_bytes());
+        for p in parts {
+            match p {
+                Part::Text(t) => w.field("text", t.as_bytes()),
+                Part::Image(img) => {
+                    let ImagePart {
+                        bytes,
+                        mime,
+                        width,
+                        height,
+                        detail,
+                    } = img;
+                    w.field("image", bytes);
+                    w.field("mime", mime.as_bytes());
+                    w.field("width", &width.to_le_bytes());
+                    w.field("height", &height.to_le_bytes());
+                    w.field("detail", detail.map_or("none", |d| d.as_str()).as_bytes());
+                }
+            }
+        }
+    }
+    let Sampling {
+        temperature,
+        max_tokens,
+        top_p,
+        seed,
+    } = sampling;
+    w.opt_f64("temperature", *temperature);
+    w.opt_u64("max_tokens", max_tokens.map(u64::from));
+    w.opt_f64("top_p", *top_p);
+    w.opt_u64("seed", *seed);
+    match response_format {
+        ResponseFormat::Text => w.field("response_format", b"text"),
+        ResponseFormat::JsonObject => w.field("response_format", b"json_object"),
+        ResponseFormat::JsonSchema {
+            name,
+            schema,
+            strict,
+        } => {
+            w.field("response_format", b"json_schema");
+            w.field("schema_name", name.as_bytes());
+            w.json("schema", schema);
+            w.field("strict", &[u8::from(*strict)]);
+        }
+    }
+    // `user` carries the episode id. Real models answer the same whoever asks, so it
+    // stays out of the key (re-run episodes hit); the simulator's oracle answers per
+    // episode, so for it the episode is part of what shapes the answer.
+    if *provider == Provider::Oracle {
+        w.field("user", user.as_deref().unwrap_or("").as_bytes());
+    }
+    w.field("prompt_version", prompt_version.as_bytes());
+    CacheKey(w.0.finalize().into())
+}
+
+/// What the cache stores: the model's answer and what it cost to make.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CachedAnswer {
+    pub text: String,
+    pub response_model: Option<String>,
+    /// Usage of the original call: the tokens a hit saves.
+    pub usage: Usage,
+}
+
+/// LRU in memory, SQLite behind it.
+pub struct ResponseCache {
+    memory: Mutex<LruCache<CacheKey, Arc<CachedAnswer>>>,
+    db: ModelDb,
+}
+
+impl ResponseCache {
+    pub fn new(db: ModelDb, memory_entries: usize) -> ResponseCache {
+        let cap = NonZeroUsize::new(memory_entries).unwrap_or(NonZeroUsize::MIN);
+        ResponseCache {
+            memory: Mutex::new(LruCache::new(cap)),
+            db,
+        }
+    }
+
+    /// From memory only (no I/O).
+    pub fn get_memory(&self, key: &CacheKey) -> Option<Arc<CachedAnswer>> {
+        self.memory
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(key)
+            .cloned()
+    }
+
+    /// Memory, then SQLite (promoting what it finds into memory).
+    pub fn get(&self, key: &CacheKey) -> Result<Option<Arc<CachedAnswer>>, ModelError> {
+        if let Some(a) = self.get_memory(key) {
+            return Ok(Some(a));
+        }
+        let text: Option<String> = self
+            .db
+            .lock()
+            .query_row(
+                "SELECT answer FROM model_cache WHERE key = ?1",
+                params![&key.0[..]],
+                |r| r.get(0),
+            )
+            .optional()?;
+        let Some(text) = text else { return Ok(None) };
+        match serde_json::from_str::<CachedAnswer>(&text) {
+            Ok(a) => {
+                let a = Arc::new(a);
+                self.put_memory(*key, a.clone());
+                Ok(Some(a))
+            }
+            // An unreadable row (older layout) is a miss; the next write replaces it.
+            Err(_) => Ok(None),
+        }
+    }
+
+    fn put_memory(&self, key: CacheKey, a: Arc<CachedAnswer>) {
+        self.memory
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .put(key, a);
+    }
+
+    pub fn put(&self, key: CacheKey, answer: Arc<CachedAnswer>) -> Result<(), ModelError> {
+        let text = serde_json::to_string(&*answer)
+            .map_err(|e| ModelError::Storage(format!("encoding cache entry: {e}")))?;
+        let now_ms = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_millis() as i64)
+            .unwrap_or(0);
+        self.db.lock().execute(
+            "INSERT OR REPLACE INTO model_cache (key, answer, created_ms) VALUES (?1, ?2, ?3)",
+            params![&key.0[..], text, now_ms],
+        )?;
+        self.put_memory(key, answer);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use crate::model::profile::Detail;
+    use crate::model::request::Role;
+    use bytes::Bytes;
+    use serde_json::json;
+
+    fn req(img: &[u8]) -> ChatRequest {
+        ChatRequest {
+            messages: vec![Message {
+                role: Role::User,
+                parts: vec![
+                    Part::Text("go".into()),
+                    Part::Image(ImagePart {
+                        bytes: Bytes::copy_from_slice(img),
+                        mime: "image/jpeg".into(),
+                        width: 4,
+                        height: 4,
+                        detail: Some(Detail::High),
+                    }),
+                ],
+            }],
+            sampling: Sampling {
+                temperature: Some(0.0),
+                max_tokens: Some(100),
+                top_p: None,
+                seed: None,
+            },
+            response_format: ResponseFormat::JsonSchema {
+                name: "vision_action".into(),
+                schema: json!({"type": "object", "required": ["a"]}),
+                strict: true,
+            },
+            user: Some("ep".into()),
+            prompt_version: "v1".into(),
+        }
+    }
+
+    #[test]
+    fn every_field_changes_the_key() {
+        let p = ModelProfile::new("http://x/v1", "m");
+        let base = cache_key(&p, &req(b"abc"));
+        assert_eq!(base, cache_key(&p, &req(b"abc")));
+        assert_ne!(base, cache_key(&p, &req(b"abd")), "image bytes");
+        let mut r = req(b"abc");
+        r.prompt_version = "v2".into();
+        assert_ne!(base, cache_key(&p, &r), "prompt version");
+        let mut r = req(b"abc");
+        r.sampling.temperature = Some(0.5);
+        assert_ne!(base, cache_key(&p, &r), "temperature");
+        let mut r = req(b"abc");
+        r.sampling.seed = Some(1);
+        assert_ne!(base, cache_key(&p, &r), "seed");
+        let mut r = req(b"abc");
+        r.response_format = ResponseFormat::JsonObject;
+        assert_ne!(base, cache_key(&p, &r), "response format");
+        let mut r = req(b"abc");
+        r.response_format = ResponseFormat::JsonSchema {
+            name: "vision_action".into(),
+            schema: json!({"type": "object", "required": ["b"]}),
+            strict: true,
+        };
+        assert_ne!(base, cache_key(&p, &r), "schema");
+        let mut p2 = p.clone();
+        p2.model = "m2".into();
+        assert_ne!(base, cache_key(&p2, &req(b"abc")), "model");
+        let mut p3 = p.clone();
+        p3.base_url = "http://y/v1".into();
+        assert_ne!(base, cache_key(&p3, &req(b"abc")), "base url");
+    }
+
+    #[test]
+    fn fields_cannot_run_together() {
+        let p = ModelProfile::new("http://x/v1", "m");
+        let mut a = req(b"abc");
+        a.messages[0].parts = vec![Part::Text("ab".into()), Part::Text("c".into())];
+        let mut b = req(b"abc");
+        b.messages[0].parts = vec![Part::Text("a".into()), Part::Text("bc".into())];
+        assert_ne!(cache_key(&p, &a), cache_key(&p, &b));
+    }
+
+    #[test]
+    fn user_is_keyed_only_for_the_oracle() {
+        let p = ModelProfile::new("http://x/v1", "m");
+        let mut other = req(b"abc");
+        other.user = Some("ep2".into());
+        assert_eq!(cache_key(&p, &req(b"abc")), cache_key(&p, &other));
+        let o = ModelProfile::oracle();
+        assert_ne!(cache_key(&o, &req(b"abc")), cache_key(&o, &other));
+    }
+
+    #[test]
+    fn schema_key_order_does_not_matter() {
+        let p = ModelProfile::new("http://x/v1", "m");
+        let mut a = req(b"abc");
+        let mut b = req(b"abc");
+        a.response_format = ResponseFormat::JsonSchema { name: "s".into(), schema: json!({"a": 1, "b": 2}), strict: true };
+        b.response_format = ResponseFormat::JsonSchema { name: "s".into(), schema: json!({"b": 2, "a": 1}), strict: true };
+        assert_eq!(cache_key(&p, &a), cache_key(&p, &b));
+    }
+}

@@ -1,0 +1,470 @@
+//! The HTTP client of one profile: per-attempt timeouts, retries with backoff and
+//! jitter honouring `Retry-After`, a concurrency limit (tower) and a circuit breaker.
+
+use std::convert::Infallible;
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant, SystemTime};
+
+use bytes::Bytes;
+use reqwest::StatusCode;
+use reqwest::header::{AUTHORIZATION, CONTENT_TYPE, HeaderMap, RETRY_AFTER};
+use serde_json::Value;
+use tower::limit::ConcurrencyLimit;
+use tower::{Service, ServiceExt};
+
+use super::error::ModelError;
+use super::profile::{BreakerPolicy, ModelProfile, secs};
+
+/// One HTTP attempt.
+struct Attempt {
+    url: String,
+    body: Bytes,
+    api_key: Option<String>,
+    timeout: Duration,
+}
+
+/// What one attempt came to.
+enum AttemptOutcome {
+    Ok(Value),
+    /// Worth retrying: 429, 5xx, connection error, timeout.
+    Retryable {
+        reason: String,
+        retry_after: Option<Duration>,
+        timed_out: bool,
+    },
+    /// Not worth retrying (other 4xx, a 2xx body that is not JSON).
+    Fatal { status: u16, body: String },
+}
+
+/// reqwest as a tower service, so the concurrency limit is tower's.
+#[derive(Clone)]
+struct HttpService {
+    http: reqwest::Client,
+}
+
+impl Service<Attempt> for HttpService {
+    type Response = AttemptOutcome;
+    type Error = Infallible;
+    type Future = Pin<Box<dyn Future<Output = Result<AttemptOutcome, Infallible>> + Send>>;
+
+    fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
+        Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, a: Attempt) -> Self::Future {
+        let http = self.http.clone();
+        Box::pin(async move { Ok(run_attempt(&http, a).await) })
+    }
+}
+
+async fn run_attempt(http: &reqwest::Client, a: Attempt) -> AttemptOutcome {
+    let mut rb = http
+        .post(&a.url)
+        .timeout(a.timeout)
+        .header(CONTENT_TYPE, "application/json")
+        .body(a.body);
+    if let Some(key) = &a.api_key {
+        rb = rb.header(AUTHORIZATION, format!("Bearer {key}"));
+    }
+    let resp = match rb.send().await {
+        Ok(r) => r,
+        Err(e) => return transport_error(&e),
+    };
+    let status = resp.status();
+    let retry_after = retry_after(resp.headers());
+    let body = match resp.bytes().await {
+        Ok(b) => b,
+        Err(e) => return transport_error(&e),
+    };
+    if status.is_success() {
+        return match serde_json::from_slice::<Value>(&body) {
+            Ok(v) => AttemptOutcome::Ok(v),
+            Err(e) => AttemptOutcome::Fatal {
+                status: status.as_u16(),
+                body: format!("response body is not JSON: {e}"),
+            },
+        };
+    }
+    let text = String::from_utf8_lossy(&body);
+    let snippet: String = text.chars().take(300).collect();
+    if status == StatusCode::TOO_MANY_REQUESTS || status.is_server_error() {
+        AttemptOutcome::Retryable {
+            reason: format!("HTTP {}: {snippet}", status.as_u16()),
+            retry_after,
+            timed_out: false,
+        }
+    } else {
+        AttemptOutcome::Fatal {
+            status: status.as_u16(),
+            body: snippet,
+        }
+    }
+}
+
+fn transport_error(e: &reqwest::Error) -> AttemptOutcome {
+    // Error text only: reqwest errors carry the URL, never headers, so no key leaks.
+    AttemptOutcome::Retryable {
+        reason: if e.is_timeout() {
+            "timed out".to_owned()
+        } else if e.is_connect() {
+            format!("connection failed: {e}")
+        } else {
+            format!("transport error: {e}")
+        },
+        retry_after: None,
+        timed_out: e.is_timeout(),
+    }
+}
+
+/// `Retry-After` as seconds or an HTTP date.
+pub fn retry_after(headers: &HeaderMap) -> Option<Duration> {
+    let v = headers.get(RETRY_AFTER)?.to_str().ok()?.trim();
+    if let Ok(s) = v.parse::<u64>() {
+        return Some(Duration::from_secs(s));
+    }
+    if let Ok(s) = v.parse::<f64>() {
+        return Duration::try_from_secs_f64(s).ok();
+    }
+    let at = httpdate::parse_http_date(v).ok()?;
+    Some(at.duration_since(SystemTime::now()).unwrap_or(Duration::ZERO))
+}
+
+/// A circuit breaker: closed → open after `failure_threshold` failed calls in a row →
+/// half-open after the cool-down (one probe) → closed on success, open again on failure.
+pub struct Breaker {
+    policy: BreakerPolicy,
+    state: Mutex<BreakerState>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum BreakerState {
+    Closed { failures: u32 },
+    Open { until: Instant },
+    HalfOpen { probing: bool },
+}
+
+/// Permission to make a call; a probe that is dropped unresolved re-opens the way for
+/// the next probe.
+pub struct Admission<'a> {
+    breaker: &'a Breaker,
+    probe: bool,
+    resolved: bool,
+}
+
+impl Admission<'_> {
+    pub fn success(mut self) {
+        self.resolved = true;
+        self.breaker.set(BreakerState::Closed { failures: 0 });
+    }
+
+    /// A failure that says something about the provider's health.
+    pub fn failure(mut self) {
+        self.resolved = true;
+        let b = self.breaker;
+        let mut st = b.lock();
+        let cooldown = secs(b.policy.cooldown_s);
+        *st = match *st {
+            _ if self.probe => BreakerState::Open {
+                until: Instant::now() + cooldown,
+            },
+            BreakerState::Closed { failures } if failures + 1 >= b.policy.failure_threshold => {
+                BreakerState::Open {
+                    until: Instant::now() + cooldown,
+                }
+            }
+            BreakerState::Closed { failures } => BreakerState::Closed {
+                failures: failures + 1,
+            },
+            other => other,
+        };
+    }
+
+    /// A failure that says nothing about health (the request was rejected as invalid).
+    pub fn neutral(mut self) {
+        self.resolved = true;
+        if self.probe {
+            self.breaker.set(BreakerState::Closed { failures: 0 });
+        }
+    }
+}
+
+impl Drop for Admission<'_> {
+    fn drop(&mut self) {
+        if self.probe && !self.resolved {
+            self.breaker.set(BreakerState::HalfOpen { probing: false });
+        }
+    }
+}
+
+impl Breaker {
+    pub fn new(policy: BreakerPolicy) -> Breaker {
+        Breaker {
+            policy,
+            state: Mutex::new(BreakerState::Closed { failures: 0 }),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, BreakerState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn set(&self, s: BreakerState) {
+        *self.lock() = s;
+    }
+
+    /// `Err(retry_in)` when the breaker is open.
+    pub fn admit(&self) -> Result<Admission<'_>, Duration> {
+        let mut st = self.lock();
+        let now = Instant::now();
+        let probe = match *st {
+            BreakerState::Closed { .. } => false,
+            BreakerState::Open { until } if now < until => return Err(until - now),
+            BreakerState::Open { .. } | BreakerState::HalfOpen { probing: false } => {
+                *st = BreakerState::HalfOpen { probing: true };
+                true
+            }
+            // One probe at a time; others fail fast until it resolves.
+            BreakerState::HalfOpen { probing: true } => return Err(secs(self.policy.cooldown_s)),
+        };
+        Ok(Admission {
+            breaker: self,
+            probe,
+            resolved: false,
+        })
+    }
+
+    /// Open right now (another call tripped it): stop retrying.
+    pub fn is_open(&self) -> bool {
+        matches!(*self.lock(), BreakerState::Open { until } if Instant::now() < until)
+    }
+}
+
+/// Result of a call through the client.
+pub struct ClientResponse {
+    pub body: Value,
+    pub attempts: u32,
+}
+
+/// A failed call: the error and how many attempts were made.
+pub struct ClientFailure {
+    pub error: ModelError,
+    pub attempts: u32,
+}
+
+/// The client of one profile.
+pub struct ProfileClient {
+    name: String,
+    profile: ModelProfile,
+    url: String,
+    service: ConcurrencyLimit<HttpService>,
+    breaker: Breaker,
+}
+
+impl ProfileClient {
+    pub fn new(name: &str, profile: &ModelProfile, http: reqwest::Client) -> ProfileClient {
+        let url = format!("{}/chat/completions", profile.base_url.trim_end_matches('/'));
+        ProfileClient {
+            name: name.to_owned(),
+            url,
+            service: ConcurrencyLimit::new(HttpService { http }, profile.max_concurrency),
+            breaker: Breaker::new(profile.breaker.clone()),
+            profile: profile.clone(),
+        }
+    }
+
+    pub fn breaker(&self) -> &Breaker {
+        &self.breaker
+    }
+
+    /// Posts `body` with retries. `deadline` caps the whole call (retries and waits).
+    pub async fn post(
+        &self,
+        body: &Value,
+        deadline: Option<Instant>,
+    ) -> Result<ClientResponse, ClientFailure> {
+        let fail = |error, attempts| ClientFailure { error, attempts };
+        let admission = self.breaker.admit().map_err(|retry_in| {
+            fail(
+                ModelError::BreakerOpen {
+                    profile: self.name.clone(),
+                    retry_in,
+                },
+                0,
+            )
+        })?;
+        let api_key = match self.profile.api_key(&self.name) {
+            Ok(k) => k,
+            Err(e) => {
+                admission.neutral();
+                return Err(fail(e, 0));
+            }
+        };
+        let body = match serde_json::to_vec(body) {
+            Ok(b) => Bytes::from(b),
+            Err(e) => {
+                admission.neutral();
+                return Err(fail(ModelError::Config(format!("encoding request: {e}")), 0));
+            }
+        };
+        let started = Instant::now();
+        let policy = &self.profile.retry;
+        let own_deadline = started + secs(policy.max_total_s);
+        let deadline = deadline.map_or(own_deadline, |d| d.min(own_deadline));
+        let mut attempts = 0u32;
+        let mut last_reason = String::new();
+        let mut last_timed_out = false;
+        loop {
+            let now = Instant::now();
+            if now >= deadline {
+                break;
+            }
+            attempts += 1;
+            let attempt = Attempt {
+                url: self.url.clone(),
+                body: body.clone(),
+                api_key: api_key.clone(),
+                timeout: self.profile.timeout().min(deadline - now),
+            };
+            let outcome = match self.service.clone().oneshot(attempt).await {
+                Ok(o) => o,
+                Err(never) => match never {},
+            };
+            match outcome {
+                AttemptOutcome::Ok(body) => {
+                    admission.success();
+                    return Ok(ClientResponse { body, attempts });
+                }
+                AttemptOutcome::Fatal { status, body } => {
+                    admission.neutral();
+                    return Err(fail(
+                        ModelError::Rejected {
+                            profile: self.name.clone(),
+                            status,
+                            body,
+                        },
+                        attempts,
+                    ));
+                }
+                AttemptOutcome::Retryable {
+                    reason,
+                    retry_after,
+                    timed_out,
+                } => {
+                    tracing::debug!(profile = %self.name, attempt = attempts, %reason, "model call attempt failed");
+                    last_reason = reason;
+                    last_timed_out = timed_out;
+                    if attempts >= policy.max_attempts || self.breaker.is_open() {
+                        break;
+                    }
+                    let wait = retry_after.unwrap_or_else(|| backoff(policy, attempts));
+                    if Instant::now() + wait >= deadline {
+                        break;
+                    }
+                    tokio::time::sleep(wait).await;
+                }
+            }
+        }
+        admission.failure();
+        let error = if last_timed_out || attempts == 0 {
+            ModelError::Timeout {
+                profile: self.name.clone(),
+                after: started.elapsed(),
+                attempts,
+            }
+        } else {
+            ModelError::Unavailable {
+                profile: self.name.clone(),
+                attempts,
+                reason: last_reason,
+            }
+        };
+        Err(fail(error, attempts))
+    }
+}
+
+/// Exponential backoff with equal jitter: half the step fixed, half random.
+fn backoff(policy: &super::profile::RetryPolicy, attempt: u32) -> Duration {
+    let exp = policy
+        .initial_backoff_ms
+        .saturating_mul(1u64 << attempt.saturating_sub(1).min(20));
+    let step = exp.min(policy.max_backoff_ms) as f64;
+    let jitter: f64 = rand::random::<f64>();
+    Duration::from_millis((step * (0.5 + 0.5 * jitter)) as u64)
+}
+
+/// Shared state the façade keeps per profile.
+pub type SharedClient = Arc<ProfileClient>;
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use reqwest::header::HeaderValue;
+
+    #[test]
+    fn retry_after_seconds_and_date() {
+        let mut h = HeaderMap::new();
+        h.insert(RETRY_AFTER, HeaderValue::from_static("3"));
+        assert_eq!(retry_after(&h), Some(Duration::from_secs(3)));
+        let later = SystemTime::now() + Duration::from_secs(120);
+        h.insert(
+            RETRY_AFTER,
+            HeaderValue::from_str(&httpdate::fmt_http_date(later)).unwrap(),
+        );
+        let d = retry_after(&h).unwrap();
+        assert!(d > Duration::from_secs(115) && d <= Duration::from_secs(120), "{d:?}");
+        h.insert(RETRY_AFTER, HeaderValue::from_static("soon"));
+        assert_eq!(retry_after(&h), None);
+    }
+
+    #[test]
+    fn backoff_grows_and_is_capped() {
+        let p = super::super::profile::RetryPolicy {
+            max_attempts: 10,
+            initial_backoff_ms: 100,
+            max_backoff_ms: 1000,
+            max_total_s: 60.0,
+        };
+        for _ in 0..50 {
+            let b1 = backoff(&p, 1).as_millis();
+            assert!((50..=100).contains(&b1), "{b1}");
+            let b3 = backoff(&p, 3).as_millis();
+            assert!((200..=400).contains(&b3), "{b3}");
+            let b9 = backoff(&p, 9).as_millis();
+            assert!((500..=1000).contains(&b9), "{b9}");
+        }
+    }
+
+    #[test]
+    fn breaker_opens_half_opens_and_closes() {
+        let b = Breaker::new(BreakerPolicy {
+            failure_threshold: 2,
+            cooldown_s: 0.05,
+        });
+        b.admit().unwrap().failure();
+        b.admit().unwrap().failure();
+        assert!(b.admit().is_err(), "open after two failures");
+        std::thread::sleep(Duration::from_millis(60));
+        let probe = b.admit().unwrap();
+        assert!(b.admit().is_err(), "only one probe while half-open");
+        probe.failure();
+        assert!(b.admit().is_err(), "failed probe re-opens");
+        std::thread::sleep(Duration::from_millis(60));
+        b.admit().unwrap().success();
+        b.admit().unwrap().success();
+    }
+
+    #[test]
+    fn dropped_probe_lets_the_next_one_through() {
+        let b = Breaker::new(BreakerPolicy {
+            failure_threshold: 1,
+            cooldown_s: 0.0,
+        });
+        b.admit().unwrap().failure();
+        drop(b.admit().unwrap());
+        assert!(b.admit().is_ok());
+    }
+}

@@ -1,0 +1,112 @@
+//! The model layer's one error type.
+
+use std::time::Duration;
+
+/// What the transports map an error to (gRPC code / HTTP status).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ErrorKind {
+    /// `RESOURCE_EXHAUSTED` / 429.
+    ResourceExhausted,
+    /// `UNAVAILABLE` / 503.
+    Unavailable,
+    /// `INVALID_ARGUMENT` / 400.
+    InvalidArgument,
+    /// `FAILED_PRECONDITION` / 409: the model answered, but not in the stage's schema.
+    InvalidOutput,
+    /// `INTERNAL` / 500: configuration or storage trouble on our side.
+    Internal,
+}
+
+/// Errors of a model call. Cheap to clone so that single-flight followers can share one.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum ModelError {
+    /// A budget would be exceeded; `budget` names it (e.g. `tenant "t1" daily USD budget`).
+    #[error("{budget} exhausted: limit {limit}, committed {committed}")]
+    BudgetExceeded {
+        budget: String,
+        limit: String,
+        committed: String,
+    },
+    /// The provider could not be reached or kept failing after retries.
+    #[error("model provider {profile:?} unavailable after {attempts} attempt(s): {reason}")]
+    Unavailable {
+        profile: String,
+        attempts: u32,
+        reason: String,
+    },
+    /// The profile's circuit breaker is open: failing fast instead of queueing.
+    #[error("model provider {profile:?} unavailable: circuit breaker open for another {retry_in:?}")]
+    BreakerOpen { profile: String, retry_in: Duration },
+    /// The call or its deadline timed out.
+    #[error("model provider {profile:?} timed out after {after:?} ({attempts} attempt(s))")]
+    Timeout {
+        profile: String,
+        after: Duration,
+        attempts: u32,
+    },
+    /// The provider rejected the request (4xx other than 429): retrying will not help.
+    #[error("model provider {profile:?} rejected the request with HTTP {status}: {body}")]
+    Rejected {
+        profile: String,
+        status: u16,
+        body: String,
+    },
+    /// The model's answer did not validate, even after the repair round-trip.
+    #[error("{stage} output invalid after repair: {error}")]
+    InvalidOutput {
+        stage: String,
+        error: String,
+        raw_text: String,
+    },
+    /// A field names a profile that does not exist.
+    #[error("{field}: unknown model profile {name:?}")]
+    UnknownProfile { field: String, name: String },
+    /// A request argument is unusable (e.g. an empty message list).
+    #[error("{field}: {reason}")]
+    InvalidRequest { field: String, reason: String },
+    #[error("model configuration: {0}")]
+    Config(String),
+    #[error("model store: {0}")]
+    Storage(String),
+}
+
+impl ModelError {
+    pub fn kind(&self) -> ErrorKind {
+        match self {
+            ModelError::BudgetExceeded { .. } => ErrorKind::ResourceExhausted,
+            ModelError::Unavailable { .. }
+            | ModelError::BreakerOpen { .. }
+            | ModelError::Timeout { .. } => ErrorKind::Unavailable,
+            ModelError::UnknownProfile { .. } | ModelError::InvalidRequest { .. } => {
+                ErrorKind::InvalidArgument
+            }
+            ModelError::InvalidOutput { .. } => ErrorKind::InvalidOutput,
+            ModelError::Rejected { .. } | ModelError::Config(_) | ModelError::Storage(_) => {
+                ErrorKind::Internal
+            }
+        }
+    }
+
+    /// Short label for the `outcome` metric label and the ledger.
+    pub fn outcome(&self) -> &'static str {
+        match self {
+            ModelError::BudgetExceeded { .. } => "budget_exceeded",
+            ModelError::Unavailable { .. } => "unavailable",
+            ModelError::BreakerOpen { .. } => "breaker_open",
+            ModelError::Timeout { .. } => "timeout",
+            ModelError::Rejected { .. } => "rejected",
+            ModelError::InvalidOutput { .. } => "invalid_output",
+            ModelError::UnknownProfile { .. } | ModelError::InvalidRequest { .. } => {
+                "invalid_argument"
+            }
+            ModelError::Config(_) => "config_error",
+            ModelError::Storage(_) => "storage_error",
+        }
+    }
+}
+
+impl From<rusqlite::Error> for ModelError {
+    fn from(e: rusqlite::Error) -> Self {
+        ModelError::Storage(e.to_string())
+    }
+}

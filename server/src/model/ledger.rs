@@ -1,0 +1,349 @@
+//! The usage ledger: one row per model call (cache hits included), and aggregates.
+//!
+//! Tokens are summed as integers and cost as integer picodollars, so totals are exact
+//! sums of what the providers reported.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use rusqlite::{ToSql, params};
+
+use super::database::ModelDb;
+use super::error::ModelError;
+use super::usage::{Cost, Usage};
+
+/// One call as recorded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LedgerEntry {
+    pub at: SystemTime,
+    pub tenant: String,
+    pub episode: String,
+    pub stage: String,
+    pub profile: String,
+    pub model: String,
+    /// What the call consumed as the provider reported it; zeros on a cache hit.
+    pub usage: Usage,
+    /// `None` when the provider did not report enough usage to price the call.
+    pub cost: Option<Cost>,
+    pub latency: Duration,
+    pub attempts: u32,
+    pub cache_hit: bool,
+    /// On a hit: the usage and cost of the original call, i.e. what the hit saved.
+    pub saved_usage: Usage,
+    pub saved_cost: Option<Cost>,
+    /// `ok`, or the error's outcome label.
+    pub outcome: String,
+}
+
+/// Which calls to sum. Empty filter: all.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct UsageFilter {
+    pub tenant: Option<String>,
+    pub episode: Option<String>,
+    /// Inclusive.
+    pub since: Option<SystemTime>,
+    /// Exclusive.
+    pub until: Option<SystemTime>,
+}
+
+/// Sums over a set of calls.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct UsageTotals {
+    pub calls: u64,
+    pub cache_hits: u64,
+    /// Calls that ended in an error (no answer used).
+    pub failed_calls: u64,
+    /// Sums of the reported figures; calls that did not report one add nothing.
+    pub input_tokens: u64,
+    pub cached_input_tokens: u64,
+    pub output_tokens: u64,
+    pub cost: Cost,
+    /// Calls (not hits) whose provider left input or output tokens unreported.
+    pub calls_without_usage: u64,
+    pub saved_input_tokens: u64,
+    pub saved_output_tokens: u64,
+    pub saved_cost: Cost,
+}
+
+impl UsageTotals {
+    pub fn cost_usd(&self) -> f64 {
+        self.cost.usd()
+    }
+}
+
+/// A group of calls sharing a key value (an episode id, a model name, …).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct UsageGroup {
+    pub key: String,
+    pub totals: UsageTotals,
+}
+
+/// Totals and the per-episode / tenant / model / stage / profile breakdowns.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct UsageSummary {
+    pub totals: UsageTotals,
+    pub by_episode: Vec<UsageGroup>,
+    pub by_tenant: Vec<UsageGroup>,
+    pub by_model: Vec<UsageGroup>,
+    pub by_stage: Vec<UsageGroup>,
+    pub by_profile: Vec<UsageGroup>,
+}
+
+pub(crate) fn millis(t: SystemTime) -> i64 {
+    t.duration_since(UNIX_EPOCH)
+        .map(|d| i64::try_from(d.as_millis()).unwrap_or(i64::MAX))
+        .unwrap_or(0)
+}
+
+fn to_sql_u64(v: Option<u64>) -> Option<i64> {
+    v.map(|x| i64::try_from(x).unwrap_or(i64::MAX))
+}
+
+#[derive(Clone)]
+pub struct Ledger {
+    db: ModelDb,
+}
+
+const SUMS: &str = "COUNT(*),
+    COALESCE(SUM(cache_hit), 0),
+    COALESCE(SUM(outcome <> 'ok'), 0),
+    COALESCE(SUM(input_tokens), 0),
+    COALESCE(SUM(cached_input_tokens), 0),
+    COALESCE(SUM(output_tokens), 0),
+    COALESCE(SUM(cost_pico), 0),
+    COALESCE(SUM(outcome = 'ok' AND cache_hit = 0 AND (input_tokens IS NULL OR output_tokens IS NULL)), 0),
+    COALESCE(SUM(saved_input_tokens), 0),
+    COALESCE(SUM(saved_output_tokens), 0),
+    COALESCE(SUM(saved_cost_pico), 0)";
+
+fn totals_from_row(r: &rusqlite::Row<'_>, first: usize) -> rusqlite::Result<UsageTotals> {
+    let g = |i: usize| -> rusqlite::Result<u64> {
+        let v: i64 = r.get(first + i)?;
+        Ok(u64::try_from(v).unwrap_or(0))
+    };
+    Ok(UsageTotals {
+        calls: g(0)?,
+        cache_hits: g(1)?,
+        failed_calls: g(2)?,
+        input_tokens: g(3)?,
+        cached_input_tokens: g(4)?,
+        output_tokens: g(5)?,
+        cost: Cost(g(6)?),
+        calls_without_usage: g(7)?,
+        saved_input_tokens: g(8)?,
+        saved_output_tokens: g(9)?,
+        saved_cost: Cost(g(10)?),
+    })
+}
+
+impl Ledger {
+    pub fn new(db: ModelDb) -> Ledger {
+        Ledger { db }
+    }
+
+    pub fn record(&self, e: &LedgerEntry) -> Result<(), ModelError> {
+        self.db.lock().execute(
+            "INSERT INTO model_calls (at_ms, tenant, episode, stage, profile, model,
+                input_tokens, cached_input_tokens, output_tokens, cost_pico, latency_us, attempts,
+                cache_hit, saved_input_tokens, saved_output_tokens, saved_cost_pico, outcome)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17)",
+            params![
+                millis(e.at),
+                e.tenant,
+                e.episode,
+                e.stage,
+                e.profile,
+                e.model,
+                to_sql_u64(e.usage.input_tokens),
+                to_sql_u64(e.usage.cached_input_tokens),
+                to_sql_u64(e.usage.output_tokens),
+                to_sql_u64(e.cost.map(|c| c.0)),
+                i64::try_from(e.latency.as_micros()).unwrap_or(i64::MAX),
+                e.attempts,
+                e.cache_hit,
+                to_sql_u64(e.saved_usage.input_tokens),
+                to_sql_u64(e.saved_usage.output_tokens),
+                to_sql_u64(e.saved_cost.map(|c| c.0)),
+                e.outcome,
+            ],
+        )?;
+        Ok(())
+    }
+
+    fn where_clause(f: &UsageFilter) -> (String, Vec<Box<dyn ToSql>>) {
+        let mut conds = Vec::new();
+        let mut args: Vec<Box<dyn ToSql>> = Vec::new();
+        if let Some(t) = &f.tenant {
+            args.push(Box::new(t.clone()));
+            conds.push(format!("tenant = ?{}", args.len()));
+        }
+        if let Some(e) = &f.episode {
+            args.push(Box::new(e.clone()));
+            conds.push(format!("episode = ?{}", args.len()));
+        }
+        if let Some(s) = f.since {
+            args.push(Box::new(millis(s)));
+            conds.push(format!("at_ms >= ?{}", args.len()));
+        }
+        if let Some(u) = f.until {
+            args.push(Box::new(millis(u)));
+            conds.push(format!("at_ms < ?{}", args.len()));
+        }
+        let w = if conds.is_empty() {
+            String::new()
+        } else {
+            format!("WHERE {}", conds.join(" AND "))
+        };
+        (w, args)
+    }
+
+    pub fn totals(&self, f: &UsageFilter) -> Result<UsageTotals, ModelError> {
+        let (w, args) = Self::where_clause(f);
+        let sql = format!("SELECT {SUMS} FROM model_calls {w}");
+        let conn = self.db.lock();
+        let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
+        Ok(conn.query_row(&sql, refs.as_slice(), |r| totals_from_row(r, 0))?)
+    }
+
+    fn grouped(&self, f: &UsageFilter, column: &str) -> Result<Vec<UsageGroup>, ModelError> {
+        let (w, args) = Self::where_clause(f);
+        // `column` is one of our own constants, never request data.
+        let sql = format!("SELECT {column}, {SUMS} FROM model_calls {w} GROUP BY {column} ORDER BY {column}");
+        let conn = self.db.lock();
+        let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
+        let mut stmt = conn.prepare(&sql)?;
+        let rows = stmt.query_map(refs.as_slice(), |r| {
+            Ok(UsageGroup {
+                key: r.get(0)?,
+                totals: totals_from_row(r, 1)?,
+            })
+        })?;
+        let mut out = Vec::new();
+        for row in rows {
+            out.push(row?);
+        }
+        Ok(out)
+    }
+
+    pub fn summary(&self, f: &UsageFilter) -> Result<UsageSummary, ModelError> {
+        Ok(UsageSummary {
+            totals: self.totals(f)?,
+            by_episode: self.grouped(f, "episode")?,
+            by_tenant: self.grouped(f, "tenant")?,
+            by_model: self.grouped(f, "model")?,
+            by_stage: self.grouped(f, "stage")?,
+            by_profile: self.grouped(f, "profile")?,
+        })
+    }
+
+    /// Spent cost and tokens (input + output) of calls matching `f`, for budget seeding.
+    pub fn spent(&self, f: &UsageFilter) -> Result<(Cost, u64), ModelError> {
+        let t = self.totals(f)?;
+        Ok((t.cost, t.input_tokens.saturating_add(t.output_tokens)))
+    }
+
+    /// Every entry matching `f`, oldest first (for audits and tests).
+    pub fn entries(&self, f: &UsageFilter) -> Result<Vec<LedgerEntry>, ModelError> {
+        let (w, args) = Self::where_clause(f);
+        let sql = format!(
+            "SELECT at_ms, tenant, episode, stage, profile, model, input_tokens, cached_input_tokens,
+                output_tokens, cost_pico, latency_us, attempts, cache_hit, saved_input_tokens,
+                saved_output_tokens, saved_cost_pico, outcome FROM model_calls {w} ORDER BY id"
+        );
+        let conn = self.db.lock();
+        let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
+        let mut stmt = conn.prepare(&sql)?;
+        let u = |v: Option<i64>| v.map(|x| u64::try_from(x).unwrap_or(0));
+        let rows = stmt.query_map(refs.as_slice(), |r| {
+            let at_ms: i64 = r.get(0)?;
+            Ok(LedgerEntry {
+                at: UNIX_EPOCH + Duration::from_millis(u64::try_from(at_ms).unwrap_or(0)),
+                tenant: r.get(1)?,
+                episode: r.get(2)?,
+                stage: r.get(3)?,
+                profile: r.get(4)?,
+                model: r.get(5)?,
+                usage: Usage {
+                    input_tokens: u(r.get(6)?),
+                    cached_input_tokens: u(r.get(7)?),
+                    output_tokens: u(r.get(8)?),
+                },
+                cost: u(r.get(9)?).map(Cost),
+                latency: Duration::from_micros(u(r.get(10)?).unwrap_or(0)),
+                attempts: r.get(11)?,
+                cache_hit: r.get(12)?,
+                saved_usage: Usage {
+                    input_tokens: u(r.get(13)?),
+                    cached_input_tokens: None,
+                    output_tokens: u(r.get(14)?),
+                },
+                saved_cost: u(r.get(15)?).map(Cost),
+                outcome: r.get(16)?,
+            })
+        })?;
+        let mut out = Vec::new();
+        for row in rows {
+            out.push(row?);
+        }
+        Ok(out)
+    }
+}
+
+/// Groups as a map, convenient for callers that look one up.
+pub fn groups_by_key(groups: &[UsageGroup]) -> BTreeMap<&str, &UsageTotals> {
+    groups.iter().map(|g| (g.key.as_str(), &g.totals)).collect()
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+
+    fn entry(tenant: &str, episode: &str, stage: &str, usage: Usage, cost: Option<u64>) -> LedgerEntry {
+        LedgerEntry {
+            at: SystemTime::now(),
+            tenant: tenant.into(),
+            episode: episode.into(),
+            stage: stage.into(),
+            profile: "p".into(),
+            model: "m".into(),
+            usage,
+            cost: cost.map(Cost),
+            latency: Duration::from_millis(5),
+            attempts: 1,
+            cache_hit: false,
+            saved_usage: Usage::default(),
+            saved_cost: None,
+            outcome: "ok".into(),
+        }
+    }
+
+    #[test]
+    fn aggregates_and_filters() {
+        let dir = tempfile::tempdir().unwrap();
+        let l = Ledger::new(ModelDb::open(dir.path()).unwrap());
+        let u = |i, c, o| Usage { input_tokens: Some(i), cached_input_tokens: Some(c), output_tokens: Some(o) };
+        l.record(&entry("t1", "e1", "language_action", u(100, 10, 5), Some(7))).unwrap();
+        l.record(&entry("t1", "e1", "vision_action", u(50, 0, 3), Some(11))).unwrap();
+        l.record(&entry("t2", "e2", "language_action", Usage::default(), None)).unwrap();
+        let s = l.summary(&UsageFilter::default()).unwrap();
+        assert_eq!(s.totals.calls, 3);
+        assert_eq!(s.totals.input_tokens, 150);
+        assert_eq!(s.totals.cached_input_tokens, 10);
+        assert_eq!(s.totals.output_tokens, 8);
+        assert_eq!(s.totals.cost, Cost(18));
+        assert_eq!(s.totals.calls_without_usage, 1);
+        let by_tenant = groups_by_key(&s.by_tenant);
+        assert_eq!(by_tenant["t1"].calls, 2);
+        assert_eq!(by_tenant["t2"].input_tokens, 0);
+        let by_stage = groups_by_key(&s.by_stage);
+        assert_eq!(by_stage["language_action"].calls, 2);
+        let t1 = l.totals(&UsageFilter { tenant: Some("t1".into()), ..Default::default() }).unwrap();
+        assert_eq!(t1.cost, Cost(18));
+        let future = l
+            .totals(&UsageFilter { since: Some(SystemTime::now() + Duration::from_secs(60)), ..Default::default() })
+            .unwrap();
+        assert_eq!(future.calls, 0);
+        assert_eq!(l.entries(&UsageFilter { episode: Some("e2".into()), ..Default::default() }).unwrap().len(), 1);
+    }
+}

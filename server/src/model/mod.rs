@@ -1,0 +1,707 @@
+//! The model layer (DESIGN.md §5): every model call of the service goes through
+//! [`ModelLayer`]. It resolves the stage's profile, answers from the content-addressed
+//! cache when it can, reserves budget, calls the provider with retries behind a
+//! concurrency limit and a circuit breaker, validates structured output with one
+//! repair round-trip, and accounts the call in the ledger, the metrics and a span.
+
+pub mod budget;
+pub mod cache;
+pub mod client;
+pub mod database;
+pub mod error;
+pub mod ledger;
+pub mod profile;
+pub mod request;
+pub mod structured;
+pub mod telemetry;
+pub mod tokens;
+pub mod usage;
+
+use std::collections::{BTreeMap, HashMap};
+use std::fmt;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
+
+use futures::FutureExt;
+use futures::future::{BoxFuture, Shared};
+use prometheus_client::registry::Registry;
+use serde_json::Value;
+use tracing::Instrument;
+
+pub use budget::{BudgetLimits, Budgets, TenantBudget};
+pub use cache::{CacheKey, CachedAnswer};
+pub use error::{ErrorKind, ModelError};
+pub use ledger::{LedgerEntry, UsageFilter, UsageGroup, UsageSummary, UsageTotals};
+pub use profile::{CacheMode, ModelProfile, ModelsConfig, StagesConfig};
+pub use request::{ChatRequest, ImagePart, Message, Part, ResponseFormat, Role, Sampling};
+pub use usage::{Cost, Usage};
+
+use cache::ResponseCache;
+use client::ProfileClient;
+use database::ModelDb;
+use ledger::Ledger;
+use telemetry::{CallLabels, Metrics};
+use tokens::Tokenizer;
+use usage::TokenPrices;
+
+/// The two model stages of a LaViRA decision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Stage {
+    LanguageAction,
+    VisionAction,
+}
+
+impl Stage {
+    /// Also the `response_format.json_schema.name` sent for the stage.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Stage::LanguageAction => "language_action",
+            Stage::VisionAction => "vision_action",
+        }
+    }
+}
+
+impl fmt::Display for Stage {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Who a call is for and how it may be made.
+#[derive(Debug, Clone)]
+pub struct CallContext {
+    pub tenant: String,
+    pub episode: String,
+    pub stage: Stage,
+    /// Profile name; `None` → the stage's default from `[stages]`.
+    pub profile: Option<String>,
+    /// Per-episode override of the profile's cache mode.
+    pub cache_mode: Option<CacheMode>,
+    /// The episode's budget, if it has one.
+    pub episode_budget: Option<BudgetLimits>,
+    /// Deadline of the whole decision: no call or retry runs past it.
+    pub deadline: Option<Instant>,
+}
+
+impl CallContext {
+    pub fn new(tenant: impl Into<String>, episode: impl Into<String>, stage: Stage) -> Self {
+        CallContext {
+            tenant: tenant.into(),
+            episode: episode.into(),
+            stage,
+            profile: None,
+            cache_mode: None,
+            episode_budget: None,
+            deadline: None,
+        }
+    }
+}
+
+/// One round-trip (or cache hit).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CallOutcome {
+    pub text: String,
+    pub response_model: Option<String>,
+    /// What this call consumed as reported by the provider: zeros on a cache hit.
+    pub usage: Usage,
+    /// `Some(0)` on a hit; `None` when the provider's usage could not be priced.
+    pub cost: Option<Cost>,
+    /// On a hit: the usage of the original call, which the hit saved.
+    pub saved_usage: Option<Usage>,
+    pub attempts: u32,
+    pub cache_hit: bool,
+    pub latency: Duration,
+}
+
+/// A validated structured answer and everything it took to get it.
+#[derive(Debug, Clone)]
+pub struct StructuredOutcome<T> {
+    pub value: T,
+    /// The model's raw answers: one, or two when a repair was needed.
+    pub raw_texts: Vec<String>,
+    /// The round-trips, in order (the repair last).
+    pub calls: Vec<CallOutcome>,
+    /// Sum over `calls` (a figure unknown in any call is unknown).
+    pub usage: Usage,
+    pub cost: Option<Cost>,
+    pub attempts: u32,
+    /// The answer used came from the cache.
+    pub cache_hit: bool,
+    pub latency: Duration,
+    pub repaired: bool,
+}
+
+/// A pre-call estimate, as reserved against budgets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Estimate {
+    pub input_tokens: u64,
+    /// The call's `max_tokens`: the worst case.
+    pub output_tokens: u64,
+    /// Upper bound: all input uncached, all `max_tokens` produced.
+    pub cost: Cost,
+}
+
+/// What an upstream call produced, shared by single-flight followers.
+struct UpstreamAnswer {
+    answer: Arc<CachedAnswer>,
+    cost: Option<Cost>,
+    attempts: u32,
+    latency: Duration,
+}
+
+type Flight = Shared<BoxFuture<'static, Result<Arc<UpstreamAnswer>, ModelError>>>;
+
+struct ProfileEntry {
+    profile: ModelProfile,
+    prices: TokenPrices,
+    client: ProfileClient,
+}
+
+struct Inner {
+    config: ModelsConfig,
+    profiles: BTreeMap<String, ProfileEntry>,
+    cache: ResponseCache,
+    ledger: Ledger,
+    budgets: Budgets,
+    metrics: Metrics,
+    tokenizer: Tokenizer,
+    inflight: Mutex<HashMap<CacheKey, Flight>>,
+}
+
+/// The façade. Cheap to clone.
+#[derive(Clone)]
+pub struct ModelLayer {
+    inner: Arc<Inner>,
+}
+
+/// Everything a spawned upstream call needs, owned.
+struct UpstreamJob {
+    tenant: String,
+    episode: String,
+    stage: Stage,
+    profile_name: String,
+    request: ChatRequest,
+    key: Option<CacheKey>,
+    write_cache: bool,
+    reservation: budget::Reservation,
+    deadline: Option<Instant>,
+}
+
+impl ModelLayer {
+    /// Opens the layer: the SQLite file `<data_dir>/model.sqlite3` (cache and ledger),
+    /// one client per profile, metrics registered into `registry`.
+    pub fn open(
+        config: ModelsConfig,
+        data_dir: &Path,
+        registry: &mut Registry,
+    ) -> Result<ModelLayer, ModelError> {
+        config.validate()?;
+        let db = ModelDb::open(data_dir)?;
+        let http = reqwest::Client::builder()
+            .build()
+            .map_err(|e| ModelError::Config(format!("building the HTTP client: {e}")))?;
+        let profiles = config
+            .profiles
+            .iter()
+            .map(|(name, p)| {
+                (
+                    name.clone(),
+                    ProfileEntry {
+                        profile: p.clone(),
+                        prices: TokenPrices::from(p.prices),
+                        client: ProfileClient::new(name, p, http.clone()),
+                    },
+                )
+            })
+            .collect();
+        let ledger = Ledger::new(db.clone());
+        Ok(ModelLayer {
+            inner: Arc::new(Inner {
+                cache: ResponseCache::new(db, config.memory_cache_entries),
+                budgets: Budgets::new(ledger.clone()),
+                ledger,
+                metrics: Metrics::register(registry),
+                tokenizer: Tokenizer::o200k()?,
+                inflight: Mutex::new(HashMap::new()),
+                profiles,
+                config,
+            }),
+        })
+    }
+
+    pub fn config(&self) -> &ModelsConfig {
+        &self.inner.config
+    }
+
+    /// The profile a call with `ctx` uses, and its name.
+    pub fn resolve_profile(&self, ctx: &CallContext) -> Result<(&str, &ModelProfile), ModelError> {
+        let (name, entry) = self.inner.entry(ctx)?;
+        Ok((name, &entry.profile))
+    }
+
+    pub fn set_tenant_budget(&self, tenant: &str, budget: TenantBudget) {
+        self.inner.budgets.set_tenant_budget(tenant, budget);
+    }
+
+    pub fn tenant_budget(&self, tenant: &str) -> TenantBudget {
+        self.inner.budgets.tenant_budget(tenant)
+    }
+
+    /// Totals and breakdowns (episode, tenant, model, stage, profile) of matching calls.
+    pub fn usage(&self, filter: &UsageFilter) -> Result<UsageSummary, ModelError> {
+        self.inner.ledger.summary(filter)
+    }
+
+    /// The ledger rows of matching calls, oldest first.
+    pub fn ledger_entries(&self, filter: &UsageFilter) -> Result<Vec<LedgerEntry>, ModelError> {
+        self.inner.ledger.entries(filter)
+    }
+
+    /// What a call would be reserved at.
+    pub fn estimate(&self, ctx: &CallContext, request: &ChatRequest) -> Result<Estimate, ModelError> {
+        let (_, entry) = self.inner.entry(ctx)?;
+        let req = self.inner.prepare(ctx, entry, request.clone())?;
+        Ok(self.inner.estimate(entry, &req))
+    }
+
+    /// One round-trip (or cache hit), returning the model's text.
+    pub async fn call(&self, ctx: &CallContext, request: ChatRequest) -> Result<CallOutcome, ModelError> {
+        Inner::call(&self.inner, ctx, request).await
+    }
+
+    /// A call whose answer must be JSON accepted by `validator`. When it is not, one
+    /// repair round-trip tells the model what was wrong (`repair_template` with `{error}`
+    /// replaced); if that fails too, [`ModelError::InvalidOutput`]. Never more.
+    pub async fn call_structured<T, V>(
+        &self,
+        ctx: &CallContext,
+        request: ChatRequest,
+        validator: V,
+        repair_template: &str,
+    ) -> Result<StructuredOutcome<T>, ModelError>
+    where
+        V: Fn(&Value) -> Result<T, String>,
+    {
+        let started = Instant::now();
+        let first = self.call(ctx, request.clone()).await?;
+        let first_error = match structured::parse_structured(&first.text, &validator) {
+            Ok(value) => {
+                return Ok(StructuredOutcome {
+                    value,
+                    raw_texts: vec![first.text.clone()],
+                    usage: first.usage,
+                    cost: first.cost,
+                    attempts: first.attempts,
+                    cache_hit: first.cache_hit,
+                    latency: started.elapsed(),
+                    repaired: false,
+                    calls: vec![first],
+                });
+            }
+            Err(e) => e,
+        };
+        tracing::info!(stage = %ctx.stage, episode = %ctx.episode, error = %first_error, "model output invalid; asking for a repair");
+        let mut repair = request;
+        repair
+            .messages
+            .push(Message::text(Role::Assistant, first.text.clone()));
+        repair.messages.push(Message::text(
+            Role::User,
+            structured::repair_message(repair_template, &first_error),
+        ));
+        let second = self.call(ctx, repair).await?;
+        let usage = first.usage.add(&second.usage);
+        let cost = match (first.cost, second.cost) {
+            (Some(a), Some(b)) => Some(a.saturating_add(b)),
+            _ => None,
+        };
+        let attempts = first.attempts + second.attempts;
+        match structured::parse_structured(&second.text, &validator) {
+            Ok(value) => Ok(StructuredOutcome {
+                value,
+                raw_texts: vec![first.text.clone(), second.text.clone()],
+                usage,
+                cost,
+                attempts,
+                cache_hit: second.cache_hit,
+                latency: started.elapsed(),
+                repaired: true,
+                calls: vec![first, second],
+            }),
+            Err(error) => Err(ModelError::InvalidOutput {
+                stage: ctx.stage.as_str().to_owned(),
+                error: format!("{error} (first answer: {first_error})"),
+                raw_text: second.text,
+            }),
+        }
+    }
+}
+
+impl Inner {
+    fn entry(&self, ctx: &CallContext) -> Result<(&str, &ProfileEntry), ModelError> {
+        let name = match &ctx.profile {
+            Some(p) => p.as_str(),
+            None => match ctx.stage {
+                Stage::LanguageAction => self.config.stages.language_action.as_str(),
+                Stage::VisionAction => self.config.stages.vision_action.as_str(),
+            },
+        };
+        self.profiles
+            .get_key_value(name)
+            .map(|(k, v)| (k.as_str(), v))
+            .ok_or_else(|| ModelError::UnknownProfile {
+                field: format!("{}.profile", ctx.stage.as_str()),
+                name: name.to_owned(),
+            })
+    }
+
+    /// The request as it will be sent (and hashed): episode in `user`, stage name as the
+    /// schema name, profile defaults applied.
+    fn prepare(
+        &self,
+        ctx: &CallContext,
+        entry: &ProfileEntry,
+        mut req: ChatRequest,
+    ) -> Result<ChatRequest, ModelError> {
+        if req.messages.is_empty() {
+            return Err(ModelError::InvalidRequest {
+                field: "messages".to_owned(),
+                reason: "at least one message is required".to_owned(),
+            });
+        }
+        if req.user.is_none() {
+            req.user = Some(ctx.episode.clone());
+        }
+        if let ResponseFormat::JsonSchema { name, .. } = &mut req.response_format {
+            ctx.stage.as_str().clone_into(name);
+        }
+        Ok(req.resolve(&entry.profile))
+    }
+
+    fn estimate(&self, entry: &ProfileEntry, req: &ChatRequest) -> Estimate {
+        let input = self
+            .tokenizer
+            .estimate_input(req, &entry.profile.image_policy);
+        let output = u64::from(req.sampling.max_tokens.unwrap_or(entry.profile.max_tokens));
+        Estimate {
+            input_tokens: input,
+            output_tokens: output,
+            cost: entry.prices.estimate(input, output),
+        }
+    }
+
+    async fn call(
+        this: &Arc<Inner>,
+        ctx: &CallContext,
+        request: ChatRequest,
+    ) -> Result<CallOutcome, ModelError> {
+        let started = Instant::now();
+        let (profile_name, entry) = this.entry(ctx)?;
+        let labels = CallLabels {
+            tenant: &ctx.tenant,
+            profile: profile_name,
+            stage: ctx.stage.as_str(),
+        };
+        let req = this.prepare(ctx, entry, request)?;
+        let mode = ctx.cache_mode.unwrap_or(entry.profile.cache);
+        let key = (mode != CacheMode::Off).then(|| cache::cache_key(&entry.profile, &req));
+        let span = telemetry::call_span(
+            &entry.profile.model,
+            entry.profile.provider.as_str(),
+            ctx.stage.as_str(),
+            &ctx.tenant,
+            &ctx.episode,
+            profile_name,
+        );
+
+        // Served from the cache?
+        if let (Some(k), true) = (key, mode.reads()) {
+            let found = match this.cache.get(&k) {
+                Ok(f) => f,
+                Err(e) => {
+                    tracing::warn!(error = %e, "model cache read failed; calling the provider");
+                    None
+                }
+            };
+            if let Some(answer) = found {
+                return Ok(this.record_hit(ctx, profile_name, entry, &answer, started, &span));
+            }
+            this.metrics.record_cache(&labels, false);
+        }
+
+        let est = this.estimate(entry, &req);
+        let reservation = match this.budgets.reserve(
+            &ctx.tenant,
+            &ctx.episode,
+            ctx.episode_budget,
+            est.cost,
+            est.input_tokens.saturating_add(est.output_tokens),
+        ) {
+            Ok(r) => r,
+            Err(e) => {
+                this.metrics
+                    .record_request(&labels, e.outcome(), started.elapsed());
+                span.record("error.type", e.outcome());
+                return Err(e);
+            }
+        };
+
+        let job = UpstreamJob {
+            tenant: ctx.tenant.clone(),
+            episode: ctx.episode.clone(),
+            stage: ctx.stage,
+            profile_name: profile_name.to_owned(),
+            request: req,
+            key,
+            write_cache: mode.writes(),
+            reservation,
+            deadline: ctx.deadline,
+        };
+        // Identical requests in flight share one upstream call (when the cache may be
+        // read: in write-only and off modes every call goes upstream).
+        let shared_key = key.filter(|_| mode.reads());
+        let (flight, leader) = match shared_key {
+            Some(k) => {
+                let mut inflight = this.inflight.lock().unwrap_or_else(|e| e.into_inner());
+                if let Some(f) = inflight.get(&k) {
+                    // A follower makes no call: give its reservation back now.
+                    drop(job);
+                    (f.clone(), false)
+                } else if let Some(answer) = this.cache.get_memory(&k) {
+                    // Finished between our lookup and now: it is a hit.
+                    drop(inflight);
+                    return Ok(this.record_hit(ctx, profile_name, entry, &answer, started, &span));
+                } else {
+                    let f = Inner::spawn_upstream(this, job, span.clone());
+                    inflight.insert(k, f.clone());
+                    (f, true)
+                }
+            }
+            None => (Inner::spawn_upstream(this, job, span.clone()), true),
+        };
+        let result = flight.await;
+        match result {
+            Ok(up) if leader => Ok(CallOutcome {
+                text: up.answer.text.clone(),
+                response_model: up.answer.response_model.clone(),
+                usage: up.answer.usage,
+                cost: up.cost,
+                saved_usage: None,
+                attempts: up.attempts,
+                cache_hit: false,
+                latency: started.elapsed().max(up.latency),
+            }),
+            Ok(up) => Ok(this.record_hit(ctx, profile_name, entry, &up.answer, started, &span)),
+            Err(e) => {
+                if !leader {
+                    this.metrics
+                        .record_request(&labels, e.outcome(), started.elapsed());
+                }
+                Err(e)
+            }
+        }
+    }
+
+    /// Runs the upstream call as its own task, so that its accounting (ledger, budget,
+    /// cache) completes even if the caller goes away.
+    fn spawn_upstream(this: &Arc<Inner>, job: UpstreamJob, span: tracing::Span) -> Flight {
+        let inner = this.clone();
+        let handle = tokio::spawn(async move { inner.upstream(job).await }.instrument(span));
+        async move {
+            match handle.await {
+                Ok(r) => r,
+                Err(e) => Err(ModelError::Unavailable {
+                    profile: String::new(),
+                    attempts: 0,
+                    reason: format!("model call task failed: {e}"),
+                }),
+            }
+        }
+        .boxed()
+        .shared()
+    }
+
+    async fn upstream(self: Arc<Inner>, job: UpstreamJob) -> Result<Arc<UpstreamAnswer>, ModelError> {
+        let key = job.key;
+        let result = self.upstream_inner(job).await;
+        if let Some(k) = key {
+            // After the cache write (inside `upstream_inner`), so a newcomer either finds
+            // the flight or the cached answer.
+            self.inflight
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .remove(&k);
+        }
+        result
+    }
+
+    async fn upstream_inner(&self, job: UpstreamJob) -> Result<Arc<UpstreamAnswer>, ModelError> {
+        let started = Instant::now();
+        let UpstreamJob {
+            tenant,
+            episode,
+            stage,
+            profile_name,
+            request,
+            key,
+            write_cache,
+            mut reservation,
+            deadline,
+        } = job;
+        let span = tracing::Span::current();
+        let Some(entry) = self.profiles.get(&profile_name) else {
+            return Err(ModelError::UnknownProfile {
+                field: format!("{}.profile", stage.as_str()),
+                name: profile_name.clone(),
+            });
+        };
+        let labels = CallLabels {
+            tenant: &tenant,
+            profile: &profile_name,
+            stage: stage.as_str(),
+        };
+        let body = request.to_wire(&entry.profile);
+        let posted = entry.client.post(&body, deadline).await;
+        let latency = started.elapsed();
+        let mut entry_row = LedgerEntry {
+            at: SystemTime::now(),
+            tenant: tenant.clone(),
+            episode: episode.clone(),
+            stage: stage.as_str().to_owned(),
+            profile: profile_name.clone(),
+            model: entry.profile.model.clone(),
+            usage: Usage::default(),
+            cost: None,
+            latency,
+            attempts: 0,
+            cache_hit: false,
+            saved_usage: Usage::default(),
+            saved_cost: None,
+            outcome: "ok".to_owned(),
+        };
+        let response = match posted {
+            Ok(r) => r,
+            Err(f) => {
+                entry_row.attempts = f.attempts;
+                entry_row.outcome = f.error.outcome().to_owned();
+                self.record_ledger(&entry_row);
+                self.metrics
+                    .record_request(&labels, f.error.outcome(), latency);
+                span.record("error.type", f.error.outcome());
+                span.record("lavira.attempts", f.attempts);
+                reservation.release();
+                return Err(f.error);
+            }
+        };
+        entry_row.attempts = response.attempts;
+        let parsed = request::parse_response(&response.body);
+        let usage = usage::parse_usage(&response.body);
+        let cost = entry.prices.cost(&usage);
+        entry_row.usage = usage;
+        entry_row.cost = cost;
+        // Billed whether or not the body is usable.
+        reservation.settle(cost, usage.total_tokens());
+        self.metrics.record_usage(&labels, &usage, cost);
+        let parsed = match parsed {
+            Ok(p) => p,
+            Err(reason) => {
+                let e = ModelError::Unavailable {
+                    profile: profile_name.clone(),
+                    attempts: response.attempts,
+                    reason: format!("unusable response: {reason}"),
+                };
+                entry_row.outcome = "bad_response".to_owned();
+                self.record_ledger(&entry_row);
+                self.metrics.record_request(&labels, "bad_response", latency);
+                span.record("error.type", "bad_response");
+                return Err(e);
+            }
+        };
+        self.record_ledger(&entry_row);
+        self.metrics.record_request(&labels, "ok", latency);
+        telemetry::record_call(
+            &span,
+            parsed.response_model.as_deref(),
+            &usage,
+            cost,
+            false,
+            response.attempts,
+        );
+        let answer = Arc::new(CachedAnswer {
+            text: parsed.text,
+            response_model: parsed.response_model,
+            usage,
+        });
+        if let (Some(k), true) = (key, write_cache)
+            && let Err(e) = self.cache.put(k, answer.clone())
+        {
+            tracing::warn!(error = %e, "model cache write failed");
+        }
+        Ok(Arc::new(UpstreamAnswer {
+            answer,
+            cost,
+            attempts: response.attempts,
+            latency,
+        }))
+    }
+
+    fn record_hit(
+        &self,
+        ctx: &CallContext,
+        profile_name: &str,
+        entry: &ProfileEntry,
+        answer: &CachedAnswer,
+        started: Instant,
+        span: &tracing::Span,
+    ) -> CallOutcome {
+        let labels = CallLabels {
+            tenant: &ctx.tenant,
+            profile: profile_name,
+            stage: ctx.stage.as_str(),
+        };
+        let latency = started.elapsed();
+        self.record_ledger(&LedgerEntry {
+            at: SystemTime::now(),
+            tenant: ctx.tenant.clone(),
+            episode: ctx.episode.clone(),
+            stage: ctx.stage.as_str().to_owned(),
+            profile: profile_name.to_owned(),
+            model: entry.profile.model.clone(),
+            usage: Usage::zero(),
+            cost: Some(Cost::ZERO),
+            latency,
+            attempts: 0,
+            cache_hit: true,
+            saved_usage: answer.usage,
+            saved_cost: entry.prices.cost(&answer.usage),
+            outcome: "ok".to_owned(),
+        });
+        self.metrics.record_cache(&labels, true);
+        self.metrics.record_request(&labels, "cache_hit", latency);
+        telemetry::record_call(
+            span,
+            answer.response_model.as_deref(),
+            &Usage::zero(),
+            Some(Cost::ZERO),
+            true,
+            0,
+        );
+        CallOutcome {
+            text: answer.text.clone(),
+            response_model: answer.response_model.clone(),
+            usage: Usage::zero(),
+            cost: Some(Cost::ZERO),
+            saved_usage: Some(answer.usage),
+            attempts: 0,
+            cache_hit: true,
+            latency,
+        }
+    }
+
+    fn record_ledger(&self, e: &LedgerEntry) {
+        if let Err(err) = self.ledger.record(e) {
+            tracing::error!(error = %err, tenant = %e.tenant, episode = %e.episode, "model ledger write failed");
+        }
+    }
+}
