@@ -191,7 +191,9 @@ fn request(text: &str, img: ImagePart) -> ChatRequest {
 fn action_validator(v: &Value) -> Result<String, String> {
     match v.get("action").and_then(Value::as_str) {
         Some(a @ ("NAVIGATE" | "STOP")) => Ok(a.to_owned()),
-        Some(other) => Err(format!("field `action` must be NAVIGATE or STOP, not {other:?}")),
+        Some(other) => Err(format!(
+            "field `action` must be NAVIGATE or STOP, not {other:?}"
+        )),
         None => Err("missing field `action`".to_owned()),
     }
 }
@@ -208,7 +210,12 @@ async fn wire_body_carries_episode_stage_images_and_key() {
     unsafe { std::env::set_var("LAVIRA_TEST_STUB_KEY", "sk-test-123") };
     let (layer, _reg) = open(config(p), dir.path());
     let out = layer
-        .call_structured(&ctx("ep-42"), request("go to the door", image(1)), action_validator, REPAIR)
+        .call_structured(
+            &ctx("ep-42"),
+            request("go to the door", image(1)),
+            action_validator,
+            REPAIR,
+        )
         .await
         .unwrap();
     assert_eq!(out.value, "STOP");
@@ -216,10 +223,18 @@ async fn wire_body_carries_episode_stage_images_and_key() {
     assert_eq!(body["user"], "ep-42");
     assert_eq!(body["model"], "stub-model");
     assert_eq!(body["response_format"]["type"], "json_schema");
-    assert_eq!(body["response_format"]["json_schema"]["name"], "vision_action");
-    let url = body["messages"][1]["content"][1]["image_url"]["url"].as_str().unwrap();
+    assert_eq!(
+        body["response_format"]["json_schema"]["name"],
+        "vision_action"
+    );
+    let url = body["messages"][1]["content"][1]["image_url"]["url"]
+        .as_str()
+        .unwrap();
     assert!(url.starts_with("data:image/jpeg;base64,/9j/4"), "{url:.40}");
-    assert_eq!(stub.state.auth.lock().unwrap()[0].as_deref(), Some("Bearer sk-test-123"));
+    assert_eq!(
+        stub.state.auth.lock().unwrap()[0].as_deref(),
+        Some("Bearer sk-test-123")
+    );
     // The key is read at call time and appears nowhere in the profile's Debug output.
     let (_, prof) = layer.resolve_profile(&ctx("ep-42")).unwrap();
     assert!(!format!("{prof:?}").contains("sk-test-123"));
@@ -228,23 +243,33 @@ async fn wire_body_carries_episode_stage_images_and_key() {
 #[tokio::test]
 async fn usage_parsing_for_openai_vllm_and_gemini_shapes() {
     let shapes = vec![
-        openai_usage(1000, Some(400), 100),                 // OpenAI with cached tokens
-        openai_usage(1000, None, 100),                      // vLLM: no prompt_tokens_details
+        openai_usage(1000, Some(400), 100), // OpenAI with cached tokens
+        openai_usage(1000, None, 100),      // vLLM: no prompt_tokens_details
         json!({"usageMetadata": {"promptTokenCount": 700, "candidatesTokenCount": 40, "cachedContentTokenCount": 512}}),
         json!({"usageMetadata": {"promptTokenCount": 700, "candidatesTokenCount": 40}}),
-        Value::Null,                                        // no usage at all
+        Value::Null, // no usage at all
     ];
     let shapes_for_stub = shapes.clone();
-    let stub = Stub::start(move |n, _| ok(r#"{"action": "STOP"}"#, shapes_for_stub[n].clone())).await;
+    let stub =
+        Stub::start(move |n, _| ok(r#"{"action": "STOP"}"#, shapes_for_stub[n].clone())).await;
     let dir = tempfile::tempdir().unwrap();
     let mut p = stub_profile(&stub);
     p.cache = CacheMode::Off;
     let (layer, _reg) = open(config(p), dir.path());
     let mut outs = Vec::new();
     for i in 0..shapes.len() {
-        outs.push(layer.call(&ctx("ep"), request(&format!("call {i}"), image(0))).await.unwrap());
+        outs.push(
+            layer
+                .call(&ctx("ep"), request(&format!("call {i}"), image(0)))
+                .await
+                .unwrap(),
+        );
     }
-    let u = |i, c, o| Usage { input_tokens: i, cached_input_tokens: c, output_tokens: o };
+    let u = |i, c, o| Usage {
+        input_tokens: i,
+        cached_input_tokens: c,
+        output_tokens: o,
+    };
     assert_eq!(outs[0].usage, u(Some(1000), Some(400), Some(100)));
     // 600 × $2.5/M + 400 × $1.25/M + 100 × $10/M
     assert_eq!(outs[0].cost, Some(Cost::from_usd(0.0015 + 0.0005 + 0.001)));
@@ -252,7 +277,11 @@ async fn usage_parsing_for_openai_vllm_and_gemini_shapes() {
     assert_eq!(outs[1].cost, Some(Cost::from_usd(0.0025 + 0.001)));
     assert_eq!(outs[2].usage, u(Some(700), Some(512), Some(40)));
     assert_eq!(outs[3].usage, u(Some(700), None, Some(40)));
-    assert_eq!(outs[4].usage, Usage::default(), "absent usage is unknown, not zero");
+    assert_eq!(
+        outs[4].usage,
+        Usage::default(),
+        "absent usage is unknown, not zero"
+    );
     assert_eq!(outs[4].cost, None);
     let totals = layer.usage(&UsageFilter::default()).unwrap().totals;
     assert_eq!(totals.calls, 5);
@@ -284,7 +313,12 @@ async fn retries_429_honouring_retry_after_then_succeeds() {
     let (layer, _reg) = open(config(stub_profile(&stub)), dir.path());
     let t = Instant::now();
     let out = layer
-        .call_structured(&ctx("ep"), request("go", image(0)), action_validator, REPAIR)
+        .call_structured(
+            &ctx("ep"),
+            request("go", image(0)),
+            action_validator,
+            REPAIR,
+        )
         .await
         .unwrap();
     let waited = t.elapsed();
@@ -314,13 +348,22 @@ async fn server_errors_exhaust_attempts_then_breaker_fails_fast() {
     p.breaker.cooldown_s = 60.0;
     let (layer, _reg) = open(config(p), dir.path());
     for i in 0..2 {
-        let err = layer.call(&ctx("ep"), request(&format!("{i}"), image(0))).await.unwrap_err();
-        assert!(matches!(err, ModelError::Unavailable { attempts: 3, .. }), "{err}");
+        let err = layer
+            .call(&ctx("ep"), request(&format!("{i}"), image(0)))
+            .await
+            .unwrap_err();
+        assert!(
+            matches!(err, ModelError::Unavailable { attempts: 3, .. }),
+            "{err}"
+        );
         assert_eq!(err.kind(), ErrorKind::Unavailable);
     }
     assert_eq!(stub.calls(), 6);
     let t = Instant::now();
-    let err = layer.call(&ctx("ep"), request("third", image(0))).await.unwrap_err();
+    let err = layer
+        .call(&ctx("ep"), request("third", image(0)))
+        .await
+        .unwrap_err();
     assert!(matches!(err, ModelError::BreakerOpen { .. }), "{err}");
     assert_eq!(err.kind(), ErrorKind::Unavailable);
     assert!(t.elapsed() < Duration::from_millis(200));
@@ -344,8 +387,14 @@ async fn attempt_timeouts_are_retried_then_reported_as_timeout() {
     p.retry.max_attempts = 2;
     let (layer, _reg) = open(config(p), dir.path());
     let t = Instant::now();
-    let err = layer.call(&ctx("ep"), request("go", image(0))).await.unwrap_err();
-    assert!(matches!(err, ModelError::Timeout { attempts: 2, .. }), "{err}");
+    let err = layer
+        .call(&ctx("ep"), request("go", image(0)))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, ModelError::Timeout { attempts: 2, .. }),
+        "{err}"
+    );
     assert_eq!(err.kind(), ErrorKind::Unavailable);
     assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
     assert_eq!(stub.calls(), 2);
@@ -360,39 +409,67 @@ async fn attempt_timeouts_are_retried_then_reported_as_timeout() {
     let t = Instant::now();
     let err = layer2.call(&c, request("go", image(0))).await.unwrap_err();
     assert!(matches!(err, ModelError::Timeout { .. }), "{err}");
-    assert!(t.elapsed() < Duration::from_millis(1500), "{:?}", t.elapsed());
+    assert!(
+        t.elapsed() < Duration::from_millis(1500),
+        "{:?}",
+        t.elapsed()
+    );
 }
 
 #[tokio::test]
 async fn garbage_then_repaired_json() {
     let stub = Stub::start(|n, _| {
         if n == 0 {
-            ok("I think we should head towards the kitchen.", openai_usage(50, None, 9))
+            ok(
+                "I think we should head towards the kitchen.",
+                openai_usage(50, None, 9),
+            )
         } else {
-            ok("Sorry! ```json\n{\"action\": \"NAVIGATE\",}\n```", openai_usage(80, Some(40), 7))
+            ok(
+                "Sorry! ```json\n{\"action\": \"NAVIGATE\",}\n```",
+                openai_usage(80, Some(40), 7),
+            )
         }
     })
     .await;
     let dir = tempfile::tempdir().unwrap();
     let (layer, _reg) = open(config(stub_profile(&stub)), dir.path());
     let out = layer
-        .call_structured(&ctx("ep"), request("go", image(0)), action_validator, REPAIR)
+        .call_structured(
+            &ctx("ep"),
+            request("go", image(0)),
+            action_validator,
+            REPAIR,
+        )
         .await
         .unwrap();
     assert_eq!(out.value, "NAVIGATE");
     assert!(out.repaired);
     assert_eq!(out.raw_texts.len(), 2);
     assert_eq!(out.calls.len(), 2);
-    assert_eq!(out.usage, Usage { input_tokens: Some(130), cached_input_tokens: None, output_tokens: Some(16) });
+    assert_eq!(
+        out.usage,
+        Usage {
+            input_tokens: Some(130),
+            cached_input_tokens: None,
+            output_tokens: Some(16)
+        }
+    );
     assert_eq!(stub.calls(), 2);
     // The repair request replays the conversation, the bad answer, and what was wrong.
     let repair = &stub.bodies()[1];
     let msgs = repair["messages"].as_array().unwrap();
     assert_eq!(msgs.len(), 4);
     assert_eq!(msgs[2]["role"], "assistant");
-    assert_eq!(msgs[2]["content"], "I think we should head towards the kitchen.");
+    assert_eq!(
+        msgs[2]["content"],
+        "I think we should head towards the kitchen."
+    );
     let told = msgs[3]["content"].as_str().unwrap();
-    assert!(told.starts_with("Your answer could not be used: no JSON object found"), "{told}");
+    assert!(
+        told.starts_with("Your answer could not be used: no JSON object found"),
+        "{told}"
+    );
 }
 
 #[tokio::test]
@@ -401,11 +478,20 @@ async fn invalid_after_repair_is_a_typed_error_after_exactly_two_calls() {
     let dir = tempfile::tempdir().unwrap();
     let (layer, _reg) = open(config(stub_profile(&stub)), dir.path());
     let err = layer
-        .call_structured(&ctx("ep"), request("go", image(0)), action_validator, REPAIR)
+        .call_structured(
+            &ctx("ep"),
+            request("go", image(0)),
+            action_validator,
+            REPAIR,
+        )
         .await
         .unwrap_err();
     match &err {
-        ModelError::InvalidOutput { stage, error, raw_text } => {
+        ModelError::InvalidOutput {
+            stage,
+            error,
+            raw_text,
+        } => {
             assert_eq!(stage, "vision_action");
             assert!(error.contains("must be NAVIGATE or STOP"), "{error}");
             assert_eq!(raw_text, r#"{"action": "DANCE"}"#);
@@ -415,20 +501,34 @@ async fn invalid_after_repair_is_a_typed_error_after_exactly_two_calls() {
     assert_eq!(err.kind(), ErrorKind::InvalidOutput);
     assert_eq!(stub.calls(), 2, "one repair round-trip, never a loop");
     // Both calls were paid for and are in the ledger.
-    assert_eq!(layer.usage(&UsageFilter::default()).unwrap().totals.input_tokens, 10);
+    assert_eq!(
+        layer
+            .usage(&UsageFilter::default())
+            .unwrap()
+            .totals
+            .input_tokens,
+        10
+    );
 }
 
 #[tokio::test]
 async fn cache_hit_makes_no_upstream_call_and_costs_nothing() {
-    let stub = Stub::start(|_, _| ok(r#"{"action": "STOP"}"#, openai_usage(1000, Some(200), 50))).await;
+    let stub =
+        Stub::start(|_, _| ok(r#"{"action": "STOP"}"#, openai_usage(1000, Some(200), 50))).await;
     let dir = tempfile::tempdir().unwrap();
     let (layer, reg) = open(config(stub_profile(&stub)), dir.path());
-    let first = layer.call(&ctx("ep-1"), request("go", image(7))).await.unwrap();
+    let first = layer
+        .call(&ctx("ep-1"), request("go", image(7)))
+        .await
+        .unwrap();
     assert!(!first.cache_hit);
     let paid = first.cost.unwrap();
     assert!(paid > Cost::ZERO);
     // Another episode asking the same thing of a non-oracle model hits.
-    let second = layer.call(&ctx("ep-2"), request("go", image(7))).await.unwrap();
+    let second = layer
+        .call(&ctx("ep-2"), request("go", image(7)))
+        .await
+        .unwrap();
     assert_eq!(stub.calls(), 1);
     assert!(second.cache_hit);
     assert_eq!(second.text, first.text);
@@ -444,39 +544,90 @@ async fn cache_hit_makes_no_upstream_call_and_costs_nothing() {
     assert_eq!(s.totals.saved_output_tokens, 50);
     assert_eq!(s.totals.saved_cost, paid);
     let ep2 = layer
-        .usage(&UsageFilter { episode: Some("ep-2".into()), ..Default::default() })
+        .usage(&UsageFilter {
+            episode: Some("ep-2".into()),
+            ..Default::default()
+        })
         .unwrap()
         .totals;
     assert_eq!(ep2.cost, Cost::ZERO);
     let mut text = String::new();
     prometheus_client::encoding::text::encode(&mut text, &reg).unwrap();
-    assert!(text.contains("lavira_model_cache_hits_total{profile=\"stub\",stage=\"vision_action\"} 1"), "{text}");
-    assert!(text.contains("lavira_model_cache_misses_total{profile=\"stub\",stage=\"vision_action\"} 1"), "{text}");
+    assert!(
+        text.contains("lavira_model_cache_hits_total{profile=\"stub\",stage=\"vision_action\"} 1"),
+        "{text}"
+    );
+    assert!(
+        text.contains(
+            "lavira_model_cache_misses_total{profile=\"stub\",stage=\"vision_action\"} 1"
+        ),
+        "{text}"
+    );
     assert!(text.contains("lavira_model_requests_total{profile=\"stub\",stage=\"vision_action\",outcome=\"cache_hit\"} 1"), "{text}");
 
     // Cache modes: off and write-only always call upstream; read-only never writes.
     let mut c = ctx("ep-3");
     c.cache_mode = Some(CacheMode::Off);
-    assert!(!layer.call(&c, request("go", image(7))).await.unwrap().cache_hit);
+    assert!(
+        !layer
+            .call(&c, request("go", image(7)))
+            .await
+            .unwrap()
+            .cache_hit
+    );
     c.cache_mode = Some(CacheMode::WriteOnly);
-    assert!(!layer.call(&c, request("go", image(7))).await.unwrap().cache_hit);
+    assert!(
+        !layer
+            .call(&c, request("go", image(7)))
+            .await
+            .unwrap()
+            .cache_hit
+    );
     c.cache_mode = Some(CacheMode::ReadOnly);
-    assert!(layer.call(&c, request("go", image(7))).await.unwrap().cache_hit);
-    assert!(!layer.call(&c, request("new", image(7))).await.unwrap().cache_hit);
-    assert!(!layer.call(&c, request("new", image(7))).await.unwrap().cache_hit, "read-only did not store");
+    assert!(
+        layer
+            .call(&c, request("go", image(7)))
+            .await
+            .unwrap()
+            .cache_hit
+    );
+    assert!(
+        !layer
+            .call(&c, request("new", image(7)))
+            .await
+            .unwrap()
+            .cache_hit
+    );
+    assert!(
+        !layer
+            .call(&c, request("new", image(7)))
+            .await
+            .unwrap()
+            .cache_hit,
+        "read-only did not store"
+    );
     assert_eq!(stub.calls(), 5);
 }
 
 #[tokio::test]
 async fn requests_differing_in_one_image_byte_miss() {
-    let stub = Stub::start(|n, _| ok(&format!("{{\"action\": \"STOP\", \"n\": {n}}}"), openai_usage(10, None, 2))).await;
+    let stub = Stub::start(|n, _| {
+        ok(
+            &format!("{{\"action\": \"STOP\", \"n\": {n}}}"),
+            openai_usage(10, None, 2),
+        )
+    })
+    .await;
     let dir = tempfile::tempdir().unwrap();
     let (layer, _reg) = open(config(stub_profile(&stub)), dir.path());
     let a = image(3);
     let mut bytes = a.bytes.to_vec();
     let last = bytes.len() - 1;
     bytes[last] ^= 1;
-    let b = ImagePart { bytes: Bytes::from(bytes), ..a.clone() };
+    let b = ImagePart {
+        bytes: Bytes::from(bytes),
+        ..a.clone()
+    };
     let ra = layer.call(&ctx("ep"), request("go", a)).await.unwrap();
     let rb = layer.call(&ctx("ep"), request("go", b)).await.unwrap();
     assert!(!ra.cache_hit && !rb.cache_hit);
@@ -498,7 +649,12 @@ async fn fifty_concurrent_identical_requests_make_one_upstream_call() {
         let layer = layer.clone();
         tasks.push(tokio::spawn(async move {
             layer
-                .call_structured(&ctx(&format!("ep-{i}")), request("same", image(9)), action_validator, REPAIR)
+                .call_structured(
+                    &ctx(&format!("ep-{i}")),
+                    request("same", image(9)),
+                    action_validator,
+                    REPAIR,
+                )
                 .await
         }));
     }
@@ -513,7 +669,10 @@ async fn fifty_concurrent_identical_requests_make_one_upstream_call() {
     let totals = layer.usage(&UsageFilter::default()).unwrap().totals;
     assert_eq!(totals.calls, 50);
     assert_eq!(totals.cache_hits, 49);
-    assert_eq!(totals.input_tokens, 500, "the one upstream call is billed once");
+    assert_eq!(
+        totals.input_tokens, 500,
+        "the one upstream call is billed once"
+    );
 }
 
 #[tokio::test]
@@ -531,16 +690,32 @@ async fn hundred_concurrent_calls_overshoot_a_budget_by_at_most_one_reservation(
     let limit_usd = 0.001;
     layer.set_tenant_budget(
         "tenant-a",
-        TenantBudget { total: BudgetLimits { usd: Some(limit_usd), tokens: None }, ..Default::default() },
+        TenantBudget {
+            total: BudgetLimits {
+                usd: Some(limit_usd),
+                tokens: None,
+            },
+            ..Default::default()
+        },
     );
     // Nearly spend it: $0.00075 of $0.001.
-    layer.call(&ctx("warmup"), request("warm up", image(0))).await.unwrap();
-    let est = layer.estimate(&ctx("ep"), &request("call 00", image(0))).unwrap();
+    layer
+        .call(&ctx("warmup"), request("warm up", image(0)))
+        .await
+        .unwrap();
+    let est = layer
+        .estimate(&ctx("ep"), &request("call 00", image(0)))
+        .unwrap();
     let mut tasks = Vec::new();
     for i in 0..100 {
         let layer = layer.clone();
         tasks.push(tokio::spawn(async move {
-            layer.call(&ctx(&format!("ep-{i}")), request(&format!("call {i:02}"), image(0))).await
+            layer
+                .call(
+                    &ctx(&format!("ep-{i}")),
+                    request(&format!("call {i:02}"), image(0)),
+                )
+                .await
         }));
     }
     let (mut ok_n, mut refused) = (0, 0);
@@ -549,7 +724,11 @@ async fn hundred_concurrent_calls_overshoot_a_budget_by_at_most_one_reservation(
             Ok(_) => ok_n += 1,
             Err(e) => {
                 assert_eq!(e.kind(), ErrorKind::ResourceExhausted);
-                assert!(e.to_string().contains("tenant \"tenant-a\" total USD budget"), "{e}");
+                assert!(
+                    e.to_string()
+                        .contains("tenant \"tenant-a\" total USD budget"),
+                    "{e}"
+                );
                 refused += 1;
             }
         }
@@ -572,8 +751,15 @@ async fn hundred_concurrent_calls_overshoot_a_budget_by_at_most_one_reservation(
 
 #[tokio::test]
 async fn ledger_totals_equal_the_sum_of_reported_usage() {
-    let usages: Vec<(u64, Option<u64>, u64)> =
-        (0..40u64).map(|i| (97 * i + 13, if i % 3 == 0 { None } else { Some(7 * i) }, 11 * i + 1)).collect();
+    let usages: Vec<(u64, Option<u64>, u64)> = (0..40u64)
+        .map(|i| {
+            (
+                97 * i + 13,
+                if i % 3 == 0 { None } else { Some(7 * i) },
+                11 * i + 1,
+            )
+        })
+        .collect();
     let for_stub = usages.clone();
     let stub = Stub::start(move |n, _| {
         let (p, c, o) = for_stub[n % for_stub.len()];
@@ -584,34 +770,70 @@ async fn ledger_totals_equal_the_sum_of_reported_usage() {
     let mut p = stub_profile(&stub);
     p.cache = CacheMode::Off;
     // Prices with fractions of a picodollar per token would round: pick awkward ones.
-    p.prices = Prices { input: 0.15, cached_input: 0.075, output: 0.6 };
+    p.prices = Prices {
+        input: 0.15,
+        cached_input: 0.075,
+        output: 0.6,
+    };
     let (layer, _reg) = open(config(p), dir.path());
     let mut sum_cost = Cost::ZERO;
     for (i, _) in usages.iter().enumerate() {
-        let mut c = CallContext::new(if i % 2 == 0 { "t-even" } else { "t-odd" }, format!("ep-{}", i % 5), Stage::LanguageAction);
-        c.stage = if i % 4 == 0 { Stage::VisionAction } else { Stage::LanguageAction };
-        let out = layer.call(&c, request(&format!("q{i}"), image(0))).await.unwrap();
+        let mut c = CallContext::new(
+            if i % 2 == 0 { "t-even" } else { "t-odd" },
+            format!("ep-{}", i % 5),
+            Stage::LanguageAction,
+        );
+        c.stage = if i % 4 == 0 {
+            Stage::VisionAction
+        } else {
+            Stage::LanguageAction
+        };
+        let out = layer
+            .call(&c, request(&format!("q{i}"), image(0)))
+            .await
+            .unwrap();
         sum_cost = sum_cost.saturating_add(out.cost.unwrap());
     }
     let s = layer.usage(&UsageFilter::default()).unwrap();
     assert_eq!(s.totals.calls, 40);
-    assert_eq!(s.totals.input_tokens, usages.iter().map(|u| u.0).sum::<u64>());
-    assert_eq!(s.totals.cached_input_tokens, usages.iter().filter_map(|u| u.1).sum::<u64>());
-    assert_eq!(s.totals.output_tokens, usages.iter().map(|u| u.2).sum::<u64>());
+    assert_eq!(
+        s.totals.input_tokens,
+        usages.iter().map(|u| u.0).sum::<u64>()
+    );
+    assert_eq!(
+        s.totals.cached_input_tokens,
+        usages.iter().filter_map(|u| u.1).sum::<u64>()
+    );
+    assert_eq!(
+        s.totals.output_tokens,
+        usages.iter().map(|u| u.2).sum::<u64>()
+    );
     assert_eq!(s.totals.cost, sum_cost);
     // The breakdowns partition the totals exactly.
     for groups in [&s.by_tenant, &s.by_episode, &s.by_stage, &s.by_model] {
-        assert_eq!(groups.iter().map(|g| g.totals.input_tokens).sum::<u64>(), s.totals.input_tokens);
-        assert_eq!(groups.iter().map(|g| g.totals.cost.0).sum::<u64>(), s.totals.cost.0);
+        assert_eq!(
+            groups.iter().map(|g| g.totals.input_tokens).sum::<u64>(),
+            s.totals.input_tokens
+        );
+        assert_eq!(
+            groups.iter().map(|g| g.totals.cost.0).sum::<u64>(),
+            s.totals.cost.0
+        );
         assert_eq!(groups.iter().map(|g| g.totals.calls).sum::<u64>(), 40);
     }
     assert_eq!(s.by_tenant.len(), 2);
     assert_eq!(s.by_episode.len(), 5);
     let even = layer
-        .usage(&UsageFilter { tenant: Some("t-even".into()), ..Default::default() })
+        .usage(&UsageFilter {
+            tenant: Some("t-even".into()),
+            ..Default::default()
+        })
         .unwrap()
         .totals;
-    assert_eq!(even.input_tokens, usages.iter().step_by(2).map(|u| u.0).sum::<u64>());
+    assert_eq!(
+        even.input_tokens,
+        usages.iter().step_by(2).map(|u| u.0).sum::<u64>()
+    );
 }
 
 #[tokio::test]
@@ -620,17 +842,29 @@ async fn a_restart_keeps_the_cache() {
     let dir = tempfile::tempdir().unwrap();
     {
         let (layer, _reg) = open(config(stub_profile(&stub)), dir.path());
-        let out = layer.call(&ctx("ep"), request("go", image(5))).await.unwrap();
+        let out = layer
+            .call(&ctx("ep"), request("go", image(5)))
+            .await
+            .unwrap();
         assert!(!out.cache_hit);
     }
     assert!(dir.path().join("model.sqlite3").exists());
     let (layer, _reg) = open(config(stub_profile(&stub)), dir.path());
-    let out = layer.call(&ctx("ep"), request("go", image(5))).await.unwrap();
-    assert!(out.cache_hit, "served from the SQLite table after a restart");
+    let out = layer
+        .call(&ctx("ep"), request("go", image(5)))
+        .await
+        .unwrap();
+    assert!(
+        out.cache_hit,
+        "served from the SQLite table after a restart"
+    );
     assert_eq!(out.text, r#"{"action": "STOP"}"#);
     assert_eq!(stub.calls(), 1);
     // The ledger survived too.
-    assert_eq!(layer.usage(&UsageFilter::default()).unwrap().totals.calls, 2);
+    assert_eq!(
+        layer.usage(&UsageFilter::default()).unwrap().totals.calls,
+        2
+    );
 }
 
 #[tokio::test]

@@ -182,7 +182,11 @@ impl Budgets {
                 l,
             ));
         }
-        let mut accounts = self.inner.accounts.lock().unwrap_or_else(|e| e.into_inner());
+        let mut accounts = self
+            .inner
+            .accounts
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         // Yesterday's daily accounts are done with.
         accounts.retain(|s, _| !matches!(s, Scope::TenantDay { day: d, .. } if *d < day));
         for (scope, limits) in &scoped {
@@ -237,7 +241,11 @@ impl Budgets {
 
     /// Spent (settled) cost and tokens of a tenant's total account, if it is tracked.
     pub fn tenant_spent(&self, tenant: &str) -> Option<(Cost, u64)> {
-        let accounts = self.inner.accounts.lock().unwrap_or_else(|e| e.into_inner());
+        let accounts = self
+            .inner
+            .accounts
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         accounts
             .get(&Scope::TenantTotal {
                 tenant: tenant.to_owned(),
@@ -269,7 +277,11 @@ impl Reservation {
             return;
         }
         self.done = true;
-        let mut accounts = self.inner.accounts.lock().unwrap_or_else(|e| e.into_inner());
+        let mut accounts = self
+            .inner
+            .accounts
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         for s in &self.scopes {
             if let Some(a) = accounts.get_mut(s) {
                 a.reserved_cost = a.reserved_cost.saturating_sub(self.cost.0);
@@ -305,7 +317,10 @@ mod tests {
         b.set_tenant_budget(
             "t",
             TenantBudget {
-                total: BudgetLimits { usd: Some(1.0), tokens: None },
+                total: BudgetLimits {
+                    usd: Some(1.0),
+                    tokens: None,
+                },
                 ..Default::default()
             },
         );
@@ -313,25 +328,41 @@ mod tests {
         // 0.6 reserved, under 1.0: admitted.
         let mut r2 = b.reserve("t", "e", None, Cost::from_usd(0.6), 10).unwrap();
         // 1.2 committed: refused, naming the budget.
-        let err = b.reserve("t", "e", None, Cost::from_usd(0.6), 10).err().unwrap();
-        assert!(err.to_string().contains("tenant \"t\" total USD budget"), "{err}");
+        let err = b
+            .reserve("t", "e", None, Cost::from_usd(0.6), 10)
+            .err()
+            .unwrap();
+        assert!(
+            err.to_string().contains("tenant \"t\" total USD budget"),
+            "{err}"
+        );
         r.settle(Some(Cost::from_usd(0.1)), Some(5));
         r2.release();
         assert_eq!(b.tenant_spent("t"), Some((Cost::from_usd(0.1), 5)));
-        b.reserve("t", "e", None, Cost::from_usd(0.6), 10).unwrap().release();
+        b.reserve("t", "e", None, Cost::from_usd(0.6), 10)
+            .unwrap()
+            .release();
     }
 
     #[test]
     fn episode_token_budget_and_drop_releases() {
         let (_d, b) = budgets();
-        let lim = Some(BudgetLimits { usd: None, tokens: Some(100) });
+        let lim = Some(BudgetLimits {
+            usd: None,
+            tokens: Some(100),
+        });
         {
             let _r = b.reserve("t", "e", lim, Cost::ZERO, 150).unwrap();
             let err = b.reserve("t", "e", lim, Cost::ZERO, 1).err().unwrap();
-            assert!(err.to_string().contains("episode \"e\" token budget"), "{err}");
+            assert!(
+                err.to_string().contains("episode \"e\" token budget"),
+                "{err}"
+            );
         }
         // Dropped unresolved: released.
-        b.reserve("t", "e", lim, Cost::ZERO, 1).unwrap().settle(None, Some(100));
+        b.reserve("t", "e", lim, Cost::ZERO, 1)
+            .unwrap()
+            .settle(None, Some(100));
         assert!(b.reserve("t", "e", lim, Cost::ZERO, 1).is_err());
         // Another episode has its own account.
         assert!(b.reserve("t", "e2", lim, Cost::ZERO, 1).is_ok());

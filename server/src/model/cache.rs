@@ -375,8 +375,16 @@ mod tests {
         let p = ModelProfile::new("http://x/v1", "m");
         let mut a = req(b"abc");
         let mut b = req(b"abc");
-        a.response_format = ResponseFormat::JsonSchema { name: "s".into(), schema: json!({"a": 1, "b": 2}), strict: true };
-        b.response_format = ResponseFormat::JsonSchema { name: "s".into(), schema: json!({"b": 2, "a": 1}), strict: true };
+        a.response_format = ResponseFormat::JsonSchema {
+            name: "s".into(),
+            schema: json!({"a": 1, "b": 2}),
+            strict: true,
+        };
+        b.response_format = ResponseFormat::JsonSchema {
+            name: "s".into(),
+            schema: json!({"b": 2, "a": 1}),
+            strict: true,
+        };
         assert_eq!(cache_key(&p, &a), cache_key(&p, &b));
     }
 }

@@ -36,7 +36,10 @@ enum AttemptOutcome {
         timed_out: bool,
     },
     /// Not worth retrying (other 4xx, a 2xx body that is not JSON).
-    Fatal { status: u16, body: String },
+    Fatal {
+        status: u16,
+        body: String,
+    },
 }
 
 /// reqwest as a tower service, so the concurrency limit is tower's.
@@ -129,7 +132,10 @@ pub fn retry_after(headers: &HeaderMap) -> Option<Duration> {
         return Duration::try_from_secs_f64(s).ok();
     }
     let at = httpdate::parse_http_date(v).ok()?;
-    Some(at.duration_since(SystemTime::now()).unwrap_or(Duration::ZERO))
+    Some(
+        at.duration_since(SystemTime::now())
+            .unwrap_or(Duration::ZERO),
+    )
 }
 
 /// A circuit breaker: closed → open after `failure_threshold` failed calls in a row →
@@ -265,7 +271,10 @@ pub struct ProfileClient {
 
 impl ProfileClient {
     pub fn new(name: &str, profile: &ModelProfile, http: reqwest::Client) -> ProfileClient {
-        let url = format!("{}/chat/completions", profile.base_url.trim_end_matches('/'));
+        let url = format!(
+            "{}/chat/completions",
+            profile.base_url.trim_end_matches('/')
+        );
         ProfileClient {
             name: name.to_owned(),
             url,
@@ -306,7 +315,10 @@ impl ProfileClient {
             Ok(b) => Bytes::from(b),
             Err(e) => {
                 admission.neutral();
-                return Err(fail(ModelError::Config(format!("encoding request: {e}")), 0));
+                return Err(fail(
+                    ModelError::Config(format!("encoding request: {e}")),
+                    0,
+                ));
             }
         };
         let started = Instant::now();
@@ -415,7 +427,10 @@ mod tests {
             HeaderValue::from_str(&httpdate::fmt_http_date(later)).unwrap(),
         );
         let d = retry_after(&h).unwrap();
-        assert!(d > Duration::from_secs(115) && d <= Duration::from_secs(120), "{d:?}");
+        assert!(
+            d > Duration::from_secs(115) && d <= Duration::from_secs(120),
+            "{d:?}"
+        );
         h.insert(RETRY_AFTER, HeaderValue::from_static("soon"));
         assert_eq!(retry_after(&h), None);
     }

@@ -35,7 +35,9 @@ pub enum ModelError {
         reason: String,
     },
     /// The profile's circuit breaker is open: failing fast instead of queueing.
-    #[error("model provider {profile:?} unavailable: circuit breaker open for another {retry_in:?}")]
+    #[error(
+        "model provider {profile:?} unavailable: circuit breaker open for another {retry_in:?}"
+    )]
     BreakerOpen { profile: String, retry_in: Duration },
     /// The call or its deadline timed out.
     #[error("model provider {profile:?} timed out after {after:?} ({attempts} attempt(s))")]

@@ -208,7 +208,9 @@ impl Ledger {
     fn grouped(&self, f: &UsageFilter, column: &str) -> Result<Vec<UsageGroup>, ModelError> {
         let (w, args) = Self::where_clause(f);
         // `column` is one of our own constants, never request data.
-        let sql = format!("SELECT {column}, {SUMS} FROM model_calls {w} GROUP BY {column} ORDER BY {column}");
+        let sql = format!(
+            "SELECT {column}, {SUMS} FROM model_calls {w} GROUP BY {column} ORDER BY {column}"
+        );
         let conn = self.db.lock();
         let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
         let mut stmt = conn.prepare(&sql)?;
@@ -299,7 +301,13 @@ pub fn groups_by_key(groups: &[UsageGroup]) -> BTreeMap<&str, &UsageTotals> {
 mod tests {
     use super::*;
 
-    fn entry(tenant: &str, episode: &str, stage: &str, usage: Usage, cost: Option<u64>) -> LedgerEntry {
+    fn entry(
+        tenant: &str,
+        episode: &str,
+        stage: &str,
+        usage: Usage,
+        cost: Option<u64>,
+    ) -> LedgerEntry {
         LedgerEntry {
             at: SystemTime::now(),
             tenant: tenant.into(),
@@ -322,10 +330,29 @@ mod tests {
     fn aggregates_and_filters() {
         let dir = tempfile::tempdir().unwrap();
         let l = Ledger::new(ModelDb::open(dir.path()).unwrap());
-        let u = |i, c, o| Usage { input_tokens: Some(i), cached_input_tokens: Some(c), output_tokens: Some(o) };
-        l.record(&entry("t1", "e1", "language_action", u(100, 10, 5), Some(7))).unwrap();
-        l.record(&entry("t1", "e1", "vision_action", u(50, 0, 3), Some(11))).unwrap();
-        l.record(&entry("t2", "e2", "language_action", Usage::default(), None)).unwrap();
+        let u = |i, c, o| Usage {
+            input_tokens: Some(i),
+            cached_input_tokens: Some(c),
+            output_tokens: Some(o),
+        };
+        l.record(&entry(
+            "t1",
+            "e1",
+            "language_action",
+            u(100, 10, 5),
+            Some(7),
+        ))
+        .unwrap();
+        l.record(&entry("t1", "e1", "vision_action", u(50, 0, 3), Some(11)))
+            .unwrap();
+        l.record(&entry(
+            "t2",
+            "e2",
+            "language_action",
+            Usage::default(),
+            None,
+        ))
+        .unwrap();
         let s = l.summary(&UsageFilter::default()).unwrap();
         assert_eq!(s.totals.calls, 3);
         assert_eq!(s.totals.input_tokens, 150);
@@ -338,12 +365,28 @@ mod tests {
         assert_eq!(by_tenant["t2"].input_tokens, 0);
         let by_stage = groups_by_key(&s.by_stage);
         assert_eq!(by_stage["language_action"].calls, 2);
-        let t1 = l.totals(&UsageFilter { tenant: Some("t1".into()), ..Default::default() }).unwrap();
+        let t1 = l
+            .totals(&UsageFilter {
+                tenant: Some("t1".into()),
+                ..Default::default()
+            })
+            .unwrap();
         assert_eq!(t1.cost, Cost(18));
         let future = l
-            .totals(&UsageFilter { since: Some(SystemTime::now() + Duration::from_secs(60)), ..Default::default() })
+            .totals(&UsageFilter {
+                since: Some(SystemTime::now() + Duration::from_secs(60)),
+                ..Default::default()
+            })
             .unwrap();
         assert_eq!(future.calls, 0);
-        assert_eq!(l.entries(&UsageFilter { episode: Some("e2".into()), ..Default::default() }).unwrap().len(), 1);
+        assert_eq!(
+            l.entries(&UsageFilter {
+                episode: Some("e2".into()),
+                ..Default::default()
+            })
+            .unwrap()
+            .len(),
+            1
+        );
     }
 }

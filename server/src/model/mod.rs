@@ -259,14 +259,22 @@ impl ModelLayer {
     }
 
     /// What a call would be reserved at.
-    pub fn estimate(&self, ctx: &CallContext, request: &ChatRequest) -> Result<Estimate, ModelError> {
+    pub fn estimate(
+        &self,
+        ctx: &CallContext,
+        request: &ChatRequest,
+    ) -> Result<Estimate, ModelError> {
         let (_, entry) = self.inner.entry(ctx)?;
         let req = self.inner.prepare(ctx, entry, request.clone())?;
         Ok(self.inner.estimate(entry, &req))
     }
 
     /// One round-trip (or cache hit), returning the model's text.
-    pub async fn call(&self, ctx: &CallContext, request: ChatRequest) -> Result<CallOutcome, ModelError> {
+    pub async fn call(
+        &self,
+        ctx: &CallContext,
+        request: ChatRequest,
+    ) -> Result<CallOutcome, ModelError> {
         Inner::call(&self.inner, ctx, request).await
     }
 
@@ -522,7 +530,10 @@ impl Inner {
         .shared()
     }
 
-    async fn upstream(self: Arc<Inner>, job: UpstreamJob) -> Result<Arc<UpstreamAnswer>, ModelError> {
+    async fn upstream(
+        self: Arc<Inner>,
+        job: UpstreamJob,
+    ) -> Result<Arc<UpstreamAnswer>, ModelError> {
         let key = job.key;
         let result = self.upstream_inner(job).await;
         if let Some(k) = key {
@@ -585,7 +596,11 @@ impl Inner {
             Err(f) => {
                 entry_row.attempts = f.attempts;
                 entry_row.outcome = f.error.outcome().to_owned();
-                self.record_ledger(&entry_row);
+                // Calls that never reached the provider (breaker open, no key) are not
+                // ledger entries; the metrics still count them.
+                if f.attempts > 0 {
+                    self.record_ledger(&entry_row);
+                }
                 self.metrics
                     .record_request(&labels, f.error.outcome(), latency);
                 span.record("error.type", f.error.outcome());
@@ -613,7 +628,8 @@ impl Inner {
                 };
                 entry_row.outcome = "bad_response".to_owned();
                 self.record_ledger(&entry_row);
-                self.metrics.record_request(&labels, "bad_response", latency);
+                self.metrics
+                    .record_request(&labels, "bad_response", latency);
                 span.record("error.type", "bad_response");
                 return Err(e);
             }

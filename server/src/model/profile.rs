@@ -327,9 +327,8 @@ impl ModelProfile {
     }
 
     fn validate(&self, name: &str) -> Result<(), ModelError> {
-        let field = |f: &str, why: &str| {
-            Err(ModelError::Config(format!("profiles.{name}.{f}: {why}")))
-        };
+        let field =
+            |f: &str, why: &str| Err(ModelError::Config(format!("profiles.{name}.{f}: {why}")));
         if !(self.base_url.starts_with("http://") || self.base_url.starts_with("https://")) {
             return field("base_url", "must start with http:// or https://");
         }
@@ -355,7 +354,10 @@ impl ModelProfile {
             return field("breaker.failure_threshold", "must be at least 1");
         }
         if !(self.breaker.cooldown_s.is_finite() && self.breaker.cooldown_s >= 0.0) {
-            return field("breaker.cooldown_s", "must be a non-negative number of seconds");
+            return field(
+                "breaker.cooldown_s",
+                "must be a non-negative number of seconds",
+            );
         }
         let Prices {
             input,
@@ -565,10 +567,9 @@ mod tests {
 
     #[test]
     fn bad_profile_field_is_named() {
-        let err = ModelsConfig::from_toml_str(
-            "[profiles.x]\nbase_url = \"ftp://a\"\nmodel = \"m\"\n",
-        )
-        .unwrap_err();
+        let err =
+            ModelsConfig::from_toml_str("[profiles.x]\nbase_url = \"ftp://a\"\nmodel = \"m\"\n")
+                .unwrap_err();
         assert!(err.to_string().contains("profiles.x.base_url"), "{err}");
     }
 

@@ -288,7 +288,13 @@ mod tests {
             ..Default::default()
         };
         profile.structured_output = StructuredOutput::None;
-        assert!(req.clone().resolve(&profile).to_wire(&profile).get("response_format").is_none());
+        assert!(
+            req.clone()
+                .resolve(&profile)
+                .to_wire(&profile)
+                .get("response_format")
+                .is_none()
+        );
         profile.structured_output = StructuredOutput::JsonObject;
         assert_eq!(
             req.resolve(&profile).to_wire(&profile)["response_format"]["type"],
@@ -298,7 +304,10 @@ mod tests {
 
     #[test]
     fn parses_content_string_and_parts() {
-        let r = parse_response(&json!({"model": "m-2024", "choices": [{"message": {"content": "hi"}}]})).unwrap();
+        let r = parse_response(
+            &json!({"model": "m-2024", "choices": [{"message": {"content": "hi"}}]}),
+        )
+        .unwrap();
         assert_eq!(r.text, "hi");
         assert_eq!(r.response_model.as_deref(), Some("m-2024"));
         let r = parse_response(&json!({"choices": [{"message": {"content": [{"type": "text", "text": "a"}, {"type": "text", "text": "b"}]}}]})).unwrap();

@@ -87,12 +87,12 @@ fn balanced_spans(text: &str) -> Vec<&str> {
     let mut i = 0;
     while i < bytes.len() {
         let open = bytes[i];
-        if open == b'{' || open == b'[' {
-            if let Some(end) = matching_close(bytes, i) {
-                out.push(&text[i..=end]);
-                i = end + 1;
-                continue;
-            }
+        if (open == b'{' || open == b'[')
+            && let Some(end) = matching_close(bytes, i)
+        {
+            out.push(&text[i..=end]);
+            i = end + 1;
+            continue;
         }
         i += 1;
     }
@@ -201,14 +201,28 @@ mod tests {
 
     #[test]
     fn validator_error_passes_through() {
-        let v = |v: &Value| v.get("action").and_then(Value::as_str).map(str::to_owned).ok_or_else(|| "missing field `action`".to_owned());
-        assert_eq!(parse_structured("{\"x\":1}", &v).unwrap_err(), "missing field `action`");
-        assert_eq!(parse_structured("{\"action\":\"stop\"}", &v).unwrap(), "stop");
+        let v = |v: &Value| {
+            v.get("action")
+                .and_then(Value::as_str)
+                .map(str::to_owned)
+                .ok_or_else(|| "missing field `action`".to_owned())
+        };
+        assert_eq!(
+            parse_structured("{\"x\":1}", &v).unwrap_err(),
+            "missing field `action`"
+        );
+        assert_eq!(
+            parse_structured("{\"action\":\"stop\"}", &v).unwrap(),
+            "stop"
+        );
     }
 
     #[test]
     fn repair_message_fills_placeholder() {
-        assert_eq!(repair_message("Wrong: {error}. Again.", "bad"), "Wrong: bad. Again.");
+        assert_eq!(
+            repair_message("Wrong: {error}. Again.", "bad"),
+            "Wrong: bad. Again."
+        );
         assert_eq!(repair_message("Fix it.", "bad"), "Fix it.\n\nbad");
     }
 }

@@ -234,10 +234,18 @@ mod tests {
     fn metric_names_as_exported() {
         let mut reg = Registry::default();
         let m = Metrics::register(&mut reg);
-        let l = CallLabels { tenant: "t", profile: "p", stage: "vision_action" };
+        let l = CallLabels {
+            tenant: "t",
+            profile: "p",
+            stage: "vision_action",
+        };
         m.record_usage(
             &l,
-            &Usage { input_tokens: Some(10), cached_input_tokens: None, output_tokens: Some(2) },
+            &Usage {
+                input_tokens: Some(10),
+                cached_input_tokens: None,
+                output_tokens: Some(2),
+            },
             Some(Cost::from_usd(0.5)),
         );
         m.record_request(&l, "ok", Duration::from_millis(30));
@@ -256,6 +264,9 @@ mod tests {
         ] {
             assert!(out.contains(needle), "missing {needle} in\n{out}");
         }
-        assert!(!out.contains("type=\"cached_input\""), "unreported figures are not counted as zero");
+        assert!(
+            !out.contains("type=\"cached_input\""),
+            "unreported figures are not counted as zero"
+        );
     }
 }

@@ -163,9 +163,15 @@ mod tests {
 
     #[test]
     fn qwen_resize_and_tokens() {
-        assert_eq!(qwen2_5_vl_resize(640, 480, QWEN_MIN_PIXELS, QWEN_MAX_PIXELS), (644, 476));
+        assert_eq!(
+            qwen2_5_vl_resize(640, 480, QWEN_MIN_PIXELS, QWEN_MAX_PIXELS),
+            (644, 476)
+        );
         let policy = ImagePolicy::default();
-        assert_eq!(image_tokens(TokenFamily::Qwen25Vl, Detail::Auto, 640, 480, &policy), 391);
+        assert_eq!(
+            image_tokens(TokenFamily::Qwen25Vl, Detail::Auto, 640, 480, &policy),
+            391
+        );
         // A tight max_pixels shrinks the image.
         let (w, h) = qwen2_5_vl_resize(640, 480, QWEN_MIN_PIXELS, 100_000);
         assert!(u64::from(w) * u64::from(h) <= 100_000, "{w}x{h}");

@@ -81,7 +81,9 @@ pub fn parse_usage(body: &Value) -> Usage {
 }
 
 /// USD as integer picodollars.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Default, Hash, Serialize, Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Default, Hash, Serialize, Deserialize,
+)]
 pub struct Cost(pub u64);
 
 impl Cost {
@@ -158,21 +160,50 @@ mod tests {
 
     #[test]
     fn openai_with_cached_tokens() {
-        let u = parse_usage(&json!({"usage": {"prompt_tokens": 2006, "completion_tokens": 300, "total_tokens": 2306, "prompt_tokens_details": {"cached_tokens": 1920}}}));
-        assert_eq!(u, Usage { input_tokens: Some(2006), cached_input_tokens: Some(1920), output_tokens: Some(300) });
+        let u = parse_usage(
+            &json!({"usage": {"prompt_tokens": 2006, "completion_tokens": 300, "total_tokens": 2306, "prompt_tokens_details": {"cached_tokens": 1920}}}),
+        );
+        assert_eq!(
+            u,
+            Usage {
+                input_tokens: Some(2006),
+                cached_input_tokens: Some(1920),
+                output_tokens: Some(300)
+            }
+        );
     }
 
     #[test]
     fn vllm_without_details_leaves_cached_unknown() {
-        let u = parse_usage(&json!({"usage": {"prompt_tokens": 10, "completion_tokens": 5, "prompt_tokens_details": null}}));
-        assert_eq!(u, Usage { input_tokens: Some(10), cached_input_tokens: None, output_tokens: Some(5) });
+        let u = parse_usage(
+            &json!({"usage": {"prompt_tokens": 10, "completion_tokens": 5, "prompt_tokens_details": null}}),
+        );
+        assert_eq!(
+            u,
+            Usage {
+                input_tokens: Some(10),
+                cached_input_tokens: None,
+                output_tokens: Some(5)
+            }
+        );
     }
 
     #[test]
     fn gemini_shape() {
-        let u = parse_usage(&json!({"usageMetadata": {"promptTokenCount": 700, "candidatesTokenCount": 40, "cachedContentTokenCount": 512, "totalTokenCount": 740}}));
-        assert_eq!(u, Usage { input_tokens: Some(700), cached_input_tokens: Some(512), output_tokens: Some(40) });
-        let u = parse_usage(&json!({"usageMetadata": {"promptTokenCount": 7, "candidatesTokenCount": 4}}));
+        let u = parse_usage(
+            &json!({"usageMetadata": {"promptTokenCount": 700, "candidatesTokenCount": 40, "cachedContentTokenCount": 512, "totalTokenCount": 740}}),
+        );
+        assert_eq!(
+            u,
+            Usage {
+                input_tokens: Some(700),
+                cached_input_tokens: Some(512),
+                output_tokens: Some(40)
+            }
+        );
+        let u = parse_usage(
+            &json!({"usageMetadata": {"promptTokenCount": 7, "candidatesTokenCount": 4}}),
+        );
         assert_eq!(u.cached_input_tokens, None);
     }
 
@@ -184,11 +215,25 @@ mod tests {
 
     #[test]
     fn cached_tokens_billed_at_cached_price() {
-        let p = TokenPrices::from(Prices { input: 2.5, cached_input: 1.25, output: 10.0 });
+        let p = TokenPrices::from(Prices {
+            input: 2.5,
+            cached_input: 1.25,
+            output: 10.0,
+        });
         assert_eq!(p.input, 2_500_000);
-        let u = Usage { input_tokens: Some(1000), cached_input_tokens: Some(400), output_tokens: Some(100) };
+        let u = Usage {
+            input_tokens: Some(1000),
+            cached_input_tokens: Some(400),
+            output_tokens: Some(100),
+        };
         // 600 × 2.5e-6 + 400 × 1.25e-6 + 100 × 1e-5 = 0.0015 + 0.0005 + 0.001 = 0.003
         assert_eq!(p.cost(&u), Some(Cost::from_usd(0.003)));
-        assert_eq!(p.cost(&Usage { output_tokens: None, ..u }), None);
+        assert_eq!(
+            p.cost(&Usage {
+                output_tokens: None,
+                ..u
+            }),
+            None
+        );
     }
 }
