@@ -13,7 +13,9 @@ fn bench(c: &mut Criterion) {
     let views: Vec<(CameraModel, &DepthImage)> = cams.iter().copied().zip(images.iter()).collect();
     let mut ra = RobotAction::new(RobotActionConfig::with_form(CommandForm::Velocity));
     // Target behind the box: the plan must go around it.
-    if ra.set_target([3.5, 0.0], TargetSource::Vision).is_err() || ra.observe(&pose, &views).is_err() {
+    if ra.set_target([3.5, 0.0], TargetSource::Vision).is_err()
+        || ra.observe(&pose, &views).is_err()
+    {
         return;
     }
     let mut group = c.benchmark_group("robot");

@@ -61,10 +61,16 @@ fn matches_scikit_fmm_fixtures_within_one_percent() {
             let mut compared = 0;
             for (k, (&a, &b)) in ours.iter().zip(&reference).enumerate() {
                 if b.is_infinite() {
-                    assert!(a.is_infinite(), "{name} order {tag}: cell {k} should be unreachable");
+                    assert!(
+                        a.is_infinite(),
+                        "{name} order {tag}: cell {k} should be unreachable"
+                    );
                     continue;
                 }
-                assert!(a.is_finite(), "{name} order {tag}: cell {k} unreachable, ref {b}");
+                assert!(
+                    a.is_finite(),
+                    "{name} order {tag}: cell {k} unreachable, ref {b}"
+                );
                 compared += 1;
                 if b > 0.0 {
                     worst = worst.max(f64::from((a - b).abs() / b));
@@ -72,8 +78,14 @@ fn matches_scikit_fmm_fixtures_within_one_percent() {
                     assert_eq!(a, 0.0);
                 }
             }
-            assert!(compared > rows * cols / 2, "{name}: too few reachable cells");
-            assert!(worst <= 0.01, "{name} order {tag}: worst relative difference {worst}");
+            assert!(
+                compared > rows * cols / 2,
+                "{name}: too few reachable cells"
+            );
+            assert!(
+                worst <= 0.01,
+                "{name} order {tag}: worst relative difference {worst}"
+            );
         }
     }
 }
@@ -339,8 +351,7 @@ fn projected_box_lands_on_the_floor_point_and_pulls_back_from_walls() {
     let mut ra = RobotAction::new(RobotActionConfig::default());
     let pose = Pose2::new(0.5, -1.5, 0.0);
     let images: Vec<DepthImage> = cams.iter().map(|c| world.render(c, &pose)).collect();
-    let views: Vec<(CameraModel, &DepthImage)> =
-        cams.iter().copied().zip(images.iter()).collect();
+    let views: Vec<(CameraModel, &DepthImage)> = cams.iter().copied().zip(images.iter()).collect();
     ra.observe(&pose, &views).unwrap();
     // A box whose bottom edge is at the wall base straight ahead (x = 2.9): its bottom
     // centre projects onto the wall, which is blocked → pulled back toward the robot.
@@ -376,8 +387,7 @@ fn snapshot_restores_the_episode() {
     let mut ra = RobotAction::new(RobotActionConfig::with_form(CommandForm::Velocity));
     let pose = Pose2::new(0.5, -1.5, 0.3);
     let images: Vec<DepthImage> = cams.iter().map(|c| world.render(c, &pose)).collect();
-    let views: Vec<(CameraModel, &DepthImage)> =
-        cams.iter().copied().zip(images.iter()).collect();
+    let views: Vec<(CameraModel, &DepthImage)> = cams.iter().copied().zip(images.iter()).collect();
     ra.set_target([6.5, 1.0], TargetSource::VisionStop).unwrap();
     ra.observe(&pose, &views).unwrap();
     let snap = ra.snapshot().unwrap();
@@ -396,6 +406,10 @@ fn snapshot_restores_the_episode() {
     };
     let before = restored.snapshot().unwrap();
     assert!(restored.observe(&pose, &[(cams[0], &bad)]).is_err());
-    assert!(restored.observe(&Pose2::new(f64::NAN, 0.0, 0.0), &views).is_err());
+    assert!(
+        restored
+            .observe(&Pose2::new(f64::NAN, 0.0, 0.0), &views)
+            .is_err()
+    );
     assert_eq!(restored.snapshot().unwrap(), before);
 }

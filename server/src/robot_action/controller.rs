@@ -194,7 +194,10 @@ fn point_along(path: &[[f64; 2]], l: f64) -> ([f64; 2], f64) {
         let seg = (b[0] - a[0]).hypot(b[1] - a[1]);
         if seg >= left && seg > 0.0 {
             let t = left / seg;
-            return ([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])], total + left);
+            return (
+                [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])],
+                total + left,
+            );
         }
         left -= seg;
         total += seg;
@@ -265,8 +268,8 @@ fn velocity(
     let l = used.max(1e-3);
     let kappa = 2.0 * alpha.sin() / l;
     let clear = clearance(map, pose, config.slow_down_clearance);
-    let clear_factor = (clear / config.slow_down_clearance.max(1e-6))
-        .clamp(config.min_speed_fraction, 1.0);
+    let clear_factor =
+        (clear / config.slow_down_clearance.max(1e-6)).clamp(config.min_speed_fraction, 1.0);
     let mut v = config.max_linear * clear_factor;
     v = v.min(prev_linear.max(0.0) + config.max_linear_accel * dt);
     // Stop at the goal: decelerate and never overshoot within one period.

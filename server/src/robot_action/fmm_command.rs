@@ -43,8 +43,8 @@ fn parse_cell(s: &str) -> Result<(usize, usize), String> {
 
 /// Runs the command.
 pub fn run_fmm_command(args: &FmmArgs) -> anyhow::Result<()> {
-    let bytes = std::fs::read(&args.grid)
-        .with_context(|| format!("reading {}", args.grid.display()))?;
+    let bytes =
+        std::fs::read(&args.grid).with_context(|| format!("reading {}", args.grid.display()))?;
     let grid = Npy::parse(&bytes).with_context(|| format!("parsing {}", args.grid.display()))?;
     let (rows, cols, cells) = grid.traversability()?;
     let options = FmmOptions {
@@ -201,9 +201,8 @@ fn dict_value<'h>(header: &'h str, key: &str) -> Option<&'h str> {
 
 /// Writes a 2-D little-endian float32 `.npy` (version 1.0).
 pub fn write_npy_f32(path: &Path, rows: usize, cols: usize, data: &[f32]) -> anyhow::Result<()> {
-    let mut header = format!(
-        "{{'descr': '<f4', 'fortran_order': False, 'shape': ({rows}, {cols}), }}"
-    );
+    let mut header =
+        format!("{{'descr': '<f4', 'fortran_order': False, 'shape': ({rows}, {cols}), }}");
     // Pad so that magic + len + header + newline is a multiple of 64.
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
@@ -251,7 +250,10 @@ mod tests {
         assert_eq!(field[0], 0.0);
         assert!(field[1].is_infinite());
         assert!((field[3] - 1.0).abs() < 1e-6);
-        let bad = FmmArgs { goal: (5, 5), ..args };
+        let bad = FmmArgs {
+            goal: (5, 5),
+            ..args
+        };
         assert!(run_fmm_command(&bad).is_err());
         assert!(Npy::parse(b"not npy").is_err());
         assert_eq!(parse_cell("3, 4"), Ok((3, 4)));

@@ -124,7 +124,11 @@ impl CameraModel {
             * Rotation3::from_axis_angle(&Vector3::y_axis(), self.pitch);
         let rot = UnitQuaternion::from_rotation_matrix(&(mount * optical));
         Isometry3::from_parts(
-            Translation3::new(self.mount_offset[0], self.mount_offset[1], self.mount_height),
+            Translation3::new(
+                self.mount_offset[0],
+                self.mount_offset[1],
+                self.mount_height,
+            ),
             rot,
         )
     }
@@ -474,8 +478,14 @@ pub fn select_pixel(
 }
 
 fn box_median_depth(camera: &CameraModel, depth: &DepthImage, b: &BoundingBox) -> Option<f64> {
-    let (c0, c1) = (pixel_index(b.x1, depth.width), pixel_index(b.x2 - 1e-9, depth.width));
-    let (r0, r1) = (pixel_index(b.y1, depth.height), pixel_index(b.y2 - 1e-9, depth.height));
+    let (c0, c1) = (
+        pixel_index(b.x1, depth.width),
+        pixel_index(b.x2 - 1e-9, depth.width),
+    );
+    let (r0, r1) = (
+        pixel_index(b.y1, depth.height),
+        pixel_index(b.y2 - 1e-9, depth.height),
+    );
     let mut vals = Vec::new();
     for r in r0..=r1 {
         for c in c0..=c1 {
@@ -519,7 +529,12 @@ mod tests {
         let l = left.unproject(&Pose2::default(), 320.0, 240.0, 2.0);
         assert!(l.x.abs() < 1e-9 && (l.y - 2.0).abs() < 1e-9);
         // A robot turned left by 90° with a front camera sees the same.
-        let r = cam.unproject(&Pose2::new(1.0, 0.0, std::f64::consts::FRAC_PI_2), 320.0, 240.0, 2.0);
+        let r = cam.unproject(
+            &Pose2::new(1.0, 0.0, std::f64::consts::FRAC_PI_2),
+            320.0,
+            240.0,
+            2.0,
+        );
         assert!((r.x - 1.0).abs() < 1e-9 && (r.y - 2.0).abs() < 1e-9);
     }
 
@@ -586,7 +601,11 @@ mod tests {
             let world = cam.unproject(&pose, u, v, d);
             let (u2, v2, d2) = cam.project(&pose, &world).unwrap();
             let back = cam.unproject(&pose, u2, v2, d2);
-            assert!((back - world).norm() < 0.01, "round trip off by {}", (back - world).norm());
+            assert!(
+                (back - world).norm() < 0.01,
+                "round trip off by {}",
+                (back - world).norm()
+            );
             assert!((u2 - u).abs() < 1e-6 && (v2 - v).abs() < 1e-6);
         }
     }
@@ -635,8 +654,20 @@ mod tests {
         assert_eq!((mp.u, mp.v, mp.depth), (20.0, 22.0, 4.0));
         let md = select_pixel(&cam, &img, &b, PixelSelection::BoxMedianDepth).unwrap();
         assert_eq!(md.depth, 4.0); // 20 of 24 rows are at 4.0
-        assert!(select_pixel(&cam, &img, &BoundingBox::new(50.0, 50.0, 60.0, 60.0), PixelSelection::BottomCentre).is_err());
-        let bad = DepthImage { width: 40, height: 40, data: vec![1.0; 3] };
+        assert!(
+            select_pixel(
+                &cam,
+                &img,
+                &BoundingBox::new(50.0, 50.0, 60.0, 60.0),
+                PixelSelection::BottomCentre
+            )
+            .is_err()
+        );
+        let bad = DepthImage {
+            width: 40,
+            height: 40,
+            data: vec![1.0; 3],
+        };
         assert!(select_pixel(&cam, &bad, &b, PixelSelection::BottomCentre).is_err());
     }
 
@@ -645,7 +676,10 @@ mod tests {
         for a in [-10.0, -3.2, 0.0, 3.15, 7.0, std::f64::consts::PI] {
             let w = wrap_angle(a);
             assert!(w > -std::f64::consts::PI - 1e-12 && w <= std::f64::consts::PI + 1e-12);
-            assert!(((w - a) / std::f64::consts::TAU).fract().abs() < 1e-9 || ((w - a) / std::f64::consts::TAU).fract().abs() > 1.0 - 1e-9);
+            assert!(
+                ((w - a) / std::f64::consts::TAU).fract().abs() < 1e-9
+                    || ((w - a) / std::f64::consts::TAU).fract().abs() > 1.0 - 1e-9
+            );
         }
     }
 }

@@ -503,10 +503,7 @@ impl OccupancyMap {
             let mut col = sw / 2;
             while col < cam.width {
                 let p = cam.unproject_camera(f64::from(col) + 0.5, f64::from(row) + 0.5, 1.0);
-                rays.push((
-                    row * cam.width + col,
-                    [p.x as f32, p.y as f32, p.z as f32],
-                ));
+                rays.push((row * cam.width + col, [p.x as f32, p.y as f32, p.z as f32]));
                 col += sw;
             }
             row += sh;
@@ -515,10 +512,7 @@ impl OccupancyMap {
         if self.rays.len() >= 8 {
             self.rays.remove(0);
         }
-        self.rays.push(RayTable {
-            camera: *cam,
-            rays,
-        });
+        self.rays.push(RayTable { camera: *cam, rays });
         self.rays.len() - 1
     }
 
@@ -568,10 +562,18 @@ impl OccupancyMap {
                 // Well inside (or the map is smaller than two margins: leave it).
                 return (0, size);
             }
-            let need = if low { margin - pos } else { pos - (size - margin) + 1 };
+            let need = if low {
+                margin - pos
+            } else {
+                pos - (size - margin) + 1
+            };
             let add = need.max(grow);
             if size + add <= max {
-                return if low { (add, size + add) } else { (0, size + add) };
+                return if low {
+                    (add, size + add)
+                } else {
+                    (0, size + add)
+                };
             }
             // At the size limit: recentre on the robot, keeping the size.
             (size / 2 - pos, size)
@@ -695,8 +697,12 @@ mod tests {
 
     /// Depth of a wall `dist` metres in front of a level camera (z-depth is constant).
     fn wall_view(cam: &CameraModel, dist: f32) -> DepthImage {
-        DepthImage::new(cam.width, cam.height, vec![dist; (cam.width * cam.height) as usize])
-            .unwrap()
+        DepthImage::new(
+            cam.width,
+            cam.height,
+            vec![dist; (cam.width * cam.height) as usize],
+        )
+        .unwrap()
     }
 
     #[test]
@@ -780,7 +786,10 @@ mod tests {
                 grew = true;
             }
             let (r, c) = map.world_to_cell([pose.x, pose.y]).unwrap();
-            assert!(c >= 40 && c + 40 <= map.cols(), "robot too close to the edge");
+            assert!(
+                c >= 40 && c + 40 <= map.cols(),
+                "robot too close to the edge"
+            );
             let _ = r;
         }
         assert!(grew);
@@ -795,7 +804,11 @@ mod tests {
     #[test]
     fn collision_marks_cells_ahead() {
         let mut map = OccupancyMap::new(MapConfig::default(), [0.0, 0.0]).unwrap();
-        let n = map.mark_collision(&Pose2::new(0.0, 0.0, std::f64::consts::FRAC_PI_2), (0.2, 0.3), 0.1);
+        let n = map.mark_collision(
+            &Pose2::new(0.0, 0.0, std::f64::consts::FRAC_PI_2),
+            (0.2, 0.3),
+            0.1,
+        );
         assert!(n >= 6);
         let (r, c) = map.world_to_cell([0.0, 0.25]).unwrap();
         assert!(map.collision(r, c) && map.blocked(r, c));
@@ -820,7 +833,10 @@ mod tests {
         let mut corrupt = bytes.clone();
         corrupt.truncate(bytes.len() - 5);
         assert!(OccupancyMap::from_bytes(MapConfig::default(), &corrupt).is_err());
-        let other = MapConfig { cell_size: 0.1, ..MapConfig::default() };
+        let other = MapConfig {
+            cell_size: 0.1,
+            ..MapConfig::default()
+        };
         assert!(OccupancyMap::from_bytes(other, &bytes).is_err());
     }
 
@@ -828,7 +844,11 @@ mod tests {
     fn malformed_view_changes_nothing() {
         let mut map = OccupancyMap::new(MapConfig::default(), [0.0, 0.0]).unwrap();
         let cam = CameraModel::r2r(0.0);
-        let bad = DepthImage { width: 640, height: 480, data: vec![1.0; 10] };
+        let bad = DepthImage {
+            width: 640,
+            height: 480,
+            data: vec![1.0; 10],
+        };
         assert!(map.update(&Pose2::default(), &[(cam, &bad)]).is_err());
         assert_eq!(map.count(EXPLORED), 0);
         assert!(map.update(&Pose2::new(f64::NAN, 0.0, 0.0), &[]).is_err());

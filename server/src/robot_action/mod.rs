@@ -299,7 +299,10 @@ impl RobotAction {
         let mut back = step;
         while back < len {
             let t = (len - back) / len;
-            let q = [from[0] + t * (raw[0] - from[0]), from[1] + t * (raw[1] - from[1])];
+            let q = [
+                from[0] + t * (raw[0] - from[0]),
+                from[1] + t * (raw[1] - from[1]),
+            ];
             if map.traversable_at(q) {
                 out.world = q;
                 out.pulled_back = true;
@@ -329,9 +332,10 @@ impl RobotAction {
         }
         let map = match self.map.as_mut() {
             Some(m) => m,
-            None => self
-                .map
-                .insert(OccupancyMap::new(self.config.map.clone(), [pose.x, pose.y])?),
+            None => self.map.insert(OccupancyMap::new(
+                self.config.map.clone(),
+                [pose.x, pose.y],
+            )?),
         };
         map.update(pose, views)?;
 
@@ -348,7 +352,8 @@ impl RobotAction {
                 pose,
             ) {
                 let r = &self.config.rules;
-                collision_cells = map.mark_collision(pose, r.collision_ahead, r.collision_half_width);
+                collision_cells =
+                    map.mark_collision(pose, r.collision_ahead, r.collision_half_width);
                 if let Some(t) = self.target.as_mut() {
                     t.collisions += 1;
                 }
@@ -376,8 +381,8 @@ impl RobotAction {
         };
         let plan = self.planner.plan(map, pose, target.point)?;
         let euclid = pose.distance_to(target.point);
-        let closest = !plan.reachable
-            && pose.distance_to(plan.planned_goal) <= map.cell_size() * 2.0;
+        let closest =
+            !plan.reachable && pose.distance_to(plan.planned_goal) <= map.cell_size() * 2.0;
         let decision = target.decide(
             &self.config.rules,
             &self.config.controller,

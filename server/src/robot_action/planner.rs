@@ -169,8 +169,8 @@ impl Planner {
             for c in 0..cols {
                 let d = self.fmm.distance(r, c);
                 if d.is_finite() {
-                    let e = ((r as f64 - gr as f64).powi(2) + (c as f64 - gc as f64).powi(2))
-                        .sqrt();
+                    let e =
+                        ((r as f64 - gr as f64).powi(2) + (c as f64 - gc as f64).powi(2)).sqrt();
                     if e < best.0 || (e == best.0 && d < best.1) {
                         best = (e, d, (r, c));
                     }
@@ -211,7 +211,11 @@ impl Planner {
                     }
                 }
                 // Steepest: largest drop per unit length.
-                let len = if dr != 0 && dc != 0 { std::f32::consts::SQRT_2 } else { 1.0 };
+                let len = if dr != 0 && dc != 0 {
+                    std::f32::consts::SQRT_2
+                } else {
+                    1.0
+                };
                 let slope = (value - v) / len;
                 if slope > 0.0 && best.is_none_or(|(_, s)| slope > s) {
                     best = Some(((r as usize, c as usize), slope));
@@ -239,8 +243,7 @@ impl Planner {
             .cells
             .iter()
             .find(|&&(r, c)| {
-                ((r as f64 - rc.0 as f64).powi(2) + (c as f64 - rc.1 as f64).powi(2)).sqrt()
-                    >= ring
+                ((r as f64 - rc.0 as f64).powi(2) + (c as f64 - rc.1 as f64).powi(2)).sqrt() >= ring
             })
             .or(self.cells.last())
             .copied()
@@ -356,8 +359,16 @@ mod tests {
         assert!(plan.reachable);
         // Must go around the wall end at y = 2.5 (+ dilation): ≥ 2·√(1² + 2.65²).
         let around = 2.0 * (1.0f64 + 2.65f64.powi(2)).sqrt();
-        assert!(plan.geodesic_distance > around * 0.98, "{}", plan.geodesic_distance);
-        assert!(plan.geodesic_distance < around * 1.1, "{}", plan.geodesic_distance);
+        assert!(
+            plan.geodesic_distance > around * 0.98,
+            "{}",
+            plan.geodesic_distance
+        );
+        assert!(
+            plan.geodesic_distance < around * 1.1,
+            "{}",
+            plan.geodesic_distance
+        );
         // Every path segment stays on free cells.
         for w in plan.path.windows(2) {
             assert!(line_free(&map, &p.grid, w[0], w[1]));
@@ -385,7 +396,9 @@ mod tests {
             map.set_obstacle(90, k + 60);
         }
         let mut p = Planner::new(PlannerConfig::default());
-        let plan = p.plan(&map, &Pose2::new(-1.0, -0.5, 0.0), [2.0, -1.0]).unwrap();
+        let plan = p
+            .plan(&map, &Pose2::new(-1.0, -0.5, 0.0), [2.0, -1.0])
+            .unwrap();
         assert!(!plan.reachable);
         // Nearest reachable is just outside the box's dilated wall, left of it.
         let pg = plan.planned_goal;
@@ -398,11 +411,19 @@ mod tests {
     fn goal_outside_the_map_is_unreachable_not_an_error() {
         let map = map_with_wall();
         let mut p = Planner::new(PlannerConfig::default());
-        let plan = p.plan(&map, &Pose2::new(-1.0, 0.0, 0.0), [-100.0, 0.0]).unwrap();
+        let plan = p
+            .plan(&map, &Pose2::new(-1.0, 0.0, 0.0), [-100.0, 0.0])
+            .unwrap();
         assert!(!plan.reachable);
         assert!(plan.planned_goal[0] < -4.8);
-        assert!(p.plan(&map, &Pose2::new(100.0, 0.0, 0.0), [0.0, 0.0]).is_err());
-        assert!(p.plan(&map, &Pose2::new(0.0, 0.0, 0.0), [f64::NAN, 0.0]).is_err());
+        assert!(
+            p.plan(&map, &Pose2::new(100.0, 0.0, 0.0), [0.0, 0.0])
+                .is_err()
+        );
+        assert!(
+            p.plan(&map, &Pose2::new(0.0, 0.0, 0.0), [f64::NAN, 0.0])
+                .is_err()
+        );
     }
 
     #[test]

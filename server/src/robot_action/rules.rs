@@ -209,7 +209,9 @@ pub fn recovery_commands(
     match form {
         CommandForm::Discrete => {
             // VLN-CE has no backward action: turn in place only.
-            let n = (turn.abs() / controller.turn_angle.max(1e-3)).round().max(1.0) as usize;
+            let n = (turn.abs() / controller.turn_angle.max(1e-3))
+                .round()
+                .max(1.0) as usize;
             let action = if turn >= 0.0 {
                 DiscreteAction::TurnLeft
             } else {
@@ -284,7 +286,12 @@ mod tests {
         for _ in 0..29 {
             match t.decide(&r, &c, CommandForm::Discrete, 5.0, 5.0, false, true) {
                 RuleDecision::Recover(cmd) => {
-                    assert!(matches!(cmd, Command::Discrete { action: DiscreteAction::TurnLeft }));
+                    assert!(matches!(
+                        cmd,
+                        Command::Discrete {
+                            action: DiscreteAction::TurnLeft
+                        }
+                    ));
                     recovered += 1;
                 }
                 RuleDecision::End(o) => {
@@ -318,14 +325,40 @@ mod tests {
     #[test]
     fn blocked_forward_is_a_collision() {
         let (r, c) = cfgs();
-        let fwd = Command::Discrete { action: DiscreteAction::Forward };
+        let fwd = Command::Discrete {
+            action: DiscreteAction::Forward,
+        };
         let a = Pose2::new(0.0, 0.0, 0.0);
-        assert!(TargetTracker::blocked_move(&r, &c, &fwd, &a, &Pose2::new(0.1, 0.0, 0.0)));
-        assert!(!TargetTracker::blocked_move(&r, &c, &fwd, &a, &Pose2::new(0.24, 0.0, 0.0)));
-        let turn = Command::Discrete { action: DiscreteAction::TurnLeft };
+        assert!(TargetTracker::blocked_move(
+            &r,
+            &c,
+            &fwd,
+            &a,
+            &Pose2::new(0.1, 0.0, 0.0)
+        ));
+        assert!(!TargetTracker::blocked_move(
+            &r,
+            &c,
+            &fwd,
+            &a,
+            &Pose2::new(0.24, 0.0, 0.0)
+        ));
+        let turn = Command::Discrete {
+            action: DiscreteAction::TurnLeft,
+        };
         assert!(!TargetTracker::blocked_move(&r, &c, &turn, &a, &a));
-        let vel = Command::Velocity { linear: 0.4, angular: 0.0, valid_for: 0.5 };
-        assert!(TargetTracker::blocked_move(&r, &c, &vel, &a, &Pose2::new(0.05, 0.0, 0.0)));
+        let vel = Command::Velocity {
+            linear: 0.4,
+            angular: 0.0,
+            valid_for: 0.5,
+        };
+        assert!(TargetTracker::blocked_move(
+            &r,
+            &c,
+            &vel,
+            &a,
+            &Pose2::new(0.05, 0.0, 0.0)
+        ));
     }
 
     #[test]
@@ -335,7 +368,9 @@ mod tests {
         let back: f64 = cmds
             .iter()
             .map(|c| match c {
-                Command::Velocity { linear, valid_for, .. } => linear * valid_for,
+                Command::Velocity {
+                    linear, valid_for, ..
+                } => linear * valid_for,
                 _ => 0.0,
             })
             .sum();
@@ -343,7 +378,9 @@ mod tests {
         let turned: f64 = cmds
             .iter()
             .map(|c| match c {
-                Command::Velocity { angular, valid_for, .. } => angular * valid_for,
+                Command::Velocity {
+                    angular, valid_for, ..
+                } => angular * valid_for,
                 _ => 0.0,
             })
             .sum();
