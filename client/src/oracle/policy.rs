@@ -1,0 +1,442 @@
+//! The oracle's answers from ground truth: which direction the route goes, which floor
+//! point of the chosen view lies on the route a few metres ahead, when to stop.
+
+use std::collections::HashMap;
+use std::f64::consts::{FRAC_PI_2, PI};
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::sim::geodesic::{DistanceField, resample};
+use crate::sim::render::Renderer;
+use crate::sim::scene::{FLOOR_ID, ObjectKind, Scene};
+use crate::sim::{CameraSpec, Episode, Point2, Pose, Rig, wrap_angle};
+
+/// Where the oracle aims and when it stops.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    /// Language Action says stop within this geodesic distance of the goal, metres.
+    pub stop_radius_m: f64,
+    /// The Language Action direction points at the route this far ahead, metres.
+    pub direction_lookahead_m: f64,
+    /// The Vision Action target is the route point about this far ahead, metres of route.
+    pub target_ahead_m: f64,
+    /// Targets farther than this from the camera are not used (the server trusts depth to
+    /// 5 m), metres.
+    pub max_target_m: f64,
+    /// Farther than this from the route counts as off route, metres.
+    pub off_route_m: f64,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self {
+            stop_radius_m: 1.0,
+            direction_lookahead_m: 2.0,
+            target_ahead_m: 3.0,
+            max_target_m: 4.5,
+            off_route_m: 1.5,
+        }
+    }
+}
+
+/// What the oracle knows about one of the service's episodes.
+#[derive(Debug, Clone)]
+pub struct OracleEpisode {
+    pub scene: Arc<Scene>,
+    pub goal: Point2,
+    /// Dense reference path (e.g. every 0.25 m), start to goal.
+    pub reference_path: Vec<Point2>,
+    /// The robot's current pose; the harness updates it with every pose it sends.
+    pub pose: Pose,
+    pub rig: Rig,
+    /// Seeds this episode's noise (stable across runs, unlike the service's episode id).
+    pub noise_key: u64,
+    /// World headings of the views of the current decision when they are not the pose's
+    /// yaw plus the standard offsets (look-around rigs); a `Headings:` prompt line wins.
+    pub view_headings: HashMap<String, f64>,
+    pub(crate) field: Arc<DistanceField>,
+    /// Arc length at each reference point.
+    pub(crate) arc: Vec<f64>,
+}
+
+impl OracleEpisode {
+    /// None when the goal has no navigable cell nearby.
+    pub fn new(scene: Arc<Scene>, goal: Point2, reference_path: Vec<Point2>, pose: Pose, rig: Rig, noise_key: u64) -> Option<OracleEpisode> {
+        let field = Arc::new(DistanceField::from_goal(&scene.grid, goal)?);
+        let mut arc = Vec::with_capacity(reference_path.len());
+        let mut acc = 0.0;
+        for (k, p) in reference_path.iter().enumerate() {
+            if k > 0 {
+                acc += reference_path[k - 1].distance(*p);
+            }
+            arc.push(acc);
+        }
+        Some(OracleEpisode {
+            scene,
+            goal,
+            reference_path,
+            pose,
+            rig,
+            noise_key,
+            view_headings: HashMap::new(),
+            field,
+            arc,
+        })
+    }
+
+    /// From a generated episode, at its start pose.
+    pub fn from_episode(scene: Arc<Scene>, episode: &Episode, rig: Rig, noise_key: u64) -> Option<OracleEpisode> {
+        OracleEpisode::new(scene, episode.goal, episode.reference_path.clone(), episode.start, rig, noise_key)
+    }
+
+    pub fn geodesic_to_goal(&self) -> f64 {
+        self.field.distance(self.pose.position())
+    }
+
+    /// The closest reference point to the robot: (index, distance).
+    fn closest(&self) -> (usize, f64) {
+        let p = self.pose.position();
+        self.reference_path
+            .iter()
+            .enumerate()
+            .map(|(k, q)| (k, q.distance(p)))
+            .min_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
+            .unwrap_or((0, f64::INFINITY))
+    }
+
+    fn distance_to_route(&self, p: Point2) -> f64 {
+        self.reference_path
+            .iter()
+            .map(|q| q.distance(p))
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// The route ahead of the robot, dense: the rest of the reference path when on it,
+    /// else the shortest path from the robot to the goal.
+    fn route_ahead(&self, cfg: &PolicyConfig) -> Vec<Point2> {
+        let (k, d) = self.closest();
+        if d <= cfg.off_route_m {
+            return self.reference_path.get(k..).map(<[Point2]>::to_vec).unwrap_or_default();
+        }
+        match self.field.descend(self.pose.position()) {
+            Some(cells) => {
+                let mut pts = cells;
+                pts.push(self.goal);
+                resample(&pts, 0.25)
+            }
+            None => self.reference_path.get(k..).map(<[Point2]>::to_vec).unwrap_or_default(),
+        }
+    }
+
+    /// Fraction of the route done, for the progress text.
+    fn progress(&self) -> f64 {
+        let (k, _) = self.closest();
+        let total = self.arc.last().copied().unwrap_or(0.0);
+        if total <= 0.0 {
+            return 1.0;
+        }
+        (self.arc.get(k).copied().unwrap_or(0.0) / total).clamp(0.0, 1.0)
+    }
+
+    /// The world heading of a direction: a prompt heading, a harness heading, or the pose's
+    /// yaw plus the rig's (or the standard) offset.
+    pub fn heading_of(&self, name: &str, prompt_headings: &[(String, f64)]) -> Option<f64> {
+        if let Some((_, h)) = prompt_headings.iter().find(|(n, _)| n == name) {
+            return Some(*h);
+        }
+        if let Some(h) = self.view_headings.get(name) {
+            return Some(*h);
+        }
+        let offset = self
+            .rig
+            .view(name)
+            .map(|v| v.yaw_offset_rad)
+            .or_else(|| standard_offset(name))?;
+        Some(self.pose.yaw + offset)
+    }
+
+    /// The camera that took the view `name`, pointed at `heading`.
+    fn camera_for(&self, name: &str, heading: f64) -> CameraSpec {
+        let mut cam = self
+            .rig
+            .view(name)
+            .or_else(|| self.rig.views.first())
+            .cloned()
+            .unwrap_or_else(|| CameraSpec::new(name, 0.0));
+        cam.yaw_offset_rad = heading - self.pose.yaw;
+        cam
+    }
+}
+
+/// front 0, left +π/2, right −π/2, back π.
+pub fn standard_offset(name: &str) -> Option<f64> {
+    match name {
+        "front" => Some(0.0),
+        "left" => Some(FRAC_PI_2),
+        "right" => Some(-FRAC_PI_2),
+        "back" => Some(PI),
+        _ => None,
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum LanguageAction {
+    Navigate(String),
+    Backtrack(u32),
+    Stop,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct LanguageAnswer {
+    pub action: LanguageAction,
+    pub progress: String,
+    pub reasoning: String,
+}
+
+impl LanguageAnswer {
+    pub fn to_json(&self) -> serde_json::Value {
+        let mut v = serde_json::json!({
+            "progress": self.progress,
+            "reasoning": self.reasoning,
+        });
+        match &self.action {
+            LanguageAction::Navigate(d) => {
+                v["action"] = "navigate".into();
+                v["direction"] = d.clone().into();
+            }
+            LanguageAction::Backtrack(id) => {
+                v["action"] = "backtrack".into();
+                v["waypoint_id"] = (*id).into();
+            }
+            LanguageAction::Stop => v["action"] = "stop".into(),
+        }
+        v
+    }
+}
+
+/// The noise-free Language Action answer.
+pub fn language_action(
+    ep: &OracleEpisode,
+    cfg: &PolicyConfig,
+    directions: &[String],
+    waypoints: &[(u32, Point2)],
+    prompt_headings: &[(String, f64)],
+) -> LanguageAnswer {
+    let pos = ep.pose.position();
+    let g = ep.geodesic_to_goal();
+    let pct = (ep.progress() * 100.0).round();
+    let progress = format!("About {pct}% of the route is done; the goal is {g:.1} m away.");
+    if g <= cfg.stop_radius_m {
+        return LanguageAnswer {
+            action: LanguageAction::Stop,
+            progress: "The goal is reached.".to_string(),
+            reasoning: "The goal object is right here.".to_string(),
+        };
+    }
+    let (_, off) = ep.closest();
+    if off > cfg.off_route_m {
+        let best = waypoints
+            .iter()
+            .map(|&(id, p)| (id, p, ep.distance_to_route(p)))
+            .filter(|&(_, p, _)| p.distance(pos) > 1.0)
+            .min_by(|a, b| a.2.total_cmp(&b.2));
+        if let Some((id, _, d)) = best
+            && d <= 1.0_f64.min(off - 0.5)
+        {
+            return LanguageAnswer {
+                action: LanguageAction::Backtrack(id),
+                progress,
+                reasoning: format!("I went the wrong way; waypoint W{id} is back on the route."),
+            };
+        }
+    }
+    let route = ep.route_ahead(cfg);
+    let ahead = point_along(&route, cfg.direction_lookahead_m).unwrap_or(ep.goal);
+    let bearing = (ahead.y - pos.y).atan2(ahead.x - pos.x);
+    let best = directions
+        .iter()
+        .filter_map(|d| Some((d, ep.heading_of(d, prompt_headings)?)))
+        .min_by(|a, b| {
+            wrap_angle(a.1 - bearing)
+                .abs()
+                .total_cmp(&wrap_angle(b.1 - bearing).abs())
+        });
+    match best {
+        Some((d, _)) => LanguageAnswer {
+            action: LanguageAction::Navigate(d.clone()),
+            progress,
+            reasoning: format!("The route continues to the {d}."),
+        },
+        None => LanguageAnswer {
+            action: LanguageAction::Stop,
+            progress,
+            reasoning: "No direction I know was offered.".to_string(),
+        },
+    }
+}
+
+/// The point `dist` metres along a polyline (its last point when shorter).
+fn point_along(pts: &[Point2], dist: f64) -> Option<Point2> {
+    let mut acc = 0.0;
+    for w in pts.windows(2) {
+        let len = w[0].distance(w[1]);
+        if acc + len >= dist && len > 0.0 {
+            let t = (dist - acc) / len;
+            return Some(Point2::new(w[0].x + (w[1].x - w[0].x) * t, w[0].y + (w[1].y - w[0].y) * t));
+        }
+        acc += len;
+    }
+    pts.last().copied()
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct VisionAnswer {
+    /// Normalised 0–1000 `[x1, y1, x2, y2]`.
+    pub bbox_norm: [f64; 4],
+    pub description: String,
+    pub stop: bool,
+    /// The floor point aimed at (world frame) and its pixel in the view (view pixels).
+    pub target: Point2,
+    pub pixel: (f64, f64),
+}
+
+impl VisionAnswer {
+    pub fn to_json(&self) -> serde_json::Value {
+        let b = self.bbox_norm.map(|v| v.round().clamp(0.0, 1000.0) as i64);
+        serde_json::json!({
+            "bbox_2d": b,
+            "description": self.description,
+            "decision": if self.stop { "STOP" } else { "NAVIGATE" },
+        })
+    }
+}
+
+const BOX_HALF_WIDTH_PX: f64 = 30.0;
+const BOX_HEIGHT_PX: f64 = 40.0;
+
+/// The noise-free Vision Action answer for the view `direction`.
+pub fn vision_action(ep: &OracleEpisode, cfg: &PolicyConfig, direction: &str, prompt_heading: Option<f64>) -> VisionAnswer {
+    let heading = prompt_heading
+        .or_else(|| ep.heading_of(direction, &[]))
+        .unwrap_or(ep.pose.yaw);
+    let cam = ep.camera_for(direction, heading);
+    let mut renderer = Renderer::new();
+    let pose = ep.pose;
+    let mut visible = |p: Point2| -> Option<(f64, f64)> {
+        let (u, v, z) = cam.project(pose, p, 0.0)?;
+        let (w, h) = (cam.width as f64, cam.height as f64);
+        if !(u >= 2.0 && u <= w - 3.0 && v >= 2.0 && v <= h - 3.0) || z < 0.5 || z > cfg.max_target_m {
+            return None;
+        }
+        let (ur, vr) = (u.round(), v.round());
+        let hit = renderer.cast_pixel(&ep.scene, pose, &cam, ur, vr);
+        (hit.object_id == FLOOR_ID && (hit.depth - z).abs() < 0.15).then_some((u, v))
+    };
+
+    let g = ep.geodesic_to_goal();
+    let mut chosen: Option<(Point2, (f64, f64), bool)> = None;
+    if g <= cfg.target_ahead_m + 1.0
+        && let Some(px) = visible(ep.goal)
+    {
+        chosen = Some((ep.goal, px, true));
+    }
+    if chosen.is_none() {
+        let route = ep.route_ahead(cfg);
+        let mut acc = 0.0;
+        let mut best: Option<(Point2, (f64, f64), f64)> = None;
+        for (k, &p) in route.iter().enumerate() {
+            if k > 0 {
+                acc += route[k - 1].distance(p);
+            }
+            if acc > cfg.target_ahead_m + 1.0 {
+                break;
+            }
+            if let Some(px) = visible(p) {
+                // Prefer the point nearest to the target distance ahead.
+                let score = (acc - cfg.target_ahead_m).abs();
+                if best.is_none_or(|b| score < b.2) {
+                    best = Some((p, px, score));
+                }
+            }
+        }
+        chosen = best.map(|(p, px, _)| (p, px, false));
+    }
+    if chosen.is_none() {
+        // The route is not in this view: aim at open floor straight ahead.
+        let (s, c) = heading.sin_cos();
+        let mut far = None;
+        let mut d = 1.3;
+        while d <= 3.0 {
+            let p = Point2::new(pose.x + c * d, pose.y + s * d);
+            if !ep.scene.grid.is_navigable(p) {
+                break;
+            }
+            if let Some(px) = visible(p) {
+                far = Some((p, px, false));
+            }
+            d += 0.1;
+        }
+        chosen = far;
+    }
+    let (target, (u, v), stop) = chosen.unwrap_or_else(|| {
+        // Nothing visible at all: the bottom centre of the image.
+        let (w, h) = (cam.width as f64, cam.height as f64);
+        (pose.position(), (w / 2.0, h - 1.0), false)
+    });
+    let (w, h) = (cam.width as f64, cam.height as f64);
+    let x1 = (u - BOX_HALF_WIDTH_PX).max(0.0);
+    let x2 = (u + BOX_HALF_WIDTH_PX).min(w);
+    // Keep the box symmetric about u so its bottom-centre stays on the target pixel.
+    let half = (u - x1).min(x2 - u);
+    let bbox = [
+        (u - half) / w * 1000.0,
+        (v - BOX_HEIGHT_PX).max(0.0) / h * 1000.0,
+        (u + half) / w * 1000.0,
+        v / h * 1000.0,
+    ];
+    let description = describe(ep, &cam, pose, (u, v), &mut renderer, stop);
+    VisionAnswer {
+        bbox_norm: bbox,
+        description,
+        stop,
+        target,
+        pixel: (u, v),
+    }
+}
+
+/// Names what stands around the target pixel, from the renderer's object ids.
+fn describe(ep: &OracleEpisode, cam: &CameraSpec, pose: Pose, (u, v): (f64, f64), renderer: &mut Renderer, stop: bool) -> String {
+    let mut counts: HashMap<u32, usize> = HashMap::new();
+    let mut du = -90.0;
+    while du <= 90.0 {
+        let mut dv = -120.0;
+        while dv <= 0.0 {
+            let (pu, pv) = (u + du, v + dv);
+            if pu >= 0.0 && pv >= 0.0 && pu < cam.width as f64 && pv < cam.height as f64 {
+                let id = renderer.cast_pixel(&ep.scene, pose, cam, pu, pv).object_id;
+                *counts.entry(id).or_default() += 1;
+            }
+            dv += 15.0;
+        }
+        du += 15.0;
+    }
+    let mut best: Option<(&str, String, usize)> = None;
+    for (id, n) in counts {
+        let Some(o) = ep.scene.object(id) else { continue };
+        let kind = match o.kind {
+            ObjectKind::Furniture => "beside",
+            ObjectKind::DoorFrame => "through",
+            ObjectKind::Wall => continue,
+        };
+        if best.as_ref().is_none_or(|b| n > b.2) {
+            best = Some((kind, o.label(), n));
+        }
+    }
+    let what = match best {
+        Some(("through", label, _)) => format!("the floor by the {label}"),
+        Some((_, label, _)) => format!("the floor beside the {label}"),
+        None => "the open floor ahead".to_string(),
+    };
+    if stop { format!("{what}, where the goal is") } else { what }
+}

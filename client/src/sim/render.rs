@@ -1,0 +1,529 @@
+//! RGB-D + object-id rendering by casting one 2-D ray per image column.
+//!
+//! Pinhole model (the server's unprojection convention): `fx = fy = (w/2)/tan(hfov/2)`,
+//! `cx = w/2`, `cy = h/2`, and pixel `(u, v)` (integer indices) looks along the camera-frame
+//! ray `((u − cx)/fx, (v − cy)/fy, 1)`. Depth is z-depth in metres (distance along the
+//! optical axis), 0 where nothing is within `max_depth_m`.
+//!
+//! Without pitch, every pixel of a column sees along the same vertical plane, so the column's
+//! 2-D ray is intersected with every prism once and each row picks the first prism whose
+//! height range it crosses (side, top or bottom face), else the floor or the ceiling. With
+//! pitch the horizontal direction varies along the column, so each pixel casts its own ray
+//! (slower; the default rig has no pitch).
+
+use super::geometry::Prism;
+use super::scene::{CEILING_ID, FLOOR_ID, NO_HIT_ID, Scene};
+use super::{Point2, Pose};
+use serde::{Deserialize, Serialize};
+
+/// One camera of a rig.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraSpec {
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    pub hfov_rad: f64,
+    /// Optical centre height above the floor, metres.
+    pub mount_height_m: f64,
+    /// View yaw relative to the robot heading, radians CCW.
+    pub yaw_offset_rad: f64,
+    /// Downward tilt of the optical axis, radians (positive looks down).
+    pub pitch_rad: f64,
+    /// Depth beyond this is reported as 0 (no return).
+    pub max_depth_m: f64,
+}
+
+impl CameraSpec {
+    /// A 640×480, 90° camera 0.88 m high looking `yaw_offset_rad` from the heading.
+    pub fn new(name: &str, yaw_offset_rad: f64) -> CameraSpec {
+        CameraSpec {
+            name: name.to_string(),
+            width: 640,
+            height: 480,
+            hfov_rad: std::f64::consts::FRAC_PI_2,
+            mount_height_m: 0.88,
+            yaw_offset_rad,
+            pitch_rad: 0.0,
+            max_depth_m: 10.0,
+        }
+    }
+
+    /// `(fx, fy, cx, cy)` in pixels.
+    pub fn intrinsics(&self) -> (f64, f64, f64, f64) {
+        let fx = (self.width as f64 / 2.0) / (self.hfov_rad / 2.0).tan();
+        (fx, fx, self.width as f64 / 2.0, self.height as f64 / 2.0)
+    }
+
+    /// The world heading of the optical axis for a robot pose.
+    pub fn heading(&self, pose: Pose) -> f64 {
+        pose.yaw + self.yaw_offset_rad
+    }
+
+    /// Projects a world point (metres, z up) into pixel coordinates `(u, v)` and its z-depth.
+    /// None when behind the camera.
+    pub fn project(&self, pose: Pose, p: Point2, z: f64) -> Option<(f64, f64, f64)> {
+        let (fx, fy, cx, cy) = self.intrinsics();
+        let th = self.heading(pose);
+        let (s, c) = th.sin_cos();
+        let dx = p.x - pose.x;
+        let dy = p.y - pose.y;
+        let fwd = dx * c + dy * s;
+        let right = dx * s - dy * c;
+        let down = self.mount_height_m - z;
+        let (sp, cp) = self.pitch_rad.sin_cos();
+        // Camera frame: z forward (tilted down by pitch), y down.
+        let zc = fwd * cp + down * sp;
+        let yc = -fwd * sp + down * cp;
+        if zc <= 1e-9 {
+            return None;
+        }
+        Some((cx + fx * right / zc, cy + fy * yc / zc, zc))
+    }
+
+    /// Unprojects pixel `(u, v)` with z-depth `depth` into the world: `(x, y, z)`.
+    pub fn unproject(&self, pose: Pose, u: f64, v: f64, depth: f64) -> (f64, f64, f64) {
+        let (fx, fy, cx, cy) = self.intrinsics();
+        let xc = (u - cx) / fx * depth;
+        let yc = (v - cy) / fy * depth;
+        let zc = depth;
+        let (sp, cp) = self.pitch_rad.sin_cos();
+        let fwd = zc * cp - yc * sp;
+        let down = zc * sp + yc * cp;
+        let th = self.heading(pose);
+        let (s, c) = th.sin_cos();
+        (
+            pose.x + fwd * c + xc * s,
+            pose.y + fwd * s - xc * c,
+            self.mount_height_m - down,
+        )
+    }
+}
+
+/// The cameras a robot carries.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Rig {
+    pub views: Vec<CameraSpec>,
+}
+
+impl Rig {
+    /// Four cameras 90° apart: front, left, right, back (the method's default observation).
+    pub fn four_views() -> Rig {
+        use std::f64::consts::{FRAC_PI_2, PI};
+        Rig {
+            views: vec![
+                CameraSpec::new("front", 0.0),
+                CameraSpec::new("left", FRAC_PI_2),
+                CameraSpec::new("right", -FRAC_PI_2),
+                CameraSpec::new("back", PI),
+            ],
+        }
+    }
+
+    /// One forward camera (the standard R2R-CE agent).
+    pub fn front_only() -> Rig {
+        Rig {
+            views: vec![CameraSpec::new("front", 0.0)],
+        }
+    }
+
+    pub fn view(&self, name: &str) -> Option<&CameraSpec> {
+        self.views.iter().find(|v| v.name == name)
+    }
+}
+
+/// A rendered view: row-major rgb8, float32 z-depth metres (0 = no return), object ids.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+    pub depth: Vec<f32>,
+    pub ids: Vec<u32>,
+}
+
+impl Frame {
+    pub fn new(width: u32, height: u32) -> Frame {
+        let n = width as usize * height as usize;
+        Frame {
+            width,
+            height,
+            rgb: vec![0; n * 3],
+            depth: vec![0.0; n],
+            ids: vec![NO_HIT_ID; n],
+        }
+    }
+
+    pub fn depth_at(&self, u: u32, v: u32) -> Option<f32> {
+        if u >= self.width || v >= self.height {
+            return None;
+        }
+        self.depth.get((v * self.width + u) as usize).copied()
+    }
+
+    pub fn id_at(&self, u: u32, v: u32) -> Option<u32> {
+        if u >= self.width || v >= self.height {
+            return None;
+        }
+        self.ids.get((v * self.width + u) as usize).copied()
+    }
+
+    /// Little-endian float32 bytes of the depth (the server's DEPTH_F32 encoding).
+    pub fn depth_le_bytes(&self) -> Vec<u8> {
+        self.depth.iter().flat_map(|d| d.to_le_bytes()).collect()
+    }
+}
+
+/// One prism crossed by a column's 2-D ray.
+#[derive(Debug, Clone, Copy)]
+struct ColumnHit {
+    s_in: f64,
+    s_out: f64,
+    z0: f64,
+    z1: f64,
+    normal: Point2,
+    prism: usize,
+}
+
+/// What a single camera ray sees.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RayHit {
+    /// z-depth in metres (not clipped to the range).
+    pub depth: f64,
+    pub object_id: u32,
+    /// Shading factor in (0, 1].
+    pub shade: f64,
+    pub color: [u8; 3],
+}
+
+/// Reusable buffers for rendering.
+#[derive(Debug, Default)]
+pub struct Renderer {
+    hits: Vec<ColumnHit>,
+}
+
+impl Renderer {
+    pub fn new() -> Renderer {
+        Renderer::default()
+    }
+
+    /// Renders `camera` on a robot at `pose` into `frame` (resized as needed).
+    pub fn render_into(&mut self, scene: &Scene, pose: Pose, camera: &CameraSpec, frame: &mut Frame) {
+        if frame.width != camera.width || frame.height != camera.height {
+            *frame = Frame::new(camera.width, camera.height);
+        }
+        let (fx, fy, cx, cy) = camera.intrinsics();
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        let th = camera.heading(pose);
+        let f = Point2::new(th.cos(), th.sin());
+        let r = Point2::new(th.sin(), -th.cos());
+        let o = pose.position();
+        let hc = camera.mount_height_m;
+        let (sp, cp) = camera.pitch_rad.sin_cos();
+        let max_d = camera.max_depth_m;
+        for u in 0..w {
+            let a = (u as f64 - cx) / fx;
+            if camera.pitch_rad == 0.0 {
+                let d = Point2::new(f.x + a * r.x, f.y + a * r.y);
+                self.cast_column(scene, o, d);
+                for v in 0..h {
+                    let b = (v as f64 - cy) / fy;
+                    let hit = self.shade_row(scene, o, d, hc, b);
+                    write_pixel(frame, u + v * w, &hit, hit.depth, max_d);
+                }
+            } else {
+                for v in 0..h {
+                    let b = (v as f64 - cy) / fy;
+                    // Horizontal component of the tilted ray, as an untilted ray a', b'.
+                    let k = cp - b * sp;
+                    let hit = if k > 1e-6 {
+                        let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
+                        self.cast_column(scene, o, d);
+                        let mut hit = self.shade_row(scene, o, d, hc, (sp + b * cp) / k);
+                        hit.depth /= k;
+                        hit
+                    } else {
+                        vertical_hit(scene, hc, sp + b * cp)
+                    };
+                    write_pixel(frame, u + v * w, &hit, hit.depth, max_d);
+                }
+            }
+        }
+    }
+
+    /// Renders a fresh frame.
+    pub fn render(&mut self, scene: &Scene, pose: Pose, camera: &CameraSpec) -> Frame {
+        let mut frame = Frame::new(camera.width, camera.height);
+        self.render_into(scene, pose, camera, &mut frame);
+        frame
+    }
+
+    /// Casts the single ray of pixel `(u, v)` (fractional pixels allowed).
+    pub fn cast_pixel(&mut self, scene: &Scene, pose: Pose, camera: &CameraSpec, u: f64, v: f64) -> RayHit {
+        let (fx, fy, cx, cy) = camera.intrinsics();
+        let th = camera.heading(pose);
+        let f = Point2::new(th.cos(), th.sin());
+        let r = Point2::new(th.sin(), -th.cos());
+        let a = (u - cx) / fx;
+        let b = (v - cy) / fy;
+        let (sp, cp) = camera.pitch_rad.sin_cos();
+        let k = cp - b * sp;
+        if k <= 1e-6 {
+            return vertical_hit(scene, camera.mount_height_m, sp + b * cp);
+        }
+        let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
+        self.cast_column(scene, pose.position(), d);
+        let mut hit = self.shade_row(scene, pose.position(), d, camera.mount_height_m, (sp + b * cp) / k);
+        hit.depth /= k;
+        hit
+    }
+
+    fn cast_column(&mut self, scene: &Scene, o: Point2, d: Point2) {
+        self.hits.clear();
+        for (i, p) in scene.prisms.iter().enumerate() {
+            if let Some((s_in, s_out, normal)) = p.shape.ray_interval(o, d) {
+                self.hits.push(ColumnHit {
+                    s_in,
+                    s_out,
+                    z0: p.z0,
+                    z1: p.z1,
+                    normal,
+                    prism: i,
+                });
+            }
+        }
+        self.hits.sort_unstable_by(|a, b| a.s_in.total_cmp(&b.s_in));
+    }
+
+    /// The first surface seen by the row with slope `b` (z(s) = hc − s·b).
+    fn shade_row(&self, scene: &Scene, o: Point2, d: Point2, hc: f64, b: f64) -> RayHit {
+        let mut best = vertical_hit_raw(scene, hc, b);
+        let mut best_face: Option<(usize, Option<Point2>)> = None;
+        for hit in &self.hits {
+            if hit.s_in >= best.0 {
+                break;
+            }
+            // Interval of s where the ray's height lies within [z0, z1].
+            let (lo, hi) = if b.abs() < 1e-12 {
+                if hc >= hit.z0 && hc <= hit.z1 {
+                    (f64::NEG_INFINITY, f64::INFINITY)
+                } else {
+                    continue;
+                }
+            } else {
+                let sa = (hc - hit.z1) / b;
+                let sb = (hc - hit.z0) / b;
+                (sa.min(sb), sa.max(sb))
+            };
+            let start = hit.s_in.max(lo).max(0.0);
+            let end = hit.s_out.min(hi);
+            if start <= end && start < best.0 {
+                let side = start <= hit.s_in + 1e-9 && hit.s_in >= 0.0;
+                best = (start, 0);
+                best_face = Some((hit.prism, side.then_some(hit.normal)));
+            }
+        }
+        let s = best.0;
+        match best_face {
+            Some((pi, normal)) => {
+                let prism: Option<&Prism> = scene.prisms.get(pi);
+                let (color, id) = prism.map(|p| (p.color, p.object_id)).unwrap_or(([128; 3], NO_HIT_ID));
+                let shade = match normal {
+                    Some(n) => {
+                        let len = d.x.hypot(d.y).max(1e-12);
+                        let facing = ((n.x * d.x + n.y * d.y) / len).abs();
+                        0.45 + 0.55 * facing
+                    }
+                    None => 0.95,
+                };
+                RayHit {
+                    depth: s,
+                    object_id: id,
+                    shade: shade / (1.0 + 0.03 * s),
+                    color,
+                }
+            }
+            None => {
+                if best.1 == FLOOR_ID {
+                    let p = Point2::new(o.x + s * d.x, o.y + s * d.y);
+                    let color = scene
+                        .grid
+                        .room_at(p)
+                        .and_then(|r| scene.rooms.get(r))
+                        .map(|r| r.floor_color)
+                        .unwrap_or([150, 140, 130]);
+                    // Tiles every 0.5 m give the floor some texture.
+                    let tile = ((p.x * 2.0).floor() as i64 + (p.y * 2.0).floor() as i64) & 1;
+                    let shade = if tile == 0 { 0.92 } else { 1.0 };
+                    RayHit {
+                        depth: s,
+                        object_id: FLOOR_ID,
+                        shade: shade / (1.0 + 0.03 * s),
+                        color,
+                    }
+                } else {
+                    RayHit {
+                        depth: s,
+                        object_id: best.1,
+                        shade: 1.0 / (1.0 + 0.02 * s),
+                        color: [225, 225, 228],
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Floor (b > 0) or ceiling (b < 0) parameter and id.
+fn vertical_hit_raw(scene: &Scene, hc: f64, b: f64) -> (f64, u32) {
+    if b > 1e-12 {
+        (hc / b, FLOOR_ID)
+    } else if b < -1e-12 {
+        ((hc - scene.wall_height()) / b, CEILING_ID)
+    } else {
+        (f64::INFINITY, NO_HIT_ID)
+    }
+}
+
+fn vertical_hit(scene: &Scene, hc: f64, b: f64) -> RayHit {
+    let (s, id) = vertical_hit_raw(scene, hc, b);
+    RayHit {
+        depth: s,
+        object_id: id,
+        shade: 0.8,
+        color: [200, 200, 200],
+    }
+}
+
+fn write_pixel(frame: &mut Frame, idx: usize, hit: &RayHit, depth: f64, max_d: f64) {
+    let in_range = depth.is_finite() && depth <= max_d;
+    if let Some(d) = frame.depth.get_mut(idx) {
+        *d = if in_range { depth as f32 } else { 0.0 };
+    }
+    if let Some(id) = frame.ids.get_mut(idx) {
+        *id = if in_range { hit.object_id } else { NO_HIT_ID };
+    }
+    if let Some(px) = frame.rgb.get_mut(idx * 3..idx * 3 + 3) {
+        for (c, &base) in px.iter_mut().zip(hit.color.iter()) {
+            *c = (base as f64 * hit.shade).clamp(0.0, 255.0) as u8;
+        }
+    }
+}
+
+/// Renders every view of `rig` for a robot at `pose`.
+pub fn render_rig(scene: &Scene, pose: Pose, rig: &Rig) -> Vec<(String, Frame)> {
+    let mut renderer = Renderer::new();
+    rig.views
+        .iter()
+        .map(|cam| (cam.name.clone(), renderer.render(scene, pose, cam)))
+        .collect()
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use crate::sim::scene::{ScenePlan, SceneConfig};
+
+    fn room() -> Scene {
+        ScenePlan::empty_room("office", 8.0, 6.0).build(0, &SceneConfig::default())
+    }
+
+    #[test]
+    fn depth_on_the_optical_axis_is_the_distance_to_the_wall() {
+        let scene = room();
+        let cam = CameraSpec::new("front", 0.0);
+        // Wall centre line at x = 8, inner face at 7.95.
+        let pose = Pose::new(2.0, 3.0, 0.0);
+        let frame = Renderer::new().render(&scene, pose, &cam);
+        let d = frame.depth_at(320, 240).unwrap();
+        assert!((d as f64 - 5.95).abs() < 1e-4, "depth {d}");
+        // z-depth is constant across a wall facing the camera squarely.
+        let d2 = frame.depth_at(100, 200).unwrap();
+        assert!((d2 as f64 - 5.95).abs() < 1e-4, "depth {d2}");
+        // Looking left (+y), the wall at y = 6 is 2.95 away.
+        let left = CameraSpec::new("left", std::f64::consts::FRAC_PI_2);
+        let f = Renderer::new().render(&scene, pose, &left);
+        assert!((f.depth_at(320, 240).unwrap() as f64 - 2.95).abs() < 1e-4);
+    }
+
+    #[test]
+    fn unprojected_pixels_land_on_the_surface_they_show() {
+        let scene = room();
+        let cam = CameraSpec::new("front", 0.3);
+        let pose = Pose::new(3.0, 2.0, 0.4);
+        let frame = Renderer::new().render(&scene, pose, &cam);
+        let mut floor = 0;
+        let mut wall = 0;
+        for &(u, v) in &[(10u32, 10u32), (600, 50), (320, 470), (50, 400), (630, 300), (320, 100)] {
+            let d = frame.depth_at(u, v).unwrap() as f64;
+            let id = frame.id_at(u, v).unwrap();
+            assert!(d > 0.0);
+            let (x, y, z) = cam.unproject(pose, u as f64, v as f64, d);
+            if id == FLOOR_ID {
+                floor += 1;
+                assert!(z.abs() < 1e-6, "floor pixel ({u},{v}) at z {z}");
+            } else if id == CEILING_ID {
+                assert!((z - 2.5).abs() < 1e-6);
+            } else {
+                wall += 1;
+                // On an inner wall face.
+                let on_face = (x - 0.05).abs() < 1e-6
+                    || (x - 7.95).abs() < 1e-6
+                    || (y - 0.05).abs() < 1e-6
+                    || (y - 5.95).abs() < 1e-6;
+                assert!(on_face, "pixel ({u},{v}) unprojects to ({x},{y},{z})");
+            }
+            // Projecting back gives the same pixel.
+            let (pu, pv, pd) = cam.project(pose, Point2::new(x, y), z).unwrap();
+            assert!((pu - u as f64).abs() < 1e-6 && (pv - v as f64).abs() < 1e-6);
+            assert!((pd - d).abs() < 1e-5);
+        }
+        assert!(floor >= 1 && wall >= 1);
+    }
+
+    #[test]
+    fn pitched_camera_sees_the_floor_where_it_projects() {
+        let scene = room();
+        let mut cam = CameraSpec::new("front", 0.0);
+        cam.pitch_rad = 0.3;
+        let pose = Pose::new(2.0, 3.0, 0.0);
+        let frame = Renderer::new().render(&scene, pose, &cam);
+        let (u, v, z) = cam.project(pose, Point2::new(4.0, 3.5), 0.0).unwrap();
+        let (ui, vi) = (u.round() as u32, v.round() as u32);
+        assert_eq!(frame.id_at(ui, vi), Some(FLOOR_ID));
+        let d = frame.depth_at(ui, vi).unwrap() as f64;
+        let (x, y, zz) = cam.unproject(pose, ui as f64, vi as f64, d);
+        assert!(zz.abs() < 1e-6 && (x - 4.0).abs() < 0.05 && (y - 3.5).abs() < 0.05);
+        assert!((d - z).abs() < 0.05);
+    }
+
+    #[test]
+    fn furniture_occludes_the_wall_and_carries_its_id() {
+        let mut plan = ScenePlan::empty_room("living room", 8.0, 6.0);
+        let id = plan.add_object(
+            "sofa",
+            "blue",
+            crate::sim::scene::ObjectKind::Furniture,
+            Some(0),
+            crate::sim::geometry::Shape::aabb(5.0, 2.5, 6.0, 3.5),
+            0.0,
+            0.85,
+            [40, 70, 200],
+        );
+        let scene = plan.build(0, &SceneConfig::default());
+        let cam = CameraSpec::new("front", 0.0);
+        let frame = Renderer::new().render(&scene, Pose::new(2.0, 3.0, 0.0), &cam);
+        // Below the horizon (the sofa top is below the 0.88 m camera), centre column.
+        let v = 260;
+        assert_eq!(frame.id_at(320, v), Some(id));
+        assert!((frame.depth_at(320, v).unwrap() as f64 - 3.0).abs() < 1e-4);
+        // Above the horizon the wall behind is visible.
+        assert_ne!(frame.id_at(320, 200), Some(id));
+        // A pixel that sees the sofa's top face: depth beyond the front face.
+        let (_, v_top, _) = cam.project(Pose::new(2.0, 3.0, 0.0), Point2::new(5.5, 3.0), 0.85).unwrap();
+        let vt = v_top.round() as u32;
+        assert_eq!(frame.id_at(320, vt), Some(id));
+        let rgb = &frame.rgb[((vt * 640 + 320) * 3) as usize..((vt * 640 + 320) * 3 + 3) as usize];
+        assert!(rgb[2] > rgb[0], "blue sofa rendered {rgb:?}");
+    }
+}
