@@ -438,7 +438,7 @@ mod tests {
         let d = frame.depth_at(320, 240).unwrap();
         assert!((d as f64 - 5.95).abs() < 1e-4, "depth {d}");
         // z-depth is constant across a wall facing the camera squarely.
-        let d2 = frame.depth_at(100, 200).unwrap();
+        let d2 = frame.depth_at(400, 200).unwrap();
         assert!((d2 as f64 - 5.95).abs() < 1e-4, "depth {d2}");
         // Looking left (+y), the wall at y = 6 is 2.95 away.
         let left = CameraSpec::new("left", std::f64::consts::FRAC_PI_2);
