@@ -94,15 +94,26 @@ impl OracleEpisode {
         self.field.distance(self.pose.position())
     }
 
-    /// The closest reference point to the robot: (index, distance).
-    fn closest(&self) -> (usize, f64) {
+    /// The closest reference point in line of sight of the robot: (index, distance);
+    /// infinite distance when none within `max_dist` is (a wall between robot and route
+    /// must not count as being on it).
+    fn closest(&self, max_dist: f64) -> (usize, f64) {
         let p = self.pose.position();
-        self.reference_path
-            .iter()
-            .enumerate()
-            .map(|(k, q)| (k, q.distance(p)))
-            .min_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
-            .unwrap_or((0, f64::INFINITY))
+        let grid = &self.scene.grid;
+        // The robot may stand a hair inside the inflated layer; test from a free cell.
+        let from = if grid.is_navigable(p) {
+            p
+        } else {
+            grid.nearest_navigable(p, 0.3).map(|(i, j)| grid.center(i, j)).unwrap_or(p)
+        };
+        let mut best = (0, f64::INFINITY);
+        for (k, q) in self.reference_path.iter().enumerate() {
+            let d = q.distance(p);
+            if d <= max_dist && d <= best.1 && (grid.segment_navigable(from, *q) || d < 0.1) {
+                best = (k, d);
+            }
+        }
+        best
     }
 
     fn distance_to_route(&self, p: Point2) -> f64 {
@@ -115,7 +126,7 @@ impl OracleEpisode {
     /// The route ahead of the robot, dense: the rest of the reference path when on it,
     /// else the shortest path from the robot to the goal.
     fn route_ahead(&self, cfg: &PolicyConfig) -> Vec<Point2> {
-        let (k, d) = self.closest();
+        let (k, d) = self.closest(cfg.off_route_m);
         if d <= cfg.off_route_m {
             return self.reference_path.get(k..).map(<[Point2]>::to_vec).unwrap_or_default();
         }
@@ -131,7 +142,7 @@ impl OracleEpisode {
 
     /// Fraction of the route done, for the progress text.
     fn progress(&self) -> f64 {
-        let (k, _) = self.closest();
+        let (k, _) = self.closest(f64::INFINITY);
         let total = self.arc.last().copied().unwrap_or(0.0);
         if total <= 0.0 {
             return 1.0;
@@ -234,7 +245,7 @@ pub fn language_action(
             reasoning: "The goal object is right here.".to_string(),
         };
     }
-    let (_, off) = ep.closest();
+    let (_, off) = ep.closest(cfg.off_route_m);
     if off > cfg.off_route_m {
         let best = waypoints
             .iter()
@@ -254,17 +265,24 @@ pub fn language_action(
     let route = ep.route_ahead(cfg);
     let ahead = point_along(&route, cfg.direction_lookahead_m).unwrap_or(ep.goal);
     let bearing = (ahead.y - pos.y).atan2(ahead.x - pos.x);
-    let best = directions
+    let mut ranked: Vec<(&String, f64)> = directions
         .iter()
         .filter_map(|d| Some((d, ep.heading_of(d, prompt_headings)?)))
-        .min_by(|a, b| {
-            wrap_angle(a.1 - bearing)
-                .abs()
-                .total_cmp(&wrap_angle(b.1 - bearing).abs())
-        });
+        .collect();
+    ranked.sort_by(|a, b| {
+        wrap_angle(a.1 - bearing)
+            .abs()
+            .total_cmp(&wrap_angle(b.1 - bearing).abs())
+    });
+    // The best-aligned view that shows the route ahead; else the best-aligned one.
+    let mut renderer = Renderer::new();
+    let best = ranked
+        .iter()
+        .find(|(d, h)| route_target(ep, cfg, &ep.camera_for(d, *h), &route, &mut renderer).is_some())
+        .or(ranked.first());
     match best {
         Some((d, _)) => LanguageAnswer {
-            action: LanguageAction::Navigate(d.clone()),
+            action: LanguageAction::Navigate((*d).clone()),
             progress,
             reasoning: format!("The route continues to the {d}."),
         },
@@ -274,6 +292,50 @@ pub fn language_action(
             reasoning: "No direction I know was offered.".to_string(),
         },
     }
+}
+
+/// Whether the floor point `p` is seen, unoccluded, by `cam` within range: its pixel.
+fn visible_floor(ep: &OracleEpisode, cfg: &PolicyConfig, cam: &CameraSpec, p: Point2, renderer: &mut Renderer) -> Option<(f64, f64)> {
+    let (u, v, z) = cam.project(ep.pose, p, 0.0)?;
+    let (w, h) = (cam.width as f64, cam.height as f64);
+    if !(u >= 2.0 && u <= w - 3.0 && v >= 2.0 && v <= h - 3.0) || z < 0.5 || z > cfg.max_target_m {
+        return None;
+    }
+    let hit = renderer.cast_pixel(&ep.scene, ep.pose, cam, u.round(), v.round());
+    (hit.object_id == FLOOR_ID && (hit.depth - z).abs() < 0.15).then_some((u, v))
+}
+
+/// The route point to aim at in this view: the goal when near and visible, else the
+/// visible route point nearest to `target_ahead_m` along the route. (point, pixel, goal?)
+fn route_target(
+    ep: &OracleEpisode,
+    cfg: &PolicyConfig,
+    cam: &CameraSpec,
+    route: &[Point2],
+    renderer: &mut Renderer,
+) -> Option<(Point2, (f64, f64), bool)> {
+    if ep.geodesic_to_goal() <= cfg.target_ahead_m + 1.0
+        && let Some(px) = visible_floor(ep, cfg, cam, ep.goal, renderer)
+    {
+        return Some((ep.goal, px, true));
+    }
+    let mut acc = 0.0;
+    let mut best: Option<(Point2, (f64, f64), f64)> = None;
+    for (k, &p) in route.iter().enumerate() {
+        if k > 0 {
+            acc += route[k - 1].distance(p);
+        }
+        if acc > cfg.target_ahead_m + 1.0 {
+            break;
+        }
+        if let Some(px) = visible_floor(ep, cfg, cam, p, renderer) {
+            let score = (acc - cfg.target_ahead_m).abs();
+            if best.is_none_or(|b| score < b.2) {
+                best = Some((p, px, score));
+            }
+        }
+    }
+    best.map(|(p, px, _)| (p, px, false))
 }
 
 /// The point `dist` metres along a polyline (its last point when shorter).
@@ -323,56 +385,19 @@ pub fn vision_action(ep: &OracleEpisode, cfg: &PolicyConfig, direction: &str, pr
     let cam = ep.camera_for(direction, heading);
     let mut renderer = Renderer::new();
     let pose = ep.pose;
-    let mut visible = |p: Point2| -> Option<(f64, f64)> {
-        let (u, v, z) = cam.project(pose, p, 0.0)?;
-        let (w, h) = (cam.width as f64, cam.height as f64);
-        if !(u >= 2.0 && u <= w - 3.0 && v >= 2.0 && v <= h - 3.0) || z < 0.5 || z > cfg.max_target_m {
-            return None;
-        }
-        let (ur, vr) = (u.round(), v.round());
-        let hit = renderer.cast_pixel(&ep.scene, pose, &cam, ur, vr);
-        (hit.object_id == FLOOR_ID && (hit.depth - z).abs() < 0.15).then_some((u, v))
-    };
-
-    let g = ep.geodesic_to_goal();
-    let mut chosen: Option<(Point2, (f64, f64), bool)> = None;
-    if g <= cfg.target_ahead_m + 1.0
-        && let Some(px) = visible(ep.goal)
-    {
-        chosen = Some((ep.goal, px, true));
-    }
-    if chosen.is_none() {
-        let route = ep.route_ahead(cfg);
-        let mut acc = 0.0;
-        let mut best: Option<(Point2, (f64, f64), f64)> = None;
-        for (k, &p) in route.iter().enumerate() {
-            if k > 0 {
-                acc += route[k - 1].distance(p);
-            }
-            if acc > cfg.target_ahead_m + 1.0 {
-                break;
-            }
-            if let Some(px) = visible(p) {
-                // Prefer the point nearest to the target distance ahead.
-                let score = (acc - cfg.target_ahead_m).abs();
-                if best.is_none_or(|b| score < b.2) {
-                    best = Some((p, px, score));
-                }
-            }
-        }
-        chosen = best.map(|(p, px, _)| (p, px, false));
-    }
+    let route = ep.route_ahead(cfg);
+    let mut chosen = route_target(ep, cfg, &cam, &route, &mut renderer);
     if chosen.is_none() {
         // The route is not in this view: aim at open floor straight ahead.
         let (s, c) = heading.sin_cos();
         let mut far = None;
-        let mut d = 1.3;
+        let mut d = 1.2;
         while d <= 3.0 {
             let p = Point2::new(pose.x + c * d, pose.y + s * d);
             if !ep.scene.grid.is_navigable(p) {
                 break;
             }
-            if let Some(px) = visible(p) {
+            if let Some(px) = visible_floor(ep, cfg, &cam, p, &mut renderer) {
                 far = Some((p, px, false));
             }
             d += 0.1;

@@ -214,7 +214,9 @@ pub fn write_instruction(scene: &Scene, start: Pose, path: &[Point2], goal_objec
                 .enumerate()
                 .map(|(k, &p)| (k, o.footprint.distance_to(p)))
                 .min_by(|a, b| a.1.total_cmp(&b.1))?;
-            (d < 1.0 && k >= 3 && k + 6 < path.len()).then(|| (k, o.label()))
+            // Only things in the room the route passes there (not behind a wall).
+            let same_room = path.get(k).and_then(|&p| scene.grid.room_at(p)) == o.room;
+            (d < 1.0 && same_room && k >= 3 && k + 6 < path.len()).then(|| (k, o.label()))
         })
         .collect();
     landmarks.sort_by_key(|l| l.0);

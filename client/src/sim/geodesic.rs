@@ -239,16 +239,24 @@ fn string_pull(grid: &FreeSpaceGrid, pts: &[Point2]) -> Vec<Point2> {
     let mut out = vec![first];
     let mut anchor = 0;
     while anchor + 1 < pts.len() {
-        // Farthest point visible from the anchor (the first and last points may sit just
-        // off the navigable layer, so the endpoints themselves are not tested).
+        // Farthest point visible from the anchor. The first and last points may sit just
+        // off the navigable layer (a goal beside furniture); then their neighbours stand in.
+        let proxy = |k: usize| -> Point2 {
+            let p = pts[k];
+            if grid.is_navigable(p) {
+                p
+            } else if k == 0 {
+                pts.get(1).copied().unwrap_or(p)
+            } else if k + 1 == pts.len() {
+                pts[k - 1]
+            } else {
+                p
+            }
+        };
         let mut best = anchor + 1;
         let mut k = anchor + 2;
         while k < pts.len() {
-            let a = pts[anchor];
-            let b = pts[k];
-            let inner_a = if anchor == 0 { pts.get(1).copied().unwrap_or(a) } else { a };
-            let inner_b = if k + 1 == pts.len() { pts[k - 1] } else { b };
-            if grid.segment_navigable(inner_a, inner_b) {
+            if grid.segment_navigable(proxy(anchor), proxy(k)) {
                 best = k;
             }
             k += 1;

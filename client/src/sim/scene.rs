@@ -189,14 +189,54 @@ impl FreeSpaceGrid {
         best.map(|(c, _)| c)
     }
 
-    /// Whether every cell on the straight segment a→b is navigable (sampled at half cells).
+    /// Whether every cell the straight segment a→b passes through is navigable (an exact
+    /// grid traversal, so any point sampled on the segment lies in a navigable cell).
     pub fn segment_navigable(&self, a: Point2, b: Point2) -> bool {
-        let len = a.distance(b);
-        let n = (len / (self.cell * 0.5)).ceil().max(1.0) as usize;
-        (0..=n).all(|k| {
-            let t = k as f64 / n as f64;
-            self.is_navigable(Point2::new(a.x + (b.x - a.x) * t, a.y + (b.y - a.y) * t))
-        })
+        let Some((mut i, mut j)) = self.cell_of(a) else {
+            return false;
+        };
+        let Some(end) = self.cell_of(b) else {
+            return false;
+        };
+        let (dx, dy) = (b.x - a.x, b.y - a.y);
+        let step_i: i64 = if dx > 0.0 { 1 } else { -1 };
+        let step_j: i64 = if dy > 0.0 { 1 } else { -1 };
+        let fx = (a.x - self.origin_x) / self.cell;
+        let fy = (a.y - self.origin_y) / self.cell;
+        let next_boundary = |f: f64, step: i64| if step > 0 { f.floor() + 1.0 } else { f.floor() };
+        let mut t_max_x = if dx.abs() < 1e-12 { f64::INFINITY } else { (next_boundary(fx, step_i) - fx) * self.cell / dx };
+        let mut t_max_y = if dy.abs() < 1e-12 { f64::INFINITY } else { (next_boundary(fy, step_j) - fy) * self.cell / dy };
+        let t_dx = if dx.abs() < 1e-12 { f64::INFINITY } else { self.cell / dx.abs() };
+        let t_dy = if dy.abs() < 1e-12 { f64::INFINITY } else { self.cell / dy.abs() };
+        let limit = self.width + self.height + 2;
+        for _ in 0..limit {
+            if !self.navigable.get(self.index(i, j)).copied().unwrap_or(false) {
+                return false;
+            }
+            if (i, j) == end {
+                return true;
+            }
+            if t_max_x.min(t_max_y) > 1.0 + 1e-9 {
+                // Numerical drift: the segment ends here; the end cell decides.
+                return self.navigable.get(self.index(end.0, end.1)).copied().unwrap_or(false);
+            }
+            if t_max_x < t_max_y {
+                t_max_x += t_dx;
+                let ni = i as i64 + step_i;
+                if ni < 0 || ni as usize >= self.width {
+                    return false;
+                }
+                i = ni as usize;
+            } else {
+                t_max_y += t_dy;
+                let nj = j as i64 + step_j;
+                if nj < 0 || nj as usize >= self.height {
+                    return false;
+                }
+                j = nj as usize;
+            }
+        }
+        false
     }
 }
 
