@@ -132,7 +132,7 @@ fn run(seed: u64, n: usize, wrong_p: f64) -> Vec<Outcome> {
         let m = evaluate_episode(&field, &trajectory, stopped, &ep.reference_path, ep.geodesic_start_m);
         assert!(m.valid);
         if std::env::var("SIM_DEBUG").is_ok() {
-            println!("{} ne {:?} stopped {stopped} decisions {decisions} d_start {:.1} len {:.1} | {}", ep.id, m.ne, ep.geodesic_start_m, m.path_length_m, ep.instruction);
+            println!("{} ne {:?} stopped {stopped} decisions {decisions} d_start {:.1} len {:.1} | {}\n corners {:?} goal {:?}", ep.id, m.ne, ep.geodesic_start_m, m.path_length_m, ep.instruction, ep.route_corners.iter().map(|p| (p.x, p.y)).collect::<Vec<_>>(), ep.goal);
         }
         out.push(Outcome { success: m.success, spl: m.spl, decisions, backtracks });
     }

@@ -276,9 +276,21 @@ pub fn language_action(
     });
     // The best-aligned view that shows the route ahead; else the best-aligned one.
     let mut renderer = Renderer::new();
+    let g_here = ep.geodesic_to_goal();
     let best = ranked
         .iter()
         .find(|(d, h)| route_target(ep, cfg, &ep.camera_for(d, *h), &route, &mut renderer).is_some())
+        .or_else(|| {
+            // No view shows the route: the view whose floor gets geodesically closest.
+            ranked
+                .iter()
+                .filter_map(|r| {
+                    let g = best_floor_point(ep, cfg, &ep.camera_for(r.0, r.1), &mut renderer)?.2;
+                    (g < g_here - 0.3).then_some((r, g))
+                })
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|(r, _)| r)
+        })
         .or(ranked.first());
     match best {
         Some((d, _)) => LanguageAnswer {
@@ -303,6 +315,34 @@ fn visible_floor(ep: &OracleEpisode, cfg: &PolicyConfig, cam: &CameraSpec, p: Po
     }
     let hit = renderer.cast_pixel(&ep.scene, ep.pose, cam, u.round(), v.round());
     (hit.object_id == FLOOR_ID && (hit.depth - z).abs() < 0.15).then_some((u, v))
+}
+
+/// The visible, navigable floor point of the view with the least geodesic distance to the
+/// goal (sampled pixels of the lower half): where to go when the route itself is hidden,
+/// e.g. just before a turn through a door. (point, pixel, geodesic)
+fn best_floor_point(ep: &OracleEpisode, cfg: &PolicyConfig, cam: &CameraSpec, renderer: &mut Renderer) -> Option<(Point2, (f64, f64), f64)> {
+    let (w, h) = (cam.width as f64, cam.height as f64);
+    let mut best: Option<(Point2, (f64, f64), f64)> = None;
+    let mut v = (h / 2.0 + 8.0).floor();
+    while v <= h - 3.0 {
+        let mut u = 8.0;
+        while u <= w - 8.0 {
+            let hit = renderer.cast_pixel(&ep.scene, ep.pose, cam, u, v);
+            if hit.object_id == FLOOR_ID && hit.depth <= cfg.max_target_m {
+                let (x, y, _) = cam.unproject(ep.pose, u, v, hit.depth);
+                let p = Point2::new(x, y);
+                if ep.scene.grid.is_navigable(p) {
+                    let g = ep.field.distance(p);
+                    if g.is_finite() && best.is_none_or(|b| g < b.2) {
+                        best = Some((p, (u, v), g));
+                    }
+                }
+            }
+            u += 16.0;
+        }
+        v += 12.0;
+    }
+    best
 }
 
 /// The route point to aim at in this view: the goal when near and visible, else the
@@ -387,6 +427,12 @@ pub fn vision_action(ep: &OracleEpisode, cfg: &PolicyConfig, direction: &str, pr
     let pose = ep.pose;
     let route = ep.route_ahead(cfg);
     let mut chosen = route_target(ep, cfg, &cam, &route, &mut renderer);
+    if chosen.is_none()
+        && let Some((p, px, g)) = best_floor_point(ep, cfg, &cam, &mut renderer)
+        && g < ep.geodesic_to_goal() - 0.3
+    {
+        chosen = Some((p, px, false));
+    }
     if chosen.is_none() {
         // The route is not in this view: aim at open floor straight ahead.
         let (s, c) = heading.sin_cos();
