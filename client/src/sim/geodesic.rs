@@ -178,6 +178,13 @@ impl DistanceField {
                 if ni < 0 || nj < 0 || ni as usize >= self.width || nj as usize >= self.height {
                     continue;
                 }
+                // No corner cutting, as in the field's own growth.
+                if di != 0
+                    && dj != 0
+                    && (!self.at(ni as usize, j).is_finite() || !self.at(i, nj as usize).is_finite())
+                {
+                    continue;
+                }
                 let v = self.at(ni as usize, nj as usize);
                 if v < best {
                     best = v;

@@ -35,8 +35,6 @@ pub struct MotionConfig {
     pub turn_angle_rad: f64,
     /// Integration step for velocity commands, seconds.
     pub velocity_dt_s: f64,
-    /// Collision checks every this many metres of translation.
-    pub check_step_m: f64,
 }
 
 impl Default for MotionConfig {
@@ -45,7 +43,6 @@ impl Default for MotionConfig {
             forward_step_m: 0.25,
             turn_angle_rad: 15f64.to_radians(),
             velocity_dt_s: 0.02,
-            check_step_m: 0.02,
         }
     }
 }
@@ -127,27 +124,23 @@ impl Scene {
         out
     }
 
-    /// Moves along the current heading by `dist` (negative backs up), stopping before the
-    /// first position that is not navigable.
-    fn translate(&self, out: &mut MotionOutcome, dist: f64, cfg: &MotionConfig) {
+    /// Moves along the current heading by `dist` (negative backs up), stopping just before
+    /// the first cell that is not navigable.
+    fn translate(&self, out: &mut MotionOutcome, dist: f64, _cfg: &MotionConfig) {
         if dist == 0.0 || !dist.is_finite() {
             return;
         }
-        let step = cfg.check_step_m.max(1e-3);
-        let n = (dist.abs() / step).ceil() as usize;
         let (s, c) = out.pose.yaw.sin_cos();
+        let sign = dist.signum();
         let start = out.pose.position();
-        for k in 1..=n {
-            let t = (dist * k as f64 / n as f64).clamp(-dist.abs(), dist.abs());
-            let p = Point2::new(start.x + c * t, start.y + s * t);
-            if !self.grid.is_navigable(p) {
-                out.collided = true;
-                break;
-            }
-            out.distance_m += p.distance(out.pose.position());
-            out.pose.x = p.x;
-            out.pose.y = p.y;
+        let toward = Point2::new(start.x + sign * c, start.y + sign * s);
+        let free = self.grid.free_travel(start, toward, dist.abs());
+        if free < dist.abs() {
+            out.collided = true;
         }
+        out.pose.x = start.x + sign * c * free;
+        out.pose.y = start.y + sign * s * free;
+        out.distance_m += free;
     }
 }
 

@@ -190,53 +190,68 @@ impl FreeSpaceGrid {
     }
 
     /// Whether every cell the straight segment a→b passes through is navigable (an exact
-    /// grid traversal, so any point sampled on the segment lies in a navigable cell).
+    /// grid traversal, the same one motion uses, so planning and driving agree).
     pub fn segment_navigable(&self, a: Point2, b: Point2) -> bool {
+        let len = a.distance(b);
+        self.is_navigable(a) && self.free_travel(a, b, len) >= len
+    }
+
+    /// How far one can go from `a` toward `toward` (at most `max_dist`) before entering a
+    /// cell that is not navigable; the start cell itself is not tested (so a robot that
+    /// grazes the inflated layer can still leave it). Crossing a cell corner exactly
+    /// requires both side cells.
+    pub fn free_travel(&self, a: Point2, toward: Point2, max_dist: f64) -> f64 {
+        let len = a.distance(toward);
+        if len < 1e-12 || max_dist <= 0.0 {
+            return max_dist.max(0.0);
+        }
         let Some((mut i, mut j)) = self.cell_of(a) else {
-            return false;
+            return 0.0;
         };
-        let Some(end) = self.cell_of(b) else {
-            return false;
-        };
-        let (dx, dy) = (b.x - a.x, b.y - a.y);
+        let (dx, dy) = ((toward.x - a.x) / len, (toward.y - a.y) / len);
         let step_i: i64 = if dx > 0.0 { 1 } else { -1 };
         let step_j: i64 = if dy > 0.0 { 1 } else { -1 };
         let fx = (a.x - self.origin_x) / self.cell;
         let fy = (a.y - self.origin_y) / self.cell;
-        let next_boundary = |f: f64, step: i64| if step > 0 { f.floor() + 1.0 } else { f.floor() };
-        let mut t_max_x = if dx.abs() < 1e-12 { f64::INFINITY } else { (next_boundary(fx, step_i) - fx) * self.cell / dx };
-        let mut t_max_y = if dy.abs() < 1e-12 { f64::INFINITY } else { (next_boundary(fy, step_j) - fy) * self.cell / dy };
-        let t_dx = if dx.abs() < 1e-12 { f64::INFINITY } else { self.cell / dx.abs() };
-        let t_dy = if dy.abs() < 1e-12 { f64::INFINITY } else { self.cell / dy.abs() };
-        let limit = self.width + self.height + 2;
-        for _ in 0..limit {
-            if !self.navigable.get(self.index(i, j)).copied().unwrap_or(false) {
-                return false;
+        let boundary = |f: f64, step: i64| if step > 0 { f.floor() + 1.0 } else { f.floor() };
+        // Distances (metres) along the ray to the next vertical / horizontal cell boundary.
+        let mut t_x = if dx.abs() < 1e-12 { f64::INFINITY } else { (boundary(fx, step_i) - fx) * self.cell / dx };
+        let mut t_y = if dy.abs() < 1e-12 { f64::INFINITY } else { (boundary(fy, step_j) - fy) * self.cell / dy };
+        let d_x = if dx.abs() < 1e-12 { f64::INFINITY } else { self.cell / dx.abs() };
+        let d_y = if dy.abs() < 1e-12 { f64::INFINITY } else { self.cell / dy.abs() };
+        let nav = |i: i64, j: i64| -> bool {
+            i >= 0
+                && j >= 0
+                && (i as usize) < self.width
+                && (j as usize) < self.height
+                && self.navigable[(j as usize) * self.width + i as usize]
+        };
+        loop {
+            let t_enter = t_x.min(t_y);
+            if t_enter >= max_dist {
+                return max_dist;
             }
-            if (i, j) == end {
-                return true;
-            }
-            if t_max_x.min(t_max_y) > 1.0 + 1e-9 {
-                // Numerical drift: the segment ends here; the end cell decides.
-                return self.navigable.get(self.index(end.0, end.1)).copied().unwrap_or(false);
-            }
-            if t_max_x < t_max_y {
-                t_max_x += t_dx;
-                let ni = i as i64 + step_i;
-                if ni < 0 || ni as usize >= self.width {
-                    return false;
+            let (ci, cj) = (i as i64, j as i64);
+            let (ni, nj) = if (t_x - t_y).abs() < 1e-9 {
+                if !nav(ci + step_i, cj) || !nav(ci, cj + step_j) {
+                    return (t_enter - 1e-6).max(0.0);
                 }
-                i = ni as usize;
+                t_x += d_x;
+                t_y += d_y;
+                (ci + step_i, cj + step_j)
+            } else if t_x < t_y {
+                t_x += d_x;
+                (ci + step_i, cj)
             } else {
-                t_max_y += t_dy;
-                let nj = j as i64 + step_j;
-                if nj < 0 || nj as usize >= self.height {
-                    return false;
-                }
-                j = nj as usize;
+                t_y += d_y;
+                (ci, cj + step_j)
+            };
+            if !nav(ni, nj) {
+                return (t_enter - 1e-6).max(0.0);
             }
+            i = ni as usize;
+            j = nj as usize;
         }
-        false
     }
 }
 
