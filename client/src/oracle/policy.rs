@@ -247,14 +247,15 @@ pub fn language_action(
     }
     let (_, off) = ep.closest(cfg.off_route_m);
     if off > cfg.off_route_m {
+        // Of the waypoints back on the route, the one nearest the goal loses least.
         let best = waypoints
             .iter()
             .map(|&(id, p)| (id, p, ep.distance_to_route(p)))
-            .filter(|&(_, p, _)| p.distance(pos) > 1.0)
-            .min_by(|a, b| a.2.total_cmp(&b.2));
-        if let Some((id, _, d)) = best
-            && d <= 1.0_f64.min(off - 0.5)
-        {
+            .filter(|&(_, p, d)| p.distance(pos) > 1.0 && d <= 1.0_f64.min(off - 0.5))
+            .map(|(id, p, _)| (id, ep.field.distance(p)))
+            .filter(|(_, g)| g.is_finite())
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((id, _)) = best {
             return LanguageAnswer {
                 action: LanguageAction::Backtrack(id),
                 progress,
