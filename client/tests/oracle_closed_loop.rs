@@ -9,7 +9,9 @@ use lavira_client::oracle::policy::{self, LanguageAction, OracleEpisode, PolicyC
 use lavira_client::sim::geodesic::{DistanceField, GeodesicPath};
 use lavira_client::sim::metrics::evaluate_episode;
 use lavira_client::sim::render::Renderer;
-use lavira_client::sim::{EpisodeConfig, Frame, Motion, MotionConfig, Point2, Rig, SceneConfig, generate_episodes};
+use lavira_client::sim::{
+    EpisodeConfig, Frame, Motion, MotionConfig, Point2, Rig, SceneConfig, generate_episodes,
+};
 use rand::{Rng, SeedableRng, rngs::StdRng};
 
 fn median_depth(frame: &Frame, u: f64, v: f64) -> Option<f64> {
@@ -19,12 +21,12 @@ fn median_depth(frame: &Frame, u: f64, v: f64) -> Option<f64> {
         for dv in -r..=r {
             for du in -r..=r {
                 let (x, y) = (ui + du, vi + dv);
-                if x >= 0 && y >= 0 {
-                    if let Some(d) = frame.depth_at(x as u32, y as u32) {
-                        if d > 0.0 {
-                            vals.push(d as f64);
-                        }
-                    }
+                if x >= 0
+                    && y >= 0
+                    && let Some(d) = frame.depth_at(x as u32, y as u32)
+                    && d > 0.0
+                {
+                    vals.push(d as f64);
                 }
             }
         }
@@ -49,7 +51,10 @@ fn run(seed: u64, n: usize, wrong_p: f64) -> Vec<Outcome> {
     let rig = Rig::four_views();
     let cfg = PolicyConfig::default();
     let motion = MotionConfig::default();
-    let dirs: Vec<String> = ["front", "left", "right", "back"].iter().map(|s| s.to_string()).collect();
+    let dirs: Vec<String> = ["front", "left", "right", "back"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
     let mut rng = StdRng::seed_from_u64(seed);
     let mut out = vec![];
     for (scene, ep) in episodes {
@@ -66,7 +71,14 @@ fn run(seed: u64, n: usize, wrong_p: f64) -> Vec<Outcome> {
             waypoints.push((waypoints.len() as u32, oe.pose.position()));
             let la = policy::language_action(&oe, &cfg, &dirs, &waypoints, &[]);
             if std::env::var("SIM_DEBUG").is_ok() {
-                println!("  pose ({:.2},{:.2},{:.2}) g {:.2} {:?}", oe.pose.x, oe.pose.y, oe.pose.yaw, oe.geodesic_to_goal(), la.action);
+                println!(
+                    "  pose ({:.2},{:.2},{:.2}) g {:.2} {:?}",
+                    oe.pose.x,
+                    oe.pose.y,
+                    oe.pose.yaw,
+                    oe.geodesic_to_goal(),
+                    la.action
+                );
             }
             let target = match la.action {
                 LanguageAction::Stop => {
@@ -101,10 +113,18 @@ fn run(seed: u64, n: usize, wrong_p: f64) -> Vec<Outcome> {
                     let p0 = oe.pose.position();
                     while !scene.grid.is_navigable(t) && t.distance(p0) > 0.1 {
                         let len = t.distance(p0);
-                        t = Point2::new(t.x + (p0.x - t.x) * 0.1 / len, t.y + (p0.y - t.y) * 0.1 / len);
+                        t = Point2::new(
+                            t.x + (p0.x - t.x) * 0.1 / len,
+                            t.y + (p0.y - t.y) * 0.1 / len,
+                        );
                     }
                     if std::env::var("SIM_DEBUG").is_ok() {
-                        println!("    va {:?} px ({u:.0},{v:.0}) d {d:.2} target {:?} -> {t:?} stop {}", va.target, (x, y), va.stop);
+                        println!(
+                            "    va {:?} px ({u:.0},{v:.0}) d {d:.2} target {:?} -> {t:?} stop {}",
+                            va.target,
+                            (x, y),
+                            va.stop
+                        );
                     }
                     if va.stop {
                         stopped = true;
@@ -113,7 +133,9 @@ fn run(seed: u64, n: usize, wrong_p: f64) -> Vec<Outcome> {
                 }
             };
             let field = DistanceField::from_goal(&scene.grid, target).unwrap();
-            if let Some(path) = GeodesicPath::shortest(&scene.grid, &field, oe.pose.position(), target) {
+            if let Some(path) =
+                GeodesicPath::shortest(&scene.grid, &field, oe.pose.position(), target)
+            {
                 let poses = path
                     .corners
                     .iter()
@@ -129,12 +151,35 @@ fn run(seed: u64, n: usize, wrong_p: f64) -> Vec<Outcome> {
             }
         }
         let field = ep.distance_field(&scene).unwrap();
-        let m = evaluate_episode(&field, &trajectory, stopped, &ep.reference_path, ep.geodesic_start_m);
+        let m = evaluate_episode(
+            &field,
+            &trajectory,
+            stopped,
+            &ep.reference_path,
+            ep.geodesic_start_m,
+        );
         assert!(m.valid);
         if std::env::var("SIM_DEBUG").is_ok() {
-            println!("{} ne {:?} stopped {stopped} decisions {decisions} d_start {:.1} len {:.1} | {}\n corners {:?} goal {:?}", ep.id, m.ne, ep.geodesic_start_m, m.path_length_m, ep.instruction, ep.route_corners.iter().map(|p| (p.x, p.y)).collect::<Vec<_>>(), ep.goal);
+            println!(
+                "{} ne {:?} stopped {stopped} decisions {decisions} d_start {:.1} len {:.1} | {}\n corners {:?} goal {:?}",
+                ep.id,
+                m.ne,
+                ep.geodesic_start_m,
+                m.path_length_m,
+                ep.instruction,
+                ep.route_corners
+                    .iter()
+                    .map(|p| (p.x, p.y))
+                    .collect::<Vec<_>>(),
+                ep.goal
+            );
         }
-        out.push(Outcome { success: m.success, spl: m.spl, decisions, backtracks });
+        out.push(Outcome {
+            success: m.success,
+            spl: m.spl,
+            decisions,
+            backtracks,
+        });
     }
     out
 }

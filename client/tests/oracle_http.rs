@@ -104,9 +104,15 @@ fn text_chars(body: &Value) -> u64 {
 
 async fn start(noise: OracleNoise) -> OracleServer {
     let addr: SocketAddr = "127.0.0.1:0".parse().unwrap();
-    OracleServer::bind(addr, OracleConfig { noise, ..OracleConfig::default() })
-        .await
-        .unwrap()
+    OracleServer::bind(
+        addr,
+        OracleConfig {
+            noise,
+            ..OracleConfig::default()
+        },
+    )
+    .await
+    .unwrap()
 }
 
 async fn post(server: &OracleServer, body: &Value) -> reqwest::Response {
@@ -122,7 +128,10 @@ async fn answer(server: &OracleServer, body: &Value) -> (Value, Value) {
     let resp = post(server, body).await;
     assert_eq!(resp.status(), 200);
     let v: Value = resp.json().await.unwrap();
-    let content = v["choices"][0]["message"]["content"].as_str().unwrap().to_string();
+    let content = v["choices"][0]["message"]["content"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let parsed = serde_json::from_str(&content).unwrap_or(Value::Null);
     (parsed, v["usage"].clone())
 }
@@ -158,7 +167,8 @@ async fn language_action_points_along_the_route() {
 #[tokio::test]
 async fn language_action_backtracks_when_far_off_the_route() {
     // An L-shaped route: along y = 1 to x = 8, then up; the robot strayed to (2, 3.4).
-    let scene = Arc::new(ScenePlan::empty_room("office", 10.0, 8.0).build(0, &SceneConfig::default()));
+    let scene =
+        Arc::new(ScenePlan::empty_room("office", 10.0, 8.0).build(0, &SceneConfig::default()));
     let goal = Point2::new(8.0, 6.5);
     let path = resample(&[Point2::new(1.0, 1.0), Point2::new(8.0, 1.0), goal], 0.25);
     let pose = Pose::new(2.0, 4.5, 0.0);
@@ -183,7 +193,12 @@ async fn vision_action_box_bottom_centre_unprojects_onto_the_route() {
     let frame = Renderer::new().render(&scene, pose, &cam);
     let (a, usage) = answer(&server, &va_body("ep-2", "front", &png_url(&frame))).await;
     assert_eq!(a["decision"], "NAVIGATE", "{a}");
-    let b: Vec<f64> = a["bbox_2d"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let b: Vec<f64> = a["bbox_2d"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
     assert!(b[0] < b[2] && b[1] < b[3] && b.iter().all(|v| (0.0..=1000.0).contains(v)));
     // The service's step: bottom-centre pixel, its depth, unprojection.
     let u = (b[0] + b[2]) / 2.0 / 1000.0 * 640.0;
@@ -202,11 +217,19 @@ async fn vision_action_box_bottom_centre_unprojects_onto_the_route() {
     let frame = Renderer::new().render(&scene, near, &cam);
     let (a, _) = answer(&server, &va_body("ep-2", "front", &png_url(&frame))).await;
     assert_eq!(a["decision"], "STOP", "{a}");
-    let b: Vec<f64> = a["bbox_2d"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let b: Vec<f64> = a["bbox_2d"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
     let (u, v) = ((b[0] + b[2]) / 2.0 / 1000.0 * 640.0, b[3] / 1000.0 * 480.0);
     let d = frame.depth_at(u.round() as u32, v.round() as u32).unwrap() as f64;
     let (x, y, _) = cam.unproject(near, u.round(), v.round(), d);
-    assert!(Point2::new(x, y).distance(Point2::new(8.5, 2.0)) < 0.15, "({x}, {y})");
+    assert!(
+        Point2::new(x, y).distance(Point2::new(8.5, 2.0)) < 0.15,
+        "({x}, {y})"
+    );
     server.shutdown().await;
 }
 
@@ -238,14 +261,18 @@ async fn usage_is_realistic_and_totals_add_up() {
     let v: Value = post(&server, &body).await.json().await.unwrap();
     sum_prompt += v["usage"]["prompt_tokens"].as_u64().unwrap();
     sum_completion += v["usage"]["completion_tokens"].as_u64().unwrap();
-    assert_eq!(v["usage"]["prompt_tokens"].as_u64().unwrap(), text_chars(&body).div_ceil(4) + 425);
+    assert_eq!(
+        v["usage"]["prompt_tokens"].as_u64().unwrap(),
+        text_chars(&body).div_ceil(4) + 425
+    );
 
-    let via_http: OracleUsage = reqwest::get(format!("http://{}/v1/oracle/usage", server.local_addr()))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let via_http: OracleUsage =
+        reqwest::get(format!("http://{}/v1/oracle/usage", server.local_addr()))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
     assert_eq!(via_http, server.handle().usage());
     assert_eq!(via_http.language_action.calls, 3);
     assert_eq!(via_http.vision_action.calls, 1);
@@ -269,7 +296,11 @@ async fn noise_knobs_change_the_answers() {
     let imgs = views(&scene, pose);
 
     // Wrong direction every time: never the route's direction, still a valid one.
-    let server = start(OracleNoise { wrong_direction: 1.0, ..OracleNoise::default() }).await;
+    let server = start(OracleNoise {
+        wrong_direction: 1.0,
+        ..OracleNoise::default()
+    })
+    .await;
     server.handle().register("ep", episode(&scene, pose));
     for _ in 0..6 {
         let (a, _) = answer(&server, &la_body("ep", &imgs, "- none", true)).await;
@@ -280,9 +311,17 @@ async fn noise_knobs_change_the_answers() {
     server.shutdown().await;
 
     // Malformed: prose and truncated JSON, still billed.
-    let server = start(OracleNoise { malformed: 1.0, ..OracleNoise::default() }).await;
+    let server = start(OracleNoise {
+        malformed: 1.0,
+        ..OracleNoise::default()
+    })
+    .await;
     server.handle().register("ep", episode(&scene, pose));
-    let v: Value = post(&server, &la_body("ep", &imgs, "- none", true)).await.json().await.unwrap();
+    let v: Value = post(&server, &la_body("ep", &imgs, "- none", true))
+        .await
+        .json()
+        .await
+        .unwrap();
     let content = v["choices"][0]["message"]["content"].as_str().unwrap();
     assert!(serde_json::from_str::<Value>(content).is_err(), "{content}");
     assert!(content.contains("{\"") && content.starts_with("Sure"));
@@ -291,7 +330,11 @@ async fn noise_knobs_change_the_answers() {
     server.shutdown().await;
 
     // Errors: 429 with Retry-After: 0, or 500, no usage counted.
-    let server = start(OracleNoise { error_rate: 1.0, ..OracleNoise::default() }).await;
+    let server = start(OracleNoise {
+        error_rate: 1.0,
+        ..OracleNoise::default()
+    })
+    .await;
     server.handle().register("ep", episode(&scene, pose));
     let mut seen = std::collections::BTreeSet::new();
     for _ in 0..16 {
@@ -314,14 +357,20 @@ async fn noise_knobs_change_the_answers() {
     let clean = start(OracleNoise::default()).await;
     clean.handle().register("ep", episode(&scene, pose));
     let (a0, _) = answer(&clean, &va_body("ep", "front", &frame_url)).await;
-    let jit = start(OracleNoise { box_jitter_px: 20.0, ..OracleNoise::default() }).await;
+    let jit = start(OracleNoise {
+        box_jitter_px: 20.0,
+        ..OracleNoise::default()
+    })
+    .await;
     jit.handle().register("ep", episode(&scene, pose));
     let mut boxes = vec![];
     for _ in 0..4 {
         let (a, _) = answer(&jit, &va_body("ep", "front", &frame_url)).await;
         for k in 0..4 {
             let scale = if k % 2 == 0 { 640.0 } else { 480.0 };
-            let delta = (a["bbox_2d"][k].as_f64().unwrap() - a0["bbox_2d"][k].as_f64().unwrap()) / 1000.0 * scale;
+            let delta = (a["bbox_2d"][k].as_f64().unwrap() - a0["bbox_2d"][k].as_f64().unwrap())
+                / 1000.0
+                * scale;
             assert!(delta.abs() <= 20.0 + 2.0, "{a} vs {a0}");
         }
         boxes.push(a["bbox_2d"].clone());
@@ -337,7 +386,11 @@ async fn noise_is_deterministic_given_the_seed() {
     let scene = scene();
     let pose = Pose::new(1.5, 2.0, 0.0);
     let imgs = views(&scene, pose);
-    let noise = |seed| OracleNoise { wrong_direction: 0.5, seed, ..OracleNoise::default() };
+    let noise = |seed| OracleNoise {
+        wrong_direction: 0.5,
+        seed,
+        ..OracleNoise::default()
+    };
     let mut runs = vec![];
     for seed in [1, 1, 2] {
         let server = start(noise(seed)).await;
@@ -373,7 +426,10 @@ async fn bad_requests_are_refused_with_the_field() {
     let resp = post(&server, &body).await;
     assert_eq!(resp.status(), 400);
     // An image that is not an image.
-    let bad = vec![("front".to_string(), "data:image/png;base64,aGVsbG8=".to_string())];
+    let bad = vec![(
+        "front".to_string(),
+        "data:image/png;base64,aGVsbG8=".to_string(),
+    )];
     let resp = post(&server, &la_body("ep", &bad, "- none", true)).await;
     assert_eq!(resp.status(), 400);
     let v: Value = resp.json().await.unwrap();

@@ -223,7 +223,9 @@ impl OracleServer {
             usage: Mutex::new(OracleUsage::default()),
             next_id: Mutex::new(0),
         });
-        let handle = OracleHandle { state: state.clone() };
+        let handle = OracleHandle {
+            state: state.clone(),
+        };
         let app = router(handle.clone());
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let task = tokio::spawn(async move {
@@ -301,7 +303,12 @@ async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Respons
         Ok(r) => r,
         Err(e) => {
             lock(&h.state.usage).rejected += 1;
-            return error_response(StatusCode::BAD_REQUEST, "invalid_request_error", &e.message, Some(e.param));
+            return error_response(
+                StatusCode::BAD_REQUEST,
+                "invalid_request_error",
+                &e.message,
+                Some(e.param),
+            );
         }
     };
     // Snapshot the episode and take this call's index.
@@ -322,15 +329,24 @@ async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Respons
     };
     let Some(episode) = episode else {
         lock(&h.state.usage).rejected += 1;
-        let msg = format!("oracle: no episode registered for user `{}`", req.episode_id);
-        return error_response(StatusCode::BAD_REQUEST, "invalid_request_error", &msg, Some("user"));
+        let msg = format!(
+            "oracle: no episode registered for user `{}`",
+            req.episode_id
+        );
+        return error_response(
+            StatusCode::BAD_REQUEST,
+            "invalid_request_error",
+            &msg,
+            Some("user"),
+        );
     };
     let noise = &h.state.config.noise;
     let stage_tag = match req.stage {
         Stage::LanguageAction => 1,
         Stage::VisionAction => 2,
     };
-    let mut rng = StdRng::seed_from_u64(mix(&[noise.seed, episode.noise_key, stage_tag, call_index]));
+    let mut rng =
+        StdRng::seed_from_u64(mix(&[noise.seed, episode.noise_key, stage_tag, call_index]));
     let error_draw: f64 = rng.random();
     let kind_draw: bool = rng.random();
     if noise.latency_ms > 0 {
@@ -339,12 +355,23 @@ async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Respons
     if error_draw < noise.error_rate {
         if kind_draw {
             lock(&h.state.usage).injected_429 += 1;
-            let mut r = error_response(StatusCode::TOO_MANY_REQUESTS, "rate_limit_error", "oracle: injected rate limit", None);
-            r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("0"));
+            let mut r = error_response(
+                StatusCode::TOO_MANY_REQUESTS,
+                "rate_limit_error",
+                "oracle: injected rate limit",
+                None,
+            );
+            r.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from_static("0"));
             return r;
         }
         lock(&h.state.usage).injected_500 += 1;
-        return error_response(StatusCode::INTERNAL_SERVER_ERROR, "server_error", "oracle: injected server error", None);
+        return error_response(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "server_error",
+            "oracle: injected server error",
+            None,
+        );
     }
 
     let policy_cfg = &h.state.config.policy;
@@ -399,7 +426,13 @@ async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Respons
     respond(&h, &req, content, wrong, malformed)
 }
 
-fn respond(h: &OracleHandle, req: &ParsedRequest, content: String, wrong: bool, malformed: bool) -> Response {
+fn respond(
+    h: &OracleHandle,
+    req: &ParsedRequest,
+    content: String,
+    wrong: bool,
+    malformed: bool,
+) -> Response {
     let prompt = protocol::prompt_tokens(req);
     let completion = protocol::completion_tokens(&content);
     let images = req.images.len() as u64;

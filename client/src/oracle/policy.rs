@@ -62,7 +62,14 @@ pub struct OracleEpisode {
 
 impl OracleEpisode {
     /// None when the goal has no navigable cell nearby.
-    pub fn new(scene: Arc<Scene>, goal: Point2, reference_path: Vec<Point2>, pose: Pose, rig: Rig, noise_key: u64) -> Option<OracleEpisode> {
+    pub fn new(
+        scene: Arc<Scene>,
+        goal: Point2,
+        reference_path: Vec<Point2>,
+        pose: Pose,
+        rig: Rig,
+        noise_key: u64,
+    ) -> Option<OracleEpisode> {
         let field = Arc::new(DistanceField::from_goal(&scene.grid, goal)?);
         let mut arc = Vec::with_capacity(reference_path.len());
         let mut acc = 0.0;
@@ -86,8 +93,20 @@ impl OracleEpisode {
     }
 
     /// From a generated episode, at its start pose.
-    pub fn from_episode(scene: Arc<Scene>, episode: &Episode, rig: Rig, noise_key: u64) -> Option<OracleEpisode> {
-        OracleEpisode::new(scene, episode.goal, episode.reference_path.clone(), episode.start, rig, noise_key)
+    pub fn from_episode(
+        scene: Arc<Scene>,
+        episode: &Episode,
+        rig: Rig,
+        noise_key: u64,
+    ) -> Option<OracleEpisode> {
+        OracleEpisode::new(
+            scene,
+            episode.goal,
+            episode.reference_path.clone(),
+            episode.start,
+            rig,
+            noise_key,
+        )
     }
 
     pub fn geodesic_to_goal(&self) -> f64 {
@@ -104,7 +123,9 @@ impl OracleEpisode {
         let from = if grid.is_navigable(p) {
             p
         } else {
-            grid.nearest_navigable(p, 0.3).map(|(i, j)| grid.center(i, j)).unwrap_or(p)
+            grid.nearest_navigable(p, 0.3)
+                .map(|(i, j)| grid.center(i, j))
+                .unwrap_or(p)
         };
         let mut best = (0, f64::INFINITY);
         for (k, q) in self.reference_path.iter().enumerate() {
@@ -128,7 +149,11 @@ impl OracleEpisode {
     fn route_ahead(&self, cfg: &PolicyConfig) -> Vec<Point2> {
         let (k, d) = self.closest(cfg.off_route_m);
         if d <= cfg.off_route_m {
-            return self.reference_path.get(k..).map(<[Point2]>::to_vec).unwrap_or_default();
+            return self
+                .reference_path
+                .get(k..)
+                .map(<[Point2]>::to_vec)
+                .unwrap_or_default();
         }
         match self.field.descend(self.pose.position()) {
             Some(cells) => {
@@ -136,7 +161,11 @@ impl OracleEpisode {
                 pts.push(self.goal);
                 resample(&pts, 0.25)
             }
-            None => self.reference_path.get(k..).map(<[Point2]>::to_vec).unwrap_or_default(),
+            None => self
+                .reference_path
+                .get(k..)
+                .map(<[Point2]>::to_vec)
+                .unwrap_or_default(),
         }
     }
 
@@ -280,7 +309,9 @@ pub fn language_action(
     let g_here = ep.geodesic_to_goal();
     let best = ranked
         .iter()
-        .find(|(d, h)| route_target(ep, cfg, &ep.camera_for(d, *h), &route, &mut renderer).is_some())
+        .find(|(d, h)| {
+            route_target(ep, cfg, &ep.camera_for(d, *h), &route, &mut renderer).is_some()
+        })
         .or_else(|| {
             // No view shows the route: the view whose floor gets geodesically closest.
             ranked
@@ -308,7 +339,13 @@ pub fn language_action(
 }
 
 /// Whether the floor point `p` is seen, unoccluded, by `cam` within range: its pixel.
-fn visible_floor(ep: &OracleEpisode, cfg: &PolicyConfig, cam: &CameraSpec, p: Point2, renderer: &mut Renderer) -> Option<(f64, f64)> {
+fn visible_floor(
+    ep: &OracleEpisode,
+    cfg: &PolicyConfig,
+    cam: &CameraSpec,
+    p: Point2,
+    renderer: &mut Renderer,
+) -> Option<(f64, f64)> {
     let (u, v, z) = cam.project(ep.pose, p, 0.0)?;
     let (w, h) = (cam.width as f64, cam.height as f64);
     if !(u >= 2.0 && u <= w - 3.0 && v >= 2.0 && v <= h - 3.0) || z < 0.5 || z > cfg.max_target_m {
@@ -321,7 +358,12 @@ fn visible_floor(ep: &OracleEpisode, cfg: &PolicyConfig, cam: &CameraSpec, p: Po
 /// The visible, navigable floor point of the view with the least geodesic distance to the
 /// goal (sampled pixels of the lower half): where to go when the route itself is hidden,
 /// e.g. just before a turn through a door. (point, pixel, geodesic)
-fn best_floor_point(ep: &OracleEpisode, cfg: &PolicyConfig, cam: &CameraSpec, renderer: &mut Renderer) -> Option<(Point2, (f64, f64), f64)> {
+fn best_floor_point(
+    ep: &OracleEpisode,
+    cfg: &PolicyConfig,
+    cam: &CameraSpec,
+    renderer: &mut Renderer,
+) -> Option<(Point2, (f64, f64), f64)> {
     let (w, h) = (cam.width as f64, cam.height as f64);
     let mut best: Option<(Point2, (f64, f64), f64)> = None;
     let mut v = (h / 2.0 + 8.0).floor();
@@ -386,7 +428,10 @@ fn point_along(pts: &[Point2], dist: f64) -> Option<Point2> {
         let len = w[0].distance(w[1]);
         if acc + len >= dist && len > 0.0 {
             let t = (dist - acc) / len;
-            return Some(Point2::new(w[0].x + (w[1].x - w[0].x) * t, w[0].y + (w[1].y - w[0].y) * t));
+            return Some(Point2::new(
+                w[0].x + (w[1].x - w[0].x) * t,
+                w[0].y + (w[1].y - w[0].y) * t,
+            ));
         }
         acc += len;
     }
@@ -419,7 +464,12 @@ const BOX_HALF_WIDTH_PX: f64 = 30.0;
 const BOX_HEIGHT_PX: f64 = 40.0;
 
 /// The noise-free Vision Action answer for the view `direction`.
-pub fn vision_action(ep: &OracleEpisode, cfg: &PolicyConfig, direction: &str, prompt_heading: Option<f64>) -> VisionAnswer {
+pub fn vision_action(
+    ep: &OracleEpisode,
+    cfg: &PolicyConfig,
+    direction: &str,
+    prompt_heading: Option<f64>,
+) -> VisionAnswer {
     let heading = prompt_heading
         .or_else(|| ep.heading_of(direction, &[]))
         .unwrap_or(ep.pose.yaw);
@@ -478,7 +528,14 @@ pub fn vision_action(ep: &OracleEpisode, cfg: &PolicyConfig, direction: &str, pr
 }
 
 /// Names what stands around the target pixel, from the renderer's object ids.
-fn describe(ep: &OracleEpisode, cam: &CameraSpec, pose: Pose, (u, v): (f64, f64), renderer: &mut Renderer, stop: bool) -> String {
+fn describe(
+    ep: &OracleEpisode,
+    cam: &CameraSpec,
+    pose: Pose,
+    (u, v): (f64, f64),
+    renderer: &mut Renderer,
+    stop: bool,
+) -> String {
     let mut counts: HashMap<u32, usize> = HashMap::new();
     let mut du = -90.0;
     while du <= 90.0 {
@@ -495,7 +552,9 @@ fn describe(ep: &OracleEpisode, cam: &CameraSpec, pose: Pose, (u, v): (f64, f64)
     }
     let mut best: Option<(&str, String, usize)> = None;
     for (id, n) in counts {
-        let Some(o) = ep.scene.object(id) else { continue };
+        let Some(o) = ep.scene.object(id) else {
+            continue;
+        };
         let kind = match o.kind {
             ObjectKind::Furniture => "beside",
             ObjectKind::DoorFrame => "through",
@@ -510,5 +569,9 @@ fn describe(ep: &OracleEpisode, cam: &CameraSpec, pose: Pose, (u, v): (f64, f64)
         Some((_, label, _)) => format!("the floor beside the {label}"),
         None => "the open floor ahead".to_string(),
     };
-    if stop { format!("{what}, where the goal is") } else { what }
+    if stop {
+        format!("{what}, where the goal is")
+    } else {
+        what
+    }
 }

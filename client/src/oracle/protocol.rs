@@ -64,14 +64,19 @@ fn bad(param: &'static str, message: impl Into<String>) -> RequestError {
 }
 
 pub fn parse_request(body: &[u8]) -> Result<ParsedRequest, RequestError> {
-    let v: Value = serde_json::from_slice(body).map_err(|e| bad("body", format!("request body is not JSON: {e}")))?;
+    let v: Value = serde_json::from_slice(body)
+        .map_err(|e| bad("body", format!("request body is not JSON: {e}")))?;
     let episode_id = v
         .get("user")
         .and_then(Value::as_str)
         .filter(|s| !s.is_empty())
         .ok_or_else(|| bad("user", "`user` must carry the service's episode id"))?
         .to_string();
-    let model = v.get("model").and_then(Value::as_str).unwrap_or("oracle").to_string();
+    let model = v
+        .get("model")
+        .and_then(Value::as_str)
+        .unwrap_or("oracle")
+        .to_string();
     let messages = v
         .get("messages")
         .and_then(Value::as_array)
@@ -98,10 +103,21 @@ pub fn parse_request(body: &[u8]) -> Result<ParsedRequest, RequestError> {
                             let url = iu
                                 .and_then(|u| u.get("url").or(Some(u)))
                                 .and_then(Value::as_str)
-                                .ok_or_else(|| bad("messages", format!("messages[{mi}]: image_url without url")))?;
-                            let low = iu.and_then(|u| u.get("detail")).and_then(Value::as_str) == Some("low");
-                            let (w, h) = decode_data_url(url).map_err(|e| bad("messages", format!("messages[{mi}]: {e}")))?;
-                            images.push(ImageInfo { width: w, height: h, low_detail: low });
+                                .ok_or_else(|| {
+                                    bad(
+                                        "messages",
+                                        format!("messages[{mi}]: image_url without url"),
+                                    )
+                                })?;
+                            let low = iu.and_then(|u| u.get("detail")).and_then(Value::as_str)
+                                == Some("low");
+                            let (w, h) = decode_data_url(url)
+                                .map_err(|e| bad("messages", format!("messages[{mi}]: {e}")))?;
+                            images.push(ImageInfo {
+                                width: w,
+                                height: h,
+                                low_detail: low,
+                            });
                         }
                         _ => {}
                     }
@@ -113,7 +129,10 @@ pub fn parse_request(body: &[u8]) -> Result<ParsedRequest, RequestError> {
             text_chars += t.chars().count();
         }
         if role == "system" && system_first_line.is_none() {
-            system_first_line = texts.first().and_then(|t| t.lines().next()).map(str::to_string);
+            system_first_line = texts
+                .first()
+                .and_then(|t| t.lines().next())
+                .map(str::to_string);
         }
         if role == "user" {
             for t in texts {
@@ -128,13 +147,22 @@ pub fn parse_request(body: &[u8]) -> Result<ParsedRequest, RequestError> {
         .and_then(|js| js.get("name"))
         .and_then(Value::as_str);
     let stage = match schema_name {
-        Some(name) => Stage::parse(name)
-            .ok_or_else(|| bad("response_format", format!("unknown stage `{name}` in response_format.json_schema.name")))?,
+        Some(name) => Stage::parse(name).ok_or_else(|| {
+            bad(
+                "response_format",
+                format!("unknown stage `{name}` in response_format.json_schema.name"),
+            )
+        })?,
         None => system_first_line
             .as_deref()
             .and_then(|l| l.strip_prefix("Stage:"))
             .and_then(Stage::parse)
-            .ok_or_else(|| bad("messages", "no stage: neither response_format.json_schema.name nor a `Stage:` system line"))?,
+            .ok_or_else(|| {
+                bad(
+                    "messages",
+                    "no stage: neither response_format.json_schema.name nor a `Stage:` system line",
+                )
+            })?,
     };
     Ok(ParsedRequest {
         episode_id,
@@ -148,8 +176,12 @@ pub fn parse_request(body: &[u8]) -> Result<ParsedRequest, RequestError> {
 
 /// Decodes a base64 data URL far enough to read the image size.
 fn decode_data_url(url: &str) -> Result<(u32, u32), String> {
-    let rest = url.strip_prefix("data:").ok_or("image url is not a data URL")?;
-    let (_, b64) = rest.split_once(";base64,").ok_or("image data URL is not base64")?;
+    let rest = url
+        .strip_prefix("data:")
+        .ok_or("image url is not a data URL")?;
+    let (_, b64) = rest
+        .split_once(";base64,")
+        .ok_or("image data URL is not base64")?;
     let bytes = base64::engine::general_purpose::STANDARD
         .decode(b64.trim())
         .map_err(|e| format!("image data URL: bad base64: {e}"))?;
@@ -216,20 +248,33 @@ pub fn directions(text: &str) -> Vec<String> {
 /// The lines `- W<id> at (x=<m>, y=<m>)...` after the last `Visited waypoints:` line.
 pub fn waypoints(text: &str) -> Vec<(u32, Point2)> {
     let lines: Vec<&str> = text.lines().map(str::trim).collect();
-    let Some(start) = lines.iter().rposition(|l| l.starts_with("Visited waypoints:")) else {
+    let Some(start) = lines
+        .iter()
+        .rposition(|l| l.starts_with("Visited waypoints:"))
+    else {
         return vec![];
     };
     let mut out = vec![];
     for l in lines.iter().skip(start + 1) {
-        let Some(item) = l.strip_prefix("- ") else { break };
-        let Some(rest) = item.strip_prefix('W') else { continue };
-        let id_end = rest.find(|c: char| !c.is_ascii_digit()).unwrap_or(rest.len());
-        let Ok(id) = rest[..id_end].parse::<u32>() else { continue };
+        let Some(item) = l.strip_prefix("- ") else {
+            break;
+        };
+        let Some(rest) = item.strip_prefix('W') else {
+            continue;
+        };
+        let id_end = rest
+            .find(|c: char| !c.is_ascii_digit())
+            .unwrap_or(rest.len());
+        let Ok(id) = rest[..id_end].parse::<u32>() else {
+            continue;
+        };
         let num_after = |key: &str| -> Option<f64> {
             let i = rest.find(key)? + key.len();
             let tail = &rest[i..];
             let end = tail
-                .find(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-' || c == '+' || c == 'e'))
+                .find(|c: char| {
+                    !(c.is_ascii_digit() || c == '.' || c == '-' || c == '+' || c == 'e')
+                })
                 .unwrap_or(tail.len());
             tail[..end].parse().ok()
         };
@@ -294,8 +339,17 @@ mod tests {
             vec![(0, Point2::new(1.5, -2.25)), (7, Point2::new(-0.5, 4.0))]
         );
         assert!(waypoints("Visited waypoints:\n- none\n").is_empty());
-        assert_eq!(image_size("Direction: left\nImage size: 644x476\n"), Some((644, 476)));
-        assert_eq!(direction("Direction: left\nImage size: 644x476\n").as_deref(), Some("left"));
-        assert_eq!(headings("Headings: front=0.5, left=2.07"), vec![("front".to_string(), 0.5), ("left".to_string(), 2.07)]);
+        assert_eq!(
+            image_size("Direction: left\nImage size: 644x476\n"),
+            Some((644, 476))
+        );
+        assert_eq!(
+            direction("Direction: left\nImage size: 644x476\n").as_deref(),
+            Some("left")
+        );
+        assert_eq!(
+            headings("Headings: front=0.5, left=2.07"),
+            vec![("front".to_string(), 0.5), ("left".to_string(), 2.07)]
+        );
     }
 }

@@ -86,8 +86,12 @@ pub fn generate_episode(scene: &Scene, seed: u64, cfg: &EpisodeConfig) -> Option
                 break;
             }
         }
-        let Some((start_p, start_room)) = start else { continue };
-        let Some(path) = GeodesicPath::shortest(g, &field, start_p, goal) else { continue };
+        let Some((start_p, start_room)) = start else {
+            continue;
+        };
+        let Some(path) = GeodesicPath::shortest(g, &field, start_p, goal) else {
+            continue;
+        };
         if path.length < cfg.min_geodesic_m || path.length > cfg.max_geodesic_m {
             continue;
         }
@@ -115,7 +119,12 @@ pub fn generate_episode(scene: &Scene, seed: u64, cfg: &EpisodeConfig) -> Option
 
 /// `n` episodes, each in its own scene; scene `k` and its episode derive from `seed` and
 /// `k`, so the list is the same for the same arguments.
-pub fn generate_episodes(seed: u64, n: usize, scene_cfg: &SceneConfig, cfg: &EpisodeConfig) -> Vec<(Scene, Episode)> {
+pub fn generate_episodes(
+    seed: u64,
+    n: usize,
+    scene_cfg: &SceneConfig,
+    cfg: &EpisodeConfig,
+) -> Vec<(Scene, Episode)> {
     let mut out = Vec::with_capacity(n);
     let mut k: u64 = 0;
     while out.len() < n && k < (n as u64) * 4 + 16 {
@@ -142,7 +151,9 @@ pub fn goal_point(scene: &Scene, object_id: u32) -> Option<Point2> {
     let mut best: Option<(Point2, f64)> = None;
     for j in lo.1..=hi.1 {
         for i in lo.0..=hi.0 {
-            let Some(&nav) = g.navigable.get(g.index(i, j)) else { continue };
+            let Some(&nav) = g.navigable.get(g.index(i, j)) else {
+                continue;
+            };
             let p = g.center(i, j);
             if !nav || g.room_at(p) != obj.room {
                 continue;
@@ -183,7 +194,9 @@ pub fn write_instruction(scene: &Scene, start: Pose, path: &[Point2], goal_objec
     // Runs of consecutive points in the same room (door openings belong to none).
     let mut runs: Vec<(usize, usize, usize)> = vec![]; // (room, first, last)
     for (k, &p) in path.iter().enumerate() {
-        let Some(room) = scene.grid.room_at(p) else { continue };
+        let Some(room) = scene.grid.room_at(p) else {
+            continue;
+        };
         match runs.last_mut() {
             Some(last) if last.0 == room => last.2 = k,
             _ => runs.push((room, k, k)),
@@ -318,9 +331,15 @@ mod tests {
         let a = generate_episodes(11, 6, &SceneConfig::default(), &cfg);
         let b = generate_episodes(11, 6, &SceneConfig::default(), &cfg);
         assert_eq!(a.len(), 6);
-        assert_eq!(a.iter().map(|e| &e.1).collect::<Vec<_>>(), b.iter().map(|e| &e.1).collect::<Vec<_>>());
+        assert_eq!(
+            a.iter().map(|e| &e.1).collect::<Vec<_>>(),
+            b.iter().map(|e| &e.1).collect::<Vec<_>>()
+        );
         for (scene, ep) in &a {
-            assert!(ep.geodesic_start_m >= cfg.min_geodesic_m && ep.geodesic_start_m <= cfg.max_geodesic_m);
+            assert!(
+                ep.geodesic_start_m >= cfg.min_geodesic_m
+                    && ep.geodesic_start_m <= cfg.max_geodesic_m
+            );
             assert_ne!(ep.start_room, ep.goal_room);
             // The reference path starts at the start, ends at the goal, 0.25 m apart.
             assert!(ep.reference_path[0].distance(ep.start.position()) < 1e-9);
@@ -329,15 +348,30 @@ mod tests {
                 assert!(w[0].distance(w[1]) <= 0.25 + 1e-9);
             }
             for p in &ep.reference_path[1..ep.reference_path.len() - 1] {
-                assert!(scene.grid.is_navigable(*p), "{} reference point {p:?} blocked", ep.id);
+                assert!(
+                    scene.grid.is_navigable(*p),
+                    "{} reference point {p:?} blocked",
+                    ep.id
+                );
             }
             // The goal sits beside its object.
             let obj = scene.object(ep.goal_object_id).unwrap();
             assert!(obj.footprint.distance_to(ep.goal) < 0.6);
             // The instruction names the start room and the goal object.
-            assert!(ep.instruction.contains(&ep.goal_label), "{}", ep.instruction);
-            assert!(ep.instruction.contains(&format!("stop at the {}", ep.goal_label)));
-            assert!(ep.instruction.contains(&ep.start_room), "{}", ep.instruction);
+            assert!(
+                ep.instruction.contains(&ep.goal_label),
+                "{}",
+                ep.instruction
+            );
+            assert!(
+                ep.instruction
+                    .contains(&format!("stop at the {}", ep.goal_label))
+            );
+            assert!(
+                ep.instruction.contains(&ep.start_room),
+                "{}",
+                ep.instruction
+            );
             // The geodesic is at least the straight line.
             assert!(ep.geodesic_start_m + 1e-9 >= ep.start.position().distance(ep.goal));
         }
@@ -345,19 +379,25 @@ mod tests {
 
     #[test]
     fn exit_door_side_is_relative_to_the_start_heading() {
-        let (scene, ep) = generate_episodes(3, 1, &SceneConfig::default(), &EpisodeConfig::default())
-            .into_iter()
-            .next()
-            .unwrap();
+        let (scene, ep) =
+            generate_episodes(3, 1, &SceneConfig::default(), &EpisodeConfig::default())
+                .into_iter()
+                .next()
+                .unwrap();
         // Turning the start pose around flips left/right or front/behind.
         let flipped = Pose::new(ep.start.x, ep.start.y, ep.start.yaw + std::f64::consts::PI);
         let a = write_instruction(&scene, ep.start, &ep.reference_path, ep.goal_object_id);
         let b = write_instruction(&scene, flipped, &ep.reference_path, ep.goal_object_id);
         let side = |s: &str| {
-            ["in front of you", "on your left", "on your right", "behind you"]
-                .into_iter()
-                .find(|p| s.contains(p))
-                .unwrap()
+            [
+                "in front of you",
+                "on your left",
+                "on your right",
+                "behind you",
+            ]
+            .into_iter()
+            .find(|p| s.contains(p))
+            .unwrap()
         };
         let pairs = [
             ("in front of you", "behind you"),

@@ -181,7 +181,8 @@ impl DistanceField {
                 // No corner cutting, as in the field's own growth.
                 if di != 0
                     && dj != 0
-                    && (!self.at(ni as usize, j).is_finite() || !self.at(i, nj as usize).is_finite())
+                    && (!self.at(ni as usize, j).is_finite()
+                        || !self.at(i, nj as usize).is_finite())
                 {
                     continue;
                 }
@@ -221,7 +222,12 @@ pub struct GeodesicPath {
 
 impl GeodesicPath {
     /// Shortest path from `start` to `goal` on the grid. None when unreachable.
-    pub fn shortest(grid: &FreeSpaceGrid, field: &DistanceField, start: Point2, goal: Point2) -> Option<GeodesicPath> {
+    pub fn shortest(
+        grid: &FreeSpaceGrid,
+        field: &DistanceField,
+        start: Point2,
+        goal: Point2,
+    ) -> Option<GeodesicPath> {
         let cells = field.descend(start)?;
         let mut pts = Vec::with_capacity(cells.len() + 2);
         pts.push(start);
@@ -323,10 +329,17 @@ mod tests {
         let field = DistanceField::from_goal(&scene.grid, goal).unwrap();
         let path = GeodesicPath::shortest(&scene.grid, &field, start, goal).unwrap();
         let straight = start.distance(goal);
-        assert!((path.length - straight).abs() < 0.02, "{} vs {straight}", path.length);
+        assert!(
+            (path.length - straight).abs() < 0.02,
+            "{} vs {straight}",
+            path.length
+        );
         // The raw 8-connected field stays within its bound above the straight line.
         let d = field.distance(start);
-        assert!(d >= straight - 0.1 && d <= straight * 1.083 + 0.1, "{d} vs {straight}");
+        assert!(
+            d >= straight - 0.1 && d <= straight * 1.083 + 0.1,
+            "{d} vs {straight}"
+        );
     }
 
     #[test]
@@ -359,7 +372,16 @@ mod tests {
     #[test]
     fn unreachable_goal_is_infinite() {
         let mut plan = ScenePlan::empty_room("office", 10.0, 8.0);
-        plan.add_object("wall", "beige", ObjectKind::Wall, None, Shape::aabb(4.95, 0.0, 5.05, 8.0), 0.0, 2.5, [200; 3]);
+        plan.add_object(
+            "wall",
+            "beige",
+            ObjectKind::Wall,
+            None,
+            Shape::aabb(4.95, 0.0, 5.05, 8.0),
+            0.0,
+            2.5,
+            [200; 3],
+        );
         let scene = plan.build(0, &SceneConfig::default());
         let field = DistanceField::from_goal(&scene.grid, Point2::new(8.0, 2.0)).unwrap();
         assert!(field.distance(Point2::new(2.0, 2.0)).is_infinite());
@@ -368,7 +390,14 @@ mod tests {
 
     #[test]
     fn resample_spacing() {
-        let pts = resample(&[Point2::new(0.0, 0.0), Point2::new(1.0, 0.0), Point2::new(1.0, 0.6)], 0.25);
+        let pts = resample(
+            &[
+                Point2::new(0.0, 0.0),
+                Point2::new(1.0, 0.0),
+                Point2::new(1.0, 0.6),
+            ],
+            0.25,
+        );
         assert_eq!(pts.len(), 8); // 0, .25, .5, .75, 1.0, (1,.25), (1,.5), (1,.6)
         assert!((pts[5].y - 0.25).abs() < 1e-9);
     }

@@ -170,7 +170,10 @@ mod tests {
         let m3 = evaluate_episode(&field, &reference, false, &reference, 8.0);
         assert!(!m3.success && m3.oracle_success);
         // A detour halves SPL.
-        let detour = resample(&[start, Point2::new(5.0, 3.5), Point2::new(1.0, 2.0), goal], 0.25);
+        let detour = resample(
+            &[start, Point2::new(5.0, 3.5), Point2::new(1.0, 2.0), goal],
+            0.25,
+        );
         let m4 = evaluate_episode(&field, &detour, true, &reference, 8.0);
         assert!(m4.success && m4.spl < 0.6 && m4.spl > 0.4, "{}", m4.spl);
     }
@@ -179,9 +182,27 @@ mod tests {
     fn infinite_geodesics_are_flagged_and_excluded() {
         let scene = ScenePlan::empty_room("office", 10.0, 4.0).build(0, &SceneConfig::default());
         let field = DistanceField::from_goal(&scene.grid, Point2::new(9.0, 2.0)).unwrap();
-        let ok = evaluate_episode(&field, &[Point2::new(8.0, 2.0)], true, &[Point2::new(8.0, 2.0)], 1.0);
-        let bad = evaluate_episode(&field, &[Point2::new(8.0, 2.0)], true, &[Point2::new(8.0, 2.0)], f64::NAN);
-        let outside = evaluate_episode(&field, &[Point2::new(50.0, 2.0)], true, &[Point2::new(8.0, 2.0)], 1.0);
+        let ok = evaluate_episode(
+            &field,
+            &[Point2::new(8.0, 2.0)],
+            true,
+            &[Point2::new(8.0, 2.0)],
+            1.0,
+        );
+        let bad = evaluate_episode(
+            &field,
+            &[Point2::new(8.0, 2.0)],
+            true,
+            &[Point2::new(8.0, 2.0)],
+            f64::NAN,
+        );
+        let outside = evaluate_episode(
+            &field,
+            &[Point2::new(50.0, 2.0)],
+            true,
+            &[Point2::new(8.0, 2.0)],
+            1.0,
+        );
         assert!(ok.valid && !bad.valid && !outside.valid && !outside.success);
         let s = MetricsSummary::from_episodes(&[ok, bad, outside]);
         assert_eq!((s.episodes, s.invalid), (3, 2));

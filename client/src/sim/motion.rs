@@ -24,7 +24,10 @@ pub enum Motion {
         valid_for_s: f64,
     },
     /// Rotate by `rotate_rad` (CCW), then advance `advance_m`.
-    Primitive { rotate_rad: f64, advance_m: f64 },
+    Primitive {
+        rotate_rad: f64,
+        advance_m: f64,
+    },
     /// Drive to each pose in turn (straight lines), ending at the last pose's yaw.
     Waypoints(Vec<Pose>),
 }
@@ -83,7 +86,11 @@ impl Scene {
                 angular_radps,
                 valid_for_s,
             } => {
-                let total = if valid_for_s.is_finite() { valid_for_s.clamp(0.0, 60.0) } else { 0.0 };
+                let total = if valid_for_s.is_finite() {
+                    valid_for_s.clamp(0.0, 60.0)
+                } else {
+                    0.0
+                };
                 let (v, w) = (finite_or_zero(*linear_mps), finite_or_zero(*angular_radps));
                 let dt = cfg.velocity_dt_s.max(1e-3);
                 let mut t = 0.0;
@@ -101,7 +108,10 @@ impl Scene {
                     t += step;
                 }
             }
-            Motion::Primitive { rotate_rad, advance_m } => {
+            Motion::Primitive {
+                rotate_rad,
+                advance_m,
+            } => {
                 out.pose.yaw = wrap_angle(out.pose.yaw + finite_or_zero(*rotate_rad));
                 self.translate(&mut out, finite_or_zero(*advance_m), cfg);
             }
@@ -174,7 +184,11 @@ mod tests {
         }
         assert!(collided);
         // Wall inner face at 5.95, robot radius 0.18 (+ half a cell of margin).
-        assert!(pose.x < 5.95 - 0.18 && pose.x > 5.95 - 0.18 - 0.1, "x {}", pose.x);
+        assert!(
+            pose.x < 5.95 - 0.18 && pose.x > 5.95 - 0.18 - 0.1,
+            "x {}",
+            pose.x
+        );
     }
 
     #[test]
@@ -187,23 +201,49 @@ mod tests {
         // Quarter circle: v = 0.5, w = π/4 for 2 s → radius 0.637 m.
         let v = scene.apply_motion(
             p,
-            &Motion::Velocity { linear_mps: 0.5, angular_radps: std::f64::consts::FRAC_PI_4, valid_for_s: 2.0 },
+            &Motion::Velocity {
+                linear_mps: 0.5,
+                angular_radps: std::f64::consts::FRAC_PI_4,
+                valid_for_s: 2.0,
+            },
             &cfg,
         );
         let r = 0.5 / std::f64::consts::FRAC_PI_4;
-        assert!((v.pose.x - (2.0 + r)).abs() < 0.01 && (v.pose.y - (2.0 + r)).abs() < 0.01, "{:?}", v.pose);
+        assert!(
+            (v.pose.x - (2.0 + r)).abs() < 0.01 && (v.pose.y - (2.0 + r)).abs() < 0.01,
+            "{:?}",
+            v.pose
+        );
         assert!((v.pose.yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-9);
-        let pr = scene.apply_motion(p, &Motion::Primitive { rotate_rad: std::f64::consts::FRAC_PI_2, advance_m: 1.0 }, &cfg);
+        let pr = scene.apply_motion(
+            p,
+            &Motion::Primitive {
+                rotate_rad: std::f64::consts::FRAC_PI_2,
+                advance_m: 1.0,
+            },
+            &cfg,
+        );
         assert!((pr.pose.y - 3.0).abs() < 1e-9 && (pr.pose.x - 2.0).abs() < 1e-9);
         // Advancing into the wall is cut short.
-        let pr2 = scene.apply_motion(p, &Motion::Primitive { rotate_rad: std::f64::consts::FRAC_PI_2, advance_m: 5.0 }, &cfg);
+        let pr2 = scene.apply_motion(
+            p,
+            &Motion::Primitive {
+                rotate_rad: std::f64::consts::FRAC_PI_2,
+                advance_m: 5.0,
+            },
+            &cfg,
+        );
         assert!(pr2.collided && pr2.pose.y < 3.95 - 0.18);
         let wp = scene.apply_motion(
             p,
             &Motion::Waypoints(vec![Pose::new(3.0, 2.0, 0.0), Pose::new(3.0, 3.0, 1.0)]),
             &cfg,
         );
-        assert!((wp.pose.x - 3.0).abs() < 1e-9 && (wp.pose.y - 3.0).abs() < 1e-9 && (wp.pose.yaw - 1.0).abs() < 1e-9);
+        assert!(
+            (wp.pose.x - 3.0).abs() < 1e-9
+                && (wp.pose.y - 3.0).abs() < 1e-9
+                && (wp.pose.yaw - 1.0).abs() < 1e-9
+        );
         assert!((wp.distance_m - 2.0).abs() < 1e-9);
         let stop = scene.apply_motion(p, &Motion::Discrete(DiscreteAction::Stop), &cfg);
         assert!(stop.stopped && stop.pose == p);

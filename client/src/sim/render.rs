@@ -207,7 +207,13 @@ impl Renderer {
     }
 
     /// Renders `camera` on a robot at `pose` into `frame` (resized as needed).
-    pub fn render_into(&mut self, scene: &Scene, pose: Pose, camera: &CameraSpec, frame: &mut Frame) {
+    pub fn render_into(
+        &mut self,
+        scene: &Scene,
+        pose: Pose,
+        camera: &CameraSpec,
+        frame: &mut Frame,
+    ) {
         if frame.width != camera.width || frame.height != camera.height {
             *frame = Frame::new(camera.width, camera.height);
         }
@@ -258,7 +264,14 @@ impl Renderer {
     }
 
     /// Casts the single ray of pixel `(u, v)` (fractional pixels allowed).
-    pub fn cast_pixel(&mut self, scene: &Scene, pose: Pose, camera: &CameraSpec, u: f64, v: f64) -> RayHit {
+    pub fn cast_pixel(
+        &mut self,
+        scene: &Scene,
+        pose: Pose,
+        camera: &CameraSpec,
+        u: f64,
+        v: f64,
+    ) -> RayHit {
         let (fx, fy, cx, cy) = camera.intrinsics();
         let th = camera.heading(pose);
         let f = Point2::new(th.cos(), th.sin());
@@ -272,7 +285,13 @@ impl Renderer {
         }
         let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
         self.cast_column(scene, pose.position(), d);
-        let mut hit = self.shade_row(scene, pose.position(), d, camera.mount_height_m, (sp + b * cp) / k);
+        let mut hit = self.shade_row(
+            scene,
+            pose.position(),
+            d,
+            camera.mount_height_m,
+            (sp + b * cp) / k,
+        );
         hit.depth /= k;
         hit
     }
@@ -326,7 +345,9 @@ impl Renderer {
         match best_face {
             Some((pi, normal)) => {
                 let prism: Option<&Prism> = scene.prisms.get(pi);
-                let (color, id) = prism.map(|p| (p.color, p.object_id)).unwrap_or(([128; 3], NO_HIT_ID));
+                let (color, id) = prism
+                    .map(|p| (p.color, p.object_id))
+                    .unwrap_or(([128; 3], NO_HIT_ID));
                 let shade = match normal {
                     Some(n) => {
                         let len = d.x.hypot(d.y).max(1e-12);
@@ -422,7 +443,7 @@ pub fn render_rig(scene: &Scene, pose: Pose, rig: &Rig) -> Vec<(String, Frame)> 
 #[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 mod tests {
     use super::*;
-    use crate::sim::scene::{ScenePlan, SceneConfig};
+    use crate::sim::scene::{SceneConfig, ScenePlan};
 
     fn room() -> Scene {
         ScenePlan::empty_room("office", 8.0, 6.0).build(0, &SceneConfig::default())
@@ -454,7 +475,14 @@ mod tests {
         let frame = Renderer::new().render(&scene, pose, &cam);
         let mut floor = 0;
         let mut wall = 0;
-        for &(u, v) in &[(10u32, 10u32), (600, 50), (320, 470), (50, 400), (630, 300), (320, 100)] {
+        for &(u, v) in &[
+            (10u32, 10u32),
+            (600, 50),
+            (320, 470),
+            (50, 400),
+            (630, 300),
+            (320, 100),
+        ] {
             let d = frame.depth_at(u, v).unwrap() as f64;
             let id = frame.id_at(u, v).unwrap();
             assert!(d > 0.0);
@@ -520,7 +548,9 @@ mod tests {
         // Above the horizon the wall behind is visible.
         assert_ne!(frame.id_at(320, 200), Some(id));
         // A pixel that sees the sofa's top face: depth beyond the front face.
-        let (_, v_top, _) = cam.project(Pose::new(2.0, 3.0, 0.0), Point2::new(5.5, 3.0), 0.85).unwrap();
+        let (_, v_top, _) = cam
+            .project(Pose::new(2.0, 3.0, 0.0), Point2::new(5.5, 3.0), 0.85)
+            .unwrap();
         let vt = v_top.round() as u32;
         assert_eq!(frame.id_at(320, vt), Some(id));
         let rgb = &frame.rgb[((vt * 640 + 320) * 3) as usize..((vt * 640 + 320) * 3 + 3) as usize];

@@ -215,10 +215,26 @@ impl FreeSpaceGrid {
         let fy = (a.y - self.origin_y) / self.cell;
         let boundary = |f: f64, step: i64| if step > 0 { f.floor() + 1.0 } else { f.floor() };
         // Distances (metres) along the ray to the next vertical / horizontal cell boundary.
-        let mut t_x = if dx.abs() < 1e-12 { f64::INFINITY } else { (boundary(fx, step_i) - fx) * self.cell / dx };
-        let mut t_y = if dy.abs() < 1e-12 { f64::INFINITY } else { (boundary(fy, step_j) - fy) * self.cell / dy };
-        let d_x = if dx.abs() < 1e-12 { f64::INFINITY } else { self.cell / dx.abs() };
-        let d_y = if dy.abs() < 1e-12 { f64::INFINITY } else { self.cell / dy.abs() };
+        let mut t_x = if dx.abs() < 1e-12 {
+            f64::INFINITY
+        } else {
+            (boundary(fx, step_i) - fx) * self.cell / dx
+        };
+        let mut t_y = if dy.abs() < 1e-12 {
+            f64::INFINITY
+        } else {
+            (boundary(fy, step_j) - fy) * self.cell / dy
+        };
+        let d_x = if dx.abs() < 1e-12 {
+            f64::INFINITY
+        } else {
+            self.cell / dx.abs()
+        };
+        let d_y = if dy.abs() < 1e-12 {
+            f64::INFINITY
+        } else {
+            self.cell / dy.abs()
+        };
         let nav = |i: i64, j: i64| -> bool {
             i >= 0
                 && j >= 0
@@ -286,7 +302,11 @@ impl ScenePlan {
             ((0.0, 0.0), (0.0, h)),
             ((w, 0.0), (w, h)),
         ] {
-            plan.add_wall(Point2::new(a.0, a.1), Point2::new(b.0, b.1), [210, 205, 195]);
+            plan.add_wall(
+                Point2::new(a.0, a.1),
+                Point2::new(b.0, b.1),
+                [210, 205, 195],
+            );
         }
         plan
     }
@@ -303,7 +323,16 @@ impl ScenePlan {
         } else {
             Shape::aabb(a.x - h, a.y.min(b.y) - h, a.x + h, a.y.max(b.y) + h)
         };
-        self.add_object("wall", "beige", ObjectKind::Wall, None, shape, 0.0, f64::NAN, color)
+        self.add_object(
+            "wall",
+            "beige",
+            ObjectKind::Wall,
+            None,
+            shape,
+            0.0,
+            f64::NAN,
+            color,
+        )
     }
 
     /// Adds an object with a single prism. A NaN `z1` means "up to the ceiling".
@@ -454,7 +483,9 @@ const fn t(
     }
 }
 
-const SOFT: &[&str] = &["red", "blue", "green", "yellow", "grey", "orange", "purple", "pink"];
+const SOFT: &[&str] = &[
+    "red", "blue", "green", "yellow", "grey", "orange", "purple", "pink",
+];
 const WOOD: &[&str] = &["brown", "white", "black"];
 const APPLIANCE: &[&str] = &["white", "grey", "black"];
 const PLANT: &[&str] = &["green"];
@@ -481,17 +512,41 @@ fn templates(room: &str) -> Vec<Template> {
             t("bed", 1.5, 2.0, 0.6, false, Wall, SOFT),
             t("wardrobe", 1.2, 0.6, 2.0, false, Wall, WOOD),
             t("nightstand", 0.45, 0.45, 0.55, false, Wall, WOOD),
-            t("lamp", 0.4, 0.4, 1.5, true, Free, &["white", "yellow", "black"]),
+            t(
+                "lamp",
+                0.4,
+                0.4,
+                1.5,
+                true,
+                Free,
+                &["white", "yellow", "black"],
+            ),
         ],
         "bathroom" => vec![
             t("bathtub", 1.7, 0.75, 0.6, false, Wall, &["white", "blue"]),
             t("sink", 0.6, 0.5, 0.9, false, Wall, &["white", "grey"]),
             t("toilet", 0.45, 0.65, 0.75, false, Wall, &["white"]),
-            t("laundry basket", 0.45, 0.45, 0.6, true, Free, &["blue", "white", "brown"]),
+            t(
+                "laundry basket",
+                0.45,
+                0.45,
+                0.6,
+                true,
+                Free,
+                &["blue", "white", "brown"],
+            ),
         ],
         "office" => vec![
             t("desk", 1.4, 0.7, 0.75, false, Wall, WOOD),
-            t("office chair", 0.6, 0.6, 0.95, true, Free, &["black", "red", "blue"]),
+            t(
+                "office chair",
+                0.6,
+                0.6,
+                0.95,
+                true,
+                Free,
+                &["black", "red", "blue"],
+            ),
             t("bookshelf", 1.0, 0.35, 1.9, false, Wall, WOOD),
             plant,
         ],
@@ -505,7 +560,15 @@ fn templates(room: &str) -> Vec<Template> {
             t("washing machine", 0.6, 0.6, 0.85, false, Wall, APPLIANCE),
             t("dryer", 0.6, 0.6, 0.85, false, Wall, APPLIANCE),
             t("shelf", 1.2, 0.4, 1.8, false, Wall, WOOD),
-            t("laundry basket", 0.45, 0.45, 0.6, true, Free, &["blue", "white", "brown"]),
+            t(
+                "laundry basket",
+                0.45,
+                0.45,
+                0.6,
+                true,
+                Free,
+                &["blue", "white", "brown"],
+            ),
         ],
         "playroom" => vec![
             t("toy chest", 1.0, 0.5, 0.6, false, Wall, SOFT),
@@ -574,7 +637,11 @@ fn generate_plan(seed: u64, config: &SceneConfig) -> ScenePlan {
     let mut next_name = names.into_iter().cycle();
     for row in 0..2 {
         for c in 0..columns {
-            let (y0, y1) = if row == 0 { (0.0, y_mid0) } else { (y_mid1, y_top) };
+            let (y0, y1) = if row == 0 {
+                (0.0, y_mid0)
+            } else {
+                (y_mid1, y_top)
+            };
             let index = plan.rooms.len();
             plan.rooms.push(Room {
                 index,
@@ -599,12 +666,48 @@ fn generate_plan(seed: u64, config: &SceneConfig) -> ScenePlan {
     });
 
     let mut lines = vec![
-        WallLine { horizontal: true, fixed: 0.0, from: 0.0, to: total_w, gaps: vec![] },
-        WallLine { horizontal: true, fixed: y_top, from: 0.0, to: total_w, gaps: vec![] },
-        WallLine { horizontal: false, fixed: 0.0, from: 0.0, to: y_top, gaps: vec![] },
-        WallLine { horizontal: false, fixed: total_w, from: 0.0, to: y_top, gaps: vec![] },
-        WallLine { horizontal: true, fixed: y_mid0, from: 0.0, to: total_w, gaps: vec![] },
-        WallLine { horizontal: true, fixed: y_mid1, from: 0.0, to: total_w, gaps: vec![] },
+        WallLine {
+            horizontal: true,
+            fixed: 0.0,
+            from: 0.0,
+            to: total_w,
+            gaps: vec![],
+        },
+        WallLine {
+            horizontal: true,
+            fixed: y_top,
+            from: 0.0,
+            to: total_w,
+            gaps: vec![],
+        },
+        WallLine {
+            horizontal: false,
+            fixed: 0.0,
+            from: 0.0,
+            to: y_top,
+            gaps: vec![],
+        },
+        WallLine {
+            horizontal: false,
+            fixed: total_w,
+            from: 0.0,
+            to: y_top,
+            gaps: vec![],
+        },
+        WallLine {
+            horizontal: true,
+            fixed: y_mid0,
+            from: 0.0,
+            to: total_w,
+            gaps: vec![],
+        },
+        WallLine {
+            horizontal: true,
+            fixed: y_mid1,
+            from: 0.0,
+            to: total_w,
+            gaps: vec![],
+        },
     ];
     // Every room opens onto the hallway.
     for row in 0..2 {
@@ -613,7 +716,11 @@ fn generate_plan(seed: u64, config: &SceneConfig) -> ScenePlan {
             let w = rng.random_range(0.95..1.15);
             let a = xs[c] + 0.45 + w / 2.0;
             let b = xs[c + 1] - 0.45 - w / 2.0;
-            let mid = if b > a { rng.random_range(a..b) } else { (xs[c] + xs[c + 1]) / 2.0 };
+            let mid = if b > a {
+                rng.random_range(a..b)
+            } else {
+                (xs[c] + xs[c + 1]) / 2.0
+            };
             let line = if row == 0 { 4 } else { 5 };
             let fixed = if row == 0 { y_mid0 } else { y_mid1 };
             lines[line].gaps.push((mid - w / 2.0, mid + w / 2.0));
@@ -625,21 +732,31 @@ fn generate_plan(seed: u64, config: &SceneConfig) -> ScenePlan {
         }
     }
     // Walls between neighbouring rooms, sometimes with a door.
-    for c in 1..columns {
+    for (c, &x) in xs.iter().enumerate().take(columns).skip(1) {
         for row in 0..2 {
-            let (y0, y1) = if row == 0 { (0.0, y_mid0) } else { (y_mid1, y_top) };
+            let (y0, y1) = if row == 0 {
+                (0.0, y_mid0)
+            } else {
+                (y_mid1, y_top)
+            };
             let mut gaps = vec![];
             if rng.random_bool(0.4) {
                 let w = rng.random_range(0.95..1.15);
                 let mid = rng.random_range((y0 + 0.5 + w / 2.0)..(y1 - 0.5 - w / 2.0));
                 gaps.push((mid - w / 2.0, mid + w / 2.0));
                 plan.doors.push(Door {
-                    a: Point2::new(xs[c], mid - w / 2.0),
-                    b: Point2::new(xs[c], mid + w / 2.0),
+                    a: Point2::new(x, mid - w / 2.0),
+                    b: Point2::new(x, mid + w / 2.0),
                     rooms: (row * columns + c - 1, row * columns + c),
                 });
             }
-            lines.push(WallLine { horizontal: false, fixed: xs[c], from: y0, to: y1, gaps });
+            lines.push(WallLine {
+                horizontal: false,
+                fixed: x,
+                from: y0,
+                to: y1,
+                gaps,
+            });
         }
     }
 
@@ -698,7 +815,13 @@ fn generate_plan(seed: u64, config: &SceneConfig) -> ScenePlan {
             color,
         );
         for post in [post_a, post_b] {
-            plan.prisms.push(Prism { shape: post, z0: 0.0, z1: DOOR_HEIGHT, object_id: id, color });
+            plan.prisms.push(Prism {
+                shape: post,
+                z0: 0.0,
+                z1: DOOR_HEIGHT,
+                object_id: id,
+                color,
+            });
         }
     }
 
@@ -809,9 +932,17 @@ fn propose(rng: &mut StdRng, room: &Room, tpl: &Template) -> Option<Shape> {
         };
         let center = Point2::new(cx, cy);
         return Some(if tpl.cylinder {
-            Shape::Circle { center, radius: tpl.along / 2.0 }
+            Shape::Circle {
+                center,
+                radius: tpl.along / 2.0,
+            }
         } else {
-            Shape::Box { center, half_x: hx, half_y: hy, yaw: 0.0 }
+            Shape::Box {
+                center,
+                half_x: hx,
+                half_y: hy,
+                yaw: 0.0,
+            }
         });
     }
     // Free-standing: keep a walkway to the walls.
@@ -823,7 +954,10 @@ fn propose(rng: &mut StdRng, room: &Room, tpl: &Template) -> Option<Shape> {
     }
     let center = Point2::new(rng.random_range(lo_x..hi_x), rng.random_range(lo_y..hi_y));
     Some(if tpl.cylinder {
-        Shape::Circle { center, radius: tpl.along / 2.0 }
+        Shape::Circle {
+            center,
+            radius: tpl.along / 2.0,
+        }
     } else {
         Shape::Box {
             center,
