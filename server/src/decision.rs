@@ -122,11 +122,10 @@ impl Runtime {
             return Err("runtime state has an unknown format".into());
         }
         let len = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
-        let json = bytes
-            .get(8..8 + len)
-            .ok_or("runtime state is truncated")?;
+        let json = bytes.get(8..8 + len).ok_or("runtime state is truncated")?;
         let map = &bytes[8 + len..];
-        let mut state: PersistedRuntime = serde_json::from_slice(json).map_err(|e| e.to_string())?;
+        let mut state: PersistedRuntime =
+            serde_json::from_slice(json).map_err(|e| e.to_string())?;
         if !map.is_empty() {
             state.robot.map = Some(map.to_vec());
         }
@@ -194,7 +193,6 @@ pub fn robot_config(c: &EpisodeConfig) -> RobotActionConfig {
     cc.waypoint_max_spacing = c.command.waypoint_spacing_m;
     cc.max_advance = c.command.max_advance_m;
     rc.map.robot_radius = c.robot_radius_m;
-    rc.map.camera_height = c.camera_height_m;
     rc
 }
 
@@ -321,7 +319,12 @@ fn encode_jpeg(img: &image::RgbImage) -> Result<ModelImage, String> {
 pub fn thumbnail(rgb: &RgbImage) -> Option<String> {
     let pixels = rgb.to_rgb8().ok()?;
     let img = image::RgbImage::from_raw(rgb.width, rgb.height, pixels)?;
-    let small = image::imageops::resize(&img, THUMB_W, THUMB_H, image::imageops::FilterType::Triangle);
+    let small = image::imageops::resize(
+        &img,
+        THUMB_W,
+        THUMB_H,
+        image::imageops::FilterType::Triangle,
+    );
     let m = encode_jpeg(&small).ok()?;
     Some(base64::engine::general_purpose::STANDARD.encode(&m.jpeg))
 }
@@ -404,13 +407,21 @@ fn to_messages(msgs: Vec<PromptMessage<ModelImage>>) -> Vec<Message> {
         .collect()
 }
 
-fn stage_usage<T>(stage: Stage, profile: &str, model: &str, o: &StructuredOutcome<T>) -> Vec<pb::StageUsage> {
+fn stage_usage<T>(
+    stage: Stage,
+    profile: &str,
+    model: &str,
+    o: &StructuredOutcome<T>,
+) -> Vec<pb::StageUsage> {
     o.calls
         .iter()
         .map(|c| pb::StageUsage {
             stage: stage.as_str().into(),
             profile: profile.into(),
-            model: c.response_model.clone().unwrap_or_else(|| model.to_string()),
+            model: c
+                .response_model
+                .clone()
+                .unwrap_or_else(|| model.to_string()),
             input_tokens: c.usage.input_tokens,
             cached_input_tokens: c.usage.cached_input_tokens,
             output_tokens: c.usage.output_tokens,
@@ -474,14 +485,12 @@ pub async fn run_models(
     let views = offered_views(&input.views);
     let directions: Vec<String> = views.iter().map(|v| v.name.clone()).collect();
     let here = (input.pose.x, input.pose.y);
-    let offered: Vec<Waypoint> = language_action::offered_waypoints(
-        &input.waypoints,
-        backtrack_mode(&input.config),
-    )
-    .iter()
-    .filter(|w| ((w.x - here.0).powi(2) + (w.y - here.1).powi(2)).sqrt() > WAYPOINT_HERE_M)
-    .cloned()
-    .collect();
+    let offered: Vec<Waypoint> =
+        language_action::offered_waypoints(&input.waypoints, backtrack_mode(&input.config))
+            .iter()
+            .filter(|w| ((w.x - here.0).powi(2) + (w.y - here.1).powi(2)).sqrt() > WAYPOINT_HERE_M)
+            .cloned()
+            .collect();
     let offered_ids: Vec<u32> = offered.iter().map(|w| w.id).collect();
 
     // Language Action.
@@ -493,11 +502,18 @@ pub async fn run_models(
             progress: String::new(),
             reasoning: "ablation: no Language Action".into(),
             action: LanguageAction::Navigate {
-                direction: directions.first().cloned().unwrap_or_else(|| "front".into()),
+                direction: directions
+                    .first()
+                    .cloned()
+                    .unwrap_or_else(|| "front".into()),
             },
         }
     } else {
-        let ctx = context(input, Stage::LanguageAction, input.config.language_profile.clone());
+        let ctx = context(
+            input,
+            Stage::LanguageAction,
+            input.config.language_profile.clone(),
+        );
         let (profile_name, profile) = models
             .resolve_profile(&ctx)
             .map(|(n, p)| (n.to_string(), p.clone()))?;
@@ -539,7 +555,8 @@ pub async fn run_models(
             history_mode: history_mode(&input.config),
             backtrack: BacktrackMode::Any,
         };
-        let messages = language_action::render(prompts, &la_input).map_err(DecisionError::Internal)?;
+        let messages =
+            language_action::render(prompts, &la_input).map_err(DecisionError::Internal)?;
         let request = ChatRequest {
             messages: to_messages(messages),
             response_format: ResponseFormat::JsonSchema {
@@ -560,7 +577,12 @@ pub async fn run_models(
         {
             Ok(out) => {
                 model_wait_ms += out.latency.as_secs_f64() * 1000.0;
-                usage.extend(stage_usage(Stage::LanguageAction, &profile_name, &profile.model, &out));
+                usage.extend(stage_usage(
+                    Stage::LanguageAction,
+                    &profile_name,
+                    &profile.model,
+                    &out,
+                ));
                 details.insert("language_raw".into(), serde_json::json!(out.raw_texts));
                 if out.repaired {
                     fallbacks.push("language_action: repaired".to_string());
@@ -568,9 +590,13 @@ pub async fn run_models(
                 out.value
             }
             // The failed calls are in the ledger; the trace keeps the raw answer.
-            Err(ModelError::InvalidOutput { error, raw_text, .. }) => {
+            Err(ModelError::InvalidOutput {
+                error, raw_text, ..
+            }) => {
                 details.insert("language_raw".into(), serde_json::json!([raw_text]));
-                fallbacks.push(format!("language_action: invalid after repair ({error}); navigate front"));
+                fallbacks.push(format!(
+                    "language_action: invalid after repair ({error}); navigate front"
+                ));
                 LanguageDecision {
                     progress: String::new(),
                     reasoning: "fallback".into(),
@@ -588,7 +614,10 @@ pub async fn run_models(
         }
     };
     let language_ms = la_started.elapsed().as_secs_f64() * 1000.0;
-    details.insert("language_prompt_version".into(), serde_json::json!(prompts.language_version()));
+    details.insert(
+        "language_prompt_version".into(),
+        serde_json::json!(prompts.language_version()),
+    );
     details.insert("language_parsed".into(), serde_json::json!(language));
 
     // Vision Action, for navigate only.
@@ -606,13 +635,16 @@ pub async fn run_models(
         let original = (view.rgb.width, view.rgb.height);
         let va_mode = pb::VisionActionMode::try_from(input.config.ablation.vision_action)
             .unwrap_or(pb::VisionActionMode::Model);
-        let want_point =
-            input.config.ablation.pixel == pb::PixelSelection::ModelPoint as i32;
+        let want_point = input.config.ablation.pixel == pb::PixelSelection::ModelPoint as i32;
         if va_mode == pb::VisionActionMode::FixedPoint {
             fallbacks.push("ablation: no Vision Action; fixed point ahead".into());
             pixel_box = Some(vision_action::fallback_box(original));
         } else {
-            let ctx = context(input, Stage::VisionAction, input.config.vision_profile.clone());
+            let ctx = context(
+                input,
+                Stage::VisionAction,
+                input.config.vision_profile.clone(),
+            );
             let (profile_name, profile) = models
                 .resolve_profile(&ctx)
                 .map(|(n, p)| (n.to_string(), p.clone()))?;
@@ -630,7 +662,8 @@ pub async fn run_models(
                 convention: conv,
                 want_point,
             };
-            let messages = vision_action::render(prompts, &va_input).map_err(DecisionError::Internal)?;
+            let messages =
+                vision_action::render(prompts, &va_input).map_err(DecisionError::Internal)?;
             let request = ChatRequest {
                 messages: to_messages(messages),
                 response_format: ResponseFormat::JsonSchema {
@@ -654,7 +687,12 @@ pub async fn run_models(
             {
                 Ok(out) => {
                     model_wait_ms += out.latency.as_secs_f64() * 1000.0;
-                    usage.extend(stage_usage(Stage::VisionAction, &profile_name, &profile.model, &out));
+                    usage.extend(stage_usage(
+                        Stage::VisionAction,
+                        &profile_name,
+                        &profile.model,
+                        &out,
+                    ));
                     details.insert("vision_raw".into(), serde_json::json!(out.raw_texts));
                     if out.repaired {
                         fallbacks.push("vision_action: repaired".to_string());
@@ -668,7 +706,8 @@ pub async fn run_models(
                             pixel_box = Some(b);
                         }
                         Err(e) => {
-                            fallbacks.push(format!("vision_action: {e}; lower centre of the image"));
+                            fallbacks
+                                .push(format!("vision_action: {e}; lower centre of the image"));
                             pixel_box = Some(vision_action::fallback_box(original));
                         }
                     }
@@ -680,7 +719,9 @@ pub async fn run_models(
                     }
                     vision = Some(answer);
                 }
-                Err(ModelError::InvalidOutput { error, raw_text, .. }) => {
+                Err(ModelError::InvalidOutput {
+                    error, raw_text, ..
+                }) => {
                     details.insert("vision_raw".into(), serde_json::json!([raw_text]));
                     fallbacks.push(format!(
                         "vision_action: invalid after repair ({error}); lower centre of the image"
@@ -689,7 +730,10 @@ pub async fn run_models(
                 }
                 Err(e) => return Err(e.into()),
             }
-            details.insert("vision_prompt_version".into(), serde_json::json!(prompts.vision_version()));
+            details.insert(
+                "vision_prompt_version".into(),
+                serde_json::json!(prompts.vision_version()),
+            );
         }
     }
     let vision_ms = va_started.elapsed().as_secs_f64() * 1000.0;
@@ -745,7 +789,11 @@ pub fn apply(
             stop: true,
         },
         LanguageAction::Backtrack { waypoint_id } => {
-            let w = runtime.waypoints.iter().find(|w| w.id == *waypoint_id).cloned();
+            let w = runtime
+                .waypoints
+                .iter()
+                .find(|w| w.id == *waypoint_id)
+                .cloned();
             match w {
                 Some(w) => {
                     let p = [w.x, w.y];
@@ -762,7 +810,8 @@ pub fn apply(
                     }
                 }
                 None => {
-                    out.fallbacks.push(format!("backtrack: no waypoint {waypoint_id}"));
+                    out.fallbacks
+                        .push(format!("backtrack: no waypoint {waypoint_id}"));
                     AppliedTarget {
                         target: None,
                         source: None,
@@ -778,7 +827,8 @@ pub fn apply(
             let view_spec = config.view(direction);
             let view_obs = input.views.iter().find(|v| &v.name == direction);
             let (Some(spec), Some(obs), Some(b)) = (view_spec, view_obs, out.pixel_box) else {
-                out.fallbacks.push(format!("navigate {direction}: no image to ground in"));
+                out.fallbacks
+                    .push(format!("navigate {direction}: no image to ground in"));
                 return AppliedTarget {
                     target: None,
                     source: None,
@@ -819,7 +869,8 @@ pub fn apply(
                         });
                     }
                     if t.range_fallback {
-                        out.fallbacks.push("no valid depth at the pixel: range limit used".into());
+                        out.fallbacks
+                            .push("no valid depth at the pixel: range limit used".into());
                     }
                     if let Err(e) = runtime.robot.set_target(t.world, source) {
                         out.fallbacks.push(format!("target: {e}"));

@@ -47,7 +47,7 @@ pub struct HistoryEntry<I> {
     pub image: Option<I>,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Waypoint {
     pub id: u32,
     pub x: f64,
@@ -254,7 +254,7 @@ pub fn validate(
     // Models sometimes write the whole action as one phrase ("navigate left").
     let mut words = raw_action.split_whitespace();
     let verb = words.next().unwrap_or("");
-    let inline_arg = words.filter(|w| *w != "to").last().map(str::to_string);
+    let inline_arg = words.rfind(|w| *w != "to").map(str::to_string);
     let action = match verb {
         "navigate" => {
             let dir = obj
@@ -263,7 +263,7 @@ pub fn validate(
                 .map(|s| s.trim().to_ascii_lowercase())
                 .or(inline_arg)
                 .ok_or("`navigate` needs a `direction`")?;
-            if !directions.iter().any(|d| *d == dir) {
+            if !directions.contains(&dir) {
                 return Err(format!(
                     "direction {dir:?} is not offered; choose one of {}",
                     directions.join(", ")

@@ -85,7 +85,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     .timeout(std::time::Duration::from_secs(3))
                     .send()
                     .await?;
-                anyhow::ensure!(resp.status().is_success(), "{url} answered {}", resp.status());
+                anyhow::ensure!(
+                    resp.status().is_success(),
+                    "{url} answered {}",
+                    resp.status()
+                );
                 println!("ok");
                 Ok(())
             })

@@ -121,7 +121,11 @@ pub fn draw(map: &OccupancyMap, overlay: &Overlay<'_>) -> Result<(Vec<u8>, u32, 
     // Small maps are drawn larger so the marks stay legible.
     let scale = (600 / rows_v.max(cols_v).max(1)).clamp(1, 4) as u32;
     let mut cv = Canvas {
-        img: image::RgbImage::from_pixel(cols_v as u32 * scale, rows_v as u32 * scale, image::Rgb(UNKNOWN)),
+        img: image::RgbImage::from_pixel(
+            cols_v as u32 * scale,
+            rows_v as u32 * scale,
+            image::Rgb(UNKNOWN),
+        ),
         scale,
         row0,
         col0,
@@ -147,7 +151,8 @@ pub fn draw(map: &OccupancyMap, overlay: &Overlay<'_>) -> Result<(Vec<u8>, u32, 
             let y0 = (rows_v - 1 - r) as u32 * scale;
             for dy in 0..scale {
                 for dx in 0..scale {
-                    cv.img.put_pixel(c as u32 * scale + dx, y0 + dy, image::Rgb(colour));
+                    cv.img
+                        .put_pixel(c as u32 * scale + dx, y0 + dy, image::Rgb(colour));
                 }
             }
         }
@@ -179,7 +184,10 @@ pub fn draw(map: &OccupancyMap, overlay: &Overlay<'_>) -> Result<(Vec<u8>, u32, 
         cv.line((px, py), tip, 1, ROBOT);
         for side in [2.5f64, -2.5] {
             let a = yaw + side;
-            let wing = (tip.0 + (a.cos() * 6.0) as i64, tip.1 - (a.sin() * 6.0) as i64);
+            let wing = (
+                tip.0 + (a.cos() * 6.0) as i64,
+                tip.1 - (a.sin() * 6.0) as i64,
+            );
             cv.line(tip, wing, 1, ROBOT);
         }
     }

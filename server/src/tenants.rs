@@ -163,8 +163,10 @@ mod tests {
         let reg = TenantRegistry::from_settings(&Settings::default(), &|_| None).unwrap();
         assert!(reg.development);
         assert_eq!(reg.authenticate(Some("Bearer dev-key")).unwrap().id, "dev");
-        let mut s = Settings::default();
-        s.http_addr = "0.0.0.0:8080".parse().unwrap();
+        let s = Settings {
+            http_addr: "0.0.0.0:8080".parse().unwrap(),
+            ..Settings::default()
+        };
         assert!(TenantRegistry::from_settings(&s, &|_| None).is_err());
     }
 

@@ -23,12 +23,12 @@ impl ServiceMetrics {
         let m = Self {
             episodes_created: Counter::default(),
             requests: Family::default(),
-            observe_seconds: Histogram::new(
-                [
-                    0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5, 1.0, 5.0,
-                ]
-                .into_iter(),
-            ),
+            observe_seconds: Histogram::new([
+                0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5, 1.0, 5.0,
+            ]),
+            decision_server_seconds: Histogram::new([
+                0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1,
+            ]),
         };
         registry.register(
             "lavira_episodes_created",

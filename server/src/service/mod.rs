@@ -1,13 +1,13 @@
 //! The transport-free service core. Both the gRPC and the HTTP handlers authenticate, translate
 //! their request into these calls, and translate the result back; nothing else.
 use crate::config::Settings;
+use crate::decision::{self, DecisionInput, Runtime};
 use crate::episode_config::{self, EpisodeConfig};
 use crate::error::ServiceError;
-use crate::observation;
-use crate::store::{DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, StoreError};
-use crate::decision::{self, DecisionInput, Runtime};
 use crate::model::{ModelError, ModelLayer};
+use crate::observation;
 use crate::prompts::PromptSet;
+use crate::store::{DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, StoreError};
 use crate::tenants::{Tenant, TenantRegistry};
 use lavira_proto::v1 as pb;
 use prost::Message;
@@ -175,6 +175,8 @@ impl Core {
         let (resolved, config) =
             episode_config::resolve(stored, &self.settings.episode_defaults)
                 .map_err(|e| ServiceError::Internal(format!("stored config of {id}: {e}")))?;
+        let runtime = Runtime::from_bytes(&config, &record.state)
+            .map_err(|e| ServiceError::Internal(format!("stored state of {id}: {e}")))?;
         // Two loaders may race; keep whichever got in first.
         let mut live = self
             .live
@@ -300,7 +302,8 @@ impl Core {
     ) -> Result<pb::ObserveResponse, ServiceError> {
         let started = std::time::Instant::now();
         let arc = self.episode(tenant, &req.episode_id).await?;
-        let mut ep = arc.lock().await;
+        let mut guard = arc.lock().await;
+        let ep = &mut *guard;
         if let Some(seq) = req.sequence {
             let id = ep.record.id.clone();
             if let Some(bytes) = self
@@ -319,7 +322,6 @@ impl Core {
         }
         // Validate everything before touching the episode.
         let obs = observation::decode(&req, &ep.config)?;
-        let ep = &mut *ep;
 
         // Phase 1, under the lock: pose bookkeeping, map update, rules, command.
         let mut record = ep.record.clone();
@@ -338,7 +340,7 @@ impl Core {
                 .ok_or_else(|| ServiceError::Internal(format!("view {} vanished", v.name)))?;
             cameras.push((decision::camera_model(spec), decision::depth_image(v)));
         }
-        let views: Vec<_> = cameras.iter().map(|(c, d)| (c.clone(), d)).collect();
+        let views: Vec<_> = cameras.iter().map(|(c, d)| (*c, d)).collect();
         let step = ep
             .runtime
             .robot
@@ -359,20 +361,30 @@ impl Core {
         use crate::robot_action::TargetStatus;
         let wall = record.updated_at - record.created_at;
         let outcome = if wall > ep.config.limits.max_wall_time_s {
-            Some(finish(&mut record, "max_wall_time", pb::EpisodeStatus::Failed))
+            Some(finish(
+                &mut record,
+                "max_wall_time",
+                pb::EpisodeStatus::Failed,
+            ))
         } else if record.steps >= ep.config.limits.max_steps {
             Some(finish(&mut record, "max_steps", pb::EpisodeStatus::Failed))
         } else {
             match &step.target_status {
                 TargetStatus::Active { recovering, .. } => {
                     record.steps += 1;
-                    let reason = if *recovering { "recovery" } else { "follow path" };
+                    let reason = if *recovering {
+                        "recovery"
+                    } else {
+                        "follow path"
+                    };
                     Some(StepOutcome {
                         command: decision::to_pb_command(&step.command, reason),
                         decision: None,
                     })
                 }
-                TargetStatus::Stopped => Some(finish(&mut record, "stop", pb::EpisodeStatus::Stopped)),
+                TargetStatus::Stopped => {
+                    Some(finish(&mut record, "stop", pb::EpisodeStatus::Stopped))
+                }
                 TargetStatus::Ended {
                     stop_episode: true, ..
                 } => Some(finish(
@@ -387,7 +399,11 @@ impl Core {
                             decision: None,
                         })
                     } else if record.decisions >= ep.config.limits.max_decisions {
-                        Some(finish(&mut record, "max_decisions", pb::EpisodeStatus::Failed))
+                        Some(finish(
+                            &mut record,
+                            "max_decisions",
+                            pb::EpisodeStatus::Failed,
+                        ))
                     } else {
                         None
                     }
@@ -396,9 +412,7 @@ impl Core {
         };
         if let Some(outcome) = outcome {
             ep.runtime.current_target = ep.runtime.robot.target().map(|t| t.point);
-            let response = self
-                .commit(ep, record, &obs, outcome, started)
-                .await?;
+            let response = self.commit(ep, record, &obs, outcome, started).await?;
             return Ok(response);
         }
 
@@ -422,7 +436,7 @@ impl Core {
         };
         ep.runtime.deciding = true;
         ep.record = record;
-        drop(ep);
+        drop(guard);
         let decision_started = std::time::Instant::now();
         let result = decision::run_models(&self.models, &self.prompts, &input).await;
 
@@ -490,8 +504,10 @@ impl Core {
             let o = finish(&mut record, "stop", pb::EpisodeStatus::Stopped);
             (o.command, Vec::new())
         } else {
-            let cameras: Vec<(crate::robot_action::CameraModel, &crate::robot_action::DepthImage)> =
-                Vec::new();
+            let cameras: Vec<(
+                crate::robot_action::CameraModel,
+                &crate::robot_action::DepthImage,
+            )> = Vec::new();
             match ep.runtime.robot.observe(&pose2, &cameras) {
                 Ok(s2) => match &s2.target_status {
                     TargetStatus::Active { .. } => {
@@ -504,10 +520,17 @@ impl Core {
                     TargetStatus::Ended {
                         stop_episode: true, ..
                     } => {
-                        let o = finish(&mut record, "vision stop target reached", pb::EpisodeStatus::Stopped);
+                        let o = finish(
+                            &mut record,
+                            "vision stop target reached",
+                            pb::EpisodeStatus::Stopped,
+                        );
                         (o.command, Vec::new())
                     }
-                    _ => (decision::hold_command("target already reached; deciding again"), Vec::new()),
+                    _ => (
+                        decision::hold_command("target already reached; deciding again"),
+                        Vec::new(),
+                    ),
                 },
                 Err(e) => {
                     out.fallbacks.push(format!("replanning failed: {e}"));
@@ -518,8 +541,11 @@ impl Core {
         ep.runtime.last_path = path.clone();
         ep.runtime.current_target = ep.runtime.robot.target().map(|t| t.point);
         let robot_ms = robot_started.elapsed().as_secs_f64() * 1000.0;
-        let server_ms = (decision_started.elapsed().as_secs_f64() * 1000.0 - out.model_wait_ms).max(0.0);
-        self.metrics.decision_server_seconds.observe(server_ms / 1000.0);
+        let server_ms =
+            (decision_started.elapsed().as_secs_f64() * 1000.0 - out.model_wait_ms).max(0.0);
+        self.metrics
+            .decision_server_seconds
+            .observe(server_ms / 1000.0);
         let to_p2 = |p: [f64; 2]| pb::Point2 { x: p[0], y: p[1] };
         let mut details = out.details.clone();
         details["server_ms_excluding_models"] = serde_json::json!(server_ms);
@@ -539,7 +565,9 @@ impl Core {
                 _ => String::new(),
             },
             backtrack_waypoint: match &out.language.action {
-                crate::language_action::LanguageAction::Backtrack { waypoint_id } => Some(*waypoint_id),
+                crate::language_action::LanguageAction::Backtrack { waypoint_id } => {
+                    Some(*waypoint_id)
+                }
                 _ => None,
             },
             progress: out.language.progress.clone(),
@@ -685,9 +713,12 @@ impl Core {
         let ep = ep.lock().await;
         let rt = &ep.runtime;
         let map = rt.robot.map().ok_or_else(|| {
-            ServiceError::FailedPrecondition(format!("episode {id} has no map yet: send an observation"))
+            ServiceError::FailedPrecondition(format!(
+                "episode {id} has no map yet: send an observation"
+            ))
         })?;
-        let waypoints: Vec<(u32, [f64; 2])> = rt.waypoints.iter().map(|w| (w.id, [w.x, w.y])).collect();
+        let waypoints: Vec<(u32, [f64; 2])> =
+            rt.waypoints.iter().map(|w| (w.id, [w.x, w.y])).collect();
         let overlay = crate::map_picture::Overlay {
             trajectory: &rt.trajectory,
             waypoints: &waypoints,
@@ -742,7 +773,11 @@ impl Core {
             .await
             .map_err(|e| ServiceError::Internal(format!("usage task: {e}")))?
             .map_err(model_error)?;
-        Ok(crate::service::usage::to_pb(tenant_id, req.episode_id, &summary))
+        Ok(crate::service::usage::to_pb(
+            tenant_id,
+            req.episode_id,
+            &summary,
+        ))
     }
 }
 
