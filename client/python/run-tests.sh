@@ -15,11 +15,22 @@ cargo build -q -p lavira-server --bin lavira-server
 bin="$root/target/debug/lavira-server"
 data=$(mktemp -d)
 port() { "$venv/bin/python" -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1]); s.close()'; }
-grpc_port=$(port); http_port=$(port)
-"$bin" --grpc-addr "127.0.0.1:$grpc_port" --http-addr "127.0.0.1:$http_port" --data-dir "$data" \
-  >"$data/server.log" 2>&1 &
+grpc_port=$(port); http_port=$(port); model_port=$(port)
+# A scripted model provider for the decisions the tests trigger.
+"$venv/bin/python" "$here/tests/model_stub.py" "$model_port" &
+stub=$!
+cat >"$data/config.toml" <<TOML
+[profiles.stub]
+base_url = "http://127.0.0.1:$model_port/v1"
+model = "stub"
+[stages]
+language_action = "stub"
+vision_action = "stub"
+TOML
+"$bin" --config "$data/config.toml" --grpc-addr "127.0.0.1:$grpc_port" --http-addr "127.0.0.1:$http_port" \
+  --data-dir "$data" >"$data/server.log" 2>&1 &
 pid=$!
-trap 'kill $pid 2>/dev/null || true; wait $pid 2>/dev/null || true; rm -rf "$data"' EXIT
+trap 'kill $pid $stub 2>/dev/null || true; wait $pid $stub 2>/dev/null || true; rm -rf "$data"' EXIT
 for _ in $(seq 1 100); do
   if curl -fsS "http://127.0.0.1:$http_port/healthz" >/dev/null 2>&1; then break; fi
   sleep 0.1

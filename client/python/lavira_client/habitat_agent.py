@@ -1,0 +1,147 @@
+"""A habitat-lab VLN-CE agent backed by the LaViRA service.
+
+`LaviraVLNCEAgent` follows habitat's `Agent` interface (`reset()`, `act(observations)`), so an
+R2R-CE evaluation loop can use it unchanged: observations in, a discrete action out
+(STOP=0, MOVE_FORWARD=1, TURN_LEFT=2, TURN_RIGHT=3, the VLN-CE numbering the service uses).
+
+Habitat's world frame is y-up with -z forward; the service speaks ROS REP 103 (x forward,
+y left, z up). The conversion happens here, at the edge:
+    x_rep = -z_habitat,  y_rep = -x_habitat,  yaw_rep = heading about +y_habitat.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Optional, Sequence, Tuple
+
+import numpy as np
+
+from . import NavigationClient, pb
+
+STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
+
+
+def habitat_to_rep103(position: Sequence[float], rotation_wxyz: Sequence[float]) -> Tuple[float, float, float]:
+    """Converts a habitat agent position (x, y, z) and rotation quaternion (w, x, y, z) to a
+    REP 103 pose (x, y, yaw)."""
+    hx, _hy, hz = position
+    w, qx, qy, qz = rotation_wxyz
+    # Heading of the agent's forward axis (-z) rotated by q, measured about +y.
+    fx = -2.0 * (qx * qz + w * qy)
+    fz = -(1.0 - 2.0 * (qx * qx + qy * qy))
+    yaw_habitat = math.atan2(-fx, -fz)
+    return (-hz, -hx, yaw_habitat)
+
+
+class LaviraVLNCEAgent:
+    """One habitat episode at a time, one camera (the look-around is the service's job)."""
+
+    def __init__(
+        self,
+        client: NavigationClient,
+        *,
+        width: int = 640,
+        height: int = 480,
+        hfov_deg: float = 90.0,
+        camera_height_m: float = 0.88,
+        min_depth_m: float = 0.5,
+        max_depth_m: float = 5.0,
+        depth_normalized: bool = True,
+        forward_step_m: float = 0.25,
+        turn_angle_deg: float = 15.0,
+        views: Sequence[Tuple[str, float]] = (("front", 0.0),),
+        pose_source: Optional[Callable[[], Tuple[float, float, float]]] = None,
+    ):
+        self.client = client
+        self.width, self.height = width, height
+        self.hfov_deg = hfov_deg
+        self.camera_height_m = camera_height_m
+        self.min_depth_m, self.max_depth_m = min_depth_m, max_depth_m
+        self.depth_normalized = depth_normalized
+        self.forward_step_m, self.turn_angle_deg = forward_step_m, turn_angle_deg
+        self.views = list(views)
+        self.pose_source = pose_source
+        self.episode_id: Optional[str] = None
+        self.sequence = 0
+        self.last_response: Optional[Any] = None
+
+    def reset(self, instruction: str = "", **labels: str) -> None:
+        """Starts a new service episode for the habitat episode's instruction."""
+        if self.episode_id is not None:
+            try:
+                self.client.end_episode(self.episode_id)
+            except Exception:  # the old episode may already be over
+                pass
+        rig = pb.CameraRig(
+            views=[
+                pb.CameraView(
+                    name=name,
+                    width=self.width,
+                    height=self.height,
+                    hfov_deg=self.hfov_deg,
+                    mount_height_m=self.camera_height_m,
+                    yaw_offset_rad=yaw,
+                    min_depth_m=self.min_depth_m,
+                    max_depth_m=self.max_depth_m,
+                )
+                for name, yaw in self.views
+            ]
+        )
+        command = pb.CommandSpec(
+            form=pb.COMMAND_FORM_DISCRETE,
+            forward_step_m=self.forward_step_m,
+            turn_angle_deg=self.turn_angle_deg,
+        )
+        ep = self.client.create_episode(instruction, rig=rig, command=command, labels=labels)
+        self.episode_id = ep.id
+        self.sequence = 0
+
+    def _depth_metres(self, depth: np.ndarray) -> np.ndarray:
+        d = np.asarray(depth, dtype=np.float32).reshape(self.height, self.width)
+        if self.depth_normalized:
+            d = self.min_depth_m + d * (self.max_depth_m - self.min_depth_m)
+        # Habitat writes the range ends for "no return"; the service takes 0 as invalid.
+        d = np.where((d <= self.min_depth_m + 1e-4) | (d >= self.max_depth_m - 1e-4), 0.0, d)
+        return d.astype("<f4")
+
+    def act(self, observations: dict, pose: Optional[Tuple[float, float, float]] = None) -> dict:
+        """Observations with `rgb` (H×W×3 uint8) and `depth` (H×W×1); the pose in REP 103
+        from `pose`, the `pose_source` callable, or habitat GPS+compass sensors."""
+        if self.episode_id is None:
+            raise RuntimeError("reset() first")
+        if pose is None and self.pose_source is not None:
+            pose = self.pose_source()
+        if pose is None and "gps" in observations and "compass" in observations:
+            gps = observations["gps"]
+            pose = (float(gps[0]), float(gps[1]), float(np.asarray(observations["compass"]).ravel()[0]))
+        if pose is None:
+            raise ValueError("no pose: pass pose=, a pose_source, or gps and compass sensors")
+        rgb = np.ascontiguousarray(observations["rgb"], dtype=np.uint8)
+        depth = self._depth_metres(observations["depth"])
+        name = self.views[0][0]
+        request = pb.ObserveRequest(
+            episode_id=self.episode_id,
+            pose=pb.Pose(x=pose[0], y=pose[1], yaw=pose[2]),
+            timestamp_s=float(self.sequence),
+            sequence=self.sequence,
+            views=[
+                pb.ViewImages(
+                    name=name,
+                    rgb=pb.Image(encoding=pb.IMAGE_ENCODING_RGB8, width=self.width, height=self.height, data=rgb.tobytes()),
+                    depth=pb.Image(encoding=pb.IMAGE_ENCODING_DEPTH_F32, width=self.width, height=self.height, data=depth.tobytes()),
+                )
+            ],
+        )
+        self.sequence += 1
+        resp = self.client.observe(request)
+        self.last_response = resp
+        return {"action": self._to_action(resp)}
+
+    def _to_action(self, resp) -> int:
+        cmd = resp.command
+        if cmd.kind == pb.COMMAND_KIND_STOP or resp.status != pb.EPISODE_STATUS_ACTIVE:
+            return STOP
+        if cmd.WhichOneof("body") == "discrete":
+            return int(cmd.discrete)
+        # HOLD (a decision in progress elsewhere) has no VLN-CE action; turning in place
+        # keeps the agent where it is and gives the service a fresh view.
+        return TURN_LEFT

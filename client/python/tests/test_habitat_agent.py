@@ -1,0 +1,70 @@
+"""The habitat VLN-CE adapter against the real server, with a fake environment: an open floor
+rendered as depth, one forward camera, actions executed exactly."""
+import math
+import os
+
+import numpy as np
+
+from lavira_client import NavigationClient
+from lavira_client.habitat_agent import (
+    MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, LaviraVLNCEAgent, habitat_to_rep103,
+)
+
+TARGET = os.environ.get("LAVIRA_TEST_GRPC", "127.0.0.1:50051")
+W, H = 160, 120
+
+
+class FakeEnv:
+    """Agent on an infinite floor; depth normalised like habitat's VLN-CE sensor."""
+
+    def __init__(self):
+        self.x, self.y, self.yaw = 0.0, 0.0, 0.0
+        f = W / 2.0
+        v = (np.arange(H) + 0.5 - H / 2.0) / f
+        rows = np.where(v > 1e-6, 0.88 / np.maximum(v, 1e-6), np.inf)
+        depth = np.repeat(rows[:, None], W, axis=1)
+        depth = np.clip(depth, 0.5, 5.0)
+        self.depth = ((depth - 0.5) / 4.5).astype(np.float32)[:, :, None]
+
+    def observations(self):
+        return {"rgb": np.full((H, W, 3), 128, np.uint8), "depth": self.depth}
+
+    def step(self, action):
+        if action == MOVE_FORWARD:
+            self.x += 0.25 * math.cos(self.yaw)
+            self.y += 0.25 * math.sin(self.yaw)
+        elif action == TURN_LEFT:
+            self.yaw += math.radians(15)
+        elif action == TURN_RIGHT:
+            self.yaw -= math.radians(15)
+
+
+def test_pose_conversion_from_habitat():
+    # Identity rotation: habitat looks along -z, which is REP 103 +x.
+    assert habitat_to_rep103((0, 0, 0), (1, 0, 0, 0)) == (0, 0, 0.0)
+    # 90° left about +y: looking along -x_habitat = +y_rep, yaw +π/2.
+    s = math.sqrt(0.5)
+    x, y, yaw = habitat_to_rep103((1.0, 0.5, -2.0), (s, 0, s, 0))
+    assert (x, y) == (2.0, -1.0)
+    assert abs(yaw - math.pi / 2) < 1e-9
+
+
+def test_agent_runs_an_episode_to_stop():
+    client = NavigationClient(TARGET, "dev-key")
+    env = FakeEnv()
+    agent = LaviraVLNCEAgent(client, width=W, height=H, pose_source=lambda: (env.x, env.y, env.yaw))
+    agent.reset("walk forward twice and stop", dataset="fake")
+    actions = []
+    for _ in range(200):
+        action = agent.act(env.observations())["action"]
+        assert action in (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT)
+        actions.append(action)
+        if action == STOP:
+            break
+        env.step(action)
+    assert actions[-1] == STOP, actions
+    assert actions.count(MOVE_FORWARD) >= 4, actions
+    assert env.x > 1.0, (env.x, env.y)
+    ep = client.get_episode(agent.episode_id)
+    assert ep.decisions == 3
+    client.close()
