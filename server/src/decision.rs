@@ -11,6 +11,7 @@ use crate::language_action::{
     self, BacktrackMode, HistoryEntry, HistoryMode, LanguageAction, LanguageDecision,
     LanguageInput, PromptMessage, PromptPart, Waypoint,
 };
+pub use crate::look_around::CapturedView;
 use crate::model::{
     self, CallContext, ChatRequest, ImagePart, Message, ModelError, ModelLayer, Part,
     ResponseFormat, Role, Stage, StructuredOutcome,
@@ -73,6 +74,8 @@ pub struct Runtime {
     pub latest_views: BTreeMap<String, Arc<ViewObservation>>,
     /// A decision is running for this episode.
     pub deciding: bool,
+    /// A look-around in progress (not persisted: after a restart it starts again).
+    pub look_around: Option<crate::look_around::LookAround>,
 }
 
 const STATE_MAGIC: &[u8; 4] = b"LVR1";
@@ -89,6 +92,7 @@ impl Runtime {
             last_path: Vec::new(),
             latest_views: BTreeMap::new(),
             deciding: false,
+            look_around: None,
         }
     }
 
@@ -140,6 +144,7 @@ impl Runtime {
             last_path: state.last_path,
             latest_views: BTreeMap::new(),
             deciding: false,
+            look_around: None,
         })
     }
 }
@@ -337,7 +342,10 @@ pub struct DecisionInput {
     pub index: u32,
     pub step: u32,
     pub pose: Pose,
-    pub views: Vec<Arc<ViewObservation>>,
+    /// One image per offered direction, with the camera and pose it was taken with.
+    pub views: Vec<CapturedView>,
+    /// Rotation commands of the look-around before this decision (0 without one).
+    pub look_around_turns: u32,
     pub history: Vec<HistoryRecord>,
     pub waypoints: Vec<Waypoint>,
     pub visited_targets: Vec<String>,
@@ -467,11 +475,6 @@ fn context(input: &DecisionInput, stage: Stage, profile: Option<String>) -> Call
     ctx
 }
 
-/// The directions offered to the planner: the rig's views that carry a direction name.
-pub fn offered_views(views: &[Arc<ViewObservation>]) -> Vec<Arc<ViewObservation>> {
-    views.to_vec()
-}
-
 /// Runs the model stages of one decision. No episode lock is held here.
 pub async fn run_models(
     models: &ModelLayer,
@@ -482,8 +485,8 @@ pub async fn run_models(
     let mut usage = Vec::new();
     let mut details = serde_json::Map::new();
     let mut model_wait_ms = 0.0;
-    let views = offered_views(&input.views);
-    let directions: Vec<String> = views.iter().map(|v| v.name.clone()).collect();
+    let views = &input.views;
+    let directions: Vec<String> = views.iter().map(|v| v.direction.clone()).collect();
     let here = (input.pose.x, input.pose.y);
     let offered: Vec<Waypoint> =
         language_action::offered_waypoints(&input.waypoints, backtrack_mode(&input.config))
@@ -519,10 +522,10 @@ pub async fn run_models(
             .map(|(n, p)| (n.to_string(), p.clone()))?;
         let max_side = profile.image_policy.max_side;
         let mut imgs = Vec::with_capacity(views.len());
-        for v in &views {
+        for v in views {
             imgs.push((
-                v.name.clone(),
-                model_image(&v.rgb, max_side).map_err(DecisionError::Internal)?,
+                v.direction.clone(),
+                model_image(&v.obs.rgb, max_side).map_err(DecisionError::Internal)?,
             ));
         }
         let history = input
@@ -550,6 +553,7 @@ pub async fn run_models(
         let la_input = LanguageInput {
             instruction: &input.config.instruction,
             views: imgs,
+            headings: views.iter().map(CapturedView::heading).collect(),
             history,
             waypoints: &offered,
             history_mode: history_mode(&input.config),
@@ -629,10 +633,10 @@ pub async fn run_models(
     if let LanguageAction::Navigate { direction } = &language.action {
         let view = views
             .iter()
-            .find(|v| &v.name == direction)
+            .find(|v| &v.direction == direction)
             .ok_or_else(|| DecisionError::Internal(format!("view {direction} has no image")))?;
-        view_name = Some(view.name.clone());
-        let original = (view.rgb.width, view.rgb.height);
+        view_name = Some(view.obs.name.clone());
+        let original = (view.obs.rgb.width, view.obs.rgb.height);
         let va_mode = pb::VisionActionMode::try_from(input.config.ablation.vision_action)
             .unwrap_or(pb::VisionActionMode::Model);
         let want_point = input.config.ablation.pixel == pb::PixelSelection::ModelPoint as i32;
@@ -649,13 +653,14 @@ pub async fn run_models(
                 .resolve_profile(&ctx)
                 .map(|(n, p)| (n.to_string(), p.clone()))?;
             let conv = convention(&profile);
-            let img = model_image(&view.rgb, profile.image_policy.max_side)
+            let img = model_image(&view.obs.rgb, profile.image_policy.max_side)
                 .map_err(DecisionError::Internal)?;
             let sent = (img.width, img.height);
             let va_input = vision_action::VisionInput {
                 instruction: &input.config.instruction,
                 progress: &language.progress,
                 direction,
+                heading: view.heading(),
                 image: img,
                 sent_size: sent,
                 visited_targets: &input.visited_targets,
@@ -774,11 +779,9 @@ pub struct AppliedTarget {
 /// Turns the model output into a Robot Action target. Runs under the episode lock.
 pub fn apply(
     runtime: &mut Runtime,
-    config: &EpisodeConfig,
     input: &DecisionInput,
     out: &mut DecisionOutput,
 ) -> AppliedTarget {
-    let pose2 = Pose2::new(input.pose.x, input.pose.y, input.pose.yaw);
     match &out.language.action {
         LanguageAction::Stop => AppliedTarget {
             target: None,
@@ -824,9 +827,8 @@ pub fn apply(
             }
         }
         LanguageAction::Navigate { direction } => {
-            let view_spec = config.view(direction);
-            let view_obs = input.views.iter().find(|v| &v.name == direction);
-            let (Some(spec), Some(obs), Some(b)) = (view_spec, view_obs, out.pixel_box) else {
+            let captured = input.views.iter().find(|v| &v.direction == direction);
+            let (Some(view), Some(b)) = (captured, out.pixel_box) else {
                 out.fallbacks
                     .push(format!("navigate {direction}: no image to ground in"));
                 return AppliedTarget {
@@ -838,8 +840,11 @@ pub fn apply(
                     stop: false,
                 };
             };
-            let camera = camera_model(spec);
-            let depth = depth_image(obs);
+            // Project with the camera and pose the image was taken with (look-around views
+            // were taken at other headings).
+            let camera = camera_model(&view.spec);
+            let depth = depth_image(&view.obs);
+            let pose2 = Pose2::new(view.pose.x, view.pose.y, view.pose.yaw);
             let (bbox, selection) = match out.model_point {
                 Some((u, v)) => (
                     BoundingBox::new(u - 1.0, v - 1.0, u + 1.0, v + 1.0),

@@ -73,6 +73,7 @@ pub struct EpisodeConfig {
     pub instruction: String,
     pub views: Vec<ViewSpec>,
     pub can_rotate_in_place: bool,
+    pub look_around: bool,
     pub robot_radius_m: f64,
     pub camera_height_m: f64,
     pub command: CommandSettings,
@@ -150,6 +151,13 @@ pub fn resolve(
 
     let rig = req.rig.get_or_insert_with(Default::default);
     let can_rotate_in_place = *rig.can_rotate_in_place.get_or_insert(true);
+    let look_around = *rig.look_around.get_or_insert(can_rotate_in_place);
+    if look_around && !can_rotate_in_place {
+        return Err(ServiceError::invalid(
+            "rig.look_around",
+            "needs a robot that can rotate in place (rig.can_rotate_in_place)",
+        ));
+    }
     if rig.views.is_empty() {
         rig.views = DEFAULT_VIEWS
             .iter()
@@ -430,6 +438,7 @@ pub fn resolve(
         instruction,
         views,
         can_rotate_in_place,
+        look_around,
         robot_radius_m,
         camera_height_m,
         command,
@@ -545,6 +554,7 @@ mod tests {
                 },
             ],
             can_rotate_in_place: None,
+            look_around: None,
         });
         assert_eq!(err(r), "rig.views[1].name");
         let mut r = req("x");
@@ -555,6 +565,7 @@ mod tests {
                 ..Default::default()
             }],
             can_rotate_in_place: None,
+            look_around: None,
         });
         assert_eq!(err(r), "rig.views[0].fx");
         let mut r = req("x");

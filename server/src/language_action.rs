@@ -59,6 +59,8 @@ pub struct LanguageInput<'a, I> {
     pub instruction: &'a str,
     /// Offered direction names, in the order of `views`.
     pub views: Vec<(String, I)>,
+    /// World yaw (radians) of each view when it was taken, in the order of `views`.
+    pub headings: Vec<f64>,
     pub history: Vec<HistoryEntry<I>>,
     pub waypoints: &'a [Waypoint],
     pub history_mode: HistoryMode,
@@ -134,6 +136,15 @@ pub fn render<I: Clone>(
         ("instruction", input.instruction.to_string()),
         ("waypoints", waypoints),
         ("directions", directions.join(", ")),
+        (
+            "headings",
+            directions
+                .iter()
+                .zip(&input.headings)
+                .map(|(d, h)| format!("{d}={h:.3}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+        ),
         ("actions", actions.join(", ")),
     ]);
     let mut user = Vec::new();

@@ -328,6 +328,7 @@ mod tests {
                 ..Default::default()
             }],
             can_rotate_in_place: None,
+            look_around: None,
         });
         crate::episode_config::resolve(req, &EpisodeDefaults::default())
             .unwrap()

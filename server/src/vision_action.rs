@@ -177,6 +177,8 @@ pub struct VisionInput<'a, I> {
     pub instruction: &'a str,
     pub progress: &'a str,
     pub direction: &'a str,
+    /// World yaw (radians) of the view when the image was taken.
+    pub heading: f64,
     pub image: I,
     pub sent_size: (u32, u32),
     pub visited_targets: &'a [String],
@@ -221,6 +223,7 @@ pub fn render<I: Clone>(
         ("instruction", input.instruction.to_string()),
         ("progress", input.progress.to_string()),
         ("direction", input.direction.to_string()),
+        ("heading", format!("{:.3}", input.heading)),
         (
             "image_size",
             format!("{}x{}", input.sent_size.0, input.sent_size.1),

@@ -141,6 +141,7 @@ fn rig() -> pb::CameraRig {
             })
             .collect(),
         can_rotate_in_place: None,
+        look_around: None,
     }
 }
 
@@ -186,32 +187,37 @@ impl World {
     }
 
     fn observation(&self, episode: &str, pose: (f64, f64, f64), seq: u64) -> pb::ObserveRequest {
-        let views = [
-            ("front", 0.0),
-            ("left", std::f64::consts::FRAC_PI_2),
-            ("right", -std::f64::consts::FRAC_PI_2),
-            ("back", std::f64::consts::PI),
-        ]
-        .iter()
-        .map(|(name, off)| {
-            let depth = self.depth(pose.0, pose.1, pose.2 + off);
-            pb::ViewImages {
-                name: (*name).into(),
-                rgb: Some(pb::Image {
-                    encoding: pb::ImageEncoding::Rgb8 as i32,
-                    width: W,
-                    height: H,
-                    data: vec![120; (W * H * 3) as usize],
-                }),
-                depth: Some(pb::Image {
-                    encoding: pb::ImageEncoding::DepthF32 as i32,
-                    width: W,
-                    height: H,
-                    data: depth.iter().flat_map(|d| d.to_le_bytes()).collect(),
-                }),
-            }
-        })
-        .collect();
+        self.observation_of(episode, pose, seq, &FOUR_VIEWS)
+    }
+
+    fn observation_of(
+        &self,
+        episode: &str,
+        pose: (f64, f64, f64),
+        seq: u64,
+        rig: &[(&str, f64)],
+    ) -> pb::ObserveRequest {
+        let views = rig
+            .iter()
+            .map(|(name, off)| {
+                let depth = self.depth(pose.0, pose.1, pose.2 + off);
+                pb::ViewImages {
+                    name: (*name).into(),
+                    rgb: Some(pb::Image {
+                        encoding: pb::ImageEncoding::Rgb8 as i32,
+                        width: W,
+                        height: H,
+                        data: vec![120; (W * H * 3) as usize],
+                    }),
+                    depth: Some(pb::Image {
+                        encoding: pb::ImageEncoding::DepthF32 as i32,
+                        width: W,
+                        height: H,
+                        data: depth.iter().flat_map(|d| d.to_le_bytes()).collect(),
+                    }),
+                }
+            })
+            .collect();
         pb::ObserveRequest {
             episode_id: episode.into(),
             pose: Some(pb::Pose {
@@ -225,6 +231,13 @@ impl World {
         }
     }
 }
+
+const FOUR_VIEWS: [(&str, f64); 4] = [
+    ("front", 0.0),
+    ("left", std::f64::consts::FRAC_PI_2),
+    ("right", -std::f64::consts::FRAC_PI_2),
+    ("back", std::f64::consts::PI),
+];
 
 /// Executes a discrete command exactly (no collisions in the open world).
 fn execute(pose: &mut (f64, f64, f64), cmd: &pb::Command, step: f64, turn: f64) {
@@ -650,5 +663,104 @@ async fn a_restart_in_the_middle_of_an_episode_continues_it() {
         .unwrap()
         .into_inner();
     assert_eq!(trace.decisions.len(), 2);
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn one_camera_rig_looks_around_before_each_decision() {
+    let script: Arc<Script> = Arc::new(|stage, _ep, n, body| match (stage, n) {
+        ("language_action", 0) => {
+            // Four images, one per direction, gathered by turning.
+            let images = body.to_string().matches("data:image/jpeg;base64").count();
+            assert_eq!(images, 4, "four directional views");
+            la("navigate", json!({"direction": "front"}))
+        }
+        ("language_action", _) => la("stop", json!({})),
+        _ => va_box_1000(),
+    });
+    let (url, _model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    let mut req = create("one camera");
+    req.rig = Some(pb::CameraRig {
+        views: vec![pb::CameraView {
+            name: "front".into(),
+            width: Some(W),
+            height: Some(H),
+            ..Default::default()
+        }],
+        can_rotate_in_place: None,
+        look_around: None,
+    });
+    let ep = grpc.create_episode(authed(req)).await.unwrap().into_inner();
+    let world = World { wall_x: None };
+    let mut pose = (0.0, 0.0, 0.0);
+    let mut decisions = Vec::new();
+    let mut turns_before_first = 0;
+    let mut status = pb::EpisodeStatus::Active as i32;
+    for seq in 0..200 {
+        let r = grpc
+            .observe(authed(world.observation_of(
+                &ep.id,
+                pose,
+                seq,
+                &[("front", 0.0)],
+            )))
+            .await
+            .unwrap()
+            .into_inner();
+        let cmd = r.command.clone().unwrap();
+        if let Some(d) = r.decision {
+            decisions.push(d);
+        } else if decisions.is_empty() {
+            assert_eq!(cmd.reason, "look-around");
+            assert_eq!(
+                cmd.body,
+                Some(pb::command::Body::Discrete(
+                    pb::DiscreteAction::TurnLeft as i32
+                ))
+            );
+            turns_before_first += 1;
+        }
+        status = r.status;
+        if status != pb::EpisodeStatus::Active as i32 {
+            break;
+        }
+        execute(&mut pose, &cmd, 0.25, 15f64.to_radians());
+    }
+    assert_eq!(status, pb::EpisodeStatus::Stopped as i32);
+    // Three quarter turns of 15° steps: 18 turns, counted as steps.
+    assert_eq!(turns_before_first, 18);
+    assert_eq!(decisions[0].step, 18);
+    let details: Value = serde_json::from_str(&decisions[0].details_json).unwrap();
+    let views = details["views"].as_array().unwrap();
+    let heading = |dir: &str| {
+        views.iter().find(|v| v["direction"] == dir).unwrap()["heading"]
+            .as_f64()
+            .unwrap()
+    };
+    let close = |a: f64, b: f64| {
+        ((a - b + 3.0 * std::f64::consts::PI) % (2.0 * std::f64::consts::PI) - std::f64::consts::PI)
+            .abs()
+            < 1e-6
+    };
+    assert!(close(heading("front"), 0.0));
+    assert!(close(heading("left"), std::f64::consts::FRAC_PI_2));
+    assert!(close(heading("back"), std::f64::consts::PI));
+    assert!(close(heading("right"), -std::f64::consts::FRAC_PI_2));
+    assert_eq!(details["look_around_turns"], 18);
+    // The front image was taken facing +x, so the target lies ahead along +x.
+    let t = decisions[0].target.unwrap();
+    assert!((t.x - 1.96).abs() < 0.15 && t.y.abs() < 0.1, "target {t:?}");
+    assert!(pose.0 > 1.2, "the robot went to the target: {pose:?}");
+    let ep = grpc
+        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(ep.steps >= 36, "rotations count as steps: {}", ep.steps);
     server.shutdown().await;
 }

@@ -416,6 +416,48 @@ impl Core {
             return Ok(response);
         }
 
+        // The views of this decision: this observation's, or gathered by a look-around.
+        use crate::look_around::{self, LookAround, Next};
+        let (views, look_around_turns) =
+            if !ep.config.look_around || look_around::rig_covers_all(&ep.config) {
+                let mut held = std::collections::BTreeMap::new();
+                look_around::capture(
+                    &mut held,
+                    &ep.config,
+                    &ep.runtime.latest_views,
+                    obs.pose,
+                    obs.pose.yaw,
+                );
+                (look_around::ordered(&held), 0)
+            } else {
+                let la = ep.runtime.look_around.get_or_insert_with(|| {
+                    LookAround::start(&ep.config, &ep.runtime.latest_views, obs.pose)
+                });
+                match la.step(&ep.config, &ep.runtime.latest_views, obs.pose) {
+                    Next::Turn(cmd) => {
+                        record.steps += 1;
+                        let outcome = StepOutcome {
+                            command: decision::to_pb_command(&cmd, "look-around"),
+                            decision: None,
+                        };
+                        return self.commit(ep, record, &obs, outcome, started).await;
+                    }
+                    Next::Done => {
+                        let turns = la.turn_commands;
+                        let held = std::mem::take(&mut la.held);
+                        ep.runtime.look_around = None;
+                        (look_around::ordered(&held), turns)
+                    }
+                }
+            };
+        if views.is_empty() {
+            let outcome = StepOutcome {
+                command: decision::hold_command("no view covers a planner direction"),
+                decision: None,
+            };
+            return self.commit(ep, record, &obs, outcome, started).await;
+        }
+
         // Phase 2, without the lock: the model stages.
         let input = DecisionInput {
             tenant: tenant.id.clone(),
@@ -424,12 +466,8 @@ impl Core {
             index: record.decisions,
             step: record.steps,
             pose: obs.pose,
-            views: ep
-                .config
-                .views
-                .iter()
-                .filter_map(|v| ep.runtime.latest_views.get(&v.name).cloned())
-                .collect(),
+            views,
+            look_around_turns,
             history: ep.runtime.history.clone(),
             waypoints: ep.runtime.waypoints.clone(),
             visited_targets: ep.runtime.visited_targets.clone(),
@@ -468,7 +506,7 @@ impl Core {
             }
         };
         let robot_started = std::time::Instant::now();
-        let applied = decision::apply(&mut ep.runtime, &ep.config, &input, &mut out);
+        let applied = decision::apply(&mut ep.runtime, &input, &mut out);
         let waypoint_id = ep.runtime.waypoints.len() as u32;
         ep.runtime.waypoints.push(crate::language_action::Waypoint {
             id: waypoint_id,
@@ -484,7 +522,7 @@ impl Core {
         let front = input
             .views
             .iter()
-            .find(|v| v.name == "front")
+            .find(|v| v.direction == "front")
             .or(input.views.first());
         ep.runtime.history.push(decision::HistoryRecord {
             index: input.index,
@@ -492,7 +530,7 @@ impl Core {
             pose: [input.pose.x, input.pose.y, input.pose.yaw],
             action: action.clone(),
             target_description: applied.description.clone(),
-            thumbnail_jpeg_b64: front.and_then(|v| decision::thumbnail(&v.rgb)),
+            thumbnail_jpeg_b64: front.and_then(|v| decision::thumbnail(&v.obs.rgb)),
         });
         if !applied.description.is_empty() {
             ep.runtime.visited_targets.push(applied.description.clone());
@@ -549,6 +587,19 @@ impl Core {
         let to_p2 = |p: [f64; 2]| pb::Point2 { x: p[0], y: p[1] };
         let mut details = out.details.clone();
         details["server_ms_excluding_models"] = serde_json::json!(server_ms);
+        details["look_around_turns"] = serde_json::json!(input.look_around_turns);
+        details["views"] = serde_json::json!(
+            input
+                .views
+                .iter()
+                .map(|v| serde_json::json!({
+                    "direction": v.direction,
+                    "camera": v.spec.name,
+                    "heading": v.heading(),
+                    "pose": [v.pose.x, v.pose.y, v.pose.yaw],
+                }))
+                .collect::<Vec<_>>()
+        );
         let decision_pb = pb::Decision {
             index: input.index,
             time: now_s(),
@@ -558,7 +609,7 @@ impl Core {
                 yaw: input.pose.yaw,
             }),
             step: input.step,
-            views: input.views.iter().map(|v| v.name.clone()).collect(),
+            views: input.views.iter().map(|v| v.direction.clone()).collect(),
             action: decision::action_name(&out.language.action).into(),
             direction: match &out.language.action {
                 crate::language_action::LanguageAction::Navigate { direction } => direction.clone(),
