@@ -379,7 +379,12 @@ impl ProfileClient {
                 }
             }
         }
-        admission.failure();
+        if attempts == 0 {
+            // The deadline had passed before any attempt: nothing learnt about the provider.
+            admission.neutral();
+        } else {
+            admission.failure();
+        }
         let error = if last_timed_out || attempts == 0 {
             ModelError::Timeout {
                 profile: self.name.clone(),

@@ -3,14 +3,27 @@
 //! cache when it can, reserves budget, calls the provider with retries behind a
 //! concurrency limit and a circuit breaker, validates structured output with one
 //! repair round-trip, and accounts the call in the ledger, the metrics and a span.
+//!
+//! ```text
+//! let models = ModelsConfig::from_toml_str(&config_file_text)?;      // [profiles.*], [stages]
+//! let layer = ModelLayer::open(models, &data_dir, &mut registry)?;    // <data_dir>/model.sqlite3
+//! layer.set_tenant_budget("t1", TenantBudget { daily: BudgetLimits { usd: Some(5.0), tokens: None }, ..Default::default() });
+//! let mut ctx = CallContext::new("t1", episode_id, Stage::LanguageAction);
+//! ctx.deadline = Some(Instant::now() + decision_timeout);
+//! let out = layer.call_structured(&ctx, request, |v| parse_action(v), &repair_template).await?;
+//! // out.value, out.usage, out.cost, out.cache_hit …; errors: ModelError::kind() → gRPC/HTTP
+//! let report = layer.usage(&UsageFilter::from_request(Some("t1"), "", 0.0, 0.0))?.to_report("t1", "");
+//! ```
 
 pub mod budget;
 pub mod cache;
 pub mod client;
 pub mod database;
 pub mod error;
+pub mod image_fit;
 pub mod ledger;
 pub mod profile;
+pub mod proto;
 pub mod request;
 pub mod structured;
 pub mod telemetry;
@@ -435,7 +448,6 @@ impl Inner {
             if let Some(answer) = found {
                 return Ok(this.record_hit(ctx, profile_name, entry, &answer, started, &span));
             }
-            this.metrics.record_cache(&labels, false);
         }
 
         let est = this.estimate(entry, &req);
@@ -481,11 +493,13 @@ impl Inner {
                     drop(inflight);
                     return Ok(this.record_hit(ctx, profile_name, entry, &answer, started, &span));
                 } else {
+                    this.metrics.record_cache(&labels, false);
                     let f = Inner::spawn_upstream(this, job, span.clone());
                     inflight.insert(k, f.clone());
                     (f, true)
                 }
             }
+            // The cache is not read: neither a hit nor a miss.
             None => (Inner::spawn_upstream(this, job, span.clone()), true),
         };
         let result = flight.await;

@@ -468,11 +468,26 @@ impl Default for ModelsConfig {
 }
 
 impl ModelsConfig {
-    /// Parses the models part of a TOML config (other top-level tables are the caller's
-    /// and are rejected here; pass only `profiles`, `stages` and `model_cache`).
+    /// Reads the `[profiles.*]`, `[stages]` and `[model_cache]` tables of a whole TOML
+    /// config file (other top-level tables are the caller's and are ignored here), adds
+    /// them to the built-in defaults and validates the result.
     pub fn from_toml_str(s: &str) -> Result<Self, ModelError> {
-        let cfg: ModelsConfig =
-            toml::from_str(s).map_err(|e| ModelError::Config(format!("models config: {e}")))?;
+        let table: toml::Table =
+            toml::from_str(s).map_err(|e| ModelError::Config(format!("config: {e}")))?;
+        Self::from_toml_table(&table)
+    }
+
+    /// As [`ModelsConfig::from_toml_str`], from an already parsed file.
+    pub fn from_toml_table(table: &toml::Table) -> Result<Self, ModelError> {
+        let mut models = toml::Table::new();
+        for key in ["profiles", "stages", "model_cache"] {
+            if let Some(v) = table.get(key) {
+                models.insert(key.to_owned(), v.clone());
+            }
+        }
+        let cfg: ModelsConfig = toml::Value::Table(models)
+            .try_into()
+            .map_err(|e| ModelError::Config(format!("models config: {e}")))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -575,15 +590,16 @@ mod tests {
 
     #[test]
     fn example_config_parses() {
-        let text = include_str!("../../config.example.toml");
-        let value: toml::Table = toml::from_str(text).unwrap();
-        let mut models = toml::Table::new();
-        for k in ["profiles", "stages", "model_cache"] {
-            if let Some(v) = value.get(k) {
-                models.insert(k.to_owned(), v.clone());
-            }
-        }
-        let cfg = ModelsConfig::from_toml_str(&toml::to_string(&models).unwrap()).unwrap();
-        assert!(cfg.profiles.contains_key("openai-gpt-4o"));
+        let text = format!(
+            "[server]\nlisten = \"x\"\n{}",
+            include_str!("../../config.example.toml")
+        );
+        let cfg = ModelsConfig::from_toml_str(&text).unwrap();
+        assert_eq!(cfg.stages.language_action, "openai-gpt-4o");
+        assert!(cfg.profiles.contains_key("gemini-2-5-pro"));
+        assert!(
+            cfg.profiles.contains_key("vllm-qwen2.5-vl-32b"),
+            "built-ins stay"
+        );
     }
 }

@@ -230,6 +230,90 @@ pub fn record_call(
 mod tests {
     use super::*;
 
+    /// Collects every span field as text.
+    struct Capture(std::sync::Arc<std::sync::Mutex<Vec<(String, String)>>>);
+
+    struct Fields<'a>(&'a mut Vec<(String, String)>);
+
+    impl tracing::field::Visit for Fields<'_> {
+        fn record_debug(&mut self, f: &tracing::field::Field, v: &dyn std::fmt::Debug) {
+            self.0.push((f.name().to_owned(), format!("{v:?}")));
+        }
+        fn record_str(&mut self, f: &tracing::field::Field, v: &str) {
+            self.0.push((f.name().to_owned(), v.to_owned()));
+        }
+    }
+
+    impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for Capture {
+        fn on_new_span(
+            &self,
+            attrs: &tracing::span::Attributes<'_>,
+            _: &tracing::span::Id,
+            _: tracing_subscriber::layer::Context<'_, S>,
+        ) {
+            let mut g = self.0.lock().unwrap();
+            g.push(("span.name".to_owned(), attrs.metadata().name().to_owned()));
+            attrs.record(&mut Fields(&mut g));
+        }
+        fn on_record(
+            &self,
+            _: &tracing::span::Id,
+            values: &tracing::span::Record<'_>,
+            _: tracing_subscriber::layer::Context<'_, S>,
+        ) {
+            values.record(&mut Fields(&mut self.0.lock().unwrap()));
+        }
+    }
+
+    #[test]
+    fn span_carries_gen_ai_attributes() {
+        use tracing_subscriber::layer::SubscriberExt;
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let subscriber = tracing_subscriber::registry().with(Capture(seen.clone()));
+        tracing::subscriber::with_default(subscriber, || {
+            let span = call_span(
+                "gpt-4o",
+                "openai",
+                "language_action",
+                "t1",
+                "ep-9",
+                "openai-gpt-4o",
+            );
+            record_call(
+                &span,
+                Some("gpt-4o-2024-08-06"),
+                &Usage {
+                    input_tokens: Some(1200),
+                    cached_input_tokens: Some(1024),
+                    output_tokens: Some(80),
+                },
+                Some(Cost::from_usd(0.0025)),
+                false,
+                1,
+            );
+        });
+        let seen = seen.lock().unwrap().clone();
+        let get = |k: &str| {
+            seen.iter()
+                .find(|(n, _)| n == k)
+                .map(|(_, v)| v.clone())
+                .unwrap_or_else(|| panic!("no field {k} in {seen:?}"))
+        };
+        assert_eq!(get("otel.name"), "chat gpt-4o");
+        assert_eq!(get("gen_ai.operation.name"), "chat");
+        assert_eq!(get("gen_ai.provider.name"), "openai");
+        assert_eq!(get("gen_ai.request.model"), "gpt-4o");
+        assert_eq!(get("gen_ai.response.model"), "gpt-4o-2024-08-06");
+        assert_eq!(get("gen_ai.usage.input_tokens"), "1200");
+        assert_eq!(get("gen_ai.usage.cache_read.input_tokens"), "1024");
+        assert_eq!(get("gen_ai.usage.output_tokens"), "80");
+        assert_eq!(get("lavira.cost_usd"), "0.0025");
+        assert_eq!(get("lavira.cache_hit"), "false");
+        assert_eq!(get("lavira.stage"), "language_action");
+        assert_eq!(get("lavira.tenant"), "t1");
+        assert_eq!(get("lavira.episode"), "ep-9");
+    }
+
     #[test]
     fn metric_names_as_exported() {
         let mut reg = Registry::default();
