@@ -63,6 +63,8 @@ type Script = Box<dyn Fn(usize, &Value) -> Reply + Send + Sync>;
 
 struct StubState {
     calls: AtomicUsize,
+    in_flight: AtomicUsize,
+    max_in_flight: AtomicUsize,
     bodies: Mutex<Vec<Value>>,
     auth: Mutex<Vec<Option<String>>>,
     script: Script,
@@ -77,6 +79,8 @@ impl Stub {
     async fn start(script: impl Fn(usize, &Value) -> Reply + Send + Sync + 'static) -> Stub {
         let state = Arc::new(StubState {
             calls: AtomicUsize::new(0),
+            in_flight: AtomicUsize::new(0),
+            max_in_flight: AtomicUsize::new(0),
             bodies: Mutex::new(Vec::new()),
             auth: Mutex::new(Vec::new()),
             script: Box::new(script),
@@ -114,9 +118,12 @@ async fn handle(State(s): State<Arc<StubState>>, headers: HeaderMap, body: Bytes
             .map(|v| v.to_str().unwrap_or("").to_owned()),
     );
     let reply = (s.script)(n, &body);
+    let now = s.in_flight.fetch_add(1, Ordering::SeqCst) + 1;
+    s.max_in_flight.fetch_max(now, Ordering::SeqCst);
     if !reply.delay.is_zero() {
         tokio::time::sleep(reply.delay).await;
     }
+    s.in_flight.fetch_sub(1, Ordering::SeqCst);
     let mut resp = (reply.status, axum::Json(reply.body)).into_response();
     for (k, v) in reply.headers {
         resp.headers_mut().insert(k, v.parse().unwrap());
@@ -876,4 +883,81 @@ async fn unknown_profile_names_the_field() {
     let err = layer.call(&c, request("go", image(0))).await.unwrap_err();
     assert_eq!(err.kind(), ErrorKind::InvalidArgument);
     assert!(err.to_string().contains("vision_action.profile"), "{err}");
+}
+
+#[tokio::test]
+async fn concurrency_limit_per_profile_holds() {
+    let stub = Stub::start(|_, _| Reply {
+        delay: Duration::from_millis(150),
+        ..ok(r#"{"action": "STOP"}"#, openai_usage(10, None, 2))
+    })
+    .await;
+    let dir = tempfile::tempdir().unwrap();
+    let mut p = stub_profile(&stub);
+    p.max_concurrency = 2;
+    let (layer, _reg) = open(config(p), dir.path());
+    let mut tasks = Vec::new();
+    for i in 0..8 {
+        let layer = layer.clone();
+        tasks.push(tokio::spawn(async move {
+            layer
+                .call(&ctx("ep"), request(&format!("distinct {i}"), image(0)))
+                .await
+        }));
+    }
+    for t in tasks {
+        t.await.unwrap().unwrap();
+    }
+    assert_eq!(stub.calls(), 8);
+    assert_eq!(stub.state.max_in_flight.load(Ordering::SeqCst), 2);
+}
+
+#[tokio::test]
+async fn budget_spend_survives_a_restart() {
+    let stub = Stub::start(|_, _| ok(r#"{"action": "STOP"}"#, openai_usage(100, None, 50))).await;
+    let dir = tempfile::tempdir().unwrap();
+    let budget = TenantBudget {
+        daily: BudgetLimits {
+            usd: None,
+            tokens: Some(150),
+        },
+        ..Default::default()
+    };
+    {
+        let (layer, _reg) = open(config(stub_profile(&stub)), dir.path());
+        layer.set_tenant_budget("tenant-a", budget);
+        layer
+            .call(&ctx("ep"), request("first", image(0)))
+            .await
+            .unwrap();
+    }
+    let (layer, _reg) = open(config(stub_profile(&stub)), dir.path());
+    layer.set_tenant_budget("tenant-a", budget);
+    let err = layer
+        .call(&ctx("ep"), request("second", image(0)))
+        .await
+        .unwrap_err();
+    assert_eq!(err.kind(), ErrorKind::ResourceExhausted);
+    assert!(
+        err.to_string()
+            .contains("tenant \"tenant-a\" daily token budget"),
+        "{err}"
+    );
+    assert_eq!(stub.calls(), 1);
+    // A cache hit costs nothing and is still served.
+    assert!(
+        layer
+            .call(&ctx("ep"), request("first", image(0)))
+            .await
+            .unwrap()
+            .cache_hit
+    );
+    // Another tenant is unaffected.
+    let other = CallContext::new("tenant-b", "ep", Stage::VisionAction);
+    assert!(
+        layer
+            .call(&other, request("second", image(0)))
+            .await
+            .is_ok()
+    );
 }
