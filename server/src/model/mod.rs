@@ -12,7 +12,7 @@
 //! ctx.deadline = Some(Instant::now() + decision_timeout);
 //! let out = layer.call_structured(&ctx, request, |v| parse_action(v), &repair_template).await?;
 //! // out.value, out.usage, out.cost, out.cache_hit …; errors: ModelError::kind() → gRPC/HTTP
-//! let report = layer.usage(&UsageFilter::from_request(Some("t1"), "", 0.0, 0.0))?.to_report("t1", "");
+//! let summary = layer.usage(&UsageFilter { tenant: Some("t1".into()), ..Default::default() })?;
 //! ```
 
 pub mod budget;
@@ -23,7 +23,6 @@ pub mod error;
 pub mod image_fit;
 pub mod ledger;
 pub mod profile;
-pub mod proto;
 pub mod request;
 pub mod structured;
 pub mod telemetry;
