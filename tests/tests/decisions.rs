@@ -1,0 +1,654 @@
+//! Whole episodes through the real server against a scripted model server: a real HTTP server
+//! that answers the two stages from a script. The world is an open floor (optionally with a
+//! wall), rendered analytically as depth, and the robot executes the commands exactly.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use axum::Json;
+use axum::extract::State;
+use axum::routing::post;
+use lavira_proto::v1 as pb;
+use lavira_proto::v1::navigation_client::NavigationClient;
+use lavira_server::config::Settings;
+use lavira_server::server::RunningServer;
+use serde_json::{Value, json};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use tonic::Request;
+use tonic::transport::Channel;
+
+const W: u32 = 160;
+const H: u32 = 120;
+const CAMERA_HEIGHT: f64 = 0.88;
+
+/// Decides the answer for (stage, episode, n-th call of that stage in the episode, request).
+type Script = dyn Fn(&str, &str, usize, &Value) -> String + Send + Sync;
+
+#[derive(Clone)]
+struct ModelState {
+    script: Arc<Script>,
+    calls: Arc<Mutex<HashMap<(String, String), usize>>>,
+    bodies: Arc<Mutex<Vec<Value>>>,
+}
+
+impl ModelState {
+    fn count(&self, stage: &str) -> usize {
+        self.calls
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|((s, _), _)| s == stage)
+            .map(|(_, n)| *n)
+            .sum()
+    }
+}
+
+async fn chat(State(st): State<ModelState>, Json(body): Json<Value>) -> Json<Value> {
+    let stage = body["response_format"]["json_schema"]["name"]
+        .as_str()
+        .unwrap_or("unknown")
+        .to_string();
+    let episode = body["user"].as_str().unwrap_or("").to_string();
+    let n = {
+        let mut calls = st.calls.lock().unwrap();
+        let c = calls.entry((stage.clone(), episode.clone())).or_insert(0);
+        *c += 1;
+        *c - 1
+    };
+    st.bodies.lock().unwrap().push(body.clone());
+    let content = (st.script)(&stage, &episode, n, &body);
+    Json(json!({
+        "id": "scripted",
+        "object": "chat.completion",
+        "model": "scripted-model",
+        "choices": [{ "index": 0, "message": { "role": "assistant", "content": content }, "finish_reason": "stop" }],
+        "usage": { "prompt_tokens": 1000, "completion_tokens": 50, "total_tokens": 1050 }
+    }))
+}
+
+async fn model_server(script: Arc<Script>) -> (String, ModelState) {
+    let st = ModelState {
+        script,
+        calls: Arc::default(),
+        bodies: Arc::default(),
+    };
+    let app = axum::Router::new()
+        .route("/v1/chat/completions", post(chat))
+        .with_state(st.clone());
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
+    (format!("http://{addr}/v1"), st)
+}
+
+fn temp_dir() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("lavira-e2e-{}", uuid_like()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn uuid_like() -> String {
+    use std::time::{SystemTime, UNIX_EPOCH};
+    let n = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap()
+        .as_nanos();
+    format!("{n:x}-{}", std::process::id())
+}
+
+fn settings(dir: &Path, base_url: &str, box_format: &str) -> Settings {
+    let profiles: toml::Table = toml::from_str(&format!(
+        "[scripted]\nbase_url = \"{base_url}\"\nmodel = \"scripted-model\"\nprovider = \"vllm\"\n\
+         box_format = \"{box_format}\"\nprices = {{ input = 1.0, cached_input = 0.5, output = 2.0 }}\n"
+    ))
+    .unwrap();
+    let stages: toml::Table =
+        toml::from_str("language_action = \"scripted\"\nvision_action = \"scripted\"\n").unwrap();
+    Settings {
+        grpc_addr: "127.0.0.1:0".parse().unwrap(),
+        http_addr: "127.0.0.1:0".parse().unwrap(),
+        data_dir: dir.to_path_buf(),
+        profiles,
+        stages,
+        shutdown_grace_s: 2.0,
+        ..Settings::default()
+    }
+}
+
+async fn client(server: &RunningServer) -> NavigationClient<Channel> {
+    NavigationClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap()
+        .max_decoding_message_size(64 << 20)
+}
+
+fn authed<T>(msg: T) -> Request<T> {
+    let mut r = Request::new(msg);
+    r.metadata_mut()
+        .insert("authorization", "Bearer dev-key".parse().unwrap());
+    r
+}
+
+fn rig() -> pb::CameraRig {
+    pb::CameraRig {
+        views: ["front", "left", "right", "back"]
+            .iter()
+            .map(|n| pb::CameraView {
+                name: (*n).into(),
+                width: Some(W),
+                height: Some(H),
+                ..Default::default()
+            })
+            .collect(),
+        can_rotate_in_place: None,
+    }
+}
+
+/// An open floor, optionally with a wall `x = wall_x` (world) across the whole map.
+#[derive(Clone, Copy)]
+struct World {
+    wall_x: Option<f64>,
+}
+
+impl World {
+    /// z-depth image of a 90° camera at CAMERA_HEIGHT looking along `heading`.
+    fn depth(&self, x: f64, _y: f64, heading: f64) -> Vec<f32> {
+        let f = f64::from(W) / 2.0;
+        let (cx, cy) = (f64::from(W) / 2.0, f64::from(H) / 2.0);
+        let mut out = vec![0f32; (W * H) as usize];
+        for v in 0..H {
+            for u in 0..W {
+                let (du, dv) = ((f64::from(u) + 0.5 - cx) / f, (f64::from(v) + 0.5 - cy) / f);
+                // Ray in the world: forward along heading, left is -du.
+                let (dx, dy) = (
+                    heading.cos() + du * heading.sin(),
+                    heading.sin() - du * heading.cos(),
+                );
+                let mut z = f64::INFINITY;
+                if dv > 1e-6 {
+                    z = CAMERA_HEIGHT / dv;
+                }
+                if let Some(wx) = self.wall_x
+                    && dx.abs() > 1e-9
+                {
+                    let t = (wx - x) / dx;
+                    if t > 0.0 && t < z {
+                        z = t;
+                    }
+                }
+                let _ = dy;
+                if z.is_finite() && z <= 5.0 {
+                    out[(v * W + u) as usize] = z as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn observation(&self, episode: &str, pose: (f64, f64, f64), seq: u64) -> pb::ObserveRequest {
+        let views = [
+            ("front", 0.0),
+            ("left", std::f64::consts::FRAC_PI_2),
+            ("right", -std::f64::consts::FRAC_PI_2),
+            ("back", std::f64::consts::PI),
+        ]
+        .iter()
+        .map(|(name, off)| {
+            let depth = self.depth(pose.0, pose.1, pose.2 + off);
+            pb::ViewImages {
+                name: (*name).into(),
+                rgb: Some(pb::Image {
+                    encoding: pb::ImageEncoding::Rgb8 as i32,
+                    width: W,
+                    height: H,
+                    data: vec![120; (W * H * 3) as usize],
+                }),
+                depth: Some(pb::Image {
+                    encoding: pb::ImageEncoding::DepthF32 as i32,
+                    width: W,
+                    height: H,
+                    data: depth.iter().flat_map(|d| d.to_le_bytes()).collect(),
+                }),
+            }
+        })
+        .collect();
+        pb::ObserveRequest {
+            episode_id: episode.into(),
+            pose: Some(pb::Pose {
+                x: pose.0,
+                y: pose.1,
+                yaw: pose.2,
+            }),
+            timestamp_s: seq as f64 * 0.1,
+            views,
+            sequence: Some(seq),
+        }
+    }
+}
+
+/// Executes a discrete command exactly (no collisions in the open world).
+fn execute(pose: &mut (f64, f64, f64), cmd: &pb::Command, step: f64, turn: f64) {
+    if let Some(pb::command::Body::Discrete(a)) = cmd.body {
+        match pb::DiscreteAction::try_from(a).unwrap() {
+            pb::DiscreteAction::MoveForward => {
+                pose.0 += step * pose.2.cos();
+                pose.1 += step * pose.2.sin();
+            }
+            pb::DiscreteAction::TurnLeft => pose.2 += turn,
+            pb::DiscreteAction::TurnRight => pose.2 -= turn,
+            pb::DiscreteAction::Stop => {}
+        }
+    }
+}
+
+struct Run {
+    episode: pb::Episode,
+    decisions: Vec<pb::Decision>,
+    poses: Vec<(f64, f64, f64)>,
+}
+
+async fn run_episode(
+    grpc: &mut NavigationClient<Channel>,
+    world: World,
+    create: pb::CreateEpisodeRequest,
+    max_obs: u64,
+) -> Run {
+    let ep = grpc
+        .create_episode(authed(create))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut pose = (0.0, 0.0, 0.0);
+    let mut decisions = Vec::new();
+    let mut poses = vec![pose];
+    for seq in 0..max_obs {
+        let resp = grpc
+            .observe(authed(world.observation(&ep.id, pose, seq)))
+            .await
+            .unwrap()
+            .into_inner();
+        if let Some(d) = resp.decision {
+            decisions.push(d);
+        }
+        let cmd = resp.command.unwrap();
+        if cmd.kind == pb::CommandKind::Stop as i32
+            || resp.status != pb::EpisodeStatus::Active as i32
+        {
+            break;
+        }
+        execute(&mut pose, &cmd, 0.25, 15f64.to_radians());
+        poses.push(pose);
+    }
+    let episode = grpc
+        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id.clone() }))
+        .await
+        .unwrap()
+        .into_inner();
+    Run {
+        episode,
+        decisions,
+        poses,
+    }
+}
+
+fn create(instruction: &str) -> pb::CreateEpisodeRequest {
+    pb::CreateEpisodeRequest {
+        instruction: instruction.into(),
+        rig: Some(rig()),
+        ..Default::default()
+    }
+}
+
+fn la(action: &str, extra: Value) -> String {
+    let mut v = json!({"progress": "p", "reasoning": "r", "action": action});
+    if let (Some(o), Some(e)) = (v.as_object_mut(), extra.as_object()) {
+        o.extend(e.clone());
+    }
+    v.to_string()
+}
+
+/// A box whose bottom-centre is at the horizontal centre, 3/4 down: ~1.8 m ahead on the floor.
+fn va_box_1000() -> String {
+    json!({"bbox_2d": [450, 500, 550, 800], "description": "the far doorway", "decision": "NAVIGATE"}).to_string()
+}
+
+#[tokio::test]
+async fn navigate_then_stop_calls_each_stage_as_expected() {
+    let script: Arc<Script> = Arc::new(|stage, _ep, n, _body| match (stage, n) {
+        ("language_action", 0) => la("navigate", json!({"direction": "front"})),
+        ("language_action", _) => la("stop", json!({})),
+        _ => va_box_1000(),
+    });
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    let run = run_episode(
+        &mut grpc,
+        World { wall_x: None },
+        create("go forward and stop"),
+        60,
+    )
+    .await;
+    assert_eq!(
+        run.episode.status,
+        pb::EpisodeStatus::Stopped as i32,
+        "{:?}",
+        run.episode
+    );
+    assert_eq!(run.decisions.len(), 2);
+    assert_eq!(run.decisions[0].action, "navigate");
+    assert_eq!(run.decisions[1].action, "stop");
+    // Exactly 2 calls for the navigate decision, 1 for the stop.
+    assert_eq!(
+        run.decisions[0].usage.len(),
+        2,
+        "{:?}",
+        run.decisions[0].usage
+    );
+    assert_eq!(run.decisions[1].usage.len(), 1);
+    assert_eq!(model.count("language_action"), 2);
+    assert_eq!(model.count("vision_action"), 1);
+    // The bottom-centre pixel (80, 96) of a 160x120 view is 0.88*80/(96-60) ≈ 1.96 m ahead.
+    let t = run.decisions[0].target.unwrap();
+    assert!((t.x - 1.96).abs() < 0.15 && t.y.abs() < 0.1, "target {t:?}");
+    let px = run.decisions[0].pixel.unwrap();
+    assert!(
+        (px.x - 80.0).abs() < 1.0 && (px.y - 96.0).abs() < 1.0,
+        "pixel {px:?}"
+    );
+    let last = run.poses.last().unwrap();
+    assert!(last.0 > 1.96 - 0.75 - 0.01, "robot stopped short: {last:?}");
+    assert!(run.poses.iter().all(|p| p.0 < 2.5), "overshot");
+    // Every request named its episode in `user` and its stage in the schema.
+    for b in model.bodies.lock().unwrap().iter() {
+        assert_eq!(b["user"], run.episode.id.as_str());
+    }
+    // Trace and map are served.
+    let trace = grpc
+        .get_trace(authed(pb::GetTraceRequest {
+            episode_id: run.episode.id.clone(),
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(trace.decisions.len(), 2);
+    let map = grpc
+        .get_map(authed(pb::GetMapRequest {
+            episode_id: run.episode.id.clone(),
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(map.png.starts_with(&[0x89, b'P', b'N', b'G']));
+    let usage = grpc
+        .get_usage(authed(pb::GetUsageRequest {
+            episode_id: run.episode.id.clone(),
+            ..Default::default()
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    let totals = usage.totals.unwrap();
+    assert_eq!(totals.calls, 3);
+    assert_eq!(totals.input_tokens, 3000);
+    assert_eq!(totals.output_tokens, 150);
+    assert!((totals.cost_usd - (3000.0 * 1.0 + 150.0 * 2.0) / 1e6).abs() < 1e-9);
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn backtrack_returns_to_a_waypoint_without_a_vision_call() {
+    let script: Arc<Script> = Arc::new(|stage, _ep, n, body| match (stage, n) {
+        ("language_action", 0) => la("navigate", json!({"direction": "front"})),
+        ("language_action", 1) => {
+            // The start is offered as W0 once the robot has left it.
+            let text = body.to_string();
+            assert!(text.contains("W0 at (x=0.00, y=0.00)"), "{text}");
+            la("backtrack", json!({"waypoint_id": 0}))
+        }
+        ("language_action", _) => la("stop", json!({})),
+        _ => va_box_1000(),
+    });
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    let run = run_episode(
+        &mut grpc,
+        World { wall_x: None },
+        create("go and come back"),
+        120,
+    )
+    .await;
+    let actions: Vec<_> = run.decisions.iter().map(|d| d.action.as_str()).collect();
+    assert_eq!(actions, ["navigate", "backtrack", "stop"]);
+    assert_eq!(run.decisions[1].usage.len(), 1, "backtrack makes one call");
+    assert_eq!(run.decisions[1].backtrack_waypoint, Some(0));
+    assert_eq!(model.count("vision_action"), 1);
+    let last = run.poses.last().unwrap();
+    assert!(
+        (last.0.powi(2) + last.1.powi(2)).sqrt() < 0.8,
+        "did not return: {last:?}"
+    );
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn every_box_convention_lands_on_the_same_pixel() {
+    // The same box (x 72..88, y 60..96 of 160x120) in each convention.
+    let cases: [(&str, Value); 4] = [
+        ("normalized_1000_xyxy", json!([450, 500, 550, 800])),
+        ("normalized_1000_yxyx", json!([500, 450, 800, 550])),
+        ("normalized_1_xyxy", json!([0.45, 0.5, 0.55, 0.8])),
+        // Qwen2.5-VL sees 160x120 resized to 168x112 (multiples of 28).
+        (
+            "qwen2_5_vl_absolute_resized",
+            json!([75.6, 56.0, 92.4, 89.6]),
+        ),
+    ];
+    for (format, bbox) in cases {
+        let b = bbox.clone();
+        let script: Arc<Script> = Arc::new(move |stage, _ep, n, _body| match (stage, n) {
+            ("language_action", 0) => la("navigate", json!({"direction": "front"})),
+            ("language_action", _) => la("stop", json!({})),
+            _ => json!({"bbox_2d": b, "description": "door", "decision": "NAVIGATE"}).to_string(),
+        });
+        let (url, _model) = model_server(script).await;
+        let dir = temp_dir();
+        let server = RunningServer::start(settings(&dir, &url, format))
+            .await
+            .unwrap();
+        let mut grpc = client(&server).await;
+        let run = run_episode(&mut grpc, World { wall_x: None }, create("go"), 3).await;
+        let d = &run.decisions[0];
+        let bb = d.bbox.unwrap();
+        assert!(
+            (bb.x1 - 72.0).abs() < 0.5 && (bb.y2 - 96.0).abs() < 0.5,
+            "{format}: {bb:?}"
+        );
+        let px = d.pixel.unwrap();
+        assert!(
+            (px.x - 80.0).abs() < 0.6 && (px.y - 96.0).abs() < 0.6,
+            "{format}: {px:?}"
+        );
+        assert!(d.fallbacks.is_empty(), "{format}: {:?}", d.fallbacks);
+        server.shutdown().await;
+    }
+}
+
+#[tokio::test]
+async fn malformed_answers_are_repaired_or_fall_back() {
+    let script: Arc<Script> = Arc::new(|stage, _ep, n, _body| match (stage, n) {
+        // The planner answers garbage twice: the decision falls back to navigate front.
+        ("language_action", 0 | 1) => "I think we should go somewhere nice.".into(),
+        ("language_action", _) => la("stop", json!({})),
+        // The grounder answers prose around broken JSON, then valid JSON on the repair.
+        ("vision_action", 0) => "Sure! {\"bbox_2d\": [450, 500,".into(),
+        _ => format!("```json\n{}\n```", va_box_1000()),
+    });
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    let run = run_episode(&mut grpc, World { wall_x: None }, create("go"), 60).await;
+    let d = &run.decisions[0];
+    assert_eq!(d.action, "navigate");
+    assert_eq!(d.direction, "front");
+    assert!(
+        d.fallbacks
+            .iter()
+            .any(|f| f.contains("language_action: invalid after repair")),
+        "{:?}",
+        d.fallbacks
+    );
+    assert!(
+        d.fallbacks
+            .iter()
+            .any(|f| f.contains("vision_action: repaired")),
+        "{:?}",
+        d.fallbacks
+    );
+    assert_eq!(model.count("vision_action"), 2);
+    assert_eq!(run.episode.status, pb::EpisodeStatus::Stopped as i32);
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn concurrent_episodes_and_the_step_limit() {
+    let script: Arc<Script> = Arc::new(|stage, _ep, n, _body| match (stage, n) {
+        ("language_action", 0) => la("navigate", json!({"direction": "front"})),
+        ("language_action", _) => la("stop", json!({})),
+        _ => va_box_1000(),
+    });
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut tasks = Vec::new();
+    for i in 0..8 {
+        let mut grpc = client(&server).await;
+        tasks.push(tokio::spawn(async move {
+            run_episode(
+                &mut grpc,
+                World { wall_x: None },
+                create(&format!("episode {i}")),
+                60,
+            )
+            .await
+        }));
+    }
+    for t in tasks {
+        let run = t.await.unwrap();
+        assert_eq!(run.episode.status, pb::EpisodeStatus::Stopped as i32);
+        assert_eq!(run.decisions.len(), 2);
+    }
+    assert_eq!(model.count("language_action"), 16);
+
+    let mut grpc = client(&server).await;
+    let mut limited = create("never stop");
+    limited.limits = Some(pb::EpisodeLimits {
+        max_steps: Some(3),
+        ..Default::default()
+    });
+    let run = run_episode(&mut grpc, World { wall_x: None }, limited, 20).await;
+    assert_eq!(run.episode.status, pb::EpisodeStatus::Failed as i32);
+    assert_eq!(run.episode.end_reason, "max_steps");
+    assert_eq!(run.episode.steps, 3);
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn a_restart_in_the_middle_of_an_episode_continues_it() {
+    let script: Arc<Script> = Arc::new(|stage, _ep, n, _body| match (stage, n) {
+        ("language_action", 0) => la("navigate", json!({"direction": "front"})),
+        ("language_action", _) => la("stop", json!({})),
+        _ => va_box_1000(),
+    });
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let world = World { wall_x: None };
+    let (id, mut pose, seq) = {
+        let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+            .await
+            .unwrap();
+        let mut grpc = client(&server).await;
+        let ep = grpc
+            .create_episode(authed(create("survive")))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut pose = (0.0, 0.0, 0.0);
+        for seq in 0..3 {
+            let r = grpc
+                .observe(authed(world.observation(&ep.id, pose, seq)))
+                .await
+                .unwrap()
+                .into_inner();
+            execute(
+                &mut pose,
+                r.command.as_ref().unwrap(),
+                0.25,
+                15f64.to_radians(),
+            );
+        }
+        server.shutdown().await;
+        (ep.id, pose, 3)
+    };
+    assert_eq!(model.count("language_action"), 1);
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    // The target survived: the next observation moves on without a new decision.
+    let r = grpc
+        .observe(authed(world.observation(&id, pose, seq)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(r.decision.is_none());
+    assert_eq!(
+        r.command.as_ref().unwrap().kind,
+        pb::CommandKind::Move as i32
+    );
+    assert_eq!(model.count("language_action"), 1);
+    execute(
+        &mut pose,
+        r.command.as_ref().unwrap(),
+        0.25,
+        15f64.to_radians(),
+    );
+    let mut status = r.status;
+    for s in seq + 1..seq + 40 {
+        let r = grpc
+            .observe(authed(world.observation(&id, pose, s)))
+            .await
+            .unwrap()
+            .into_inner();
+        status = r.status;
+        if r.status != pb::EpisodeStatus::Active as i32 {
+            break;
+        }
+        execute(
+            &mut pose,
+            r.command.as_ref().unwrap(),
+            0.25,
+            15f64.to_radians(),
+        );
+    }
+    assert_eq!(status, pb::EpisodeStatus::Stopped as i32);
+    let trace = grpc
+        .get_trace(authed(pb::GetTraceRequest { episode_id: id }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(trace.decisions.len(), 2);
+    server.shutdown().await;
+}
