@@ -212,9 +212,9 @@ async fn wire_body_carries_episode_stage_images_and_key() {
     let stub = Stub::start(|_, _| ok(r#"{"action": "STOP"}"#, openai_usage(10, None, 2))).await;
     let dir = tempfile::tempdir().unwrap();
     let mut p = stub_profile(&stub);
-    p.api_key_env = Some("LAVIRA_TEST_STUB_KEY".into());
-    // SAFETY: set before any thread of this test reads the environment.
-    unsafe { std::env::set_var("LAVIRA_TEST_STUB_KEY", "sk-test-123") };
+    // A variable cargo sets for the test process: no `set_var` racing other test threads.
+    p.api_key_env = Some("CARGO_PKG_NAME".into());
+    let key = env!("CARGO_PKG_NAME");
     let (layer, _reg) = open(config(p), dir.path());
     let out = layer
         .call_structured(
@@ -239,12 +239,31 @@ async fn wire_body_carries_episode_stage_images_and_key() {
         .unwrap();
     assert!(url.starts_with("data:image/jpeg;base64,/9j/4"), "{url:.40}");
     assert_eq!(
-        stub.state.auth.lock().unwrap()[0].as_deref(),
-        Some("Bearer sk-test-123")
+        stub.state.auth.lock().unwrap()[0],
+        Some(format!("Bearer {key}"))
     );
-    // The key is read at call time and appears nowhere in the profile's Debug output.
+    // The key is read at call time and is not part of the profile.
     let (_, prof) = layer.resolve_profile(&ctx("ep-42")).unwrap();
-    assert!(!format!("{prof:?}").contains("sk-test-123"));
+    assert!(!format!("{prof:?}").contains(key));
+}
+
+#[tokio::test]
+async fn missing_api_key_names_the_variable_and_calls_nobody() {
+    let stub = Stub::start(|_, _| ok(r#"{"action": "STOP"}"#, openai_usage(1, None, 1))).await;
+    let dir = tempfile::tempdir().unwrap();
+    let mut p = stub_profile(&stub);
+    p.api_key_env = Some("LAVIRA_TEST_UNSET_API_KEY".into());
+    let (layer, _reg) = open(config(p), dir.path());
+    let err = layer
+        .call(&ctx("ep"), request("go", image(0)))
+        .await
+        .unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("profiles.stub.api_key_env") && msg.contains("LAVIRA_TEST_UNSET_API_KEY"),
+        "{msg}"
+    );
+    assert_eq!(stub.calls(), 0);
 }
 
 #[tokio::test]
