@@ -309,7 +309,7 @@ impl FmmSolver {
                 self.update(n, second);
             } else if second && self.frozen.get(n).is_some_and(|v| v.is_finite()) {
                 let t2 = self.tent.get(n2).copied().unwrap_or(CLOSED);
-                if t2 >= 0.0 && t2 < f32::INFINITY {
+                if (0.0..f32::INFINITY).contains(&t2) {
                     self.update(n2, second);
                 }
             }

@@ -316,10 +316,13 @@ impl OccupancyMap {
         let (r, c) = ((i / self.cols) as i64, (i % self.cols) as i64);
         for &(dr, dc) in &self.disc {
             let (rr, cc) = (r + i64::from(dr), c + i64::from(dc));
-            if rr >= 0 && cc >= 0 && (rr as usize) < self.rows && (cc as usize) < self.cols {
-                if let Some(b) = self.blocked.get_mut(rr as usize * self.cols + cc as usize) {
-                    *b = 1;
-                }
+            if rr >= 0
+                && cc >= 0
+                && (rr as usize) < self.rows
+                && (cc as usize) < self.cols
+                && let Some(b) = self.blocked.get_mut(rr as usize * self.cols + cc as usize)
+            {
+                *b = 1;
             }
         }
     }

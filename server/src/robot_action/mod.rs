@@ -387,10 +387,12 @@ impl RobotAction {
             &self.config.rules,
             &self.config.controller,
             self.config.form,
-            euclid,
-            plan.geodesic_distance,
-            closest,
-            last_was_translation,
+            &rules::Progress::new(
+                euclid,
+                plan.geodesic_distance,
+                closest,
+                last_was_translation,
+            ),
         );
         let (command, recovering) = match decision {
             RuleDecision::End(outcome) => {

@@ -103,6 +103,31 @@ pub struct TargetTracker {
     pub collisions: u32,
 }
 
+/// Where the robot stands relative to its target at an observation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Progress {
+    /// Straight-line distance to the target (m).
+    pub euclid: f64,
+    /// Distance along the plan (geodesic, m).
+    pub distance: f64,
+    /// The target is unreachable and the robot is at the nearest reachable cell.
+    pub closest: bool,
+    /// The previous command asked the robot to translate.
+    pub last_was_translation: bool,
+}
+
+impl Progress {
+    /// Bundles the fields.
+    pub fn new(euclid: f64, distance: f64, closest: bool, last_was_translation: bool) -> Self {
+        Self {
+            euclid,
+            distance,
+            closest,
+            last_was_translation,
+        }
+    }
+}
+
 /// What the tracker decides before a command is produced.
 #[derive(Debug, Clone, PartialEq)]
 pub enum RuleDecision {
@@ -147,20 +172,20 @@ impl TargetTracker {
         moved < intended * ratio
     }
 
-    /// Applies the rules at a new observation. `distance` is the current distance to the
-    /// target (geodesic if planned), `euclid` the straight-line one, `closest` whether the
-    /// plan is at its nearest reachable cell of an unreachable target, and
-    /// `last_was_translation` whether the previous command asked to move.
+    /// Applies the rules at a new observation.
     pub fn decide(
         &mut self,
         config: &RulesConfig,
         controller: &ControllerConfig,
         form: CommandForm,
-        euclid: f64,
-        distance: f64,
-        closest: bool,
-        last_was_translation: bool,
+        progress: &Progress,
     ) -> RuleDecision {
+        let Progress {
+            euclid,
+            distance,
+            closest,
+            last_was_translation,
+        } = *progress;
         if euclid <= config.reach_distance {
             return RuleDecision::End(TargetOutcome::Reached);
         }
@@ -267,12 +292,22 @@ mod tests {
         let (r, c) = cfgs();
         let mut t = TargetTracker::new([1.0, 0.0], TargetSource::Vision);
         assert_eq!(
-            t.decide(&r, &c, CommandForm::Discrete, 0.7, 0.7, false, false),
+            t.decide(
+                &r,
+                &c,
+                CommandForm::Discrete,
+                &Progress::new(0.7, 0.7, false, false)
+            ),
             RuleDecision::End(TargetOutcome::Reached)
         );
         t.steps = 30;
         assert_eq!(
-            t.decide(&r, &c, CommandForm::Discrete, 3.0, 3.0, false, false),
+            t.decide(
+                &r,
+                &c,
+                CommandForm::Discrete,
+                &Progress::new(3.0, 3.0, false, false)
+            ),
             RuleDecision::End(TargetOutcome::TimedOut)
         );
     }
@@ -284,7 +319,12 @@ mod tests {
         let mut recovered = 0;
         let mut outcome = None;
         for _ in 0..29 {
-            match t.decide(&r, &c, CommandForm::Discrete, 5.0, 5.0, false, true) {
+            match t.decide(
+                &r,
+                &c,
+                CommandForm::Discrete,
+                &Progress::new(5.0, 5.0, false, true),
+            ) {
                 RuleDecision::Recover(cmd) => {
                     assert!(matches!(
                         cmd,
@@ -312,12 +352,22 @@ mod tests {
         let mut t = TargetTracker::new([5.0, 0.0], TargetSource::Vision);
         for k in 0..20 {
             // Turning (no translation) for a long time is not being stuck.
-            let d = t.decide(&r, &c, CommandForm::Discrete, 5.0, 5.0, false, false);
+            let d = t.decide(
+                &r,
+                &c,
+                CommandForm::Discrete,
+                &Progress::new(5.0, 5.0, false, false),
+            );
             assert_eq!(d, RuleDecision::Continue, "step {k}");
         }
         for k in 0..20 {
             let dist = 5.0 - 0.1 * f64::from(k);
-            let d = t.decide(&r, &c, CommandForm::Discrete, dist, dist, false, true);
+            let d = t.decide(
+                &r,
+                &c,
+                CommandForm::Discrete,
+                &Progress::new(dist, dist, false, true),
+            );
             assert_eq!(d, RuleDecision::Continue);
         }
     }
