@@ -413,3 +413,49 @@ fn snapshot_restores_the_episode() {
     );
     assert_eq!(restored.snapshot().unwrap(), before);
 }
+
+#[test]
+fn blocked_forward_marks_a_collision_and_stuck_ends_the_target() {
+    // An invisible obstacle (nothing in the depth) stops every FORWARD: the rules must
+    // mark collision cells ahead, try a recovery, and finally give the target up.
+    let cams = cameras();
+    let empty: Vec<DepthImage> = cams
+        .iter()
+        .map(|c| {
+            DepthImage::new(c.width, c.height, vec![0.0; (c.width * c.height) as usize]).unwrap()
+        })
+        .collect();
+    let views: Vec<(CameraModel, &DepthImage)> = cams.iter().copied().zip(empty.iter()).collect();
+    let mut ra = RobotAction::new(RobotActionConfig::with_form(CommandForm::Discrete));
+    let mut pose = Pose2::new(0.0, 0.0, 0.0);
+    ra.set_target([3.0, 0.0], TargetSource::Vision).unwrap();
+    let mut collisions = 0;
+    let mut outcome = None;
+    for _ in 0..40 {
+        let out = ra.observe(&pose, &views).unwrap();
+        collisions += out.collision_cells;
+        if let TargetStatus::Ended { outcome: o, .. } = out.target_status {
+            outcome = Some(o);
+            break;
+        }
+        // Turns happen; forward steps do not move at all.
+        if let Command::Discrete { action } = out.command {
+            match action {
+                DiscreteAction::TurnLeft => pose.yaw += 15f64.to_radians(),
+                DiscreteAction::TurnRight => pose.yaw -= 15f64.to_radians(),
+                _ => {}
+            }
+        }
+    }
+    assert!(collisions > 0, "no collision cells marked");
+    let map = ra.map().unwrap();
+    assert!(map.count(lavira_server::robot_action::mapping::COLLISION) > 0);
+    assert!(
+        matches!(
+            outcome,
+            Some(TargetOutcome::Stuck) | Some(TargetOutcome::TimedOut)
+        ),
+        "{outcome:?}"
+    );
+    assert_eq!(ra.target(), None);
+}
