@@ -29,6 +29,9 @@ pub struct PlannerConfig {
     pub order: FmmOrder,
     /// Stop marching once the robot's neighbourhood is settled.
     pub early_stop: bool,
+    /// Plan first in the bounding box of robot and goal grown by this many cells (the
+    /// whole map if they do not connect inside it).
+    pub window_margin_cells: usize,
 }
 
 impl Default for PlannerConfig {
@@ -37,6 +40,7 @@ impl Default for PlannerConfig {
             ring_cells: 5.0,
             order: FmmOrder::Second,
             early_stop: true,
+            window_margin_cells: 40,
         }
     }
 }
@@ -78,7 +82,39 @@ pub struct Planner {
     config: PlannerConfig,
     fmm: FmmSolver,
     grid: Vec<u8>,
+    win: Window,
     cells: Vec<(usize, usize)>,
+}
+
+/// The part of the map the planner marches on (cells).
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+struct Window {
+    r0: usize,
+    c0: usize,
+    rows: usize,
+    cols: usize,
+}
+
+impl Window {
+    /// Bounding box of `a` and `b` grown by `margin` cells, clipped to the map.
+    fn around(
+        a: (usize, usize),
+        b: (usize, usize),
+        margin: usize,
+        rows: usize,
+        cols: usize,
+    ) -> Self {
+        let r0 = a.0.min(b.0).saturating_sub(margin);
+        let c0 = a.1.min(b.1).saturating_sub(margin);
+        let r1 = (a.0.max(b.0) + margin + 1).min(rows);
+        let c1 = (a.1.max(b.1) + margin + 1).min(cols);
+        Self {
+            r0,
+            c0,
+            rows: r1 - r0,
+            cols: c1 - c0,
+        }
+    }
 }
 
 const NEIGHBOURS: [(i64, i64); 8] = [
@@ -106,9 +142,37 @@ impl Planner {
         &self.config
     }
 
-    /// The last solved field (cells), for pictures and diagnostics.
+    /// The last solved field (cells, in the coordinates of the last planning window), for
+    /// diagnostics.
     pub fn field(&self) -> &FmmSolver {
         &self.fmm
+    }
+
+    /// Fills `self.grid` with the traversability of the map window at (r0, c0) of size
+    /// h × w, with the robot's 3×3 cells forced free.
+    fn fill_grid(&mut self, map: &OccupancyMap, rc: (usize, usize), win: Window) {
+        self.win = win;
+        self.grid.clear();
+        let blocked = map.blocked_layer();
+        for r in win.r0..win.r0 + win.rows {
+            let start = r * map.cols() + win.c0;
+            if let Some(row) = blocked.get(start..start + win.cols) {
+                self.grid.extend(row.iter().map(|&b| u8::from(b == 0)));
+            }
+        }
+        for dr in -1i64..=1 {
+            for dc in -1i64..=1 {
+                let (r, c) = (
+                    rc.0 as i64 + dr - win.r0 as i64,
+                    rc.1 as i64 + dc - win.c0 as i64,
+                );
+                if let Some(i) = cell_index(r, c, win.rows, win.cols)
+                    && let Some(g) = self.grid.get_mut(i)
+                {
+                    *g = 1;
+                }
+            }
+        }
     }
 
     /// Plans from `robot` to `goal` on `map`.
@@ -125,44 +189,71 @@ impl Planner {
         let rc = map
             .world_to_cell([robot.x, robot.y])
             .ok_or(PlanError::RobotOutside(robot.x, robot.y))?;
-        self.grid.clear();
-        self.grid
-            .extend(map.blocked_layer().iter().map(|&b| u8::from(b == 0)));
-        for dr in -1i64..=1 {
-            for dc in -1i64..=1 {
-                if let Some(i) = cell_index(rc.0 as i64 + dr, rc.1 as i64 + dc, rows, cols)
-                    && let Some(g) = self.grid.get_mut(i)
-                {
-                    *g = 1;
-                }
-            }
-        }
-        let margin = (self.config.ring_cells + 3.0) as f32;
-        let options = |early: bool| FmmOptions {
-            order: self.config.order,
-            early_stop: early.then_some(EarlyStop { cell: rc, margin }),
+        let full = Window {
+            r0: 0,
+            c0: 0,
+            rows,
+            cols,
         };
-        let early = self.config.early_stop;
-
+        let near_robot = |(r, c): (usize, usize)| r.abs_diff(rc.0) <= 1 && c.abs_diff(rc.1) <= 1;
         let goal_cell = map
             .world_to_cell(goal)
-            .filter(|&(r, c)| self.grid.get(r * cols + c).is_some_and(|&g| g != 0));
+            .filter(|&(r, c)| !map.blocked(r, c) || near_robot((r, c)));
+        let margin = (self.config.ring_cells + 3.0) as f32;
+        let order = self.config.order;
+        let early = self.config.early_stop;
+
         if let Some(gc) = goal_cell {
-            self.fmm
-                .solve(rows, cols, &self.grid, &[gc], &options(early))?;
-            if self.fmm.distance(rc.0, rc.1).is_finite() {
-                self.descend(rc, rows, cols);
-                let mut plan = self.finish(map, robot, goal, goal, true);
-                if let Some(last) = plan.path.last_mut() {
-                    *last = goal;
+            // First a window around robot and goal (replanning stays local and cheap),
+            // then the whole map if the window does not connect them.
+            let m = self.config.window_margin_cells;
+            let win = Window::around(rc, gc, m, rows, cols);
+            let tries = if win == full {
+                vec![full]
+            } else {
+                vec![win, full]
+            };
+            for w in tries {
+                self.fill_grid(map, rc, w);
+                let (lr, lc) = (rc.0 - w.r0, rc.1 - w.c0);
+                let options = FmmOptions {
+                    order,
+                    early_stop: early.then_some(EarlyStop {
+                        cell: (lr, lc),
+                        margin,
+                    }),
+                };
+                self.fmm.solve(
+                    w.rows,
+                    w.cols,
+                    &self.grid,
+                    &[(gc.0 - w.r0, gc.1 - w.c0)],
+                    &options,
+                )?;
+                let d = self.fmm.distance(lr, lc);
+                if d.is_finite() {
+                    self.descend((lr, lc));
+                    let mut plan = self.finish(map, robot, goal, goal, true, f64::from(d));
+                    if let Some(last) = plan.path.last_mut() {
+                        *last = goal;
+                    }
+                    return Ok(plan);
                 }
-                return Ok(plan);
             }
         }
 
         // Unreachable: march from the robot, take the reachable cell nearest the goal.
-        self.fmm
-            .solve(rows, cols, &self.grid, &[rc], &options(false))?;
+        self.fill_grid(map, rc, full);
+        self.fmm.solve(
+            rows,
+            cols,
+            &self.grid,
+            &[rc],
+            &FmmOptions {
+                order,
+                early_stop: None,
+            },
+        )?;
         let (gr, gc) = map.world_to_cell_signed(goal);
         let mut best = (f64::INFINITY, f32::INFINITY, rc);
         for r in 0..rows {
@@ -179,14 +270,15 @@ impl Planner {
         }
         let target = best.2;
         // Path: descent from the chosen cell to the robot, reversed.
-        self.descend(target, rows, cols);
+        self.descend(target);
         self.cells.reverse();
         let planned = map.cell_to_world(target.0, target.1);
-        Ok(self.finish(map, robot, goal, planned, false))
+        Ok(self.finish(map, robot, goal, planned, false, f64::from(best.1)))
     }
 
     /// Fills `self.cells` with the steepest-descent path from `start` on the current field.
-    fn descend(&mut self, start: (usize, usize), rows: usize, cols: usize) {
+    fn descend(&mut self, start: (usize, usize)) {
+        let (rows, cols) = (self.win.rows, self.win.cols);
         self.cells.clear();
         self.cells.push(start);
         let mut cur = start;
@@ -236,6 +328,7 @@ impl Planner {
         requested: [f64; 2],
         planned: [f64; 2],
         reachable: bool,
+        geodesic_cells: f64,
     ) -> Plan {
         let rc = self.cells.first().copied().unwrap_or((0, 0));
         let ring = self.config.ring_cells;
@@ -251,17 +344,9 @@ impl Planner {
         let short_term_goal = if self.cells.last() == Some(&stg_cell) {
             planned
         } else {
-            map.cell_to_world(stg_cell.0, stg_cell.1)
+            self.world_of(map, stg_cell)
         };
         let path = self.simplify(map, robot, planned);
-        let geodesic_cells = if reachable {
-            f64::from(self.fmm.distance(rc.0, rc.1))
-        } else {
-            self.cells
-                .last()
-                .map(|&(r, c)| f64::from(self.fmm.distance(r, c)))
-                .unwrap_or(0.0)
-        };
         Plan {
             reachable,
             requested_goal: requested,
@@ -272,12 +357,33 @@ impl Planner {
         }
     }
 
+    /// World centre of a cell of the current window.
+    fn world_of(&self, map: &OccupancyMap, (r, c): (usize, usize)) -> [f64; 2] {
+        map.cell_to_world(r + self.win.r0, c + self.win.c0)
+    }
+
+    /// Whether the segment a→b crosses only traversable cells of the planning grid
+    /// (sampled every quarter cell); outside the window counts as blocked.
+    pub(crate) fn line_free(&self, map: &OccupancyMap, a: [f64; 2], b: [f64; 2]) -> bool {
+        let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+        let n = (len / (map.cell_size() / 4.0)).ceil().max(1.0) as usize;
+        let w = self.win;
+        (0..=n).all(|k| {
+            let t = k as f64 / n as f64;
+            let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+            let (r, c) = map.world_to_cell_signed(p);
+            cell_index(r - w.r0 as i64, c - w.c0 as i64, w.rows, w.cols)
+                .and_then(|i| self.grid.get(i))
+                .is_some_and(|&g| g != 0)
+        })
+    }
+
     /// Line-of-sight shortening of the cell path; starts at the robot's exact position.
     fn simplify(&self, map: &OccupancyMap, robot: &Pose2, planned: [f64; 2]) -> Vec<[f64; 2]> {
         let pts: Vec<[f64; 2]> = self
             .cells
             .iter()
-            .map(|&(r, c)| map.cell_to_world(r, c))
+            .map(|&cell| self.world_of(map, cell))
             .collect();
         let mut out = vec![[robot.x, robot.y]];
         if pts.len() <= 1 {
@@ -294,7 +400,7 @@ impl Planner {
             while j + 1 < pts.len()
                 && pts
                     .get(j + 1)
-                    .is_some_and(|&p| line_free(map, &self.grid, anchor, p))
+                    .is_some_and(|&p| self.line_free(map, anchor, p))
             {
                 j += 1;
             }
@@ -314,19 +420,6 @@ impl Planner {
 fn cell_index(r: i64, c: i64, rows: usize, cols: usize) -> Option<usize> {
     (r >= 0 && c >= 0 && (r as usize) < rows && (c as usize) < cols)
         .then(|| r as usize * cols + c as usize)
-}
-
-/// Whether the segment a→b crosses only traversable cells of `grid` (sampled at ¼ cell).
-pub(crate) fn line_free(map: &OccupancyMap, grid: &[u8], a: [f64; 2], b: [f64; 2]) -> bool {
-    let len = (b[0] - a[0]).hypot(b[1] - a[1]);
-    let n = (len / (map.cell_size() / 4.0)).ceil().max(1.0) as usize;
-    (0..=n).all(|k| {
-        let t = k as f64 / n as f64;
-        let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
-        map.world_to_cell(p)
-            .and_then(|(r, c)| grid.get(r * map.cols() + c))
-            .is_some_and(|&g| g != 0)
-    })
 }
 
 #[cfg(test)]
@@ -371,7 +464,7 @@ mod tests {
         );
         // Every path segment stays on free cells.
         for w in plan.path.windows(2) {
-            assert!(line_free(&map, &p.grid, w[0], w[1]));
+            assert!(p.line_free(&map, w[0], w[1]));
         }
         // The short-term goal is ~5 cells away, heading up (toward the gap).
         let d = robot.distance_to(plan.short_term_goal);
