@@ -82,6 +82,7 @@ fn matches_scikit_fmm_fixtures_within_one_percent() {
                 compared > rows * cols / 2,
                 "{name}: too few reachable cells"
             );
+            eprintln!("{name} order {tag}: worst relative difference to scikit-fmm {worst:.2e}");
             assert!(
                 worst <= 0.01,
                 "{name} order {tag}: worst relative difference {worst}"

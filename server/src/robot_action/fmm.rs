@@ -11,7 +11,7 @@
 //! Speed comes from the layout: the grid is copied into a frame padded by two blocked
 //! cells on every side (no bounds tests in the stencil), values live in two flat `f32`
 //! arrays (`frozen`: final value or `+inf`; `tent`: tentative value, `-1` once frozen or
-//! blocked), and the queue is a ring of buckets 1/256 cell wide (O(1) push and pop), valid
+//! blocked), and the queue is a ring of buckets 1/32 cell wide (O(1) push and pop), valid
 //! because Fast Marching accepts values in non-decreasing order and every tentative value
 //! lies within about one cell of the front. Stale queue entries (a cell updated again) are
 //! skipped lazily by comparing bits. A
@@ -388,12 +388,12 @@ fn axis(f: &[f32], i: usize, step: usize, second: bool) -> (f32, f32) {
 
 /// Width of one queue bucket, in cells. Cells whose values differ by less than this may
 /// be accepted out of order (an "untidy" queue, Yatziv et al. 2006); the error this adds is
-/// far below the scheme's own (fixtures match scikit-fmm's exact heap to < 0.1 %).
-const BUCKET_WIDTH: f32 = 1.0 / 256.0;
+/// far below the scheme's own (fixtures match scikit-fmm's exact heap within 0.25 %).
+const BUCKET_WIDTH: f32 = 1.0 / 32.0;
 /// Buckets in the ring. Live keys lie within about 1.2 cells of the front (an update adds
 /// at most one cell to a frozen value), so 8 cells of ring never wrap in practice; a key
 /// beyond the ring is filed in its last bucket (accepted early rather than lost).
-const BUCKETS: usize = 2048;
+const BUCKETS: usize = 256;
 
 /// O(1) monotone bucket queue over non-negative f32 keys: a ring of buckets of width
 /// [`BUCKET_WIDTH`] starting at the current minimum's bucket.

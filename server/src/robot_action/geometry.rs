@@ -273,6 +273,15 @@ impl DepthImage {
         Ok(img)
     }
 
+    /// From uint16 millimetres (0 = invalid), the other depth encoding of DESIGN.md §3.
+    pub fn from_millimetres(width: u32, height: u32, mm: &[u16]) -> Result<Self, GeometryError> {
+        Self::new(
+            width,
+            height,
+            mm.iter().map(|&v| f32::from(v) / 1000.0).collect(),
+        )
+    }
+
     /// Checks that the buffer matches the declared size.
     pub fn check(&self) -> Result<(), GeometryError> {
         if self.data.len() != self.width as usize * self.height as usize {
@@ -669,6 +678,13 @@ mod tests {
             data: vec![1.0; 3],
         };
         assert!(select_pixel(&cam, &bad, &b, PixelSelection::BottomCentre).is_err());
+    }
+
+    #[test]
+    fn millimetre_depth() {
+        let img = DepthImage::from_millimetres(2, 1, &[0, 1500]).unwrap();
+        assert_eq!(img.data, vec![0.0, 1.5]);
+        assert!(DepthImage::from_millimetres(2, 2, &[1, 2, 3]).is_err());
     }
 
     #[test]
