@@ -24,8 +24,13 @@
 //! 4. [`RobotAction::stop`] when the Language Action says stop.
 //!
 //! [`RobotAction::snapshot`] / [`RobotAction::restore`] persist the state across a server
-//! restart (serde + the map's deflated layer bytes). Per-episode memory: map 2–3 bytes
-//! per cell (≈0.7 MB at 480²) plus planner buffers (≈2.1 MB at 480², not persisted).
+//! restart (serde + the map's deflated layer bytes, a few KB).
+//!
+//! Memory per episode: the map keeps 3 bytes per cell (layers, planning mask, scratch):
+//! 0.7 MB at the default 480 × 480; per-camera ray tables cache 16 bytes per sampled pixel
+//! (≈1.2 MB for four views sampled at 160 × 120); the planner's buffers take up to 9 bytes
+//! per marched cell (≈2.1 MB when the whole 480² map is marched, far less for the usual
+//! local window). Only the map layers are persisted.
 
 pub mod controller;
 pub mod fmm;
