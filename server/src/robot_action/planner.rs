@@ -242,37 +242,54 @@ impl Planner {
             }
         }
 
-        // Unreachable: march from the robot, take the reachable cell nearest the goal.
-        self.fill_grid(map, rc, full);
-        self.fmm.solve(
-            rows,
-            cols,
-            &self.grid,
-            &[rc],
-            &FmmOptions {
-                order,
-                early_stop: None,
-            },
-        )?;
+        // Unreachable: march from the robot and take the reachable cell nearest the goal —
+        // in the local window first (kept if it gets within half the margin of the goal),
+        // else over the whole map.
         let (gr, gc) = map.world_to_cell_signed(goal);
-        let mut best = (f64::INFINITY, f32::INFINITY, rc);
-        for r in 0..rows {
-            for c in 0..cols {
-                let d = self.fmm.distance(r, c);
-                if d.is_finite() {
-                    let e =
-                        ((r as f64 - gr as f64).powi(2) + (c as f64 - gc as f64).powi(2)).sqrt();
-                    if e < best.0 || (e == best.0 && d < best.1) {
-                        best = (e, d, (r, c));
+        let clamp = |v: i64, n: usize| v.clamp(0, n.saturating_sub(1) as i64) as usize;
+        let m = self.config.window_margin_cells;
+        let win = Window::around(rc, (clamp(gr, rows), clamp(gc, cols)), m, rows, cols);
+        let tries = if win == full {
+            vec![full]
+        } else {
+            vec![win, full]
+        };
+        let mut best = (f64::INFINITY, f32::INFINITY, (0, 0));
+        for w in tries {
+            self.fill_grid(map, rc, w);
+            self.fmm.solve(
+                w.rows,
+                w.cols,
+                &self.grid,
+                &[(rc.0 - w.r0, rc.1 - w.c0)],
+                &FmmOptions {
+                    order,
+                    early_stop: None,
+                },
+            )?;
+            best = (f64::INFINITY, f32::INFINITY, (rc.0 - w.r0, rc.1 - w.c0));
+            for r in 0..w.rows {
+                for c in 0..w.cols {
+                    let d = self.fmm.distance(r, c);
+                    if d.is_finite() {
+                        let dr = (r + w.r0) as f64 - gr as f64;
+                        let dc = (c + w.c0) as f64 - gc as f64;
+                        let e = (dr * dr + dc * dc).sqrt();
+                        if e < best.0 || (e == best.0 && d < best.1) {
+                            best = (e, d, (r, c));
+                        }
                     }
                 }
+            }
+            if w == full || best.0 <= m as f64 / 2.0 {
+                break;
             }
         }
         let target = best.2;
         // Path: descent from the chosen cell to the robot, reversed.
         self.descend(target);
         self.cells.reverse();
-        let planned = map.cell_to_world(target.0, target.1);
+        let planned = self.world_of(map, target);
         Ok(self.finish(map, robot, goal, planned, false, f64::from(best.1)))
     }
 
