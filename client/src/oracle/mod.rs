@@ -387,7 +387,12 @@ async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Respons
                 && rng.random::<f64>() < noise.wrong_direction
             {
                 let others: Vec<&String> = dirs.iter().filter(|d| *d != best).collect();
-                if let Some(d) = others.get(rng.random_range(0..others.len())) {
+                let pick = if others.is_empty() {
+                    0
+                } else {
+                    rng.random_range(0..others.len())
+                };
+                if let Some(d) = others.get(pick) {
                     ans.action = LanguageAction::Navigate((*d).clone());
                     ans.reasoning = format!("The route continues to the {d}.");
                     wrong = true;
@@ -399,7 +404,7 @@ async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Respons
             let dir = protocol::direction(&req.user_text).unwrap_or_else(|| "front".to_string());
             let heading = protocol::heading(&req.user_text);
             let mut ans = policy::vision_action(&episode, policy_cfg, &dir, heading);
-            if noise.box_jitter_px > 0.0 {
+            if noise.box_jitter_px > 0.0 && noise.box_jitter_px.is_finite() {
                 let (sw, sh) = protocol::image_size(&req.user_text)
                     .or_else(|| req.images.last().map(|i| (i.width, i.height)))
                     .unwrap_or((640, 480));
@@ -419,8 +424,8 @@ async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Respons
     let mut content = answer_json.to_string();
     let malformed = rng.random::<f64>() < noise.malformed;
     if malformed {
-        let cut = content.len() * 2 / 3;
-        let broken = content.get(..cut).unwrap_or(&content).to_string();
+        let keep = content.chars().count() * 2 / 3;
+        let broken: String = content.chars().take(keep).collect();
         content = format!("Sure! Looking at the images, here is my decision: {broken}");
     }
     respond(&h, &req, content, wrong, malformed)

@@ -16,6 +16,7 @@ pub mod metrics;
 pub mod motion;
 pub mod render;
 pub mod scene;
+pub mod wire;
 
 use serde::{Deserialize, Serialize};
 

@@ -11,7 +11,7 @@
 //! pitch the horizontal direction varies along the column, so each pixel casts its own ray
 //! (slower; the default rig has no pitch).
 
-use super::geometry::Prism;
+use super::geometry::{Prism, Shape};
 use super::scene::{CEILING_ID, FLOOR_ID, NO_HIT_ID, Scene};
 use super::{Point2, Pose};
 use serde::{Deserialize, Serialize};
@@ -195,10 +195,142 @@ pub struct RayHit {
     pub color: [u8; 3],
 }
 
+/// A prism with its trigonometry done once, for the inner loop.
+#[derive(Debug, Clone, Copy)]
+struct Prepared {
+    circle: bool,
+    cx: f64,
+    cy: f64,
+    /// cos/sin of the box yaw; half extents (or radius in `hx`).
+    c: f64,
+    s: f64,
+    hx: f64,
+    hy: f64,
+    /// Bounding radius.
+    reach: f64,
+}
+
+impl Prepared {
+    fn new(shape: &Shape) -> Prepared {
+        match *shape {
+            Shape::Box {
+                center,
+                half_x,
+                half_y,
+                yaw,
+            } => {
+                let (s, c) = yaw.sin_cos();
+                Prepared {
+                    circle: false,
+                    cx: center.x,
+                    cy: center.y,
+                    c,
+                    s,
+                    hx: half_x,
+                    hy: half_y,
+                    reach: half_x.hypot(half_y),
+                }
+            }
+            Shape::Circle { center, radius } => Prepared {
+                circle: true,
+                cx: center.x,
+                cy: center.y,
+                c: 1.0,
+                s: 0.0,
+                hx: radius,
+                hy: radius,
+                reach: radius,
+            },
+        }
+    }
+
+    /// Same contract as [`Shape::ray_interval`].
+    #[inline]
+    fn ray_interval(&self, o: Point2, d: Point2) -> Option<(f64, f64, Point2)> {
+        let (rx, ry) = (o.x - self.cx, o.y - self.cy);
+        if self.circle {
+            let a = d.x * d.x + d.y * d.y;
+            let b = 2.0 * (rx * d.x + ry * d.y);
+            let cc = rx * rx + ry * ry - self.hx * self.hx;
+            let disc = b * b - 4.0 * a * cc;
+            if disc < 0.0 || a < 1e-24 {
+                return None;
+            }
+            let sq = disc.sqrt();
+            let s_in = (-b - sq) / (2.0 * a);
+            let s_out = (-b + sq) / (2.0 * a);
+            if s_out < 0.0 {
+                return None;
+            }
+            let hx = rx + s_in * d.x;
+            let hy = ry + s_in * d.y;
+            let len = hx.hypot(hy).max(1e-12);
+            return Some((s_in, s_out, Point2::new(hx / len, hy / len)));
+        }
+        let (c, s) = (self.c, self.s);
+        let ox = rx * c + ry * s;
+        let oy = -rx * s + ry * c;
+        let dx = d.x * c + d.y * s;
+        let dy = -d.x * s + d.y * c;
+        let mut s_in = f64::NEG_INFINITY;
+        let mut s_out = f64::INFINITY;
+        let mut nl = (0.0, 0.0);
+        if dx.abs() < 1e-12 {
+            if ox.abs() > self.hx {
+                return None;
+            }
+        } else {
+            let inv = 1.0 / dx;
+            let t1 = (-self.hx - ox) * inv;
+            let t2 = (self.hx - ox) * inv;
+            let (near, far, sign) = if t1 < t2 {
+                (t1, t2, -1.0)
+            } else {
+                (t2, t1, 1.0)
+            };
+            s_in = near;
+            nl = (sign, 0.0);
+            s_out = far;
+        }
+        if dy.abs() < 1e-12 {
+            if oy.abs() > self.hy {
+                return None;
+            }
+        } else {
+            let inv = 1.0 / dy;
+            let t1 = (-self.hy - oy) * inv;
+            let t2 = (self.hy - oy) * inv;
+            let (near, far, sign) = if t1 < t2 {
+                (t1, t2, -1.0)
+            } else {
+                (t2, t1, 1.0)
+            };
+            if near > s_in {
+                s_in = near;
+                nl = (0.0, sign);
+            }
+            s_out = s_out.min(far);
+        }
+        if s_in > s_out || s_out < 0.0 {
+            return None;
+        }
+        Some((
+            s_in,
+            s_out,
+            Point2::new(nl.0 * c - nl.1 * s, nl.0 * s + nl.1 * c),
+        ))
+    }
+}
+
 /// Reusable buffers for rendering.
 #[derive(Debug, Default)]
 pub struct Renderer {
     hits: Vec<ColumnHit>,
+    prepared: Vec<Prepared>,
+    /// Indices of the prisms that can appear in the current frame.
+    active: Vec<usize>,
+    /// Which scene `prepared` belongs to (address, seed, prism count).
+    prepared_for: Option<(usize, u64, usize)>,
 }
 
 impl Renderer {
@@ -219,6 +351,8 @@ impl Renderer {
         }
         let (fx, fy, cx, cy) = camera.intrinsics();
         let (w, h) = (camera.width as usize, camera.height as usize);
+        self.prepare(scene);
+        self.cull(pose, camera);
         let th = camera.heading(pose);
         let f = Point2::new(th.cos(), th.sin());
         let r = Point2::new(th.sin(), -th.cos());
@@ -296,10 +430,53 @@ impl Renderer {
         hit
     }
 
+    fn prepare(&mut self, scene: &Scene) {
+        let key = (
+            scene as *const Scene as usize,
+            scene.seed,
+            scene.prisms.len(),
+        );
+        if self.prepared_for != Some(key) || self.prepared.len() != scene.prisms.len() {
+            self.prepared = scene
+                .prisms
+                .iter()
+                .map(|p| Prepared::new(&p.shape))
+                .collect();
+            self.prepared_for = Some(key);
+        }
+    }
+
+    /// Keeps the prisms whose bounding circle meets the view's horizontal wedge (all of
+    /// them for a pitched camera, whose rows fan out wider).
+    fn cull(&mut self, pose: Pose, camera: &CameraSpec) {
+        self.active.clear();
+        let half = (camera.hfov_rad / 2.0).abs();
+        if camera.pitch_rad != 0.0 || half >= std::f64::consts::FRAC_PI_2 - 1e-3 {
+            self.active.extend(0..self.prepared.len());
+            return;
+        }
+        let th = camera.heading(pose);
+        for (i, p) in self.prepared.iter().enumerate() {
+            let (rx, ry) = (p.cx - pose.x, p.cy - pose.y);
+            let dist = rx.hypot(ry);
+            if dist <= p.reach + 1e-6 {
+                self.active.push(i);
+                continue;
+            }
+            let off = crate::sim::wrap_angle(ry.atan2(rx) - th).abs();
+            if off <= half + (p.reach / dist).min(1.0).asin() + 1e-3 {
+                self.active.push(i);
+            }
+        }
+    }
+
     fn cast_column(&mut self, scene: &Scene, o: Point2, d: Point2) {
         self.hits.clear();
-        for (i, p) in scene.prisms.iter().enumerate() {
-            if let Some((s_in, s_out, normal)) = p.shape.ray_interval(o, d) {
+        for &i in &self.active {
+            let (Some(pp), Some(p)) = (self.prepared.get(i), scene.prisms.get(i)) else {
+                continue;
+            };
+            if let Some((s_in, s_out, normal)) = pp.ray_interval(o, d) {
                 self.hits.push(ColumnHit {
                     s_in,
                     s_out,
@@ -555,5 +732,70 @@ mod tests {
         assert_eq!(frame.id_at(320, vt), Some(id));
         let rgb = &frame.rgb[((vt * 640 + 320) * 3) as usize..((vt * 640 + 320) * 3 + 3) as usize];
         assert!(rgb[2] > rgb[0], "blue sofa rendered {rgb:?}");
+    }
+
+    #[test]
+    fn generated_scenes_render_consistent_depth_ids_and_geometry() {
+        use crate::sim::scene::ObjectKind;
+        let cam = CameraSpec::new("front", 0.0);
+        let mut r = Renderer::new();
+        let mut checked_furniture = 0;
+        for seed in 0..4u64 {
+            let scene = Scene::generate(seed, &SceneConfig::default());
+            let g = &scene.grid;
+            // A few navigable poses spread over the plan.
+            let poses: Vec<Pose> = (0..g.width * g.height)
+                .step_by(997)
+                .filter(|&k| g.navigable[k])
+                .map(|k| {
+                    let p = g.center(k % g.width, k / g.width);
+                    Pose::new(p.x, p.y, k as f64 * 0.37)
+                })
+                .take(6)
+                .collect();
+            assert!(!poses.is_empty());
+            for pose in poses {
+                let f = r.render(&scene, pose, &cam);
+                for v in (0..480).step_by(23) {
+                    for u in (0..640).step_by(29) {
+                        let d = f.depth_at(u, v).unwrap() as f64;
+                        let id = f.id_at(u, v).unwrap();
+                        if d == 0.0 {
+                            assert_eq!(id, NO_HIT_ID);
+                            continue;
+                        }
+                        let (x, y, z) = cam.unproject(pose, u as f64, v as f64, d);
+                        let p = Point2::new(x, y);
+                        match id {
+                            FLOOR_ID => assert!(z.abs() < 1e-4),
+                            CEILING_ID => assert!((z - 2.5).abs() < 1e-4),
+                            _ => {
+                                let obj = scene.object(id).unwrap();
+                                // The point lies on one of the object's prisms.
+                                let on =
+                                    scene
+                                        .prisms
+                                        .iter()
+                                        .filter(|pr| pr.object_id == id)
+                                        .any(|pr| {
+                                            pr.shape.distance_to(p) < 1e-3
+                                                && z >= pr.z0 - 1e-3
+                                                && z <= pr.z1 + 1e-3
+                                        });
+                                assert!(
+                                    on,
+                                    "seed {seed} pixel ({u},{v}) id {id} {} at ({x},{y},{z})",
+                                    obj.label()
+                                );
+                                if obj.kind == ObjectKind::Furniture {
+                                    checked_furniture += 1;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        assert!(checked_furniture > 20, "{checked_furniture}");
     }
 }
