@@ -331,6 +331,11 @@ pub struct Renderer {
     active: Vec<usize>,
     /// Which scene `prepared` belongs to (address, seed, prism count).
     prepared_for: Option<(usize, u64, usize)>,
+    /// Every column's hits, flattened, with each column's start and 2-D ray direction:
+    /// the columns are cast first, then the frame is filled row by row (contiguous writes).
+    flat: Vec<ColumnHit>,
+    starts: Vec<usize>,
+    dirs: Vec<Point2>,
 }
 
 impl Renderer {
@@ -360,32 +365,50 @@ impl Renderer {
         let hc = camera.mount_height_m;
         let (sp, cp) = camera.pitch_rad.sin_cos();
         let max_d = camera.max_depth_m;
-        for u in 0..w {
-            let a = (u as f64 - cx) / fx;
-            if camera.pitch_rad == 0.0 {
+        if camera.pitch_rad == 0.0 {
+            self.flat.clear();
+            self.starts.clear();
+            self.dirs.clear();
+            for u in 0..w {
+                let a = (u as f64 - cx) / fx;
                 let d = Point2::new(f.x + a * r.x, f.y + a * r.y);
                 self.cast_column(scene, o, d);
-                for v in 0..h {
-                    let b = (v as f64 - cy) / fy;
-                    let hit = self.shade_row(scene, o, d, hc, b);
-                    write_pixel(frame, u + v * w, &hit, hit.depth, max_d);
-                }
-            } else {
-                for v in 0..h {
-                    let b = (v as f64 - cy) / fy;
-                    // Horizontal component of the tilted ray, as an untilted ray a', b'.
-                    let k = cp - b * sp;
-                    let hit = if k > 1e-6 {
-                        let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
-                        self.cast_column(scene, o, d);
-                        let mut hit = self.shade_row(scene, o, d, hc, (sp + b * cp) / k);
-                        hit.depth /= k;
-                        hit
-                    } else {
-                        vertical_hit(scene, hc, sp + b * cp)
+                self.starts.push(self.flat.len());
+                self.flat.extend_from_slice(&self.hits);
+                self.dirs.push(d);
+            }
+            self.starts.push(self.flat.len());
+            for v in 0..h {
+                let b = (v as f64 - cy) / fy;
+                for u in 0..w {
+                    let (Some(&s0), Some(&s1), Some(&d)) =
+                        (self.starts.get(u), self.starts.get(u + 1), self.dirs.get(u))
+                    else {
+                        continue;
                     };
-                    write_pixel(frame, u + v * w, &hit, hit.depth, max_d);
+                    let hits = self.flat.get(s0..s1).unwrap_or(&[]);
+                    let hit = shade_row(scene, hits, o, d, hc, b);
+                    write_pixel(frame, v * w + u, &hit, hit.depth, max_d);
                 }
+            }
+            return;
+        }
+        for u in 0..w {
+            let a = (u as f64 - cx) / fx;
+            for v in 0..h {
+                let b = (v as f64 - cy) / fy;
+                // Horizontal component of the tilted ray, as an untilted ray a', b'.
+                let k = cp - b * sp;
+                let hit = if k > 1e-6 {
+                    let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
+                    self.cast_column(scene, o, d);
+                    let mut hit = shade_row(scene, &self.hits, o, d, hc, (sp + b * cp) / k);
+                    hit.depth /= k;
+                    hit
+                } else {
+                    vertical_hit(scene, hc, sp + b * cp)
+                };
+                write_pixel(frame, v * w + u, &hit, hit.depth, max_d);
             }
         }
     }
@@ -419,8 +442,9 @@ impl Renderer {
         }
         let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
         self.cast_column(scene, pose.position(), d);
-        let mut hit = self.shade_row(
+        let mut hit = shade_row(
             scene,
+            &self.hits,
             pose.position(),
             d,
             camera.mount_height_m,
@@ -489,82 +513,82 @@ impl Renderer {
         }
         self.hits.sort_unstable_by(|a, b| a.s_in.total_cmp(&b.s_in));
     }
+}
 
-    /// The first surface seen by the row with slope `b` (z(s) = hc − s·b).
-    fn shade_row(&self, scene: &Scene, o: Point2, d: Point2, hc: f64, b: f64) -> RayHit {
-        let mut best = vertical_hit_raw(scene, hc, b);
-        let mut best_face: Option<(usize, Option<Point2>)> = None;
-        for hit in &self.hits {
-            if hit.s_in >= best.0 {
-                break;
-            }
-            // Interval of s where the ray's height lies within [z0, z1].
-            let (lo, hi) = if b.abs() < 1e-12 {
-                if hc >= hit.z0 && hc <= hit.z1 {
-                    (f64::NEG_INFINITY, f64::INFINITY)
-                } else {
-                    continue;
-                }
+/// The first surface seen by the row with slope `b` (z(s) = hc − s·b).
+fn shade_row(scene: &Scene, hits: &[ColumnHit], o: Point2, d: Point2, hc: f64, b: f64) -> RayHit {
+    let mut best = vertical_hit_raw(scene, hc, b);
+    let mut best_face: Option<(usize, Option<Point2>)> = None;
+    for hit in hits {
+        if hit.s_in >= best.0 {
+            break;
+        }
+        // Interval of s where the ray's height lies within [z0, z1].
+        let (lo, hi) = if b.abs() < 1e-12 {
+            if hc >= hit.z0 && hc <= hit.z1 {
+                (f64::NEG_INFINITY, f64::INFINITY)
             } else {
-                let sa = (hc - hit.z1) / b;
-                let sb = (hc - hit.z0) / b;
-                (sa.min(sb), sa.max(sb))
+                continue;
+            }
+        } else {
+            let sa = (hc - hit.z1) / b;
+            let sb = (hc - hit.z0) / b;
+            (sa.min(sb), sa.max(sb))
+        };
+        let start = hit.s_in.max(lo).max(0.0);
+        let end = hit.s_out.min(hi);
+        if start <= end && start < best.0 {
+            let side = start <= hit.s_in + 1e-9 && hit.s_in >= 0.0;
+            best = (start, 0);
+            best_face = Some((hit.prism, side.then_some(hit.normal)));
+        }
+    }
+    let s = best.0;
+    match best_face {
+        Some((pi, normal)) => {
+            let prism: Option<&Prism> = scene.prisms.get(pi);
+            let (color, id) = prism
+                .map(|p| (p.color, p.object_id))
+                .unwrap_or(([128; 3], NO_HIT_ID));
+            let shade = match normal {
+                Some(n) => {
+                    let len = (d.x * d.x + d.y * d.y).sqrt().max(1e-12);
+                    let facing = ((n.x * d.x + n.y * d.y) / len).abs();
+                    0.45 + 0.55 * facing
+                }
+                None => 0.95,
             };
-            let start = hit.s_in.max(lo).max(0.0);
-            let end = hit.s_out.min(hi);
-            if start <= end && start < best.0 {
-                let side = start <= hit.s_in + 1e-9 && hit.s_in >= 0.0;
-                best = (start, 0);
-                best_face = Some((hit.prism, side.then_some(hit.normal)));
+            RayHit {
+                depth: s,
+                object_id: id,
+                shade: shade / (1.0 + 0.03 * s),
+                color,
             }
         }
-        let s = best.0;
-        match best_face {
-            Some((pi, normal)) => {
-                let prism: Option<&Prism> = scene.prisms.get(pi);
-                let (color, id) = prism
-                    .map(|p| (p.color, p.object_id))
-                    .unwrap_or(([128; 3], NO_HIT_ID));
-                let shade = match normal {
-                    Some(n) => {
-                        let len = d.x.hypot(d.y).max(1e-12);
-                        let facing = ((n.x * d.x + n.y * d.y) / len).abs();
-                        0.45 + 0.55 * facing
-                    }
-                    None => 0.95,
-                };
+        None => {
+            if best.1 == FLOOR_ID {
+                let p = Point2::new(o.x + s * d.x, o.y + s * d.y);
+                let color = scene
+                    .grid
+                    .room_at(p)
+                    .and_then(|r| scene.rooms.get(r))
+                    .map(|r| r.floor_color)
+                    .unwrap_or([150, 140, 130]);
+                // Tiles every 0.5 m give the floor some texture.
+                let tile = ((p.x * 2.0).floor() as i64 + (p.y * 2.0).floor() as i64) & 1;
+                let shade = if tile == 0 { 0.92 } else { 1.0 };
                 RayHit {
                     depth: s,
-                    object_id: id,
+                    object_id: FLOOR_ID,
                     shade: shade / (1.0 + 0.03 * s),
                     color,
                 }
-            }
-            None => {
-                if best.1 == FLOOR_ID {
-                    let p = Point2::new(o.x + s * d.x, o.y + s * d.y);
-                    let color = scene
-                        .grid
-                        .room_at(p)
-                        .and_then(|r| scene.rooms.get(r))
-                        .map(|r| r.floor_color)
-                        .unwrap_or([150, 140, 130]);
-                    // Tiles every 0.5 m give the floor some texture.
-                    let tile = ((p.x * 2.0).floor() as i64 + (p.y * 2.0).floor() as i64) & 1;
-                    let shade = if tile == 0 { 0.92 } else { 1.0 };
-                    RayHit {
-                        depth: s,
-                        object_id: FLOOR_ID,
-                        shade: shade / (1.0 + 0.03 * s),
-                        color,
-                    }
-                } else {
-                    RayHit {
-                        depth: s,
-                        object_id: best.1,
-                        shade: 1.0 / (1.0 + 0.02 * s),
-                        color: [225, 225, 228],
-                    }
+            } else {
+                RayHit {
+                    depth: s,
+                    object_id: best.1,
+                    shade: 1.0 / (1.0 + 0.02 * s),
+                    color: [225, 225, 228],
                 }
             }
         }
@@ -601,8 +625,9 @@ fn write_pixel(frame: &mut Frame, idx: usize, hit: &RayHit, depth: f64, max_d: f
         *id = if in_range { hit.object_id } else { NO_HIT_ID };
     }
     if let Some(px) = frame.rgb.get_mut(idx * 3..idx * 3 + 3) {
+        let q = (hit.shade.clamp(0.0, 1.0) * 256.0) as u32;
         for (c, &base) in px.iter_mut().zip(hit.color.iter()) {
-            *c = (base as f64 * hit.shade).clamp(0.0, 255.0) as u8;
+            *c = ((base as u32 * q) >> 8).min(255) as u8;
         }
     }
 }
