@@ -441,6 +441,9 @@ impl Renderer {
             return vertical_hit(scene, camera.mount_height_m, sp + b * cp);
         }
         let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
+        self.prepare(scene);
+        self.active.clear();
+        self.active.extend(0..self.prepared.len());
         self.cast_column(scene, pose.position(), d);
         let mut hit = shade_row(
             scene,
@@ -822,5 +825,41 @@ mod tests {
             }
         }
         assert!(checked_furniture > 20, "{checked_furniture}");
+    }
+
+    #[test]
+    fn single_pixel_casts_agree_with_the_frame() {
+        let scene = Scene::generate(3, &SceneConfig::default());
+        let g = &scene.grid;
+        let k = (0..g.navigable.len())
+            .step_by(211)
+            .find(|&k| g.navigable[k])
+            .unwrap();
+        let p = g.center(k % g.width, k / g.width);
+        let pose = Pose::new(p.x, p.y, 0.7);
+        let cam = CameraSpec::new("left", std::f64::consts::FRAC_PI_2);
+        let mut r = Renderer::new();
+        let frame = r.render(&scene, pose, &cam);
+        for &(u, v) in &[
+            (0u32, 0u32),
+            (639, 479),
+            (320, 240),
+            (600, 440),
+            (17, 300),
+            (333, 111),
+        ] {
+            let hit = Renderer::new().cast_pixel(&scene, pose, &cam, u as f64, v as f64);
+            assert_eq!(
+                frame.id_at(u, v),
+                Some(if hit.depth <= cam.max_depth_m {
+                    hit.object_id
+                } else {
+                    NO_HIT_ID
+                })
+            );
+            if hit.depth <= cam.max_depth_m {
+                assert!((frame.depth_at(u, v).unwrap() as f64 - hit.depth).abs() < 1e-4);
+            }
+        }
     }
 }
