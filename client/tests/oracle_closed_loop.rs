@@ -144,7 +144,7 @@ fn run(seed: u64, n: usize, wrong_p: f64) -> Vec<Outcome> {
                     .collect();
                 let o = scene.apply_motion(oe.pose, &Motion::Waypoints(poses), &motion);
                 oe.pose = o.pose;
-                trajectory.push(oe.pose.position());
+                trajectory.extend(o.path.iter().copied());
             }
             if stopped {
                 break;

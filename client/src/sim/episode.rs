@@ -270,6 +270,7 @@ pub fn write_instruction(scene: &Scene, start: Pose, path: &[Point2], goal_objec
         ));
         for ri in 1..runs.len() {
             let last = ri + 1 == runs.len();
+            let mut entered = false;
             if ri >= 2 {
                 let k = runs[ri].1;
                 let before = path.get(k.saturating_sub(7)).copied();
@@ -285,6 +286,7 @@ pub fn write_instruction(scene: &Scene, start: Pose, path: &[Point2], goal_objec
                         "go straight into"
                     };
                     clauses.push(format!("{verb} the {}", room_name(ri)));
+                    entered = true;
                 }
             }
             let past = past_in_run(ri);
@@ -300,7 +302,13 @@ pub fn write_instruction(scene: &Scene, start: Pose, path: &[Point2], goal_objec
                     format!("go through the {name}")
                 };
                 match past {
+                    Some(l) if entered && name != "hallway" => {
+                        clauses.push(format!("walk past the {l}"))
+                    }
                     Some(l) => clauses.push(format!("{verb} past the {l}")),
+                    // "go straight into the laundry room, go through the laundry room" says
+                    // the same twice.
+                    None if entered && name != "hallway" => {}
                     None => clauses.push(verb),
                 }
             }

@@ -15,6 +15,7 @@ pub mod geometry;
 pub mod metrics;
 pub mod motion;
 pub mod render;
+pub mod run;
 pub mod scene;
 pub mod wire;
 
@@ -25,6 +26,7 @@ pub use geodesic::{DistanceField, GeodesicPath};
 pub use metrics::{EpisodeMetrics, MetricsSummary, evaluate_episode};
 pub use motion::{DiscreteAction, Motion, MotionConfig, MotionOutcome};
 pub use render::{CameraSpec, Frame, Rig};
+pub use run::SimRun;
 pub use scene::{FreeSpaceGrid, Room, Scene, SceneConfig, SceneObject};
 
 /// A point on the floor plane, world frame, metres.

@@ -59,6 +59,9 @@ pub struct MotionOutcome {
     pub collided: bool,
     /// The command was STOP.
     pub stopped: bool,
+    /// Positions passed through, start excluded, end included: the end of every straight
+    /// piece (waypoints, primitive) or integration step (velocity).
+    pub path: Vec<Point2>,
 }
 
 impl Scene {
@@ -69,6 +72,7 @@ impl Scene {
             distance_m: 0.0,
             collided: false,
             stopped: false,
+            path: Vec::new(),
         };
         match motion {
             Motion::Discrete(DiscreteAction::Stop) => out.stopped = true,
@@ -151,6 +155,9 @@ impl Scene {
         out.pose.x = start.x + sign * c * free;
         out.pose.y = start.y + sign * s * free;
         out.distance_m += free;
+        if free > 0.0 {
+            out.path.push(out.pose.position());
+        }
     }
 }
 
