@@ -11,7 +11,7 @@
 //! pitch the horizontal direction varies along the column, so each pixel casts its own ray
 //! (slower; the default rig has no pitch).
 
-use super::geometry::Prism;
+use super::geometry::{Prism, Shape};
 use super::scene::{CEILING_ID, FLOOR_ID, NO_HIT_ID, Scene};
 use super::{Point2, Pose};
 use serde::{Deserialize, Serialize};
@@ -195,10 +195,147 @@ pub struct RayHit {
     pub color: [u8; 3],
 }
 
+/// A prism with its trigonometry done once, for the inner loop.
+#[derive(Debug, Clone, Copy)]
+struct Prepared {
+    circle: bool,
+    cx: f64,
+    cy: f64,
+    /// cos/sin of the box yaw; half extents (or radius in `hx`).
+    c: f64,
+    s: f64,
+    hx: f64,
+    hy: f64,
+    /// Bounding radius.
+    reach: f64,
+}
+
+impl Prepared {
+    fn new(shape: &Shape) -> Prepared {
+        match *shape {
+            Shape::Box {
+                center,
+                half_x,
+                half_y,
+                yaw,
+            } => {
+                let (s, c) = yaw.sin_cos();
+                Prepared {
+                    circle: false,
+                    cx: center.x,
+                    cy: center.y,
+                    c,
+                    s,
+                    hx: half_x,
+                    hy: half_y,
+                    reach: half_x.hypot(half_y),
+                }
+            }
+            Shape::Circle { center, radius } => Prepared {
+                circle: true,
+                cx: center.x,
+                cy: center.y,
+                c: 1.0,
+                s: 0.0,
+                hx: radius,
+                hy: radius,
+                reach: radius,
+            },
+        }
+    }
+
+    /// Same contract as [`Shape::ray_interval`].
+    #[inline]
+    fn ray_interval(&self, o: Point2, d: Point2) -> Option<(f64, f64, Point2)> {
+        let (rx, ry) = (o.x - self.cx, o.y - self.cy);
+        if self.circle {
+            let a = d.x * d.x + d.y * d.y;
+            let b = 2.0 * (rx * d.x + ry * d.y);
+            let cc = rx * rx + ry * ry - self.hx * self.hx;
+            let disc = b * b - 4.0 * a * cc;
+            if disc < 0.0 || a < 1e-24 {
+                return None;
+            }
+            let sq = disc.sqrt();
+            let s_in = (-b - sq) / (2.0 * a);
+            let s_out = (-b + sq) / (2.0 * a);
+            if s_out < 0.0 {
+                return None;
+            }
+            let hx = rx + s_in * d.x;
+            let hy = ry + s_in * d.y;
+            let len = hx.hypot(hy).max(1e-12);
+            return Some((s_in, s_out, Point2::new(hx / len, hy / len)));
+        }
+        let (c, s) = (self.c, self.s);
+        let ox = rx * c + ry * s;
+        let oy = -rx * s + ry * c;
+        let dx = d.x * c + d.y * s;
+        let dy = -d.x * s + d.y * c;
+        let mut s_in = f64::NEG_INFINITY;
+        let mut s_out = f64::INFINITY;
+        let mut nl = (0.0, 0.0);
+        if dx.abs() < 1e-12 {
+            if ox.abs() > self.hx {
+                return None;
+            }
+        } else {
+            let inv = 1.0 / dx;
+            let t1 = (-self.hx - ox) * inv;
+            let t2 = (self.hx - ox) * inv;
+            let (near, far, sign) = if t1 < t2 {
+                (t1, t2, -1.0)
+            } else {
+                (t2, t1, 1.0)
+            };
+            s_in = near;
+            nl = (sign, 0.0);
+            s_out = far;
+        }
+        if dy.abs() < 1e-12 {
+            if oy.abs() > self.hy {
+                return None;
+            }
+        } else {
+            let inv = 1.0 / dy;
+            let t1 = (-self.hy - oy) * inv;
+            let t2 = (self.hy - oy) * inv;
+            let (near, far, sign) = if t1 < t2 {
+                (t1, t2, -1.0)
+            } else {
+                (t2, t1, 1.0)
+            };
+            if near > s_in {
+                s_in = near;
+                nl = (0.0, sign);
+            }
+            s_out = s_out.min(far);
+        }
+        if s_in > s_out || s_out < 0.0 {
+            return None;
+        }
+        Some((
+            s_in,
+            s_out,
+            Point2::new(nl.0 * c - nl.1 * s, nl.0 * s + nl.1 * c),
+        ))
+    }
+}
+
 /// Reusable buffers for rendering.
 #[derive(Debug, Default)]
 pub struct Renderer {
     hits: Vec<ColumnHit>,
+    prepared: Vec<Prepared>,
+    /// Indices of the prisms that can appear in the current frame.
+    active: Vec<usize>,
+    /// Which scene `prepared` belongs to (address, seed, prism count).
+    prepared_for: Option<(usize, u64, usize)>,
+    /// Every column's hits, flattened, with each column's start and 2-D ray direction:
+    /// the columns are cast first, then the frame is filled row by row (contiguous writes).
+    flat: Vec<ColumnHit>,
+    starts: Vec<usize>,
+    dirs: Vec<Point2>,
 }
 
 impl Renderer {
@@ -219,6 +356,8 @@ impl Renderer {
         }
         let (fx, fy, cx, cy) = camera.intrinsics();
         let (w, h) = (camera.width as usize, camera.height as usize);
+        self.prepare(scene);
+        self.cull(pose, camera);
         let th = camera.heading(pose);
         let f = Point2::new(th.cos(), th.sin());
         let r = Point2::new(th.sin(), -th.cos());
@@ -226,32 +365,50 @@ impl Renderer {
         let hc = camera.mount_height_m;
         let (sp, cp) = camera.pitch_rad.sin_cos();
         let max_d = camera.max_depth_m;
-        for u in 0..w {
-            let a = (u as f64 - cx) / fx;
-            if camera.pitch_rad == 0.0 {
+        if camera.pitch_rad == 0.0 {
+            self.flat.clear();
+            self.starts.clear();
+            self.dirs.clear();
+            for u in 0..w {
+                let a = (u as f64 - cx) / fx;
                 let d = Point2::new(f.x + a * r.x, f.y + a * r.y);
                 self.cast_column(scene, o, d);
-                for v in 0..h {
-                    let b = (v as f64 - cy) / fy;
-                    let hit = self.shade_row(scene, o, d, hc, b);
-                    write_pixel(frame, u + v * w, &hit, hit.depth, max_d);
-                }
-            } else {
-                for v in 0..h {
-                    let b = (v as f64 - cy) / fy;
-                    // Horizontal component of the tilted ray, as an untilted ray a', b'.
-                    let k = cp - b * sp;
-                    let hit = if k > 1e-6 {
-                        let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
-                        self.cast_column(scene, o, d);
-                        let mut hit = self.shade_row(scene, o, d, hc, (sp + b * cp) / k);
-                        hit.depth /= k;
-                        hit
-                    } else {
-                        vertical_hit(scene, hc, sp + b * cp)
+                self.starts.push(self.flat.len());
+                self.flat.extend_from_slice(&self.hits);
+                self.dirs.push(d);
+            }
+            self.starts.push(self.flat.len());
+            for v in 0..h {
+                let b = (v as f64 - cy) / fy;
+                for u in 0..w {
+                    let (Some(&s0), Some(&s1), Some(&d)) =
+                        (self.starts.get(u), self.starts.get(u + 1), self.dirs.get(u))
+                    else {
+                        continue;
                     };
-                    write_pixel(frame, u + v * w, &hit, hit.depth, max_d);
+                    let hits = self.flat.get(s0..s1).unwrap_or(&[]);
+                    let hit = shade_row(scene, hits, o, d, hc, b);
+                    write_pixel(frame, v * w + u, &hit, hit.depth, max_d);
                 }
+            }
+            return;
+        }
+        for u in 0..w {
+            let a = (u as f64 - cx) / fx;
+            for v in 0..h {
+                let b = (v as f64 - cy) / fy;
+                // Horizontal component of the tilted ray, as an untilted ray a', b'.
+                let k = cp - b * sp;
+                let hit = if k > 1e-6 {
+                    let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
+                    self.cast_column(scene, o, d);
+                    let mut hit = shade_row(scene, &self.hits, o, d, hc, (sp + b * cp) / k);
+                    hit.depth /= k;
+                    hit
+                } else {
+                    vertical_hit(scene, hc, sp + b * cp)
+                };
+                write_pixel(frame, v * w + u, &hit, hit.depth, max_d);
             }
         }
     }
@@ -284,9 +441,13 @@ impl Renderer {
             return vertical_hit(scene, camera.mount_height_m, sp + b * cp);
         }
         let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
+        self.prepare(scene);
+        self.active.clear();
+        self.active.extend(0..self.prepared.len());
         self.cast_column(scene, pose.position(), d);
-        let mut hit = self.shade_row(
+        let mut hit = shade_row(
             scene,
+            &self.hits,
             pose.position(),
             d,
             camera.mount_height_m,
@@ -296,10 +457,53 @@ impl Renderer {
         hit
     }
 
+    fn prepare(&mut self, scene: &Scene) {
+        let key = (
+            scene as *const Scene as usize,
+            scene.seed,
+            scene.prisms.len(),
+        );
+        if self.prepared_for != Some(key) || self.prepared.len() != scene.prisms.len() {
+            self.prepared = scene
+                .prisms
+                .iter()
+                .map(|p| Prepared::new(&p.shape))
+                .collect();
+            self.prepared_for = Some(key);
+        }
+    }
+
+    /// Keeps the prisms whose bounding circle meets the view's horizontal wedge (all of
+    /// them for a pitched camera, whose rows fan out wider).
+    fn cull(&mut self, pose: Pose, camera: &CameraSpec) {
+        self.active.clear();
+        let half = (camera.hfov_rad / 2.0).abs();
+        if camera.pitch_rad != 0.0 || half >= std::f64::consts::FRAC_PI_2 - 1e-3 {
+            self.active.extend(0..self.prepared.len());
+            return;
+        }
+        let th = camera.heading(pose);
+        for (i, p) in self.prepared.iter().enumerate() {
+            let (rx, ry) = (p.cx - pose.x, p.cy - pose.y);
+            let dist = rx.hypot(ry);
+            if dist <= p.reach + 1e-6 {
+                self.active.push(i);
+                continue;
+            }
+            let off = crate::sim::wrap_angle(ry.atan2(rx) - th).abs();
+            if off <= half + (p.reach / dist).min(1.0).asin() + 1e-3 {
+                self.active.push(i);
+            }
+        }
+    }
+
     fn cast_column(&mut self, scene: &Scene, o: Point2, d: Point2) {
         self.hits.clear();
-        for (i, p) in scene.prisms.iter().enumerate() {
-            if let Some((s_in, s_out, normal)) = p.shape.ray_interval(o, d) {
+        for &i in &self.active {
+            let (Some(pp), Some(p)) = (self.prepared.get(i), scene.prisms.get(i)) else {
+                continue;
+            };
+            if let Some((s_in, s_out, normal)) = pp.ray_interval(o, d) {
                 self.hits.push(ColumnHit {
                     s_in,
                     s_out,
@@ -312,82 +516,82 @@ impl Renderer {
         }
         self.hits.sort_unstable_by(|a, b| a.s_in.total_cmp(&b.s_in));
     }
+}
 
-    /// The first surface seen by the row with slope `b` (z(s) = hc − s·b).
-    fn shade_row(&self, scene: &Scene, o: Point2, d: Point2, hc: f64, b: f64) -> RayHit {
-        let mut best = vertical_hit_raw(scene, hc, b);
-        let mut best_face: Option<(usize, Option<Point2>)> = None;
-        for hit in &self.hits {
-            if hit.s_in >= best.0 {
-                break;
-            }
-            // Interval of s where the ray's height lies within [z0, z1].
-            let (lo, hi) = if b.abs() < 1e-12 {
-                if hc >= hit.z0 && hc <= hit.z1 {
-                    (f64::NEG_INFINITY, f64::INFINITY)
-                } else {
-                    continue;
-                }
+/// The first surface seen by the row with slope `b` (z(s) = hc − s·b).
+fn shade_row(scene: &Scene, hits: &[ColumnHit], o: Point2, d: Point2, hc: f64, b: f64) -> RayHit {
+    let mut best = vertical_hit_raw(scene, hc, b);
+    let mut best_face: Option<(usize, Option<Point2>)> = None;
+    for hit in hits {
+        if hit.s_in >= best.0 {
+            break;
+        }
+        // Interval of s where the ray's height lies within [z0, z1].
+        let (lo, hi) = if b.abs() < 1e-12 {
+            if hc >= hit.z0 && hc <= hit.z1 {
+                (f64::NEG_INFINITY, f64::INFINITY)
             } else {
-                let sa = (hc - hit.z1) / b;
-                let sb = (hc - hit.z0) / b;
-                (sa.min(sb), sa.max(sb))
+                continue;
+            }
+        } else {
+            let sa = (hc - hit.z1) / b;
+            let sb = (hc - hit.z0) / b;
+            (sa.min(sb), sa.max(sb))
+        };
+        let start = hit.s_in.max(lo).max(0.0);
+        let end = hit.s_out.min(hi);
+        if start <= end && start < best.0 {
+            let side = start <= hit.s_in + 1e-9 && hit.s_in >= 0.0;
+            best = (start, 0);
+            best_face = Some((hit.prism, side.then_some(hit.normal)));
+        }
+    }
+    let s = best.0;
+    match best_face {
+        Some((pi, normal)) => {
+            let prism: Option<&Prism> = scene.prisms.get(pi);
+            let (color, id) = prism
+                .map(|p| (p.color, p.object_id))
+                .unwrap_or(([128; 3], NO_HIT_ID));
+            let shade = match normal {
+                Some(n) => {
+                    let len = (d.x * d.x + d.y * d.y).sqrt().max(1e-12);
+                    let facing = ((n.x * d.x + n.y * d.y) / len).abs();
+                    0.45 + 0.55 * facing
+                }
+                None => 0.95,
             };
-            let start = hit.s_in.max(lo).max(0.0);
-            let end = hit.s_out.min(hi);
-            if start <= end && start < best.0 {
-                let side = start <= hit.s_in + 1e-9 && hit.s_in >= 0.0;
-                best = (start, 0);
-                best_face = Some((hit.prism, side.then_some(hit.normal)));
+            RayHit {
+                depth: s,
+                object_id: id,
+                shade: shade / (1.0 + 0.03 * s),
+                color,
             }
         }
-        let s = best.0;
-        match best_face {
-            Some((pi, normal)) => {
-                let prism: Option<&Prism> = scene.prisms.get(pi);
-                let (color, id) = prism
-                    .map(|p| (p.color, p.object_id))
-                    .unwrap_or(([128; 3], NO_HIT_ID));
-                let shade = match normal {
-                    Some(n) => {
-                        let len = d.x.hypot(d.y).max(1e-12);
-                        let facing = ((n.x * d.x + n.y * d.y) / len).abs();
-                        0.45 + 0.55 * facing
-                    }
-                    None => 0.95,
-                };
+        None => {
+            if best.1 == FLOOR_ID {
+                let p = Point2::new(o.x + s * d.x, o.y + s * d.y);
+                let color = scene
+                    .grid
+                    .room_at(p)
+                    .and_then(|r| scene.rooms.get(r))
+                    .map(|r| r.floor_color)
+                    .unwrap_or([150, 140, 130]);
+                // Tiles every 0.5 m give the floor some texture.
+                let tile = ((p.x * 2.0).floor() as i64 + (p.y * 2.0).floor() as i64) & 1;
+                let shade = if tile == 0 { 0.92 } else { 1.0 };
                 RayHit {
                     depth: s,
-                    object_id: id,
+                    object_id: FLOOR_ID,
                     shade: shade / (1.0 + 0.03 * s),
                     color,
                 }
-            }
-            None => {
-                if best.1 == FLOOR_ID {
-                    let p = Point2::new(o.x + s * d.x, o.y + s * d.y);
-                    let color = scene
-                        .grid
-                        .room_at(p)
-                        .and_then(|r| scene.rooms.get(r))
-                        .map(|r| r.floor_color)
-                        .unwrap_or([150, 140, 130]);
-                    // Tiles every 0.5 m give the floor some texture.
-                    let tile = ((p.x * 2.0).floor() as i64 + (p.y * 2.0).floor() as i64) & 1;
-                    let shade = if tile == 0 { 0.92 } else { 1.0 };
-                    RayHit {
-                        depth: s,
-                        object_id: FLOOR_ID,
-                        shade: shade / (1.0 + 0.03 * s),
-                        color,
-                    }
-                } else {
-                    RayHit {
-                        depth: s,
-                        object_id: best.1,
-                        shade: 1.0 / (1.0 + 0.02 * s),
-                        color: [225, 225, 228],
-                    }
+            } else {
+                RayHit {
+                    depth: s,
+                    object_id: best.1,
+                    shade: 1.0 / (1.0 + 0.02 * s),
+                    color: [225, 225, 228],
                 }
             }
         }
@@ -424,8 +628,9 @@ fn write_pixel(frame: &mut Frame, idx: usize, hit: &RayHit, depth: f64, max_d: f
         *id = if in_range { hit.object_id } else { NO_HIT_ID };
     }
     if let Some(px) = frame.rgb.get_mut(idx * 3..idx * 3 + 3) {
+        let q = (hit.shade.clamp(0.0, 1.0) * 256.0) as u32;
         for (c, &base) in px.iter_mut().zip(hit.color.iter()) {
-            *c = (base as f64 * hit.shade).clamp(0.0, 255.0) as u8;
+            *c = ((base as u32 * q) >> 8).min(255) as u8;
         }
     }
 }
@@ -555,5 +760,106 @@ mod tests {
         assert_eq!(frame.id_at(320, vt), Some(id));
         let rgb = &frame.rgb[((vt * 640 + 320) * 3) as usize..((vt * 640 + 320) * 3 + 3) as usize];
         assert!(rgb[2] > rgb[0], "blue sofa rendered {rgb:?}");
+    }
+
+    #[test]
+    fn generated_scenes_render_consistent_depth_ids_and_geometry() {
+        use crate::sim::scene::ObjectKind;
+        let cam = CameraSpec::new("front", 0.0);
+        let mut r = Renderer::new();
+        let mut checked_furniture = 0;
+        for seed in 0..4u64 {
+            let scene = Scene::generate(seed, &SceneConfig::default());
+            let g = &scene.grid;
+            // A few navigable poses spread over the plan.
+            let poses: Vec<Pose> = (0..g.width * g.height)
+                .step_by(997)
+                .filter(|&k| g.navigable[k])
+                .map(|k| {
+                    let p = g.center(k % g.width, k / g.width);
+                    Pose::new(p.x, p.y, k as f64 * 0.37)
+                })
+                .take(6)
+                .collect();
+            assert!(!poses.is_empty());
+            for pose in poses {
+                let f = r.render(&scene, pose, &cam);
+                for v in (0..480).step_by(23) {
+                    for u in (0..640).step_by(29) {
+                        let d = f.depth_at(u, v).unwrap() as f64;
+                        let id = f.id_at(u, v).unwrap();
+                        if d == 0.0 {
+                            assert_eq!(id, NO_HIT_ID);
+                            continue;
+                        }
+                        let (x, y, z) = cam.unproject(pose, u as f64, v as f64, d);
+                        let p = Point2::new(x, y);
+                        match id {
+                            FLOOR_ID => assert!(z.abs() < 1e-4),
+                            CEILING_ID => assert!((z - 2.5).abs() < 1e-4),
+                            _ => {
+                                let obj = scene.object(id).unwrap();
+                                // The point lies on one of the object's prisms.
+                                let on =
+                                    scene
+                                        .prisms
+                                        .iter()
+                                        .filter(|pr| pr.object_id == id)
+                                        .any(|pr| {
+                                            pr.shape.distance_to(p) < 1e-3
+                                                && z >= pr.z0 - 1e-3
+                                                && z <= pr.z1 + 1e-3
+                                        });
+                                assert!(
+                                    on,
+                                    "seed {seed} pixel ({u},{v}) id {id} {} at ({x},{y},{z})",
+                                    obj.label()
+                                );
+                                if obj.kind == ObjectKind::Furniture {
+                                    checked_furniture += 1;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        assert!(checked_furniture > 20, "{checked_furniture}");
+    }
+
+    #[test]
+    fn single_pixel_casts_agree_with_the_frame() {
+        let scene = Scene::generate(3, &SceneConfig::default());
+        let g = &scene.grid;
+        let k = (0..g.navigable.len())
+            .step_by(211)
+            .find(|&k| g.navigable[k])
+            .unwrap();
+        let p = g.center(k % g.width, k / g.width);
+        let pose = Pose::new(p.x, p.y, 0.7);
+        let cam = CameraSpec::new("left", std::f64::consts::FRAC_PI_2);
+        let mut r = Renderer::new();
+        let frame = r.render(&scene, pose, &cam);
+        for &(u, v) in &[
+            (0u32, 0u32),
+            (639, 479),
+            (320, 240),
+            (600, 440),
+            (17, 300),
+            (333, 111),
+        ] {
+            let hit = Renderer::new().cast_pixel(&scene, pose, &cam, u as f64, v as f64);
+            assert_eq!(
+                frame.id_at(u, v),
+                Some(if hit.depth <= cam.max_depth_m {
+                    hit.object_id
+                } else {
+                    NO_HIT_ID
+                })
+            );
+            if hit.depth <= cam.max_depth_m {
+                assert!((frame.depth_at(u, v).unwrap() as f64 - hit.depth).abs() < 1e-4);
+            }
+        }
     }
 }
