@@ -42,6 +42,8 @@ pub fn rig_to_proto(rig: &Rig) -> v1::CameraRig {
     v1::CameraRig {
         views: rig.views.iter().map(camera_to_proto).collect(),
         can_rotate_in_place: Some(true),
+        // Unset: the service looks around when the rig lacks directions.
+        look_around: None,
     }
 }
 
