@@ -335,7 +335,7 @@ pub struct Renderer {
     /// the columns are cast first, then the frame is filled row by row (contiguous writes).
     flat: Vec<ColumnHit>,
     starts: Vec<usize>,
-    dirs: Vec<Point2>,
+    dirs: Vec<(Point2, f64)>,
 }
 
 impl Renderer {
@@ -375,19 +375,19 @@ impl Renderer {
                 self.cast_column(scene, o, d);
                 self.starts.push(self.flat.len());
                 self.flat.extend_from_slice(&self.hits);
-                self.dirs.push(d);
+                self.dirs.push((d, 1.0 / d.x.hypot(d.y).max(1e-12)));
             }
             self.starts.push(self.flat.len());
             for v in 0..h {
-                let b = (v as f64 - cy) / fy;
+                let row = Row::new(scene, hc, (v as f64 - cy) / fy);
                 for u in 0..w {
-                    let (Some(&s0), Some(&s1), Some(&d)) =
+                    let (Some(&s0), Some(&s1), Some(&(d, inv_len))) =
                         (self.starts.get(u), self.starts.get(u + 1), self.dirs.get(u))
                     else {
                         continue;
                     };
                     let hits = self.flat.get(s0..s1).unwrap_or(&[]);
-                    let hit = shade_row(scene, hits, o, d, hc, b);
+                    let hit = shade_row(scene, hits, o, d, inv_len, &row);
                     write_pixel(frame, v * w + u, &hit, hit.depth, max_d);
                 }
             }
@@ -402,7 +402,15 @@ impl Renderer {
                 let hit = if k > 1e-6 {
                     let d = Point2::new(f.x + a / k * r.x, f.y + a / k * r.y);
                     self.cast_column(scene, o, d);
-                    let mut hit = shade_row(scene, &self.hits, o, d, hc, (sp + b * cp) / k);
+                    let row = Row::new(scene, hc, (sp + b * cp) / k);
+                    let mut hit = shade_row(
+                        scene,
+                        &self.hits,
+                        o,
+                        d,
+                        1.0 / d.x.hypot(d.y).max(1e-12),
+                        &row,
+                    );
                     hit.depth /= k;
                     hit
                 } else {
@@ -445,13 +453,14 @@ impl Renderer {
         self.active.clear();
         self.active.extend(0..self.prepared.len());
         self.cast_column(scene, pose.position(), d);
+        let row = Row::new(scene, camera.mount_height_m, (sp + b * cp) / k);
         let mut hit = shade_row(
             scene,
             &self.hits,
             pose.position(),
             d,
-            camera.mount_height_m,
-            (sp + b * cp) / k,
+            1.0 / d.x.hypot(d.y).max(1e-12),
+            &row,
         );
         hit.depth /= k;
         hit
@@ -519,8 +528,45 @@ impl Renderer {
 }
 
 /// The first surface seen by the row with slope `b` (z(s) = hc − s·b).
-fn shade_row(scene: &Scene, hits: &[ColumnHit], o: Point2, d: Point2, hc: f64, b: f64) -> RayHit {
-    let mut best = vertical_hit_raw(scene, hc, b);
+/// Per-row constants of the untilted ray family `z(s) = hc − s·b`: the divisions are done
+/// once per row, not per pixel.
+struct Row {
+    hc: f64,
+    b: f64,
+    inv_b: f64,
+    /// Floor or ceiling distance and id.
+    vertical: (f64, u32),
+    /// Distance fade of the floor/ceiling at this row.
+    vertical_fade: f64,
+    inv_cell: f64,
+}
+
+impl Row {
+    fn new(scene: &Scene, hc: f64, b: f64) -> Row {
+        let vertical = vertical_hit_raw(scene, hc, b);
+        Row {
+            hc,
+            b,
+            inv_b: if b.abs() < 1e-12 { 0.0 } else { 1.0 / b },
+            vertical,
+            vertical_fade: 1.0 / (1.0 + 0.03 * vertical.0),
+            inv_cell: 1.0 / scene.grid.cell,
+        }
+    }
+}
+
+/// The first surface seen along the column ray `o + s·d` by the row `row`; `inv_len` is
+/// 1/|d|.
+fn shade_row(
+    scene: &Scene,
+    hits: &[ColumnHit],
+    o: Point2,
+    d: Point2,
+    inv_len: f64,
+    row: &Row,
+) -> RayHit {
+    let (hc, b) = (row.hc, row.b);
+    let mut best = row.vertical;
     let mut best_face: Option<(usize, Option<Point2>)> = None;
     for hit in hits {
         if hit.s_in >= best.0 {
@@ -534,8 +580,8 @@ fn shade_row(scene: &Scene, hits: &[ColumnHit], o: Point2, d: Point2, hc: f64, b
                 continue;
             }
         } else {
-            let sa = (hc - hit.z1) / b;
-            let sb = (hc - hit.z0) / b;
+            let sa = (hc - hit.z1) * row.inv_b;
+            let sb = (hc - hit.z0) * row.inv_b;
             (sa.min(sb), sa.max(sb))
         };
         let start = hit.s_in.max(lo).max(0.0);
@@ -554,11 +600,7 @@ fn shade_row(scene: &Scene, hits: &[ColumnHit], o: Point2, d: Point2, hc: f64, b
                 .map(|p| (p.color, p.object_id))
                 .unwrap_or(([128; 3], NO_HIT_ID));
             let shade = match normal {
-                Some(n) => {
-                    let len = (d.x * d.x + d.y * d.y).sqrt().max(1e-12);
-                    let facing = ((n.x * d.x + n.y * d.y) / len).abs();
-                    0.45 + 0.55 * facing
-                }
+                Some(n) => 0.45 + 0.55 * ((n.x * d.x + n.y * d.y) * inv_len).abs(),
                 None => 0.95,
             };
             RayHit {
@@ -568,33 +610,37 @@ fn shade_row(scene: &Scene, hits: &[ColumnHit], o: Point2, d: Point2, hc: f64, b
                 color,
             }
         }
-        None => {
-            if best.1 == FLOOR_ID {
-                let p = Point2::new(o.x + s * d.x, o.y + s * d.y);
-                let color = scene
-                    .grid
-                    .room_at(p)
-                    .and_then(|r| scene.rooms.get(r))
-                    .map(|r| r.floor_color)
-                    .unwrap_or([150, 140, 130]);
-                // Tiles every 0.5 m give the floor some texture.
-                let tile = ((p.x * 2.0).floor() as i64 + (p.y * 2.0).floor() as i64) & 1;
-                let shade = if tile == 0 { 0.92 } else { 1.0 };
-                RayHit {
-                    depth: s,
-                    object_id: FLOOR_ID,
-                    shade: shade / (1.0 + 0.03 * s),
-                    color,
-                }
+        None if best.1 == FLOOR_ID => {
+            let p = Point2::new(o.x + s * d.x, o.y + s * d.y);
+            let g = &scene.grid;
+            let fi = (p.x - g.origin_x) * row.inv_cell;
+            let fj = (p.y - g.origin_y) * row.inv_cell;
+            let (ci, cj) = (fi as usize, fj as usize);
+            let room = if fi >= 0.0 && fj >= 0.0 && ci < g.width {
+                g.room.get(cj * g.width + ci).copied()
             } else {
-                RayHit {
-                    depth: s,
-                    object_id: best.1,
-                    shade: 1.0 / (1.0 + 0.02 * s),
-                    color: [225, 225, 228],
-                }
+                None
+            };
+            let color = room
+                .and_then(|r| scene.rooms.get(r as usize))
+                .map(|r| r.floor_color)
+                .unwrap_or([150, 140, 130]);
+            // Tiles every 0.5 m give the floor some texture.
+            let tile = ((p.x * 2.0).floor() as i64 + (p.y * 2.0).floor() as i64) & 1;
+            let shade = if tile == 0 { 0.92 } else { 1.0 };
+            RayHit {
+                depth: s,
+                object_id: FLOOR_ID,
+                shade: shade * row.vertical_fade,
+                color,
             }
         }
+        None => RayHit {
+            depth: s,
+            object_id: best.1,
+            shade: row.vertical_fade,
+            color: [225, 225, 228],
+        },
     }
 }
 
