@@ -6,6 +6,7 @@ use lavira_server::language_action::{
 };
 use lavira_server::prompts::PromptSet;
 use lavira_server::vision_action::{self, BoxConvention, VisionInput};
+use std::f64::consts::{FRAC_PI_2, PI};
 
 /// Renders messages as text, images as `<image NAME>`.
 fn show(messages: &[language_action::PromptMessage<&str>]) -> String {
@@ -50,7 +51,7 @@ fn language_action_prompt() {
             .iter()
             .map(|n| (n.to_string(), *n))
             .collect(),
-        headings: vec![0.0, 1.571, -1.571, 3.142],
+        headings: vec![0.0, FRAC_PI_2, -FRAC_PI_2, PI],
         history: vec![HistoryEntry {
             index: 0,
             step: 0,
@@ -75,7 +76,7 @@ fn vision_action_prompt() {
         instruction: "Leave the kitchen through the door on your right and stop at the red armchair.",
         progress: "Left the kitchen; the armchair is next.",
         direction: "left",
-        heading: 1.571,
+        heading: FRAC_PI_2,
         image: "left",
         sent_size: (640, 480),
         visited_targets: &visited,
