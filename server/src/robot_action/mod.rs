@@ -194,6 +194,25 @@ pub struct RobotActionSnapshot {
     pub stopped: bool,
 }
 
+/// Renders a recovery primitive as a waypoint for robots that only take waypoints.
+fn recovery_in_form(form: CommandForm, pose: &Pose2, cmd: Command) -> Command {
+    match (form, &cmd) {
+        (CommandForm::Waypoints, Command::Primitive { rotate, advance }) => {
+            let yaw = geometry::wrap_angle(pose.yaw + rotate);
+            let p = Pose2::new(
+                pose.x + advance * yaw.cos(),
+                pose.y + advance * yaw.sin(),
+                yaw,
+            );
+            Command::Waypoints {
+                poses: vec![p],
+                target: [p.x, p.y],
+            }
+        }
+        _ => cmd,
+    }
+}
+
 /// Robot Action state of one episode.
 #[derive(Debug, Clone)]
 pub struct RobotAction {
@@ -420,7 +439,7 @@ impl RobotAction {
                     collision_cells,
                 });
             }
-            RuleDecision::Recover(cmd) => (cmd, true),
+            RuleDecision::Recover(cmd) => (recovery_in_form(self.config.form, pose, cmd), true),
             RuleDecision::Continue => {
                 let prev_linear = match &self.last_command {
                     Some(Command::Velocity { linear, .. }) => *linear,
@@ -483,5 +502,49 @@ impl RobotAction {
             last_command: snapshot.last_command,
             stopped: snapshot.stopped,
         })
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn waypoint_robots_get_recoveries_as_waypoints() {
+        let pose = Pose2::new(1.0, 2.0, 0.0);
+        let back = recovery_in_form(
+            CommandForm::Waypoints,
+            &pose,
+            Command::Primitive {
+                rotate: 0.0,
+                advance: -0.25,
+            },
+        );
+        let Command::Waypoints { poses, .. } = back else {
+            panic!("not waypoints: {back:?}");
+        };
+        assert!((poses[0].x - 0.75).abs() < 1e-9 && (poses[0].y - 2.0).abs() < 1e-9);
+        let turn = recovery_in_form(
+            CommandForm::Waypoints,
+            &pose,
+            Command::Primitive {
+                rotate: 1.0,
+                advance: 0.0,
+            },
+        );
+        let Command::Waypoints { poses, .. } = turn else {
+            panic!("not waypoints");
+        };
+        assert!((poses[0].yaw - 1.0).abs() < 1e-9);
+        // Other forms keep their own recovery commands.
+        let prim = Command::Primitive {
+            rotate: 0.0,
+            advance: -0.25,
+        };
+        assert_eq!(
+            recovery_in_form(CommandForm::Primitive, &pose, prim.clone()),
+            prim
+        );
     }
 }

@@ -224,7 +224,8 @@ impl TargetTracker {
     }
 }
 
-/// The recovery sequence of a form: back off where possible, then turn in place.
+/// The recovery sequence of a form: back off where possible, then turn in place. For the
+/// waypoints form these are primitives; [`super::RobotAction`] renders them as waypoints.
 pub fn recovery_commands(
     config: &RulesConfig,
     controller: &ControllerConfig,
