@@ -1,0 +1,219 @@
+//! Kill the real binary with SIGKILL mid-episode and start it again on the same data dir:
+//! every acknowledged observation is still there and the episode goes on.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+#![cfg(unix)]
+
+use lavira_proto::v1 as pb;
+use lavira_proto::v1::navigation_client::NavigationClient;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+use tonic::Request;
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A model provider on its own thread: navigate front, box at the lower middle.
+fn model_stub() -> String {
+    use axum::routing::post;
+    let app = axum::Router::new().route(
+        "/v1/chat/completions",
+        post(|axum::Json(body): axum::Json<serde_json::Value>| async move {
+            let content = if body["response_format"]["json_schema"]["name"] == "vision_action" {
+                r#"{"bbox_2d": [450, 500, 550, 800], "description": "floor", "decision": "NAVIGATE"}"#
+            } else {
+                r#"{"progress": "", "reasoning": "", "action": "navigate", "direction": "front"}"#
+            };
+            axum::Json(serde_json::json!({
+                "choices": [{ "message": { "role": "assistant", "content": content } }],
+                "usage": { "prompt_tokens": 10, "completion_tokens": 5 }
+            }))
+        }),
+    );
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    listener.set_nonblocking(true).unwrap();
+    let addr = listener.local_addr().unwrap();
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move {
+            let listener = tokio::net::TcpListener::from_std(listener).unwrap();
+            axum::serve(listener, app).await.unwrap();
+        });
+    });
+    format!("http://{addr}/v1")
+}
+
+/// Kills the server if the test fails half-way, so no process outlives it.
+struct Server(Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn(dir: &std::path::Path, grpc: u16, http: u16) -> Server {
+    Server(
+        Command::new(env!("CARGO_BIN_EXE_lavira-server"))
+            .args([
+                "--config",
+                dir.join("config.toml").to_str().unwrap(),
+                "--grpc-addr",
+                &format!("127.0.0.1:{grpc}"),
+                "--http-addr",
+                &format!("127.0.0.1:{http}"),
+                "--data-dir",
+                dir.join("data").to_str().unwrap(),
+            ])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    )
+}
+
+async fn connect(grpc: u16) -> NavigationClient<tonic::transport::Channel> {
+    for _ in 0..200 {
+        if let Ok(c) = NavigationClient::connect(format!("http://127.0.0.1:{grpc}")).await {
+            return c;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("server did not come up");
+}
+
+fn authed<T>(msg: T) -> Request<T> {
+    let mut r = Request::new(msg);
+    r.metadata_mut()
+        .insert("authorization", "Bearer dev-key".parse().unwrap());
+    r
+}
+
+fn observation(id: &str, x: f64, seq: u64) -> pb::ObserveRequest {
+    let (w, h) = (64u32, 48u32);
+    let depth: Vec<u8> = (0..w * h)
+        .flat_map(|i| {
+            let v = f64::from(i / w) + 0.5 - f64::from(h) / 2.0;
+            let d = if v > 0.0 { 0.88 * 32.0 / v } else { 0.0 };
+            (if d <= 5.0 { d as f32 } else { 0.0 }).to_le_bytes()
+        })
+        .collect();
+    pb::ObserveRequest {
+        episode_id: id.into(),
+        pose: Some(pb::Pose {
+            x,
+            y: 0.0,
+            yaw: 0.0,
+        }),
+        timestamp_s: seq as f64,
+        views: vec![pb::ViewImages {
+            name: "front".into(),
+            rgb: Some(pb::Image {
+                encoding: pb::ImageEncoding::Rgb8 as i32,
+                width: w,
+                height: h,
+                data: vec![100; (w * h * 3) as usize],
+            }),
+            depth: Some(pb::Image {
+                encoding: pb::ImageEncoding::DepthF32 as i32,
+                width: w,
+                height: h,
+                data: depth,
+            }),
+        }],
+        sequence: Some(seq),
+    }
+}
+
+#[tokio::test]
+async fn sigkill_loses_no_acknowledged_observation() {
+    let dir = std::env::temp_dir().join(format!("lavira-kill-{}", uuid::Uuid::new_v4()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let url = model_stub();
+    std::fs::write(
+        dir.join("config.toml"),
+        format!(
+            "[profiles.stub]\nbase_url = \"{url}\"\nmodel = \"stub\"\n\
+             [stages]\nlanguage_action = \"stub\"\nvision_action = \"stub\"\n"
+        ),
+    )
+    .unwrap();
+    let (grpc, http) = (free_port(), free_port());
+    let mut child = spawn(&dir, grpc, http);
+    let mut client = connect(grpc).await;
+    let rig = pb::CameraRig {
+        views: vec![pb::CameraView {
+            name: "front".into(),
+            width: Some(64),
+            height: Some(48),
+            ..Default::default()
+        }],
+        can_rotate_in_place: Some(false),
+        look_around: None,
+    };
+    let ep = client
+        .create_episode(authed(pb::CreateEpisodeRequest {
+            instruction: "keep going".into(),
+            rig: Some(rig),
+            ..Default::default()
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    for seq in 0..5u64 {
+        client
+            .observe(authed(observation(&ep.id, seq as f64 * 0.25, seq)))
+            .await
+            .unwrap();
+    }
+    // No shutdown: SIGKILL, the process dies at once.
+    child.0.kill().unwrap();
+    child.0.wait().unwrap();
+
+    let child = spawn(&dir, grpc, http);
+    let mut client = connect(grpc).await;
+    let got = client
+        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id.clone() }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got.observations, 5);
+    assert_eq!(got.decisions, 1);
+    assert!((got.path_length_m - 1.0).abs() < 1e-9);
+    let trace = client
+        .get_trace(authed(pb::GetTraceRequest {
+            episode_id: ep.id.clone(),
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(trace.decisions.len(), 1);
+    // A retried observation is answered from the store; a new one continues the episode.
+    let again = client
+        .observe(authed(observation(&ep.id, 1.0, 4)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(again.sequence, Some(4));
+    let next = client
+        .observe(authed(observation(&ep.id, 1.25, 5)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(next.status, pb::EpisodeStatus::Active as i32);
+    let got = client
+        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got.observations, 6);
+    drop(child);
+}
