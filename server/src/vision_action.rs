@@ -161,16 +161,27 @@ pub fn point_to_original(
     sent: (u32, u32),
     original: (u32, u32),
 ) -> Result<(f64, f64), String> {
-    let raw = match convention {
-        BoxConvention::Normalized1000Yxyx => [p[1], p[0], p[1] + 1.0, p[0] + 1.0],
-        _ => [p[0], p[1], p[0] + 1.0, p[1] + 1.0],
+    if p.iter().any(|v| !v.is_finite()) {
+        return Err("point coordinates must be finite numbers".into());
+    }
+    let (sw, sh) = (f64::from(sent.0), f64::from(sent.1));
+    let (fx, fy) = match convention {
+        BoxConvention::QwenResizedAbsolute {
+            min_pixels,
+            max_pixels,
+        } => {
+            let (rw, rh) = qwen_resize(sent.0, sent.1, min_pixels, max_pixels);
+            (p[0] / f64::from(rw), p[1] / f64::from(rh))
+        }
+        BoxConvention::Normalized1000Xyxy => (p[0] / 1000.0, p[1] / 1000.0),
+        BoxConvention::Normalized1000Yxyx => (p[1] / 1000.0, p[0] / 1000.0),
+        BoxConvention::Normalized1Xyxy => (p[0], p[1]),
+        BoxConvention::AbsoluteXyxy => (p[0] / sw, p[1] / sh),
     };
-    let (b, _) = to_original(raw, convention, sent, original).or_else(|_| {
-        // A point on the far edge makes a zero-size box; nudge inwards.
-        let raw = [raw[0] - 1.0, raw[1] - 1.0, raw[0], raw[1]];
-        to_original(raw, convention, sent, original)
-    })?;
-    Ok((b.x1, b.y1))
+    if !(0.0..=1.0).contains(&fx) || !(0.0..=1.0).contains(&fy) {
+        return Err(format!("point {p:?} lies outside the image"));
+    }
+    Ok((fx * f64::from(original.0), fy * f64::from(original.1)))
 }
 
 pub struct VisionInput<'a, I> {
@@ -423,6 +434,21 @@ mod tests {
         assert!(to_original([1100.0, 0.0, 1200.0, 10.0], c, (640, 480), (640, 480)).is_err());
         assert!(to_original([100.0, 100.0, 100.0, 400.0], c, (640, 480), (640, 480)).is_err());
         assert!(to_original([f64::NAN, 0.0, 1.0, 1.0], c, (640, 480), (640, 480)).is_err());
+    }
+
+    #[test]
+    fn points_convert_like_boxes() {
+        let c = BoxConvention::Normalized1000Xyxy;
+        assert_eq!(
+            point_to_original([500.0, 800.0], c, (640, 480), (160, 120)).unwrap(),
+            (80.0, 96.0)
+        );
+        let g = BoxConvention::Normalized1000Yxyx;
+        assert_eq!(
+            point_to_original([800.0, 500.0], g, (640, 480), (160, 120)).unwrap(),
+            (80.0, 96.0)
+        );
+        assert!(point_to_original([1200.0, 0.0], c, (640, 480), (160, 120)).is_err());
     }
 
     #[test]

@@ -764,3 +764,91 @@ async fn one_camera_rig_looks_around_before_each_decision() {
     assert!(ep.steps >= 36, "rotations count as steps: {}", ep.steps);
     server.shutdown().await;
 }
+
+#[tokio::test]
+async fn ablation_switches_change_what_the_models_see() {
+    // Without Language Action and without Vision Action: no model call at all.
+    let script: Arc<Script> = Arc::new(|_stage, _ep, _n, _body| panic!("no model call expected"));
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    let mut req = create("no models");
+    req.ablation = Some(pb::Ablation {
+        language_action: pb::LanguageActionMode::AlwaysFront as i32,
+        vision_action: pb::VisionActionMode::FixedPoint as i32,
+        ..Default::default()
+    });
+    req.limits = Some(pb::EpisodeLimits {
+        max_decisions: Some(2),
+        ..Default::default()
+    });
+    let run = run_episode(&mut grpc, World { wall_x: None }, req, 40).await;
+    assert_eq!(
+        model.count("language_action") + model.count("vision_action"),
+        0
+    );
+    assert!(
+        run.decisions
+            .iter()
+            .all(|d| d.action == "navigate" && d.direction == "front")
+    );
+    assert!(
+        run.decisions[0]
+            .fallbacks
+            .iter()
+            .any(|f| f.contains("fixed point"))
+    );
+    assert_eq!(run.episode.end_reason, "max_decisions");
+    server.shutdown().await;
+
+    // History as actions only, backtracking off, the model's own point.
+    let script: Arc<Script> = Arc::new(|stage, _ep, n, body| {
+        let text = body.to_string();
+        match (stage, n) {
+            ("language_action", 0) => la("navigate", json!({"direction": "front"})),
+            ("language_action", _) => {
+                // One image per view, none from the history; no backtracking on offer.
+                assert_eq!(text.matches("data:image/jpeg;base64").count(), 4);
+                assert!(
+                    text.contains("navigate front -> "),
+                    "actions are in the history"
+                );
+                assert!(
+                    !text.contains("backtrack, stop"),
+                    "backtrack must not be offered"
+                );
+                la("stop", json!({}))
+            }
+            _ => {
+                assert!(text.contains("point_2d"), "the point is asked for");
+                json!({"bbox_2d": [0, 0, 100, 100], "point_2d": [500, 800], "description": "spot", "decision": "NAVIGATE"}).to_string()
+            }
+        }
+    });
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    let mut req = create("ablate");
+    req.ablation = Some(pb::Ablation {
+        history: pb::HistoryMode::ActionsOnly as i32,
+        backtrack: pb::BacktrackMode::Off as i32,
+        pixel: pb::PixelSelection::ModelPoint as i32,
+        ..Default::default()
+    });
+    let run = run_episode(&mut grpc, World { wall_x: None }, req, 60).await;
+    assert_eq!(model.count("language_action"), 2);
+    // The pixel is the model's point (500, 800 of 1000 → 80, 96), not the box's bottom-centre.
+    let px = run.decisions[0].pixel.unwrap();
+    assert!(
+        (px.x - 80.0).abs() < 1.5 && (px.y - 96.0).abs() < 1.5,
+        "{px:?}"
+    );
+    assert_eq!(run.episode.status, pb::EpisodeStatus::Stopped as i32);
+    server.shutdown().await;
+}
