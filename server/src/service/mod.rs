@@ -482,6 +482,13 @@ impl Core {
         let mut guard = arc.lock().await;
         let ep = &mut *guard;
         ep.runtime.deciding = false;
+        if ep.record.status != ACTIVE {
+            // Ended by the client while the models were answering: nothing to apply.
+            return Err(ServiceError::FailedPrecondition(format!(
+                "episode {} ended during the decision ({})",
+                ep.record.id, ep.record.end_reason
+            )));
+        }
         let mut record = ep.record.clone();
         let mut out = match result {
             Ok(out) => out,
