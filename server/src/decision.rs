@@ -564,7 +564,13 @@ pub async fn run_models(
                 schema: language_action::schema(&directions, &offered_ids),
                 strict: false,
             },
-            user: Some(input.episode.clone()),
+            user: Some(
+                input
+                    .config
+                    .model_user
+                    .clone()
+                    .unwrap_or_else(|| input.episode.clone()),
+            ),
             prompt_version: prompts.language_version(),
             ..Default::default()
         };
@@ -671,7 +677,13 @@ pub async fn run_models(
                     schema: vision_action::schema(want_point),
                     strict: false,
                 },
-                user: Some(input.episode.clone()),
+                user: Some(
+                input
+                    .config
+                    .model_user
+                    .clone()
+                    .unwrap_or_else(|| input.episode.clone()),
+            ),
                 prompt_version: prompts.vision_version(),
                 ..Default::default()
             };

@@ -84,6 +84,10 @@ pub struct EpisodeConfig {
     pub ablation: pb::Ablation,
     pub cache_mode: pb::CacheMode,
     pub ground_truth: Option<pb::GroundTruth>,
+    /// The `user` sent with model calls: the label `model_user` when set, else the episode
+    /// id. Lets an evaluation give a re-run the same identity, so the oracle's cache (keyed
+    /// by `user`) hits on a second identical run.
+    pub model_user: Option<String>,
 }
 
 impl EpisodeConfig {
@@ -445,6 +449,7 @@ pub fn resolve(
         ablation,
         cache_mode,
         ground_truth: req.ground_truth.clone(),
+        model_user: req.labels.get("model_user").cloned(),
     };
     Ok((req, config))
 }
