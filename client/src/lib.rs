@@ -1,4 +1,10 @@
 //! Thin client library for the LaViRA navigation service.
 
+pub mod api;
+#[cfg(feature = "demo")]
+pub mod demo;
+pub mod eval;
 pub mod oracle;
 pub mod sim;
+
+pub use api::{ClientError, ConnectOptions, DriveSession, NavClient};

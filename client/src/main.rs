@@ -1,1 +1,445 @@
-fn main() {}
+//! `lavira`: the operator's command line for the LaViRA navigation service, the oracle model,
+//! the evaluation harness and the one-command demo.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use lavira_client::api::{ConnectOptions, NavClient};
+use lavira_client::eval::{self, EvalConfig, RigChoice};
+use lavira_client::oracle::{OracleConfig, OracleNoise, OracleServer};
+use lavira_proto::v1 as pb;
+
+#[derive(Parser)]
+#[command(name = "lavira", version, about = "LaViRA navigation service client")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(clap::Args, Clone)]
+struct Conn {
+    /// gRPC address of the service (https:// for TLS).
+    #[arg(long, default_value = "http://127.0.0.1:50051", env = "LAVIRA_SERVER")]
+    server: String,
+    /// API key, sent as `authorization: Bearer <key>`.
+    #[arg(long, env = "LAVIRA_API_KEY", default_value = "dev-key")]
+    key: String,
+    /// Extra CA certificate (PEM) to trust for https.
+    #[arg(long)]
+    ca_cert: Option<PathBuf>,
+}
+
+impl Conn {
+    async fn connect(&self) -> anyhow::Result<NavClient> {
+        let mut opts = ConnectOptions::new(&self.server, Some(&self.key));
+        if let Some(p) = &self.ca_cert {
+            opts = opts.with_ca_cert_file(p)?;
+        }
+        NavClient::connect_with(&opts)
+            .await
+            .with_context(|| format!("connecting to {}", self.server))
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run generated simulator episodes against a running server and report VLN-CE metrics.
+    Eval(EvalArgs),
+    /// Server, oracle and one simulated episode in this process; no API key needed.
+    #[cfg(feature = "demo")]
+    Demo(DemoArgs),
+    /// Run the oracle model standalone.
+    Oracle {
+        #[arg(long, default_value = "127.0.0.1:8090")]
+        addr: SocketAddr,
+        #[command(flatten)]
+        noise: OracleNoise,
+    },
+    /// Create an episode; prints it as JSON.
+    Create {
+        #[command(flatten)]
+        conn: Conn,
+        #[arg(long)]
+        instruction: String,
+        #[arg(long, value_enum, default_value = "four")]
+        rig: RigChoice,
+        #[arg(long, default_value_t = 640)]
+        width: u32,
+        #[arg(long, default_value_t = 480)]
+        height: u32,
+        /// Profile for both stages (default: the server's `[stages]`).
+        #[arg(long)]
+        profile: Option<String>,
+    },
+    /// Send one observation from image files; prints the response as JSON.
+    Observe {
+        #[command(flatten)]
+        conn: Conn,
+        #[arg(long)]
+        episode: String,
+        #[arg(long, allow_hyphen_values = true, default_value_t = 0.0)]
+        x: f64,
+        #[arg(long, allow_hyphen_values = true, default_value_t = 0.0)]
+        y: f64,
+        #[arg(long, allow_hyphen_values = true, default_value_t = 0.0)]
+        yaw: f64,
+        /// View names, one per --rgb/--depth pair, in the same order.
+        #[arg(long = "view", required = true)]
+        views: Vec<String>,
+        /// RGB image per view (JPEG or PNG).
+        #[arg(long = "rgb", required = true)]
+        rgb: Vec<PathBuf>,
+        /// Depth per view: 16-bit PNG in millimetres, or raw little-endian f32 metres
+        /// (`.f32`, size from the RGB image).
+        #[arg(long = "depth", required = true)]
+        depth: Vec<PathBuf>,
+        #[arg(long)]
+        sequence: Option<u64>,
+        #[arg(long, default_value_t = 0.0)]
+        timestamp: f64,
+    },
+    /// End an episode.
+    End {
+        #[command(flatten)]
+        conn: Conn,
+        #[arg(long)]
+        episode: String,
+    },
+    /// Usage of an episode, or of the tenant.
+    Usage {
+        #[command(flatten)]
+        conn: Conn,
+        #[arg(long)]
+        episode: Option<String>,
+    },
+    /// Export an episode's trace as JSON.
+    Trace {
+        #[command(flatten)]
+        conn: Conn,
+        #[arg(long)]
+        episode: String,
+        /// Write to this file instead of stdout.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Download an episode's map picture.
+    Map {
+        #[command(flatten)]
+        conn: Conn,
+        #[arg(long)]
+        episode: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    conn: Conn,
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    #[arg(long, default_value_t = 4)]
+    concurrency: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 1)]
+    repeats: usize,
+    /// Use this profile for both stages; then no oracle is started.
+    #[arg(long)]
+    profile: Option<String>,
+    /// Where the oracle listens (the server's `oracle` profile points at 127.0.0.1:8090).
+    #[arg(long, default_value = "127.0.0.1:8090")]
+    oracle_addr: SocketAddr,
+    #[command(flatten)]
+    noise: OracleNoise,
+    #[arg(long, value_enum, default_value = "four")]
+    rig: RigChoice,
+    #[arg(long, default_value_t = 640)]
+    width: u32,
+    #[arg(long, default_value_t = 480)]
+    height: u32,
+    /// Bypass the model cache (CACHE_MODE_OFF), e.g. for independent repeats.
+    #[arg(long)]
+    no_cache: bool,
+    #[arg(long, default_value = "results.json")]
+    out: PathBuf,
+    /// No per-episode progress lines.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[cfg(feature = "demo")]
+#[derive(clap::Args)]
+struct DemoArgs {
+    /// A configured profile (e.g. openai-gpt-4o with OPENAI_API_KEY) instead of the oracle.
+    #[arg(long)]
+    profile: Option<String>,
+    /// Where the map, trace and server data go.
+    #[arg(long, default_value = "./data-demo")]
+    out_dir: PathBuf,
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    #[arg(long, default_value_t = 640)]
+    width: u32,
+    #[arg(long, default_value_t = 480)]
+    height: u32,
+}
+
+fn print_json<T: serde::Serialize>(v: &T) -> anyhow::Result<()> {
+    println!("{}", serde_json::to_string_pretty(v)?);
+    Ok(())
+}
+
+fn image_file(path: &Path) -> anyhow::Result<pb::Image> {
+    let data = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (w, h) = image::image_dimensions(path)
+        .with_context(|| format!("reading the size of {}", path.display()))?;
+    let encoding = match image::guess_format(&data) {
+        Ok(image::ImageFormat::Jpeg) => pb::ImageEncoding::Jpeg,
+        Ok(image::ImageFormat::Png) => pb::ImageEncoding::Png,
+        _ => anyhow::bail!("{}: expected a JPEG or PNG image", path.display()),
+    };
+    Ok(pb::Image {
+        encoding: encoding as i32,
+        width: w,
+        height: h,
+        data,
+    })
+}
+
+fn depth_file(path: &Path, size: (u32, u32)) -> anyhow::Result<pb::Image> {
+    if path.extension().is_some_and(|e| e == "f32") {
+        let data = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        return Ok(pb::Image {
+            encoding: pb::ImageEncoding::DepthF32 as i32,
+            width: size.0,
+            height: size.1,
+            data,
+        });
+    }
+    image_file(path)
+}
+
+async fn eval_cmd(a: EvalArgs) -> anyhow::Result<()> {
+    let client = a.conn.connect().await?;
+    let oracle = match a.profile {
+        Some(_) => None,
+        None => {
+            let cfg = OracleConfig {
+                noise: a.noise.clone(),
+                ..OracleConfig::default()
+            };
+            let o = OracleServer::bind(a.oracle_addr, cfg)
+                .await
+                .with_context(|| format!("starting the oracle on {}", a.oracle_addr))?;
+            eprintln!("oracle model listening on {}", o.base_url());
+            Some(o)
+        }
+    };
+    let cfg = EvalConfig {
+        episodes: a.episodes,
+        concurrency: a.concurrency,
+        seed: a.seed,
+        repeats: a.repeats,
+        profile: a.profile.clone(),
+        rig: a.rig,
+        width: a.width,
+        height: a.height,
+        noise: a.noise.clone(),
+        cache_off: a.no_cache,
+        ..EvalConfig::default()
+    };
+    let quiet = a.quiet;
+    let progress = move |done: usize, total: usize, r: &eval::EpisodeResult| {
+        if quiet {
+            return;
+        }
+        let m = &r.metrics;
+        eprintln!(
+            "[{done:>4}/{total}] r{} e{:<3} {:<8} NE {:>5} SPL {:.2} steps {:>3} dec {:>2} calls {:>2} hits {:>2}{}",
+            r.repeat,
+            r.index,
+            if m.success {
+                "success"
+            } else {
+                r.status.as_str()
+            },
+            m.ne.map_or("n/a".into(), |d| format!("{d:.2}")),
+            m.spl,
+            r.steps,
+            r.decisions,
+            r.la_calls + r.va_calls,
+            r.cache_hits,
+            r.error
+                .as_deref()
+                .map(|e| format!(" error: {e}"))
+                .unwrap_or_default()
+        );
+    };
+    let handle = oracle.as_ref().map(|o| o.handle());
+    let report = eval::run_eval(&client, handle.as_ref(), &cfg, &progress, None).await;
+    println!("{}", eval::markdown_table(&report));
+    if let Some(u) = &report.aggregate.oracle_usage {
+        let t = &report.aggregate.totals;
+        println!(
+            "oracle: {} calls, {} prompt / {} completion tokens; service: {} upstream calls, {} input / {} output tokens, {} cache hits",
+            u.total.calls,
+            u.total.prompt_tokens,
+            u.total.completion_tokens,
+            t.calls - t.cache_hits,
+            t.input_tokens,
+            t.output_tokens,
+            t.cache_hits
+        );
+    }
+    std::fs::write(&a.out, serde_json::to_vec_pretty(&report)?)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    println!("results: {}", a.out.display());
+    if let Some(o) = oracle {
+        o.shutdown().await;
+    }
+    Ok(())
+}
+
+async fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Eval(a) => eval_cmd(a).await,
+        #[cfg(feature = "demo")]
+        Command::Demo(a) => {
+            let opts = lavira_client::demo::DemoOptions {
+                profile: a.profile,
+                out_dir: a.out_dir,
+                seed: a.seed,
+                width: a.width,
+                height: a.height,
+                verbose: true,
+            };
+            lavira_client::demo::run_demo(&opts).await.map(|_| ())
+        }
+        Command::Oracle { addr, noise } => {
+            let cfg = OracleConfig {
+                noise,
+                ..OracleConfig::default()
+            };
+            let o = OracleServer::bind(addr, cfg).await?;
+            println!("oracle model listening on {}", o.base_url());
+            tokio::signal::ctrl_c().await?;
+            o.shutdown().await;
+            Ok(())
+        }
+        Command::Create {
+            conn,
+            instruction,
+            rig,
+            width,
+            height,
+            profile,
+        } => {
+            let client = conn.connect().await?;
+            let ep = client
+                .create_episode(pb::CreateEpisodeRequest {
+                    instruction,
+                    rig: Some(eval::rig_to_proto(&rig.rig(width, height))),
+                    profiles: profile.map(|p| pb::StageProfiles {
+                        language_action: Some(p.clone()),
+                        vision_action: Some(p),
+                    }),
+                    ..Default::default()
+                })
+                .await?;
+            print_json(&ep)
+        }
+        Command::Observe {
+            conn,
+            episode,
+            x,
+            y,
+            yaw,
+            views,
+            rgb,
+            depth,
+            sequence,
+            timestamp,
+        } => {
+            if views.len() != rgb.len() || views.len() != depth.len() {
+                anyhow::bail!("give one --rgb and one --depth per --view, in the same order");
+            }
+            let mut vs = Vec::with_capacity(views.len());
+            for ((name, r), d) in views.iter().zip(&rgb).zip(&depth) {
+                let rgb = image_file(r)?;
+                let depth = depth_file(d, (rgb.width, rgb.height))?;
+                vs.push(pb::ViewImages {
+                    name: name.clone(),
+                    rgb: Some(rgb),
+                    depth: Some(depth),
+                });
+            }
+            let client = conn.connect().await?;
+            let resp = client
+                .observe(pb::ObserveRequest {
+                    episode_id: episode,
+                    pose: Some(pb::Pose { x, y, yaw }),
+                    timestamp_s: timestamp,
+                    views: vs,
+                    sequence,
+                })
+                .await?;
+            print_json(&resp)
+        }
+        Command::End { conn, episode } => {
+            print_json(&conn.connect().await?.end_episode(&episode).await?)
+        }
+        Command::Usage { conn, episode } => {
+            print_json(&conn.connect().await?.usage(episode.as_deref()).await?)
+        }
+        Command::Trace { conn, episode, out } => {
+            let trace = conn.connect().await?.trace(&episode).await?;
+            match out {
+                Some(p) => {
+                    std::fs::write(&p, serde_json::to_vec_pretty(&trace)?)
+                        .with_context(|| format!("writing {}", p.display()))?;
+                    println!(
+                        "{} decisions written to {}",
+                        trace.decisions.len(),
+                        p.display()
+                    );
+                    Ok(())
+                }
+                None => print_json(&trace),
+            }
+        }
+        Command::Map { conn, episode, out } => {
+            let map = conn.connect().await?.map(&episode).await?;
+            std::fs::write(&out, &map.png).with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "{}x{} map ({} m/px) written to {}",
+                map.width,
+                map.height,
+                map.resolution_m,
+                out.display()
+            );
+            Ok(())
+        }
+    }
+}
+
+#[tokio::main]
+async fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()).await {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

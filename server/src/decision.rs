@@ -678,12 +678,12 @@ pub async fn run_models(
                     strict: false,
                 },
                 user: Some(
-                input
-                    .config
-                    .model_user
-                    .clone()
-                    .unwrap_or_else(|| input.episode.clone()),
-            ),
+                    input
+                        .config
+                        .model_user
+                        .clone()
+                        .unwrap_or_else(|| input.episode.clone()),
+                ),
                 prompt_version: prompts.vision_version(),
                 ..Default::default()
             };

@@ -1,0 +1,128 @@
+//! Generated simulator episodes through the real server and the client's evaluation code
+//! path, with the oracle model: the noise-free oracle succeeds, the service's usage equals
+//! the oracle's own accounting, and an identical re-run is answered from the cache.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use std::net::SocketAddr;
+
+use lavira_client::NavClient;
+use lavira_client::eval::{self, EvalConfig, EvalReport};
+use lavira_client::oracle::{OracleConfig, OracleHandle, OracleServer};
+use lavira_client::sim::EpisodeConfig;
+use lavira_server::config::Settings;
+use lavira_server::server::RunningServer;
+
+fn settings(dir: &std::path::Path, oracle_url: &str) -> Settings {
+    // GPT-4o-like prices so the cost comparison means something.
+    let profiles: toml::Table = toml::from_str(&format!(
+        "[oracle]\nbase_url = \"{oracle_url}\"\nmodel = \"oracle\"\nprovider = \"oracle\"\n\
+         box_format = \"normalized_1000_xyxy\"\n\
+         prices = {{ input = 2.5, cached_input = 1.25, output = 10.0 }}\n"
+    ))
+    .unwrap();
+    Settings {
+        grpc_addr: "127.0.0.1:0".parse().unwrap(),
+        http_addr: "127.0.0.1:0".parse().unwrap(),
+        data_dir: dir.to_path_buf(),
+        profiles,
+        shutdown_grace_s: 2.0,
+        ..Settings::default()
+    }
+}
+
+fn config() -> EvalConfig {
+    EvalConfig {
+        episodes: 3,
+        concurrency: 3,
+        seed: 21,
+        repeats: 1,
+        width: 320,
+        height: 240,
+        episode: EpisodeConfig {
+            min_geodesic_m: 4.0,
+            max_geodesic_m: 8.0,
+            ..EpisodeConfig::default()
+        },
+        ..EvalConfig::default()
+    }
+}
+
+async fn run(client: &NavClient, oracle: &OracleHandle) -> EvalReport {
+    eval::run_eval(client, Some(oracle), &config(), &|_, _, _| {}, None).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn oracle_episodes_succeed_match_usage_and_replay_from_cache() {
+    let dir = std::env::temp_dir().join(format!(
+        "lavira-e2e-sim-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_nanos()
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    let oracle = OracleServer::bind(
+        SocketAddr::from(([127, 0, 0, 1], 0)),
+        OracleConfig::default(),
+    )
+    .await
+    .unwrap();
+    let server = RunningServer::start(settings(&dir, &oracle.base_url()))
+        .await
+        .unwrap();
+    let client = NavClient::connect(&format!("http://{}", server.grpc_addr), Some("dev-key"))
+        .await
+        .unwrap();
+    let handle = oracle.handle();
+
+    let first = run(&client, &handle).await;
+    for e in &first.episodes {
+        assert!(e.error.is_none(), "{}: {:?}", e.sim_episode, e.error);
+        assert!(e.metrics.valid, "{}", e.sim_episode);
+    }
+    let a = &first.aggregate;
+    assert_eq!(a.episodes_per_repeat, 3);
+    assert_eq!(a.sr, 1.0, "{}", eval::markdown_table(&first));
+    assert!(a.spl > 0.5, "SPL {}", a.spl);
+    let o1 = handle.usage();
+    assert_eq!(first.aggregate.oracle_usage.as_ref(), Some(&o1));
+    assert!(o1.total.calls > 0);
+    assert_eq!(o1.rejected, 0);
+    // The service's ledger equals the oracle's own accounting, call for call and token for token.
+    let t = &a.totals;
+    assert_eq!(t.cache_hits, 0);
+    assert_eq!(t.calls, o1.total.calls);
+    assert_eq!(t.la_calls, o1.language_action.calls);
+    assert_eq!(t.va_calls, o1.vision_action.calls);
+    assert_eq!(t.input_tokens, o1.total.prompt_tokens);
+    assert_eq!(t.output_tokens, o1.total.completion_tokens);
+    let tenant = client.usage(None).await.unwrap().totals.unwrap();
+    assert_eq!(tenant.calls, o1.total.calls);
+    assert_eq!(tenant.input_tokens, o1.total.prompt_tokens);
+    assert_eq!(tenant.output_tokens, o1.total.completion_tokens);
+    let expected_cost =
+        (o1.total.prompt_tokens as f64 * 2.5 + o1.total.completion_tokens as f64 * 10.0) / 1e6;
+    assert!((tenant.cost_usd - expected_cost).abs() < 1e-9, "{tenant:?}");
+    assert!(expected_cost > 0.0);
+
+    // The same evaluation again: every call is a cache hit, nothing reaches the oracle.
+    let second = run(&client, &handle).await;
+    assert_eq!(handle.usage(), o1, "the re-run called the oracle");
+    let t2 = &second.aggregate.totals;
+    assert!(t2.calls > 0);
+    assert_eq!(t2.cache_hits, t2.calls);
+    assert_eq!(t2.la_calls + t2.va_calls, 0);
+    assert_eq!(t2.cost_usd, 0.0);
+    assert_eq!(second.aggregate.sr, 1.0);
+    for (x, y) in first.episodes.iter().zip(&second.episodes) {
+        assert_eq!(x.sim_episode, y.sim_episode);
+        assert_ne!(x.episode_id, y.episode_id);
+        assert_eq!(x.trajectory, y.trajectory, "{}", x.sim_episode);
+        assert_eq!(x.decisions, y.decisions);
+    }
+
+    server.shutdown().await;
+    oracle.shutdown().await;
+    let _ = std::fs::remove_dir_all(&dir);
+}
