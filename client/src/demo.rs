@@ -14,7 +14,7 @@ use lavira_server::server::RunningServer;
 
 use crate::api::NavClient;
 use crate::eval::{self, DecisionSink, EpisodeResult, EvalConfig};
-use crate::oracle::{OracleConfig, OracleServer};
+use crate::oracle::{OracleNoise, OracleServer};
 
 /// The key of the development tenant a server without tenants accepts.
 const DEV_KEY: &str = "dev-key";
@@ -106,7 +106,7 @@ pub async fn run_demo(opts: &DemoOptions) -> anyhow::Result<DemoOutput> {
         None => Some(
             OracleServer::bind(
                 SocketAddr::from(([127, 0, 0, 1], 0)),
-                OracleConfig::default(),
+                eval::oracle_config(&OracleNoise::default()),
             )
             .await
             .context("starting the oracle")?,

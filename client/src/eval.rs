@@ -23,7 +23,7 @@ use lavira_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 
 use crate::api::{self, ClientError, NavClient};
-use crate::oracle::{OracleEpisode, OracleHandle, OracleNoise, OracleUsage};
+use crate::oracle::{OracleConfig, OracleEpisode, OracleHandle, OracleNoise, OracleUsage};
 use crate::sim::metrics::{EpisodeMetrics, evaluate_episode, mean_std};
 use crate::sim::render::render_rig;
 use crate::sim::{
@@ -242,6 +242,19 @@ pub struct EvalReport {
     pub aggregate: Aggregate,
     pub per_repeat: Vec<RepeatSummary>,
     pub episodes: Vec<EpisodeResult>,
+}
+
+/// The oracle configuration the harness runs with. The stop radius is 1.5 m rather than the
+/// policy's 1.0 m: the service's Robot Action counts a target as reached some 0.75 m short
+/// of it, so a goal beside furniture can stay just over 1 m away however often the oracle
+/// aims at it (still well inside VLN-CE's 3 m success radius).
+pub fn oracle_config(noise: &OracleNoise) -> OracleConfig {
+    let mut cfg = OracleConfig {
+        noise: noise.clone(),
+        ..OracleConfig::default()
+    };
+    cfg.policy.stop_radius_m = 1.5;
+    cfg
 }
 
 /// splitmix64 over the inputs (stable across releases, unlike std's hasher).

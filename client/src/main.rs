@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use lavira_client::api::{ConnectOptions, NavClient};
 use lavira_client::eval::{self, EvalConfig, RigChoice};
-use lavira_client::oracle::{OracleConfig, OracleNoise, OracleServer};
+use lavira_client::oracle::{OracleNoise, OracleServer};
 use lavira_proto::v1 as pb;
 
 #[derive(Parser)]
@@ -228,11 +228,7 @@ async fn eval_cmd(a: EvalArgs) -> anyhow::Result<()> {
     let oracle = match a.profile {
         Some(_) => None,
         None => {
-            let cfg = OracleConfig {
-                noise: a.noise.clone(),
-                ..OracleConfig::default()
-            };
-            let o = OracleServer::bind(a.oracle_addr, cfg)
+            let o = OracleServer::bind(a.oracle_addr, eval::oracle_config(&a.noise))
                 .await
                 .with_context(|| format!("starting the oracle on {}", a.oracle_addr))?;
             eprintln!("oracle model listening on {}", o.base_url());
@@ -320,11 +316,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             lavira_client::demo::run_demo(&opts).await.map(|_| ())
         }
         Command::Oracle { addr, noise } => {
-            let cfg = OracleConfig {
-                noise,
-                ..OracleConfig::default()
-            };
-            let o = OracleServer::bind(addr, cfg).await?;
+            let o = OracleServer::bind(addr, eval::oracle_config(&noise)).await?;
             println!("oracle model listening on {}", o.base_url());
             tokio::signal::ctrl_c().await?;
             o.shutdown().await;

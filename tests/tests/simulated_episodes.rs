@@ -7,7 +7,7 @@ use std::net::SocketAddr;
 
 use lavira_client::NavClient;
 use lavira_client::eval::{self, EvalConfig, EvalReport};
-use lavira_client::oracle::{OracleConfig, OracleHandle, OracleServer};
+use lavira_client::oracle::{OracleHandle, OracleNoise, OracleServer};
 use lavira_client::sim::EpisodeConfig;
 use lavira_server::config::Settings;
 use lavira_server::server::RunningServer;
@@ -64,7 +64,7 @@ async fn oracle_episodes_succeed_match_usage_and_replay_from_cache() {
     std::fs::create_dir_all(&dir).unwrap();
     let oracle = OracleServer::bind(
         SocketAddr::from(([127, 0, 0, 1], 0)),
-        OracleConfig::default(),
+        eval::oracle_config(&OracleNoise::default()),
     )
     .await
     .unwrap();
@@ -83,7 +83,21 @@ async fn oracle_episodes_succeed_match_usage_and_replay_from_cache() {
     }
     let a = &first.aggregate;
     assert_eq!(a.episodes_per_repeat, 3);
-    assert_eq!(a.sr, 1.0, "{}", eval::markdown_table(&first));
+    let statuses: Vec<_> = first
+        .episodes
+        .iter()
+        .map(|e| {
+            (
+                e.sim_episode.clone(),
+                e.status.clone(),
+                e.end_reason.clone(),
+                e.metrics.ne,
+                e.decisions,
+                e.steps,
+            )
+        })
+        .collect();
+    assert_eq!(a.sr, 1.0, "{}\n{statuses:?}", eval::markdown_table(&first));
     assert!(a.spl > 0.5, "SPL {}", a.spl);
     let o1 = handle.usage();
     assert_eq!(first.aggregate.oracle_usage.as_ref(), Some(&o1));
