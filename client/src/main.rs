@@ -143,7 +143,8 @@ struct EvalArgs {
     episodes: usize,
     #[arg(long, default_value_t = 4)]
     concurrency: usize,
-    #[arg(long, default_value_t = 0)]
+    /// Seed of the generated episodes.
+    #[arg(long = "seed", id = "episode_seed", default_value_t = 0)]
     seed: u64,
     #[arg(long, default_value_t = 1)]
     repeats: usize,
@@ -180,7 +181,7 @@ struct DemoArgs {
     /// Where the map, trace and server data go.
     #[arg(long, default_value = "./data-demo")]
     out_dir: PathBuf,
-    #[arg(long, default_value_t = 7)]
+    #[arg(long = "seed", id = "episode_seed", default_value_t = 7)]
     seed: u64,
     #[arg(long, default_value_t = 640)]
     width: u32,
@@ -433,5 +434,16 @@ async fn main() -> std::process::ExitCode {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn command_line_definition_is_consistent() {
+        Cli::command().debug_assert();
     }
 }
