@@ -299,6 +299,8 @@ pub fn rig_to_proto(rig: &Rig) -> pb::CameraRig {
             })
             .collect(),
         can_rotate_in_place: Some(true),
+        // Unset: the service looks around when the rig lacks directions.
+        look_around: None,
     }
 }
 
