@@ -3,6 +3,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 #![cfg(unix)]
 
+mod support;
+
 use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;
 use std::process::{Child, Command, Stdio};
@@ -15,39 +17,6 @@ fn free_port() -> u16 {
         .local_addr()
         .unwrap()
         .port()
-}
-
-/// A model provider on its own thread: navigate front, box at the lower middle.
-fn model_stub() -> String {
-    use axum::routing::post;
-    let app = axum::Router::new().route(
-        "/v1/chat/completions",
-        post(|axum::Json(body): axum::Json<serde_json::Value>| async move {
-            let content = if body["response_format"]["json_schema"]["name"] == "vision_action" {
-                r#"{"bbox_2d": [450, 500, 550, 800], "description": "floor", "decision": "NAVIGATE"}"#
-            } else {
-                r#"{"progress": "", "reasoning": "", "action": "navigate", "direction": "front"}"#
-            };
-            axum::Json(serde_json::json!({
-                "choices": [{ "message": { "role": "assistant", "content": content } }],
-                "usage": { "prompt_tokens": 10, "completion_tokens": 5 }
-            }))
-        }),
-    );
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    listener.set_nonblocking(true).unwrap();
-    let addr = listener.local_addr().unwrap();
-    std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
-        rt.block_on(async move {
-            let listener = tokio::net::TcpListener::from_std(listener).unwrap();
-            axum::serve(listener, app).await.unwrap();
-        });
-    });
-    format!("http://{addr}/v1")
 }
 
 /// Kills the server if the test fails half-way, so no process outlives it.
@@ -137,7 +106,7 @@ fn observation(id: &str, x: f64, seq: u64) -> pb::ObserveRequest {
 async fn sigkill_loses_no_acknowledged_observation() {
     let dir = std::env::temp_dir().join(format!("lavira-kill-{}", uuid::Uuid::new_v4()));
     std::fs::create_dir_all(&dir).unwrap();
-    let url = model_stub();
+    let url = support::model_stub();
     std::fs::write(
         dir.join("config.toml"),
         format!(
