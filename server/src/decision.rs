@@ -309,15 +309,22 @@ pub fn model_image(rgb: &RgbImage, max_side: Option<u32>) -> Result<ModelImage, 
     encode_jpeg(&img)
 }
 
+/// JPEG at quality 85. `jpeg-encoder` (SIMD) is several times faster than `image`'s encoder,
+/// which dominated the server time of a decision.
 fn encode_jpeg(img: &image::RgbImage) -> Result<ModelImage, String> {
-    let mut out = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
-        .encode_image(img)
+    let (w, h) = (img.width(), img.height());
+    let (w16, h16) = (
+        u16::try_from(w).map_err(|_| "image too wide for JPEG".to_string())?,
+        u16::try_from(h).map_err(|_| "image too tall for JPEG".to_string())?,
+    );
+    let mut out = Vec::with_capacity((w * h / 4) as usize);
+    jpeg_encoder::Encoder::new(&mut out, 85)
+        .encode(img.as_raw(), w16, h16, jpeg_encoder::ColorType::Rgb)
         .map_err(|e| e.to_string())?;
     Ok(ModelImage {
         jpeg: bytes::Bytes::from(out),
-        width: img.width(),
-        height: img.height(),
+        width: w,
+        height: h,
     })
 }
 

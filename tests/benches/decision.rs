@@ -29,7 +29,9 @@ async fn model_server() -> String {
                 "usage": { "prompt_tokens": 1000, "completion_tokens": 50 }
             }))
         }),
-    );
+    )
+    // Four 640x480 JPEGs in base64 exceed axum's 2 MB default.
+    .layer(axum::extract::DefaultBodyLimit::max(64 << 20));
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
