@@ -74,6 +74,10 @@ pub struct EpisodeConfig {
     pub views: Vec<ViewSpec>,
     pub can_rotate_in_place: bool,
     pub look_around: bool,
+    /// The planner directions offered, in the planner's order (front, left, right, back).
+    pub directions: Vec<String>,
+    /// Whether a look-around ends back at its starting heading.
+    pub look_around_return: bool,
     pub robot_radius_m: f64,
     pub camera_height_m: f64,
     pub command: CommandSettings,
@@ -162,6 +166,8 @@ pub fn resolve(
             "needs a robot that can rotate in place (rig.can_rotate_in_place)",
         ));
     }
+    let look_around_return = *rig.look_around_return.get_or_insert(false);
+    let directions = resolve_directions(&mut rig.directions)?;
     if rig.views.is_empty() {
         rig.views = DEFAULT_VIEWS
             .iter()
@@ -443,6 +449,8 @@ pub fn resolve(
         views,
         can_rotate_in_place,
         look_around,
+        directions,
+        look_around_return,
         robot_radius_m,
         camera_height_m,
         command,
@@ -461,6 +469,32 @@ pub fn resolve(
         model_user: req.labels.get("model_user").cloned(),
     };
     Ok((req, config))
+}
+
+/// Validates `rig.directions` (empty = all four) and returns them in the planner's order.
+fn resolve_directions(given: &mut Vec<String>) -> Result<Vec<String>, ServiceError> {
+    if given.is_empty() {
+        given.extend(DEFAULT_VIEWS.iter().map(|(n, _)| (*n).to_string()));
+    }
+    for (i, d) in given.iter().enumerate() {
+        if !DEFAULT_VIEWS.iter().any(|(n, _)| n == d) {
+            return Err(ServiceError::invalid(
+                format!("rig.directions[{i}]"),
+                format!("{d:?} is not a planner direction (front, left, right, back)"),
+            ));
+        }
+        if given[..i].contains(d) {
+            return Err(ServiceError::invalid(
+                format!("rig.directions[{i}]"),
+                format!("{d:?} is listed twice"),
+            ));
+        }
+    }
+    Ok(DEFAULT_VIEWS
+        .iter()
+        .filter(|(n, _)| given.iter().any(|d| d == n))
+        .map(|(n, _)| (*n).to_string())
+        .collect())
 }
 
 fn resolve_ablation(a: &mut pb::Ablation) -> Result<(), ServiceError> {
@@ -560,8 +594,21 @@ mod tests {
             ],
             can_rotate_in_place: None,
             look_around: None,
+            directions: vec![],
+            look_around_return: None,
         });
         assert_eq!(err(r), "rig.views[1].name");
+        for (dirs, field) in [
+            (vec!["front", "up"], "rig.directions[1]"),
+            (vec!["left", "left"], "rig.directions[1]"),
+        ] {
+            let mut r = req("x");
+            r.rig = Some(pb::CameraRig {
+                directions: dirs.into_iter().map(String::from).collect(),
+                ..Default::default()
+            });
+            assert_eq!(err(r), field);
+        }
         let mut r = req("x");
         r.rig = Some(pb::CameraRig {
             views: vec![pb::CameraView {
@@ -571,6 +618,8 @@ mod tests {
             }],
             can_rotate_in_place: None,
             look_around: None,
+            directions: vec![],
+            look_around_return: None,
         });
         assert_eq!(err(r), "rig.views[0].fx");
         let mut r = req("x");

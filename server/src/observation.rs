@@ -329,6 +329,8 @@ mod tests {
             }],
             can_rotate_in_place: None,
             look_around: None,
+            directions: vec![],
+            look_around_return: None,
         });
         crate::episode_config::resolve(req, &EpisodeDefaults::default())
             .unwrap()

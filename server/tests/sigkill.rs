@@ -127,6 +127,8 @@ async fn sigkill_loses_no_acknowledged_observation() {
         }],
         can_rotate_in_place: Some(false),
         look_around: None,
+        directions: vec![],
+        look_around_return: None,
     };
     let ep = client
         .create_episode(authed(pb::CreateEpisodeRequest {

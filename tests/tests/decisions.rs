@@ -142,6 +142,8 @@ fn rig() -> pb::CameraRig {
             .collect(),
         can_rotate_in_place: None,
         look_around: None,
+        directions: vec![],
+        look_around_return: None,
     }
 }
 
@@ -694,6 +696,8 @@ async fn one_camera_rig_looks_around_before_each_decision() {
         }],
         can_rotate_in_place: None,
         look_around: None,
+        directions: vec![],
+        look_around_return: None,
     });
     let ep = grpc.create_episode(authed(req)).await.unwrap().into_inner();
     let world = World { wall_x: None };

@@ -6,7 +6,7 @@
 use std::net::SocketAddr;
 
 use lavira_client::NavClient;
-use lavira_client::eval::{self, EvalConfig, EvalReport};
+use lavira_client::eval::{self, EvalConfig, EvalReport, RigChoice};
 use lavira_client::oracle::{OracleHandle, OracleNoise, OracleServer};
 use lavira_client::sim::EpisodeConfig;
 use lavira_server::config::Settings;
@@ -28,6 +28,19 @@ fn settings(dir: &std::path::Path, oracle_url: &str) -> Settings {
         shutdown_grace_s: 2.0,
         ..Settings::default()
     }
+}
+
+fn temp_dir(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!(
+        "lavira-e2e-{tag}-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_nanos()
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
 }
 
 fn config() -> EvalConfig {
@@ -53,15 +66,7 @@ async fn run(client: &NavClient, oracle: &OracleHandle) -> EvalReport {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn oracle_episodes_succeed_match_usage_and_replay_from_cache() {
-    let dir = std::env::temp_dir().join(format!(
-        "lavira-e2e-sim-{}-{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap()
-            .as_nanos()
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = temp_dir("sim");
     let oracle = OracleServer::bind(
         SocketAddr::from(([127, 0, 0, 1], 0)),
         eval::oracle_config(&OracleNoise::default()),
@@ -136,6 +141,95 @@ async fn oracle_episodes_succeed_match_usage_and_replay_from_cache() {
         assert_eq!(x.decisions, y.decisions);
     }
 
+    server.shutdown().await;
+    oracle.shutdown().await;
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A robot with one forward camera: before each decision the service turns it in place and
+/// takes the frame after each quarter turn as the view of that direction.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_camera_robot_looks_around_and_reaches_the_goal() {
+    let dir = temp_dir("look-around");
+    let oracle = OracleServer::bind(
+        SocketAddr::from(([127, 0, 0, 1], 0)),
+        eval::oracle_config(&OracleNoise::default()),
+    )
+    .await
+    .unwrap();
+    let server = RunningServer::start(settings(&dir, &oracle.base_url()))
+        .await
+        .unwrap();
+    let client = NavClient::connect(&format!("http://{}", server.grpc_addr), Some("dev-key"))
+        .await
+        .unwrap();
+    let handle = oracle.handle();
+    let cfg = EvalConfig {
+        episodes: 2,
+        concurrency: 2,
+        rig: RigChoice::Front,
+        ..config()
+    };
+    let report = eval::run_eval(&client, Some(&handle), &cfg, &|_, _, _| {}, None).await;
+    assert_eq!(
+        report.aggregate.sr,
+        1.0,
+        "{}",
+        eval::markdown_table(&report)
+    );
+    // 15° turns: a quarter is six of them.
+    let half_turn = 7.5f64.to_radians() + 1e-6;
+    for e in &report.episodes {
+        let trace = client.trace(&e.episode_id).await.unwrap();
+        assert!(!trace.decisions.is_empty());
+        let mut turns = 0;
+        for d in &trace.decisions {
+            let details: serde_json::Value = serde_json::from_str(&d.details_json).unwrap();
+            let la = &details["look_around"];
+            let reference = la["reference_yaw"].as_f64().unwrap();
+            assert_eq!(la["turns"].as_u64().unwrap(), 18, "{la}");
+            turns += 18;
+            let views = details["views"].as_array().unwrap();
+            let mut seen = vec![];
+            for v in views {
+                let direction = v["direction"].as_str().unwrap();
+                let want = match direction {
+                    "front" => 0.0,
+                    "left" => std::f64::consts::FRAC_PI_2,
+                    "back" => std::f64::consts::PI,
+                    "right" => -std::f64::consts::FRAC_PI_2,
+                    other => panic!("unexpected direction {other}"),
+                };
+                let heading = v["heading"].as_f64().unwrap();
+                let off = (heading - reference - want).rem_euclid(std::f64::consts::TAU);
+                let off = off.min(std::f64::consts::TAU - off);
+                assert!(off <= half_turn, "{direction}: heading off by {off} rad");
+                assert_eq!(v["camera"], "front");
+                seen.push((v["step"].as_u64().unwrap(), direction.to_string()));
+            }
+            // One frame per quarter, in the order the robot turned (CCW: left, back, right),
+            // each taken six turns after the previous.
+            seen.sort();
+            let order: Vec<&str> = seen.iter().map(|(_, d)| d.as_str()).collect();
+            assert_eq!(order, ["front", "left", "back", "right"], "{seen:?}");
+            let steps: Vec<u64> = seen.iter().map(|(s, _)| *s).collect();
+            assert_eq!(
+                steps.windows(2).map(|w| w[1] - w[0]).collect::<Vec<_>>(),
+                [6, 6, 6],
+                "{seen:?}"
+            );
+            // The decision comes after the turns, at the step of the last frame.
+            assert_eq!(u64::from(d.step), steps[3]);
+        }
+        // The rotations are ordinary counted steps, on the client and on the server.
+        let episode = client.get_episode(&e.episode_id).await.unwrap();
+        assert_eq!(episode.steps, e.steps);
+        assert!(
+            e.steps >= turns,
+            "{} steps, {turns} look-around turns",
+            e.steps
+        );
+    }
     server.shutdown().await;
     oracle.shutdown().await;
     let _ = std::fs::remove_dir_all(&dir);

@@ -417,23 +417,27 @@ impl Core {
         }
 
         // The views of this decision: this observation's, or gathered by a look-around.
-        use crate::look_around::{self, LookAround, Next};
-        let (views, look_around_turns) =
+        use crate::look_around::{self, FrameAt, LookAround, Next};
+        let at = FrameAt {
+            pose: obs.pose,
+            step: record.steps,
+        };
+        let (views, look_around_trace) =
             if !ep.config.look_around || look_around::rig_covers_all(&ep.config) {
                 let mut held = std::collections::BTreeMap::new();
                 look_around::capture(
                     &mut held,
                     &ep.config,
                     &ep.runtime.latest_views,
-                    obs.pose,
+                    at,
                     obs.pose.yaw,
                 );
-                (look_around::ordered(&held), 0)
+                (look_around::ordered(&held), None)
             } else {
                 let la = ep.runtime.look_around.get_or_insert_with(|| {
-                    LookAround::start(&ep.config, &ep.runtime.latest_views, obs.pose)
+                    LookAround::start(&ep.config, &ep.runtime.latest_views, at)
                 });
-                match la.step(&ep.config, &ep.runtime.latest_views, obs.pose) {
+                match la.step(&ep.config, &ep.runtime.latest_views, at) {
                     Next::Turn(cmd) => {
                         record.steps += 1;
                         let outcome = StepOutcome {
@@ -443,13 +447,19 @@ impl Core {
                         return self.commit(ep, record, &obs, outcome, started).await;
                     }
                     Next::Done => {
-                        let turns = la.turn_commands;
+                        let trace = LookAroundTrace {
+                            turns: la.turn_commands,
+                            reference_yaw: la.reference_yaw,
+                            plan_quarters: la.plan.clone(),
+                            returned: la.return_to_start,
+                        };
                         let held = std::mem::take(&mut la.held);
                         ep.runtime.look_around = None;
-                        (look_around::ordered(&held), turns)
+                        (look_around::ordered(&held), Some(trace))
                     }
                 }
             };
+        let look_around_turns = look_around_trace.as_ref().map_or(0, |t| t.turns);
         if views.is_empty() {
             let outcome = StepOutcome {
                 command: decision::hold_command("no view covers a planner direction"),
@@ -595,6 +605,14 @@ impl Core {
         let mut details = out.details.clone();
         details["server_ms_excluding_models"] = serde_json::json!(server_ms);
         details["look_around_turns"] = serde_json::json!(input.look_around_turns);
+        if let Some(t) = &look_around_trace {
+            details["look_around"] = serde_json::json!({
+                "turns": t.turns,
+                "reference_yaw": t.reference_yaw,
+                "plan_quarter_turns": t.plan_quarters,
+                "return_to_start": t.returned,
+            });
+        }
         details["views"] = serde_json::json!(
             input
                 .views
@@ -604,6 +622,7 @@ impl Core {
                     "camera": v.spec.name,
                     "heading": v.heading(),
                     "pose": [v.pose.x, v.pose.y, v.pose.yaw],
+                    "step": v.step,
                 }))
                 .collect::<Vec<_>>()
         );
@@ -885,4 +904,12 @@ pub fn to_pb_episode(r: &EpisodeRecord, config: &pb::CreateEpisodeRequest) -> pb
         last_pose: r.last_pose.map(|[x, y, yaw]| pb::Pose { x, y, yaw }),
         path_length_m: r.path_length_m,
     }
+}
+
+/// What a finished look-around leaves in the decision's trace.
+struct LookAroundTrace {
+    turns: u32,
+    reference_yaw: f64,
+    plan_quarters: Vec<i32>,
+    returned: bool,
 }
