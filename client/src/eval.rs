@@ -25,10 +25,10 @@ use serde::{Deserialize, Serialize};
 use crate::api::{self, ClientError, NavClient};
 use crate::oracle::{OracleConfig, OracleEpisode, OracleHandle, OracleNoise, OracleUsage};
 use crate::sim::metrics::{EpisodeMetrics, evaluate_episode, mean_std};
-use crate::sim::render::render_rig;
+use crate::sim::render::RigRenderer;
+use crate::sim::wire;
 use crate::sim::{
-    DiscreteAction, Episode, EpisodeConfig, Motion, MotionConfig, Point2, Pose, Rig, Scene,
-    SceneConfig, generate_episodes,
+    Episode, EpisodeConfig, MotionConfig, Point2, Pose, Rig, Scene, SceneConfig, generate_episodes,
 };
 
 /// Which cameras the simulated robot carries.
@@ -281,74 +281,20 @@ fn noise_hash(n: &OracleNoise) -> u64 {
     ])
 }
 
-/// The simulator's rig as the service's.
-pub fn rig_to_proto(rig: &Rig) -> pb::CameraRig {
-    pb::CameraRig {
-        views: rig
-            .views
-            .iter()
-            .map(|c| pb::CameraView {
-                name: c.name.clone(),
-                width: Some(c.width),
-                height: Some(c.height),
-                hfov_deg: Some(c.hfov_rad.to_degrees()),
-                mount_height_m: Some(c.mount_height_m),
-                yaw_offset_rad: Some(c.yaw_offset_rad),
-                pitch_rad: Some(c.pitch_rad),
-                ..Default::default()
-            })
-            .collect(),
-        can_rotate_in_place: Some(true),
-        // Unset: the service looks around when the rig lacks directions.
-        look_around: None,
-    }
-}
-
-/// The service's command as a simulator motion; None for HOLD/STOP (no motion).
-pub fn command_motion(cmd: &pb::Command) -> Option<Motion> {
-    use pb::command::Body;
-    if api::command_kind(cmd) != pb::CommandKind::Move {
-        return None;
-    }
-    match cmd.body.as_ref()? {
-        Body::Discrete(a) => Some(Motion::Discrete(
-            match pb::DiscreteAction::try_from(*a).ok()? {
-                pb::DiscreteAction::Stop => DiscreteAction::Stop,
-                pb::DiscreteAction::MoveForward => DiscreteAction::MoveForward,
-                pb::DiscreteAction::TurnLeft => DiscreteAction::TurnLeft,
-                pb::DiscreteAction::TurnRight => DiscreteAction::TurnRight,
-            },
-        )),
-        Body::Velocity(v) => Some(Motion::Velocity {
-            linear_mps: v.linear_mps,
-            angular_radps: v.angular_radps,
-            valid_for_s: v.valid_for_s,
-        }),
-        Body::Primitive(p) => Some(Motion::Primitive {
-            rotate_rad: p.rotate_rad,
-            advance_m: p.advance_m,
-        }),
-        Body::Waypoints(w) => Some(Motion::Waypoints(
-            w.poses.iter().map(|p| Pose::new(p.x, p.y, p.yaw)).collect(),
-        )),
-    }
-}
-
-/// Renders every view at `pose` into an observation (raw RGB8 and DEPTH_F32).
+/// Renders every view at `pose` into an observation (raw RGB8 and DEPTH_U16).
 pub fn observation(
     scene: &Scene,
     rig: &Rig,
+    renderer: &mut RigRenderer,
     episode_id: &str,
     pose: Pose,
     sequence: u64,
 ) -> pb::ObserveRequest {
-    let views = render_rig(scene, pose, rig)
-        .into_iter()
-        .map(|(name, f)| pb::ViewImages {
-            name,
-            depth: Some(api::depth_f32_image(f.width, f.height, &f.depth)),
-            rgb: Some(api::rgb8_image(f.width, f.height, f.rgb)),
-        })
+    let views = rig
+        .views
+        .iter()
+        .zip(renderer.render(scene, pose, rig))
+        .map(|(cam, frame)| wire::frame_to_view(&cam.name, frame))
         .collect();
     pb::ObserveRequest {
         episode_id: episode_id.into(),
@@ -490,19 +436,8 @@ async fn drive_episode(
     labels.insert("model_user".to_string(), model_user.to_string());
     let create = pb::CreateEpisodeRequest {
         instruction: sim.instruction.clone(),
-        rig: Some(rig_to_proto(rig)),
-        ground_truth: Some(pb::GroundTruth {
-            goal: Some(pb::Point2 {
-                x: sim.goal.x,
-                y: sim.goal.y,
-            }),
-            reference_path: sim
-                .reference_path
-                .iter()
-                .map(|p| pb::Point2 { x: p.x, y: p.y })
-                .collect(),
-            geodesic_start_distance_m: Some(sim.geodesic_start_m),
-        }),
+        rig: Some(wire::rig_to_proto(rig)),
+        ground_truth: Some(wire::ground_truth(sim)),
         profiles: cfg.profile.as_ref().map(|p| pb::StageProfiles {
             language_action: Some(p.clone()),
             vision_action: Some(p.clone()),
@@ -528,6 +463,7 @@ async fn drive_episode(
     let mut pose = sim.start;
     let mut drive = client.drive();
     let mut last_status = pb::EpisodeStatus::Active;
+    let mut renderer = RigRenderer::default();
     for seq in 0..u64::from(cfg.max_observations) {
         if let Some(o) = oracle {
             o.set_pose(model_user, pose);
@@ -535,9 +471,14 @@ async fn drive_episode(
         let scene = ep.scene.clone();
         let rig_c = rig.clone();
         let id = created.id.clone();
-        let req = tokio::task::spawn_blocking(move || observation(&scene, &rig_c, &id, pose, seq))
-            .await
-            .map_err(|e| ClientError::Io(std::io::Error::other(e)))?;
+        let mut r = std::mem::take(&mut renderer);
+        let (req, r) = tokio::task::spawn_blocking(move || {
+            let req = observation(&scene, &rig_c, &mut r, &id, pose, seq);
+            (req, r)
+        })
+        .await
+        .map_err(|e| ClientError::Io(std::io::Error::other(e)))?;
+        renderer = r;
         let t0 = Instant::now();
         let resp = drive.step(req).await?;
         result.observe_ms.push(t0.elapsed().as_secs_f64() * 1000.0);
@@ -557,7 +498,7 @@ async fn drive_episode(
         {
             break;
         }
-        if let Some(m) = command_motion(&cmd) {
+        if let Some(m) = wire::command_motion(&cmd) {
             let out = ep.scene.apply_motion(pose, &m, &motion_cfg);
             result.collisions += u32::from(out.collided);
             if out.pose.position() != pose.position() {

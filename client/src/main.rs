@@ -335,7 +335,9 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             let ep = client
                 .create_episode(pb::CreateEpisodeRequest {
                     instruction,
-                    rig: Some(eval::rig_to_proto(&rig.rig(width, height))),
+                    rig: Some(lavira_client::sim::wire::rig_to_proto(
+                        &rig.rig(width, height),
+                    )),
                     profiles: profile.map(|p| pb::StageProfiles {
                         language_action: Some(p.clone()),
                         vision_action: Some(p),

@@ -167,9 +167,17 @@ impl Frame {
         self.ids.get((v * self.width + u) as usize).copied()
     }
 
-    /// Little-endian float32 bytes of the depth (the server's DEPTH_F32 encoding).
-    pub fn depth_le_bytes(&self) -> Vec<u8> {
-        self.depth.iter().flat_map(|d| d.to_le_bytes()).collect()
+    /// Little-endian uint16 millimetres of the depth (the server's DEPTH_U16 encoding, as
+    /// RGB-D cameras send it; 0 = no return). Half the bytes of float32, 1 mm resolution.
+    pub fn depth_mm_le_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.depth.len() * 2);
+        for d in &self.depth {
+            let mm = (f64::from(*d) * 1000.0)
+                .round()
+                .clamp(0.0, f64::from(u16::MAX)) as u16;
+            out.extend_from_slice(&mm.to_le_bytes());
+        }
+        out
     }
 }
 
@@ -378,17 +386,24 @@ impl Renderer {
                 self.dirs.push((d, 1.0 / d.x.hypot(d.y).max(1e-12)));
             }
             self.starts.push(self.flat.len());
-            for v in 0..h {
+            // Row by row over zipped slices: contiguous writes and no per-pixel bounds tests.
+            let rows = frame
+                .rgb
+                .chunks_exact_mut(3 * w)
+                .zip(frame.depth.chunks_exact_mut(w))
+                .zip(frame.ids.chunks_exact_mut(w));
+            for (v, ((rgb_row, depth_row), id_row)) in rows.enumerate().take(h) {
                 let row = Row::new(scene, hc, (v as f64 - cy) / fy);
-                for u in 0..w {
-                    let (Some(&s0), Some(&s1), Some(&(d, inv_len))) =
-                        (self.starts.get(u), self.starts.get(u + 1), self.dirs.get(u))
-                    else {
-                        continue;
-                    };
-                    let hits = self.flat.get(s0..s1).unwrap_or(&[]);
+                let pixels = rgb_row
+                    .chunks_exact_mut(3)
+                    .zip(depth_row.iter_mut())
+                    .zip(id_row.iter_mut())
+                    .zip(self.starts.windows(2))
+                    .zip(self.dirs.iter());
+                for ((((px, depth), id), span), &(d, inv_len)) in pixels {
+                    let hits = self.flat.get(span[0]..span[1]).unwrap_or(&[]);
                     let hit = shade_row(scene, hits, o, d, inv_len, &row);
-                    write_pixel(frame, v * w + u, &hit, hit.depth, max_d);
+                    store_pixel(px, depth, id, &hit, hit.depth, max_d);
                 }
             }
             return;
@@ -626,7 +641,7 @@ fn shade_row(
                 .map(|r| r.floor_color)
                 .unwrap_or([150, 140, 130]);
             // Tiles every 0.5 m give the floor some texture.
-            let tile = ((p.x * 2.0).floor() as i64 + (p.y * 2.0).floor() as i64) & 1;
+            let tile = (floor_i64(p.x * 2.0) + floor_i64(p.y * 2.0)) & 1;
             let shade = if tile == 0 { 0.92 } else { 1.0 };
             RayHit {
                 depth: s,
@@ -666,19 +681,31 @@ fn vertical_hit(scene: &Scene, hc: f64, b: f64) -> RayHit {
 }
 
 fn write_pixel(frame: &mut Frame, idx: usize, hit: &RayHit, depth: f64, max_d: f64) {
+    if let (Some(px), Some(d), Some(id)) = (
+        frame.rgb.get_mut(idx * 3..idx * 3 + 3),
+        frame.depth.get_mut(idx),
+        frame.ids.get_mut(idx),
+    ) {
+        store_pixel(px, d, id, hit, depth, max_d);
+    }
+}
+
+#[inline(always)]
+fn store_pixel(px: &mut [u8], d: &mut f32, id: &mut u32, hit: &RayHit, depth: f64, max_d: f64) {
     let in_range = depth.is_finite() && depth <= max_d;
-    if let Some(d) = frame.depth.get_mut(idx) {
-        *d = if in_range { depth as f32 } else { 0.0 };
+    *d = if in_range { depth as f32 } else { 0.0 };
+    *id = if in_range { hit.object_id } else { NO_HIT_ID };
+    let q = (hit.shade.clamp(0.0, 1.0) * 256.0) as u32;
+    for (c, &base) in px.iter_mut().zip(hit.color.iter()) {
+        *c = ((base as u32 * q) >> 8).min(255) as u8;
     }
-    if let Some(id) = frame.ids.get_mut(idx) {
-        *id = if in_range { hit.object_id } else { NO_HIT_ID };
-    }
-    if let Some(px) = frame.rgb.get_mut(idx * 3..idx * 3 + 3) {
-        let q = (hit.shade.clamp(0.0, 1.0) * 256.0) as u32;
-        for (c, &base) in px.iter_mut().zip(hit.color.iter()) {
-            *c = ((base as u32 * q) >> 8).min(255) as u8;
-        }
-    }
+}
+
+/// ⌊x⌋ without the libm call `f64::floor` becomes on baseline x86-64 (no SSE4.1).
+#[inline(always)]
+fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    if (t as f64) > x { t - 1 } else { t }
 }
 
 /// Renders every view of `rig` for a robot at `pose`.
@@ -688,6 +715,26 @@ pub fn render_rig(scene: &Scene, pose: Pose, rig: &Rig) -> Vec<(String, Frame)> 
         .iter()
         .map(|cam| (cam.name.clone(), renderer.render(scene, pose, cam)))
         .collect()
+}
+
+/// A renderer and one frame per view, kept across the steps of an episode so rendering
+/// allocates nothing.
+#[derive(Debug, Default)]
+pub struct RigRenderer {
+    renderer: Renderer,
+    frames: Vec<Frame>,
+}
+
+impl RigRenderer {
+    /// Renders every view of `rig` at `pose`; the frames are in the rig's order.
+    pub fn render(&mut self, scene: &Scene, pose: Pose, rig: &Rig) -> &[Frame] {
+        self.frames
+            .resize_with(rig.views.len(), || Frame::new(0, 0));
+        for (cam, frame) in rig.views.iter().zip(self.frames.iter_mut()) {
+            self.renderer.render_into(scene, pose, cam, frame);
+        }
+        &self.frames
+    }
 }
 
 #[cfg(test)]

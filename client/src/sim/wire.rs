@@ -33,7 +33,8 @@ pub fn camera_to_proto(c: &CameraSpec) -> v1::CameraView {
         yaw_offset_rad: Some(c.yaw_offset_rad),
         pitch_rad: Some(c.pitch_rad),
         depth_semantics: v1::DepthSemantics::ZDepth as i32,
-        max_depth_m: Some(c.max_depth_m),
+        // The simulated camera sees to 10 m; the service's default range (5 m, the
+        // method's) is kept, so farther returns count as "beyond range" as on a robot.
         ..v1::CameraView::default()
     }
 }
@@ -44,10 +45,12 @@ pub fn rig_to_proto(rig: &Rig) -> v1::CameraRig {
         can_rotate_in_place: Some(true),
         // Unset: the service looks around when the rig lacks directions.
         look_around: None,
+        directions: vec![],
+        look_around_return: None,
     }
 }
 
-/// A rendered view as raw rgb8 and little-endian float32 depth (metres, 0 = no return).
+/// A rendered view as raw rgb8 and little-endian uint16 millimetres depth (0 = no return).
 pub fn frame_to_view(name: &str, frame: &Frame) -> v1::ViewImages {
     v1::ViewImages {
         name: name.to_string(),
@@ -58,10 +61,10 @@ pub fn frame_to_view(name: &str, frame: &Frame) -> v1::ViewImages {
             data: frame.rgb.clone(),
         }),
         depth: Some(v1::Image {
-            encoding: v1::ImageEncoding::DepthF32 as i32,
+            encoding: v1::ImageEncoding::DepthU16 as i32,
             width: frame.width,
             height: frame.height,
-            data: frame.depth_le_bytes(),
+            data: frame.depth_mm_le_bytes(),
         }),
     }
 }
@@ -79,35 +82,34 @@ pub fn ground_truth(ep: &Episode) -> v1::GroundTruth {
     }
 }
 
-/// The motion a command asks for; None for HOLD (send the next observation unmoved) and
-/// for bodies that do not match the kind.
-pub fn motion_from_command(cmd: &v1::Command) -> Option<Motion> {
+/// The motion a command asks for; None for HOLD and STOP (nothing to move: HOLD means send
+/// the next observation unmoved, STOP ends the episode) and for bodies that do not match.
+pub fn command_motion(cmd: &v1::Command) -> Option<Motion> {
     use v1::command::Body;
-    match v1::CommandKind::try_from(cmd.kind).ok()? {
-        v1::CommandKind::Stop => Some(Motion::Discrete(DiscreteAction::Stop)),
-        v1::CommandKind::Hold | v1::CommandKind::Unspecified => None,
-        v1::CommandKind::Move => match cmd.body.as_ref()? {
-            Body::Discrete(a) => Some(Motion::Discrete(
-                match v1::DiscreteAction::try_from(*a).ok()? {
-                    v1::DiscreteAction::Stop => DiscreteAction::Stop,
-                    v1::DiscreteAction::MoveForward => DiscreteAction::MoveForward,
-                    v1::DiscreteAction::TurnLeft => DiscreteAction::TurnLeft,
-                    v1::DiscreteAction::TurnRight => DiscreteAction::TurnRight,
-                },
-            )),
-            Body::Velocity(v) => Some(Motion::Velocity {
-                linear_mps: v.linear_mps,
-                angular_radps: v.angular_radps,
-                valid_for_s: v.valid_for_s,
-            }),
-            Body::Waypoints(w) => Some(Motion::Waypoints(
-                w.poses.iter().map(pose_from_proto).collect(),
-            )),
-            Body::Primitive(p) => Some(Motion::Primitive {
-                rotate_rad: p.rotate_rad,
-                advance_m: p.advance_m,
-            }),
-        },
+    if v1::CommandKind::try_from(cmd.kind).ok()? != v1::CommandKind::Move {
+        return None;
+    }
+    match cmd.body.as_ref()? {
+        Body::Discrete(a) => Some(Motion::Discrete(
+            match v1::DiscreteAction::try_from(*a).ok()? {
+                v1::DiscreteAction::Stop => DiscreteAction::Stop,
+                v1::DiscreteAction::MoveForward => DiscreteAction::MoveForward,
+                v1::DiscreteAction::TurnLeft => DiscreteAction::TurnLeft,
+                v1::DiscreteAction::TurnRight => DiscreteAction::TurnRight,
+            },
+        )),
+        Body::Velocity(v) => Some(Motion::Velocity {
+            linear_mps: v.linear_mps,
+            angular_radps: v.angular_radps,
+            valid_for_s: v.valid_for_s,
+        }),
+        Body::Waypoints(w) => Some(Motion::Waypoints(
+            w.poses.iter().map(pose_from_proto).collect(),
+        )),
+        Body::Primitive(p) => Some(Motion::Primitive {
+            rotate_rad: p.rotate_rad,
+            advance_m: p.advance_m,
+        }),
     }
 }
 
@@ -126,7 +128,7 @@ mod tests {
             reason: String::new(),
         };
         assert_eq!(
-            motion_from_command(&fwd),
+            command_motion(&fwd),
             Some(Motion::Discrete(DiscreteAction::MoveForward))
         );
         let hold = v1::Command {
@@ -134,7 +136,7 @@ mod tests {
             body: None,
             reason: String::new(),
         };
-        assert_eq!(motion_from_command(&hold), None);
+        assert_eq!(command_motion(&hold), None);
         let prim = v1::Command {
             kind: v1::CommandKind::Move as i32,
             body: Some(v1::command::Body::Primitive(v1::PrimitiveCommand {
@@ -144,18 +146,28 @@ mod tests {
             reason: String::new(),
         };
         assert_eq!(
-            motion_from_command(&prim),
+            command_motion(&prim),
             Some(Motion::Primitive {
                 rotate_rad: 0.5,
                 advance_m: 1.0
             })
         );
-        let frame = Frame::new(4, 3);
+        let mut frame = Frame::new(4, 3);
+        frame.depth[1] = 2.3456;
         let v = frame_to_view("front", &frame);
-        assert_eq!(v.depth.unwrap().data.len(), 4 * 3 * 4);
+        let depth = v.depth.unwrap().data;
+        assert_eq!(depth.len(), 4 * 3 * 2);
+        assert_eq!(u16::from_le_bytes([depth[2], depth[3]]), 2346);
         assert_eq!(v.rgb.unwrap().data.len(), 4 * 3 * 3);
+        let stop = v1::Command {
+            kind: v1::CommandKind::Stop as i32,
+            body: None,
+            reason: String::new(),
+        };
+        assert_eq!(command_motion(&stop), None);
         let rig = rig_to_proto(&Rig::four_views());
         assert_eq!(rig.views.len(), 4);
+        assert_eq!(rig.views[0].max_depth_m, None);
         assert!((rig.views[1].hfov_deg.unwrap() - 90.0).abs() < 1e-9);
     }
 }
