@@ -170,12 +170,11 @@ impl Frame {
     /// Little-endian uint16 millimetres of the depth (the server's DEPTH_U16 encoding, as
     /// RGB-D cameras send it; 0 = no return). Half the bytes of float32, 1 mm resolution.
     pub fn depth_mm_le_bytes(&self) -> Vec<u8> {
-        let mut out = Vec::with_capacity(self.depth.len() * 2);
-        for d in &self.depth {
-            let mm = (f64::from(*d) * 1000.0)
-                .round()
-                .clamp(0.0, f64::from(u16::MAX)) as u16;
-            out.extend_from_slice(&mm.to_le_bytes());
+        let mut out = vec![0u8; self.depth.len() * 2];
+        for (b, d) in out.chunks_exact_mut(2).zip(&self.depth) {
+            // Depths are ≥ 0; `as` saturates, and + 0.5 rounds without the libm call.
+            let mm = (d * 1000.0 + 0.5) as u16;
+            b.copy_from_slice(&mm.to_le_bytes());
         }
         out
     }
@@ -339,11 +338,11 @@ pub struct Renderer {
     active: Vec<usize>,
     /// Which scene `prepared` belongs to (address, seed, prism count).
     prepared_for: Option<(usize, u64, usize)>,
-    /// Every column's hits, flattened, with each column's start and 2-D ray direction:
-    /// the columns are cast first, then the frame is filled row by row (contiguous writes).
-    flat: Vec<ColumnHit>,
-    starts: Vec<usize>,
-    dirs: Vec<(Point2, f64)>,
+    /// Per-row constants of the frame, and the current column's depth buffer: the nearest
+    /// start found so far per row and the index (in `hits`) of the surface that gave it.
+    rows: Vec<Row>,
+    column_best: Vec<f64>,
+    column_hit: Vec<u32>,
 }
 
 impl Renderer {
@@ -374,36 +373,62 @@ impl Renderer {
         let (sp, cp) = camera.pitch_rad.sin_cos();
         let max_d = camera.max_depth_m;
         if camera.pitch_rad == 0.0 {
-            self.flat.clear();
-            self.starts.clear();
-            self.dirs.clear();
+            // Column by column: each surface the column's ray crosses is tested only on the
+            // rows it can cover, against a per-row depth buffer. The tests are exactly those
+            // of `shade_row`, in the same order, so a pixel gets the same surface either way
+            // (`cast_pixel` checks it). Column-major writes stay in cache: one column touches
+            // 3·h cache lines, shared with the next ~16 columns.
+            self.rows.clear();
+            self.rows
+                .extend((0..h).map(|v| Row::new(scene, hc, (v as f64 - cy) / fy)));
+            let wall_h = scene.wall_height();
             for u in 0..w {
                 let a = (u as f64 - cx) / fx;
                 let d = Point2::new(f.x + a * r.x, f.y + a * r.y);
+                let inv_len = 1.0 / d.x.hypot(d.y).max(1e-12);
                 self.cast_column(scene, o, d);
-                self.starts.push(self.flat.len());
-                self.flat.extend_from_slice(&self.hits);
-                self.dirs.push((d, 1.0 / d.x.hypot(d.y).max(1e-12)));
-            }
-            self.starts.push(self.flat.len());
-            // Row by row over zipped slices: contiguous writes and no per-pixel bounds tests.
-            let rows = frame
-                .rgb
-                .chunks_exact_mut(3 * w)
-                .zip(frame.depth.chunks_exact_mut(w))
-                .zip(frame.ids.chunks_exact_mut(w));
-            for (v, ((rgb_row, depth_row), id_row)) in rows.enumerate().take(h) {
-                let row = Row::new(scene, hc, (v as f64 - cy) / fy);
-                let pixels = rgb_row
-                    .chunks_exact_mut(3)
-                    .zip(depth_row.iter_mut())
-                    .zip(id_row.iter_mut())
-                    .zip(self.starts.windows(2))
-                    .zip(self.dirs.iter());
-                for ((((px, depth), id), span), &(d, inv_len)) in pixels {
-                    let hits = self.flat.get(span[0]..span[1]).unwrap_or(&[]);
-                    let hit = shade_row(scene, hits, o, d, inv_len, &row);
-                    store_pixel(px, depth, id, &hit, hit.depth, max_d);
+                self.column_best.clear();
+                self.column_best
+                    .extend(self.rows.iter().map(|row| row.vertical.0));
+                self.column_hit.clear();
+                self.column_hit.resize(h, u32::MAX);
+                for (k, hit) in self.hits.iter().enumerate() {
+                    let (v0, v1) = hit_rows(hit, hc, cy, fy, h);
+                    let rows = self.rows.get(v0..v1).unwrap_or(&[]);
+                    let best = self.column_best.get_mut(v0..v1).unwrap_or(&mut []);
+                    let idx = self.column_hit.get_mut(v0..v1).unwrap_or(&mut []);
+                    for ((row, best), idx) in rows.iter().zip(best).zip(idx) {
+                        if let Some(start) = hit_start(hit, row)
+                            && start < *best
+                        {
+                            *best = start;
+                            *idx = k as u32;
+                        }
+                    }
+                    // A full-height surface in front hides everything behind it.
+                    if hit.s_in >= 0.0 && hit.z0 <= 0.0 && hit.z1 >= wall_h {
+                        break;
+                    }
+                }
+                for v in 0..h {
+                    let (Some(row), Some(&best), Some(&k)) = (
+                        self.rows.get(v),
+                        self.column_best.get(v),
+                        self.column_hit.get(v),
+                    ) else {
+                        continue;
+                    };
+                    let face = self.hits.get(k as usize).map(|hit| {
+                        let side = best <= hit.s_in + 1e-9 && hit.s_in >= 0.0;
+                        (hit.prism, side.then_some(hit.normal))
+                    });
+                    let chosen = if face.is_some() {
+                        (best, 0)
+                    } else {
+                        row.vertical
+                    };
+                    let hit = surface(scene, chosen, face, o, d, inv_len, row);
+                    write_pixel(frame, v * w + u, &hit, hit.depth, max_d);
                 }
             }
             return;
@@ -545,6 +570,7 @@ impl Renderer {
 /// The first surface seen by the row with slope `b` (z(s) = hc − s·b).
 /// Per-row constants of the untilted ray family `z(s) = hc − s·b`: the divisions are done
 /// once per row, not per pixel.
+#[derive(Debug, Clone, Copy)]
 struct Row {
     hc: f64,
     b: f64,
@@ -580,33 +606,72 @@ fn shade_row(
     inv_len: f64,
     row: &Row,
 ) -> RayHit {
-    let (hc, b) = (row.hc, row.b);
     let mut best = row.vertical;
     let mut best_face: Option<(usize, Option<Point2>)> = None;
     for hit in hits {
         if hit.s_in >= best.0 {
             break;
         }
-        // Interval of s where the ray's height lies within [z0, z1].
-        let (lo, hi) = if b.abs() < 1e-12 {
-            if hc >= hit.z0 && hc <= hit.z1 {
-                (f64::NEG_INFINITY, f64::INFINITY)
-            } else {
-                continue;
-            }
-        } else {
-            let sa = (hc - hit.z1) * row.inv_b;
-            let sb = (hc - hit.z0) * row.inv_b;
-            (sa.min(sb), sa.max(sb))
-        };
-        let start = hit.s_in.max(lo).max(0.0);
-        let end = hit.s_out.min(hi);
-        if start <= end && start < best.0 {
+        if let Some(start) = hit_start(hit, row)
+            && start < best.0
+        {
             let side = start <= hit.s_in + 1e-9 && hit.s_in >= 0.0;
             best = (start, 0);
             best_face = Some((hit.prism, side.then_some(hit.normal)));
         }
     }
+    surface(scene, best, best_face, o, d, inv_len, row)
+}
+
+/// Where the row's ray enters the prism crossed by `hit` (None if it passes above or
+/// below): the ray's height `hc − s·b` must lie within [z0, z1] inside [s_in, s_out].
+#[inline(always)]
+fn hit_start(hit: &ColumnHit, row: &Row) -> Option<f64> {
+    let (hc, b) = (row.hc, row.b);
+    let (lo, hi) = if b.abs() < 1e-12 {
+        if hc >= hit.z0 && hc <= hit.z1 {
+            (f64::NEG_INFINITY, f64::INFINITY)
+        } else {
+            return None;
+        }
+    } else {
+        let sa = (hc - hit.z1) * row.inv_b;
+        let sb = (hc - hit.z0) * row.inv_b;
+        (sa.min(sb), sa.max(sb))
+    };
+    let start = hit.s_in.max(lo).max(0.0);
+    let end = hit.s_out.min(hi);
+    (start <= end).then_some(start)
+}
+
+/// The rows (v0..v1) whose rays can meet the prism crossed by `hit`, with a margin of
+/// rows on both sides; every row when the camera is inside the prism's footprint.
+fn hit_rows(hit: &ColumnHit, hc: f64, cy: f64, fy: f64, h: usize) -> (usize, usize) {
+    if hit.s_in <= 1e-6 || !hit.s_out.is_finite() {
+        return (0, h);
+    }
+    // b = (hc − z)/s over z ∈ [z0, z1], s ∈ [s_in, s_out]: extremes at the corners.
+    let (near, far) = (1.0 / hit.s_in, 1.0 / hit.s_out);
+    let b_min = ((hc - hit.z1) * near).min((hc - hit.z1) * far);
+    let b_max = ((hc - hit.z0) * near).max((hc - hit.z0) * far);
+    let v0 = (cy + b_min * fy).floor() - 2.0;
+    let v1 = (cy + b_max * fy).ceil() + 3.0;
+    let clamp = |v: f64| (v.max(0.0) as usize).min(h);
+    (clamp(v0), clamp(v1))
+}
+
+/// Colour, id and shading of the surface chosen for a pixel: `best` is (distance, id of the
+/// floor/ceiling when no prism won), `face` the winning prism and its visible side's normal.
+#[inline(always)]
+fn surface(
+    scene: &Scene,
+    best: (f64, u32),
+    best_face: Option<(usize, Option<Point2>)>,
+    o: Point2,
+    d: Point2,
+    inv_len: f64,
+    row: &Row,
+) -> RayHit {
     let s = best.0;
     match best_face {
         Some((pi, normal)) => {
@@ -952,6 +1017,39 @@ mod tests {
             );
             if hit.depth <= cam.max_depth_m {
                 assert!((frame.depth_at(u, v).unwrap() as f64 - hit.depth).abs() < 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn every_pixel_of_a_frame_is_its_single_ray_cast() {
+        for seed in [3u64, 8, 21] {
+            let scene = Scene::generate(seed, &SceneConfig::default());
+            let g = &scene.grid;
+            for (n, k) in (0..g.navigable.len())
+                .filter(|&k| g.navigable[k])
+                .step_by(997)
+                .take(3)
+                .enumerate()
+            {
+                let p = g.center(k % g.width, k / g.width);
+                let pose = Pose::new(p.x, p.y, 0.4 + 2.1 * n as f64);
+                let mut cam = CameraSpec::new("front", 0.3 * n as f64);
+                cam.width = 96;
+                cam.height = 72;
+                let frame = Renderer::new().render(&scene, pose, &cam);
+                let mut single = Renderer::new();
+                for v in 0..cam.height {
+                    for u in 0..cam.width {
+                        let hit = single.cast_pixel(&scene, pose, &cam, u as f64, v as f64);
+                        let mut want = Frame::new(1, 1);
+                        write_pixel(&mut want, 0, &hit, hit.depth, cam.max_depth_m);
+                        let i = (v * cam.width + u) as usize;
+                        assert_eq!(frame.ids[i], want.ids[0], "seed {seed} pixel ({u}, {v})");
+                        assert_eq!(frame.depth[i].to_bits(), want.depth[0].to_bits());
+                        assert_eq!(frame.rgb[i * 3..i * 3 + 3], want.rgb[..]);
+                    }
+                }
             }
         }
     }
