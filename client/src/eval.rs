@@ -127,6 +127,9 @@ pub struct EpisodeResult {
     /// Client-side time of each observation round trip, milliseconds.
     #[serde(skip)]
     pub observe_ms: Vec<f64>,
+    /// The server's time of each observation, milliseconds.
+    #[serde(skip)]
+    pub server_ms: Vec<f64>,
     pub error: Option<String>,
 }
 
@@ -202,9 +205,13 @@ pub struct RunTotals {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Latency {
     pub observations: usize,
+    /// Round trip seen by the client (rendering excluded).
     pub p50_ms: f64,
     pub p99_ms: f64,
     pub max_ms: f64,
+    /// The server's own time per observation (`ObserveResponse.server_ms`).
+    pub server_p50_ms: f64,
+    pub server_p99_ms: f64,
 }
 
 /// The top-level `aggregate`: means over repeats (std in `std`), rates as fractions.
@@ -385,6 +392,7 @@ pub async fn run_episode(
         cost_usd: 0.0,
         collisions: 0,
         observe_ms: Vec::new(),
+        server_ms: Vec::new(),
         error: None,
     };
     if let Err(e) = drive_episode(
@@ -482,6 +490,7 @@ async fn drive_episode(
         let t0 = Instant::now();
         let resp = drive.step(req).await?;
         result.observe_ms.push(t0.elapsed().as_secs_f64() * 1000.0);
+        result.server_ms.push(resp.server_ms);
         result.observations += 1;
         result.steps = resp.step;
         if let Some(d) = &resp.decision
@@ -614,6 +623,11 @@ pub fn summarize(
         .flat_map(|r| r.observe_ms.iter().copied())
         .collect();
     lat.sort_by(f64::total_cmp);
+    let mut server_lat: Vec<f64> = results
+        .iter()
+        .flat_map(|r| r.server_ms.iter().copied())
+        .collect();
+    server_lat.sort_by(f64::total_cmp);
     let totals = RunTotals {
         calls: results.iter().map(|r| r.calls).sum(),
         cache_hits: results.iter().map(|r| r.cache_hits).sum(),
@@ -661,6 +675,8 @@ pub fn summarize(
         p50_ms: percentile(&lat, 0.5),
         p99_ms: percentile(&lat, 0.99),
         max_ms: lat.last().copied().unwrap_or(0.0),
+        server_p50_ms: percentile(&server_lat, 0.5),
+        server_p99_ms: percentile(&server_lat, 0.99),
     };
     aggregate.wall_time_s = wall.as_secs_f64();
     aggregate.oracle_usage = oracle_usage;
@@ -706,8 +722,12 @@ pub fn markdown_table(report: &EvalReport) -> String {
         out.push_str(&format!("| {name} | {m:.p$} ± {d:.p$} |\n"));
     }
     out.push_str(&format!(
-        "| observe latency p50 / p99 (ms) | {:.2} / {:.2} ({} observations) |\n",
+        "| observe round trip p50 / p99 (ms) | {:.2} / {:.2} ({} observations) |\n",
         a.latency.p50_ms, a.latency.p99_ms, a.latency.observations
+    ));
+    out.push_str(&format!(
+        "| server time per observation p50 / p99 (ms) | {:.2} / {:.2} |\n",
+        a.latency.server_p50_ms, a.latency.server_p99_ms
     ));
     out.push_str(&format!("| wall time (s) | {:.1} |\n", a.wall_time_s));
     if s.invalid > 0 || s.errors > 0 {

@@ -709,6 +709,7 @@ impl Core {
             status: record.status,
             step: record.steps,
             sequence: obs.sequence,
+            server_ms: started.elapsed().as_secs_f64() * 1000.0,
         };
         let observation_row = ObservationRecord {
             index: record.observations - 1,
