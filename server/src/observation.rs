@@ -77,7 +77,8 @@ fn finite(field: &str, v: f64) -> Result<f64, ServiceError> {
 }
 
 /// Validates a request against the episode's rig and decodes its images.
-pub fn decode(req: &pb::ObserveRequest, cfg: &EpisodeConfig) -> Result<Observation, ServiceError> {
+/// Takes the request by value: the image bytes move into the observation, uncopied.
+pub fn decode(req: pb::ObserveRequest, cfg: &EpisodeConfig) -> Result<Observation, ServiceError> {
     let pose = req
         .pose
         .as_ref()
@@ -101,7 +102,7 @@ pub fn decode(req: &pb::ObserveRequest, cfg: &EpisodeConfig) -> Result<Observati
         ));
     }
     let mut views: Vec<ViewObservation> = Vec::with_capacity(req.views.len());
-    for (i, v) in req.views.iter().enumerate() {
+    for (i, v) in req.views.into_iter().enumerate() {
         let spec = cfg.view(&v.name).ok_or_else(|| {
             ServiceError::invalid(
                 format!("views[{i}].name"),
@@ -124,11 +125,9 @@ pub fn decode(req: &pb::ObserveRequest, cfg: &EpisodeConfig) -> Result<Observati
         }
         let rgb = v
             .rgb
-            .as_ref()
             .ok_or_else(|| ServiceError::invalid(format!("views[{i}].rgb"), "is required"))?;
         let depth = v
             .depth
-            .as_ref()
             .ok_or_else(|| ServiceError::invalid(format!("views[{i}].depth"), "is required"))?;
         if (rgb.width, rgb.height) != (depth.width, depth.height) {
             return Err(ServiceError::invalid(
@@ -140,9 +139,9 @@ pub fn decode(req: &pb::ObserveRequest, cfg: &EpisodeConfig) -> Result<Observati
             ));
         }
         let rgb = decode_rgb(&format!("views[{i}].rgb"), rgb, spec)?;
-        let depth = decode_depth(&format!("views[{i}].depth"), depth, spec)?;
+        let depth = decode_depth(&format!("views[{i}].depth"), &depth, spec)?;
         views.push(ViewObservation {
-            name: v.name.clone(),
+            name: v.name,
             rgb,
             depth,
         });
@@ -197,8 +196,8 @@ fn expect_len(field: &str, img: &pb::Image, bytes_per_px: usize) -> Result<(), S
     Ok(())
 }
 
-fn decode_rgb(field: &str, img: &pb::Image, spec: &ViewSpec) -> Result<RgbImage, ServiceError> {
-    check_declared(field, img, spec)?;
+fn decode_rgb(field: &str, img: pb::Image, spec: &ViewSpec) -> Result<RgbImage, ServiceError> {
+    check_declared(field, &img, spec)?;
     let encoding = match pb::ImageEncoding::try_from(img.encoding) {
         Ok(pb::ImageEncoding::Jpeg) => RgbEncoding::Jpeg,
         Ok(pb::ImageEncoding::Png) => RgbEncoding::Png,
@@ -211,7 +210,7 @@ fn decode_rgb(field: &str, img: &pb::Image, spec: &ViewSpec) -> Result<RgbImage,
         }
     };
     match encoding {
-        RgbEncoding::Raw => expect_len(field, img, 3)?,
+        RgbEncoding::Raw => expect_len(field, &img, 3)?,
         RgbEncoding::Jpeg | RgbEncoding::Png => {
             let format = if encoding == RgbEncoding::Jpeg {
                 image::ImageFormat::Jpeg
@@ -222,32 +221,37 @@ fn decode_rgb(field: &str, img: &pb::Image, spec: &ViewSpec) -> Result<RgbImage,
             let decoded = image::load_from_memory_with_format(&img.data, format).map_err(|e| {
                 ServiceError::invalid(format!("{field}.data"), format!("cannot decode image: {e}"))
             })?;
-            check_decoded(field, img, decoded.width(), decoded.height())?;
+            check_decoded(field, &img, decoded.width(), decoded.height())?;
         }
     }
     Ok(RgbImage {
         width: img.width,
         height: img.height,
         encoding,
-        bytes: img.data.clone(),
+        bytes: img.data,
     })
 }
 
 fn decode_depth(field: &str, img: &pb::Image, spec: &ViewSpec) -> Result<Depth, ServiceError> {
     check_declared(field, img, spec)?;
+    // Millimetre encodings cannot hold a negative, NaN or implausible (> 65.5 m) value, so
+    // only float32 needs the per-pixel checks.
+    let mm_to_m = |mm: u16| f32::from(mm) * 0.001;
     let metres: Vec<f32> = match pb::ImageEncoding::try_from(img.encoding) {
         Ok(pb::ImageEncoding::DepthF32) => {
             expect_len(field, img, 4)?;
-            img.data
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect()
+            let mut out = Vec::with_capacity(img.data.len() / 4);
+            for (i, c) in img.data.chunks_exact(4).enumerate() {
+                let d = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+                out.push(checked_depth(field, i, d)?);
+            }
+            out
         }
         Ok(pb::ImageEncoding::DepthU16) => {
             expect_len(field, img, 2)?;
             img.data
                 .chunks_exact(2)
-                .map(|c| f32::from(u16::from_le_bytes([c[0], c[1]])) / 1000.0)
+                .map(|c| mm_to_m(u16::from_le_bytes([c[0], c[1]])))
                 .collect()
         }
         Ok(pb::ImageEncoding::Png) => {
@@ -257,11 +261,9 @@ fn decode_depth(field: &str, img: &pb::Image, spec: &ViewSpec) -> Result<Depth, 
             })?;
             check_decoded(field, img, decoded.width(), decoded.height())?;
             match decoded {
-                image::DynamicImage::ImageLuma16(buf) => buf
-                    .into_raw()
-                    .into_iter()
-                    .map(|mm| f32::from(mm) / 1000.0)
-                    .collect(),
+                image::DynamicImage::ImageLuma16(buf) => {
+                    buf.into_raw().into_iter().map(mm_to_m).collect()
+                }
                 other => {
                     return Err(ServiceError::invalid(
                         format!("{field}.data"),
@@ -280,33 +282,37 @@ fn decode_depth(field: &str, img: &pb::Image, spec: &ViewSpec) -> Result<Depth, 
             ));
         }
     };
-    let mut cleaned = metres;
-    for (i, d) in cleaned.iter_mut().enumerate() {
-        if d.is_nan() || *d < 0.0 {
-            return Err(ServiceError::invalid(
-                format!("{field}.data"),
-                format!("depth value {d} at pixel {i} is out of range (negative or NaN)"),
-            ));
-        }
-        if d.is_finite() && *d > MAX_PLAUSIBLE_DEPTH_M {
-            return Err(ServiceError::invalid(
-                format!("{field}.data"),
-                format!(
-                    "depth value {d} m at pixel {i} is out of range (> {MAX_PLAUSIBLE_DEPTH_M} m; \
-                     millimetres must use DEPTH_U16)"
-                ),
-            ));
-        }
-        // +inf is a common "no return"; store it as 0 like the other invalid values.
-        if d.is_infinite() {
-            *d = 0.0;
-        }
-    }
     Ok(Depth {
         width: img.width,
         height: img.height,
-        metres: cleaned,
+        metres,
     })
+}
+
+/// A float32 depth value as stored: metres, 0 for no return (+inf is a common "no
+/// return" and is stored as 0 like the other invalid values); negative, NaN and
+/// implausibly large values are refused with the pixel named.
+#[inline(always)]
+fn checked_depth(field: &str, i: usize, d: f32) -> Result<f32, ServiceError> {
+    if (0.0..=MAX_PLAUSIBLE_DEPTH_M).contains(&d) {
+        return Ok(d);
+    }
+    if d == f32::INFINITY {
+        return Ok(0.0);
+    }
+    if d.is_nan() || d < 0.0 {
+        return Err(ServiceError::invalid(
+            format!("{field}.data"),
+            format!("depth value {d} at pixel {i} is out of range (negative or NaN)"),
+        ));
+    }
+    Err(ServiceError::invalid(
+        format!("{field}.data"),
+        format!(
+            "depth value {d} m at pixel {i} is out of range (> {MAX_PLAUSIBLE_DEPTH_M} m; \
+             millimetres must use DEPTH_U16)"
+        ),
+    ))
 }
 
 #[cfg(test)]
@@ -372,7 +378,7 @@ mod tests {
     #[test]
     fn good_raw_observation_decodes() {
         let obs = decode(
-            &request(raw_view(&[
+            request(raw_view(&[
                 1.0,
                 2.0,
                 0.0,
@@ -392,8 +398,7 @@ mod tests {
     #[test]
     fn bad_observations_name_the_field() {
         let c = cfg();
-        let field =
-            |r: pb::ObserveRequest| decode(&r, &c).unwrap_err().field().unwrap().to_string();
+        let field = |r: pb::ObserveRequest| decode(r, &c).unwrap_err().field().unwrap().to_string();
         let mut r = request(raw_view(&[1.0; 8]));
         r.pose = Some(pb::Pose {
             x: f64::NAN,

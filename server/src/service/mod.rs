@@ -321,7 +321,7 @@ impl Core {
             )));
         }
         // Validate everything before touching the episode.
-        let obs = observation::decode(&req, &ep.config)?;
+        let obs = observation::decode(req, &ep.config)?;
 
         // Phase 1, under the lock: pose bookkeeping, map update, rules, command.
         let mut record = ep.record.clone();
