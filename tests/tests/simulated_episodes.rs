@@ -60,26 +60,54 @@ fn config() -> EvalConfig {
     }
 }
 
+/// The noise-free oracle, a server whose `oracle` profile points at it, and a client.
+struct Stack {
+    dir: std::path::PathBuf,
+    oracle: OracleServer,
+    server: RunningServer,
+    client: NavClient,
+    handle: OracleHandle,
+}
+
+impl Stack {
+    async fn start(tag: &str) -> Stack {
+        let dir = temp_dir(tag);
+        let oracle = OracleServer::bind(
+            SocketAddr::from(([127, 0, 0, 1], 0)),
+            eval::oracle_config(&OracleNoise::default()),
+        )
+        .await
+        .unwrap();
+        let server = RunningServer::start(settings(&dir, &oracle.base_url()))
+            .await
+            .unwrap();
+        let client = NavClient::connect(&format!("http://{}", server.grpc_addr), Some("dev-key"))
+            .await
+            .unwrap();
+        let handle = oracle.handle();
+        Stack {
+            dir,
+            oracle,
+            server,
+            client,
+            handle,
+        }
+    }
+}
+
 async fn run(client: &NavClient, oracle: &OracleHandle) -> EvalReport {
     eval::run_eval(client, Some(oracle), &config(), &|_, _, _| {}, None).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn oracle_episodes_succeed_match_usage_and_replay_from_cache() {
-    let dir = temp_dir("sim");
-    let oracle = OracleServer::bind(
-        SocketAddr::from(([127, 0, 0, 1], 0)),
-        eval::oracle_config(&OracleNoise::default()),
-    )
-    .await
-    .unwrap();
-    let server = RunningServer::start(settings(&dir, &oracle.base_url()))
-        .await
-        .unwrap();
-    let client = NavClient::connect(&format!("http://{}", server.grpc_addr), Some("dev-key"))
-        .await
-        .unwrap();
-    let handle = oracle.handle();
+    let Stack {
+        dir,
+        oracle,
+        server,
+        client,
+        handle,
+    } = Stack::start("sim").await;
 
     let first = run(&client, &handle).await;
     for e in &first.episodes {
@@ -150,20 +178,13 @@ async fn oracle_episodes_succeed_match_usage_and_replay_from_cache() {
 /// takes the frame after each quarter turn as the view of that direction.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_camera_robot_looks_around_and_reaches_the_goal() {
-    let dir = temp_dir("look-around");
-    let oracle = OracleServer::bind(
-        SocketAddr::from(([127, 0, 0, 1], 0)),
-        eval::oracle_config(&OracleNoise::default()),
-    )
-    .await
-    .unwrap();
-    let server = RunningServer::start(settings(&dir, &oracle.base_url()))
-        .await
-        .unwrap();
-    let client = NavClient::connect(&format!("http://{}", server.grpc_addr), Some("dev-key"))
-        .await
-        .unwrap();
-    let handle = oracle.handle();
+    let Stack {
+        dir,
+        oracle,
+        server,
+        client,
+        handle,
+    } = Stack::start("look-around").await;
     let cfg = EvalConfig {
         episodes: 2,
         concurrency: 2,
