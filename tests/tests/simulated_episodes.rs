@@ -93,6 +93,12 @@ impl Stack {
             handle,
         }
     }
+
+    async fn stop(self) {
+        self.server.shutdown().await;
+        self.oracle.shutdown().await;
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
 }
 
 async fn run(client: &NavClient, oracle: &OracleHandle) -> EvalReport {
@@ -101,15 +107,10 @@ async fn run(client: &NavClient, oracle: &OracleHandle) -> EvalReport {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn oracle_episodes_succeed_match_usage_and_replay_from_cache() {
-    let Stack {
-        dir,
-        oracle,
-        server,
-        client,
-        handle,
-    } = Stack::start("sim").await;
+    let stack = Stack::start("sim").await;
+    let (client, handle) = (&stack.client, &stack.handle);
 
-    let first = run(&client, &handle).await;
+    let first = run(client, handle).await;
     for e in &first.episodes {
         assert!(e.error.is_none(), "{}: {:?}", e.sim_episode, e.error);
         assert!(e.metrics.valid, "{}", e.sim_episode);
@@ -154,7 +155,7 @@ async fn oracle_episodes_succeed_match_usage_and_replay_from_cache() {
     assert!(expected_cost > 0.0);
 
     // The same evaluation again: every call is a cache hit, nothing reaches the oracle.
-    let second = run(&client, &handle).await;
+    let second = run(client, handle).await;
     assert_eq!(handle.usage(), o1, "the re-run called the oracle");
     let t2 = &second.aggregate.totals;
     assert!(t2.calls > 0);
@@ -169,29 +170,22 @@ async fn oracle_episodes_succeed_match_usage_and_replay_from_cache() {
         assert_eq!(x.decisions, y.decisions);
     }
 
-    server.shutdown().await;
-    oracle.shutdown().await;
-    let _ = std::fs::remove_dir_all(&dir);
+    stack.stop().await;
 }
 
 /// A robot with one forward camera: before each decision the service turns it in place and
 /// takes the frame after each quarter turn as the view of that direction.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_camera_robot_looks_around_and_reaches_the_goal() {
-    let Stack {
-        dir,
-        oracle,
-        server,
-        client,
-        handle,
-    } = Stack::start("look-around").await;
+    let stack = Stack::start("look-around").await;
+    let (client, handle) = (&stack.client, &stack.handle);
     let cfg = EvalConfig {
         episodes: 2,
         concurrency: 2,
         rig: RigChoice::Front,
         ..config()
     };
-    let report = eval::run_eval(&client, Some(&handle), &cfg, &|_, _, _| {}, None).await;
+    let report = eval::run_eval(client, Some(handle), &cfg, &|_, _, _| {}, None).await;
     assert_eq!(
         report.aggregate.sr,
         1.0,
@@ -251,7 +245,5 @@ async fn one_camera_robot_looks_around_and_reaches_the_goal() {
             e.steps
         );
     }
-    server.shutdown().await;
-    oracle.shutdown().await;
-    let _ = std::fs::remove_dir_all(&dir);
+    stack.stop().await;
 }
