@@ -264,18 +264,9 @@ pub fn oracle_config(noise: &OracleNoise) -> OracleConfig {
     cfg
 }
 
-/// splitmix64 over the inputs (stable across releases, unlike std's hasher).
+/// A stable seed from the inputs (the oracle's splitmix64 from a start of our own).
 fn mix(values: &[u64]) -> u64 {
-    let mut h: u64 = 0x2545_f491_4f6c_dd1d;
-    for &v in values {
-        h ^= v;
-        h = h.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = h;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        h = z ^ (z >> 31);
-    }
-    h
+    crate::oracle::mix_from(0x2545_f491_4f6c_dd1d, values)
 }
 
 fn noise_hash(n: &OracleNoise) -> u64 {

@@ -287,7 +287,12 @@ fn error_response(status: StatusCode, kind: &str, message: &str, param: Option<&
 
 /// splitmix64 over the inputs: a stable seed (std's hasher may change between releases).
 fn mix(values: &[u64]) -> u64 {
-    let mut h: u64 = 0x9e37_79b9_7f4a_7c15;
+    mix_from(0x9e37_79b9_7f4a_7c15, values)
+}
+
+/// [`mix`] from another starting state, for seeds that must not collide with the oracle's.
+pub(crate) fn mix_from(start: u64, values: &[u64]) -> u64 {
+    let mut h = start;
     for &v in values {
         h ^= v;
         h = h.wrapping_add(0x9e37_79b9_7f4a_7c15);
