@@ -17,6 +17,8 @@
 //! skipped lazily by comparing bits. A
 //! [`FmmSolver`] keeps its buffers between calls, so replanning allocates nothing.
 
+use std::hint::select_unpredictable;
+
 use thiserror::Error;
 
 /// Accuracy order of the upwind scheme.
@@ -98,8 +100,14 @@ pub enum FmmError {
 }
 
 const PAD: usize = 2;
-/// `tent` marker of a cell that is frozen or blocked (never updated again).
-const CLOSED: f32 = -1.0;
+/// `tent` marker of a frozen cell (the bits of `-1.0`).
+const FROZEN: u32 = 0xbf80_0000;
+/// `tent` marker of a blocked (or padding) cell (the bits of `-2.0`).
+const BLOCKED: u32 = 0xc000_0000;
+/// Bits of `+inf`. `tent` holds `f32` bit patterns: non-negative values order like their
+/// bits, and the markers have the sign bit set, so a cell is open (far or narrow band)
+/// when its bits are at most this and narrow band when below — one unsigned compare.
+const INF_BITS: u32 = 0x7f80_0000;
 
 /// Reusable Fast Marching solver; holds the padded working buffers.
 #[derive(Debug, Default, Clone)]
@@ -107,8 +115,10 @@ pub struct FmmSolver {
     rows: usize,
     cols: usize,
     stride: usize,
+    /// Final value of frozen cells, `+inf` everywhere else (the stencil reads only this).
     frozen: Vec<f32>,
-    tent: Vec<f32>,
+    /// Bits of the tentative value (`+inf` far), or [`FROZEN`] / [`BLOCKED`].
+    tent: Vec<u32>,
     heap: BucketQueue,
 }
 
@@ -224,8 +234,7 @@ impl FmmSolver {
         let mut source_idx = Vec::with_capacity(sources.len());
         for &(row, col) in sources {
             let i = (row + PAD) * stride + col + PAD;
-            if self.tent.get(i).copied() != Some(CLOSED) || self.frozen.get(i).copied() != Some(0.0)
-            {
+            if self.tent.get(i).copied() != Some(FROZEN) {
                 self.set(i, 0.0);
                 frozen_count += 1;
                 source_idx.push(i);
@@ -242,11 +251,19 @@ impl FmmSolver {
         {
             limit = margin;
         }
-        while let Some((key, idx)) = self.heap.pop() {
+        while let Some(idx) = self.heap.pop() {
             let i = idx as usize;
-            let Some(&t) = self.tent.get(i) else { continue };
-            if t.to_bits() != key {
-                continue; // stale entry: the cell was updated or frozen since
+            let Some(&bits) = self.tent.get(i) else { continue };
+            if bits >= INF_BITS {
+                continue; // stale entry: the cell was frozen through another entry
+            }
+            let t = f32::from_bits(bits);
+            let q = bucket_of(t);
+            if q > self.heap.current {
+                // The value moved to a later bucket since this entry was filed (or the
+                // entry was filed early because its bucket lay beyond the ring).
+                self.heap.push(q, idx);
+                continue;
             }
             if t > limit {
                 stopped_early = true;
@@ -274,12 +291,12 @@ impl FmmSolver {
         self.frozen.clear();
         self.frozen.resize(total, f32::INFINITY);
         self.tent.clear();
-        self.tent.resize(total, CLOSED);
+        self.tent.resize(total, BLOCKED);
         for (r, row) in traversable.chunks_exact(self.cols.max(1)).enumerate() {
             let start = (r + PAD) * self.stride + PAD;
             if let Some(dst) = self.tent.get_mut(start..start + self.cols) {
                 for (d, &s) in dst.iter_mut().zip(row) {
-                    *d = if s != 0 { f32::INFINITY } else { CLOSED };
+                    *d = if s != 0 { INF_BITS } else { BLOCKED };
                 }
             }
         }
@@ -289,57 +306,75 @@ impl FmmSolver {
     fn set(&mut self, i: usize, value: f32) {
         if let (Some(f), Some(t)) = (self.frozen.get_mut(i), self.tent.get_mut(i)) {
             *f = value;
-            *t = CLOSED;
+            *t = FROZEN;
         }
     }
 
-    /// After freezing `p`: update its open neighbours, and (order 2) the open
-    /// cells two steps away whose second-order stencil now includes `p`.
+    /// After freezing `p`: update its open neighbours, and (order 2) the narrow-band
+    /// cells two steps away whose second-order stencil now includes `p`. The cells to
+    /// update are gathered first without branches (which neighbour is open is random and
+    /// would mispredict), then updated in one loop; updates read only frozen values, so
+    /// their order does not matter.
     #[inline(always)]
     fn relax_around(&mut self, p: usize, second: bool) {
         let s = self.stride;
+        let tent = &self.tent;
+        let get = |k: usize| tent.get(k).copied().unwrap_or(BLOCKED);
+        let mut todo = [0usize; 4];
+        let mut k = 0usize;
         for (n, n2) in [
             (p - 1, p - 2),
             (p + 1, p + 2),
             (p - s, p - 2 * s),
             (p + s, p + 2 * s),
         ] {
-            let tn = self.tent.get(n).copied().unwrap_or(CLOSED);
-            if tn >= 0.0 {
-                self.update(n, second);
-            } else if second && self.frozen.get(n).is_some_and(|v| v.is_finite()) {
-                let t2 = self.tent.get(n2).copied().unwrap_or(CLOSED);
-                if (0.0..f32::INFINITY).contains(&t2) {
-                    self.update(n2, second);
-                }
-            }
+            let (tn, t2) = (get(n), get(n2));
+            let open = tn <= INF_BITS;
+            let jump = second & (tn == FROZEN) & (t2 < INF_BITS);
+            // k ≤ 3 here (one entry per direction), so the mask never changes it.
+            todo[k & 3] = select_unpredictable(open, n, n2);
+            k += usize::from(open | jump);
+        }
+        for j in 0..k {
+            self.update(todo[j & 3], second);
         }
     }
 
     /// Recomputes the tentative value of open cell `i` from its frozen neighbours and
-    /// queues it if it changed (up or down, as scikit-fmm does). Written with selects
-    /// rather than branches: the stencil tests are data-dependent and mispredict.
+    /// files it in the queue if it moved to another bucket (up or down, as scikit-fmm
+    /// does). Written with selects rather than branches: the stencil tests are
+    /// data-dependent and mispredict.
     #[inline(always)]
     fn update(&mut self, i: usize, second: bool) {
-        let (tx, kx) = axis(&self.frozen, i, 1, second);
-        let (ty, ky) = axis(&self.frozen, i, self.stride, second);
-        let a = kx + ky;
-        if a <= 0.0 {
-            return; // no frozen neighbour (cannot happen for the callers)
+        let s = self.stride;
+        let f = &self.frozen;
+        // Open cells lie two or more cells inside the padding, so this never fails.
+        if i < 2 * s || i + 2 * s >= f.len() {
+            return;
         }
-        // Shift by the smaller value so the quadratic works on small numbers.
-        let m = tx.min(ty);
-        let ux = if kx > 0.0 { tx - m } else { 0.0 };
-        let uy = if ky > 0.0 { ty - m } else { 0.0 };
+        let x = axis(f[i - 1], f[i + 1], f[i - 2], f[i + 2], second);
+        let y = axis(f[i - s], f[i + s], f[i - 2 * s], f[i + 2 * s], second);
+        let (kx, ky) = (x.weight, y.weight);
+        // An axis without a frozen neighbour takes the other's value (its weight is 0,
+        // so it adds nothing); then shift by the smaller value so the quadratic works on
+        // small numbers.
+        let tx = f32::from_bits(select_unpredictable(x.frozen, x.value, y.value));
+        let ty = f32::from_bits(select_unpredictable(y.frozen, y.value, x.value));
+        let m = select_unpredictable(tx < ty, tx, ty);
+        let (ux, uy) = (tx - m, ty - m);
+        let a = kx + ky;
         let hb = kx * ux + ky * uy;
         let c = kx * ux * ux + ky * uy * uy - 1.0;
         let disc = hb * hb - a * c;
+        let old = self.tent.get(i).copied().unwrap_or(BLOCKED);
         let d = if disc > 0.0 {
             m + (hb + disc.sqrt()) / a
         } else {
             // No real root (rare): scikit-fmm leaves the cell as it is; a cell without
             // a value yet takes the best single axis so nothing reachable stays unreached.
-            if self.tent.get(i).is_some_and(|&t| t < f32::INFINITY) {
+            // (Without any frozen neighbour, which the callers rule out, a = 0 lands
+            // here too and the cell stays far.)
+            if old < INF_BITS {
                 return;
             }
             let one = |t: f32, k: f32| {
@@ -351,39 +386,57 @@ impl FmmSolver {
             };
             one(tx, kx).min(one(ty, ky))
         };
-        if let Some(t) = self.tent.get_mut(i)
-            && t.to_bits() != d.to_bits()
-        {
-            *t = d;
-            self.heap.push(d.to_bits(), i as u32);
+        if let Some(t) = self.tent.get_mut(i) {
+            *t = d.to_bits();
+            let q = bucket_of(d);
+            // `bucket_of(+inf)` is no bucket of a finite value, so a first value is
+            // always filed.
+            if q != bucket_of(f32::from_bits(old)) {
+                self.heap.push(q, i as u32);
+            }
         }
     }
 }
 
-/// One axis of the upwind stencil at cell `i`: (value, weight), weight 0 if neither
-/// neighbour along the axis is frozen. Follows scikit-fmm's selection: the left side
+/// One axis of the upwind stencil.
+struct Axis {
+    /// Bits of the axis value (meaningless without a frozen neighbour).
+    value: u32,
+    /// Weight in the quadratic: 1 (first order), 9/4 (second order), 0 (no frozen
+    /// neighbour).
+    weight: f32,
+    /// Whether a near neighbour along the axis is frozen.
+    frozen: bool,
+}
+
+/// One axis of the upwind stencil from its near neighbours `l1`, `r1` and far ones `l2`,
+/// `r2` (frozen values, `+inf` otherwise). Follows scikit-fmm's selection: the left side
 /// first, the right side only if strictly smaller; second order (value (4·T₁ − T₂)/3,
 /// weight 9/4) when the cell beyond is frozen and not larger — where a partner found on
 /// the left is kept even if the right side wins without one, to match its output.
 #[inline(always)]
-fn axis(f: &[f32], i: usize, step: usize, second: bool) -> (f32, f32) {
-    const INF: f32 = f32::INFINITY;
-    let at = |k: usize| f.get(k).copied().unwrap_or(INF);
-    let (l1, r1) = (at(i - step), at(i + step));
-    let (l2, r2) = (at(i - 2 * step), at(i + 2 * step));
-    let left2 = if l2 <= l1 && l1 < INF { l2 } else { INF };
+fn axis(l1: f32, r1: f32, l2: f32, r2: f32, second: bool) -> Axis {
+    let pick = select_unpredictable::<u32>;
+    // Frozen values are non-negative, so their bit patterns order like the values and
+    // the tests below are integer compares (`+inf` is the largest).
+    let (l1, r1, l2, r2) = (l1.to_bits(), r1.to_bits(), l2.to_bits(), r2.to_bits());
+    let left2 = pick((l2 <= l1) & (l1 < INF_BITS), l2, INF_BITS);
     let take_right = r1 < l1;
-    let v1 = if take_right { r1 } else { l1 };
-    let right2 = if r2 <= r1 { r2 } else { left2 };
-    let v2 = if take_right { right2 } else { left2 };
-    let use2 = second & (v2 < INF);
-    let t = if use2 {
-        (4.0 * v1 - v2) * (1.0 / 3.0)
-    } else {
-        v1
-    };
-    let k = if use2 { 2.25 } else { 1.0 };
-    (t, if v1 < INF { k } else { 0.0 })
+    let v1 = pick(take_right, r1, l1);
+    let right2 = pick(r2 <= r1, r2, left2);
+    let v2 = pick(take_right, right2, left2);
+    let use2 = second & (v2 < INF_BITS);
+    // (4·T₁ − T₂)/3 written as T₁ + (T₁ − T₂)/3, which is exactly T₁ when T₂ = T₁.
+    let v2 = f32::from_bits(pick(use2, v2, v1));
+    let v1f = f32::from_bits(v1);
+    let value = (v1f + (v1f - v2) * (1.0 / 3.0)).to_bits();
+    let frozen = v1 < INF_BITS;
+    let weight = pick(use2, 2.25f32.to_bits(), 1.0f32.to_bits());
+    Axis {
+        value,
+        weight: f32::from_bits(pick(frozen, weight, 0)),
+        frozen,
+    }
 }
 
 /// Width of one queue bucket, in cells. Cells whose values differ by less than this may
@@ -392,69 +445,85 @@ fn axis(f: &[f32], i: usize, step: usize, second: bool) -> (f32, f32) {
 const BUCKET_WIDTH: f32 = 1.0 / 32.0;
 /// Buckets in the ring. Live keys lie within about 1.2 cells of the front (an update adds
 /// at most one cell to a frozen value), so 8 cells of ring never wrap in practice; a key
-/// beyond the ring is filed in its last bucket (accepted early rather than lost).
+/// beyond the ring is filed in its last bucket and re-filed when that bucket comes up.
 const BUCKETS: usize = 256;
 
-/// O(1) monotone bucket queue over non-negative f32 keys: a ring of buckets of width
-/// [`BUCKET_WIDTH`] starting at the current minimum's bucket.
+/// Absolute bucket number of a non-negative value: `t / BUCKET_WIDTH` rounded to the
+/// nearest integer by adding 2²³ (the float's mantissa then holds the integer), cheaper
+/// than a saturating cast. Exact up to 2²³ buckets (262 144 cells); larger values and
+/// `+inf` give numbers beyond the ring, filed in its last bucket.
+#[inline(always)]
+fn bucket_of(t: f32) -> u32 {
+    (t * (1.0 / BUCKET_WIDTH) + 8_388_608.0)
+        .to_bits()
+        .wrapping_sub(0x4b00_0000)
+}
+
+/// O(1) monotone bucket queue of cell indices: a ring of buckets of width
+/// [`BUCKET_WIDTH`] starting at the current minimum's bucket. Entries carry no key; the
+/// solver re-reads the cell's value when it pops one, so an update that keeps a cell in
+/// its bucket files nothing. A bucket is drained first in, first out: the entry popped
+/// next was filed long ago, so the processor can start on the next cell while the
+/// current one's updates are still being computed (last in, first out would make every
+/// step wait for the previous step's push).
 #[derive(Debug, Clone)]
 struct BucketQueue {
-    buckets: Vec<Vec<(u32, u32)>>,
+    buckets: Box<[Vec<u32>; BUCKETS]>,
+    /// Next entry to pop in the current bucket.
+    head: usize,
     /// Absolute bucket number of the ring's first slot (the current minimum's).
-    current: u64,
-    len: usize,
+    current: u32,
     pushed: usize,
+    popped: usize,
 }
 
 impl Default for BucketQueue {
     fn default() -> Self {
         Self {
-            buckets: (0..BUCKETS).map(|_| Vec::new()).collect(),
+            buckets: Box::new(std::array::from_fn(|_| Vec::new())),
+            head: 0,
             current: 0,
-            len: 0,
             pushed: 0,
+            popped: 0,
         }
     }
 }
 
 impl BucketQueue {
     fn clear(&mut self) {
-        if self.len > 0 {
-            for b in &mut self.buckets {
-                b.clear();
-            }
+        for b in self.buckets.iter_mut() {
+            b.clear();
         }
+        self.head = 0;
         self.current = 0;
-        self.len = 0;
         self.pushed = 0;
+        self.popped = 0;
+    }
+
+    /// Files `value` under absolute bucket `q`; buckets behind the front go to the current
+    /// one, buckets beyond the ring to its last one.
+    #[inline(always)]
+    fn push(&mut self, q: u32, value: u32) {
+        let q = q.clamp(self.current, self.current.saturating_add(BUCKETS as u32 - 1));
+        self.buckets[q as usize % BUCKETS].push(value);
+        self.pushed += 1;
     }
 
     #[inline(always)]
-    fn push(&mut self, key: u32, value: u32) {
-        let q = (f32::from_bits(key) * (1.0 / BUCKET_WIDTH)) as u64;
-        // Keys behind the front (rounding) go to the current bucket.
-        let ahead = q.saturating_sub(self.current).min(BUCKETS as u64 - 1);
-        let slot = ((self.current + ahead) % BUCKETS as u64) as usize;
-        if let Some(bucket) = self.buckets.get_mut(slot) {
-            bucket.push((key, value));
-            self.len += 1;
-            self.pushed += 1;
-        }
-    }
-
-    #[inline(always)]
-    fn pop(&mut self) -> Option<(u32, u32)> {
-        if self.len == 0 {
+    fn pop(&mut self) -> Option<u32> {
+        if self.pushed == self.popped {
             return None;
         }
         loop {
-            let slot = (self.current % BUCKETS as u64) as usize;
-            let bucket = self.buckets.get_mut(slot)?;
-            if let Some(e) = bucket.pop() {
-                self.len -= 1;
+            let bucket = &mut self.buckets[self.current as usize % BUCKETS];
+            if let Some(&e) = bucket.get(self.head) {
+                self.head += 1;
+                self.popped += 1;
                 return Some(e);
             }
-            self.current += 1;
+            bucket.clear();
+            self.head = 0;
+            self.current = self.current.wrapping_add(1);
         }
     }
 }
@@ -527,28 +596,23 @@ mod tests {
     }
 
     #[test]
-    fn bucket_queue_pops_in_order() {
+    fn bucket_queue_pops_in_bucket_order() {
         let mut h = BucketQueue::default();
         let vals = [3.5f32, 0.25, 7.0, 1.0, 1.0, 2.75, 100.0, 0.5];
         for (i, v) in vals.iter().enumerate() {
-            h.push(v.to_bits(), i as u32);
+            h.push(bucket_of(*v), i as u32);
         }
         let mut out = Vec::new();
-        while let Some((k, _)) = h.pop() {
-            out.push(f32::from_bits(k));
+        while let Some(i) = h.pop() {
+            out.push(vals.get(i as usize).copied().unwrap_or(0.75));
             // monotone pushes in between still come out in order
             if out.len() == 2 {
-                h.push(0.75f32.to_bits(), 99);
+                h.push(bucket_of(0.75), 99);
             }
         }
-        // Non-decreasing up to one bucket width.
-        for w in out.windows(2) {
-            assert!(w[1] >= w[0] - BUCKET_WIDTH, "{out:?}");
-        }
-        let mut sorted = out.clone();
-        sorted.sort_by(f32::total_cmp);
-        assert_eq!(out, sorted, "distinct keys far apart come out sorted");
-        assert_eq!(out.len(), vals.len() + 1);
+        // 100 lies beyond the ring: filed in its last bucket, so it comes out last.
+        assert_eq!(out, [0.25, 0.5, 0.75, 1.0, 1.0, 2.75, 3.5, 7.0, 100.0]);
+        assert_eq!(h.current, BUCKETS as u32 - 1, "ring ends at its last bucket");
     }
 
     #[test]
