@@ -99,15 +99,44 @@ pub enum FmmError {
     },
 }
 
-const PAD: usize = 2;
-/// `tent` marker of a frozen cell (the bits of `-1.0`).
-const FROZEN: u32 = 0xbf80_0000;
-/// `tent` marker of a blocked (or padding) cell (the bits of `-2.0`).
-const BLOCKED: u32 = 0xc000_0000;
-/// Bits of `+inf`. `tent` holds `f32` bit patterns: non-negative values order like their
-/// bits, and the markers have the sign bit set, so a cell is open (far or narrow band)
-/// when its bits are at most this and narrow band when below — one unsigned compare.
+/// Padding of blocked cells on every side: the four-neighbour update reads up to three
+/// cells away from the frozen cell, so no stencil load needs an edge test.
+const PAD: usize = 3;
+/// Bits of `+inf`.
 const INF_BITS: u32 = 0x7f80_0000;
+/// Sign bit: set on every cell that is not frozen.
+const SIGN: u32 = 0x8000_0000;
+/// An open cell without a value yet (the bits of `-inf`).
+const FAR: u32 = SIGN | INF_BITS;
+/// A blocked or padding cell (never entered).
+const BLOCKED: u32 = u32::MAX;
+
+// One `u32` per cell holds both the state and the value, so the stencil and the state
+// tests share cache lines. Read as `i32`:
+//   frozen  ≥ 0                  the bits of its final (non-negative) value;
+//   narrow  < FAR                sign bit | bits of its tentative value;
+//   far     = FAR                open, no value yet;
+//   blocked = -1.
+// Non-negative `f32` bit patterns order like the values, so every test is an integer
+// compare.
+
+/// Open: far or narrow band.
+#[inline(always)]
+fn is_open(c: u32) -> bool {
+    (c as i32) <= FAR as i32
+}
+
+/// Narrow band: open with a tentative value.
+#[inline(always)]
+fn is_narrow(c: u32) -> bool {
+    (c as i32) < FAR as i32
+}
+
+/// The stencil's view of a cell: its frozen value's bits, `+inf` if not frozen.
+#[inline(always)]
+fn frozen_bits(c: u32) -> i32 {
+    select_unpredictable((c as i32) < 0, INF_BITS as i32, c as i32)
+}
 
 /// Reusable Fast Marching solver; holds the padded working buffers.
 #[derive(Debug, Default, Clone)]
@@ -115,10 +144,8 @@ pub struct FmmSolver {
     rows: usize,
     cols: usize,
     stride: usize,
-    /// Final value of frozen cells, `+inf` everywhere else (the stencil reads only this).
-    frozen: Vec<f32>,
-    /// Bits of the tentative value (`+inf` far), or [`FROZEN`] / [`BLOCKED`].
-    tent: Vec<u32>,
+    /// Padded grid, row-major, one state-and-value word per cell (see [`is_open`]).
+    cells: Vec<u32>,
     heap: BucketQueue,
 }
 
@@ -146,7 +173,9 @@ impl FmmSolver {
             return f32::INFINITY;
         }
         let i = (row + PAD) * self.stride + col + PAD;
-        self.frozen.get(i).copied().unwrap_or(f32::INFINITY)
+        self.cells
+            .get(i)
+            .map_or(f32::INFINITY, |&c| f32::from_bits(frozen_bits(c) as u32))
     }
 
     /// Distance at signed coordinates; `+inf` outside.
@@ -164,8 +193,8 @@ impl FmmSolver {
         out.reserve(self.rows * self.cols);
         for r in 0..self.rows {
             let start = (r + PAD) * self.stride + PAD;
-            if let Some(row) = self.frozen.get(start..start + self.cols) {
-                out.extend_from_slice(row);
+            if let Some(row) = self.cells.get(start..start + self.cols) {
+                out.extend(row.iter().map(|&c| f32::from_bits(frozen_bits(c) as u32)));
             }
         }
     }
@@ -216,8 +245,7 @@ impl FmmSolver {
         self.cols = cols;
         self.stride = stride;
         self.load(traversable);
-
-        let stop_index = options
+        let stop = options
             .early_stop
             .filter(|s| s.cell.0 < rows && s.cell.1 < cols)
             .map(|s| {
@@ -226,7 +254,34 @@ impl FmmSolver {
                     s.margin.max(0.0),
                 )
             });
-        let second = options.order == FmmOrder::Second;
+        Ok(match options.order {
+            FmmOrder::First => self.march::<false>(sources, stop),
+            FmmOrder::Second => self.march::<true>(sources, stop),
+        })
+    }
+
+    /// Fills the padded buffer from the grid.
+    fn load(&mut self, traversable: &[u8]) {
+        let total = (self.rows + 2 * PAD) * self.stride;
+        self.cells.clear();
+        self.cells.resize(total, BLOCKED);
+        for (r, row) in traversable.chunks_exact(self.cols.max(1)).enumerate() {
+            let start = (r + PAD) * self.stride + PAD;
+            if let Some(dst) = self.cells.get_mut(start..start + self.cols) {
+                for (d, &s) in dst.iter_mut().zip(row) {
+                    *d = if s != 0 { FAR } else { BLOCKED };
+                }
+            }
+        }
+    }
+
+    /// The march itself; `SECOND` selects the second-order stencil.
+    fn march<const SECOND: bool>(
+        &mut self,
+        sources: &[(usize, usize)],
+        stop: Option<(usize, f32)>,
+    ) -> FmmStats {
+        let stride = self.stride;
         let mut frozen_count = 0usize;
         self.heap.clear();
 
@@ -234,29 +289,32 @@ impl FmmSolver {
         let mut source_idx = Vec::with_capacity(sources.len());
         for &(row, col) in sources {
             let i = (row + PAD) * stride + col + PAD;
-            if self.tent.get(i).copied() != Some(FROZEN) {
-                self.set(i, 0.0);
+            if let Some(c) = self.cells.get_mut(i)
+                && *c != 0
+            {
+                *c = 0;
                 frozen_count += 1;
                 source_idx.push(i);
             }
         }
         for &i in &source_idx {
-            self.relax_around(i, second);
+            self.relax_around::<SECOND>(i);
         }
 
         let mut limit = f32::INFINITY;
         let mut stopped_early = false;
-        if let Some((idx, margin)) = stop_index
-            && self.frozen.get(idx).is_some_and(|v| v.is_finite())
+        if let Some((idx, margin)) = stop
+            && self.cells.get(idx).is_some_and(|&c| (c as i32) >= 0)
         {
             limit = margin;
         }
         while let Some(idx) = self.heap.pop() {
             let i = idx as usize;
-            let Some(&bits) = self.tent.get(i) else { continue };
-            if bits >= INF_BITS {
+            let Some(&c) = self.cells.get(i) else { continue };
+            if !is_narrow(c) {
                 continue; // stale entry: the cell was frozen through another entry
             }
+            let bits = c & !SIGN;
             let t = f32::from_bits(bits);
             let q = bucket_of(t);
             if q > self.heap.current {
@@ -269,174 +327,270 @@ impl FmmSolver {
                 stopped_early = true;
                 break;
             }
-            self.set(i, t);
+            if let Some(c) = self.cells.get_mut(i) {
+                *c = bits;
+            }
             frozen_count += 1;
-            if let Some((sidx, margin)) = stop_index
+            if let Some((sidx, margin)) = stop
                 && sidx == i
             {
                 limit = t + margin;
             }
-            self.relax_around(i, second);
+            self.relax_around::<SECOND>(i);
         }
-        Ok(FmmStats {
+        FmmStats {
             frozen: frozen_count,
             stopped_early,
             pushes: self.heap.pushed,
-        })
+        }
     }
 
-    /// Fills the padded buffers from the grid.
-    fn load(&mut self, traversable: &[u8]) {
-        let total = (self.rows + 2 * PAD) * self.stride;
-        self.frozen.clear();
-        self.frozen.resize(total, f32::INFINITY);
-        self.tent.clear();
-        self.tent.resize(total, BLOCKED);
-        for (r, row) in traversable.chunks_exact(self.cols.max(1)).enumerate() {
-            let start = (r + PAD) * self.stride + PAD;
-            if let Some(dst) = self.tent.get_mut(start..start + self.cols) {
-                for (d, &s) in dst.iter_mut().zip(row) {
-                    *d = if s != 0 { INF_BITS } else { BLOCKED };
+    /// After freezing `p`: update its four neighbours, and (order 2) the narrow-band
+    /// cells two steps away whose second-order stencil now includes `p`.
+    ///
+    /// The four neighbour updates are computed together, branch-free, whether or not
+    /// the neighbour is open (a blocked or frozen neighbour's result is discarded):
+    /// which neighbours are open is random, so branching on it mispredicts, and four
+    /// lanes of the same arithmetic let the compiler use SIMD. They read only frozen
+    /// values, so computing them together gives what one after the other would.
+    #[inline(always)]
+    fn relax_around<const SECOND: bool>(&mut self, p: usize) {
+        let s = self.stride;
+        let cells = &self.cells;
+        // Rows p − 3s … p + 3s around p; `p` lies PAD = 3 cells inside the padding, so
+        // every window exists (the blocked fallback only keeps this free of panics).
+        let r0 = window::<7>(cells, p.wrapping_sub(3)); // p−3 … p+3, p at 3
+        let rn1 = window::<5>(cells, p.wrapping_sub(s + 2)); // p−s−2 … p−s+2
+        let rs1 = window::<5>(cells, (p + s).wrapping_sub(2));
+        let rn2 = window::<3>(cells, p.wrapping_sub(2 * s + 1)); // p−2s−1 … p−2s+1
+        let rs2 = window::<3>(cells, (p + 2 * s).wrapping_sub(1));
+        let n3 = window::<1>(cells, p.wrapping_sub(3 * s));
+        let s3 = window::<1>(cells, p + 3 * s);
+        // Lanes: west (p − 1), east (p + 1), north (p − s), south (p + s).
+        let x_l1 = frozen4([r0[1], r0[3], rn1[1], rs1[1]]);
+        let x_r1 = frozen4([r0[3], r0[5], rn1[3], rs1[3]]);
+        let x_l2 = frozen4([r0[0], r0[2], rn1[0], rs1[0]]);
+        let x_r2 = frozen4([r0[4], r0[6], rn1[4], rs1[4]]);
+        let y_l1 = frozen4([rn1[1], rn1[3], rn2[1], r0[3]]);
+        let y_r1 = frozen4([rs1[1], rs1[3], r0[3], rs2[1]]);
+        let y_l2 = frozen4([rn2[0], rn2[2], n3[0], rn1[2]]);
+        let y_r2 = frozen4([rs2[0], rs2[2], rs1[2], s3[0]]);
+        let x = axes::<SECOND>(x_l1, x_r1, x_l2, x_r2);
+        let y = axes::<SECOND>(y_l1, y_r1, y_l2, y_r2);
+        let (d, disc) = quadratic(x, y);
+        let olds = [r0[2], r0[4], rn1[2], rs1[2]];
+        let targets = [p - 1, p + 1, p - s, p + s];
+        let mut slow = false;
+        for k in 0..4 {
+            slow |= is_open(olds[k]) & (disc[k] <= 0.0);
+        }
+        if slow {
+            self.commit_slow(targets, olds, d, disc, x, y);
+        } else {
+            self.commit_lane(targets[0], olds[0], d[0]);
+            self.commit_lane(targets[1], olds[1], d[1]);
+            self.commit_lane(targets[2], olds[2], d[2]);
+            self.commit_lane(targets[3], olds[3], d[3]);
+        }
+        if SECOND {
+            // Second-order partners: p is the far cell of the stencil of p ± 2 (p ± 2s)
+            // when p ± 1 (p ± s) is frozen. Rare, so a plain branch.
+            let pairs = [
+                (r0[2], r0[1], p - 2),
+                (r0[4], r0[5], p + 2),
+                (rn1[2], rn2[1], p - 2 * s),
+                (rs1[2], rs2[1], p + 2 * s),
+            ];
+            for (near, far, n2) in pairs {
+                if ((near as i32) >= 0) & is_narrow(far) {
+                    self.update_one::<SECOND>(n2);
                 }
             }
         }
     }
 
+    /// Stores neighbour `n`'s new value `d` if it is open (`old` is its cell), without a
+    /// branch on that, and files it if its bucket changed.
     #[inline(always)]
-    fn set(&mut self, i: usize, value: f32) {
-        if let (Some(f), Some(t)) = (self.frozen.get_mut(i), self.tent.get_mut(i)) {
-            *f = value;
-            *t = FROZEN;
+    fn commit_lane(&mut self, n: usize, old: u32, d: f32) {
+        let open = is_open(old);
+        if let Some(c) = self.cells.get_mut(n) {
+            *c = select_unpredictable(open, d.to_bits() | SIGN, old);
+        }
+        let q = bucket_of(d);
+        // `bucket_of(+inf)` (a far cell's) is no bucket of a finite value, so a first
+        // value is always filed.
+        let moved = q != bucket_of(f32::from_bits(old & !SIGN));
+        self.heap.push_if(open & moved, q, n as u32);
+    }
+
+    /// [`Self::commit_lane`] for the rare case where an open lane's quadratic has no
+    /// real root.
+    #[cold]
+    fn commit_slow(
+        &mut self,
+        targets: [usize; 4],
+        olds: [u32; 4],
+        d: [f32; 4],
+        disc: [f32; 4],
+        x: Axes,
+        y: Axes,
+    ) {
+        for k in 0..4 {
+            let (n, old) = (targets[k], olds[k]);
+            if is_open(old) && disc[k] <= 0.0 {
+                self.no_root(n, old, x.lane(k), y.lane(k));
+            } else {
+                self.commit_lane(n, old, d[k]);
+            }
         }
     }
 
-    /// After freezing `p`: update its open neighbours, and (order 2) the narrow-band
-    /// cells two steps away whose second-order stencil now includes `p`. The cells to
-    /// update are gathered first without branches (which neighbour is open is random and
-    /// would mispredict), then updated in one loop; updates read only frozen values, so
-    /// their order does not matter.
-    #[inline(always)]
-    fn relax_around(&mut self, p: usize, second: bool) {
+    /// Recomputes one narrow-band cell `i` from its frozen neighbours (the rare
+    /// second-order partner update) and files it if it moved to another bucket.
+    fn update_one<const SECOND: bool>(&mut self, i: usize) {
         let s = self.stride;
-        let tent = &self.tent;
-        let get = |k: usize| tent.get(k).copied().unwrap_or(BLOCKED);
-        let mut todo = [0usize; 4];
-        let mut k = 0usize;
-        for (n, n2) in [
-            (p - 1, p - 2),
-            (p + 1, p + 2),
-            (p - s, p - 2 * s),
-            (p + s, p + 2 * s),
-        ] {
-            let (tn, t2) = (get(n), get(n2));
-            let open = tn <= INF_BITS;
-            let jump = second & (tn == FROZEN) & (t2 < INF_BITS);
-            // k ≤ 3 here (one entry per direction), so the mask never changes it.
-            todo[k & 3] = select_unpredictable(open, n, n2);
-            k += usize::from(open | jump);
-        }
-        for j in 0..k {
-            self.update(todo[j & 3], second);
-        }
-    }
-
-    /// Recomputes the tentative value of open cell `i` from its frozen neighbours and
-    /// files it in the queue if it moved to another bucket (up or down, as scikit-fmm
-    /// does). Written with selects rather than branches: the stencil tests are
-    /// data-dependent and mispredict.
-    #[inline(always)]
-    fn update(&mut self, i: usize, second: bool) {
-        let s = self.stride;
-        let f = &self.frozen;
-        // Open cells lie two or more cells inside the padding, so this never fails.
-        if i < 2 * s || i + 2 * s >= f.len() {
+        if i < 2 * s || i + 2 * s >= self.cells.len() {
             return;
         }
-        let x = axis(f[i - 1], f[i + 1], f[i - 2], f[i + 2], second);
-        let y = axis(f[i - s], f[i + s], f[i - 2 * s], f[i + 2 * s], second);
-        let (kx, ky) = (x.weight, y.weight);
-        // An axis without a frozen neighbour takes the other's value (its weight is 0,
-        // so it adds nothing); then shift by the smaller value so the quadratic works on
-        // small numbers.
-        let tx = f32::from_bits(select_unpredictable(x.frozen, x.value, y.value));
-        let ty = f32::from_bits(select_unpredictable(y.frozen, y.value, x.value));
+        let c = &self.cells;
+        let g = |k: usize| [frozen_bits(c[k]); 4];
+        let x = axes::<SECOND>(g(i - 1), g(i + 1), g(i - 2), g(i + 2));
+        let y = axes::<SECOND>(g(i - s), g(i + s), g(i - 2 * s), g(i + 2 * s));
+        let (d, disc) = quadratic(x, y);
+        let old = c[i];
+        if disc[0] <= 0.0 {
+            self.no_root(i, old, x.lane(0), y.lane(0));
+            return;
+        }
+        self.commit(i, old, d[0]);
+    }
+
+    /// Stores `d` as open cell `i`'s value (was `old`) and files it if its bucket changed.
+    #[inline(always)]
+    fn commit(&mut self, i: usize, old: u32, d: f32) {
+        if let Some(c) = self.cells.get_mut(i) {
+            *c = d.to_bits() | SIGN;
+        }
+        let q = bucket_of(d);
+        if q != bucket_of(f32::from_bits(old & !SIGN)) {
+            self.heap.push_if(true, q, i as u32);
+        }
+    }
+
+    /// The quadratic has no real root (rare): scikit-fmm leaves the cell as it is; a cell
+    /// without a value yet takes the best single axis so nothing reachable stays unreached.
+    #[cold]
+    fn no_root(&mut self, i: usize, old: u32, x: (f32, f32), y: (f32, f32)) {
+        if is_narrow(old) {
+            return;
+        }
+        let one = |(t, k): (f32, f32)| {
+            if k > 0.0 {
+                t + 1.0 / k.sqrt()
+            } else {
+                f32::INFINITY
+            }
+        };
+        let d = one(x).min(one(y));
+        if d < f32::INFINITY {
+            self.commit(i, old, d);
+        }
+    }
+}
+
+/// `N` consecutive cells starting at `start` (blocked where out of range).
+#[inline(always)]
+fn window<const N: usize>(cells: &[u32], start: usize) -> [u32; N] {
+    cells
+        .get(start..start.wrapping_add(N))
+        .and_then(|w| w.try_into().ok())
+        .unwrap_or([BLOCKED; N])
+}
+
+/// The stencil's view of four cells.
+#[inline(always)]
+fn frozen4(c: [u32; 4]) -> [i32; 4] {
+    let mut out = [0; 4];
+    for k in 0..4 {
+        out[k] = frozen_bits(c[k]);
+    }
+    out
+}
+
+/// One axis of the upwind stencil in four lanes.
+#[derive(Clone, Copy)]
+struct Axes {
+    /// Axis value; any finite value where no near neighbour is frozen.
+    value: [f32; 4],
+    /// Weight in the quadratic: 1 (first order), 9/4 (second order), 0 (no frozen
+    /// near neighbour).
+    weight: [f32; 4],
+}
+
+impl Axes {
+    fn lane(&self, k: usize) -> (f32, f32) {
+        (
+            self.value.get(k).copied().unwrap_or(0.0),
+            self.weight.get(k).copied().unwrap_or(0.0),
+        )
+    }
+}
+
+/// One axis of the upwind stencil from its near neighbours `l1`, `r1` and far ones `l2`,
+/// `r2` (bits of frozen values, `+inf` otherwise), in four lanes. Follows scikit-fmm's
+/// selection: the left side first, the right side only if strictly smaller; second
+/// order (value (4·T₁ − T₂)/3, weight 9/4) when the cell beyond is frozen and not
+/// larger — where a partner found on the left is kept even if the right side wins
+/// without one, to match its output.
+#[inline(always)]
+fn axes<const SECOND: bool>(l1: [i32; 4], r1: [i32; 4], l2: [i32; 4], r2: [i32; 4]) -> Axes {
+    const INF: i32 = INF_BITS as i32;
+    let pick = select_unpredictable::<i32>;
+    let mut value = [0.0f32; 4];
+    let mut weight = [0.0f32; 4];
+    for k in 0..4 {
+        let (l1, r1, l2, r2) = (l1[k], r1[k], l2[k], r2[k]);
+        let left2 = pick((l2 <= l1) & (l1 < INF), l2, INF);
+        let take_right = r1 < l1;
+        let v1 = pick(take_right, r1, l1);
+        let right2 = pick(r2 <= r1, r2, left2);
+        let v2 = pick(take_right, right2, left2);
+        let use2 = SECOND & (v2 < INF);
+        // (4·T₁ − T₂)/3 written as T₁ + (T₁ − T₂)/3, exactly T₁ when T₂ = T₁. An axis
+        // without a frozen neighbour gets 0 (weight 0 drops it).
+        let frozen = v1 < INF;
+        let v1f = f32::from_bits(pick(frozen, v1, 0) as u32);
+        let v2f = f32::from_bits(pick(use2, v2, pick(frozen, v1, 0)) as u32);
+        value[k] = v1f + (v1f - v2f) * (1.0 / 3.0);
+        let w = pick(use2, 2.25f32.to_bits() as i32, 1.0f32.to_bits() as i32);
+        weight[k] = f32::from_bits(pick(frozen, w, 0) as u32);
+    }
+    Axes { value, weight }
+}
+
+/// Solves Σ kᵢ (d − tᵢ)² = 1 for the larger root in four lanes; also returns the
+/// discriminant, not positive where there is no real root (or no frozen neighbour).
+#[inline(always)]
+fn quadratic(x: Axes, y: Axes) -> ([f32; 4], [f32; 4]) {
+    let mut d = [0.0f32; 4];
+    let mut discs = [0.0f32; 4];
+    for k in 0..4 {
+        let (kx, ky) = (x.weight[k], y.weight[k]);
+        // An axis of weight 0 takes the other's value so it adds nothing; then shift by
+        // the smaller value so the quadratic works on small numbers.
+        let tx = select_unpredictable(kx > 0.0, x.value[k], y.value[k]);
+        let ty = select_unpredictable(ky > 0.0, y.value[k], x.value[k]);
         let m = select_unpredictable(tx < ty, tx, ty);
         let (ux, uy) = (tx - m, ty - m);
         let a = kx + ky;
         let hb = kx * ux + ky * uy;
         let c = kx * ux * ux + ky * uy * uy - 1.0;
         let disc = hb * hb - a * c;
-        let old = self.tent.get(i).copied().unwrap_or(BLOCKED);
-        let d = if disc > 0.0 {
-            m + (hb + disc.sqrt()) / a
-        } else {
-            // No real root (rare): scikit-fmm leaves the cell as it is; a cell without
-            // a value yet takes the best single axis so nothing reachable stays unreached.
-            // (Without any frozen neighbour, which the callers rule out, a = 0 lands
-            // here too and the cell stays far.)
-            if old < INF_BITS {
-                return;
-            }
-            let one = |t: f32, k: f32| {
-                if k > 0.0 {
-                    t + 1.0 / k.sqrt()
-                } else {
-                    f32::INFINITY
-                }
-            };
-            one(tx, kx).min(one(ty, ky))
-        };
-        if let Some(t) = self.tent.get_mut(i) {
-            *t = d.to_bits();
-            let q = bucket_of(d);
-            // `bucket_of(+inf)` is no bucket of a finite value, so a first value is
-            // always filed.
-            if q != bucket_of(f32::from_bits(old)) {
-                self.heap.push(q, i as u32);
-            }
-        }
+        discs[k] = disc;
+        d[k] = m + (hb + disc.max(0.0).sqrt()) / a;
     }
-}
-
-/// One axis of the upwind stencil.
-struct Axis {
-    /// Bits of the axis value (meaningless without a frozen neighbour).
-    value: u32,
-    /// Weight in the quadratic: 1 (first order), 9/4 (second order), 0 (no frozen
-    /// neighbour).
-    weight: f32,
-    /// Whether a near neighbour along the axis is frozen.
-    frozen: bool,
-}
-
-/// One axis of the upwind stencil from its near neighbours `l1`, `r1` and far ones `l2`,
-/// `r2` (frozen values, `+inf` otherwise). Follows scikit-fmm's selection: the left side
-/// first, the right side only if strictly smaller; second order (value (4·T₁ − T₂)/3,
-/// weight 9/4) when the cell beyond is frozen and not larger — where a partner found on
-/// the left is kept even if the right side wins without one, to match its output.
-#[inline(always)]
-fn axis(l1: f32, r1: f32, l2: f32, r2: f32, second: bool) -> Axis {
-    let pick = select_unpredictable::<u32>;
-    // Frozen values are non-negative, so their bit patterns order like the values and
-    // the tests below are integer compares (`+inf` is the largest).
-    let (l1, r1, l2, r2) = (l1.to_bits(), r1.to_bits(), l2.to_bits(), r2.to_bits());
-    let left2 = pick((l2 <= l1) & (l1 < INF_BITS), l2, INF_BITS);
-    let take_right = r1 < l1;
-    let v1 = pick(take_right, r1, l1);
-    let right2 = pick(r2 <= r1, r2, left2);
-    let v2 = pick(take_right, right2, left2);
-    let use2 = second & (v2 < INF_BITS);
-    // (4·T₁ − T₂)/3 written as T₁ + (T₁ − T₂)/3, which is exactly T₁ when T₂ = T₁.
-    let v2 = f32::from_bits(pick(use2, v2, v1));
-    let v1f = f32::from_bits(v1);
-    let value = (v1f + (v1f - v2) * (1.0 / 3.0)).to_bits();
-    let frozen = v1 < INF_BITS;
-    let weight = pick(use2, 2.25f32.to_bits(), 1.0f32.to_bits());
-    Axis {
-        value,
-        weight: f32::from_bits(pick(frozen, weight, 0)),
-        frozen,
-    }
+    (d, discs)
 }
 
 /// Width of one queue bucket, in cells. Cells whose values differ by less than this may
@@ -459,6 +613,14 @@ fn bucket_of(t: f32) -> u32 {
         .wrapping_sub(0x4b00_0000)
 }
 
+/// One bucket: `items[..len]` are live; `items` always has a spare slot past `len`, so a
+/// conditional push writes unconditionally and only advances `len` when it counts.
+#[derive(Debug, Clone, Default)]
+struct Bucket {
+    items: Vec<u32>,
+    len: usize,
+}
+
 /// O(1) monotone bucket queue of cell indices: a ring of buckets of width
 /// [`BUCKET_WIDTH`] starting at the current minimum's bucket. Entries carry no key; the
 /// solver re-reads the cell's value when it pops one, so an update that keeps a cell in
@@ -468,7 +630,7 @@ fn bucket_of(t: f32) -> u32 {
 /// step wait for the previous step's push).
 #[derive(Debug, Clone)]
 struct BucketQueue {
-    buckets: Box<[Vec<u32>; BUCKETS]>,
+    buckets: Box<[Bucket; BUCKETS]>,
     /// Next entry to pop in the current bucket.
     head: usize,
     /// Absolute bucket number of the ring's first slot (the current minimum's).
@@ -480,7 +642,10 @@ struct BucketQueue {
 impl Default for BucketQueue {
     fn default() -> Self {
         Self {
-            buckets: Box::new(std::array::from_fn(|_| Vec::new())),
+            buckets: Box::new(std::array::from_fn(|_| Bucket {
+                items: vec![0; 16],
+                len: 0,
+            })),
             head: 0,
             current: 0,
             pushed: 0,
@@ -492,7 +657,7 @@ impl Default for BucketQueue {
 impl BucketQueue {
     fn clear(&mut self) {
         for b in self.buckets.iter_mut() {
-            b.clear();
+            b.len = 0;
         }
         self.head = 0;
         self.current = 0;
@@ -500,13 +665,28 @@ impl BucketQueue {
         self.popped = 0;
     }
 
-    /// Files `value` under absolute bucket `q`; buckets behind the front go to the current
-    /// one, buckets beyond the ring to its last one.
+    /// Files `value` under absolute bucket `q`.
     #[inline(always)]
     fn push(&mut self, q: u32, value: u32) {
+        self.push_if(true, q, value);
+    }
+
+    /// Files `value` under absolute bucket `q` if `cond`, without a branch on `cond`;
+    /// buckets behind the front go to the current one, buckets beyond the ring to its
+    /// last one.
+    #[inline(always)]
+    fn push_if(&mut self, cond: bool, q: u32, value: u32) {
         let q = q.clamp(self.current, self.current.saturating_add(BUCKETS as u32 - 1));
-        self.buckets[q as usize % BUCKETS].push(value);
-        self.pushed += 1;
+        let b = &mut self.buckets[q as usize % BUCKETS];
+        if let Some(slot) = b.items.get_mut(b.len) {
+            *slot = value;
+        }
+        b.len += usize::from(cond);
+        if b.len >= b.items.len() {
+            let grown = b.items.len() * 2;
+            b.items.resize(grown, 0);
+        }
+        self.pushed += usize::from(cond);
     }
 
     #[inline(always)]
@@ -515,13 +695,15 @@ impl BucketQueue {
             return None;
         }
         loop {
-            let bucket = &mut self.buckets[self.current as usize % BUCKETS];
-            if let Some(&e) = bucket.get(self.head) {
+            let b = &mut self.buckets[self.current as usize % BUCKETS];
+            if self.head < b.len
+                && let Some(&e) = b.items.get(self.head)
+            {
                 self.head += 1;
                 self.popped += 1;
                 return Some(e);
             }
-            bucket.clear();
+            b.len = 0;
             self.head = 0;
             self.current = self.current.wrapping_add(1);
         }
