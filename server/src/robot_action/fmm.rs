@@ -104,38 +104,49 @@ pub enum FmmError {
 const PAD: usize = 3;
 /// Bits of `+inf`.
 const INF_BITS: u32 = 0x7f80_0000;
-/// Sign bit: set on every cell that is not frozen.
+/// Sign bit: set on frozen cells only.
 const SIGN: u32 = 0x8000_0000;
-/// An open cell without a value yet (the bits of `-inf`).
-const FAR: u32 = SIGN | INF_BITS;
-/// A blocked or padding cell (never entered).
-const BLOCKED: u32 = u32::MAX;
+/// An open cell without a value yet (`+inf`).
+const FAR: u32 = INF_BITS;
+/// A blocked or padding cell, never entered (a NaN above `+inf`).
+const BLOCKED: u32 = 0x7fff_ffff;
 
 // One `u32` per cell holds both the state and the value, so the stencil and the state
-// tests share cache lines. Read as `i32`:
-//   frozen  ≥ 0                  the bits of its final (non-negative) value;
-//   narrow  < FAR                sign bit | bits of its tentative value;
-//   far     = FAR                open, no value yet;
-//   blocked = -1.
+// tests share cache lines:
+//   narrow   0 ≤ c < FAR   bits of its tentative value;
+//   far      c = FAR       open, no value yet;
+//   blocked  c = BLOCKED;
+//   frozen   c < 0 as i32  bits of its final value with the sign bit set (−T).
 // Non-negative `f32` bit patterns order like the values, so every test is an integer
-// compare.
+// compare, and read as `i32` the frozen cells order like their values and lie below all
+// others — the stencil needs no separate "frozen or +inf" view.
 
 /// Open: far or narrow band.
 #[inline(always)]
 fn is_open(c: u32) -> bool {
-    (c as i32) <= FAR as i32
+    c <= FAR
 }
 
 /// Narrow band: open with a tentative value.
 #[inline(always)]
 fn is_narrow(c: u32) -> bool {
-    (c as i32) < FAR as i32
+    c < FAR
 }
 
-/// The stencil's view of a cell: its frozen value's bits, `+inf` if not frozen.
+/// Frozen: the value is final.
 #[inline(always)]
-fn frozen_bits(c: u32) -> i32 {
-    select_unpredictable((c as i32) < 0, INF_BITS as i32, c as i32)
+fn is_frozen(c: u32) -> bool {
+    (c as i32) < 0
+}
+
+/// A cell's final value, `+inf` if not frozen.
+#[inline(always)]
+fn frozen_value(c: u32) -> f32 {
+    if is_frozen(c) {
+        f32::from_bits(c & !SIGN)
+    } else {
+        f32::INFINITY
+    }
 }
 
 /// Reusable Fast Marching solver; holds the padded working buffers.
@@ -175,7 +186,7 @@ impl FmmSolver {
         let i = (row + PAD) * self.stride + col + PAD;
         self.cells
             .get(i)
-            .map_or(f32::INFINITY, |&c| f32::from_bits(frozen_bits(c) as u32))
+            .map_or(f32::INFINITY, |&c| frozen_value(c))
     }
 
     /// Distance at signed coordinates; `+inf` outside.
@@ -194,7 +205,7 @@ impl FmmSolver {
         for r in 0..self.rows {
             let start = (r + PAD) * self.stride + PAD;
             if let Some(row) = self.cells.get(start..start + self.cols) {
-                out.extend(row.iter().map(|&c| f32::from_bits(frozen_bits(c) as u32)));
+                out.extend(row.iter().map(|&c| frozen_value(c)));
             }
         }
     }
@@ -290,9 +301,9 @@ impl FmmSolver {
         for &(row, col) in sources {
             let i = (row + PAD) * stride + col + PAD;
             if let Some(c) = self.cells.get_mut(i)
-                && *c != 0
+                && *c != SIGN
             {
-                *c = 0;
+                *c = SIGN; // frozen at 0
                 frozen_count += 1;
                 source_idx.push(i);
             }
@@ -304,18 +315,19 @@ impl FmmSolver {
         let mut limit = f32::INFINITY;
         let mut stopped_early = false;
         if let Some((idx, margin)) = stop
-            && self.cells.get(idx).is_some_and(|&c| (c as i32) >= 0)
+            && self.cells.get(idx).is_some_and(|&c| is_frozen(c))
         {
             limit = margin;
         }
         while let Some(idx) = self.heap.pop() {
             let i = idx as usize;
-            let Some(&c) = self.cells.get(i) else { continue };
+            let Some(&c) = self.cells.get(i) else {
+                continue;
+            };
             if !is_narrow(c) {
                 continue; // stale entry: the cell was frozen through another entry
             }
-            let bits = c & !SIGN;
-            let t = f32::from_bits(bits);
+            let t = f32::from_bits(c);
             let q = bucket_of(t);
             if q > self.heap.current {
                 // The value moved to a later bucket since this entry was filed (or the
@@ -328,7 +340,7 @@ impl FmmSolver {
                 break;
             }
             if let Some(c) = self.cells.get_mut(i) {
-                *c = bits;
+                *c |= SIGN;
             }
             frozen_count += 1;
             if let Some((sidx, margin)) = stop
@@ -345,144 +357,88 @@ impl FmmSolver {
         }
     }
 
-    /// After freezing `p`: update its four neighbours, and (order 2) the narrow-band
-    /// cells two steps away whose second-order stencil now includes `p`.
-    ///
-    /// The four neighbour updates are computed together, branch-free, whether or not
-    /// the neighbour is open (a blocked or frozen neighbour's result is discarded):
-    /// which neighbours are open is random, so branching on it mispredicts, and four
-    /// lanes of the same arithmetic let the compiler use SIMD. They read only frozen
-    /// values, so computing them together gives what one after the other would.
+    /// After freezing `p`: update its open neighbours, and (order 2) the narrow-band
+    /// cells two steps away whose second-order stencil now includes `p`. The cells to
+    /// update are gathered first without branches (which neighbour is open is random and
+    /// would mispredict), then updated in one loop; updates read only frozen values, so
+    /// their order does not matter.
     #[inline(always)]
     fn relax_around<const SECOND: bool>(&mut self, p: usize) {
         let s = self.stride;
         let cells = &self.cells;
-        // Rows p − 3s … p + 3s around p; `p` lies PAD = 3 cells inside the padding, so
-        // every window exists (the blocked fallback only keeps this free of panics).
-        let r0 = window::<7>(cells, p.wrapping_sub(3)); // p−3 … p+3, p at 3
-        let rn1 = window::<5>(cells, p.wrapping_sub(s + 2)); // p−s−2 … p−s+2
-        let rs1 = window::<5>(cells, (p + s).wrapping_sub(2));
-        let rn2 = window::<3>(cells, p.wrapping_sub(2 * s + 1)); // p−2s−1 … p−2s+1
-        let rs2 = window::<3>(cells, (p + 2 * s).wrapping_sub(1));
-        let n3 = window::<1>(cells, p.wrapping_sub(3 * s));
-        let s3 = window::<1>(cells, p + 3 * s);
-        // Lanes: west (p − 1), east (p + 1), north (p − s), south (p + s).
-        let x_l1 = frozen4([r0[1], r0[3], rn1[1], rs1[1]]);
-        let x_r1 = frozen4([r0[3], r0[5], rn1[3], rs1[3]]);
-        let x_l2 = frozen4([r0[0], r0[2], rn1[0], rs1[0]]);
-        let x_r2 = frozen4([r0[4], r0[6], rn1[4], rs1[4]]);
-        let y_l1 = frozen4([rn1[1], rn1[3], rn2[1], r0[3]]);
-        let y_r1 = frozen4([rs1[1], rs1[3], r0[3], rs2[1]]);
-        let y_l2 = frozen4([rn2[0], rn2[2], n3[0], rn1[2]]);
-        let y_r2 = frozen4([rs2[0], rs2[2], rs1[2], s3[0]]);
-        let x = axes::<SECOND>(x_l1, x_r1, x_l2, x_r2);
-        let y = axes::<SECOND>(y_l1, y_r1, y_l2, y_r2);
-        let (d, disc) = quadratic(x, y);
-        let olds = [r0[2], r0[4], rn1[2], rs1[2]];
-        let targets = [p - 1, p + 1, p - s, p + s];
-        let mut slow = false;
-        for k in 0..4 {
-            slow |= is_open(olds[k]) & (disc[k] <= 0.0);
+        let row = window::<5>(cells, p.wrapping_sub(2));
+        let at = |k: usize| cells.get(k).copied().unwrap_or(BLOCKED);
+        let near = [row[1], row[3], at(p.wrapping_sub(s)), at(p + s)];
+        let far = [row[0], row[4], at(p.wrapping_sub(2 * s)), at(p + 2 * s)];
+        let near_idx = [p - 1, p + 1, p.wrapping_sub(s), p + s];
+        let far_idx = [p - 2, p + 2, p.wrapping_sub(2 * s), p + 2 * s];
+        let mut todo = [0usize; 4];
+        let mut k = 0usize;
+        for j in 0..4 {
+            let open = is_open(near[j]);
+            let partner = SECOND & is_frozen(near[j]) & is_narrow(far[j]);
+            // k ≤ 3 here (one entry per direction), so the mask never changes it.
+            todo[k & 3] = select_unpredictable(open, near_idx[j], far_idx[j]);
+            k += usize::from(open | partner);
         }
-        if slow {
-            self.commit_slow(targets, olds, d, disc, x, y);
-        } else {
-            self.commit_lane(targets[0], olds[0], d[0]);
-            self.commit_lane(targets[1], olds[1], d[1]);
-            self.commit_lane(targets[2], olds[2], d[2]);
-            self.commit_lane(targets[3], olds[3], d[3]);
-        }
-        if SECOND {
-            // Second-order partners: p is the far cell of the stencil of p ± 2 (p ± 2s)
-            // when p ± 1 (p ± s) is frozen. Rare, so a plain branch.
-            let pairs = [
-                (r0[2], r0[1], p - 2),
-                (r0[4], r0[5], p + 2),
-                (rn1[2], rn2[1], p - 2 * s),
-                (rs1[2], rs2[1], p + 2 * s),
-            ];
-            for (near, far, n2) in pairs {
-                if ((near as i32) >= 0) & is_narrow(far) {
-                    self.update_one::<SECOND>(n2);
-                }
-            }
+        for j in 0..k {
+            self.update::<SECOND>(todo[j & 3]);
         }
     }
 
-    /// Stores neighbour `n`'s new value `d` if it is open (`old` is its cell), without a
-    /// branch on that, and files it if its bucket changed.
+    /// Recomputes the tentative value of open cell `i` from its frozen neighbours and
+    /// files it in the queue if it moved to another bucket (up or down, as scikit-fmm
+    /// does). Written with selects rather than branches: the stencil tests are
+    /// data-dependent and mispredict.
     #[inline(always)]
-    fn commit_lane(&mut self, n: usize, old: u32, d: f32) {
-        let open = is_open(old);
-        if let Some(c) = self.cells.get_mut(n) {
-            *c = select_unpredictable(open, d.to_bits() | SIGN, old);
-        }
-        let q = bucket_of(d);
-        // `bucket_of(+inf)` (a far cell's) is no bucket of a finite value, so a first
-        // value is always filed.
-        let moved = q != bucket_of(f32::from_bits(old & !SIGN));
-        self.heap.push_if(open & moved, q, n as u32);
-    }
-
-    /// [`Self::commit_lane`] for the rare case where an open lane's quadratic has no
-    /// real root.
-    #[cold]
-    fn commit_slow(
-        &mut self,
-        targets: [usize; 4],
-        olds: [u32; 4],
-        d: [f32; 4],
-        disc: [f32; 4],
-        x: Axes,
-        y: Axes,
-    ) {
-        for k in 0..4 {
-            let (n, old) = (targets[k], olds[k]);
-            if is_open(old) && disc[k] <= 0.0 {
-                self.no_root(n, old, x.lane(k), y.lane(k));
-            } else {
-                self.commit_lane(n, old, d[k]);
-            }
-        }
-    }
-
-    /// Recomputes one narrow-band cell `i` from its frozen neighbours (the rare
-    /// second-order partner update) and files it if it moved to another bucket.
-    fn update_one<const SECOND: bool>(&mut self, i: usize) {
+    fn update<const SECOND: bool>(&mut self, i: usize) {
         let s = self.stride;
-        if i < 2 * s || i + 2 * s >= self.cells.len() {
-            return;
-        }
         let c = &self.cells;
-        let g = |k: usize| [frozen_bits(c[k]); 4];
-        let x = axes::<SECOND>(g(i - 1), g(i + 1), g(i - 2), g(i + 2));
-        let y = axes::<SECOND>(g(i - s), g(i + s), g(i - 2 * s), g(i + 2 * s));
-        let (d, disc) = quadratic(x, y);
-        let old = c[i];
-        if disc[0] <= 0.0 {
-            self.no_root(i, old, x.lane(0), y.lane(0));
+        // Open cells lie PAD cells inside the padding, so this never fails.
+        if i < 2 * s || i + 2 * s >= c.len() {
             return;
         }
-        self.commit(i, old, d[0]);
+        let w = window::<5>(c, i - 2);
+        let old = w[2];
+        let x = axis::<SECOND>(w[1], w[3], w[0], w[4]);
+        let y = axis::<SECOND>(c[i - s], c[i + s], c[i - 2 * s], c[i + 2 * s]);
+        let (kx, ky) = (x.1, y.1);
+        // An axis of weight 0 takes the other's value so it adds nothing; then shift by
+        // the smaller value so the quadratic works on small numbers.
+        let tx = select_unpredictable(kx > 0.0, x.0, y.0);
+        let ty = select_unpredictable(ky > 0.0, y.0, x.0);
+        let m = select_unpredictable(tx < ty, tx, ty);
+        let (ux, uy) = (tx - m, ty - m);
+        let a = kx + ky;
+        let hb = kx * ux + ky * uy;
+        let cq = kx * ux * ux + ky * uy * uy - 1.0;
+        let disc = hb * hb - a * cq;
+        if disc <= 0.0 {
+            // Also where no neighbour is frozen (a = 0), which the callers rule out.
+            self.no_root(i, old, x, y);
+            return;
+        }
+        self.commit(i, old, m + (hb + disc.sqrt()) / a);
     }
 
-    /// Stores `d` as open cell `i`'s value (was `old`) and files it if its bucket changed.
+    /// Stores `d` as open cell `i`'s value (was `old`) and files it if its bucket changed;
+    /// `bucket_of(+inf)` (a far cell's) is no bucket of a finite value, so a first value
+    /// is always filed.
     #[inline(always)]
     fn commit(&mut self, i: usize, old: u32, d: f32) {
         if let Some(c) = self.cells.get_mut(i) {
-            *c = d.to_bits() | SIGN;
+            *c = d.to_bits();
         }
         let q = bucket_of(d);
-        if q != bucket_of(f32::from_bits(old & !SIGN)) {
-            self.heap.push_if(true, q, i as u32);
-        }
+        self.heap
+            .push_if(q != bucket_of(f32::from_bits(old)), q, i as u32);
     }
 
     /// The quadratic has no real root (rare): scikit-fmm leaves the cell as it is; a cell
     /// without a value yet takes the best single axis so nothing reachable stays unreached.
     #[cold]
     fn no_root(&mut self, i: usize, old: u32, x: (f32, f32), y: (f32, f32)) {
-        if is_narrow(old) {
+        if !is_open(old) || is_narrow(old) {
             return;
         }
         let one = |(t, k): (f32, f32)| {
@@ -508,89 +464,33 @@ fn window<const N: usize>(cells: &[u32], start: usize) -> [u32; N] {
         .unwrap_or([BLOCKED; N])
 }
 
-/// The stencil's view of four cells.
-#[inline(always)]
-fn frozen4(c: [u32; 4]) -> [i32; 4] {
-    let mut out = [0; 4];
-    for k in 0..4 {
-        out[k] = frozen_bits(c[k]);
-    }
-    out
-}
-
-/// One axis of the upwind stencil in four lanes.
-#[derive(Clone, Copy)]
-struct Axes {
-    /// Axis value; any finite value where no near neighbour is frozen.
-    value: [f32; 4],
-    /// Weight in the quadratic: 1 (first order), 9/4 (second order), 0 (no frozen
-    /// near neighbour).
-    weight: [f32; 4],
-}
-
-impl Axes {
-    fn lane(&self, k: usize) -> (f32, f32) {
-        (
-            self.value.get(k).copied().unwrap_or(0.0),
-            self.weight.get(k).copied().unwrap_or(0.0),
-        )
-    }
-}
-
 /// One axis of the upwind stencil from its near neighbours `l1`, `r1` and far ones `l2`,
-/// `r2` (bits of frozen values, `+inf` otherwise), in four lanes. Follows scikit-fmm's
-/// selection: the left side first, the right side only if strictly smaller; second
-/// order (value (4·T₁ − T₂)/3, weight 9/4) when the cell beyond is frozen and not
-/// larger — where a partner found on the left is kept even if the right side wins
-/// without one, to match its output.
+/// `r2` (cells; read as `i32`, frozen ones are negative and order like their values):
+/// (value, weight), weight 1 (first order), 9/4 (second order) or 0 (no frozen near
+/// neighbour; the value is then meaningless). Follows scikit-fmm's selection: the left
+/// side first, the right side only if strictly smaller; second order (value
+/// (4·T₁ − T₂)/3) when the cell beyond is frozen and not larger — where a partner found
+/// on the left is kept even if the right side wins without one, to match its output.
 #[inline(always)]
-fn axes<const SECOND: bool>(l1: [i32; 4], r1: [i32; 4], l2: [i32; 4], r2: [i32; 4]) -> Axes {
-    const INF: i32 = INF_BITS as i32;
+fn axis<const SECOND: bool>(l1: u32, r1: u32, l2: u32, r2: u32) -> (f32, f32) {
     let pick = select_unpredictable::<i32>;
-    let mut value = [0.0f32; 4];
-    let mut weight = [0.0f32; 4];
-    for k in 0..4 {
-        let (l1, r1, l2, r2) = (l1[k], r1[k], l2[k], r2[k]);
-        let left2 = pick((l2 <= l1) & (l1 < INF), l2, INF);
-        let take_right = r1 < l1;
-        let v1 = pick(take_right, r1, l1);
-        let right2 = pick(r2 <= r1, r2, left2);
-        let v2 = pick(take_right, right2, left2);
-        let use2 = SECOND & (v2 < INF);
-        // (4·T₁ − T₂)/3 written as T₁ + (T₁ − T₂)/3, exactly T₁ when T₂ = T₁. An axis
-        // without a frozen neighbour gets 0 (weight 0 drops it).
-        let frozen = v1 < INF;
-        let v1f = f32::from_bits(pick(frozen, v1, 0) as u32);
-        let v2f = f32::from_bits(pick(use2, v2, pick(frozen, v1, 0)) as u32);
-        value[k] = v1f + (v1f - v2f) * (1.0 / 3.0);
-        let w = pick(use2, 2.25f32.to_bits() as i32, 1.0f32.to_bits() as i32);
-        weight[k] = f32::from_bits(pick(frozen, w, 0) as u32);
-    }
-    Axes { value, weight }
-}
-
-/// Solves Σ kᵢ (d − tᵢ)² = 1 for the larger root in four lanes; also returns the
-/// discriminant, not positive where there is no real root (or no frozen neighbour).
-#[inline(always)]
-fn quadratic(x: Axes, y: Axes) -> ([f32; 4], [f32; 4]) {
-    let mut d = [0.0f32; 4];
-    let mut discs = [0.0f32; 4];
-    for k in 0..4 {
-        let (kx, ky) = (x.weight[k], y.weight[k]);
-        // An axis of weight 0 takes the other's value so it adds nothing; then shift by
-        // the smaller value so the quadratic works on small numbers.
-        let tx = select_unpredictable(kx > 0.0, x.value[k], y.value[k]);
-        let ty = select_unpredictable(ky > 0.0, y.value[k], x.value[k]);
-        let m = select_unpredictable(tx < ty, tx, ty);
-        let (ux, uy) = (tx - m, ty - m);
-        let a = kx + ky;
-        let hb = kx * ux + ky * uy;
-        let c = kx * ux * ux + ky * uy * uy - 1.0;
-        let disc = hb * hb - a * c;
-        discs[k] = disc;
-        d[k] = m + (hb + disc.max(0.0).sqrt()) / a;
-    }
-    (d, discs)
+    let (l1, r1, l2, r2) = (l1 as i32, r1 as i32, l2 as i32, r2 as i32);
+    // Any non-negative word stands for "none" (not frozen).
+    let left2 = pick((l2 <= l1) & (l1 < 0), l2, 0);
+    let take_right = r1 < l1;
+    let v1 = pick(take_right, r1, l1);
+    let right2 = pick(r2 <= r1, r2, left2);
+    let v2 = pick(take_right, right2, left2);
+    let use2 = SECOND & (v2 < 0);
+    // Values back from the words: clear the sign bit. (4·T₁ − T₂)/3 is written as
+    // T₁ + (T₁ − T₂)/3, exactly T₁ when T₂ = T₁.
+    let v1f = f32::from_bits(v1 as u32 & !SIGN);
+    let v2f = f32::from_bits(pick(use2, v2, v1) as u32 & !SIGN);
+    let w = pick(use2, 2.25f32.to_bits() as i32, 1.0f32.to_bits() as i32);
+    (
+        v1f + (v1f - v2f) * (1.0 / 3.0),
+        f32::from_bits(pick(v1 < 0, w, 0) as u32),
+    )
 }
 
 /// Width of one queue bucket, in cells. Cells whose values differ by less than this may
@@ -676,7 +576,10 @@ impl BucketQueue {
     /// last one.
     #[inline(always)]
     fn push_if(&mut self, cond: bool, q: u32, value: u32) {
-        let q = q.clamp(self.current, self.current.saturating_add(BUCKETS as u32 - 1));
+        let q = q.clamp(
+            self.current,
+            self.current.saturating_add(BUCKETS as u32 - 1),
+        );
         let b = &mut self.buckets[q as usize % BUCKETS];
         if let Some(slot) = b.items.get_mut(b.len) {
             *slot = value;
@@ -794,7 +697,11 @@ mod tests {
         }
         // 100 lies beyond the ring: filed in its last bucket, so it comes out last.
         assert_eq!(out, [0.25, 0.5, 0.75, 1.0, 1.0, 2.75, 3.5, 7.0, 100.0]);
-        assert_eq!(h.current, BUCKETS as u32 - 1, "ring ends at its last bucket");
+        assert_eq!(
+            h.current,
+            BUCKETS as u32 - 1,
+            "ring ends at its last bucket"
+        );
     }
 
     #[test]
