@@ -117,6 +117,37 @@ impl Window {
     }
 }
 
+impl Window {
+    /// Lower bound (cells) on the length of any route from `a` to `b` (both inside) that
+    /// leaves the window: it crosses a side that has map beyond it, so it is at least the
+    /// broken line a → side → b, whose shortest length is the distance from `a` to `b`
+    /// mirrored in that side. `+inf` when the window is the whole map.
+    fn exit_bound(&self, a: (usize, usize), b: (usize, usize), rows: usize, cols: usize) -> f64 {
+        let (ar, ac) = (a.0 as f64, a.1 as f64);
+        let (br, bc) = (b.0 as f64, b.1 as f64);
+        let mirrored = |r: f64, c: f64| (ar - r).hypot(ac - c);
+        // Sides lie half a cell outside the window's first and last rows and columns.
+        let top = self.r0 as f64 - 0.5;
+        let bottom = (self.r0 + self.rows) as f64 - 0.5;
+        let left = self.c0 as f64 - 0.5;
+        let right = (self.c0 + self.cols) as f64 - 0.5;
+        let mut bound = f64::INFINITY;
+        if self.r0 > 0 {
+            bound = bound.min(mirrored(2.0 * top - br, bc));
+        }
+        if self.r0 + self.rows < rows {
+            bound = bound.min(mirrored(2.0 * bottom - br, bc));
+        }
+        if self.c0 > 0 {
+            bound = bound.min(mirrored(br, 2.0 * left - bc));
+        }
+        if self.c0 + self.cols < cols {
+            bound = bound.min(mirrored(br, 2.0 * right - bc));
+        }
+        bound
+    }
+}
+
 const NEIGHBOURS: [(i64, i64); 8] = [
     (-1, 0),
     (1, 0),
@@ -231,7 +262,10 @@ impl Planner {
                     &options,
                 )?;
                 let d = self.fmm.distance(lr, lc);
-                if d.is_finite() {
+                // A route found in the window is kept only if no route leaving the window
+                // can be shorter; otherwise (or if the window has none) plan on the map.
+                if d.is_finite() && (w == full || f64::from(d) <= w.exit_bound(rc, gc, rows, cols))
+                {
                     self.descend((lr, lc));
                     let mut plan = self.finish(map, robot, goal, goal, true, f64::from(d));
                     if let Some(last) = plan.path.last_mut() {
@@ -488,6 +522,74 @@ mod tests {
         assert!((0.2..0.4).contains(&d), "stg at {d}");
         assert!(plan.short_term_goal[1] > 0.1);
         assert_eq!(plan.path.last(), Some(&goal));
+    }
+
+    #[test]
+    fn a_shorter_route_outside_the_window_wins_over_a_detour_inside() {
+        let cfg = MapConfig {
+            initial_cells: 200,
+            edge_margin: 1.0,
+            ..MapConfig::default()
+        };
+        let mut map = OccupancyMap::new(cfg, [0.0, 0.0]).unwrap();
+        // Robot (row 100, col 80) and goal (100, 120) give the window rows 60..=140,
+        // cols 40..=160. A wall at col 100 is open at rows 40..52 (above the window) and
+        // rows 126..138 (inside it); walls along row 115 leave the inside gap reachable
+        // only by a long detour through cols 40..44 and 156..160.
+        for r in (0..40).chain(52..126).chain(138..200) {
+            map.set_obstacle(r, 100);
+        }
+        for c in 48..=152 {
+            map.set_obstacle(115, c);
+        }
+        let robot = Pose2::new(-1.0, 0.0, 0.0);
+        let goal = [1.0, 0.0];
+        let mut p = Planner::new(PlannerConfig::default());
+        let plan = p.plan(&map, &robot, goal).unwrap();
+        assert!(plan.reachable);
+        // Over the top: about 2·√(54² + 20²) cells = 5.8 m; the inside detour is > 9 m.
+        assert!(
+            (5.5..6.5).contains(&plan.geodesic_distance),
+            "{}",
+            plan.geodesic_distance
+        );
+        assert!(plan.path.iter().any(|q| q[1] < -2.0), "{:?}", plan.path);
+        for w in plan.path.windows(2) {
+            assert!(p.line_free(&map, w[0], w[1]));
+        }
+        // The window alone finds only the detour.
+        let rc = map.world_to_cell([robot.x, robot.y]).unwrap();
+        let gc = map.world_to_cell(goal).unwrap();
+        let win = Window::around(rc, gc, 40, map.rows(), map.cols());
+        let mut local = Planner::new(PlannerConfig::default());
+        local.fill_grid(&map, rc, win);
+        local
+            .fmm
+            .solve(
+                win.rows,
+                win.cols,
+                &local.grid,
+                &[(gc.0 - win.r0, gc.1 - win.c0)],
+                &FmmOptions::default(),
+            )
+            .unwrap();
+        let inside = f64::from(local.fmm.distance(rc.0 - win.r0, rc.1 - win.c0));
+        assert!(inside * map.cell_size() > 9.0, "{inside}");
+        assert!(inside > win.exit_bound(rc, gc, map.rows(), map.cols()));
+    }
+
+    #[test]
+    fn exit_bound_is_the_mirrored_distance_and_infinite_for_the_whole_map() {
+        let w = Window::around((100, 80), (100, 120), 40, 200, 200);
+        assert_eq!((w.r0, w.c0, w.rows, w.cols), (60, 40, 81, 121));
+        // Top side at row 59.5: goal mirrored to row 19 → √(81² + 40²).
+        let b = w.exit_bound((100, 80), (100, 120), 200, 200);
+        assert!(
+            (b - (81.0f64.powi(2) + 40.0f64.powi(2)).sqrt()).abs() < 1e-9,
+            "{b}"
+        );
+        let whole = Window::around((10, 10), (20, 20), 40, 50, 50);
+        assert_eq!(whole.exit_bound((10, 10), (20, 20), 50, 50), f64::INFINITY);
     }
 
     #[test]
