@@ -8,14 +8,17 @@
 //! stencil `(4·T₁ − T₂)/3` with weight 9/4 when the second upwind cell is frozen and not
 //! larger than the first. Unreachable and blocked cells are `+inf`.
 //!
-//! Speed comes from the layout: the grid is copied into a frame padded by two blocked
-//! cells on every side (no bounds tests in the stencil), values live in two flat `f32`
-//! arrays (`frozen`: final value or `+inf`; `tent`: tentative value, `-1` once frozen or
-//! blocked), and the queue is a ring of buckets 1/32 cell wide (O(1) push and pop), valid
-//! because Fast Marching accepts values in non-decreasing order and every tentative value
-//! lies within about one cell of the front. Stale queue entries (a cell updated again) are
-//! skipped lazily by comparing bits. A
-//! [`FmmSolver`] keeps its buffers between calls, so replanning allocates nothing.
+//! Speed comes from the layout and from avoiding unpredictable branches. The grid is
+//! copied into a frame padded by two blocked cells on every side (no edge tests in the
+//! stencil). One `u32` word per cell holds state and value together (encoding next to
+//! `FAR`), so the stencil and the state tests read the same cache lines and every test
+//! is an integer compare. After a cell freezes, the neighbours to update are gathered
+//! without branches and each update uses selects, not branches. The queue is a ring of
+//! buckets 1/32 cell wide (O(1) push and pop), valid because Fast Marching accepts values
+//! in non-decreasing order and every tentative value lies within about one cell of the
+//! front; an entry is just a cell index, filed again only when an update moves the cell
+//! to another bucket, and stale entries are skipped when popped. A [`FmmSolver`] keeps
+//! its buffers between calls, so replanning allocates nothing.
 
 use std::hint::select_unpredictable;
 
@@ -99,9 +102,9 @@ pub enum FmmError {
     },
 }
 
-/// Padding of blocked cells on every side: the four-neighbour update reads up to three
-/// cells away from the frozen cell, so no stencil load needs an edge test.
-const PAD: usize = 3;
+/// Padding of blocked cells on every side: updates read up to two cells from an open
+/// (hence inner) cell.
+const PAD: usize = 2;
 /// Bits of `+inf`.
 const INF_BITS: u32 = 0x7f80_0000;
 /// Sign bit: set on frozen cells only.
@@ -111,8 +114,7 @@ const FAR: u32 = INF_BITS;
 /// A blocked or padding cell, never entered (a NaN above `+inf`).
 const BLOCKED: u32 = 0x7fff_ffff;
 
-// One `u32` per cell holds both the state and the value, so the stencil and the state
-// tests share cache lines:
+// Encoding of the cell words (one per cell, state and value together):
 //   narrow   0 ≤ c < FAR   bits of its tentative value;
 //   far      c = FAR       open, no value yet;
 //   blocked  c = BLOCKED;
@@ -394,7 +396,7 @@ impl FmmSolver {
     fn update<const SECOND: bool>(&mut self, i: usize) {
         let s = self.stride;
         let c = &self.cells;
-        // Open cells lie PAD cells inside the padding, so this never fails.
+        // Open cells lie inside the padding, so this never fails.
         if i < 2 * s || i + 2 * s >= c.len() {
             return;
         }
