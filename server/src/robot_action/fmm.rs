@@ -8,14 +8,19 @@
 //! stencil `(4·T₁ − T₂)/3` with weight 9/4 when the second upwind cell is frozen and not
 //! larger than the first. Unreachable and blocked cells are `+inf`.
 //!
-//! Speed comes from the layout: the grid is copied into a frame padded by two blocked
-//! cells on every side (no bounds tests in the stencil), values live in two flat `f32`
-//! arrays (`frozen`: final value or `+inf`; `tent`: tentative value, `-1` once frozen or
-//! blocked), and the queue is a ring of buckets 1/32 cell wide (O(1) push and pop), valid
-//! because Fast Marching accepts values in non-decreasing order and every tentative value
-//! lies within about one cell of the front. Stale queue entries (a cell updated again) are
-//! skipped lazily by comparing bits. A
-//! [`FmmSolver`] keeps its buffers between calls, so replanning allocates nothing.
+//! Speed comes from the layout and from avoiding unpredictable branches. The grid is
+//! copied into a frame padded by two blocked cells on every side (no edge tests in the
+//! stencil). One `u32` word per cell holds state and value together (encoding next to
+//! `FAR`), so the stencil and the state tests read the same cache lines and every test
+//! is an integer compare. After a cell freezes, the neighbours to update are gathered
+//! without branches and each update uses selects, not branches. The queue is a ring of
+//! buckets 1/32 cell wide (O(1) push and pop), valid because Fast Marching accepts values
+//! in non-decreasing order and every tentative value lies within about one cell of the
+//! front; an entry is just a cell index, filed again only when an update moves the cell
+//! to another bucket, and stale entries are skipped when popped. A [`FmmSolver`] keeps
+//! its buffers between calls, so replanning allocates nothing.
+
+use std::hint::select_unpredictable;
 
 use thiserror::Error;
 
@@ -97,9 +102,54 @@ pub enum FmmError {
     },
 }
 
+/// Padding of blocked cells on every side: updates read up to two cells from an open
+/// (hence inner) cell.
 const PAD: usize = 2;
-/// `tent` marker of a cell that is frozen or blocked (never updated again).
-const CLOSED: f32 = -1.0;
+/// Bits of `+inf`.
+const INF_BITS: u32 = 0x7f80_0000;
+/// Sign bit: set on frozen cells only.
+const SIGN: u32 = 0x8000_0000;
+/// An open cell without a value yet (`+inf`).
+const FAR: u32 = INF_BITS;
+/// A blocked or padding cell, never entered (a NaN above `+inf`).
+const BLOCKED: u32 = 0x7fff_ffff;
+
+// Encoding of the cell words (one per cell, state and value together):
+//   narrow   0 ≤ c < FAR   bits of its tentative value;
+//   far      c = FAR       open, no value yet;
+//   blocked  c = BLOCKED;
+//   frozen   c < 0 as i32  bits of its final value with the sign bit set (−T).
+// Non-negative `f32` bit patterns order like the values, so every test is an integer
+// compare, and read as `i32` the frozen cells order like their values and lie below all
+// others — the stencil needs no separate "frozen or +inf" view.
+
+/// Open: far or narrow band.
+#[inline(always)]
+fn is_open(c: u32) -> bool {
+    c <= FAR
+}
+
+/// Narrow band: open with a tentative value.
+#[inline(always)]
+fn is_narrow(c: u32) -> bool {
+    c < FAR
+}
+
+/// Frozen: the value is final.
+#[inline(always)]
+fn is_frozen(c: u32) -> bool {
+    (c as i32) < 0
+}
+
+/// A cell's final value, `+inf` if not frozen.
+#[inline(always)]
+fn frozen_value(c: u32) -> f32 {
+    if is_frozen(c) {
+        f32::from_bits(c & !SIGN)
+    } else {
+        f32::INFINITY
+    }
+}
 
 /// Reusable Fast Marching solver; holds the padded working buffers.
 #[derive(Debug, Default, Clone)]
@@ -107,8 +157,8 @@ pub struct FmmSolver {
     rows: usize,
     cols: usize,
     stride: usize,
-    frozen: Vec<f32>,
-    tent: Vec<f32>,
+    /// Padded grid, row-major, one state-and-value word per cell (see [`is_open`]).
+    cells: Vec<u32>,
     heap: BucketQueue,
 }
 
@@ -136,7 +186,9 @@ impl FmmSolver {
             return f32::INFINITY;
         }
         let i = (row + PAD) * self.stride + col + PAD;
-        self.frozen.get(i).copied().unwrap_or(f32::INFINITY)
+        self.cells
+            .get(i)
+            .map_or(f32::INFINITY, |&c| frozen_value(c))
     }
 
     /// Distance at signed coordinates; `+inf` outside.
@@ -154,8 +206,8 @@ impl FmmSolver {
         out.reserve(self.rows * self.cols);
         for r in 0..self.rows {
             let start = (r + PAD) * self.stride + PAD;
-            if let Some(row) = self.frozen.get(start..start + self.cols) {
-                out.extend_from_slice(row);
+            if let Some(row) = self.cells.get(start..start + self.cols) {
+                out.extend(row.iter().map(|&c| frozen_value(c)));
             }
         }
     }
@@ -206,8 +258,7 @@ impl FmmSolver {
         self.cols = cols;
         self.stride = stride;
         self.load(traversable);
-
-        let stop_index = options
+        let stop = options
             .early_stop
             .filter(|s| s.cell.0 < rows && s.cell.1 < cols)
             .map(|s| {
@@ -216,7 +267,34 @@ impl FmmSolver {
                     s.margin.max(0.0),
                 )
             });
-        let second = options.order == FmmOrder::Second;
+        Ok(match options.order {
+            FmmOrder::First => self.march::<false>(sources, stop),
+            FmmOrder::Second => self.march::<true>(sources, stop),
+        })
+    }
+
+    /// Fills the padded buffer from the grid.
+    fn load(&mut self, traversable: &[u8]) {
+        let total = (self.rows + 2 * PAD) * self.stride;
+        self.cells.clear();
+        self.cells.resize(total, BLOCKED);
+        for (r, row) in traversable.chunks_exact(self.cols.max(1)).enumerate() {
+            let start = (r + PAD) * self.stride + PAD;
+            if let Some(dst) = self.cells.get_mut(start..start + self.cols) {
+                for (d, &s) in dst.iter_mut().zip(row) {
+                    *d = if s != 0 { FAR } else { BLOCKED };
+                }
+            }
+        }
+    }
+
+    /// The march itself; `SECOND` selects the second-order stencil.
+    fn march<const SECOND: bool>(
+        &mut self,
+        sources: &[(usize, usize)],
+        stop: Option<(usize, f32)>,
+    ) -> FmmStats {
+        let stride = self.stride;
         let mut frozen_count = 0usize;
         self.heap.clear();
 
@@ -224,166 +302,197 @@ impl FmmSolver {
         let mut source_idx = Vec::with_capacity(sources.len());
         for &(row, col) in sources {
             let i = (row + PAD) * stride + col + PAD;
-            if self.tent.get(i).copied() != Some(CLOSED) || self.frozen.get(i).copied() != Some(0.0)
+            if let Some(c) = self.cells.get_mut(i)
+                && *c != SIGN
             {
-                self.set(i, 0.0);
+                *c = SIGN; // frozen at 0
                 frozen_count += 1;
                 source_idx.push(i);
             }
         }
         for &i in &source_idx {
-            self.relax_around(i, second);
+            self.relax_around::<SECOND>(i);
         }
 
         let mut limit = f32::INFINITY;
         let mut stopped_early = false;
-        if let Some((idx, margin)) = stop_index
-            && self.frozen.get(idx).is_some_and(|v| v.is_finite())
+        if let Some((idx, margin)) = stop
+            && self.cells.get(idx).is_some_and(|&c| is_frozen(c))
         {
             limit = margin;
         }
-        while let Some((key, idx)) = self.heap.pop() {
+        while let Some(idx) = self.heap.pop() {
             let i = idx as usize;
-            let Some(&t) = self.tent.get(i) else { continue };
-            if t.to_bits() != key {
-                continue; // stale entry: the cell was updated or frozen since
+            let Some(&c) = self.cells.get(i) else {
+                continue;
+            };
+            if !is_narrow(c) {
+                continue; // stale entry: the cell was frozen through another entry
+            }
+            let t = f32::from_bits(c);
+            let q = bucket_of(t);
+            if q > self.heap.current {
+                // The value moved to a later bucket since this entry was filed (or the
+                // entry was filed early because its bucket lay beyond the ring).
+                self.heap.push(q, idx);
+                continue;
             }
             if t > limit {
                 stopped_early = true;
                 break;
             }
-            self.set(i, t);
+            if let Some(c) = self.cells.get_mut(i) {
+                *c |= SIGN;
+            }
             frozen_count += 1;
-            if let Some((sidx, margin)) = stop_index
+            if let Some((sidx, margin)) = stop
                 && sidx == i
             {
                 limit = t + margin;
             }
-            self.relax_around(i, second);
+            self.relax_around::<SECOND>(i);
         }
-        Ok(FmmStats {
+        FmmStats {
             frozen: frozen_count,
             stopped_early,
             pushes: self.heap.pushed,
-        })
-    }
-
-    /// Fills the padded buffers from the grid.
-    fn load(&mut self, traversable: &[u8]) {
-        let total = (self.rows + 2 * PAD) * self.stride;
-        self.frozen.clear();
-        self.frozen.resize(total, f32::INFINITY);
-        self.tent.clear();
-        self.tent.resize(total, CLOSED);
-        for (r, row) in traversable.chunks_exact(self.cols.max(1)).enumerate() {
-            let start = (r + PAD) * self.stride + PAD;
-            if let Some(dst) = self.tent.get_mut(start..start + self.cols) {
-                for (d, &s) in dst.iter_mut().zip(row) {
-                    *d = if s != 0 { f32::INFINITY } else { CLOSED };
-                }
-            }
         }
     }
 
+    /// After freezing `p`: update its open neighbours, and (order 2) the narrow-band
+    /// cells two steps away whose second-order stencil now includes `p`. The cells to
+    /// update are gathered first without branches (which neighbour is open is random and
+    /// would mispredict), then updated in one loop; updates read only frozen values, so
+    /// their order does not matter.
     #[inline(always)]
-    fn set(&mut self, i: usize, value: f32) {
-        if let (Some(f), Some(t)) = (self.frozen.get_mut(i), self.tent.get_mut(i)) {
-            *f = value;
-            *t = CLOSED;
-        }
-    }
-
-    /// After freezing `p`: update its open neighbours, and (order 2) the open
-    /// cells two steps away whose second-order stencil now includes `p`.
-    #[inline(always)]
-    fn relax_around(&mut self, p: usize, second: bool) {
+    fn relax_around<const SECOND: bool>(&mut self, p: usize) {
         let s = self.stride;
-        for (n, n2) in [
-            (p - 1, p - 2),
-            (p + 1, p + 2),
-            (p - s, p - 2 * s),
-            (p + s, p + 2 * s),
-        ] {
-            let tn = self.tent.get(n).copied().unwrap_or(CLOSED);
-            if tn >= 0.0 {
-                self.update(n, second);
-            } else if second && self.frozen.get(n).is_some_and(|v| v.is_finite()) {
-                let t2 = self.tent.get(n2).copied().unwrap_or(CLOSED);
-                if (0.0..f32::INFINITY).contains(&t2) {
-                    self.update(n2, second);
-                }
-            }
+        let cells = &self.cells;
+        let row = window::<5>(cells, p.wrapping_sub(2));
+        let at = |k: usize| cells.get(k).copied().unwrap_or(BLOCKED);
+        let near = [row[1], row[3], at(p.wrapping_sub(s)), at(p + s)];
+        let far = [row[0], row[4], at(p.wrapping_sub(2 * s)), at(p + 2 * s)];
+        let near_idx = [p - 1, p + 1, p.wrapping_sub(s), p + s];
+        let far_idx = [p - 2, p + 2, p.wrapping_sub(2 * s), p + 2 * s];
+        let mut todo = [0usize; 4];
+        let mut k = 0usize;
+        for j in 0..4 {
+            let open = is_open(near[j]);
+            let partner = SECOND & is_frozen(near[j]) & is_narrow(far[j]);
+            // k ≤ 3 here (one entry per direction), so the mask never changes it.
+            todo[k & 3] = select_unpredictable(open, near_idx[j], far_idx[j]);
+            k += usize::from(open | partner);
+        }
+        for j in 0..k {
+            self.update::<SECOND>(todo[j & 3]);
         }
     }
 
     /// Recomputes the tentative value of open cell `i` from its frozen neighbours and
-    /// queues it if it changed (up or down, as scikit-fmm does). Written with selects
-    /// rather than branches: the stencil tests are data-dependent and mispredict.
+    /// files it in the queue if it moved to another bucket (up or down, as scikit-fmm
+    /// does). Written with selects rather than branches: the stencil tests are
+    /// data-dependent and mispredict.
     #[inline(always)]
-    fn update(&mut self, i: usize, second: bool) {
-        let (tx, kx) = axis(&self.frozen, i, 1, second);
-        let (ty, ky) = axis(&self.frozen, i, self.stride, second);
-        let a = kx + ky;
-        if a <= 0.0 {
-            return; // no frozen neighbour (cannot happen for the callers)
+    fn update<const SECOND: bool>(&mut self, i: usize) {
+        let s = self.stride;
+        let c = &self.cells;
+        // Open cells lie inside the padding, so this never fails.
+        if i < 2 * s || i + 2 * s >= c.len() {
+            return;
         }
-        // Shift by the smaller value so the quadratic works on small numbers.
-        let m = tx.min(ty);
-        let ux = if kx > 0.0 { tx - m } else { 0.0 };
-        let uy = if ky > 0.0 { ty - m } else { 0.0 };
+        let w = window::<5>(c, i - 2);
+        let old = w[2];
+        let x = axis::<SECOND>(w[1], w[3], w[0], w[4]);
+        let y = axis::<SECOND>(c[i - s], c[i + s], c[i - 2 * s], c[i + 2 * s]);
+        let (kx, ky) = (x.1, y.1);
+        // An axis of weight 0 takes the other's value so it adds nothing; then shift by
+        // the smaller value so the quadratic works on small numbers.
+        let tx = select_unpredictable(kx > 0.0, x.0, y.0);
+        let ty = select_unpredictable(ky > 0.0, y.0, x.0);
+        let m = select_unpredictable(tx < ty, tx, ty);
+        let (ux, uy) = (tx - m, ty - m);
+        let a = kx + ky;
         let hb = kx * ux + ky * uy;
-        let c = kx * ux * ux + ky * uy * uy - 1.0;
-        let disc = hb * hb - a * c;
-        let d = if disc > 0.0 {
-            m + (hb + disc.sqrt()) / a
-        } else {
-            // No real root (rare): scikit-fmm leaves the cell as it is; a cell without
-            // a value yet takes the best single axis so nothing reachable stays unreached.
-            if self.tent.get(i).is_some_and(|&t| t < f32::INFINITY) {
-                return;
+        let cq = kx * ux * ux + ky * uy * uy - 1.0;
+        let disc = hb * hb - a * cq;
+        if disc <= 0.0 {
+            // Also where no neighbour is frozen (a = 0), which the callers rule out.
+            self.no_root(i, old, x, y);
+            return;
+        }
+        self.commit(i, old, m + (hb + disc.sqrt()) / a);
+    }
+
+    /// Stores `d` as open cell `i`'s value (was `old`) and files it if its bucket changed;
+    /// `bucket_of(+inf)` (a far cell's) is no bucket of a finite value, so a first value
+    /// is always filed.
+    #[inline(always)]
+    fn commit(&mut self, i: usize, old: u32, d: f32) {
+        if let Some(c) = self.cells.get_mut(i) {
+            *c = d.to_bits();
+        }
+        let q = bucket_of(d);
+        self.heap
+            .push_if(q != bucket_of(f32::from_bits(old)), q, i as u32);
+    }
+
+    /// The quadratic has no real root (rare): scikit-fmm leaves the cell as it is; a cell
+    /// without a value yet takes the best single axis so nothing reachable stays unreached.
+    #[cold]
+    fn no_root(&mut self, i: usize, old: u32, x: (f32, f32), y: (f32, f32)) {
+        if !is_open(old) || is_narrow(old) {
+            return;
+        }
+        let one = |(t, k): (f32, f32)| {
+            if k > 0.0 {
+                t + 1.0 / k.sqrt()
+            } else {
+                f32::INFINITY
             }
-            let one = |t: f32, k: f32| {
-                if k > 0.0 {
-                    t + 1.0 / k.sqrt()
-                } else {
-                    f32::INFINITY
-                }
-            };
-            one(tx, kx).min(one(ty, ky))
         };
-        if let Some(t) = self.tent.get_mut(i)
-            && t.to_bits() != d.to_bits()
-        {
-            *t = d;
-            self.heap.push(d.to_bits(), i as u32);
+        let d = one(x).min(one(y));
+        if d < f32::INFINITY {
+            self.commit(i, old, d);
         }
     }
 }
 
-/// One axis of the upwind stencil at cell `i`: (value, weight), weight 0 if neither
-/// neighbour along the axis is frozen. Follows scikit-fmm's selection: the left side
-/// first, the right side only if strictly smaller; second order (value (4·T₁ − T₂)/3,
-/// weight 9/4) when the cell beyond is frozen and not larger — where a partner found on
-/// the left is kept even if the right side wins without one, to match its output.
+/// `N` consecutive cells starting at `start` (blocked where out of range).
 #[inline(always)]
-fn axis(f: &[f32], i: usize, step: usize, second: bool) -> (f32, f32) {
-    const INF: f32 = f32::INFINITY;
-    let at = |k: usize| f.get(k).copied().unwrap_or(INF);
-    let (l1, r1) = (at(i - step), at(i + step));
-    let (l2, r2) = (at(i - 2 * step), at(i + 2 * step));
-    let left2 = if l2 <= l1 && l1 < INF { l2 } else { INF };
+fn window<const N: usize>(cells: &[u32], start: usize) -> [u32; N] {
+    cells
+        .get(start..start.wrapping_add(N))
+        .and_then(|w| w.try_into().ok())
+        .unwrap_or([BLOCKED; N])
+}
+
+/// One axis of the upwind stencil from its near neighbours `l1`, `r1` and far ones `l2`,
+/// `r2` (cells; read as `i32`, frozen ones are negative and order like their values):
+/// (value, weight), weight 1 (first order), 9/4 (second order) or 0 (no frozen near
+/// neighbour; the value is then meaningless). Follows scikit-fmm's selection: the left
+/// side first, the right side only if strictly smaller; second order (value
+/// (4·T₁ − T₂)/3) when the cell beyond is frozen and not larger — where a partner found
+/// on the left is kept even if the right side wins without one, to match its output.
+#[inline(always)]
+fn axis<const SECOND: bool>(l1: u32, r1: u32, l2: u32, r2: u32) -> (f32, f32) {
+    let pick = select_unpredictable::<i32>;
+    let (l1, r1, l2, r2) = (l1 as i32, r1 as i32, l2 as i32, r2 as i32);
+    // Any non-negative word stands for "none" (not frozen).
+    let left2 = pick((l2 <= l1) & (l1 < 0), l2, 0);
     let take_right = r1 < l1;
-    let v1 = if take_right { r1 } else { l1 };
-    let right2 = if r2 <= r1 { r2 } else { left2 };
-    let v2 = if take_right { right2 } else { left2 };
-    let use2 = second & (v2 < INF);
-    let t = if use2 {
-        (4.0 * v1 - v2) * (1.0 / 3.0)
-    } else {
-        v1
-    };
-    let k = if use2 { 2.25 } else { 1.0 };
-    (t, if v1 < INF { k } else { 0.0 })
+    let v1 = pick(take_right, r1, l1);
+    let right2 = pick(r2 <= r1, r2, left2);
+    let v2 = pick(take_right, right2, left2);
+    let use2 = SECOND & (v2 < 0);
+    // Values back from the words: clear the sign bit. (4·T₁ − T₂)/3 is written as
+    // T₁ + (T₁ − T₂)/3, exactly T₁ when T₂ = T₁.
+    let v1f = f32::from_bits(v1 as u32 & !SIGN);
+    let v2f = f32::from_bits(pick(use2, v2, v1) as u32 & !SIGN);
+    let w = pick(use2, 2.25f32.to_bits() as i32, 1.0f32.to_bits() as i32);
+    (
+        v1f + (v1f - v2f) * (1.0 / 3.0),
+        f32::from_bits(pick(v1 < 0, w, 0) as u32),
+    )
 }
 
 /// Width of one queue bucket, in cells. Cells whose values differ by less than this may
@@ -392,69 +501,116 @@ fn axis(f: &[f32], i: usize, step: usize, second: bool) -> (f32, f32) {
 const BUCKET_WIDTH: f32 = 1.0 / 32.0;
 /// Buckets in the ring. Live keys lie within about 1.2 cells of the front (an update adds
 /// at most one cell to a frozen value), so 8 cells of ring never wrap in practice; a key
-/// beyond the ring is filed in its last bucket (accepted early rather than lost).
+/// beyond the ring is filed in its last bucket and re-filed when that bucket comes up.
 const BUCKETS: usize = 256;
 
-/// O(1) monotone bucket queue over non-negative f32 keys: a ring of buckets of width
-/// [`BUCKET_WIDTH`] starting at the current minimum's bucket.
+/// Absolute bucket number of a non-negative value: `t / BUCKET_WIDTH` rounded to the
+/// nearest integer by adding 2²³ (the float's mantissa then holds the integer), cheaper
+/// than a saturating cast. Exact up to 2²³ buckets (262 144 cells); larger values and
+/// `+inf` give numbers beyond the ring, filed in its last bucket.
+#[inline(always)]
+fn bucket_of(t: f32) -> u32 {
+    (t * (1.0 / BUCKET_WIDTH) + 8_388_608.0)
+        .to_bits()
+        .wrapping_sub(0x4b00_0000)
+}
+
+/// One bucket: `items[..len]` are live; `items` always has a spare slot past `len`, so a
+/// conditional push writes unconditionally and only advances `len` when it counts.
+#[derive(Debug, Clone, Default)]
+struct Bucket {
+    items: Vec<u32>,
+    len: usize,
+}
+
+/// O(1) monotone bucket queue of cell indices: a ring of buckets of width
+/// [`BUCKET_WIDTH`] starting at the current minimum's bucket. Entries carry no key; the
+/// solver re-reads the cell's value when it pops one, so an update that keeps a cell in
+/// its bucket files nothing. A bucket is drained first in, first out: the entry popped
+/// next was filed long ago, so the processor can start on the next cell while the
+/// current one's updates are still being computed (last in, first out would make every
+/// step wait for the previous step's push).
 #[derive(Debug, Clone)]
 struct BucketQueue {
-    buckets: Vec<Vec<(u32, u32)>>,
+    buckets: Box<[Bucket; BUCKETS]>,
+    /// Next entry to pop in the current bucket.
+    head: usize,
     /// Absolute bucket number of the ring's first slot (the current minimum's).
-    current: u64,
-    len: usize,
+    current: u32,
     pushed: usize,
+    popped: usize,
 }
 
 impl Default for BucketQueue {
     fn default() -> Self {
         Self {
-            buckets: (0..BUCKETS).map(|_| Vec::new()).collect(),
+            buckets: Box::new(std::array::from_fn(|_| Bucket {
+                items: vec![0; 16],
+                len: 0,
+            })),
+            head: 0,
             current: 0,
-            len: 0,
             pushed: 0,
+            popped: 0,
         }
     }
 }
 
 impl BucketQueue {
     fn clear(&mut self) {
-        if self.len > 0 {
-            for b in &mut self.buckets {
-                b.clear();
-            }
+        for b in self.buckets.iter_mut() {
+            b.len = 0;
         }
+        self.head = 0;
         self.current = 0;
-        self.len = 0;
         self.pushed = 0;
+        self.popped = 0;
     }
 
+    /// Files `value` under absolute bucket `q`.
     #[inline(always)]
-    fn push(&mut self, key: u32, value: u32) {
-        let q = (f32::from_bits(key) * (1.0 / BUCKET_WIDTH)) as u64;
-        // Keys behind the front (rounding) go to the current bucket.
-        let ahead = q.saturating_sub(self.current).min(BUCKETS as u64 - 1);
-        let slot = ((self.current + ahead) % BUCKETS as u64) as usize;
-        if let Some(bucket) = self.buckets.get_mut(slot) {
-            bucket.push((key, value));
-            self.len += 1;
-            self.pushed += 1;
+    fn push(&mut self, q: u32, value: u32) {
+        self.push_if(true, q, value);
+    }
+
+    /// Files `value` under absolute bucket `q` if `cond`, without a branch on `cond`;
+    /// buckets behind the front go to the current one, buckets beyond the ring to its
+    /// last one.
+    #[inline(always)]
+    fn push_if(&mut self, cond: bool, q: u32, value: u32) {
+        let q = q.clamp(
+            self.current,
+            self.current.saturating_add(BUCKETS as u32 - 1),
+        );
+        let b = &mut self.buckets[q as usize % BUCKETS];
+        if let Some(slot) = b.items.get_mut(b.len) {
+            *slot = value;
         }
+        b.len += usize::from(cond);
+        if b.len >= b.items.len() {
+            let grown = b.items.len() * 2;
+            b.items.resize(grown, 0);
+        }
+        self.pushed += usize::from(cond);
     }
 
     #[inline(always)]
-    fn pop(&mut self) -> Option<(u32, u32)> {
-        if self.len == 0 {
+    fn pop(&mut self) -> Option<u32> {
+        if self.pushed == self.popped {
             return None;
         }
         loop {
-            let slot = (self.current % BUCKETS as u64) as usize;
-            let bucket = self.buckets.get_mut(slot)?;
-            if let Some(e) = bucket.pop() {
-                self.len -= 1;
+            let b = &mut self.buckets[self.current as usize % BUCKETS];
+            if self.head < b.len
+                && let Some(&e) = b.items.get(self.head)
+            {
+                self.head += 1;
+                self.popped += 1;
                 return Some(e);
             }
-            self.current += 1;
+            b.len = 0;
+            self.head = 0;
+            self.current = self.current.wrapping_add(1);
         }
     }
 }
@@ -527,28 +683,27 @@ mod tests {
     }
 
     #[test]
-    fn bucket_queue_pops_in_order() {
+    fn bucket_queue_pops_in_bucket_order() {
         let mut h = BucketQueue::default();
         let vals = [3.5f32, 0.25, 7.0, 1.0, 1.0, 2.75, 100.0, 0.5];
         for (i, v) in vals.iter().enumerate() {
-            h.push(v.to_bits(), i as u32);
+            h.push(bucket_of(*v), i as u32);
         }
         let mut out = Vec::new();
-        while let Some((k, _)) = h.pop() {
-            out.push(f32::from_bits(k));
+        while let Some(i) = h.pop() {
+            out.push(vals.get(i as usize).copied().unwrap_or(0.75));
             // monotone pushes in between still come out in order
             if out.len() == 2 {
-                h.push(0.75f32.to_bits(), 99);
+                h.push(bucket_of(0.75), 99);
             }
         }
-        // Non-decreasing up to one bucket width.
-        for w in out.windows(2) {
-            assert!(w[1] >= w[0] - BUCKET_WIDTH, "{out:?}");
-        }
-        let mut sorted = out.clone();
-        sorted.sort_by(f32::total_cmp);
-        assert_eq!(out, sorted, "distinct keys far apart come out sorted");
-        assert_eq!(out.len(), vals.len() + 1);
+        // 100 lies beyond the ring: filed in its last bucket, so it comes out last.
+        assert_eq!(out, [0.25, 0.5, 0.75, 1.0, 1.0, 2.75, 3.5, 7.0, 100.0]);
+        assert_eq!(
+            h.current,
+            BUCKETS as u32 - 1,
+            "ring ends at its last bucket"
+        );
     }
 
     #[test]
