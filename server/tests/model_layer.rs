@@ -517,7 +517,13 @@ async fn invalid_after_repair_is_a_typed_error_after_exactly_two_calls() {
             stage,
             error,
             raw_text,
+            calls,
         } => {
+            assert_eq!(calls.len(), 2, "both round-trips are reported");
+            assert!(
+                calls.iter().all(|c| c.usage.input_tokens == Some(5)),
+                "{calls:?}"
+            );
             assert_eq!(stage, "vision_action");
             assert!(error.contains("must be NAVIGATE or STOP"), "{error}");
             assert_eq!(raw_text, r#"{"action": "DANCE"}"#);

@@ -252,6 +252,8 @@ impl Breaker {
 pub struct ClientResponse {
     pub body: Value,
     pub attempts: u32,
+    /// Time spent on the provider: the attempts and the waits between them.
+    pub waited: Duration,
 }
 
 /// A failed call: the error and how many attempts were made.
@@ -288,10 +290,10 @@ impl ProfileClient {
         &self.breaker
     }
 
-    /// Posts `body` with retries. `deadline` caps the whole call (retries and waits).
+    /// Posts the JSON `body` with retries. `deadline` caps the whole call (retries and waits).
     pub async fn post(
         &self,
-        body: &Value,
+        body: Bytes,
         deadline: Option<Instant>,
     ) -> Result<ClientResponse, ClientFailure> {
         let fail = |error, attempts| ClientFailure { error, attempts };
@@ -309,16 +311,6 @@ impl ProfileClient {
             Err(e) => {
                 admission.neutral();
                 return Err(fail(e, 0));
-            }
-        };
-        let body = match serde_json::to_vec(body) {
-            Ok(b) => Bytes::from(b),
-            Err(e) => {
-                admission.neutral();
-                return Err(fail(
-                    ModelError::Config(format!("encoding request: {e}")),
-                    0,
-                ));
             }
         };
         let started = Instant::now();
@@ -347,7 +339,11 @@ impl ProfileClient {
             match outcome {
                 AttemptOutcome::Ok(body) => {
                     admission.success();
-                    return Ok(ClientResponse { body, attempts });
+                    return Ok(ClientResponse {
+                        body,
+                        attempts,
+                        waited: started.elapsed(),
+                    });
                 }
                 AttemptOutcome::Fatal { status, body } => {
                     admission.neutral();

@@ -59,6 +59,8 @@ pub enum ModelError {
         stage: String,
         error: String,
         raw_text: String,
+        /// Both round-trips: they were made and paid for even though the answer is unusable.
+        calls: Vec<super::CallOutcome>,
     },
     /// A field names a profile that does not exist.
     #[error("{field}: unknown model profile {name:?}")]

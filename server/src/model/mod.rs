@@ -124,6 +124,9 @@ pub struct CallOutcome {
     pub attempts: u32,
     pub cache_hit: bool,
     pub latency: Duration,
+    /// The part of `latency` spent waiting on the provider (zero on a cache hit); the rest
+    /// is our own work (request body, cache key, accounting).
+    pub provider_wait: Duration,
 }
 
 /// A validated structured answer and everything it took to get it.
@@ -141,6 +144,8 @@ pub struct StructuredOutcome<T> {
     /// The answer used came from the cache.
     pub cache_hit: bool,
     pub latency: Duration,
+    /// Sum over `calls`.
+    pub provider_wait: Duration,
     pub repaired: bool,
 }
 
@@ -160,6 +165,7 @@ struct UpstreamAnswer {
     cost: Option<Cost>,
     attempts: u32,
     latency: Duration,
+    provider_wait: Duration,
 }
 
 type Flight = Shared<BoxFuture<'static, Result<Arc<UpstreamAnswer>, ModelError>>>;
@@ -315,6 +321,7 @@ impl ModelLayer {
                     attempts: first.attempts,
                     cache_hit: first.cache_hit,
                     latency: started.elapsed(),
+                    provider_wait: first.provider_wait,
                     repaired: false,
                     calls: vec![first],
                 });
@@ -346,13 +353,15 @@ impl ModelLayer {
                 attempts,
                 cache_hit: second.cache_hit,
                 latency: started.elapsed(),
+                provider_wait: first.provider_wait + second.provider_wait,
                 repaired: true,
                 calls: vec![first, second],
             }),
             Err(error) => Err(ModelError::InvalidOutput {
                 stage: ctx.stage.as_str().to_owned(),
                 error: format!("{error} (first answer: {first_error})"),
-                raw_text: second.text,
+                raw_text: second.text.clone(),
+                calls: vec![first, second],
             }),
         }
     }
@@ -501,6 +510,7 @@ impl Inner {
             // The cache is not read: neither a hit nor a miss.
             None => (Inner::spawn_upstream(this, job, span.clone()), true),
         };
+        let awaited = Instant::now();
         let result = flight.await;
         match result {
             Ok(up) if leader => Ok(CallOutcome {
@@ -512,8 +522,13 @@ impl Inner {
                 attempts: up.attempts,
                 cache_hit: false,
                 latency: started.elapsed().max(up.latency),
+                provider_wait: up.provider_wait,
             }),
-            Ok(up) => Ok(this.record_hit(ctx, profile_name, entry, &up.answer, started, &span)),
+            // A follower waited on the leader's provider call all along.
+            Ok(up) => Ok(CallOutcome {
+                provider_wait: awaited.elapsed(),
+                ..this.record_hit(ctx, profile_name, entry, &up.answer, started, &span)
+            }),
             Err(e) => {
                 if !leader {
                     this.metrics
@@ -585,8 +600,8 @@ impl Inner {
             profile: &profile_name,
             stage: stage.as_str(),
         };
-        let body = request.to_wire(&entry.profile);
-        let posted = entry.client.post(&body, deadline).await;
+        let body = request.wire_body(&entry.profile);
+        let posted = entry.client.post(body, deadline).await;
         let latency = started.elapsed();
         let mut entry_row = LedgerEntry {
             at: SystemTime::now(),
@@ -672,6 +687,7 @@ impl Inner {
             cost,
             attempts: response.attempts,
             latency,
+            provider_wait: response.waited,
         }))
     }
 
@@ -725,6 +741,7 @@ impl Inner {
             attempts: 0,
             cache_hit: true,
             latency,
+            provider_wait: Duration::ZERO,
         }
     }
 

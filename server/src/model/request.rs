@@ -2,7 +2,7 @@
 
 use base64::Engine as _;
 use bytes::Bytes;
-use serde_json::{Map, Value, json};
+use serde_json::{Value, json};
 
 use super::profile::{Detail, ModelProfile, StructuredOutput};
 
@@ -122,76 +122,140 @@ impl ChatRequest {
         self
     }
 
-    /// The OpenAI chat-completions body (`POST {base_url}/chat/completions`).
+    /// The OpenAI chat-completions body (`POST {base_url}/chat/completions`) as a value
+    /// (parsed back from [`ChatRequest::wire_body`], so both always agree).
     pub fn to_wire(&self, profile: &ModelProfile) -> Value {
-        let b64 = base64::engine::general_purpose::STANDARD;
-        let messages: Vec<Value> = self
+        serde_json::from_slice(&self.wire_body(profile)).unwrap_or(Value::Null)
+    }
+
+    /// The JSON body as sent. Written straight into one buffer sized up front: images are
+    /// base64-encoded in place, with no intermediate `Value` tree or string copies (the
+    /// images are most of a body's megabytes).
+    pub fn wire_body(&self, profile: &ModelProfile) -> Bytes {
+        let images: usize = self
             .messages
             .iter()
-            .map(|m| {
+            .flat_map(|m| &m.parts)
+            .map(|p| match p {
+                Part::Image(img) => img.bytes.len() / 3 * 4 + 160,
+                Part::Text(t) => t.len() + 40,
+            })
+            .sum();
+        let mut w = BodyWriter(Vec::with_capacity(images + 4096));
+        w.raw("{\"model\":");
+        w.string(&profile.model);
+        w.raw(",\"messages\":[");
+        for (i, m) in self.messages.iter().enumerate() {
+            if i > 0 {
+                w.raw(",");
+            }
+            w.raw("{\"role\":");
+            w.string(m.role.as_str());
+            w.raw(",\"content\":");
+            match m.parts.as_slice() {
                 // A single text part goes as a plain string: some servers (older vLLM,
                 // Ollama) handle that better for system and assistant messages.
-                let content = match m.parts.as_slice() {
-                    [Part::Text(t)] => Value::String(t.clone()),
-                    parts => Value::Array(
-                        parts
-                            .iter()
-                            .map(|p| match p {
-                                Part::Text(t) => json!({"type": "text", "text": t}),
-                                Part::Image(img) => {
-                                    let detail = img.detail.unwrap_or(profile.image_policy.detail);
-                                    json!({
-                                        "type": "image_url",
-                                        "image_url": {
-                                            "url": format!("data:{};base64,{}", img.mime, b64.encode(&img.bytes)),
-                                            "detail": detail.as_str(),
-                                        }
-                                    })
-                                }
-                            })
-                            .collect(),
-                    ),
-                };
-                json!({"role": m.role.as_str(), "content": content})
-            })
-            .collect();
-        let mut body = Map::new();
-        body.insert("model".into(), Value::String(profile.model.clone()));
-        body.insert("messages".into(), Value::Array(messages));
-        body.insert(
-            "temperature".into(),
-            json!(self.sampling.temperature.unwrap_or(profile.temperature)),
-        );
-        body.insert(
-            "max_tokens".into(),
-            json!(self.sampling.max_tokens.unwrap_or(profile.max_tokens)),
-        );
+                [Part::Text(t)] => w.string(t),
+                parts => {
+                    w.raw("[");
+                    for (j, p) in parts.iter().enumerate() {
+                        if j > 0 {
+                            w.raw(",");
+                        }
+                        match p {
+                            Part::Text(t) => {
+                                w.raw("{\"type\":\"text\",\"text\":");
+                                w.string(t);
+                                w.raw("}");
+                            }
+                            Part::Image(img) => {
+                                let detail = img.detail.unwrap_or(profile.image_policy.detail);
+                                w.raw("{\"type\":\"image_url\",\"image_url\":{\"url\":");
+                                w.data_url(&img.mime, &img.bytes);
+                                w.raw(",\"detail\":");
+                                w.string(detail.as_str());
+                                w.raw("}}");
+                            }
+                        }
+                    }
+                    w.raw("]");
+                }
+            }
+            w.raw("}");
+        }
+        w.raw("],\"temperature\":");
+        w.value(&json!(
+            self.sampling.temperature.unwrap_or(profile.temperature)
+        ));
+        w.raw(",\"max_tokens\":");
+        w.value(&json!(
+            self.sampling.max_tokens.unwrap_or(profile.max_tokens)
+        ));
         if let Some(top_p) = self.sampling.top_p {
-            body.insert("top_p".into(), json!(top_p));
+            w.raw(",\"top_p\":");
+            w.value(&json!(top_p));
         }
         if let Some(seed) = self.sampling.seed {
-            body.insert("seed".into(), json!(seed));
+            w.raw(",\"seed\":");
+            w.value(&json!(seed));
         }
         match &self.response_format {
             ResponseFormat::Text => {}
             ResponseFormat::JsonObject => {
-                body.insert("response_format".into(), json!({"type": "json_object"}));
+                w.raw(",\"response_format\":{\"type\":\"json_object\"}");
             }
             ResponseFormat::JsonSchema {
                 name,
                 schema,
                 strict,
             } => {
-                body.insert(
-                    "response_format".into(),
-                    json!({"type": "json_schema", "json_schema": {"name": name, "schema": schema, "strict": strict}}),
-                );
+                w.raw(",\"response_format\":");
+                w.value(&json!({"type": "json_schema", "json_schema": {"name": name, "schema": schema, "strict": strict}}));
             }
         }
         if let Some(user) = &self.user {
-            body.insert("user".into(), Value::String(user.clone()));
+            w.raw(",\"user\":");
+            w.string(user);
         }
-        Value::Object(body)
+        w.raw("}");
+        Bytes::from(w.0)
+    }
+}
+
+/// Appends JSON to a byte buffer. Writing JSON into a `Vec` cannot fail, so serde's
+/// (impossible) errors are dropped rather than threaded through.
+struct BodyWriter(Vec<u8>);
+
+impl BodyWriter {
+    fn raw(&mut self, s: &str) {
+        self.0.extend_from_slice(s.as_bytes());
+    }
+
+    /// A JSON string, escaped.
+    fn string(&mut self, s: &str) {
+        let _ = serde_json::to_writer(&mut self.0, s);
+    }
+
+    fn value(&mut self, v: &Value) {
+        let _ = serde_json::to_writer(&mut self.0, v);
+    }
+
+    /// `"data:<mime>;base64,<bytes>"`: the base64 alphabet needs no JSON escaping, so it
+    /// is encoded directly into the buffer.
+    fn data_url(&mut self, mime: &str, bytes: &[u8]) {
+        self.string(&format!("data:{mime};base64,"));
+        // Reopen the string: drop its closing quote.
+        self.0.pop();
+        let b64 = base64::engine::general_purpose::STANDARD;
+        let start = self.0.len();
+        let n = base64::encoded_len(bytes.len(), true).unwrap_or(0);
+        self.0.resize(start + n, 0);
+        if let Some(out) = self.0.get_mut(start..)
+            && b64.encode_slice(bytes, out).is_err()
+        {
+            self.0.truncate(start);
+        }
+        self.0.push(b'"');
     }
 }
 
@@ -274,6 +338,63 @@ mod tests {
         assert_eq!(img["url"], "data:image/jpeg;base64,/9hhYmM=");
         assert_eq!(img["detail"], "low");
         assert_eq!(w["max_tokens"], 1024);
+    }
+
+    #[test]
+    fn wire_body_escapes_text_and_carries_image_bytes_exactly() {
+        let profile = ModelProfile::new("http://x/v1", "m\"odel");
+        let jpeg: Vec<u8> = (0..=255u8).cycle().take(1000).collect();
+        let req = ChatRequest {
+            messages: vec![
+                Message::text(Role::System, "say \"hi\"\n\tthen stop \\ é 🙂"),
+                Message {
+                    role: Role::User,
+                    parts: vec![
+                        Part::Text("line\u{1}".into()),
+                        Part::Image(ImagePart {
+                            bytes: Bytes::from(jpeg.clone()),
+                            mime: "image/jpeg".into(),
+                            width: 2,
+                            height: 2,
+                            detail: None,
+                        }),
+                    ],
+                },
+            ],
+            sampling: Sampling {
+                temperature: Some(0.25),
+                max_tokens: Some(7),
+                top_p: Some(0.5),
+                seed: Some(3),
+            },
+            response_format: ResponseFormat::JsonObject,
+            user: Some("ep\"1".into()),
+            ..Default::default()
+        };
+        let body = req.wire_body(&profile);
+        let w: Value = serde_json::from_slice(&body).unwrap();
+        assert_eq!(w["model"], "m\"odel");
+        assert_eq!(
+            w["messages"][0]["content"],
+            "say \"hi\"\n\tthen stop \\ é 🙂"
+        );
+        assert_eq!(w["messages"][1]["content"][0]["text"], "line\u{1}");
+        let url = w["messages"][1]["content"][1]["image_url"]["url"]
+            .as_str()
+            .unwrap();
+        let b64 = url.strip_prefix("data:image/jpeg;base64,").unwrap();
+        assert_eq!(
+            base64::engine::general_purpose::STANDARD
+                .decode(b64)
+                .unwrap(),
+            jpeg
+        );
+        assert_eq!(w["temperature"], 0.25);
+        assert_eq!(w["max_tokens"], 7);
+        assert_eq!(w["top_p"], 0.5);
+        assert_eq!(w["seed"], 3);
+        assert_eq!(w["response_format"]["type"], "json_object");
+        assert_eq!(w["user"], "ep\"1");
     }
 
     #[test]
