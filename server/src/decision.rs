@@ -24,9 +24,9 @@ use crate::robot_action::{
     TargetSource,
 };
 use crate::vision_action::{self, BoxConvention, BoxFix, VisionAnswer, VisionDecision};
-use base64::Engine as _;
 use lavira_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
@@ -45,8 +45,34 @@ pub struct HistoryRecord {
     pub pose: [f64; 3],
     pub action: String,
     pub target_description: String,
-    /// Base64 JPEG of the front view at that decision.
-    pub thumbnail_jpeg_b64: Option<String>,
+    /// JPEG of the front view at that decision, encoded once when it was taken (persisted
+    /// as base64 under its historical name).
+    #[serde(rename = "thumbnail_jpeg_b64", with = "thumbnail_b64")]
+    pub thumbnail_jpeg: Option<bytes::Bytes>,
+}
+
+/// `Option<Bytes>` as an optional base64 string.
+mod thumbnail_b64 {
+    use base64::Engine as _;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<bytes::Bytes>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(b) => s.serialize_some(&base64::engine::general_purpose::STANDARD.encode(b)),
+            None => s.serialize_none(),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<bytes::Bytes>, D::Error> {
+        let text: Option<String> = Option::deserialize(d)?;
+        text.map(|t| {
+            base64::engine::general_purpose::STANDARD
+                .decode(t)
+                .map(bytes::Bytes::from)
+                .map_err(serde::de::Error::custom)
+        })
+        .transpose()
+    }
 }
 
 /// What survives a restart (with the map, stored next to it).
@@ -284,6 +310,14 @@ pub struct ModelImage {
     pub height: u32,
 }
 
+/// The pixels as packed rgb8: borrowed when they arrived raw, decoded otherwise.
+fn rgb8(rgb: &RgbImage) -> Result<Cow<'_, [u8]>, String> {
+    match rgb.encoding {
+        RgbEncoding::Raw => Ok(Cow::Borrowed(&rgb.bytes)),
+        _ => rgb.to_rgb8().map(Cow::Owned),
+    }
+}
+
 /// JPEG for the model, resized so its longest side is at most `max_side`.
 pub fn model_image(rgb: &RgbImage, max_side: Option<u32>) -> Result<ModelImage, String> {
     let fits = max_side.is_none_or(|m| rgb.width.max(rgb.height) <= m);
@@ -294,32 +328,67 @@ pub fn model_image(rgb: &RgbImage, max_side: Option<u32>) -> Result<ModelImage, 
             height: rgb.height,
         });
     }
-    let pixels = rgb.to_rgb8()?;
-    let img = image::RgbImage::from_raw(rgb.width, rgb.height, pixels)
-        .ok_or("RGB buffer does not match its size")?;
-    let img = match max_side {
+    let pixels = rgb8(rgb)?;
+    match max_side {
         Some(m) if rgb.width.max(rgb.height) > m => {
             let scale = f64::from(m) / f64::from(rgb.width.max(rgb.height));
             let w = ((f64::from(rgb.width) * scale).round() as u32).max(1);
             let h = ((f64::from(rgb.height) * scale).round() as u32).max(1);
-            image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
+            let small = shrink(&pixels, rgb.width, rgb.height, w, h)?;
+            encode_jpeg(&small, w, h)
         }
-        _ => img,
-    };
-    encode_jpeg(&img)
+        _ => encode_jpeg(&pixels, rgb.width, rgb.height),
+    }
 }
 
-/// JPEG at quality 85. `jpeg-encoder` (SIMD) is several times faster than `image`'s encoder,
-/// which dominated the server time of a decision.
-fn encode_jpeg(img: &image::RgbImage) -> Result<ModelImage, String> {
-    let (w, h) = (img.width(), img.height());
+/// Resizes packed rgb8 to `w`×`h`: an exact box average when the sides divide evenly (the
+/// thumbnails: a few additions per pixel), a triangle filter otherwise.
+fn shrink(pixels: &[u8], width: u32, height: u32, w: u32, h: u32) -> Result<Vec<u8>, String> {
+    let too_short = || "RGB buffer does not match its size".to_string();
+    if pixels.len() < width as usize * height as usize * 3 {
+        return Err(too_short());
+    }
+    if w > 0 && h > 0 && width.is_multiple_of(w) && height.is_multiple_of(h) {
+        let (fx, fy) = ((width / w) as usize, (height / h) as usize);
+        let (width, w) = (width as usize, w as usize);
+        let mut sums = vec![0u32; w * 3];
+        let mut out = Vec::with_capacity(w * h as usize * 3);
+        for row in pixels
+            .chunks_exact(width * 3)
+            .collect::<Vec<_>>()
+            .chunks_exact(fy)
+        {
+            sums.iter_mut().for_each(|s| *s = 0);
+            for line in row {
+                for (x, px) in line.chunks_exact(3).enumerate() {
+                    let i = x / fx * 3;
+                    if let (Some([sr, sg, sb]), [r, g, b]) = (sums.get_mut(i..i + 3), px) {
+                        *sr += u32::from(*r);
+                        *sg += u32::from(*g);
+                        *sb += u32::from(*b);
+                    }
+                }
+            }
+            let n = (fx * fy) as u32;
+            out.extend(sums.iter().map(|s| ((s + n / 2) / n) as u8));
+        }
+        return Ok(out);
+    }
+    let img = image::ImageBuffer::<image::Rgb<u8>, &[u8]>::from_raw(width, height, pixels)
+        .ok_or_else(too_short)?;
+    Ok(image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle).into_raw())
+}
+
+/// JPEG at quality 85. `jpeg-encoder` (with its AVX2 path) is several times faster than
+/// `image`'s encoder, which dominated the server time of a decision.
+fn encode_jpeg(pixels: &[u8], w: u32, h: u32) -> Result<ModelImage, String> {
     let (w16, h16) = (
         u16::try_from(w).map_err(|_| "image too wide for JPEG".to_string())?,
         u16::try_from(h).map_err(|_| "image too tall for JPEG".to_string())?,
     );
     let mut out = Vec::with_capacity((w * h / 4) as usize);
     jpeg_encoder::Encoder::new(&mut out, 85)
-        .encode(img.as_raw(), w16, h16, jpeg_encoder::ColorType::Rgb)
+        .encode(pixels, w16, h16, jpeg_encoder::ColorType::Rgb)
         .map_err(|e| e.to_string())?;
     Ok(ModelImage {
         jpeg: bytes::Bytes::from(out),
@@ -328,17 +397,22 @@ fn encode_jpeg(img: &image::RgbImage) -> Result<ModelImage, String> {
     })
 }
 
-pub fn thumbnail(rgb: &RgbImage) -> Option<String> {
-    let pixels = rgb.to_rgb8().ok()?;
-    let img = image::RgbImage::from_raw(rgb.width, rgb.height, pixels)?;
-    let small = image::imageops::resize(
-        &img,
-        THUMB_W,
-        THUMB_H,
-        image::imageops::FilterType::Triangle,
-    );
-    let m = encode_jpeg(&small).ok()?;
-    Some(base64::engine::general_purpose::STANDARD.encode(&m.jpeg))
+/// The small JPEG of a view kept in the planner's history.
+pub fn thumbnail(rgb: &RgbImage) -> Option<ModelImage> {
+    let pixels = rgb8(rgb).ok()?;
+    let small = shrink(&pixels, rgb.width, rgb.height, THUMB_W, THUMB_H).ok()?;
+    encode_jpeg(&small, THUMB_W, THUMB_H).ok()
+}
+
+/// Runs CPU-heavy image work (JPEG encoding: milliseconds per view) on the blocking pool,
+/// so other episodes' requests are not held up behind it on the async workers.
+async fn off_runtime<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, String> + Send + 'static,
+) -> Result<T, DecisionError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| DecisionError::Internal(format!("image task failed: {e}")))?
+        .map_err(DecisionError::Internal)
 }
 
 /// Everything a decision needs, captured under the episode lock.
@@ -369,9 +443,11 @@ pub struct DecisionOutput {
     pub usage: Vec<pb::StageUsage>,
     pub language_ms: f64,
     pub vision_ms: f64,
-    /// Time spent waiting on model calls (excluded from server time).
+    /// Time spent waiting on model providers (excluded from server time).
     pub model_wait_ms: f64,
     pub details: serde_json::Value,
+    /// The front view's history thumbnail, encoded with this decision's images.
+    pub thumbnail: Option<ModelImage>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -422,13 +498,13 @@ fn to_messages(msgs: Vec<PromptMessage<ModelImage>>) -> Vec<Message> {
         .collect()
 }
 
-fn stage_usage<T>(
+fn stage_usage(
     stage: Stage,
     profile: &str,
     model: &str,
-    o: &StructuredOutcome<T>,
+    calls: &[model::CallOutcome],
 ) -> Vec<pb::StageUsage> {
-    o.calls
+    calls
         .iter()
         .map(|c| pb::StageUsage {
             stage: stage.as_str().into(),
@@ -446,6 +522,57 @@ fn stage_usage<T>(
             attempts: c.attempts,
         })
         .collect()
+}
+
+/// What the model stages of one decision accumulate for the trace.
+#[derive(Default)]
+struct StageRecords {
+    fallbacks: Vec<String>,
+    usage: Vec<pb::StageUsage>,
+    details: serde_json::Map<String, serde_json::Value>,
+    model_wait_ms: f64,
+}
+
+impl StageRecords {
+    /// Accounts one stage's structured call (usage, provider wait, raw answers) whether or
+    /// not its answer was usable. `Ok(Err(reason))` when it was invalid even after the repair
+    /// round-trip: the caller takes its recorded fallback.
+    fn settle<T>(
+        &mut self,
+        stage: Stage,
+        profile: &str,
+        model: &str,
+        result: Result<StructuredOutcome<T>, ModelError>,
+    ) -> Result<Result<T, String>, DecisionError> {
+        let (calls, raw, answer) = match result {
+            Ok(out) => {
+                if out.repaired {
+                    self.fallbacks.push(format!("{stage}: repaired"));
+                }
+                (out.calls, out.raw_texts, Ok(out.value))
+            }
+            // Both round-trips were made and paid for: they belong in the trace too.
+            Err(ModelError::InvalidOutput {
+                error,
+                raw_text,
+                calls,
+                ..
+            }) => (calls, vec![raw_text], Err(error)),
+            Err(e) => return Err(e.into()),
+        };
+        self.model_wait_ms += calls
+            .iter()
+            .map(|c| c.provider_wait.as_secs_f64() * 1000.0)
+            .sum::<f64>();
+        self.usage
+            .extend(stage_usage(stage, profile, model, &calls));
+        let key = match stage {
+            Stage::LanguageAction => "language_raw",
+            Stage::VisionAction => "vision_raw",
+        };
+        self.details.insert(key.into(), serde_json::json!(raw));
+        Ok(answer)
+    }
 }
 
 fn convention(p: &model::ModelProfile) -> BoxConvention {
@@ -482,16 +609,36 @@ fn context(input: &DecisionInput, stage: Stage, profile: Option<String>) -> Call
     ctx
 }
 
+/// Encodes the views for the planner (at `max_side`) and the front view's thumbnail off the
+/// async runtime, one blocking task per image so the encodings run on all cores. Each view
+/// is encoded once per decision; Vision Action reuses the encoding of the view it grounds in.
+async fn encode_views(
+    views: &[CapturedView],
+    max_side: Option<u32>,
+    planner: bool,
+) -> Result<(Vec<ModelImage>, Option<ModelImage>), DecisionError> {
+    let front = views
+        .iter()
+        .find(|v| v.direction == "front")
+        .or(views.first())
+        .map(|v| v.obs.clone());
+    let thumb = off_runtime(move || Ok(front.and_then(|o| thumbnail(&o.rgb))));
+    let images = views.iter().filter(|_| planner).map(|v| {
+        let obs = v.obs.clone();
+        off_runtime(move || model_image(&obs.rgb, max_side))
+    });
+    let (images, thumb) =
+        futures::future::try_join(futures::future::try_join_all(images), thumb).await?;
+    Ok((images, thumb))
+}
+
 /// Runs the model stages of one decision. No episode lock is held here.
 pub async fn run_models(
     models: &ModelLayer,
     prompts: &PromptSet,
     input: &DecisionInput,
 ) -> Result<DecisionOutput, DecisionError> {
-    let mut fallbacks = Vec::new();
-    let mut usage = Vec::new();
-    let mut details = serde_json::Map::new();
-    let mut model_wait_ms = 0.0;
+    let mut records = StageRecords::default();
     let views = &input.views;
     let directions: Vec<String> = views.iter().map(|v| v.direction.clone()).collect();
     let here = (input.pose.x, input.pose.y);
@@ -502,13 +649,39 @@ pub async fn run_models(
             .cloned()
             .collect();
     let offered_ids: Vec<u32> = offered.iter().map(|w| w.id).collect();
+    let user = Some(
+        input
+            .config
+            .model_user
+            .clone()
+            .unwrap_or_else(|| input.episode.clone()),
+    );
 
     // Language Action.
     let la_started = Instant::now();
     let la_mode = pb::LanguageActionMode::try_from(input.config.ablation.language_action)
         .unwrap_or(pb::LanguageActionMode::Model);
-    let language = if la_mode == pb::LanguageActionMode::AlwaysFront {
-        LanguageDecision {
+    let planner = la_mode != pb::LanguageActionMode::AlwaysFront;
+    let la_ctx = context(
+        input,
+        Stage::LanguageAction,
+        input.config.language_profile.clone(),
+    );
+    let la_profile = if planner {
+        Some(
+            models
+                .resolve_profile(&la_ctx)
+                .map(|(n, p)| (n.to_string(), p.clone()))?,
+        )
+    } else {
+        None
+    };
+    let planner_side = la_profile
+        .as_ref()
+        .and_then(|(_, p)| p.image_policy.max_side);
+    let (view_images, thumb) = encode_views(views, planner_side, planner).await?;
+    let language = match la_profile {
+        None => LanguageDecision {
             progress: String::new(),
             reasoning: "ablation: no Language Action".into(),
             action: LanguageAction::Navigate {
@@ -517,125 +690,87 @@ pub async fn run_models(
                     .cloned()
                     .unwrap_or_else(|| "front".into()),
             },
-        }
-    } else {
-        let ctx = context(
-            input,
-            Stage::LanguageAction,
-            input.config.language_profile.clone(),
-        );
-        let (profile_name, profile) = models
-            .resolve_profile(&ctx)
-            .map(|(n, p)| (n.to_string(), p.clone()))?;
-        let max_side = profile.image_policy.max_side;
-        let mut imgs = Vec::with_capacity(views.len());
-        for v in views {
-            imgs.push((
-                v.direction.clone(),
-                model_image(&v.obs.rgb, max_side).map_err(DecisionError::Internal)?,
-            ));
-        }
-        let history = input
-            .history
-            .iter()
-            .map(|h| HistoryEntry {
-                index: h.index,
-                step: h.step,
-                pose: (h.pose[0], h.pose[1], h.pose[2]),
-                action: h.action.clone(),
-                observation_text: h.target_description.clone(),
-                image: h.thumbnail_jpeg_b64.as_ref().and_then(|b| {
-                    base64::engine::general_purpose::STANDARD
-                        .decode(b)
-                        .ok()
-                        .map(|jpeg| ModelImage {
-                            jpeg: bytes::Bytes::from(jpeg),
-                            width: THUMB_W,
-                            height: THUMB_H,
-                        })
-                }),
-            })
-            .collect();
-        // Offer exactly the filtered waypoints (the prompt applies no further filter).
-        let la_input = LanguageInput {
-            instruction: &input.config.instruction,
-            views: imgs,
-            headings: views.iter().map(CapturedView::heading).collect(),
-            history,
-            waypoints: &offered,
-            history_mode: history_mode(&input.config),
-            backtrack: BacktrackMode::Any,
-        };
-        let messages =
-            language_action::render(prompts, &la_input).map_err(DecisionError::Internal)?;
-        let request = ChatRequest {
-            messages: to_messages(messages),
-            response_format: ResponseFormat::JsonSchema {
-                name: Stage::LanguageAction.as_str().into(),
-                schema: language_action::schema(&directions, &offered_ids),
-                strict: false,
-            },
-            user: Some(
-                input
-                    .config
-                    .model_user
-                    .clone()
-                    .unwrap_or_else(|| input.episode.clone()),
-            ),
-            prompt_version: prompts.language_version(),
-            ..Default::default()
-        };
-        let dirs = directions.clone();
-        let ids = offered_ids.clone();
-        let validator = move |v: &serde_json::Value| language_action::validate(v, &dirs, &ids);
-        match models
-            .call_structured(&ctx, request, validator, &prompts.repair.text)
-            .await
-        {
-            Ok(out) => {
-                model_wait_ms += out.latency.as_secs_f64() * 1000.0;
-                usage.extend(stage_usage(
-                    Stage::LanguageAction,
-                    &profile_name,
-                    &profile.model,
-                    &out,
-                ));
-                details.insert("language_raw".into(), serde_json::json!(out.raw_texts));
-                if out.repaired {
-                    fallbacks.push("language_action: repaired".to_string());
-                }
-                out.value
-            }
-            // The failed calls are in the ledger; the trace keeps the raw answer.
-            Err(ModelError::InvalidOutput {
-                error, raw_text, ..
-            }) => {
-                details.insert("language_raw".into(), serde_json::json!([raw_text]));
-                fallbacks.push(format!(
-                    "language_action: invalid after repair ({error}); navigate front"
-                ));
-                LanguageDecision {
-                    progress: String::new(),
-                    reasoning: "fallback".into(),
-                    action: LanguageAction::Navigate {
-                        direction: directions
-                            .iter()
-                            .find(|d| *d == "front")
-                            .or(directions.first())
-                            .cloned()
-                            .unwrap_or_else(|| "front".into()),
-                    },
+        },
+        Some((profile_name, profile)) => {
+            let history = input
+                .history
+                .iter()
+                .map(|h| HistoryEntry {
+                    index: h.index,
+                    step: h.step,
+                    pose: (h.pose[0], h.pose[1], h.pose[2]),
+                    action: h.action.clone(),
+                    observation_text: h.target_description.clone(),
+                    image: h.thumbnail_jpeg.clone().map(|jpeg| ModelImage {
+                        jpeg,
+                        width: THUMB_W,
+                        height: THUMB_H,
+                    }),
+                })
+                .collect();
+            // Offer exactly the filtered waypoints (the prompt applies no further filter).
+            let la_input = LanguageInput {
+                instruction: &input.config.instruction,
+                views: directions
+                    .iter()
+                    .cloned()
+                    .zip(view_images.iter().cloned())
+                    .collect(),
+                headings: views.iter().map(CapturedView::heading).collect(),
+                history,
+                waypoints: &offered,
+                history_mode: history_mode(&input.config),
+                backtrack: BacktrackMode::Any,
+            };
+            let messages =
+                language_action::render(prompts, &la_input).map_err(DecisionError::Internal)?;
+            let request = ChatRequest {
+                messages: to_messages(messages),
+                response_format: ResponseFormat::JsonSchema {
+                    name: Stage::LanguageAction.as_str().into(),
+                    schema: language_action::schema(&directions, &offered_ids),
+                    strict: false,
+                },
+                user: user.clone(),
+                prompt_version: prompts.language_version(),
+                ..Default::default()
+            };
+            let dirs = directions.clone();
+            let ids = offered_ids.clone();
+            let validator = move |v: &serde_json::Value| language_action::validate(v, &dirs, &ids);
+            let result = models
+                .call_structured(&la_ctx, request, validator, &prompts.repair.text)
+                .await;
+            match records.settle(Stage::LanguageAction, &profile_name, &profile.model, result)? {
+                Ok(decision) => decision,
+                Err(error) => {
+                    records.fallbacks.push(format!(
+                        "language_action: invalid after repair ({error}); navigate front"
+                    ));
+                    LanguageDecision {
+                        progress: String::new(),
+                        reasoning: "fallback".into(),
+                        action: LanguageAction::Navigate {
+                            direction: directions
+                                .iter()
+                                .find(|d| *d == "front")
+                                .or(directions.first())
+                                .cloned()
+                                .unwrap_or_else(|| "front".into()),
+                        },
+                    }
                 }
             }
-            Err(e) => return Err(e.into()),
         }
     };
     let language_ms = la_started.elapsed().as_secs_f64() * 1000.0;
-    details.insert(
+    records.details.insert(
         "language_prompt_version".into(),
         serde_json::json!(prompts.language_version()),
     );
-    details.insert("language_parsed".into(), serde_json::json!(language));
+    records
+        .details
+        .insert("language_parsed".into(), serde_json::json!(language));
 
     // Vision Action, for navigate only.
     let va_started = Instant::now();
@@ -644,9 +779,12 @@ pub async fn run_models(
     let mut model_point = None;
     let mut view_name = None;
     if let LanguageAction::Navigate { direction } = &language.action {
-        let view = views
+        let index = views
             .iter()
-            .find(|v| &v.direction == direction)
+            .position(|v| &v.direction == direction)
+            .ok_or_else(|| DecisionError::Internal(format!("view {direction} has no image")))?;
+        let view = views
+            .get(index)
             .ok_or_else(|| DecisionError::Internal(format!("view {direction} has no image")))?;
         view_name = Some(view.obs.name.clone());
         let original = (view.obs.rgb.width, view.obs.rgb.height);
@@ -654,7 +792,9 @@ pub async fn run_models(
             .unwrap_or(pb::VisionActionMode::Model);
         let want_point = input.config.ablation.pixel == pb::PixelSelection::ModelPoint as i32;
         if va_mode == pb::VisionActionMode::FixedPoint {
-            fallbacks.push("ablation: no Vision Action; fixed point ahead".into());
+            records
+                .fallbacks
+                .push("ablation: no Vision Action; fixed point ahead".into());
             pixel_box = Some(vision_action::fallback_box(original));
         } else {
             let ctx = context(
@@ -666,8 +806,14 @@ pub async fn run_models(
                 .resolve_profile(&ctx)
                 .map(|(n, p)| (n.to_string(), p.clone()))?;
             let conv = convention(&profile);
-            let img = model_image(&view.obs.rgb, profile.image_policy.max_side)
-                .map_err(DecisionError::Internal)?;
+            let max_side = profile.image_policy.max_side;
+            let img = match view_images.get(index) {
+                Some(img) if planner && max_side == planner_side => img.clone(),
+                _ => {
+                    let obs = view.obs.clone();
+                    off_runtime(move || model_image(&obs.rgb, max_side)).await?
+                }
+            };
             let sent = (img.width, img.height);
             let va_input = vision_action::VisionInput {
                 instruction: &input.config.instruction,
@@ -689,13 +835,7 @@ pub async fn run_models(
                     schema: vision_action::schema(want_point),
                     strict: false,
                 },
-                user: Some(
-                    input
-                        .config
-                        .model_user
-                        .clone()
-                        .unwrap_or_else(|| input.episode.clone()),
-                ),
+                user: user.clone(),
                 prompt_version: prompts.vision_version(),
                 ..Default::default()
             };
@@ -705,32 +845,23 @@ pub async fn run_models(
                 vision_action::to_original(a.raw_box, conv, sent, original)?;
                 Ok(a)
             };
-            match models
+            let result = models
                 .call_structured(&ctx, request, validator, &prompts.repair.text)
-                .await
-            {
-                Ok(out) => {
-                    model_wait_ms += out.latency.as_secs_f64() * 1000.0;
-                    usage.extend(stage_usage(
-                        Stage::VisionAction,
-                        &profile_name,
-                        &profile.model,
-                        &out,
-                    ));
-                    details.insert("vision_raw".into(), serde_json::json!(out.raw_texts));
-                    if out.repaired {
-                        fallbacks.push("vision_action: repaired".to_string());
-                    }
-                    let answer = out.value;
+                .await;
+            match records.settle(Stage::VisionAction, &profile_name, &profile.model, result)? {
+                Ok(answer) => {
                     match vision_action::to_original(answer.raw_box, conv, sent, original) {
                         Ok((b, fix)) => {
                             if fix == BoxFix::Clamped {
-                                fallbacks.push("vision_action: box clamped to the image".into());
+                                records
+                                    .fallbacks
+                                    .push("vision_action: box clamped to the image".into());
                             }
                             pixel_box = Some(b);
                         }
                         Err(e) => {
-                            fallbacks
+                            records
+                                .fallbacks
                                 .push(format!("vision_action: {e}; lower centre of the image"));
                             pixel_box = Some(vision_action::fallback_box(original));
                         }
@@ -738,23 +869,19 @@ pub async fn run_models(
                     if let Some(p) = answer.raw_point {
                         match vision_action::point_to_original(p, conv, sent, original) {
                             Ok(pt) => model_point = Some(pt),
-                            Err(e) => fallbacks.push(format!("vision_action: point {e}")),
+                            Err(e) => records.fallbacks.push(format!("vision_action: point {e}")),
                         }
                     }
                     vision = Some(answer);
                 }
-                Err(ModelError::InvalidOutput {
-                    error, raw_text, ..
-                }) => {
-                    details.insert("vision_raw".into(), serde_json::json!([raw_text]));
-                    fallbacks.push(format!(
+                Err(error) => {
+                    records.fallbacks.push(format!(
                         "vision_action: invalid after repair ({error}); lower centre of the image"
                     ));
                     pixel_box = Some(vision_action::fallback_box(original));
                 }
-                Err(e) => return Err(e.into()),
             }
-            details.insert(
+            records.details.insert(
                 "vision_prompt_version".into(),
                 serde_json::json!(prompts.vision_version()),
             );
@@ -762,7 +889,7 @@ pub async fn run_models(
     }
     let vision_ms = va_started.elapsed().as_secs_f64() * 1000.0;
     if let Some(v) = &vision {
-        details.insert(
+        records.details.insert(
             "vision_parsed".into(),
             serde_json::json!({
                 "bbox_2d": v.raw_box, "point_2d": v.raw_point,
@@ -776,12 +903,13 @@ pub async fn run_models(
         vision,
         pixel_box,
         model_point,
-        fallbacks,
-        usage,
+        fallbacks: records.fallbacks,
+        usage: records.usage,
         language_ms,
         vision_ms,
-        model_wait_ms,
-        details: serde_json::Value::Object(details),
+        model_wait_ms: records.model_wait_ms,
+        details: serde_json::Value::Object(records.details),
+        thumbnail: thumb,
     })
 }
 
@@ -948,5 +1076,97 @@ pub fn action_name(l: &LanguageAction) -> &'static str {
         LanguageAction::Navigate { .. } => "navigate",
         LanguageAction::Backtrack { .. } => "backtrack",
         LanguageAction::Stop => "stop",
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+
+    fn raw(width: u32, height: u32, f: impl Fn(u32, u32) -> [u8; 3]) -> RgbImage {
+        RgbImage {
+            width,
+            height,
+            encoding: RgbEncoding::Raw,
+            bytes: (0..height)
+                .flat_map(|y| (0..width).map(move |x| (x, y)))
+                .flat_map(|(x, y)| f(x, y))
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn shrink_averages_whole_blocks() {
+        // 4x2 → 2x1: each output pixel is the rounded mean of a 2x2 block.
+        let px: Vec<u8> = [
+            [0, 10, 255],
+            [2, 10, 255],
+            [100, 0, 0],
+            [101, 0, 0],
+            [0, 11, 255],
+            [1, 11, 255],
+            [100, 0, 0],
+            [102, 0, 1],
+        ]
+        .concat();
+        assert_eq!(
+            shrink(&px, 4, 2, 2, 1).unwrap(),
+            vec![1, 11, 255, 101, 0, 0]
+        );
+        assert!(shrink(&px[..5], 4, 2, 2, 1).is_err(), "short buffer");
+        // Sides that do not divide evenly take the filtered path, at the asked size.
+        assert_eq!(shrink(&px, 4, 2, 3, 1).unwrap().len(), 9);
+    }
+
+    #[test]
+    fn thumbnail_is_a_small_jpeg_of_the_view() {
+        let img = raw(
+            640,
+            480,
+            |x, _| if x < 320 { [250, 0, 0] } else { [0, 0, 250] },
+        );
+        let t = thumbnail(&img).unwrap();
+        assert_eq!((t.width, t.height), (THUMB_W, THUMB_H));
+        let back = image::load_from_memory(&t.jpeg).unwrap().to_rgb8();
+        assert_eq!(back.dimensions(), (THUMB_W, THUMB_H));
+        let left = back.get_pixel(20, 60).0;
+        let right = back.get_pixel(140, 60).0;
+        assert!(left[0] > 200 && left[2] < 50, "{left:?}");
+        assert!(right[2] > 200 && right[0] < 50, "{right:?}");
+    }
+
+    #[test]
+    fn model_image_resizes_to_the_longest_side() {
+        let img = raw(640, 480, |x, y| [(x % 256) as u8, (y % 256) as u8, 7]);
+        let full = model_image(&img, None).unwrap();
+        assert_eq!((full.width, full.height), (640, 480));
+        let small = model_image(&img, Some(320)).unwrap();
+        assert_eq!((small.width, small.height), (320, 240));
+        let decoded = image::load_from_memory(&small.jpeg).unwrap();
+        assert_eq!((decoded.width(), decoded.height()), (320, 240));
+    }
+
+    #[test]
+    fn history_thumbnails_persist_as_base64_under_their_old_name() {
+        let h = HistoryRecord {
+            index: 1,
+            step: 2,
+            pose: [0.0, 1.0, 0.5],
+            action: "navigate front".into(),
+            target_description: "door".into(),
+            thumbnail_jpeg: Some(bytes::Bytes::from_static(b"\xff\xd8jpeg")),
+        };
+        let v = serde_json::to_value(&h).unwrap();
+        assert_eq!(v["thumbnail_jpeg_b64"], "/9hqcGVn");
+        let back: HistoryRecord = serde_json::from_value(v).unwrap();
+        assert_eq!(back, h);
+        let none = HistoryRecord {
+            thumbnail_jpeg: None,
+            ..h
+        };
+        let back: HistoryRecord =
+            serde_json::from_value(serde_json::to_value(&none).unwrap()).unwrap();
+        assert_eq!(back, none);
     }
 }

@@ -1,6 +1,6 @@
 //! `decision/navigate_4x640x480`: one observation that triggers a whole navigate decision
 //! (Language Action + Vision Action against a local zero-latency model server, projection,
-//! planning, persistence), four 640×480 raw RGB-D views. The trace's own figure for server
+//! planning, persistence), four 640×480 raw RGB-D views rendered by the built-in simulator. The trace's own figure for server
 //! time without the model calls is printed as a median after the run.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
@@ -9,7 +9,11 @@ use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;
 use lavira_server::config::Settings;
 use lavira_server::server::RunningServer;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
+
+/// The largest request body the stand-in model received.
+static BODY_BYTES: AtomicUsize = AtomicUsize::new(0);
 
 const W: u32 = 640;
 const H: u32 = 480;
@@ -18,7 +22,9 @@ async fn model_server() -> String {
     use axum::routing::post;
     let app = axum::Router::new().route(
         "/v1/chat/completions",
-        post(|axum::Json(body): axum::Json<serde_json::Value>| async move {
+        post(|raw: axum::body::Bytes| async move {
+            let body: serde_json::Value = serde_json::from_slice(&raw).unwrap();
+            BODY_BYTES.fetch_max(raw.len(), Ordering::Relaxed);
             let content = if body["response_format"]["json_schema"]["name"] == "vision_action" {
                 r#"{"bbox_2d": [450, 500, 550, 800], "description": "door", "decision": "NAVIGATE"}"#
             } else {
@@ -38,43 +44,62 @@ async fn model_server() -> String {
     format!("http://{addr}/v1")
 }
 
-fn observation(id: &str) -> pb::ObserveRequest {
-    let f = f64::from(W) / 2.0;
-    let depth: Vec<u8> = (0..W * H)
-        .flat_map(|i| {
-            let v = (f64::from(i / W) + 0.5 - f64::from(H) / 2.0) / f;
-            let d = if v > 0.0 { 0.88 / v } else { 0.0 };
-            (if d <= 5.0 { d as f32 } else { 0.0 }).to_le_bytes()
-        })
-        .collect();
-    // A textured image, so the JPEG encoder has real work.
-    let rgb: Vec<u8> = (0..W * H * 3).map(|i| ((i * 7919) % 251) as u8).collect();
-    pb::ObserveRequest {
-        episode_id: id.into(),
-        pose: Some(pb::Pose {
-            x: 0.0,
-            y: 0.0,
-            yaw: 0.0,
-        }),
-        timestamp_s: 0.0,
-        views: ["front", "left", "right", "back"]
-            .iter()
-            .map(|n| pb::ViewImages {
-                name: (*n).into(),
+/// Four views rendered by the built-in simulator at an episode's start, with a little
+/// per-pixel sensor noise (±4 levels) so the JPEG encoder sees camera-like texture rather
+/// than flat shading (noise alone is JPEG's worst case and no camera's output).
+fn rendered_views() -> (pb::Pose, Vec<pb::ViewImages>) {
+    use lavira_client::sim::{self, Rig, Scene, SceneConfig};
+    let scene = Scene::generate(7, &SceneConfig::default());
+    let episode = sim::generate_episode(&scene, 7, &sim::EpisodeConfig::default())
+        .expect("an episode in scene 7");
+    let start = episode.start;
+    let mut state: u32 = 0x9e37_79b9;
+    let views = sim::render::render_rig(&scene, start, &Rig::four_views())
+        .into_iter()
+        .map(|(name, frame)| {
+            assert_eq!((frame.width, frame.height), (W, H));
+            let rgb: Vec<u8> = frame
+                .rgb
+                .iter()
+                .map(|&c| {
+                    state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                    let n = i32::from((state >> 24) as u8 % 9) - 4;
+                    (i32::from(c) + n).clamp(0, 255) as u8
+                })
+                .collect();
+            pb::ViewImages {
+                name,
                 rgb: Some(pb::Image {
                     encoding: pb::ImageEncoding::Rgb8 as i32,
                     width: W,
                     height: H,
-                    data: rgb.clone(),
+                    data: rgb,
                 }),
                 depth: Some(pb::Image {
                     encoding: pb::ImageEncoding::DepthF32 as i32,
                     width: W,
                     height: H,
-                    data: depth.clone(),
+                    data: frame.depth_le_bytes(),
                 }),
-            })
-            .collect(),
+            }
+        })
+        .collect();
+    (
+        pb::Pose {
+            x: start.x,
+            y: start.y,
+            yaw: start.yaw,
+        },
+        views,
+    )
+}
+
+fn observation(id: &str, pose: pb::Pose, views: &[pb::ViewImages]) -> pb::ObserveRequest {
+    pb::ObserveRequest {
+        episode_id: id.into(),
+        pose: Some(pose),
+        timestamp_s: 0.0,
+        views: views.to_vec(),
         sequence: None,
     }
 }
@@ -115,6 +140,7 @@ fn bench(c: &mut Criterion) {
             .max_encoding_message_size(64 << 20);
         (server, grpc)
     });
+    let (pose, views) = rendered_views();
     let mut server_ms = Vec::new();
     let mut group = c.benchmark_group("decision");
     group
@@ -133,7 +159,7 @@ fn bench(c: &mut Criterion) {
                         .await
                         .unwrap()
                         .into_inner();
-                    let req = observation(&ep.id);
+                    let req = observation(&ep.id, pose, &views);
                     let t = Instant::now();
                     let r = grpc.observe(authed(req)).await.unwrap().into_inner();
                     total += t.elapsed();
@@ -159,6 +185,10 @@ fn bench(c: &mut Criterion) {
             server_ms.len()
         );
     }
+    println!(
+        "largest model request body: {} KiB",
+        BODY_BYTES.load(Ordering::Relaxed) / 1024
+    );
     rt.block_on(server.shutdown());
 }
 

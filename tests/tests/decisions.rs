@@ -529,6 +529,51 @@ async fn malformed_answers_are_repaired_or_fall_back() {
         d.fallbacks
     );
     assert_eq!(model.count("vision_action"), 2);
+    // Every round-trip is in the trace, the two unusable planner answers included.
+    let stages: Vec<&str> = d.usage.iter().map(|u| u.stage.as_str()).collect();
+    assert_eq!(
+        stages,
+        [
+            "language_action",
+            "language_action",
+            "vision_action",
+            "vision_action"
+        ]
+    );
+    assert!(
+        d.usage.iter().all(|u| u.input_tokens == Some(1000)),
+        "{:?}",
+        d.usage
+    );
+    let details: Value = serde_json::from_str(&d.details_json).unwrap();
+    assert_eq!(
+        details["language_raw"],
+        json!(["I think we should go somewhere nice."])
+    );
+    // Vision Action is sent the very encoding the planner saw for the chosen view.
+    let bodies = model.bodies.lock().unwrap().clone();
+    let images = |b: &Value| -> Vec<String> {
+        b["messages"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|m| m["content"].as_array())
+            .flatten()
+            .filter_map(|p| p["image_url"]["url"].as_str().map(str::to_string))
+            .collect()
+    };
+    let stage_of = |b: &Value| b["response_format"]["json_schema"]["name"].clone();
+    let planner = bodies
+        .iter()
+        .find(|b| stage_of(b) == "language_action")
+        .unwrap();
+    let grounder = bodies
+        .iter()
+        .find(|b| stage_of(b) == "vision_action")
+        .unwrap();
+    let front = images(grounder);
+    assert_eq!(front.len(), 1);
+    assert!(images(planner).contains(&front[0]));
     assert_eq!(run.episode.status, pb::EpisodeStatus::Stopped as i32);
     server.shutdown().await;
 }

@@ -526,18 +526,13 @@ impl Core {
             },
         });
         let action = decision::action_text(&out.language, &applied);
-        let front = input
-            .views
-            .iter()
-            .find(|v| v.direction == "front")
-            .or(input.views.first());
         ep.runtime.history.push(decision::HistoryRecord {
             index: input.index,
             step: input.step,
             pose: [input.pose.x, input.pose.y, input.pose.yaw],
             action: action.clone(),
             target_description: applied.description.clone(),
-            thumbnail_jpeg_b64: front.and_then(|v| decision::thumbnail(&v.obs.rgb)),
+            thumbnail_jpeg: out.thumbnail.take().map(|t| t.jpeg),
         });
         if !applied.description.is_empty() {
             ep.runtime.visited_targets.push(applied.description.clone());
