@@ -45,9 +45,10 @@ pub struct HistoryRecord {
     pub pose: [f64; 3],
     pub action: String,
     pub target_description: String,
-    /// JPEG of the front view at that decision, encoded once when it was taken (persisted
-    /// as base64 under its historical name).
-    #[serde(rename = "thumbnail_jpeg_b64", with = "thumbnail_b64")]
+    /// JPEG of the front view at that decision, encoded once when it was taken. Persisted
+    /// with the decision's row ([`Runtime::attach_thumbnails`]); runtime snapshots from
+    /// before that carry it here as base64.
+    #[serde(rename = "thumbnail_jpeg_b64", with = "thumbnail_b64", default)]
     pub thumbnail_jpeg: Option<bytes::Bytes>,
 }
 
@@ -129,7 +130,15 @@ impl Runtime {
         let state = PersistedRuntime {
             robot,
             waypoints: self.waypoints.clone(),
-            history: self.history.clone(),
+            // The thumbnails are stored once, with their decisions' rows.
+            history: self
+                .history
+                .iter()
+                .map(|h| HistoryRecord {
+                    thumbnail_jpeg: None,
+                    ..h.clone()
+                })
+                .collect(),
             visited_targets: self.visited_targets.clone(),
             trajectory: self.trajectory.clone(),
             current_target: self.current_target,
@@ -142,6 +151,15 @@ impl Runtime {
         out.extend_from_slice(&json);
         out.extend_from_slice(&map);
         Ok(out)
+    }
+
+    /// Puts back the history thumbnails stored with the decisions (index, JPEG).
+    pub fn attach_thumbnails(&mut self, thumbnails: impl IntoIterator<Item = (u32, Vec<u8>)>) {
+        for (index, jpeg) in thumbnails {
+            if let Some(h) = self.history.iter_mut().find(|h| h.index == index) {
+                h.thumbnail_jpeg = Some(bytes::Bytes::from(jpeg));
+            }
+        }
     }
 
     pub fn from_bytes(config: &EpisodeConfig, bytes: &[u8]) -> Result<Self, String> {
@@ -679,7 +697,12 @@ pub async fn run_models(
     let planner_side = la_profile
         .as_ref()
         .and_then(|(_, p)| p.image_policy.max_side);
+    let encoding = Instant::now();
     let (view_images, thumb) = encode_views(views, planner_side, planner).await?;
+    records.details.insert(
+        "image_encoding_ms".into(),
+        serde_json::json!(encoding.elapsed().as_secs_f64() * 1000.0),
+    );
     let language = match la_profile {
         None => LanguageDecision {
             progress: String::new(),

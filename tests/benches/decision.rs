@@ -167,6 +167,17 @@ fn bench(c: &mut Criterion) {
                     assert_eq!(d.usage.len(), 2);
                     let details: serde_json::Value = serde_json::from_str(&d.details_json).unwrap();
                     server_ms.push(details["server_ms_excluding_models"].as_f64().unwrap());
+                    if std::env::var_os("BENCH_DETAILS").is_some() {
+                        eprintln!(
+                            "server {:.2} encode {:.2} robot {:.2} la {:.2} va {:.2} calls {:?}",
+                            details["server_ms_excluding_models"].as_f64().unwrap(),
+                            details["image_encoding_ms"].as_f64().unwrap_or(-1.0),
+                            d.robot_ms,
+                            d.language_ms,
+                            d.vision_ms,
+                            d.usage.iter().map(|u| u.latency_ms).collect::<Vec<_>>()
+                        );
+                    }
                     grpc.end_episode(authed(pb::EndEpisodeRequest { id: ep.id }))
                         .await
                         .unwrap();

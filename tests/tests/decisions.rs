@@ -66,6 +66,22 @@ async fn chat(State(st): State<ModelState>, Json(body): Json<Value>) -> Json<Val
     }))
 }
 
+/// The data URLs of the images in a chat request body, in order.
+fn image_urls(body: &Value) -> Vec<String> {
+    body["messages"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|m| m["content"].as_array())
+        .flatten()
+        .filter_map(|p| p["image_url"]["url"].as_str().map(str::to_string))
+        .collect()
+}
+
+fn stage_of(body: &Value) -> Value {
+    body["response_format"]["json_schema"]["name"].clone()
+}
+
 async fn model_server(script: Arc<Script>) -> (String, ModelState) {
     let st = ModelState {
         script,
@@ -552,17 +568,6 @@ async fn malformed_answers_are_repaired_or_fall_back() {
     );
     // Vision Action is sent the very encoding the planner saw for the chosen view.
     let bodies = model.bodies.lock().unwrap().clone();
-    let images = |b: &Value| -> Vec<String> {
-        b["messages"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .filter_map(|m| m["content"].as_array())
-            .flatten()
-            .filter_map(|p| p["image_url"]["url"].as_str().map(str::to_string))
-            .collect()
-    };
-    let stage_of = |b: &Value| b["response_format"]["json_schema"]["name"].clone();
     let planner = bodies
         .iter()
         .find(|b| stage_of(b) == "language_action")
@@ -571,9 +576,9 @@ async fn malformed_answers_are_repaired_or_fall_back() {
         .iter()
         .find(|b| stage_of(b) == "vision_action")
         .unwrap();
-    let front = images(grounder);
+    let front = image_urls(grounder);
     assert_eq!(front.len(), 1);
-    assert!(images(planner).contains(&front[0]));
+    assert!(image_urls(planner).contains(&front[0]));
     assert_eq!(run.episode.status, pb::EpisodeStatus::Stopped as i32);
     server.shutdown().await;
 }
@@ -708,6 +713,25 @@ async fn a_restart_in_the_middle_of_an_episode_continues_it() {
         .unwrap()
         .into_inner();
     assert_eq!(trace.decisions.len(), 2);
+    // The planner still sees the first decision's thumbnail after the restart.
+    let bodies = model.bodies.lock().unwrap().clone();
+    let planner: Vec<&Value> = bodies
+        .iter()
+        .filter(|b| stage_of(b) == "language_action")
+        .collect();
+    assert_eq!(planner.len(), 2);
+    assert_eq!(
+        image_urls(planner[0]).len(),
+        4,
+        "four views, no history yet"
+    );
+    let second = image_urls(planner[1]);
+    assert_eq!(second.len(), 5, "four views and one history thumbnail");
+    assert!(
+        second
+            .iter()
+            .all(|u| u.starts_with("data:image/jpeg;base64,/9j/"))
+    );
     server.shutdown().await;
 }
 

@@ -175,8 +175,16 @@ impl Core {
         let (resolved, config) =
             episode_config::resolve(stored, &self.settings.episode_defaults)
                 .map_err(|e| ServiceError::Internal(format!("stored config of {id}: {e}")))?;
-        let runtime = Runtime::from_bytes(&config, &record.state)
+        let mut runtime = Runtime::from_bytes(&config, &record.state)
             .map_err(|e| ServiceError::Internal(format!("stored state of {id}: {e}")))?;
+        if !runtime.history.is_empty() {
+            let i = id.to_string();
+            let rows = self.blocking(move |s| s.decisions(&i)).await?;
+            runtime.attach_thumbnails(
+                rows.into_iter()
+                    .filter_map(|r| r.thumbnail.map(|t| (r.index, t))),
+            );
+        }
         // Two loaders may race; keep whichever got in first.
         let mut live = self
             .live
@@ -696,6 +704,14 @@ impl Core {
         let decision_row = outcome.decision.as_ref().map(|d| DecisionRecord {
             index: d.index,
             decision: d.encode_to_vec(),
+            thumbnail: ep
+                .runtime
+                .history
+                .iter()
+                .rev()
+                .find(|h| h.index == d.index)
+                .and_then(|h| h.thumbnail_jpeg.as_ref())
+                .map(|t| t.to_vec()),
         });
         let r = record.clone();
         self.blocking(move |s| s.commit_observation(&r, &observation_row, decision_row.as_ref()))

@@ -38,6 +38,9 @@ pub struct DecisionRecord {
     pub index: u32,
     /// The encoded `lavira.v1.Decision`.
     pub decision: Vec<u8>,
+    /// The planner's history thumbnail taken at this decision (JPEG). Stored once here
+    /// rather than in every runtime snapshot, which is rewritten on each observation.
+    pub thumbnail: Option<Vec<u8>>,
 }
 
 #[derive(Debug, thiserror::Error)]

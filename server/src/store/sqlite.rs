@@ -58,10 +58,24 @@ impl SqliteStore {
                  episode_id TEXT NOT NULL REFERENCES episodes(id),
                  idx INTEGER NOT NULL,
                  decision BLOB NOT NULL,
+                 thumbnail BLOB,
                  PRIMARY KEY (episode_id, idx)
              );",
         )
         .map_err(backend)?;
+        // Stores made before thumbnails moved here lack the column.
+        let has_thumbnail: bool = conn
+            .query_row(
+                "SELECT COUNT(*) FROM pragma_table_info('decisions') WHERE name = 'thumbnail'",
+                [],
+                |row| row.get::<_, i64>(0),
+            )
+            .map_err(backend)?
+            > 0;
+        if !has_thumbnail {
+            conn.execute_batch("ALTER TABLE decisions ADD COLUMN thumbnail BLOB;")
+                .map_err(backend)?;
+        }
         Ok(Self {
             conn: Mutex::new(conn),
         })
@@ -253,8 +267,9 @@ impl EpisodeStore for SqliteStore {
             )?;
             if let Some(d) = d {
                 tx.execute(
-                    "INSERT OR REPLACE INTO decisions (episode_id, idx, decision) VALUES (?1, ?2, ?3)",
-                    params![r.id, d.index, d.decision],
+                    "INSERT OR REPLACE INTO decisions (episode_id, idx, decision, thumbnail)
+                     VALUES (?1, ?2, ?3, ?4)",
+                    params![r.id, d.index, d.decision, d.thumbnail],
                 )?;
             }
             tx.commit()
@@ -300,13 +315,14 @@ impl EpisodeStore for SqliteStore {
     fn decisions(&self, episode: &str) -> Result<Vec<DecisionRecord>, StoreError> {
         self.with(|conn| {
             let mut stmt = conn.prepare_cached(
-                "SELECT idx, decision FROM decisions WHERE episode_id = ?1 ORDER BY idx",
+                "SELECT idx, decision, thumbnail FROM decisions WHERE episode_id = ?1 ORDER BY idx",
             )?;
             let rows = stmt
                 .query_map(params![episode], |row| {
                     Ok(DecisionRecord {
                         index: row.get(0)?,
                         decision: row.get(1)?,
+                        thumbnail: row.get(2)?,
                     })
                 })?
                 .collect::<rusqlite::Result<Vec<_>>>()?;
@@ -336,6 +352,48 @@ mod tests {
             path_length_m: 0.0,
             state: Vec::new(),
         }
+    }
+
+    #[test]
+    fn a_store_without_the_thumbnail_column_gains_it() {
+        let dir = std::env::temp_dir().join(format!("lavira-store-{}", uuid::Uuid::new_v4()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("episodes.sqlite3");
+        Connection::open(&path)
+            .unwrap()
+            .execute_batch(
+                "CREATE TABLE decisions (episode_id TEXT NOT NULL, idx INTEGER NOT NULL,
+                     decision BLOB NOT NULL, PRIMARY KEY (episode_id, idx));
+                 INSERT INTO decisions VALUES ('e0', 0, x'04');",
+            )
+            .unwrap();
+        let store = SqliteStore::open(&path).unwrap();
+        let old = store.decisions("e0").unwrap();
+        assert_eq!(
+            (old[0].decision.clone(), old[0].thumbnail.clone()),
+            (vec![4], None)
+        );
+        store.create_episode(&record("e1", "a"), 10).unwrap();
+        let obs = ObservationRecord {
+            index: 0,
+            sequence: None,
+            timestamp_s: 0.0,
+            pose: [0.0; 3],
+            response: vec![],
+        };
+        let d = DecisionRecord {
+            index: 0,
+            decision: vec![5],
+            thumbnail: Some(vec![1, 2]),
+        };
+        store
+            .commit_observation(&record("e1", "a"), &obs, Some(&d))
+            .unwrap();
+        drop(store);
+        // Opening again finds the column and leaves it be.
+        let store = SqliteStore::open(&path).unwrap();
+        assert_eq!(store.decisions("e1").unwrap(), vec![d]);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
@@ -385,6 +443,7 @@ mod tests {
                     Some(&DecisionRecord {
                         index: 0,
                         decision: vec![4],
+                        thumbnail: Some(vec![0xff, 0xd8]),
                     }),
                 )
                 .unwrap();
@@ -401,5 +460,9 @@ mod tests {
         );
         assert_eq!(store.observations("e0").unwrap().len(), 1);
         assert_eq!(store.decisions("e0").unwrap()[0].decision, vec![4]);
+        assert_eq!(
+            store.decisions("e0").unwrap()[0].thumbnail,
+            Some(vec![0xff, 0xd8])
+        );
     }
 }
