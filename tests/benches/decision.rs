@@ -1,7 +1,10 @@
 //! `decision/navigate_4x640x480`: one observation that triggers a whole navigate decision
 //! (Language Action + Vision Action against a local zero-latency model server, projection,
-//! planning, persistence), four 640×480 raw RGB-D views rendered by the built-in simulator. The trace's own figure for server
-//! time without the model calls is printed as a median after the run.
+//! planning, persistence), four 640×480 raw RGB-D views rendered by the built-in simulator.
+//!
+//! The trace's own figure for server time without the model calls is printed as a median
+//! after the run: the decision's wall time minus the time spent waiting on the provider's
+//! HTTP answers. Building and encoding the request bodies is our work and counts.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -53,20 +56,26 @@ fn rendered_views() -> (pb::Pose, Vec<pb::ViewImages>) {
     let episode = sim::generate_episode(&scene, 7, &sim::EpisodeConfig::default())
         .expect("an episode in scene 7");
     let start = episode.start;
+    // `LAVIRA_BENCH_NOISE=1`: the earlier pseudo-noise texture instead (JPEG's worst case).
+    let noise = std::env::var_os("LAVIRA_BENCH_NOISE").is_some();
     let mut state: u32 = 0x9e37_79b9;
     let views = sim::render::render_rig(&scene, start, &Rig::four_views())
         .into_iter()
         .map(|(name, frame)| {
             assert_eq!((frame.width, frame.height), (W, H));
-            let rgb: Vec<u8> = frame
-                .rgb
-                .iter()
-                .map(|&c| {
-                    state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-                    let n = i32::from((state >> 24) as u8 % 9) - 4;
-                    (i32::from(c) + n).clamp(0, 255) as u8
-                })
-                .collect();
+            let rgb: Vec<u8> = if noise {
+                (0..W * H * 3).map(|i| ((i * 7919) % 251) as u8).collect()
+            } else {
+                frame
+                    .rgb
+                    .iter()
+                    .map(|&c| {
+                        state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                        let n = i32::from((state >> 24) as u8 % 9) - 4;
+                        (i32::from(c) + n).clamp(0, 255) as u8
+                    })
+                    .collect()
+            };
             pb::ViewImages {
                 name,
                 rgb: Some(pb::Image {
@@ -142,6 +151,8 @@ fn bench(c: &mut Criterion) {
     });
     let (pose, views) = rendered_views();
     let mut server_ms = Vec::new();
+    let mut encode_ms = Vec::new();
+    let mut robot_ms = Vec::new();
     let mut group = c.benchmark_group("decision");
     group
         .sample_size(20)
@@ -167,17 +178,8 @@ fn bench(c: &mut Criterion) {
                     assert_eq!(d.usage.len(), 2);
                     let details: serde_json::Value = serde_json::from_str(&d.details_json).unwrap();
                     server_ms.push(details["server_ms_excluding_models"].as_f64().unwrap());
-                    if std::env::var_os("BENCH_DETAILS").is_some() {
-                        eprintln!(
-                            "server {:.2} encode {:.2} robot {:.2} la {:.2} va {:.2} calls {:?}",
-                            details["server_ms_excluding_models"].as_f64().unwrap(),
-                            details["image_encoding_ms"].as_f64().unwrap_or(-1.0),
-                            d.robot_ms,
-                            d.language_ms,
-                            d.vision_ms,
-                            d.usage.iter().map(|u| u.latency_ms).collect::<Vec<_>>()
-                        );
-                    }
+                    encode_ms.push(details["image_encoding_ms"].as_f64().unwrap());
+                    robot_ms.push(d.robot_ms);
                     grpc.end_episode(authed(pb::EndEpisodeRequest { id: ep.id }))
                         .await
                         .unwrap();
@@ -187,14 +189,26 @@ fn bench(c: &mut Criterion) {
         })
     });
     group.finish();
-    server_ms.sort_by(f64::total_cmp);
-    if !server_ms.is_empty() {
-        println!(
-            "decision server time excluding model calls: median {:.2} ms, p90 {:.2} ms over {} decisions",
-            server_ms[server_ms.len() / 2],
-            server_ms[server_ms.len() * 9 / 10],
-            server_ms.len()
-        );
+    for (what, v) in [
+        ("decision server time excluding model calls", &mut server_ms),
+        (
+            "  of which image encoding (4 views + thumbnail)",
+            &mut encode_ms,
+        ),
+        (
+            "  of which Robot Action (projection, replanning)",
+            &mut robot_ms,
+        ),
+    ] {
+        v.sort_by(f64::total_cmp);
+        if !v.is_empty() {
+            println!(
+                "{what}: median {:.2} ms, p90 {:.2} ms over {} decisions",
+                v[v.len() / 2],
+                v[v.len() * 9 / 10],
+                v.len()
+            );
+        }
     }
     println!(
         "largest model request body: {} KiB",
