@@ -47,7 +47,7 @@ impl ServiceMetrics {
         );
         registry.register(
             "lavira_decision_server_duration_seconds",
-            "Server time per decision, model calls excluded",
+            "Server time per decision, waits on model providers excluded",
             m.decision_server_seconds.clone(),
         );
         m

@@ -328,8 +328,13 @@ impl Core {
                 ep.record.id, ep.record.end_reason
             )));
         }
-        // Validate everything before touching the episode.
-        let obs = observation::decode(&req, &ep.config)?;
+        // Validate everything before touching the episode. Decoding converts megabytes of
+        // pixels (and fully decodes JPEG/PNG uploads): off the async workers, so other
+        // episodes' requests are not held up behind it.
+        let config = ep.config.clone();
+        let obs = tokio::task::spawn_blocking(move || observation::decode(&req, &config))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("decoding task failed: {e}")))??;
 
         // Phase 1, under the lock: pose bookkeeping, map update, rules, command.
         let mut record = ep.record.clone();
