@@ -378,12 +378,13 @@ fn shrink(pixels: &[u8], width: u32, height: u32, w: u32, h: u32) -> Result<Vec<
         {
             sums.iter_mut().for_each(|s| *s = 0);
             for line in row {
-                for (x, px) in line.chunks_exact(3).enumerate() {
-                    let i = x / fx * 3;
-                    if let (Some([sr, sg, sb]), [r, g, b]) = (sums.get_mut(i..i + 3), px) {
-                        *sr += u32::from(*r);
-                        *sg += u32::from(*g);
-                        *sb += u32::from(*b);
+                for (sum, block) in sums.chunks_exact_mut(3).zip(line.chunks_exact(fx * 3)) {
+                    for px in block.chunks_exact(3) {
+                        if let ([sr, sg, sb], [r, g, b]) = (&mut *sum, px) {
+                            *sr += u32::from(*r);
+                            *sg += u32::from(*g);
+                            *sb += u32::from(*b);
+                        }
                     }
                 }
             }
@@ -570,12 +571,10 @@ impl StageRecords {
                 (out.calls, out.raw_texts, Ok(out.value))
             }
             // Both round-trips were made and paid for: they belong in the trace too.
-            Err(ModelError::InvalidOutput {
-                error,
-                raw_text,
-                calls,
-                ..
-            }) => (calls, vec![raw_text], Err(error)),
+            Err(ModelError::InvalidOutput { error, calls, .. }) => {
+                let raw = calls.iter().map(|c| c.text.clone()).collect();
+                (calls, raw, Err(error))
+            }
             Err(e) => return Err(e.into()),
         };
         self.model_wait_ms += calls

@@ -564,7 +564,11 @@ async fn malformed_answers_are_repaired_or_fall_back() {
     let details: Value = serde_json::from_str(&d.details_json).unwrap();
     assert_eq!(
         details["language_raw"],
-        json!(["I think we should go somewhere nice."])
+        json!([
+            "I think we should go somewhere nice.",
+            "I think we should go somewhere nice."
+        ]),
+        "both unusable answers are in the trace"
     );
     // Vision Action is sent the very encoding the planner saw for the chosen view.
     let bodies = model.bodies.lock().unwrap().clone();
