@@ -1,6 +1,7 @@
 //! `decision/navigate_4x640x480`: one observation that triggers a whole navigate decision
 //! (Language Action + Vision Action against a local zero-latency model server, projection,
 //! planning, persistence), four 640×480 raw RGB-D views rendered by the built-in simulator.
+//! `decision/navigate_4x640x480_jpeg`: the same with the RGB uploaded as JPEG (depth raw).
 //!
 //! The trace's own figure for server time without the model calls is printed as a median
 //! after the run: the decision's wall time minus the time spent waiting on the provider's
@@ -149,65 +150,93 @@ fn bench(c: &mut Criterion) {
             .max_encoding_message_size(64 << 20);
         (server, grpc)
     });
-    let (pose, views) = rendered_views();
-    let mut server_ms = Vec::new();
-    let mut encode_ms = Vec::new();
-    let mut robot_ms = Vec::new();
+    let (pose, raw_views) = rendered_views();
+    // The same frames as a robot's compressed camera topic would send them (JPEG RGB, raw
+    // depth): the server passes JPEG through to the model without re-encoding.
+    let jpeg_views: Vec<pb::ViewImages> = raw_views
+        .iter()
+        .map(|v| {
+            let mut v = v.clone();
+            if let Some(rgb) = v.rgb.as_mut() {
+                let mut jpeg = Vec::new();
+                jpeg_encoder::Encoder::new(&mut jpeg, 85)
+                    .encode(&rgb.data, W as u16, H as u16, jpeg_encoder::ColorType::Rgb)
+                    .unwrap();
+                rgb.encoding = pb::ImageEncoding::Jpeg as i32;
+                rgb.data = jpeg;
+            }
+            v
+        })
+        .collect();
     let mut group = c.benchmark_group("decision");
     group
         .sample_size(20)
         .measurement_time(Duration::from_secs(20));
-    group.bench_function("navigate_4x640x480", |b| {
-        b.iter_custom(|iters| {
-            rt.block_on(async {
-                let mut total = Duration::ZERO;
-                for _ in 0..iters {
-                    let ep = grpc
-                        .create_episode(authed(pb::CreateEpisodeRequest {
-                            instruction: "bench".into(),
-                            ..Default::default()
-                        }))
-                        .await
-                        .unwrap()
-                        .into_inner();
-                    let req = observation(&ep.id, pose, &views);
-                    let t = Instant::now();
-                    let r = grpc.observe(authed(req)).await.unwrap().into_inner();
-                    total += t.elapsed();
-                    let d = r.decision.expect("a decision");
-                    assert_eq!(d.usage.len(), 2);
-                    let details: serde_json::Value = serde_json::from_str(&d.details_json).unwrap();
-                    server_ms.push(details["server_ms_excluding_models"].as_f64().unwrap());
-                    encode_ms.push(details["image_encoding_ms"].as_f64().unwrap());
-                    robot_ms.push(d.robot_ms);
-                    grpc.end_episode(authed(pb::EndEpisodeRequest { id: ep.id }))
-                        .await
-                        .unwrap();
-                }
-                total
-            })
-        })
-    });
-    group.finish();
-    for (what, v) in [
-        ("decision server time excluding model calls", &mut server_ms),
-        (
-            "  of which image encoding (4 views + thumbnail)",
-            &mut encode_ms,
-        ),
-        (
-            "  of which Robot Action (projection, replanning)",
-            &mut robot_ms,
-        ),
+    let mut report = Vec::new();
+    for (name, views) in [
+        ("navigate_4x640x480", &raw_views),
+        ("navigate_4x640x480_jpeg", &jpeg_views),
     ] {
-        v.sort_by(f64::total_cmp);
-        if !v.is_empty() {
-            println!(
-                "{what}: median {:.2} ms, p90 {:.2} ms over {} decisions",
-                v[v.len() / 2],
-                v[v.len() * 9 / 10],
-                v.len()
-            );
+        let mut server_ms = Vec::new();
+        let mut encode_ms = Vec::new();
+        let mut robot_ms = Vec::new();
+        group.bench_function(name, |b| {
+            b.iter_custom(|iters| {
+                rt.block_on(async {
+                    let mut total = Duration::ZERO;
+                    for _ in 0..iters {
+                        let ep = grpc
+                            .create_episode(authed(pb::CreateEpisodeRequest {
+                                instruction: "bench".into(),
+                                ..Default::default()
+                            }))
+                            .await
+                            .unwrap()
+                            .into_inner();
+                        let req = observation(&ep.id, pose, views);
+                        let t = Instant::now();
+                        let r = grpc.observe(authed(req)).await.unwrap().into_inner();
+                        total += t.elapsed();
+                        let d = r.decision.expect("a decision");
+                        assert_eq!(d.usage.len(), 2);
+                        let details: serde_json::Value =
+                            serde_json::from_str(&d.details_json).unwrap();
+                        server_ms.push(details["server_ms_excluding_models"].as_f64().unwrap());
+                        encode_ms.push(details["image_encoding_ms"].as_f64().unwrap());
+                        robot_ms.push(d.robot_ms);
+                        grpc.end_episode(authed(pb::EndEpisodeRequest { id: ep.id }))
+                            .await
+                            .unwrap();
+                    }
+                    total
+                })
+            })
+        });
+        report.push((name, server_ms, encode_ms, robot_ms));
+    }
+    group.finish();
+    for (name, mut server_ms, mut encode_ms, mut robot_ms) in report {
+        println!("{name}:");
+        for (what, v) in [
+            ("decision server time excluding model calls", &mut server_ms),
+            (
+                "  of which image encoding (views + thumbnail)",
+                &mut encode_ms,
+            ),
+            (
+                "  of which Robot Action (projection, replanning)",
+                &mut robot_ms,
+            ),
+        ] {
+            v.sort_by(f64::total_cmp);
+            if !v.is_empty() {
+                println!(
+                    "  {what}: median {:.2} ms, p90 {:.2} ms over {} decisions",
+                    v[v.len() / 2],
+                    v[v.len() * 9 / 10],
+                    v.len()
+                );
+            }
         }
     }
     println!(
