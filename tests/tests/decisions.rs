@@ -66,6 +66,22 @@ async fn chat(State(st): State<ModelState>, Json(body): Json<Value>) -> Json<Val
     }))
 }
 
+/// The data URLs of the images in a chat request body, in order.
+fn image_urls(body: &Value) -> Vec<String> {
+    body["messages"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|m| m["content"].as_array())
+        .flatten()
+        .filter_map(|p| p["image_url"]["url"].as_str().map(str::to_string))
+        .collect()
+}
+
+fn stage_of(body: &Value) -> Value {
+    body["response_format"]["json_schema"]["name"].clone()
+}
+
 async fn model_server(script: Arc<Script>) -> (String, ModelState) {
     let st = ModelState {
         script,
@@ -531,6 +547,44 @@ async fn malformed_answers_are_repaired_or_fall_back() {
         d.fallbacks
     );
     assert_eq!(model.count("vision_action"), 2);
+    // Every round-trip is in the trace, the two unusable planner answers included.
+    let stages: Vec<&str> = d.usage.iter().map(|u| u.stage.as_str()).collect();
+    assert_eq!(
+        stages,
+        [
+            "language_action",
+            "language_action",
+            "vision_action",
+            "vision_action"
+        ]
+    );
+    assert!(
+        d.usage.iter().all(|u| u.input_tokens == Some(1000)),
+        "{:?}",
+        d.usage
+    );
+    let details: Value = serde_json::from_str(&d.details_json).unwrap();
+    assert_eq!(
+        details["language_raw"],
+        json!([
+            "I think we should go somewhere nice.",
+            "I think we should go somewhere nice."
+        ]),
+        "both unusable answers are in the trace"
+    );
+    // Vision Action is sent the very encoding the planner saw for the chosen view.
+    let bodies = model.bodies.lock().unwrap().clone();
+    let planner = bodies
+        .iter()
+        .find(|b| stage_of(b) == "language_action")
+        .unwrap();
+    let grounder = bodies
+        .iter()
+        .find(|b| stage_of(b) == "vision_action")
+        .unwrap();
+    let front = image_urls(grounder);
+    assert_eq!(front.len(), 1);
+    assert!(image_urls(planner).contains(&front[0]));
     assert_eq!(run.episode.status, pb::EpisodeStatus::Stopped as i32);
     server.shutdown().await;
 }
@@ -665,6 +719,25 @@ async fn a_restart_in_the_middle_of_an_episode_continues_it() {
         .unwrap()
         .into_inner();
     assert_eq!(trace.decisions.len(), 2);
+    // The planner still sees the first decision's thumbnail after the restart.
+    let bodies = model.bodies.lock().unwrap().clone();
+    let planner: Vec<&Value> = bodies
+        .iter()
+        .filter(|b| stage_of(b) == "language_action")
+        .collect();
+    assert_eq!(planner.len(), 2);
+    assert_eq!(
+        image_urls(planner[0]).len(),
+        4,
+        "four views, no history yet"
+    );
+    let second = image_urls(planner[1]);
+    assert_eq!(second.len(), 5, "four views and one history thumbnail");
+    assert!(
+        second
+            .iter()
+            .all(|u| u.starts_with("data:image/jpeg;base64,/9j/"))
+    );
     server.shutdown().await;
 }
 

@@ -175,8 +175,16 @@ impl Core {
         let (resolved, config) =
             episode_config::resolve(stored, &self.settings.episode_defaults)
                 .map_err(|e| ServiceError::Internal(format!("stored config of {id}: {e}")))?;
-        let runtime = Runtime::from_bytes(&config, &record.state)
+        let mut runtime = Runtime::from_bytes(&config, &record.state)
             .map_err(|e| ServiceError::Internal(format!("stored state of {id}: {e}")))?;
+        if !runtime.history.is_empty() {
+            let i = id.to_string();
+            let rows = self.blocking(move |s| s.decisions(&i)).await?;
+            runtime.attach_thumbnails(
+                rows.into_iter()
+                    .filter_map(|r| r.thumbnail.map(|t| (r.index, t))),
+            );
+        }
         // Two loaders may race; keep whichever got in first.
         let mut live = self
             .live
@@ -320,8 +328,13 @@ impl Core {
                 ep.record.id, ep.record.end_reason
             )));
         }
-        // Validate everything before touching the episode.
-        let obs = observation::decode(req, &ep.config)?;
+        // Validate everything before touching the episode. Decoding converts megabytes of
+        // pixels (and fully decodes JPEG/PNG uploads): off the async workers, so other
+        // episodes' requests are not held up behind it.
+        let config = ep.config.clone();
+        let obs = tokio::task::spawn_blocking(move || observation::decode(req, &config))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("decoding task failed: {e}")))??;
 
         // Phase 1, under the lock: pose bookkeeping, map update, rules, command.
         let mut record = ep.record.clone();
@@ -536,18 +549,13 @@ impl Core {
             },
         });
         let action = decision::action_text(&out.language, &applied);
-        let front = input
-            .views
-            .iter()
-            .find(|v| v.direction == "front")
-            .or(input.views.first());
         ep.runtime.history.push(decision::HistoryRecord {
             index: input.index,
             step: input.step,
             pose: [input.pose.x, input.pose.y, input.pose.yaw],
             action: action.clone(),
             target_description: applied.description.clone(),
-            thumbnail_jpeg_b64: front.and_then(|v| decision::thumbnail(&v.obs.rgb)),
+            thumbnail_jpeg: out.thumbnail.take().map(|t| t.jpeg),
         });
         if !applied.description.is_empty() {
             ep.runtime.visited_targets.push(applied.description.clone());
@@ -721,6 +729,14 @@ impl Core {
         let decision_row = outcome.decision.as_ref().map(|d| DecisionRecord {
             index: d.index,
             decision: d.encode_to_vec(),
+            thumbnail: ep
+                .runtime
+                .history
+                .iter()
+                .rev()
+                .find(|h| h.index == d.index)
+                .and_then(|h| h.thumbnail_jpeg.as_ref())
+                .map(|t| t.to_vec()),
         });
         let r = record.clone();
         self.blocking(move |s| s.commit_observation(&r, &observation_row, decision_row.as_ref()))
