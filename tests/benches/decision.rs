@@ -86,10 +86,10 @@ fn rendered_views() -> (pb::Pose, Vec<pb::ViewImages>) {
                     data: rgb,
                 }),
                 depth: Some(pb::Image {
-                    encoding: pb::ImageEncoding::DepthF32 as i32,
+                    encoding: pb::ImageEncoding::DepthU16 as i32,
                     width: W,
                     height: H,
-                    data: frame.depth_le_bytes(),
+                    data: frame.depth_mm_le_bytes(),
                 }),
             }
         })
