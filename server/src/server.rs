@@ -28,6 +28,12 @@ fn models_config(settings: &Settings) -> anyhow::Result<crate::model::ModelsConf
         .map_err(|e| anyhow::anyhow!("model configuration: {e}"))
 }
 
+/// HTTP/2 flow-control windows of the gRPC server: a stream may send 8 MiB (a four-view
+/// 640×480 raw observation) before waiting for the server, a connection 32 MiB (several
+/// episodes multiplexed on one channel).
+const GRPC_STREAM_WINDOW: u32 = 8 << 20;
+const GRPC_CONNECTION_WINDOW: u32 = 32 << 20;
+
 pub struct RunningServer {
     pub grpc_addr: SocketAddr,
     pub http_addr: SocketAddr,
@@ -103,14 +109,20 @@ impl RunningServer {
             .max_encoding_message_size(max);
         let token = shutdown.clone();
         let grpc_task = tokio::spawn(async move {
+            // serve_with_incoming ignores the builder's TCP options, so the incoming stream
+            // sets TCP_NODELAY itself: without it Nagle's algorithm holds the small
+            // responses back until the client's delayed ACK, some 40 ms per observation.
+            // Windows sized for image uploads: with HTTP/2's 64 KiB default a 1–8 MB
+            // observation waits for dozens of WINDOW_UPDATE round trips.
+            let incoming =
+                tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true));
             let result = tonic::transport::Server::builder()
+                .initial_stream_window_size(Some(GRPC_STREAM_WINDOW))
+                .initial_connection_window_size(Some(GRPC_CONNECTION_WINDOW))
                 .add_service(health_service)
                 .add_service(reflection)
                 .add_service(navigation)
-                .serve_with_incoming_shutdown(
-                    tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
-                    token.cancelled_owned(),
-                )
+                .serve_with_incoming_shutdown(incoming, token.cancelled_owned())
                 .await;
             if let Err(e) = result {
                 tracing::error!(error = %e, "gRPC server failed");
@@ -127,7 +139,13 @@ impl RunningServer {
         .layer(tower_http::trace::TraceLayer::new_for_http());
         let token = shutdown.clone();
         let http_task = tokio::spawn(async move {
-            let result = axum::serve(http_listener, router)
+            use axum::serve::ListenerExt;
+            let listener = http_listener.tap_io(|tcp| {
+                if let Err(e) = tcp.set_nodelay(true) {
+                    tracing::debug!(error = %e, "TCP_NODELAY not set on an HTTP connection");
+                }
+            });
+            let result = axum::serve(listener, router)
                 .with_graceful_shutdown(token.cancelled_owned())
                 .await;
             if let Err(e) = result {
