@@ -11,8 +11,11 @@ pub enum ErrorKind {
     Unavailable,
     /// `INVALID_ARGUMENT` / 400.
     InvalidArgument,
-    /// `FAILED_PRECONDITION` / 409: the model answered, but not in the stage's schema.
+    /// The model answered, but not in the stage's schema (the decision falls back).
     InvalidOutput,
+    /// `FAILED_PRECONDITION` / 409: the provider refused this request as it is (too large,
+    /// over the context window, malformed for it); the same request will be refused again.
+    Refused,
     /// `INTERNAL` / 500: configuration or storage trouble on our side.
     Internal,
 }
@@ -85,6 +88,11 @@ impl ModelError {
                 ErrorKind::InvalidArgument
             }
             ModelError::InvalidOutput { .. } => ErrorKind::InvalidOutput,
+            // Credentials, permissions or a wrong model name are our configuration; a
+            // refused payload (413, 400, 422) is about this request, not a server fault.
+            ModelError::Rejected { status, .. } if !matches!(status, 401 | 403 | 404) => {
+                ErrorKind::Refused
+            }
             ModelError::Rejected { .. } | ModelError::Config(_) | ModelError::Storage(_) => {
                 ErrorKind::Internal
             }
@@ -112,5 +120,28 @@ impl ModelError {
 impl From<rusqlite::Error> for ModelError {
     fn from(e: rusqlite::Error) -> Self {
         ModelError::Storage(e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rejected(status: u16) -> ModelError {
+        ModelError::Rejected {
+            profile: "p".into(),
+            status,
+            body: String::new(),
+        }
+    }
+
+    #[test]
+    fn refused_requests_are_not_internal_errors() {
+        for status in [400, 413, 422] {
+            assert_eq!(rejected(status).kind(), ErrorKind::Refused, "{status}");
+        }
+        for status in [401, 403, 404] {
+            assert_eq!(rejected(status).kind(), ErrorKind::Internal, "{status}");
+        }
     }
 }

@@ -884,6 +884,7 @@ pub fn model_error(e: ModelError) -> ServiceError {
         ErrorKind::Unavailable => ServiceError::Unavailable(message),
         ErrorKind::InvalidArgument => ServiceError::invalid("profiles", message),
         ErrorKind::InvalidOutput => ServiceError::Unavailable(message),
+        ErrorKind::Refused => ServiceError::FailedPrecondition(message),
         ErrorKind::Internal => ServiceError::Internal(message),
     }
 }
