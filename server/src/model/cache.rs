@@ -204,19 +204,44 @@ pub struct CachedAnswer {
     pub usage: Usage,
 }
 
-/// LRU in memory, SQLite behind it.
+/// LRU in memory, SQLite behind it, the SQLite table capped at `disk_entries` (oldest
+/// written first out; trimmed every few writes, so it may exceed the cap by that many).
 pub struct ResponseCache {
     memory: Mutex<LruCache<CacheKey, Arc<CachedAnswer>>>,
     db: ModelDb,
+    disk_entries: usize,
+    writes_since_trim: std::sync::atomic::AtomicUsize,
 }
 
 impl ResponseCache {
-    pub fn new(db: ModelDb, memory_entries: usize) -> ResponseCache {
+    pub fn new(db: ModelDb, memory_entries: usize, disk_entries: usize) -> ResponseCache {
         let cap = NonZeroUsize::new(memory_entries).unwrap_or(NonZeroUsize::MIN);
-        ResponseCache {
+        let cache = ResponseCache {
             memory: Mutex::new(LruCache::new(cap)),
             db,
+            disk_entries: disk_entries.max(1),
+            writes_since_trim: std::sync::atomic::AtomicUsize::new(0),
+        };
+        // A lowered cap applies at start-up; a failure here only delays the trim.
+        if let Err(e) = cache.trim() {
+            tracing::warn!(error = %e, "trimming the model cache failed");
         }
+        cache
+    }
+
+    /// Writes between two trims: an eighth of the cap, at most 1024.
+    fn trim_interval(&self) -> usize {
+        (self.disk_entries / 8).clamp(1, 1024)
+    }
+
+    /// Deletes the oldest rows beyond the cap.
+    fn trim(&self) -> Result<usize, ModelError> {
+        let deleted = self.db.lock().execute(
+            "DELETE FROM model_cache WHERE key IN (SELECT key FROM model_cache \
+             ORDER BY created_ms LIMIT max(0, (SELECT count(*) FROM model_cache) - ?1))",
+            params![self.disk_entries as i64],
+        )?;
+        Ok(deleted)
     }
 
     /// From memory only (no I/O).
@@ -273,7 +298,21 @@ impl ResponseCache {
             params![&key.0[..], text, now_ms],
         )?;
         self.put_memory(key, answer);
+        use std::sync::atomic::Ordering;
+        if self.writes_since_trim.fetch_add(1, Ordering::Relaxed) + 1 >= self.trim_interval() {
+            self.writes_since_trim.store(0, Ordering::Relaxed);
+            self.trim()?;
+        }
         Ok(())
+    }
+
+    /// Rows in the persistent table.
+    pub fn disk_len(&self) -> Result<usize, ModelError> {
+        let n: i64 = self
+            .db
+            .lock()
+            .query_row("SELECT count(*) FROM model_cache", [], |r| r.get(0))?;
+        Ok(n.max(0) as usize)
     }
 }
 
@@ -315,6 +354,45 @@ mod tests {
             user: Some("ep".into()),
             prompt_version: "v1".into(),
         }
+    }
+
+    #[test]
+    fn the_disk_cache_keeps_the_newest_entries_up_to_its_cap() {
+        let dir = std::env::temp_dir().join(format!(
+            "lavira-cache-cap-{}-{}",
+            std::process::id(),
+            SystemTime::now()
+                .duration_since(UNIX_EPOCH)
+                .unwrap()
+                .as_nanos()
+        ));
+        let key = |i: u8| CacheKey([i; 32]);
+        let answer = |i: u8| {
+            Arc::new(CachedAnswer {
+                text: format!("answer {i}"),
+                response_model: None,
+                usage: Usage::default(),
+            })
+        };
+        {
+            let cache = ResponseCache::new(ModelDb::open(&dir).unwrap(), 1, 16);
+            for i in 0..60u8 {
+                cache.put(key(i), answer(i)).unwrap();
+                // Distinct write times, so "oldest" is well defined.
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+            let n = cache.disk_len().unwrap();
+            assert!((16..=16 + 2).contains(&n), "{n} rows for a cap of 16");
+        }
+        // A fresh cache (empty memory) reads only SQLite: the newest are there, the oldest
+        // gone; and a lower cap applies when the server starts.
+        let cache = ResponseCache::new(ModelDb::open(&dir).unwrap(), 1, 8);
+        assert_eq!(cache.disk_len().unwrap(), 8);
+        assert_eq!(cache.get(&key(59)).unwrap().unwrap().text, "answer 59");
+        assert_eq!(cache.get(&key(52)).unwrap().unwrap().text, "answer 52");
+        assert!(cache.get(&key(51)).unwrap().is_none());
+        assert!(cache.get(&key(0)).unwrap().is_none());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

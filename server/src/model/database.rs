@@ -19,6 +19,7 @@ CREATE TABLE IF NOT EXISTS model_cache (
     answer TEXT NOT NULL,
     created_ms INTEGER NOT NULL
 );
+CREATE INDEX IF NOT EXISTS model_cache_created ON model_cache (created_ms);
 CREATE TABLE IF NOT EXISTS model_calls (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     at_ms INTEGER NOT NULL,

@@ -236,7 +236,11 @@ impl ModelLayer {
         let ledger = Ledger::new(db.clone());
         Ok(ModelLayer {
             inner: Arc::new(Inner {
-                cache: ResponseCache::new(db, config.memory_cache_entries),
+                cache: ResponseCache::new(
+                    db,
+                    config.memory_cache_entries,
+                    config.disk_cache_entries,
+                ),
                 budgets: Budgets::new(ledger.clone()),
                 ledger,
                 metrics: Metrics::register(registry),

@@ -418,6 +418,8 @@ pub struct ModelsConfig {
     pub stages: StagesConfig,
     /// Entries of the in-memory LRU in front of the persistent cache.
     pub memory_cache_entries: usize,
+    /// Entries kept in the persistent cache; the oldest are deleted beyond this.
+    pub disk_cache_entries: usize,
 }
 
 #[derive(Deserialize)]
@@ -434,7 +436,8 @@ struct ModelsConfigFile {
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct MemoryCacheFile {
-    memory_entries: usize,
+    memory_entries: Option<usize>,
+    disk_entries: Option<usize>,
 }
 
 impl<'de> Deserialize<'de> for ModelsConfig {
@@ -444,7 +447,8 @@ impl<'de> Deserialize<'de> for ModelsConfig {
         cfg.profiles.extend(file.profiles);
         cfg.stages = file.stages;
         if let Some(c) = file.model_cache {
-            cfg.memory_cache_entries = c.memory_entries;
+            cfg.memory_cache_entries = c.memory_entries.unwrap_or(cfg.memory_cache_entries);
+            cfg.disk_cache_entries = c.disk_entries.unwrap_or(cfg.disk_cache_entries);
         }
         Ok(cfg)
     }
@@ -463,6 +467,8 @@ impl Default for ModelsConfig {
             profiles,
             stages: StagesConfig::default(),
             memory_cache_entries: 4096,
+            // Answers are ~1 KB of JSON: some 200 MB on disk at the cap.
+            disk_cache_entries: 200_000,
         }
     }
 }
@@ -510,6 +516,11 @@ impl ModelsConfig {
         if self.memory_cache_entries == 0 {
             return Err(ModelError::Config(
                 "model_cache.memory_entries: must be at least 1".to_owned(),
+            ));
+        }
+        if self.disk_cache_entries == 0 {
+            return Err(ModelError::Config(
+                "model_cache.disk_entries: must be at least 1".to_owned(),
             ));
         }
         Ok(())
