@@ -145,10 +145,10 @@ pub fn rig_covers_all(config: &EpisodeConfig) -> bool {
 /// The look-around's turns: the sequence of headings to visit, in quarter turns from the
 /// start (CCW positive, each one quarter from the previous), with the least rotation that
 /// shows every wanted direction the cameras can face at some quarter heading, and, with
-/// `return_to_start`, ending back at the start. Rotation sweeps one way up to `a` quarters
+/// `look_around_return`, ending back at the start. Rotation sweeps one way up to `a` quarters
 /// and then, if needed, the other way to `−b`; every (a, b, first sense) with a + b ≤ 3 is
 /// tried, ties go to the counter-clockwise sweep (the VLN-CE agents' habit).
-pub fn plan(config: &EpisodeConfig, return_to_start: bool) -> Vec<i32> {
+pub fn plan(config: &EpisodeConfig) -> Vec<i32> {
     let reachable: Vec<&'static str> =
         (0..4)
             .flat_map(|q| covered_at(config, q))
@@ -178,7 +178,7 @@ pub fn plan(config: &EpisodeConfig, return_to_start: bool) -> Vec<i32> {
                 if !reachable.iter().all(|d| seen.contains(d)) {
                     continue;
                 }
-                if return_to_start {
+                if config.look_around_return {
                     // Back to a heading ≡ 0 (mod 4 quarters) the short way; a half turn
                     // keeps the sense of the last move.
                     let last_step = match seq.as_slice() {
@@ -221,7 +221,6 @@ pub struct LookAround {
     /// The quarter headings to visit (from [`plan`]) and how many are reached.
     pub plan: Vec<i32>,
     pub reached: usize,
-    pub return_to_start: bool,
     pub held: BTreeMap<String, CapturedView>,
     /// Rotation commands issued (for the trace and the step count).
     pub turn_commands: u32,
@@ -244,12 +243,21 @@ impl LookAround {
         capture(&mut held, config, latest, at, at.pose.yaw);
         Self {
             reference_yaw: at.pose.yaw,
-            plan: plan(config, config.look_around_return),
+            plan: plan(config),
             reached: 0,
-            return_to_start: config.look_around_return,
             held,
             turn_commands: 0,
         }
+    }
+
+    /// What the decision's trace records of a finished look-around.
+    pub fn trace(&self, config: &EpisodeConfig) -> serde_json::Value {
+        serde_json::json!({
+            "turns": self.turn_commands,
+            "reference_yaw": self.reference_yaw,
+            "plan_quarter_turns": self.plan,
+            "return_to_start": config.look_around_return,
+        })
     }
 
     /// Advances with the newest observation: capture when the next heading of the plan is
@@ -265,7 +273,7 @@ impl LookAround {
         let limit = self.plan.len() as u32 * (per_quarter + 2) + 4;
         loop {
             let all_held = config.directions.iter().all(|d| self.held.contains_key(d));
-            if (all_held && !self.return_to_start)
+            if (all_held && !config.look_around_return)
                 || self.reached >= self.plan.len()
                 || self.turn_commands > limit
             {
@@ -359,26 +367,23 @@ mod tests {
     fn plans_take_the_fewest_quarter_turns() {
         // One camera: left, back, right in one CCW sweep; with the return, a full circle
         // (the twelve 30° turns of the method's own evaluation).
-        assert_eq!(plan(&config(&[0.0], &[], false), false), vec![1, 2, 3]);
-        assert_eq!(plan(&config(&[0.0], &[], true), true), vec![1, 2, 3, 4]);
+        assert_eq!(plan(&config(&[0.0], &[], false)), vec![1, 2, 3]);
+        assert_eq!(plan(&config(&[0.0], &[], true)), vec![1, 2, 3, 4]);
         // Front and back cameras: one quarter shows left and right.
-        assert_eq!(plan(&config(&[0.0, 180.0], &[], false), false), vec![1]);
-        assert_eq!(plan(&config(&[0.0, 180.0], &[], true), true), vec![1, 0]);
+        assert_eq!(plan(&config(&[0.0, 180.0], &[], false)), vec![1]);
+        assert_eq!(plan(&config(&[0.0, 180.0], &[], true)), vec![1, 0]);
         // A 7-view arm sweep without a back view: one quarter turn brings the +90° view
         // to the back.
         let sweep = [0.0, 30.0, 60.0, 90.0, -30.0, -60.0, -90.0];
-        assert_eq!(plan(&config(&sweep, &[], false), false), vec![1]);
+        assert_eq!(plan(&config(&sweep, &[], false)), vec![1]);
         // Four cameras: nothing to do.
         let four = [0.0, 90.0, -90.0, 180.0];
-        assert!(plan(&config(&four, &[], false), false).is_empty());
+        assert!(plan(&config(&four, &[], false)).is_empty());
         assert!(rig_covers_all(&config(&four, &[], false)));
         // Fewer directions wanted, fewer turns: front and left from one camera.
+        assert_eq!(plan(&config(&[0.0], &["front", "left"], false)), vec![1]);
         assert_eq!(
-            plan(&config(&[0.0], &["front", "left"], false), false),
-            vec![1]
-        );
-        assert_eq!(
-            plan(&config(&[0.0], &["front", "right"], true), true),
+            plan(&config(&[0.0], &["front", "right"], true)),
             vec![-1, 0]
         );
         assert!(rig_covers_all(&config(&[0.0], &["front"], false)));

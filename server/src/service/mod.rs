@@ -460,19 +460,14 @@ impl Core {
                         return self.commit(ep, record, &obs, outcome, started).await;
                     }
                     Next::Done => {
-                        let trace = LookAroundTrace {
-                            turns: la.turn_commands,
-                            reference_yaw: la.reference_yaw,
-                            plan_quarters: la.plan.clone(),
-                            returned: la.return_to_start,
-                        };
+                        let trace = (la.turn_commands, la.trace(&ep.config));
                         let held = std::mem::take(&mut la.held);
                         ep.runtime.look_around = None;
                         (look_around::ordered(&held), Some(trace))
                     }
                 }
             };
-        let look_around_turns = look_around_trace.as_ref().map_or(0, |t| t.turns);
+        let look_around_turns = look_around_trace.as_ref().map_or(0, |(turns, _)| *turns);
         if views.is_empty() {
             let outcome = StepOutcome {
                 command: decision::hold_command("no view covers a planner direction"),
@@ -613,13 +608,8 @@ impl Core {
         let mut details = out.details.clone();
         details["server_ms_excluding_models"] = serde_json::json!(server_ms);
         details["look_around_turns"] = serde_json::json!(input.look_around_turns);
-        if let Some(t) = &look_around_trace {
-            details["look_around"] = serde_json::json!({
-                "turns": t.turns,
-                "reference_yaw": t.reference_yaw,
-                "plan_quarter_turns": t.plan_quarters,
-                "return_to_start": t.returned,
-            });
+        if let Some((_, trace)) = look_around_trace {
+            details["look_around"] = trace;
         }
         details["views"] = serde_json::json!(
             input
@@ -922,12 +912,4 @@ pub fn to_pb_episode(r: &EpisodeRecord, config: &pb::CreateEpisodeRequest) -> pb
         last_pose: r.last_pose.map(|[x, y, yaw]| pb::Pose { x, y, yaw }),
         path_length_m: r.path_length_m,
     }
-}
-
-/// What a finished look-around leaves in the decision's trace.
-struct LookAroundTrace {
-    turns: u32,
-    reference_yaw: f64,
-    plan_quarters: Vec<i32>,
-    returned: bool,
 }
