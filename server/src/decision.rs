@@ -801,12 +801,10 @@ pub async fn run_models(
     let mut model_point = None;
     let mut view_name = None;
     if let LanguageAction::Navigate { direction } = &language.action {
-        let index = views
+        let (index, view) = views
             .iter()
-            .position(|v| &v.direction == direction)
-            .ok_or_else(|| DecisionError::Internal(format!("view {direction} has no image")))?;
-        let view = views
-            .get(index)
+            .enumerate()
+            .find(|(_, v)| &v.direction == direction)
             .ok_or_else(|| DecisionError::Internal(format!("view {direction} has no image")))?;
         view_name = Some(view.obs.name.clone());
         let original = (view.obs.rgb.width, view.obs.rgb.height);
