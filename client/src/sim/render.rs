@@ -775,10 +775,12 @@ fn floor_i64(x: f64) -> i64 {
 
 /// Renders every view of `rig` for a robot at `pose`.
 pub fn render_rig(scene: &Scene, pose: Pose, rig: &Rig) -> Vec<(String, Frame)> {
-    let mut renderer = Renderer::new();
+    let mut renderer = RigRenderer::default();
+    renderer.render(scene, pose, rig);
     rig.views
         .iter()
-        .map(|cam| (cam.name.clone(), renderer.render(scene, pose, cam)))
+        .map(|cam| cam.name.clone())
+        .zip(renderer.frames)
         .collect()
 }
 
