@@ -144,8 +144,6 @@ pub struct StructuredOutcome<T> {
     /// The answer used came from the cache.
     pub cache_hit: bool,
     pub latency: Duration,
-    /// Sum over `calls`.
-    pub provider_wait: Duration,
     pub repaired: bool,
 }
 
@@ -325,7 +323,6 @@ impl ModelLayer {
                     attempts: first.attempts,
                     cache_hit: first.cache_hit,
                     latency: started.elapsed(),
-                    provider_wait: first.provider_wait,
                     repaired: false,
                     calls: vec![first],
                 });
@@ -357,7 +354,6 @@ impl ModelLayer {
                 attempts,
                 cache_hit: second.cache_hit,
                 latency: started.elapsed(),
-                provider_wait: first.provider_wait + second.provider_wait,
                 repaired: true,
                 calls: vec![first, second],
             }),
