@@ -115,9 +115,7 @@ impl Window {
             cols: c1 - c0,
         }
     }
-}
 
-impl Window {
     /// Lower bound (cells) on the length of any route from `a` to `b` (both inside) that
     /// leaves the window: it crosses a side that has map beyond it, so it is at least the
     /// broken line a → side → b, whose shortest length is the distance from `a` to `b`
