@@ -86,7 +86,7 @@ pub fn ground_truth(ep: &Episode) -> v1::GroundTruth {
 /// the next observation unmoved, STOP ends the episode) and for bodies that do not match.
 pub fn command_motion(cmd: &v1::Command) -> Option<Motion> {
     use v1::command::Body;
-    if v1::CommandKind::try_from(cmd.kind).ok()? != v1::CommandKind::Move {
+    if crate::api::command_kind(cmd) != v1::CommandKind::Move {
         return None;
     }
     match cmd.body.as_ref()? {
