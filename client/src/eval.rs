@@ -609,16 +609,16 @@ pub fn summarize(
         .collect();
     let ms =
         |f: &dyn Fn(&RepeatSummary) -> f64| mean_std(&per_repeat.iter().map(f).collect::<Vec<_>>());
-    let mut lat: Vec<f64> = results
-        .iter()
-        .flat_map(|r| r.observe_ms.iter().copied())
-        .collect();
-    lat.sort_by(f64::total_cmp);
-    let mut server_lat: Vec<f64> = results
-        .iter()
-        .flat_map(|r| r.server_ms.iter().copied())
-        .collect();
-    server_lat.sort_by(f64::total_cmp);
+    let sorted = |times: &dyn Fn(&EpisodeResult) -> &[f64]| {
+        let mut all: Vec<f64> = results
+            .iter()
+            .flat_map(|r| times(r).iter().copied())
+            .collect();
+        all.sort_by(f64::total_cmp);
+        all
+    };
+    let lat = sorted(&|r| &r.observe_ms);
+    let server_lat = sorted(&|r| &r.server_ms);
     let totals = RunTotals {
         calls: results.iter().map(|r| r.calls).sum(),
         cache_hits: results.iter().map(|r| r.cache_hits).sum(),
