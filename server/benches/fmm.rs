@@ -12,16 +12,22 @@ fn bench(c: &mut Criterion) {
             order: FmmOrder::Second,
             early_stop: None,
         };
-        let mut solver = FmmSolver::new();
-        group.bench_function(n.to_string(), |b| {
-            b.iter(|| {
-                let stats = solver
-                    .solve(n, n, &grid, &[(n / 2, n / 2)], &options)
-                    .map(|s| s.frozen)
-                    .unwrap_or(0);
-                std::hint::black_box(stats)
-            })
-        });
+        // The default solver (AVX-512 lanes where the processor has them), then the
+        // portable scalar lanes every other processor runs.
+        for (name, mut solver) in [
+            (n.to_string(), FmmSolver::new()),
+            (format!("{n}_scalar"), FmmSolver::scalar_only()),
+        ] {
+            group.bench_function(name, |b| {
+                b.iter(|| {
+                    let stats = solver
+                        .solve(n, n, &grid, &[(n / 2, n / 2)], &options)
+                        .map(|s| s.frozen)
+                        .unwrap_or(0);
+                    std::hint::black_box(stats)
+                })
+            });
+        }
     }
     group.finish();
 }

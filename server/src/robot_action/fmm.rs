@@ -8,17 +8,20 @@
 //! stencil `(4·T₁ − T₂)/3` with weight 9/4 when the second upwind cell is frozen and not
 //! larger than the first. Unreachable and blocked cells are `+inf`.
 //!
-//! Speed comes from the layout and from avoiding unpredictable branches. The grid is
-//! copied into a frame padded by two blocked cells on every side (no edge tests in the
-//! stencil). One `u32` word per cell holds state and value together (encoding next to
-//! `FAR`), so the stencil and the state tests read the same cache lines and every test
-//! is an integer compare. After a cell freezes, the neighbours to update are gathered
-//! without branches and each update uses selects, not branches. The queue is a ring of
-//! buckets 1/32 cell wide (O(1) push and pop), valid because Fast Marching accepts values
-//! in non-decreasing order and every tentative value lies within about one cell of the
-//! front; an entry is just a cell index, filed again only when an update moves the cell
-//! to another bucket, and stale entries are skipped when popped. A [`FmmSolver`] keeps
-//! its buffers between calls, so replanning allocates nothing.
+//! Speed comes from the layout, from batching and from SIMD. The grid is copied into a
+//! frame padded by two blocked cells on every side (no edge tests in the stencil). One
+//! `u32` word per cell holds state and value together (encoding next to `FAR`), so the
+//! stencil and the state tests read the same cache lines and every test is an integer
+//! compare. The queue is a ring of buckets 1/32 cell wide (O(1) push and pop), valid
+//! because Fast Marching accepts values in non-decreasing order and every tentative value
+//! lies within about one cell of the front; an entry is just a cell index, filed again
+//! only when an update moves the cell to another bucket, and stale entries are skipped
+//! when popped. Cells of one bucket may be accepted in any order (an "untidy" queue), so
+//! up to [`BATCH`] of them are frozen together and their neighbours' updates computed side
+//! by side: with AVX-512 sixteen at a time (gathers for the stencils, compares into masks,
+//! one square root for all), otherwise one by one with the very same arithmetic — both
+//! paths give bit-identical fields. A [`FmmSolver`] keeps its buffers between calls, so
+//! replanning allocates nothing.
 
 use std::hint::select_unpredictable;
 
@@ -160,12 +163,23 @@ pub struct FmmSolver {
     /// Padded grid, row-major, one state-and-value word per cell (see [`is_open`]).
     cells: Vec<u32>,
     heap: BucketQueue,
+    /// Use the scalar lane code even where AVX-512 is available (for comparisons).
+    scalar_only: bool,
 }
 
 impl FmmSolver {
     /// An empty solver; buffers grow on the first solve.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// A solver that never uses the AVX-512 lane code. Its fields are bit-identical to
+    /// the default solver's; for comparisons and for timing the portable path.
+    pub fn scalar_only() -> Self {
+        Self {
+            scalar_only: true,
+            ..Self::default()
+        }
     }
 
     /// Rows of the last solved grid.
@@ -268,8 +282,8 @@ impl FmmSolver {
                 )
             });
         Ok(match options.order {
-            FmmOrder::First => self.march::<false>(sources, stop),
-            FmmOrder::Second => self.march::<true>(sources, stop),
+            FmmOrder::First => self.march_best::<false>(sources, stop),
+            FmmOrder::Second => self.march_best::<true>(sources, stop),
         })
     }
 
@@ -288,8 +302,36 @@ impl FmmSolver {
         }
     }
 
-    /// The march itself; `SECOND` selects the second-order stencil.
-    fn march<const SECOND: bool>(
+    /// The march with the widest lane code this processor runs: AVX-512 where present,
+    /// else the scalar lanes (same values, same order).
+    fn march_best<const SECOND: bool>(
+        &mut self,
+        sources: &[(usize, usize)],
+        stop: Option<(usize, f32)>,
+    ) -> FmmStats {
+        #[cfg(target_arch = "x86_64")]
+        if !self.scalar_only && std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the processor has AVX-512F (checked just above).
+            return unsafe { self.march_avx512::<SECOND>(sources, stop) };
+        }
+        self.march::<SECOND, false>(sources, stop)
+    }
+
+    /// [`Self::march`] compiled for AVX-512, so its lane code inlines.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn march_avx512<const SECOND: bool>(
+        &mut self,
+        sources: &[(usize, usize)],
+        stop: Option<(usize, f32)>,
+    ) -> FmmStats {
+        self.march::<SECOND, true>(sources, stop)
+    }
+
+    /// The march itself; `SECOND` selects the second-order stencil, `WIDE` the AVX-512
+    /// lanes (only set by [`Self::march_avx512`]).
+    #[inline(always)]
+    fn march<const SECOND: bool, const WIDE: bool>(
         &mut self,
         sources: &[(usize, usize)],
         stop: Option<(usize, f32)>,
@@ -310,8 +352,9 @@ impl FmmSolver {
                 source_idx.push(i);
             }
         }
-        for &i in &source_idx {
-            self.relax_around::<SECOND>(i);
+        let mut lanes = Lanes::default();
+        for chunk in source_idx.chunks(BATCH) {
+            self.relax_batch::<SECOND, WIDE>(chunk, &mut lanes);
         }
 
         let mut limit = f32::INFINITY;
@@ -321,36 +364,53 @@ impl FmmSolver {
         {
             limit = margin;
         }
-        while let Some(idx) = self.heap.pop() {
-            let i = idx as usize;
-            let Some(&c) = self.cells.get(i) else {
-                continue;
-            };
-            if !is_narrow(c) {
-                continue; // stale entry: the cell was frozen through another entry
+        let mut batch = [0usize; BATCH];
+        'march: loop {
+            let mut n = 0usize;
+            while n < BATCH {
+                let Some(idx) = self.heap.pop_current() else {
+                    break;
+                };
+                let i = idx as usize;
+                let Some(&c) = self.cells.get(i) else {
+                    continue;
+                };
+                if !is_narrow(c) {
+                    continue; // stale entry: the cell was frozen through another entry
+                }
+                let t = f32::from_bits(c);
+                let q = bucket_of(t);
+                if q > self.heap.current {
+                    // The value moved to a later bucket since this entry was filed (or the
+                    // entry was filed early because its bucket lay beyond the ring).
+                    self.heap.push(q, idx);
+                    continue;
+                }
+                if t > limit {
+                    stopped_early = true;
+                    break 'march;
+                }
+                if let Some(c) = self.cells.get_mut(i) {
+                    *c |= SIGN;
+                }
+                frozen_count += 1;
+                if let Some((sidx, margin)) = stop
+                    && sidx == i
+                {
+                    limit = t + margin;
+                }
+                if let Some(b) = batch.get_mut(n) {
+                    *b = i;
+                }
+                n += 1;
             }
-            let t = f32::from_bits(c);
-            let q = bucket_of(t);
-            if q > self.heap.current {
-                // The value moved to a later bucket since this entry was filed (or the
-                // entry was filed early because its bucket lay beyond the ring).
-                self.heap.push(q, idx);
-                continue;
-            }
-            if t > limit {
-                stopped_early = true;
+            if let Some(cells) = batch.get(..n)
+                && n > 0
+            {
+                self.relax_batch::<SECOND, WIDE>(cells, &mut lanes);
+            } else if !self.heap.advance() {
                 break;
             }
-            if let Some(c) = self.cells.get_mut(i) {
-                *c |= SIGN;
-            }
-            frozen_count += 1;
-            if let Some((sidx, margin)) = stop
-                && sidx == i
-            {
-                limit = t + margin;
-            }
-            self.relax_around::<SECOND>(i);
         }
         FmmStats {
             frozen: frozen_count,
@@ -359,49 +419,205 @@ impl FmmSolver {
         }
     }
 
-    /// After freezing `p`: update its open neighbours, and (order 2) the narrow-band
-    /// cells two steps away whose second-order stencil now includes `p`. The cells to
-    /// update are gathered first without branches (which neighbour is open is random and
-    /// would mispredict), then updated in one loop; updates read only frozen values, so
-    /// their order does not matter.
+    /// After freezing the cells of `batch` (at most [`BATCH`], all from the current bucket):
+    /// update their open neighbours, and (order 2) the narrow-band cells two steps away
+    /// whose second-order stencil now includes a batch cell. Every update is computed from
+    /// the words as they are before any of them is written (a lane of [`Lanes`] per
+    /// direction and batch cell), then the lanes are written and filed in lane order, so
+    /// the scalar and the AVX-512 lane code give the same field and the same queue.
     #[inline(always)]
-    fn relax_around<const SECOND: bool>(&mut self, p: usize) {
-        let s = self.stride;
-        let cells = &self.cells;
-        let row = window::<5>(cells, p.wrapping_sub(2));
-        let at = |k: usize| cells.get(k).copied().unwrap_or(BLOCKED);
-        let near = [row[1], row[3], at(p.wrapping_sub(s)), at(p + s)];
-        let far = [row[0], row[4], at(p.wrapping_sub(2 * s)), at(p + 2 * s)];
-        let near_idx = [p - 1, p + 1, p.wrapping_sub(s), p + s];
-        let far_idx = [p - 2, p + 2, p.wrapping_sub(2 * s), p + 2 * s];
-        let mut todo = [0usize; 4];
-        let mut k = 0usize;
-        for j in 0..4 {
-            let open = is_open(near[j]);
-            let partner = SECOND & is_frozen(near[j]) & is_narrow(far[j]);
-            // k ≤ 3 here (one entry per direction), so the mask never changes it.
-            todo[k & 3] = select_unpredictable(open, near_idx[j], far_idx[j]);
-            k += usize::from(open | partner);
+    fn relax_batch<const SECOND: bool, const WIDE: bool>(
+        &mut self,
+        batch: &[usize],
+        lanes: &mut Lanes,
+    ) {
+        lanes.count = 0;
+        lanes.write = 0;
+        lanes.moved = 0;
+        #[cfg(target_arch = "x86_64")]
+        if WIDE {
+            // SAFETY: WIDE is only set by `march_avx512`, which runs with AVX-512F.
+            unsafe { self.lanes_avx512::<SECOND>(batch, lanes) };
+            self.commit(lanes);
+            return;
         }
-        for j in 0..k {
-            self.update::<SECOND>(todo[j & 3]);
+        self.lanes_scalar::<SECOND>(batch, lanes);
+        self.commit(lanes);
+    }
+
+    /// The lanes of one batch, one cell at a time.
+    #[inline(always)]
+    fn lanes_scalar<const SECOND: bool>(&self, batch: &[usize], lanes: &mut Lanes) {
+        let s = self.stride;
+        let at = |k: usize| self.cells.get(k).copied().unwrap_or(BLOCKED);
+        let mut count = 0usize;
+        for &p in batch.iter().take(BATCH) {
+            let near_idx = [p - 1, p + 1, p.wrapping_sub(s), p + s];
+            let far_idx = [p - 2, p + 2, p.wrapping_sub(2 * s), p + 2 * s];
+            for j in 0..4 {
+                let near = at(near_idx[j]);
+                let open = is_open(near);
+                let partner = SECOND && is_frozen(near) && is_narrow(at(far_idx[j]));
+                if open || partner {
+                    if let Some(slot) = lanes.idx.get_mut(count) {
+                        *slot = if open { near_idx[j] } else { far_idx[j] } as u32;
+                    }
+                    count += 1;
+                }
+            }
+        }
+        lanes.count = count;
+        for l in 0..count {
+            let i = lanes.idx.get(l).copied().unwrap_or(0) as usize;
+            let old = at(i);
+            if let Some(d) = self.value::<SECOND>(i, old) {
+                lanes.set(l, old, d);
+            }
         }
     }
 
-    /// Recomputes the tentative value of open cell `i` from its frozen neighbours and
-    /// files it in the queue if it moved to another bucket (up or down, as scikit-fmm
-    /// does). Written with selects rather than branches: the stencil tests are
-    /// data-dependent and mispredict.
+    /// The lanes of one batch in AVX-512 registers: the cells to update are found four
+    /// batch cells (sixteen directions) at a time and packed, then updated sixteen at a
+    /// time. Bit-identical to [`Self::lanes_scalar`] (same operations in the same order);
+    /// a lane whose quadratic has no root takes the scalar [`Self::value`].
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn lanes_avx512<const SECOND: bool>(&self, batch: &[usize], lanes: &mut Lanes) {
+        use std::arch::x86_64::*;
+        let s = self.stride as i32;
+        // Every cell addressed below is a batch cell (frozen, interior), one of its
+        // neighbours up to two steps away, or a cell up to two steps from an open one —
+        // all inside `cells` because open cells lie inside the two-cell padding.
+        let len = self.cells.len();
+        if batch
+            .iter()
+            .any(|&p| p < 4 * self.stride || p + 4 * self.stride >= len)
+        {
+            self.lanes_scalar::<SECOND>(batch, lanes);
+            return;
+        }
+        let base = self.cells.as_ptr() as *const i32;
+        let zero = _mm512_setzero_si512();
+        let far_word = _mm512_set1_epi32(FAR as i32);
+        let dn = _mm512_setr_epi32(-1, 1, -s, s, -1, 1, -s, s, -1, 1, -s, s, -1, 1, -s, s);
+        let spread = _mm512_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3);
+        let mut count = 0usize;
+        for chunk in batch.chunks(4).take(BATCH / 4) {
+            let n = chunk.len();
+            let mut ps = [0i32; 4];
+            for (d, &p) in ps.iter_mut().zip(chunk) {
+                *d = p as i32;
+            }
+            // SAFETY: a 16-byte load from a [i32; 4].
+            let p4 = unsafe { _mm_loadu_si128(ps.as_ptr() as *const __m128i) };
+            let pv = _mm512_permutexvar_epi32(spread, _mm512_castsi128_si512(p4));
+            let valid: __mmask16 = ((1u32 << (4 * n)) - 1) as u16;
+            let near_idx = _mm512_add_epi32(pv, dn);
+            let far_idx = _mm512_add_epi32(near_idx, dn);
+            // SAFETY (both gathers): the addresses are cells of `cells`, as argued above;
+            // masked-off lanes load nothing.
+            let near = unsafe { _mm512_mask_i32gather_epi32::<4>(zero, valid, near_idx, base) };
+            let far = unsafe { _mm512_mask_i32gather_epi32::<4>(zero, valid, far_idx, base) };
+            let open = _mm512_mask_cmple_epu32_mask(valid, near, far_word);
+            let partner = if SECOND {
+                _mm512_mask_cmplt_epi32_mask(valid, near, zero)
+                    & _mm512_cmplt_epu32_mask(far, far_word)
+            } else {
+                0
+            };
+            let idx = _mm512_mask_blend_epi32(open, far_idx, near_idx);
+            let Some(dst) = lanes.idx.get_mut(count..count + 16) else {
+                return;
+            };
+            // SAFETY: writes at most 16 u32 into a 16-element slice.
+            unsafe {
+                _mm512_mask_compressstoreu_epi32(dst.as_mut_ptr() as *mut i32, open | partner, idx)
+            };
+            count += (open | partner).count_ones() as usize;
+        }
+        lanes.count = count;
+        let mut start = 0usize;
+        while start < count {
+            let take = (count - start).min(16);
+            let valid: __mmask16 = ((1u32 << take) - 1) as u16;
+            let Some(src) = lanes.idx.get(start..start + 16) else {
+                return;
+            };
+            // SAFETY: a 64-byte load from a 16-element slice.
+            let idx = unsafe { _mm512_loadu_si512(src.as_ptr() as *const __m512i) };
+            let g = |off: i32| unsafe {
+                // SAFETY: `idx` holds open cells (valid lanes only), see above.
+                _mm512_mask_i32gather_epi32::<4>(
+                    zero,
+                    valid,
+                    idx,
+                    base.wrapping_offset(off as isize),
+                )
+            };
+            let (w0, w1, w2, w3, w4) = (g(-2), g(-1), g(0), g(1), g(2));
+            let (u2, u1, d1, d2) = (g(-2 * s), g(-s), g(s), g(2 * s));
+            let (xv, xk) = axis_x16::<SECOND>(w1, w3, w0, w4);
+            let (yv, yk) = axis_x16::<SECOND>(u1, d1, u2, d2);
+            let zf = _mm512_setzero_ps();
+            let tx = _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(xk, zf), yv, xv);
+            let ty = _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(yk, zf), xv, yv);
+            let m = _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_LT_OQ>(tx, ty), ty, tx);
+            let ux = _mm512_sub_ps(tx, m);
+            let uy = _mm512_sub_ps(ty, m);
+            let a = _mm512_add_ps(xk, yk);
+            let hb = _mm512_add_ps(_mm512_mul_ps(xk, ux), _mm512_mul_ps(yk, uy));
+            let cq = _mm512_sub_ps(
+                _mm512_add_ps(
+                    _mm512_mul_ps(_mm512_mul_ps(xk, ux), ux),
+                    _mm512_mul_ps(_mm512_mul_ps(yk, uy), uy),
+                ),
+                _mm512_set1_ps(1.0),
+            );
+            let disc = _mm512_sub_ps(_mm512_mul_ps(hb, hb), _mm512_mul_ps(a, cq));
+            let no_root = _mm512_mask_cmp_ps_mask::<_CMP_LE_OQ>(valid, disc, zf);
+            let d = _mm512_add_ps(m, _mm512_div_ps(_mm512_add_ps(hb, _mm512_sqrt_ps(disc)), a));
+            let q = bucket_x16(d);
+            let q_old = bucket_x16(_mm512_castsi512_ps(w2));
+            let write = valid & !no_root;
+            lanes.write |= u64::from(write) << start;
+            lanes.moved |= u64::from(_mm512_mask_cmpneq_epi32_mask(write, q, q_old)) << start;
+            let (Some(lw), Some(lb)) = (
+                lanes.word.get_mut(start..start + 16),
+                lanes.bucket.get_mut(start..start + 16),
+            ) else {
+                return;
+            };
+            // SAFETY: 64-byte stores into 16-element slices.
+            unsafe {
+                _mm512_storeu_si512(lw.as_mut_ptr() as *mut __m512i, _mm512_castps_si512(d));
+                _mm512_storeu_si512(lb.as_mut_ptr() as *mut __m512i, q);
+            }
+            let mut rare = no_root;
+            while rare != 0 {
+                let l = start + rare.trailing_zeros() as usize;
+                rare &= rare - 1;
+                let i = lanes.idx.get(l).copied().unwrap_or(0) as usize;
+                let old = self.cells.get(i).copied().unwrap_or(BLOCKED);
+                if let Some(d) = self.value::<SECOND>(i, old) {
+                    lanes.set(l, old, d);
+                }
+            }
+            start += 16;
+        }
+    }
+
+    /// The new value of open cell `i` (whose word is `old`) from its frozen neighbours, or
+    /// `None` to leave it as it is.
     #[inline(always)]
-    fn update<const SECOND: bool>(&mut self, i: usize) {
+    fn value<const SECOND: bool>(&self, i: usize, old: u32) -> Option<f32> {
         let s = self.stride;
         let c = &self.cells;
         // Open cells lie inside the padding, so this never fails.
         if i < 2 * s || i + 2 * s >= c.len() {
-            return;
+            return None;
         }
         let w = window::<5>(c, i - 2);
-        let old = w[2];
         let x = axis::<SECOND>(w[1], w[3], w[0], w[4]);
         let y = axis::<SECOND>(c[i - s], c[i + s], c[i - 2 * s], c[i + 2 * s]);
         let (kx, ky) = (x.1, y.1);
@@ -417,44 +633,165 @@ impl FmmSolver {
         let disc = hb * hb - a * cq;
         if disc <= 0.0 {
             // Also where no neighbour is frozen (a = 0), which the callers rule out.
-            self.no_root(i, old, x, y);
-            return;
+            return no_root(old, x, y);
         }
-        self.commit(i, old, m + (hb + disc.sqrt()) / a);
+        Some(m + (hb + disc.sqrt()) / a)
     }
 
-    /// Stores `d` as open cell `i`'s value (was `old`) and files it if its bucket changed;
-    /// `bucket_of(+inf)` (a far cell's) is no bucket of a finite value, so a first value
-    /// is always filed.
+    /// Writes the lanes' values and files the cells whose bucket changed, in lane order.
     #[inline(always)]
-    fn commit(&mut self, i: usize, old: u32, d: f32) {
-        if let Some(c) = self.cells.get_mut(i) {
-            *c = d.to_bits();
-        }
-        let q = bucket_of(d);
-        self.heap
-            .push_if(q != bucket_of(f32::from_bits(old)), q, i as u32);
-    }
-
-    /// The quadratic has no real root (rare): scikit-fmm leaves the cell as it is; a cell
-    /// without a value yet takes the best single axis so nothing reachable stays unreached.
-    #[cold]
-    fn no_root(&mut self, i: usize, old: u32, x: (f32, f32), y: (f32, f32)) {
-        if !is_open(old) || is_narrow(old) {
-            return;
-        }
-        let one = |(t, k): (f32, f32)| {
-            if k > 0.0 {
-                t + 1.0 / k.sqrt()
-            } else {
-                f32::INFINITY
+    fn commit(&mut self, lanes: &Lanes) {
+        let mut write = lanes.write;
+        while write != 0 {
+            let l = write.trailing_zeros() as usize;
+            write &= write - 1;
+            let (Some(&i), Some(&word), Some(&q)) =
+                (lanes.idx.get(l), lanes.word.get(l), lanes.bucket.get(l))
+            else {
+                continue;
+            };
+            if let Some(c) = self.cells.get_mut(i as usize) {
+                *c = word;
             }
-        };
-        let d = one(x).min(one(y));
-        if d < f32::INFINITY {
-            self.commit(i, old, d);
+            if lanes.moved & (1 << l) != 0 {
+                self.heap.push(q, i);
+            }
         }
     }
+}
+
+/// Cells frozen and relaxed together, all from the current bucket (an untidy queue accepts
+/// a bucket's cells in any order anyway): four, one AVX-512 register of four lanes each.
+const BATCH: usize = 16;
+/// Lanes of one batch: one per batch cell and direction.
+const LANES: usize = 4 * BATCH + 16;
+
+/// The updates of one batch before they are written: lane `4·b + j` is batch cell `b`'s
+/// direction `j` (−col, +col, −row, +row).
+#[derive(Debug)]
+struct Lanes {
+    /// Cell updated by the lane.
+    idx: [u32; LANES],
+    /// Its new word (the value's bits).
+    word: [u32; LANES],
+    /// The new value's bucket.
+    bucket: [u32; LANES],
+    /// Lanes in use.
+    count: usize,
+    /// Lanes that write.
+    write: u64,
+    /// Lanes whose cell moved to another bucket (to be filed).
+    moved: u64,
+}
+
+impl Default for Lanes {
+    fn default() -> Self {
+        Self {
+            idx: [0; LANES],
+            word: [0; LANES],
+            bucket: [0; LANES],
+            count: 0,
+            write: 0,
+            moved: 0,
+        }
+    }
+}
+
+impl Lanes {
+    /// Lane `l` writes `d` into cell `i`, whose word was `old`.
+    #[inline(always)]
+    fn set(&mut self, l: usize, old: u32, d: f32) {
+        if let (Some(word), Some(bucket)) = (self.word.get_mut(l), self.bucket.get_mut(l)) {
+            *word = d.to_bits();
+            *bucket = bucket_of(d);
+            self.write |= 1 << l;
+            // `bucket_of(+inf)` (a far cell's) is no bucket of a finite value, so a first
+            // value is always filed.
+            if *bucket != bucket_of(f32::from_bits(old)) {
+                self.moved |= 1 << l;
+            } else {
+                self.moved &= !(1 << l);
+            }
+        }
+    }
+}
+
+/// The quadratic has no real root (rare): scikit-fmm leaves the cell as it is; a cell
+/// without a value yet takes the best single axis so nothing reachable stays unreached.
+#[cold]
+fn no_root(old: u32, x: (f32, f32), y: (f32, f32)) -> Option<f32> {
+    if old != FAR {
+        return None;
+    }
+    let one = |(t, k): (f32, f32)| {
+        if k > 0.0 {
+            t + 1.0 / k.sqrt()
+        } else {
+            f32::INFINITY
+        }
+    };
+    let d = one(x).min(one(y));
+    (d < f32::INFINITY).then_some(d)
+}
+
+/// [`bucket_of`] in sixteen lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn bucket_x16(t: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512i {
+    use std::arch::x86_64::*;
+    _mm512_sub_epi32(
+        _mm512_castps_si512(_mm512_add_ps(
+            _mm512_mul_ps(t, _mm512_set1_ps(1.0 / BUCKET_WIDTH)),
+            _mm512_set1_ps(8_388_608.0),
+        )),
+        _mm512_set1_epi32(0x4b00_0000),
+    )
+}
+
+/// [`axis`] in sixteen lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn axis_x16<const SECOND: bool>(
+    l1: std::arch::x86_64::__m512i,
+    r1: std::arch::x86_64::__m512i,
+    l2: std::arch::x86_64::__m512i,
+    r2: std::arch::x86_64::__m512i,
+) -> (std::arch::x86_64::__m512, std::arch::x86_64::__m512) {
+    use std::arch::x86_64::*;
+    let zero = _mm512_setzero_si512();
+    // pick(c, a, b): a where c, else b.
+    let pick = |c: __mmask16, a: __m512i, b: __m512i| _mm512_mask_blend_epi32(c, b, a);
+    let left2 = pick(
+        _mm512_cmple_epi32_mask(l2, l1) & _mm512_cmplt_epi32_mask(l1, zero),
+        l2,
+        zero,
+    );
+    let take_right = _mm512_cmplt_epi32_mask(r1, l1);
+    let v1 = pick(take_right, r1, l1);
+    let right2 = pick(_mm512_cmple_epi32_mask(r2, r1), r2, left2);
+    let v2 = pick(take_right, right2, left2);
+    let use2 = if SECOND {
+        _mm512_cmplt_epi32_mask(v2, zero)
+    } else {
+        0
+    };
+    let mag = _mm512_set1_epi32(!SIGN as i32);
+    let v1f = _mm512_castsi512_ps(_mm512_and_si512(v1, mag));
+    let v2f = _mm512_castsi512_ps(_mm512_and_si512(pick(use2, v2, v1), mag));
+    let w = pick(
+        use2,
+        _mm512_set1_epi32(2.25f32.to_bits() as i32),
+        _mm512_set1_epi32(1.0f32.to_bits() as i32),
+    );
+    (
+        _mm512_add_ps(
+            v1f,
+            _mm512_mul_ps(_mm512_sub_ps(v1f, v2f), _mm512_set1_ps(1.0 / 3.0)),
+        ),
+        _mm512_castsi512_ps(pick(_mm512_cmplt_epi32_mask(v1, zero), w, zero)),
+    )
 }
 
 /// `N` consecutive cells starting at `start` (blocked where out of range).
@@ -594,23 +931,47 @@ impl BucketQueue {
         self.pushed += usize::from(cond);
     }
 
+    /// The next entry of the current bucket, `None` once it is drained (the front then
+    /// stays in this bucket until [`Self::advance`]).
     #[inline(always)]
-    fn pop(&mut self) -> Option<u32> {
+    fn pop_current(&mut self) -> Option<u32> {
+        let b = &self.buckets[self.current as usize % BUCKETS];
+        if self.head < b.len
+            && let Some(&e) = b.items.get(self.head)
+        {
+            self.head += 1;
+            self.popped += 1;
+            return Some(e);
+        }
+        None
+    }
+
+    /// Moves past the drained current bucket to the next one holding entries; `false` if
+    /// the queue is empty.
+    fn advance(&mut self) -> bool {
         if self.pushed == self.popped {
-            return None;
+            return false;
         }
         loop {
-            let b = &mut self.buckets[self.current as usize % BUCKETS];
-            if self.head < b.len
-                && let Some(&e) = b.items.get(self.head)
-            {
-                self.head += 1;
-                self.popped += 1;
-                return Some(e);
-            }
-            b.len = 0;
+            self.buckets[self.current as usize % BUCKETS].len = 0;
             self.head = 0;
             self.current = self.current.wrapping_add(1);
+            if self.buckets[self.current as usize % BUCKETS].len > 0 {
+                return true;
+            }
+        }
+    }
+
+    /// The next entry in bucket order.
+    #[cfg(test)]
+    fn pop(&mut self) -> Option<u32> {
+        loop {
+            if let Some(e) = self.pop_current() {
+                return Some(e);
+            }
+            if !self.advance() {
+                return None;
+            }
         }
     }
 }
@@ -812,6 +1173,46 @@ mod tests {
             assert_eq!(s.distance(r, c), full[r * n + c], "cell {r},{c}");
         }
         assert!(s.distance(190, 190).is_infinite());
+    }
+
+    #[test]
+    fn wide_and_scalar_lanes_give_bit_identical_fields() {
+        // On a processor with AVX-512 the default solver runs the wide lanes; the field,
+        // the stats and hence the queue order must equal the scalar lanes' exactly.
+        let cases = [
+            (480usize, 0.2, 480u64),
+            (301, 0.35, 7),
+            (257, 0.1, 3),
+            (64, 0.5, 9),
+        ];
+        for (n, fraction, seed) in cases {
+            let grid = rectangle_obstacle_grid(n, n, fraction, seed);
+            let sources = [(n / 2, n / 2), (n / 3, n / 5)];
+            for order in [FmmOrder::First, FmmOrder::Second] {
+                for early_stop in [
+                    None,
+                    Some(EarlyStop {
+                        cell: (n - 3, n - 7),
+                        margin: 6.0,
+                    }),
+                ] {
+                    let options = FmmOptions { order, early_stop };
+                    let mut wide = FmmSolver::new();
+                    let mut scalar = FmmSolver::scalar_only();
+                    let a = wide.solve(n, n, &grid, &sources, &options).unwrap();
+                    let b = scalar.solve(n, n, &grid, &sources, &options).unwrap();
+                    assert_eq!(a, b, "stats, {n} {order:?} {early_stop:?}");
+                    let (fa, fb) = (wide.field(), scalar.field());
+                    let differing = fa
+                        .iter()
+                        .zip(&fb)
+                        .filter(|(x, y)| x.to_bits() != y.to_bits())
+                        .count();
+                    assert_eq!(differing, 0, "{n} {order:?} {early_stop:?}");
+                    assert!(a.frozen > n, "the march ran ({} frozen)", a.frozen);
+                }
+            }
+        }
     }
 
     #[test]

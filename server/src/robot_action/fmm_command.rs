@@ -30,6 +30,10 @@ pub struct FmmArgs {
     /// Timed repetitions (median reported).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=10000))]
     pub repeat: u32,
+    /// Use the portable scalar lane code even where AVX-512 is available (same field;
+    /// for timing the path other processors take).
+    #[arg(long)]
+    pub scalar: bool,
 }
 
 fn parse_cell(s: &str) -> Result<(usize, usize), String> {
@@ -55,7 +59,11 @@ pub fn run_fmm_command(args: &FmmArgs) -> anyhow::Result<()> {
         },
         early_stop: None,
     };
-    let mut solver = FmmSolver::new();
+    let mut solver = if args.scalar {
+        FmmSolver::scalar_only()
+    } else {
+        FmmSolver::new()
+    };
     let mut times = Vec::with_capacity(args.repeat as usize);
     for _ in 0..args.repeat {
         let t = Instant::now();
@@ -243,6 +251,7 @@ mod tests {
             out: out.clone(),
             order: 2,
             repeat: 3,
+            scalar: false,
         };
         run_fmm_command(&args).unwrap();
         let field = std::fs::read(&out).unwrap();
