@@ -505,20 +505,60 @@ impl FmmSolver {
         let mut count = 0usize;
         for chunk in batch.chunks(4).take(BATCH / 4) {
             let n = chunk.len();
-            let mut ps = [0i32; 4];
-            for (d, &p) in ps.iter_mut().zip(chunk) {
-                *d = p as i32;
-            }
-            // SAFETY: a 16-byte load from a [i32; 4].
-            let p4 = unsafe { _mm_loadu_si128(ps.as_ptr() as *const __m128i) };
+            let pk = |k: usize| chunk.get(k).map_or(0, |&p| p as i32);
+            let p4 = _mm_setr_epi32(pk(0), pk(1), pk(2), pk(3));
             let pv = _mm512_permutexvar_epi32(spread, _mm512_castsi128_si512(p4));
             let valid: __mmask16 = ((1u32 << (4 * n)) - 1) as u16;
             let near_idx = _mm512_add_epi32(pv, dn);
             let far_idx = _mm512_add_epi32(near_idx, dn);
-            // SAFETY (both gathers): the addresses are cells of `cells`, as argued above;
-            // masked-off lanes load nothing.
-            let near = unsafe { _mm512_mask_i32gather_epi32::<4>(zero, valid, near_idx, base) };
-            let far = unsafe { _mm512_mask_i32gather_epi32::<4>(zero, valid, far_idx, base) };
+            // The neighbours' words come from scalar loads: they forward from the stores
+            // that froze the batch a moment ago, where a gather would wait for them.
+            let cells = &self.cells;
+            let (s1, s2) = (self.stride as isize, 2 * self.stride as isize);
+            let w = |k: usize, d: isize| -> i32 {
+                chunk.get(k).map_or(0, |&p| {
+                    cells
+                        .get(p.wrapping_add_signed(d))
+                        .copied()
+                        .unwrap_or(BLOCKED) as i32
+                })
+            };
+            let near = _mm512_setr_epi32(
+                w(0, -1),
+                w(0, 1),
+                w(0, -s1),
+                w(0, s1),
+                w(1, -1),
+                w(1, 1),
+                w(1, -s1),
+                w(1, s1),
+                w(2, -1),
+                w(2, 1),
+                w(2, -s1),
+                w(2, s1),
+                w(3, -1),
+                w(3, 1),
+                w(3, -s1),
+                w(3, s1),
+            );
+            let far = _mm512_setr_epi32(
+                w(0, -2),
+                w(0, 2),
+                w(0, -s2),
+                w(0, s2),
+                w(1, -2),
+                w(1, 2),
+                w(1, -s2),
+                w(1, s2),
+                w(2, -2),
+                w(2, 2),
+                w(2, -s2),
+                w(2, s2),
+                w(3, -2),
+                w(3, 2),
+                w(3, -s2),
+                w(3, s2),
+            );
             let open = _mm512_mask_cmple_epu32_mask(valid, near, far_word);
             let partner = if SECOND {
                 _mm512_mask_cmplt_epi32_mask(valid, near, zero)
