@@ -369,12 +369,19 @@ impl FmmSolver {
             limit = margin;
         }
         let mut batch = [0usize; BATCH];
+        let mut entries = Vec::new();
         'march: loop {
-            let mut n = 0usize;
-            while n < BATCH {
-                let Some(idx) = self.heap.pop_current() else {
+            // Drain the current bucket as it is now; entries filed into it meanwhile are
+            // taken on the next round (first in, first out either way).
+            let taken = self.heap.take_current(&mut entries);
+            if taken == 0 {
+                if !self.heap.advance() {
                     break;
-                };
+                }
+                continue;
+            }
+            let mut n = 0usize;
+            for &idx in entries.iter().take(taken) {
                 let i = idx as usize;
                 let Some(&c) = self.cells.get(i) else {
                     continue;
@@ -407,13 +414,15 @@ impl FmmSolver {
                     *b = i;
                 }
                 n += 1;
+                if n == BATCH {
+                    self.relax_batch::<SECOND, WIDE>(&batch, &mut lanes);
+                    n = 0;
+                }
             }
             if let Some(cells) = batch.get(..n)
                 && n > 0
             {
                 self.relax_batch::<SECOND, WIDE>(cells, &mut lanes);
-            } else if !self.heap.advance() {
-                break;
             }
         }
         FmmStats {
@@ -996,9 +1005,27 @@ impl BucketQueue {
         self.pushed += usize::from(cond);
     }
 
+    /// Moves the current bucket's entries into `out` (its first `n` items; `n` returned)
+    /// and leaves the bucket empty, its storage swapped with `out`'s.
+    #[inline(always)]
+    fn take_current(&mut self, out: &mut Vec<u32>) -> usize {
+        let b = &mut self.buckets[self.current as usize % BUCKETS];
+        let n = b.len;
+        if n == 0 {
+            return 0;
+        }
+        if out.is_empty() {
+            out.resize(16, 0);
+        }
+        std::mem::swap(&mut b.items, out);
+        b.len = 0;
+        self.popped += n;
+        n
+    }
+
     /// The next entry of the current bucket, `None` once it is drained (the front then
     /// stays in this bucket until [`Self::advance`]).
-    #[inline(always)]
+    #[cfg(test)]
     fn pop_current(&mut self) -> Option<u32> {
         let b = &self.buckets[self.current as usize % BUCKETS];
         if self.head < b.len
