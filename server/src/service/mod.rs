@@ -178,12 +178,10 @@ impl Core {
         let mut runtime = Runtime::from_bytes(&config, &record.state)
             .map_err(|e| ServiceError::Internal(format!("stored state of {id}: {e}")))?;
         if !runtime.history.is_empty() {
+            // Only the thumbnails: the decisions themselves are read when a trace asks.
             let i = id.to_string();
-            let rows = self.blocking(move |s| s.decisions(&i)).await?;
-            runtime.attach_thumbnails(
-                rows.into_iter()
-                    .filter_map(|r| r.thumbnail.map(|t| (r.index, t))),
-            );
+            let thumbnails = self.blocking(move |s| s.thumbnails(&i)).await?;
+            runtime.attach_thumbnails(thumbnails);
         }
         // Two loaders may race; keep whichever got in first.
         let mut live = self
@@ -913,3 +911,7 @@ pub fn to_pb_episode(r: &EpisodeRecord, config: &pb::CreateEpisodeRequest) -> pb
         path_length_m: r.path_length_m,
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests;

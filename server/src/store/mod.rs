@@ -85,5 +85,9 @@ pub trait EpisodeStore: Send + Sync + 'static {
         sequence: u64,
     ) -> Result<Option<Vec<u8>>, StoreError>;
     fn observations(&self, episode: &str) -> Result<Vec<ObservationRecord>, StoreError>;
+    /// Every decision, whole (for the trace).
     fn decisions(&self, episode: &str) -> Result<Vec<DecisionRecord>, StoreError>;
+    /// Only the history thumbnails (decision index, JPEG), in decision order: what restoring
+    /// an episode needs, without reading the decisions themselves.
+    fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError>;
 }

@@ -329,6 +329,19 @@ impl EpisodeStore for SqliteStore {
             Ok(rows)
         })
     }
+
+    fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError> {
+        self.with(|conn| {
+            let mut stmt = conn.prepare_cached(
+                "SELECT idx, thumbnail FROM decisions
+                 WHERE episode_id = ?1 AND thumbnail IS NOT NULL ORDER BY idx",
+            )?;
+            let rows = stmt
+                .query_map(params![episode], |row| Ok((row.get(0)?, row.get(1)?)))?
+                .collect::<rusqlite::Result<Vec<_>>>()?;
+            Ok(rows)
+        })
+    }
 }
 
 #[cfg(test)]
@@ -373,6 +386,8 @@ mod tests {
             (old[0].decision.clone(), old[0].thumbnail.clone()),
             (vec![4], None)
         );
+        // A decision without a thumbnail restores none.
+        assert!(store.thumbnails("e0").unwrap().is_empty());
         store.create_episode(&record("e1", "a"), 10).unwrap();
         let obs = ObservationRecord {
             index: 0,
@@ -464,5 +479,6 @@ mod tests {
             store.decisions("e0").unwrap()[0].thumbnail,
             Some(vec![0xff, 0xd8])
         );
+        assert_eq!(store.thumbnails("e0").unwrap(), vec![(0, vec![0xff, 0xd8])]);
     }
 }

@@ -1,0 +1,222 @@
+//! The core over a real SQLite store and a stand-in model provider on 127.0.0.1:0: what an
+//! episode restored after a restart reads, and what it holds.
+use super::*;
+use crate::store::Page;
+use crate::store::sqlite::SqliteStore;
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// The SQLite store, counting the reads of whole decision rows and of thumbnails.
+struct CountingStore {
+    inner: SqliteStore,
+    decision_reads: AtomicUsize,
+    thumbnail_reads: AtomicUsize,
+}
+
+impl EpisodeStore for CountingStore {
+    fn create_episode(&self, r: &EpisodeRecord, max_open: u32) -> Result<(), StoreError> {
+        self.inner.create_episode(r, max_open)
+    }
+    fn get_episode(&self, tenant: &str, id: &str) -> Result<Option<EpisodeRecord>, StoreError> {
+        self.inner.get_episode(tenant, id)
+    }
+    fn list_episodes(
+        &self,
+        tenant: &str,
+        limit: u32,
+        cursor: Option<i64>,
+    ) -> Result<Page, StoreError> {
+        self.inner.list_episodes(tenant, limit, cursor)
+    }
+    fn update_episode(&self, r: &EpisodeRecord) -> Result<(), StoreError> {
+        self.inner.update_episode(r)
+    }
+    fn commit_observation(
+        &self,
+        r: &EpisodeRecord,
+        o: &ObservationRecord,
+        d: Option<&DecisionRecord>,
+    ) -> Result<(), StoreError> {
+        self.inner.commit_observation(r, o, d)
+    }
+    fn observation_by_sequence(
+        &self,
+        episode: &str,
+        sequence: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError> {
+        self.inner.observation_by_sequence(episode, sequence)
+    }
+    fn observations(&self, episode: &str) -> Result<Vec<ObservationRecord>, StoreError> {
+        self.inner.observations(episode)
+    }
+    fn decisions(&self, episode: &str) -> Result<Vec<DecisionRecord>, StoreError> {
+        self.decision_reads.fetch_add(1, Ordering::SeqCst);
+        self.inner.decisions(episode)
+    }
+    fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError> {
+        self.thumbnail_reads.fetch_add(1, Ordering::SeqCst);
+        self.inner.thumbnails(episode)
+    }
+}
+
+/// A provider whose planner always navigates front and whose grounder points at the floor.
+async fn model_stub() -> String {
+    use axum::routing::post;
+    let app = axum::Router::new().route(
+        "/v1/chat/completions",
+        post(|axum::Json(body): axum::Json<serde_json::Value>| async move {
+            let content = if body["response_format"]["json_schema"]["name"] == "vision_action" {
+                r#"{"bbox_2d": [450, 500, 550, 800], "description": "floor", "decision": "NAVIGATE"}"#
+            } else {
+                r#"{"progress": "", "reasoning": "", "action": "navigate", "direction": "front"}"#
+            };
+            axum::Json(serde_json::json!({
+                "choices": [{ "message": { "role": "assistant", "content": content } }],
+                "usage": { "prompt_tokens": 10, "completion_tokens": 5 }
+            }))
+        }),
+    );
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
+    format!("http://{addr}/v1")
+}
+
+/// A core as the server builds it (development tenant), over `store`.
+fn core(dir: &Path, model_url: &str, store: Arc<dyn EpisodeStore>) -> Core {
+    let settings = Settings {
+        data_dir: dir.to_path_buf(),
+        ..Settings::default()
+    };
+    let tenants = TenantRegistry::from_settings(&settings, &|_| None).unwrap();
+    let models_toml = format!(
+        "[profiles.stub]\nbase_url = \"{model_url}\"\nmodel = \"stub\"\n\
+         [stages]\nlanguage_action = \"stub\"\nvision_action = \"stub\"\n"
+    );
+    let mut registry = prometheus_client::registry::Registry::default();
+    let metrics = Arc::new(ServiceMetrics::register(&mut registry));
+    let models = ModelLayer::open(
+        crate::model::ModelsConfig::from_toml_str(&models_toml).unwrap(),
+        dir,
+        &mut registry,
+    )
+    .unwrap();
+    Core::new(
+        Arc::new(settings),
+        Arc::new(tenants),
+        store,
+        metrics,
+        models,
+        Arc::new(PromptSet::load(None).unwrap()),
+    )
+}
+
+fn observation(episode: &str, x: f64, sequence: u64) -> pb::ObserveRequest {
+    let (w, h) = (640u32, 480u32);
+    let view = |name: &str| pb::ViewImages {
+        name: name.into(),
+        rgb: Some(pb::Image {
+            encoding: pb::ImageEncoding::Rgb8 as i32,
+            width: w,
+            height: h,
+            data: vec![128; (w * h * 3) as usize],
+        }),
+        depth: Some(pb::Image {
+            encoding: pb::ImageEncoding::DepthF32 as i32,
+            width: w,
+            height: h,
+            data: std::iter::repeat_n(2.0f32.to_le_bytes(), (w * h) as usize)
+                .flatten()
+                .collect(),
+        }),
+    };
+    pb::ObserveRequest {
+        episode_id: episode.into(),
+        pose: Some(pb::Pose {
+            x,
+            y: 0.0,
+            yaw: 0.0,
+        }),
+        timestamp_s: x,
+        views: ["front", "left", "right", "back"]
+            .into_iter()
+            .map(view)
+            .collect(),
+        sequence: Some(sequence),
+    }
+}
+
+/// The planner history of a loaded episode.
+async fn history(core: &Core, id: &str) -> Vec<decision::HistoryRecord> {
+    let ep = core.live.lock().unwrap().get(id).cloned().unwrap();
+    ep.lock().await.runtime.history.clone()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
+    let url = model_stub().await;
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("episodes.sqlite3");
+    let (id, before) = {
+        let core = core(dir.path(), &url, Arc::new(SqliteStore::open(&db).unwrap()));
+        let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+        let ep = core
+            .create_episode(
+                &tenant,
+                pb::CreateEpisodeRequest {
+                    instruction: "walk to the armchair".into(),
+                    ..Default::default()
+                },
+            )
+            .await
+            .unwrap();
+        let r = core
+            .observe(&tenant, observation(&ep.id, 0.0, 0))
+            .await
+            .unwrap();
+        assert_eq!(r.decision.map(|d| d.index), Some(0));
+        let before = history(&core, &ep.id).await;
+        assert_eq!(before.len(), 1);
+        let jpeg = before[0].thumbnail_jpeg.as_ref().unwrap();
+        assert!(jpeg.starts_with(&[0xff, 0xd8]), "a JPEG thumbnail");
+        (ep.id, before)
+    };
+
+    // A new core over the same file: the episode is loaded on first use.
+    let store = Arc::new(CountingStore {
+        inner: SqliteStore::open(&db).unwrap(),
+        decision_reads: AtomicUsize::new(0),
+        thumbnail_reads: AtomicUsize::new(0),
+    });
+    let core = core(dir.path(), &url, store.clone());
+    let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let ep = core.get_episode(&tenant, &id).await.unwrap();
+    assert_eq!((ep.observations, ep.decisions), (1, 1));
+    assert_eq!(
+        history(&core, &id).await,
+        before,
+        "same history, thumbnails included"
+    );
+    assert_eq!(store.thumbnail_reads.load(Ordering::SeqCst), 1);
+    assert_eq!(
+        store.decision_reads.load(Ordering::SeqCst),
+        0,
+        "restoring reads no decision rows"
+    );
+
+    // The episode goes on from where it was: the target survived, no new decision.
+    let r = core
+        .observe(&tenant, observation(&id, 0.1, 1))
+        .await
+        .unwrap();
+    assert_eq!(r.status, pb::EpisodeStatus::Active as i32);
+    assert!(r.decision.is_none());
+    let ep = core.get_episode(&tenant, &id).await.unwrap();
+    assert_eq!((ep.observations, ep.decisions), (2, 1));
+    assert_eq!(history(&core, &id).await, before);
+
+    // The decisions themselves are read when asked for.
+    let trace = core.trace(&tenant, &id).await.unwrap();
+    assert_eq!(trace.decisions.len(), 1);
+    assert_eq!(store.decision_reads.load(Ordering::SeqCst), 1);
+}
