@@ -438,7 +438,7 @@ async fn off_runtime<T: Send + 'static>(
 pub struct DecisionInput {
     pub tenant: String,
     pub episode: String,
-    pub config: EpisodeConfig,
+    pub config: Arc<EpisodeConfig>,
     pub index: u32,
     pub step: u32,
     pub pose: Pose,

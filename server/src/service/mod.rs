@@ -23,7 +23,9 @@ pub use metrics::ServiceMetrics;
 /// An episode loaded in memory: its row, its decoded configuration and its runtime.
 pub struct LiveEpisode {
     pub record: EpisodeRecord,
-    pub config: EpisodeConfig,
+    /// Shared with the work an observation hands off (decoding, the model stages): a
+    /// pointer copy per observation, not the configuration's views and strings.
+    pub config: Arc<EpisodeConfig>,
     pub resolved: pb::CreateEpisodeRequest,
     pub runtime: Runtime,
 }
@@ -132,7 +134,7 @@ impl Core {
         let runtime = Runtime::new(&config);
         self.insert_live(LiveEpisode {
             record,
-            config,
+            config: Arc::new(config),
             resolved,
             runtime,
         });
@@ -193,7 +195,7 @@ impl Core {
             .or_insert_with(|| {
                 Arc::new(tokio::sync::Mutex::new(LiveEpisode {
                     record,
-                    config,
+                    config: Arc::new(config),
                     resolved,
                     runtime,
                 }))
@@ -329,7 +331,7 @@ impl Core {
         // Validate everything before touching the episode. Decoding converts megabytes of
         // pixels (and fully decodes JPEG/PNG uploads): off the async workers, so other
         // episodes' requests are not held up behind it.
-        let config = ep.config.clone();
+        let config = Arc::clone(&ep.config);
         let obs = tokio::task::spawn_blocking(move || observation::decode(req, &config))
             .await
             .map_err(|e| ServiceError::Internal(format!("decoding task failed: {e}")))??;
@@ -478,7 +480,7 @@ impl Core {
         let input = DecisionInput {
             tenant: tenant.id.clone(),
             episode: record.id.clone(),
-            config: ep.config.clone(),
+            config: Arc::clone(&ep.config),
             index: record.decisions,
             step: record.steps,
             pose: obs.pose,

@@ -59,12 +59,14 @@ impl EpisodeStore for CountingStore {
     }
 }
 
-/// A provider whose planner always navigates front and whose grounder points at the floor.
-async fn model_stub() -> String {
+/// A provider whose planner always navigates front and whose grounder points at the floor;
+/// `on_call` runs as each request arrives (while the decision is in flight).
+async fn model_stub(on_call: impl Fn() + Clone + Send + Sync + 'static) -> String {
     use axum::routing::post;
     let app = axum::Router::new().route(
         "/v1/chat/completions",
-        post(|axum::Json(body): axum::Json<serde_json::Value>| async move {
+        post(move |axum::Json(body): axum::Json<serde_json::Value>| async move {
+            on_call();
             let content = if body["response_format"]["json_schema"]["name"] == "vision_action" {
                 r#"{"bbox_2d": [450, 500, 550, 800], "description": "floor", "decision": "NAVIGATE"}"#
             } else {
@@ -111,6 +113,13 @@ fn core(dir: &Path, model_url: &str, store: Arc<dyn EpisodeStore>) -> Core {
     )
 }
 
+fn create_request() -> pb::CreateEpisodeRequest {
+    pb::CreateEpisodeRequest {
+        instruction: "walk to the armchair".into(),
+        ..Default::default()
+    }
+}
+
 fn observation(episode: &str, x: f64, sequence: u64) -> pb::ObserveRequest {
     let (w, h) = (640u32, 480u32);
     let view = |name: &str| pb::ViewImages {
@@ -146,28 +155,25 @@ fn observation(episode: &str, x: f64, sequence: u64) -> pb::ObserveRequest {
     }
 }
 
+fn live(core: &Core, id: &str) -> Arc<tokio::sync::Mutex<LiveEpisode>> {
+    core.live.lock().unwrap().get(id).cloned().unwrap()
+}
+
 /// The planner history of a loaded episode.
 async fn history(core: &Core, id: &str) -> Vec<decision::HistoryRecord> {
-    let ep = core.live.lock().unwrap().get(id).cloned().unwrap();
-    ep.lock().await.runtime.history.clone()
+    live(core, id).lock().await.runtime.history.clone()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
-    let url = model_stub().await;
+    let url = model_stub(|| {}).await;
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("episodes.sqlite3");
     let (id, before) = {
         let core = core(dir.path(), &url, Arc::new(SqliteStore::open(&db).unwrap()));
         let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
         let ep = core
-            .create_episode(
-                &tenant,
-                pb::CreateEpisodeRequest {
-                    instruction: "walk to the armchair".into(),
-                    ..Default::default()
-                },
-            )
+            .create_episode(&tenant, create_request())
             .await
             .unwrap();
         let r = core
@@ -219,4 +225,47 @@ async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
     let trace = core.trace(&tenant, &id).await.unwrap();
     assert_eq!(trace.decisions.len(), 1);
     assert_eq!(store.decision_reads.load(Ordering::SeqCst), 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn observations_and_decisions_share_the_episode_config() {
+    // The episode's configuration (once created) and its holders' count at each model call.
+    let config: Arc<std::sync::Mutex<Option<Arc<EpisodeConfig>>>> = Arc::default();
+    let holders: Arc<std::sync::Mutex<Vec<usize>>> = Arc::default();
+    let (c, h) = (config.clone(), holders.clone());
+    let url = model_stub(move || {
+        if let Some(cfg) = c.lock().unwrap().as_ref() {
+            h.lock().unwrap().push(Arc::strong_count(cfg));
+        }
+    })
+    .await;
+    let dir = tempfile::tempdir().unwrap();
+    let store = SqliteStore::open(&dir.path().join("episodes.sqlite3")).unwrap();
+    let core = core(dir.path(), &url, Arc::new(store));
+    let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let ep = core
+        .create_episode(&tenant, create_request())
+        .await
+        .unwrap();
+    let shared = live(&core, &ep.id).lock().await.config.clone();
+    *config.lock().unwrap() = Some(shared.clone());
+    let r = core
+        .observe(&tenant, observation(&ep.id, 0.0, 0))
+        .await
+        .unwrap();
+    assert!(r.decision.is_some());
+    // Both stages ran while the decision held the same configuration as the episode: the
+    // episode, this test (twice) and the decision's input.
+    assert_eq!(*holders.lock().unwrap(), vec![4, 4]);
+    core.observe(&tenant, observation(&ep.id, 0.1, 1))
+        .await
+        .unwrap();
+    let live_config = live(&core, &ep.id).lock().await.config.clone();
+    assert!(
+        Arc::ptr_eq(&live_config, &shared),
+        "one allocation throughout"
+    );
+    // Nothing the observations handed off kept a copy.
+    drop(live_config);
+    assert_eq!(Arc::strong_count(&shared), 3);
 }
