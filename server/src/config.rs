@@ -227,6 +227,19 @@ mod tests {
     }
 
     #[test]
+    fn the_model_cache_max_age_can_come_from_the_environment() {
+        let env = vec![("LAVIRA_MODEL_CACHE__MAX_AGE_S".into(), "3600".into())];
+        let s = Settings::load(None, env).unwrap();
+        let mut t = toml::Table::new();
+        t.insert("model_cache".into(), toml::Value::Table(s.model_cache));
+        let cfg = crate::model::ModelsConfig::from_toml_table(&t).unwrap();
+        assert_eq!(
+            cfg.cache_max_age(),
+            Some(std::time::Duration::from_secs(3600))
+        );
+    }
+
+    #[test]
     fn unknown_keys_and_bad_tenants_are_rejected() {
         assert!(Settings::load(None, vec![("LAVIRA_NOPE".into(), "1".into())]).is_err());
         let dir = std::env::temp_dir().join(format!("lavira-cfg2-{}", std::process::id()));

@@ -900,6 +900,34 @@ async fn a_restart_keeps_the_cache() {
 }
 
 #[tokio::test]
+async fn an_answer_older_than_the_max_age_is_asked_again() {
+    let stub = Stub::start(|_, _| ok(r#"{"action": "STOP"}"#, openai_usage(300, None, 30))).await;
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(stub_profile(&stub));
+    cfg.cache_max_age_s = 0.3;
+    let call = |layer: ModelLayer| async move {
+        layer
+            .call(&ctx("ep"), request("go", image(6)))
+            .await
+            .unwrap()
+            .cache_hit
+    };
+    {
+        let (layer, _reg) = open(cfg.clone(), dir.path());
+        assert!(!call(layer.clone()).await);
+        assert!(call(layer.clone()).await, "fresh: served from memory");
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        assert!(!call(layer.clone()).await, "expired in memory");
+        assert_eq!(stub.calls(), 2);
+    }
+    // The second answer, written again, expires on disk as well.
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    let (layer, _reg) = open(cfg, dir.path());
+    assert!(!call(layer).await, "expired on disk");
+    assert_eq!(stub.calls(), 3);
+}
+
+#[tokio::test]
 async fn unknown_profile_names_the_field() {
     let dir = tempfile::tempdir().unwrap();
     let (layer, _reg) = open(ModelsConfig::default(), dir.path());

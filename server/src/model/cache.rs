@@ -8,7 +8,7 @@
 
 use std::num::NonZeroUsize;
 use std::sync::{Arc, Mutex};
-use std::time::{SystemTime, UNIX_EPOCH};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use lru::LruCache;
 use rusqlite::{OptionalExtension, params};
@@ -204,25 +204,56 @@ pub struct CachedAnswer {
     pub usage: Usage,
 }
 
+/// Milliseconds since the Unix epoch, as `created_ms` is written.
+fn system_now_ms() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
 /// LRU in memory, SQLite behind it, the SQLite table capped at `disk_entries` (oldest
 /// written first out; trimmed every few writes, so it may exceed the cap by that many).
+/// With a `max_age`, an entry older than it is a miss in both, and the trim deletes it.
 pub struct ResponseCache {
-    memory: Mutex<LruCache<CacheKey, Arc<CachedAnswer>>>,
+    /// Each answer with the time it was written to SQLite (a disk hit keeps that time).
+    memory: Mutex<LruCache<CacheKey, (i64, Arc<CachedAnswer>)>>,
     db: ModelDb,
     disk_entries: usize,
+    /// Milliseconds; `None`: entries never expire.
+    max_age_ms: Option<i64>,
+    now_ms: fn() -> i64,
     writes_since_trim: std::sync::atomic::AtomicUsize,
 }
 
 impl ResponseCache {
-    pub fn new(db: ModelDb, memory_entries: usize, disk_entries: usize) -> ResponseCache {
+    pub fn new(
+        db: ModelDb,
+        memory_entries: usize,
+        disk_entries: usize,
+        max_age: Option<Duration>,
+    ) -> ResponseCache {
+        Self::with_clock(db, memory_entries, disk_entries, max_age, system_now_ms)
+    }
+
+    /// As [`ResponseCache::new`], telling the time with `now_ms` (Unix milliseconds).
+    pub fn with_clock(
+        db: ModelDb,
+        memory_entries: usize,
+        disk_entries: usize,
+        max_age: Option<Duration>,
+        now_ms: fn() -> i64,
+    ) -> ResponseCache {
         let cap = NonZeroUsize::new(memory_entries).unwrap_or(NonZeroUsize::MIN);
         let cache = ResponseCache {
             memory: Mutex::new(LruCache::new(cap)),
             db,
             disk_entries: disk_entries.max(1),
+            max_age_ms: max_age.map(|a| i64::try_from(a.as_millis()).unwrap_or(i64::MAX)),
+            now_ms,
             writes_since_trim: std::sync::atomic::AtomicUsize::new(0),
         };
-        // A lowered cap applies at start-up; a failure here only delays the trim.
+        // A lowered cap or age applies at start-up; a failure here only delays the trim.
         if let Err(e) = cache.trim() {
             tracing::warn!(error = %e, "trimming the model cache failed");
         }
@@ -234,23 +265,36 @@ impl ResponseCache {
         (self.disk_entries / 8).clamp(1, 1024)
     }
 
-    /// Deletes the oldest rows beyond the cap.
+    /// Entries written before this are expired (`i64::MIN` without a max age).
+    fn oldest_fresh_ms(&self) -> i64 {
+        self.max_age_ms
+            .map_or(i64::MIN, |age| (self.now_ms)().saturating_sub(age))
+    }
+
+    /// Deletes the expired rows, then the oldest rows beyond the cap.
     fn trim(&self) -> Result<usize, ModelError> {
-        let deleted = self.db.lock().execute(
+        let db = self.db.lock();
+        let expired = db.execute(
+            "DELETE FROM model_cache WHERE created_ms < ?1",
+            params![self.oldest_fresh_ms()],
+        )?;
+        let deleted = db.execute(
             "DELETE FROM model_cache WHERE key IN (SELECT key FROM model_cache \
              ORDER BY created_ms LIMIT max(0, (SELECT count(*) FROM model_cache) - ?1))",
             params![self.disk_entries as i64],
         )?;
-        Ok(deleted)
+        Ok(expired + deleted)
     }
 
     /// From memory only (no I/O).
     pub fn get_memory(&self, key: &CacheKey) -> Option<Arc<CachedAnswer>> {
-        self.memory
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .get(key)
-            .cloned()
+        let mut memory = self.memory.lock().unwrap_or_else(|e| e.into_inner());
+        let (created_ms, answer) = memory.get(key)?;
+        if *created_ms < self.oldest_fresh_ms() {
+            memory.pop(key);
+            return None;
+        }
+        Some(answer.clone())
     }
 
     /// Memory, then SQLite (promoting what it finds into memory).
@@ -258,20 +302,22 @@ impl ResponseCache {
         if let Some(a) = self.get_memory(key) {
             return Ok(Some(a));
         }
-        let text: Option<String> = self
+        let row: Option<(String, i64)> = self
             .db
             .lock()
             .query_row(
-                "SELECT answer FROM model_cache WHERE key = ?1",
-                params![&key.0[..]],
-                |r| r.get(0),
+                "SELECT answer, created_ms FROM model_cache WHERE key = ?1 AND created_ms >= ?2",
+                params![&key.0[..], self.oldest_fresh_ms()],
+                |r| Ok((r.get(0)?, r.get(1)?)),
             )
             .optional()?;
-        let Some(text) = text else { return Ok(None) };
+        let Some((text, created_ms)) = row else {
+            return Ok(None);
+        };
         match serde_json::from_str::<CachedAnswer>(&text) {
             Ok(a) => {
                 let a = Arc::new(a);
-                self.put_memory(*key, a.clone());
+                self.put_memory(*key, created_ms, a.clone());
                 Ok(Some(a))
             }
             // An unreadable row (older layout) is a miss; the next write replaces it.
@@ -279,25 +325,22 @@ impl ResponseCache {
         }
     }
 
-    fn put_memory(&self, key: CacheKey, a: Arc<CachedAnswer>) {
+    fn put_memory(&self, key: CacheKey, created_ms: i64, a: Arc<CachedAnswer>) {
         self.memory
             .lock()
             .unwrap_or_else(|e| e.into_inner())
-            .put(key, a);
+            .put(key, (created_ms, a));
     }
 
     pub fn put(&self, key: CacheKey, answer: Arc<CachedAnswer>) -> Result<(), ModelError> {
         let text = serde_json::to_string(&*answer)
             .map_err(|e| ModelError::Storage(format!("encoding cache entry: {e}")))?;
-        let now_ms = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| d.as_millis() as i64)
-            .unwrap_or(0);
+        let now_ms = (self.now_ms)();
         self.db.lock().execute(
             "INSERT OR REPLACE INTO model_cache (key, answer, created_ms) VALUES (?1, ?2, ?3)",
             params![&key.0[..], text, now_ms],
         )?;
-        self.put_memory(key, answer);
+        self.put_memory(key, now_ms, answer);
         use std::sync::atomic::Ordering;
         if self.writes_since_trim.fetch_add(1, Ordering::Relaxed) + 1 >= self.trim_interval() {
             self.writes_since_trim.store(0, Ordering::Relaxed);
@@ -375,7 +418,7 @@ mod tests {
             })
         };
         {
-            let cache = ResponseCache::new(ModelDb::open(&dir).unwrap(), 1, 16);
+            let cache = ResponseCache::new(ModelDb::open(&dir).unwrap(), 1, 16, None);
             for i in 0..60u8 {
                 cache.put(key(i), answer(i)).unwrap();
                 // Distinct write times, so "oldest" is well defined.
@@ -386,13 +429,68 @@ mod tests {
         }
         // A fresh cache (empty memory) reads only SQLite: the newest are there, the oldest
         // gone; and a lower cap applies when the server starts.
-        let cache = ResponseCache::new(ModelDb::open(&dir).unwrap(), 1, 8);
+        let cache = ResponseCache::new(ModelDb::open(&dir).unwrap(), 1, 8, None);
         assert_eq!(cache.disk_len().unwrap(), 8);
         assert_eq!(cache.get(&key(59)).unwrap().unwrap().text, "answer 59");
         assert_eq!(cache.get(&key(52)).unwrap().unwrap().text, "answer 52");
         assert!(cache.get(&key(51)).unwrap().is_none());
         assert!(cache.get(&key(0)).unwrap().is_none());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    static CLOCK_MS: std::sync::atomic::AtomicI64 = std::sync::atomic::AtomicI64::new(1_000_000);
+
+    fn test_clock() -> i64 {
+        CLOCK_MS.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    fn advance(ms: i64) {
+        CLOCK_MS.fetch_add(ms, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    #[test]
+    fn entries_older_than_the_max_age_are_neither_served_nor_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let key = |i: u8| CacheKey([i; 32]);
+        let answer = |i: u8| {
+            Arc::new(CachedAnswer {
+                text: format!("answer {i}"),
+                response_model: None,
+                usage: Usage::default(),
+            })
+        };
+        let minute = Some(Duration::from_secs(60));
+        let open = |max_age| {
+            ResponseCache::with_clock(
+                ModelDb::open(dir.path()).unwrap(),
+                1,
+                100,
+                max_age,
+                test_clock,
+            )
+        };
+        let cache = open(minute);
+        cache.put(key(1), answer(1)).unwrap();
+        advance(30_000);
+        // One memory entry: key 1 is now on disk only.
+        cache.put(key(2), answer(2)).unwrap();
+        advance(31_000);
+        assert!(cache.get(&key(1)).unwrap().is_none(), "61 s old on disk");
+        assert_eq!(cache.get_memory(&key(2)).unwrap().text, "answer 2");
+        assert_eq!(cache.disk_len().unwrap(), 2);
+        assert_eq!(cache.trim().unwrap(), 1);
+        assert_eq!(cache.disk_len().unwrap(), 1);
+        advance(30_000);
+        assert!(cache.get_memory(&key(2)).is_none(), "61 s old in memory");
+        assert!(cache.get(&key(2)).unwrap().is_none());
+        cache.put(key(3), answer(3)).unwrap();
+        drop(cache);
+        // Without a max age the old entry is still served; with one, the start-up trim
+        // deletes it and keeps the fresh one.
+        assert_eq!(open(None).get(&key(2)).unwrap().unwrap().text, "answer 2");
+        let cache = open(minute);
+        assert_eq!(cache.disk_len().unwrap(), 1);
+        assert_eq!(cache.get(&key(3)).unwrap().unwrap().text, "answer 3");
     }
 
     #[test]

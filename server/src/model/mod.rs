@@ -238,6 +238,7 @@ impl ModelLayer {
                     db,
                     config.memory_cache_entries,
                     config.disk_cache_entries,
+                    config.cache_max_age(),
                 ),
                 budgets: Budgets::new(ledger.clone()),
                 ledger,

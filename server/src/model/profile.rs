@@ -420,6 +420,8 @@ pub struct ModelsConfig {
     pub memory_cache_entries: usize,
     /// Entries kept in the persistent cache; the oldest are deleted beyond this.
     pub disk_cache_entries: usize,
+    /// Seconds a cached answer is served (from memory or disk) and kept; 0: forever.
+    pub cache_max_age_s: f64,
 }
 
 #[derive(Deserialize)]
@@ -438,6 +440,7 @@ struct ModelsConfigFile {
 struct MemoryCacheFile {
     memory_entries: Option<usize>,
     disk_entries: Option<usize>,
+    max_age_s: Option<f64>,
 }
 
 impl<'de> Deserialize<'de> for ModelsConfig {
@@ -449,6 +452,7 @@ impl<'de> Deserialize<'de> for ModelsConfig {
         if let Some(c) = file.model_cache {
             cfg.memory_cache_entries = c.memory_entries.unwrap_or(cfg.memory_cache_entries);
             cfg.disk_cache_entries = c.disk_entries.unwrap_or(cfg.disk_cache_entries);
+            cfg.cache_max_age_s = c.max_age_s.unwrap_or(cfg.cache_max_age_s);
         }
         Ok(cfg)
     }
@@ -469,11 +473,24 @@ impl Default for ModelsConfig {
             memory_cache_entries: 4096,
             // Answers are ~1 KB of JSON: some 200 MB on disk at the cap.
             disk_cache_entries: 200_000,
+            // Generous: a provider may update the model behind a name (`gpt-4o`) without
+            // the request changing, so answers older than 30 days are asked again.
+            cache_max_age_s: DEFAULT_CACHE_MAX_AGE_S,
         }
     }
 }
 
+/// 30 days.
+pub const DEFAULT_CACHE_MAX_AGE_S: f64 = 30.0 * 24.0 * 3600.0;
+
 impl ModelsConfig {
+    /// How long a cached answer lives; `None` when it never expires.
+    pub fn cache_max_age(&self) -> Option<Duration> {
+        (self.cache_max_age_s > 0.0)
+            .then(|| Duration::try_from_secs_f64(self.cache_max_age_s).ok())
+            .flatten()
+    }
+
     /// Reads the `[profiles.*]`, `[stages]` and `[model_cache]` tables of a whole TOML
     /// config file (other top-level tables are the caller's and are ignored here), adds
     /// them to the built-in defaults and validates the result.
@@ -521,6 +538,12 @@ impl ModelsConfig {
         if self.disk_cache_entries == 0 {
             return Err(ModelError::Config(
                 "model_cache.disk_entries: must be at least 1".to_owned(),
+            ));
+        }
+        if !(self.cache_max_age_s.is_finite() && self.cache_max_age_s >= 0.0) {
+            return Err(ModelError::Config(
+                "model_cache.max_age_s: must be a number of seconds >= 0 (0: never expire)"
+                    .to_owned(),
             ));
         }
         Ok(())
@@ -600,6 +623,23 @@ mod tests {
     }
 
     #[test]
+    fn the_cache_max_age_defaults_to_30_days_and_0_turns_it_off() {
+        let age = |toml: &str| ModelsConfig::from_toml_str(toml).map(|c| c.cache_max_age());
+        assert_eq!(age("").unwrap(), Some(Duration::from_secs(30 * 24 * 3600)));
+        assert_eq!(
+            age("[model_cache]\nmax_age_s = 3600\n").unwrap(),
+            Some(Duration::from_secs(3600))
+        );
+        assert_eq!(
+            age("[model_cache]\nmax_age_s = 0.25\n").unwrap(),
+            Some(Duration::from_millis(250))
+        );
+        assert_eq!(age("[model_cache]\nmax_age_s = 0\n").unwrap(), None);
+        let err = age("[model_cache]\nmax_age_s = -1\n").unwrap_err();
+        assert!(err.to_string().contains("model_cache.max_age_s"), "{err}");
+    }
+
+    #[test]
     fn example_config_parses() {
         let text = format!(
             "[server]\nlisten = \"x\"\n{}",
@@ -608,6 +648,7 @@ mod tests {
         let cfg = ModelsConfig::from_toml_str(&text).unwrap();
         assert_eq!(cfg.stages.language_action, "openai-gpt-4o");
         assert!(cfg.profiles.contains_key("gemini-2-5-pro"));
+        assert_eq!(cfg.cache_max_age_s, DEFAULT_CACHE_MAX_AGE_S);
         assert!(
             cfg.profiles.contains_key("vllm-qwen2.5-vl-32b"),
             "built-ins stay"
