@@ -3,6 +3,8 @@
 
 mod support;
 
+use support::{observation, raw_view};
+
 use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;
 use lavira_server::config::{Settings, TenantConfig};
@@ -89,43 +91,6 @@ fn create_req(instruction: &str) -> pb::CreateEpisodeRequest {
     pb::CreateEpisodeRequest {
         instruction: instruction.into(),
         ..Default::default()
-    }
-}
-
-fn raw_view(name: &str, w: u32, h: u32, depth_m: f32) -> pb::ViewImages {
-    pb::ViewImages {
-        name: name.into(),
-        rgb: Some(pb::Image {
-            encoding: pb::ImageEncoding::Rgb8 as i32,
-            width: w,
-            height: h,
-            data: vec![128; (w * h * 3) as usize],
-        }),
-        depth: Some(pb::Image {
-            encoding: pb::ImageEncoding::DepthF32 as i32,
-            width: w,
-            height: h,
-            data: std::iter::repeat_n(depth_m.to_le_bytes(), (w * h) as usize)
-                .flatten()
-                .collect(),
-        }),
-    }
-}
-
-fn observation(episode: &str, x: f64, seq: Option<u64>) -> pb::ObserveRequest {
-    pb::ObserveRequest {
-        episode_id: episode.into(),
-        pose: Some(pb::Pose {
-            x,
-            y: 0.0,
-            yaw: 0.0,
-        }),
-        timestamp_s: x,
-        views: ["front", "left", "right", "back"]
-            .iter()
-            .map(|n| raw_view(n, 640, 480, 2.0))
-            .collect(),
-        sequence: seq,
     }
 }
 

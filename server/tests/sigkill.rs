@@ -75,6 +75,10 @@ fn observation(id: &str, x: f64, seq: u64) -> pb::ObserveRequest {
             (if d <= 5.0 { d as f32 } else { 0.0 }).to_le_bytes()
         })
         .collect();
+    let mut front = support::raw_view("front", w, h, 0.0);
+    if let Some(d) = front.depth.as_mut() {
+        d.data = depth;
+    }
     pb::ObserveRequest {
         episode_id: id.into(),
         pose: Some(pb::Pose {
@@ -83,21 +87,7 @@ fn observation(id: &str, x: f64, seq: u64) -> pb::ObserveRequest {
             yaw: 0.0,
         }),
         timestamp_s: seq as f64,
-        views: vec![pb::ViewImages {
-            name: "front".into(),
-            rgb: Some(pb::Image {
-                encoding: pb::ImageEncoding::Rgb8 as i32,
-                width: w,
-                height: h,
-                data: vec![100; (w * h * 3) as usize],
-            }),
-            depth: Some(pb::Image {
-                encoding: pb::ImageEncoding::DepthF32 as i32,
-                width: w,
-                height: h,
-                data: depth,
-            }),
-        }],
+        views: vec![front],
         sequence: Some(seq),
     }
 }

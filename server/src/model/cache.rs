@@ -399,6 +399,18 @@ mod tests {
         }
     }
 
+    fn key(i: u8) -> CacheKey {
+        CacheKey([i; 32])
+    }
+
+    fn answer(i: u8) -> Arc<CachedAnswer> {
+        Arc::new(CachedAnswer {
+            text: format!("answer {i}"),
+            response_model: None,
+            usage: Usage::default(),
+        })
+    }
+
     #[test]
     fn the_disk_cache_keeps_the_newest_entries_up_to_its_cap() {
         let dir = std::env::temp_dir().join(format!(
@@ -409,14 +421,6 @@ mod tests {
                 .unwrap()
                 .as_nanos()
         ));
-        let key = |i: u8| CacheKey([i; 32]);
-        let answer = |i: u8| {
-            Arc::new(CachedAnswer {
-                text: format!("answer {i}"),
-                response_model: None,
-                usage: Usage::default(),
-            })
-        };
         {
             let cache = ResponseCache::new(ModelDb::open(&dir).unwrap(), 1, 16, None);
             for i in 0..60u8 {
@@ -451,14 +455,6 @@ mod tests {
     #[test]
     fn entries_older_than_the_max_age_are_neither_served_nor_kept() {
         let dir = tempfile::tempdir().unwrap();
-        let key = |i: u8| CacheKey([i; 32]);
-        let answer = |i: u8| {
-            Arc::new(CachedAnswer {
-                text: format!("answer {i}"),
-                response_model: None,
-                usage: Usage::default(),
-            })
-        };
         let minute = Some(Duration::from_secs(60));
         let open = |max_age| {
             ResponseCache::with_clock(

@@ -1,10 +1,13 @@
 //! The core over a real SQLite store and a stand-in model provider on 127.0.0.1:0: what an
 //! episode restored after a restart reads, and what it holds.
 use super::*;
+#[path = "../../tests/support/mod.rs"]
+mod support;
 use crate::store::Page;
 use crate::store::sqlite::SqliteStore;
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use support::observation;
 
 /// The SQLite store, counting the reads of whole decision rows and of thumbnails.
 struct CountingStore {
@@ -59,31 +62,6 @@ impl EpisodeStore for CountingStore {
     }
 }
 
-/// A provider whose planner always navigates front and whose grounder points at the floor;
-/// `on_call` runs as each request arrives (while the decision is in flight).
-async fn model_stub(on_call: impl Fn() + Clone + Send + Sync + 'static) -> String {
-    use axum::routing::post;
-    let app = axum::Router::new().route(
-        "/v1/chat/completions",
-        post(move |axum::Json(body): axum::Json<serde_json::Value>| async move {
-            on_call();
-            let content = if body["response_format"]["json_schema"]["name"] == "vision_action" {
-                r#"{"bbox_2d": [450, 500, 550, 800], "description": "floor", "decision": "NAVIGATE"}"#
-            } else {
-                r#"{"progress": "", "reasoning": "", "action": "navigate", "direction": "front"}"#
-            };
-            axum::Json(serde_json::json!({
-                "choices": [{ "message": { "role": "assistant", "content": content } }],
-                "usage": { "prompt_tokens": 10, "completion_tokens": 5 }
-            }))
-        }),
-    );
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
-    format!("http://{addr}/v1")
-}
-
 /// A core as the server builds it (development tenant), over `store`.
 fn core(dir: &Path, model_url: &str, store: Arc<dyn EpisodeStore>) -> Core {
     let settings = Settings {
@@ -120,41 +98,6 @@ fn create_request() -> pb::CreateEpisodeRequest {
     }
 }
 
-fn observation(episode: &str, x: f64, sequence: u64) -> pb::ObserveRequest {
-    let (w, h) = (640u32, 480u32);
-    let view = |name: &str| pb::ViewImages {
-        name: name.into(),
-        rgb: Some(pb::Image {
-            encoding: pb::ImageEncoding::Rgb8 as i32,
-            width: w,
-            height: h,
-            data: vec![128; (w * h * 3) as usize],
-        }),
-        depth: Some(pb::Image {
-            encoding: pb::ImageEncoding::DepthF32 as i32,
-            width: w,
-            height: h,
-            data: std::iter::repeat_n(2.0f32.to_le_bytes(), (w * h) as usize)
-                .flatten()
-                .collect(),
-        }),
-    };
-    pb::ObserveRequest {
-        episode_id: episode.into(),
-        pose: Some(pb::Pose {
-            x,
-            y: 0.0,
-            yaw: 0.0,
-        }),
-        timestamp_s: x,
-        views: ["front", "left", "right", "back"]
-            .into_iter()
-            .map(view)
-            .collect(),
-        sequence: Some(sequence),
-    }
-}
-
 fn live(core: &Core, id: &str) -> Arc<tokio::sync::Mutex<LiveEpisode>> {
     core.live.lock().unwrap().get(id).cloned().unwrap()
 }
@@ -166,7 +109,7 @@ async fn history(core: &Core, id: &str) -> Vec<decision::HistoryRecord> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
-    let url = model_stub(|| {}).await;
+    let url = support::model_stub();
     let dir = tempfile::tempdir().unwrap();
     let db = dir.path().join("episodes.sqlite3");
     let (id, before) = {
@@ -177,7 +120,7 @@ async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
             .await
             .unwrap();
         let r = core
-            .observe(&tenant, observation(&ep.id, 0.0, 0))
+            .observe(&tenant, observation(&ep.id, 0.0, Some(0)))
             .await
             .unwrap();
         assert_eq!(r.decision.map(|d| d.index), Some(0));
@@ -212,7 +155,7 @@ async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
 
     // The episode goes on from where it was: the target survived, no new decision.
     let r = core
-        .observe(&tenant, observation(&id, 0.1, 1))
+        .observe(&tenant, observation(&id, 0.1, Some(1)))
         .await
         .unwrap();
     assert_eq!(r.status, pb::EpisodeStatus::Active as i32);
@@ -233,12 +176,11 @@ async fn observations_and_decisions_share_the_episode_config() {
     let config: Arc<std::sync::Mutex<Option<Arc<EpisodeConfig>>>> = Arc::default();
     let holders: Arc<std::sync::Mutex<Vec<usize>>> = Arc::default();
     let (c, h) = (config.clone(), holders.clone());
-    let url = model_stub(move || {
+    let url = support::model_stub_calling(move || {
         if let Some(cfg) = c.lock().unwrap().as_ref() {
             h.lock().unwrap().push(Arc::strong_count(cfg));
         }
-    })
-    .await;
+    });
     let dir = tempfile::tempdir().unwrap();
     let store = SqliteStore::open(&dir.path().join("episodes.sqlite3")).unwrap();
     let core = core(dir.path(), &url, Arc::new(store));
@@ -250,14 +192,14 @@ async fn observations_and_decisions_share_the_episode_config() {
     let shared = live(&core, &ep.id).lock().await.config.clone();
     *config.lock().unwrap() = Some(shared.clone());
     let r = core
-        .observe(&tenant, observation(&ep.id, 0.0, 0))
+        .observe(&tenant, observation(&ep.id, 0.0, Some(0)))
         .await
         .unwrap();
     assert!(r.decision.is_some());
     // Both stages ran while the decision held the same configuration as the episode: the
     // episode, this test (twice) and the decision's input.
     assert_eq!(*holders.lock().unwrap(), vec![4, 4]);
-    core.observe(&tenant, observation(&ep.id, 0.1, 1))
+    core.observe(&tenant, observation(&ep.id, 0.1, Some(1)))
         .await
         .unwrap();
     let live_config = live(&core, &ep.id).lock().await.config.clone();

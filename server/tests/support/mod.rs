@@ -1,13 +1,21 @@
-//! Helpers shared by the server's integration tests.
+//! Helpers shared by the server's integration tests (and, by path, its core's unit tests).
 #![allow(clippy::unwrap_used, dead_code)]
+
+use lavira_proto::v1 as pb;
 
 /// A stand-in model provider: the planner always navigates front, the grounder points at the
 /// lower middle of the image. Real HTTP on 127.0.0.1:0.
 pub fn model_stub() -> String {
+    model_stub_calling(|| {})
+}
+
+/// As [`model_stub`], running `on_call` as each request arrives (while the caller waits).
+pub fn model_stub_calling(on_call: impl Fn() + Clone + Send + Sync + 'static) -> String {
     use axum::routing::post;
     let app = axum::Router::new().route(
         "/v1/chat/completions",
-        post(|axum::Json(body): axum::Json<serde_json::Value>| async move {
+        post(move |axum::Json(body): axum::Json<serde_json::Value>| async move {
+            on_call();
             let content = if body["response_format"]["json_schema"]["name"] == "vision_action" {
                 r#"{"bbox_2d": [450, 500, 550, 800], "description": "floor", "decision": "NAVIGATE"}"#
             } else {
@@ -33,4 +41,43 @@ pub fn model_stub() -> String {
         });
     });
     format!("http://{addr}/v1")
+}
+
+/// Raw RGB (grey) and depth (`depth_m` everywhere) images of one view.
+pub fn raw_view(name: &str, w: u32, h: u32, depth_m: f32) -> pb::ViewImages {
+    pb::ViewImages {
+        name: name.into(),
+        rgb: Some(pb::Image {
+            encoding: pb::ImageEncoding::Rgb8 as i32,
+            width: w,
+            height: h,
+            data: vec![128; (w * h * 3) as usize],
+        }),
+        depth: Some(pb::Image {
+            encoding: pb::ImageEncoding::DepthF32 as i32,
+            width: w,
+            height: h,
+            data: std::iter::repeat_n(depth_m.to_le_bytes(), (w * h) as usize)
+                .flatten()
+                .collect(),
+        }),
+    }
+}
+
+/// Four 640×480 views, 2 m of depth everywhere, at (`x`, 0) facing +x.
+pub fn observation(episode: &str, x: f64, seq: Option<u64>) -> pb::ObserveRequest {
+    pb::ObserveRequest {
+        episode_id: episode.into(),
+        pose: Some(pb::Pose {
+            x,
+            y: 0.0,
+            yaw: 0.0,
+        }),
+        timestamp_s: x,
+        views: ["front", "left", "right", "back"]
+            .iter()
+            .map(|n| raw_view(n, 640, 480, 2.0))
+            .collect(),
+        sequence: seq,
+    }
 }
