@@ -23,7 +23,9 @@ pub use metrics::ServiceMetrics;
 /// An episode loaded in memory: its row, its decoded configuration and its runtime.
 pub struct LiveEpisode {
     pub record: EpisodeRecord,
-    pub config: EpisodeConfig,
+    /// Shared with the work an observation hands off (decoding, the model stages): a
+    /// pointer copy per observation, not the configuration's views and strings.
+    pub config: Arc<EpisodeConfig>,
     pub resolved: pb::CreateEpisodeRequest,
     pub runtime: Runtime,
 }
@@ -132,7 +134,7 @@ impl Core {
         let runtime = Runtime::new(&config);
         self.insert_live(LiveEpisode {
             record,
-            config,
+            config: Arc::new(config),
             resolved,
             runtime,
         });
@@ -178,12 +180,10 @@ impl Core {
         let mut runtime = Runtime::from_bytes(&config, &record.state)
             .map_err(|e| ServiceError::Internal(format!("stored state of {id}: {e}")))?;
         if !runtime.history.is_empty() {
+            // Only the thumbnails: the decisions themselves are read when a trace asks.
             let i = id.to_string();
-            let rows = self.blocking(move |s| s.decisions(&i)).await?;
-            runtime.attach_thumbnails(
-                rows.into_iter()
-                    .filter_map(|r| r.thumbnail.map(|t| (r.index, t))),
-            );
+            let thumbnails = self.blocking(move |s| s.thumbnails(&i)).await?;
+            runtime.attach_thumbnails(thumbnails);
         }
         // Two loaders may race; keep whichever got in first.
         let mut live = self
@@ -195,7 +195,7 @@ impl Core {
             .or_insert_with(|| {
                 Arc::new(tokio::sync::Mutex::new(LiveEpisode {
                     record,
-                    config,
+                    config: Arc::new(config),
                     resolved,
                     runtime,
                 }))
@@ -331,7 +331,7 @@ impl Core {
         // Validate everything before touching the episode. Decoding converts megabytes of
         // pixels (and fully decodes JPEG/PNG uploads): off the async workers, so other
         // episodes' requests are not held up behind it.
-        let config = ep.config.clone();
+        let config = Arc::clone(&ep.config);
         let obs = tokio::task::spawn_blocking(move || observation::decode(req, &config))
             .await
             .map_err(|e| ServiceError::Internal(format!("decoding task failed: {e}")))??;
@@ -480,7 +480,7 @@ impl Core {
         let input = DecisionInput {
             tenant: tenant.id.clone(),
             episode: record.id.clone(),
-            config: ep.config.clone(),
+            config: Arc::clone(&ep.config),
             index: record.decisions,
             step: record.steps,
             pose: obs.pose,
@@ -913,3 +913,7 @@ pub fn to_pb_episode(r: &EpisodeRecord, config: &pb::CreateEpisodeRequest) -> pb
         path_length_m: r.path_length_m,
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests;

@@ -1,0 +1,213 @@
+//! The core over a real SQLite store and a stand-in model provider on 127.0.0.1:0: what an
+//! episode restored after a restart reads, and what it holds.
+use super::*;
+#[path = "../../tests/support/mod.rs"]
+mod support;
+use crate::store::Page;
+use crate::store::sqlite::SqliteStore;
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use support::observation;
+
+/// The SQLite store, counting the reads of whole decision rows and of thumbnails.
+struct CountingStore {
+    inner: SqliteStore,
+    decision_reads: AtomicUsize,
+    thumbnail_reads: AtomicUsize,
+}
+
+impl EpisodeStore for CountingStore {
+    fn create_episode(&self, r: &EpisodeRecord, max_open: u32) -> Result<(), StoreError> {
+        self.inner.create_episode(r, max_open)
+    }
+    fn get_episode(&self, tenant: &str, id: &str) -> Result<Option<EpisodeRecord>, StoreError> {
+        self.inner.get_episode(tenant, id)
+    }
+    fn list_episodes(
+        &self,
+        tenant: &str,
+        limit: u32,
+        cursor: Option<i64>,
+    ) -> Result<Page, StoreError> {
+        self.inner.list_episodes(tenant, limit, cursor)
+    }
+    fn update_episode(&self, r: &EpisodeRecord) -> Result<(), StoreError> {
+        self.inner.update_episode(r)
+    }
+    fn commit_observation(
+        &self,
+        r: &EpisodeRecord,
+        o: &ObservationRecord,
+        d: Option<&DecisionRecord>,
+    ) -> Result<(), StoreError> {
+        self.inner.commit_observation(r, o, d)
+    }
+    fn observation_by_sequence(
+        &self,
+        episode: &str,
+        sequence: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError> {
+        self.inner.observation_by_sequence(episode, sequence)
+    }
+    fn observations(&self, episode: &str) -> Result<Vec<ObservationRecord>, StoreError> {
+        self.inner.observations(episode)
+    }
+    fn decisions(&self, episode: &str) -> Result<Vec<DecisionRecord>, StoreError> {
+        self.decision_reads.fetch_add(1, Ordering::SeqCst);
+        self.inner.decisions(episode)
+    }
+    fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError> {
+        self.thumbnail_reads.fetch_add(1, Ordering::SeqCst);
+        self.inner.thumbnails(episode)
+    }
+}
+
+/// A core as the server builds it (development tenant), over `store`.
+fn core(dir: &Path, model_url: &str, store: Arc<dyn EpisodeStore>) -> Core {
+    let settings = Settings {
+        data_dir: dir.to_path_buf(),
+        ..Settings::default()
+    };
+    let tenants = TenantRegistry::from_settings(&settings, &|_| None).unwrap();
+    let models_toml = format!(
+        "[profiles.stub]\nbase_url = \"{model_url}\"\nmodel = \"stub\"\n\
+         [stages]\nlanguage_action = \"stub\"\nvision_action = \"stub\"\n"
+    );
+    let mut registry = prometheus_client::registry::Registry::default();
+    let metrics = Arc::new(ServiceMetrics::register(&mut registry));
+    let models = ModelLayer::open(
+        crate::model::ModelsConfig::from_toml_str(&models_toml).unwrap(),
+        dir,
+        &mut registry,
+    )
+    .unwrap();
+    Core::new(
+        Arc::new(settings),
+        Arc::new(tenants),
+        store,
+        metrics,
+        models,
+        Arc::new(PromptSet::load(None).unwrap()),
+    )
+}
+
+fn create_request() -> pb::CreateEpisodeRequest {
+    pb::CreateEpisodeRequest {
+        instruction: "walk to the armchair".into(),
+        ..Default::default()
+    }
+}
+
+fn live(core: &Core, id: &str) -> Arc<tokio::sync::Mutex<LiveEpisode>> {
+    core.live.lock().unwrap().get(id).cloned().unwrap()
+}
+
+/// The planner history of a loaded episode.
+async fn history(core: &Core, id: &str) -> Vec<decision::HistoryRecord> {
+    live(core, id).lock().await.runtime.history.clone()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
+    let url = support::model_stub();
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("episodes.sqlite3");
+    let (id, before) = {
+        let core = core(dir.path(), &url, Arc::new(SqliteStore::open(&db).unwrap()));
+        let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+        let ep = core
+            .create_episode(&tenant, create_request())
+            .await
+            .unwrap();
+        let r = core
+            .observe(&tenant, observation(&ep.id, 0.0, Some(0)))
+            .await
+            .unwrap();
+        assert_eq!(r.decision.map(|d| d.index), Some(0));
+        let before = history(&core, &ep.id).await;
+        assert_eq!(before.len(), 1);
+        let jpeg = before[0].thumbnail_jpeg.as_ref().unwrap();
+        assert!(jpeg.starts_with(&[0xff, 0xd8]), "a JPEG thumbnail");
+        (ep.id, before)
+    };
+
+    // A new core over the same file: the episode is loaded on first use.
+    let store = Arc::new(CountingStore {
+        inner: SqliteStore::open(&db).unwrap(),
+        decision_reads: AtomicUsize::new(0),
+        thumbnail_reads: AtomicUsize::new(0),
+    });
+    let core = core(dir.path(), &url, store.clone());
+    let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let ep = core.get_episode(&tenant, &id).await.unwrap();
+    assert_eq!((ep.observations, ep.decisions), (1, 1));
+    assert_eq!(
+        history(&core, &id).await,
+        before,
+        "same history, thumbnails included"
+    );
+    assert_eq!(store.thumbnail_reads.load(Ordering::SeqCst), 1);
+    assert_eq!(
+        store.decision_reads.load(Ordering::SeqCst),
+        0,
+        "restoring reads no decision rows"
+    );
+
+    // The episode goes on from where it was: the target survived, no new decision.
+    let r = core
+        .observe(&tenant, observation(&id, 0.1, Some(1)))
+        .await
+        .unwrap();
+    assert_eq!(r.status, pb::EpisodeStatus::Active as i32);
+    assert!(r.decision.is_none());
+    let ep = core.get_episode(&tenant, &id).await.unwrap();
+    assert_eq!((ep.observations, ep.decisions), (2, 1));
+    assert_eq!(history(&core, &id).await, before);
+
+    // The decisions themselves are read when asked for.
+    let trace = core.trace(&tenant, &id).await.unwrap();
+    assert_eq!(trace.decisions.len(), 1);
+    assert_eq!(store.decision_reads.load(Ordering::SeqCst), 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn observations_and_decisions_share_the_episode_config() {
+    // The episode's configuration (once created) and its holders' count at each model call.
+    let config: Arc<std::sync::Mutex<Option<Arc<EpisodeConfig>>>> = Arc::default();
+    let holders: Arc<std::sync::Mutex<Vec<usize>>> = Arc::default();
+    let (c, h) = (config.clone(), holders.clone());
+    let url = support::model_stub_calling(move || {
+        if let Some(cfg) = c.lock().unwrap().as_ref() {
+            h.lock().unwrap().push(Arc::strong_count(cfg));
+        }
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let store = SqliteStore::open(&dir.path().join("episodes.sqlite3")).unwrap();
+    let core = core(dir.path(), &url, Arc::new(store));
+    let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let ep = core
+        .create_episode(&tenant, create_request())
+        .await
+        .unwrap();
+    let shared = live(&core, &ep.id).lock().await.config.clone();
+    *config.lock().unwrap() = Some(shared.clone());
+    let r = core
+        .observe(&tenant, observation(&ep.id, 0.0, Some(0)))
+        .await
+        .unwrap();
+    assert!(r.decision.is_some());
+    // Both stages ran while the decision held the same configuration as the episode: the
+    // episode, this test (twice) and the decision's input.
+    assert_eq!(*holders.lock().unwrap(), vec![4, 4]);
+    core.observe(&tenant, observation(&ep.id, 0.1, Some(1)))
+        .await
+        .unwrap();
+    let live_config = live(&core, &ep.id).lock().await.config.clone();
+    assert!(
+        Arc::ptr_eq(&live_config, &shared),
+        "one allocation throughout"
+    );
+    // Nothing the observations handed off kept a copy.
+    drop(live_config);
+    assert_eq!(Arc::strong_count(&shared), 3);
+}
