@@ -527,7 +527,8 @@ impl FmmSolver {
             // The neighbours' words come from scalar loads: they forward from the stores
             // that froze the batch a moment ago, where a gather would wait for them.
             let cells = &self.cells;
-            let (s1, s2) = (self.stride as isize, 2 * self.stride as isize);
+            let s1 = self.stride as isize;
+            let s2 = 2 * s1;
             let w = |k: usize, d: isize| -> i32 {
                 chunk.get(k).map_or(0, |&p| {
                     cells
@@ -536,42 +537,31 @@ impl FmmSolver {
                         .unwrap_or(BLOCKED) as i32
                 })
             };
-            let near = _mm512_setr_epi32(
-                w(0, -1),
-                w(0, 1),
-                w(0, -s1),
-                w(0, s1),
-                w(1, -1),
-                w(1, 1),
-                w(1, -s1),
-                w(1, s1),
-                w(2, -1),
-                w(2, 1),
-                w(2, -s1),
-                w(2, s1),
-                w(3, -1),
-                w(3, 1),
-                w(3, -s1),
-                w(3, s1),
-            );
-            let far = _mm512_setr_epi32(
-                w(0, -2),
-                w(0, 2),
-                w(0, -s2),
-                w(0, s2),
-                w(1, -2),
-                w(1, 2),
-                w(1, -s2),
-                w(1, s2),
-                w(2, -2),
-                w(2, 2),
-                w(2, -s2),
-                w(2, s2),
-                w(3, -2),
-                w(3, 2),
-                w(3, -s2),
-                w(3, s2),
-            );
+            // Lanes 4k..4k+4: cell k's −col, +col, −row, +row neighbours `h` or `v` away
+            // (a macro, so the column offsets stay constants in the addressing).
+            macro_rules! around {
+                ($h:expr, $v:expr) => {
+                    _mm512_setr_epi32(
+                        w(0, -$h),
+                        w(0, $h),
+                        w(0, -$v),
+                        w(0, $v),
+                        w(1, -$h),
+                        w(1, $h),
+                        w(1, -$v),
+                        w(1, $v),
+                        w(2, -$h),
+                        w(2, $h),
+                        w(2, -$v),
+                        w(2, $v),
+                        w(3, -$h),
+                        w(3, $h),
+                        w(3, -$v),
+                        w(3, $v),
+                    )
+                };
+            }
+            let (near, far) = (around!(1, s1), around!(2, s2));
             let open = _mm512_mask_cmple_epu32_mask(valid, near, far_word);
             let partner = if SECOND {
                 _mm512_mask_cmplt_epi32_mask(valid, near, zero)
