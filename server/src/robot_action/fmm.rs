@@ -704,13 +704,14 @@ impl FmmSolver {
 }
 
 /// Cells frozen and relaxed together, all from the current bucket (an untidy queue accepts
-/// a bucket's cells in any order anyway): four, one AVX-512 register of four lanes each.
+/// a bucket's cells in any order anyway): sixteen, whose four directions fill four AVX-512
+/// registers.
 const BATCH: usize = 16;
-/// Lanes of one batch: one per batch cell and direction.
-const LANES: usize = 4 * BATCH + 16;
+/// Most lanes of one batch: one per batch cell and direction.
+const LANES: usize = 4 * BATCH;
 
-/// The updates of one batch before they are written: lane `4·b + j` is batch cell `b`'s
-/// direction `j` (−col, +col, −row, +row).
+/// The updates of one batch before they are written, one lane per cell to update, packed
+/// in the order of batch cell, then direction (−col, +col, −row, +row).
 #[derive(Debug)]
 struct Lanes {
     /// Cell updated by the lane.
@@ -741,7 +742,7 @@ impl Default for Lanes {
 }
 
 impl Lanes {
-    /// Lane `l` writes `d` into cell `i`, whose word was `old`.
+    /// Lane `l` writes `d` into its cell, whose word was `old`.
     #[inline(always)]
     fn set(&mut self, l: usize, old: u32, d: f32) {
         if let (Some(word), Some(bucket)) = (self.word.get_mut(l), self.bucket.get_mut(l)) {
@@ -916,8 +917,7 @@ fn bucket_of(t: f32) -> u32 {
         .wrapping_sub(0x4b00_0000)
 }
 
-/// One bucket: `items[..len]` are live; `items` always has a spare slot past `len`, so a
-/// conditional push writes unconditionally and only advances `len` when it counts.
+/// One bucket: `items[..len]` are live (`items` is reused storage, grown on demand).
 #[derive(Debug, Clone, Default)]
 struct Bucket {
     items: Vec<u32>,
@@ -934,8 +934,6 @@ struct Bucket {
 #[derive(Debug, Clone)]
 struct BucketQueue {
     buckets: Box<[Bucket; BUCKETS]>,
-    /// Next entry to pop in the current bucket.
-    head: usize,
     /// Absolute bucket number of the ring's first slot (the current minimum's).
     current: u32,
     pushed: usize,
@@ -949,7 +947,6 @@ impl Default for BucketQueue {
                 items: vec![0; 16],
                 len: 0,
             })),
-            head: 0,
             current: 0,
             pushed: 0,
             popped: 0,
@@ -962,37 +959,29 @@ impl BucketQueue {
         for b in self.buckets.iter_mut() {
             b.len = 0;
         }
-        self.head = 0;
         self.current = 0;
         self.pushed = 0;
         self.popped = 0;
     }
 
-    /// Files `value` under absolute bucket `q`.
+    /// Files `value` under absolute bucket `q`; buckets behind the front go to the current
+    /// one, buckets beyond the ring to its last one.
     #[inline(always)]
     fn push(&mut self, q: u32, value: u32) {
-        self.push_if(true, q, value);
-    }
-
-    /// Files `value` under absolute bucket `q` if `cond`, without a branch on `cond`;
-    /// buckets behind the front go to the current one, buckets beyond the ring to its
-    /// last one.
-    #[inline(always)]
-    fn push_if(&mut self, cond: bool, q: u32, value: u32) {
         let q = q.clamp(
             self.current,
             self.current.saturating_add(BUCKETS as u32 - 1),
         );
         let b = &mut self.buckets[q as usize % BUCKETS];
-        if let Some(slot) = b.items.get_mut(b.len) {
-            *slot = value;
-        }
-        b.len += usize::from(cond);
         if b.len >= b.items.len() {
-            let grown = b.items.len() * 2;
+            let grown = (b.items.len() * 2).max(16);
             b.items.resize(grown, 0);
         }
-        self.pushed += usize::from(cond);
+        if let Some(slot) = b.items.get_mut(b.len) {
+            *slot = value;
+            b.len += 1;
+            self.pushed += 1;
+        }
     }
 
     /// Moves the current bucket's entries into `out` (its first `n` items; `n` returned)
@@ -1004,28 +993,10 @@ impl BucketQueue {
         if n == 0 {
             return 0;
         }
-        if out.is_empty() {
-            out.resize(16, 0);
-        }
         std::mem::swap(&mut b.items, out);
         b.len = 0;
         self.popped += n;
         n
-    }
-
-    /// The next entry of the current bucket, `None` once it is drained (the front then
-    /// stays in this bucket until [`Self::advance`]).
-    #[cfg(test)]
-    fn pop_current(&mut self) -> Option<u32> {
-        let b = &self.buckets[self.current as usize % BUCKETS];
-        if self.head < b.len
-            && let Some(&e) = b.items.get(self.head)
-        {
-            self.head += 1;
-            self.popped += 1;
-            return Some(e);
-        }
-        None
     }
 
     /// Moves past the drained current bucket to the next one holding entries; `false` if
@@ -1036,23 +1007,9 @@ impl BucketQueue {
         }
         loop {
             self.buckets[self.current as usize % BUCKETS].len = 0;
-            self.head = 0;
             self.current = self.current.wrapping_add(1);
             if self.buckets[self.current as usize % BUCKETS].len > 0 {
                 return true;
-            }
-        }
-    }
-
-    /// The next entry in bucket order.
-    #[cfg(test)]
-    fn pop(&mut self) -> Option<u32> {
-        loop {
-            if let Some(e) = self.pop_current() {
-                return Some(e);
-            }
-            if !self.advance() {
-                return None;
             }
         }
     }
@@ -1125,15 +1082,29 @@ mod tests {
         s.field()
     }
 
+    /// The next entry in bucket order, draining buckets the way the march does.
+    fn pop(h: &mut BucketQueue, taken: &mut std::collections::VecDeque<u32>) -> Option<u32> {
+        while taken.is_empty() {
+            let mut entries = Vec::new();
+            let n = h.take_current(&mut entries);
+            taken.extend(entries.iter().take(n));
+            if n == 0 && !h.advance() {
+                return None;
+            }
+        }
+        taken.pop_front()
+    }
+
     #[test]
     fn bucket_queue_pops_in_bucket_order() {
         let mut h = BucketQueue::default();
+        let mut taken = std::collections::VecDeque::new();
         let vals = [3.5f32, 0.25, 7.0, 1.0, 1.0, 2.75, 100.0, 0.5];
         for (i, v) in vals.iter().enumerate() {
             h.push(bucket_of(*v), i as u32);
         }
         let mut out = Vec::new();
-        while let Some(i) = h.pop() {
+        while let Some(i) = pop(&mut h, &mut taken) {
             out.push(vals.get(i as usize).copied().unwrap_or(0.75));
             // monotone pushes in between still come out in order
             if out.len() == 2 {
