@@ -25,6 +25,10 @@ pub struct Settings {
     pub model_cache: toml::Table,
     /// Directory with prompt templates overriding the built-in ones.
     pub prompts_dir: Option<PathBuf>,
+    /// An active episode unused this long leaves memory (reloaded on its next call), seconds.
+    pub episode_idle_s: f64,
+    /// Longest a decision's model stages may take before it fails (retryable), seconds.
+    pub decision_timeout_s: f64,
 }
 
 impl Default for Settings {
@@ -43,6 +47,8 @@ impl Default for Settings {
             stages: toml::Table::new(),
             model_cache: toml::Table::new(),
             prompts_dir: None,
+            episode_idle_s: 300.0,
+            decision_timeout_s: 120.0,
         }
     }
 }
@@ -145,6 +151,7 @@ impl Settings {
                 "max_message_bytes must be at least 1024".into(),
             ));
         }
+        self.validate_engine()?;
         for t in &self.tenants {
             if t.id.is_empty() {
                 return Err(ConfigError::Invalid(
@@ -155,6 +162,44 @@ impl Settings {
                 return Err(ConfigError::Invalid(format!(
                     "tenant {}: set exactly one of api_key_sha256 and api_key_env",
                     t.id
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Seconds as a duration, for settings checked by [`Settings::load`]; a value that slipped
+/// past the check (a `Settings` built in code) is clamped, never a panic.
+fn seconds(s: f64, max: f64) -> std::time::Duration {
+    std::time::Duration::from_secs_f64(if s.is_finite() { s.clamp(0.0, max) } else { max })
+}
+
+/// Largest accepted value of the engine's time settings (one week).
+const MAX_ENGINE_S: f64 = 7.0 * 86_400.0;
+
+impl Settings {
+    pub fn episode_idle(&self) -> std::time::Duration {
+        seconds(self.episode_idle_s, MAX_ENGINE_S)
+    }
+
+    pub fn decision_timeout(&self) -> std::time::Duration {
+        seconds(self.decision_timeout_s, MAX_ENGINE_S)
+    }
+
+    pub fn shutdown_grace(&self) -> std::time::Duration {
+        seconds(self.shutdown_grace_s, MAX_ENGINE_S)
+    }
+
+    fn validate_engine(&self) -> Result<(), ConfigError> {
+        for (key, v, min) in [
+            ("episode_idle_s", self.episode_idle_s, 1.0),
+            ("decision_timeout_s", self.decision_timeout_s, 0.1),
+            ("shutdown_grace_s", self.shutdown_grace_s, 0.0),
+        ] {
+            if !(v.is_finite() && (min..=MAX_ENGINE_S).contains(&v)) {
+                return Err(ConfigError::Invalid(format!(
+                    "{key} must be a number of seconds in {min}..={MAX_ENGINE_S}, got {v}"
                 )));
             }
         }

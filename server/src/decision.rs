@@ -4,8 +4,8 @@
 //! target (or it was reached, timed out or got stuck) a decision runs: Language Action plans,
 //! then for `navigate` Vision Action grounds the plan as a box in the chosen view and Robot
 //! Action projects it to a world target; `backtrack` takes a stored waypoint (no vision call);
-//! `stop` stops. The model calls run without the episode lock (see `service`), so observations
-//! arriving meanwhile still update the map and get a hold command.
+//! `stop` stops. The model calls run without the episode lock (see `service::observe`), so
+//! observations arriving meanwhile still update the map and get a hold command.
 use crate::episode_config::{CommandFormKind, DepthKind, EpisodeConfig, ViewSpec};
 use crate::language_action::{
     self, BacktrackMode, HistoryEntry, HistoryMode, LanguageAction, LanguageDecision,
@@ -27,7 +27,6 @@ use crate::vision_action::{self, BoxConvention, BoxFix, VisionAnswer, VisionDeci
 use lavira_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 use std::borrow::Cow;
-use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -97,10 +96,6 @@ pub struct Runtime {
     pub trajectory: Vec<[f32; 2]>,
     pub current_target: Option<[f64; 2]>,
     pub last_path: Vec<[f64; 2]>,
-    /// The newest images of each view (not persisted: the next observation refills them).
-    pub latest_views: BTreeMap<String, Arc<ViewObservation>>,
-    /// A decision is running for this episode.
-    pub deciding: bool,
     /// A look-around in progress (not persisted: after a restart it starts again).
     pub look_around: Option<crate::look_around::LookAround>,
 }
@@ -117,8 +112,6 @@ impl Runtime {
             trajectory: Vec::new(),
             current_target: None,
             last_path: Vec::new(),
-            latest_views: BTreeMap::new(),
-            deciding: false,
             look_around: None,
         }
     }
@@ -186,8 +179,6 @@ impl Runtime {
             trajectory: state.trajectory,
             current_target: state.current_target,
             last_path: state.last_path,
-            latest_views: BTreeMap::new(),
-            deciding: false,
             look_around: None,
         })
     }

@@ -40,6 +40,7 @@ pub struct RunningServer {
     pub core: Arc<Core>,
     shutdown: CancellationToken,
     grace: Duration,
+    health: tonic_health::server::HealthReporter,
     tasks: Vec<JoinHandle<()>>,
 }
 
@@ -152,24 +153,40 @@ impl RunningServer {
                 tracing::error!(error = %e, "HTTP server failed");
             }
         });
+        let eviction_task = tokio::spawn(evict_idle_episodes(core.clone(), shutdown.clone()));
         tracing::info!(%grpc_addr, %http_addr, data_dir = %settings.data_dir.display(), "serving");
         Ok(Self {
             grpc_addr,
             http_addr,
             core,
             shutdown,
-            grace: Duration::from_secs_f64(settings.shutdown_grace_s.max(0.0)),
-            tasks: vec![grpc_task, http_task],
+            grace: settings.shutdown_grace(),
+            health: health_reporter,
+            tasks: vec![grpc_task, http_task, eviction_task],
         })
     }
 
-    /// Stops accepting, lets in-flight requests finish for at most the grace period.
+    /// Shuts down in phases: not ready and health NOT_SERVING, Drive streams answered
+    /// UNAVAILABLE (clients reconnect elsewhere) and no new observations; listeners stop
+    /// accepting; observations and decisions in flight finish within the grace, those
+    /// still running then fail cleanly; the listeners get what is left of the grace.
     pub async fn shutdown(self) {
+        let started = std::time::Instant::now();
+        self.core.begin_drain();
+        self.health
+            .set_not_serving::<NavigationServer<GrpcApi>>()
+            .await;
+        self.health
+            .set_service_status("", tonic_health::ServingStatus::NotServing)
+            .await;
         self.shutdown.cancel();
-        let grace = self.grace;
+        if !self.core.finish_in_flight(self.grace).await {
+            tracing::warn!("decisions outlived the grace period; they were failed");
+        }
+        let rest = self.grace.saturating_sub(started.elapsed());
         for task in self.tasks {
             let abort = task.abort_handle();
-            if tokio::time::timeout(grace, task).await.is_err() {
+            if tokio::time::timeout(rest, task).await.is_err() {
                 tracing::warn!("in-flight requests outlived the grace period; aborting them");
                 abort.abort();
             }
@@ -179,5 +196,21 @@ impl RunningServer {
 
     pub fn shutdown_token(&self) -> CancellationToken {
         self.shutdown.clone()
+    }
+}
+
+/// Sweeps the idle episodes out of memory until shutdown.
+async fn evict_idle_episodes(core: Arc<Core>, stop: CancellationToken) {
+    let idle = core.settings.episode_idle();
+    let period = (idle / 4).clamp(Duration::from_secs(1), Duration::from_secs(30));
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(period) => {}
+            _ = stop.cancelled() => return,
+        }
+        let n = core.evict_idle();
+        if n > 0 {
+            tracing::debug!(evicted = n, "idle episodes left memory");
+        }
     }
 }

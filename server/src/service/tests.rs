@@ -98,13 +98,19 @@ fn create_request() -> pb::CreateEpisodeRequest {
     }
 }
 
-fn live(core: &Core, id: &str) -> Arc<tokio::sync::Mutex<LiveEpisode>> {
-    core.live.lock().unwrap().get(id).cloned().unwrap()
+fn live(core: &Core, id: &str) -> live::Shared {
+    core.live.get(id).unwrap()
 }
 
 /// The planner history of a loaded episode.
-async fn history(core: &Core, id: &str) -> Vec<decision::HistoryRecord> {
-    live(core, id).lock().await.runtime.history.clone()
+async fn history(core: &Core, id: &str) -> Vec<crate::decision::HistoryRecord> {
+    live(core, id)
+        .lock()
+        .await
+        .runtime()
+        .unwrap()
+        .history
+        .clone()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

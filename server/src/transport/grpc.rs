@@ -142,7 +142,18 @@ impl pb::navigation_server::Navigation for GrpcApi {
         let span = tracing::info_span!("grpc", method = "Drive", tenant = %tenant.id);
         tokio::spawn(
             async move {
-                while let Some(item) = inbound.next().await {
+                loop {
+                    // A draining server ends the stream UNAVAILABLE between observations, so
+                    // the robot reconnects to another replica.
+                    let item = tokio::select! {
+                        item = inbound.next() => item,
+                        _ = core.drained() => {
+                            core.metrics.count("grpc", "Drive", "UNAVAILABLE");
+                            let _ = tx.send(Err(Status::from(crate::service::shutting_down()))).await;
+                            break;
+                        }
+                    };
+                    let Some(item) = item else { break };
                     let result = match item {
                         Ok(r) => Core::observe_detached(core.clone(), tenant.clone(), r)
                             .await

@@ -11,11 +11,25 @@ pub fn model_stub() -> String {
 
 /// As [`model_stub`], running `on_call` as each request arrives (while the caller waits).
 pub fn model_stub_calling(on_call: impl Fn() + Clone + Send + Sync + 'static) -> String {
+    model_stub_delayed(move || {
+        on_call();
+        std::time::Duration::ZERO
+    })
+}
+
+/// As [`model_stub`], answering each request after the delay `delay()` returns for it
+/// (an asynchronous wait: slow answers overlap as a real provider's do).
+pub fn model_stub_delayed(
+    delay: impl Fn() -> std::time::Duration + Clone + Send + Sync + 'static,
+) -> String {
     use axum::routing::post;
     let app = axum::Router::new().route(
         "/v1/chat/completions",
         post(move |axum::Json(body): axum::Json<serde_json::Value>| async move {
-            on_call();
+            let wait = delay();
+            if !wait.is_zero() {
+                tokio::time::sleep(wait).await;
+            }
             let content = if body["response_format"]["json_schema"]["name"] == "vision_action" {
                 r#"{"bbox_2d": [450, 500, 550, 800], "description": "floor", "decision": "NAVIGATE"}"#
             } else {

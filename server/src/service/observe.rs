@@ -1,0 +1,378 @@
+//! The observation path, as a per-episode state machine:
+//!
+//! 1. **accept** (episode lock): a replayed `sequence` is answered from the store, or waits
+//!    for the decision in flight that it started; otherwise the upload is decoded and its
+//!    observation index reserved.
+//! 2. **robot step** (episode lock, blocking pool): map update, target rules, look-around.
+//!    Most observations end here with a command, committed with their index.
+//! 3. **pending decision** (no lock): the model stages run; observations arriving
+//!    meanwhile are answered HOLD under their own indices, and a retry of this observation's
+//!    sequence waits for this answer.
+//! 4. **apply** (episode lock, blocking pool): the decision is applied to the runtime as it
+//!    is now (newest pose), then committed with the reserved index.
+//!
+//! Whatever fails after the runtime changed and before the commit resets the live copy
+//! (see `live`): the next call reloads the episode as committed, so a failed decision
+//! leaves no waypoint, history entry or target behind, and the client may send the
+//! observation again.
+use super::live::{LiveEpisode, PendingDecision, Shared};
+use super::step::{self, Applied, DecisionViews, Step, StepOutcome};
+use super::{ACTIVE, Core, model_error};
+use crate::decision::{self, DecisionInput, Runtime};
+use crate::error::ServiceError;
+use crate::observation::{self, Pose};
+use crate::store::{DecisionRecord, EpisodeRecord, ObservationRecord};
+use crate::tenants::Tenant;
+use lavira_proto::v1 as pb;
+use prost::Message;
+use std::sync::Arc;
+use std::time::Instant;
+use tokio::sync::OwnedMutexGuard;
+
+/// What identifies an accepted observation in its commit.
+#[derive(Clone, Copy)]
+struct Accepted {
+    index: u32,
+    sequence: Option<u64>,
+    timestamp_s: f64,
+    pose: Pose,
+    started: Instant,
+}
+
+impl Core {
+    /// Runs `observe` in its own task, so a client that disconnects mid-call does not cancel
+    /// an observation (or a decision) half-way; shutdown waits for these tasks.
+    pub async fn observe_detached(
+        core: Arc<Core>,
+        tenant: Tenant,
+        req: pb::ObserveRequest,
+    ) -> Result<pb::ObserveResponse, ServiceError> {
+        use tracing::Instrument;
+        if core.is_draining() {
+            return Err(super::shutting_down());
+        }
+        let task = core.clone();
+        core.tasks
+            .spawn(async move { task.observe(&tenant, req).await }.in_current_span())
+            .await
+            .map_err(|e| ServiceError::Internal(format!("observation task failed: {e}")))?
+    }
+
+    pub async fn observe(
+        &self,
+        tenant: &Tenant,
+        req: pb::ObserveRequest,
+    ) -> Result<pb::ObserveResponse, ServiceError> {
+        let started = Instant::now();
+        let (arc, mut ep) = self.lock_live(tenant, &req.episode_id).await?;
+        if let Some(seq) = req.sequence {
+            if ep.deciding()
+                && let Some(p) = ep.pending.as_ref().filter(|p| p.sequence == Some(seq))
+            {
+                let rx = p.subscribe();
+                drop(ep);
+                return PendingDecision::wait(rx).await;
+            }
+            let id = ep.record.id.clone();
+            if let Some(bytes) = self
+                .blocking(move |s| s.observation_by_sequence(&id, seq))
+                .await?
+            {
+                return pb::ObserveResponse::decode(bytes.as_slice())
+                    .map_err(|e| ServiceError::Internal(format!("stored response: {e}")));
+            }
+        }
+        if ep.record.status != ACTIVE {
+            return Err(ServiceError::FailedPrecondition(format!(
+                "episode {} is no longer active ({})",
+                ep.record.id, ep.record.end_reason
+            )));
+        }
+        // Everything is validated before the episode is touched. Decoding converts
+        // megabytes of pixels: off the async workers.
+        let config = Arc::clone(&ep.config);
+        let obs = tokio::task::spawn_blocking(move || observation::decode(req, &config))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("decoding task failed: {e}")))??;
+        let accepted = Accepted {
+            index: ep.record.observations,
+            sequence: obs.sequence,
+            timestamp_s: obs.timestamp_s,
+            pose: obs.pose,
+            started,
+        };
+        // Reserved now, so observations answered while this one's decision runs take the
+        // indices after it.
+        ep.record.observations += 1;
+
+        let deciding = ep.deciding();
+        let mut record = ep.record.clone();
+        let config = Arc::clone(&ep.config);
+        let step = self
+            .on_runtime(&mut ep, move |rt| {
+                let step = step::robot_step(rt, &mut record, &config, obs, deciding)?;
+                Ok((record, step))
+            })
+            .await;
+        let (record, views) = match step {
+            Ok((record, Step::Answer { outcome, state })) => {
+                return self.commit(&mut ep, record, accepted, outcome, state, None).await;
+            }
+            Ok((record, Step::Decide(views))) => (record, views),
+            Err(e) => return Err(e),
+        };
+        self.decide(arc, ep, record, accepted, views, tenant).await
+    }
+
+    /// Steps 3 and 4: the model stages without the lock, then the decision applied.
+    async fn decide(
+        &self,
+        arc: Shared,
+        mut ep: OwnedMutexGuard<LiveEpisode>,
+        record: EpisodeRecord,
+        accepted: Accepted,
+        views: DecisionViews,
+        tenant: &Tenant,
+    ) -> Result<pb::ObserveResponse, ServiceError> {
+        let DecisionViews { views, look_around } = views;
+        let (look_around_turns, look_around_trace) = match look_around {
+            Some((turns, trace)) => (turns, Some(trace)),
+            None => (0, None),
+        };
+        let rt = ep.runtime()?;
+        let input = DecisionInput {
+            tenant: tenant.id.clone(),
+            episode: record.id.clone(),
+            config: Arc::clone(&ep.config),
+            index: record.decisions,
+            step: record.steps,
+            pose: accepted.pose,
+            views,
+            look_around_turns,
+            history: rt.history.clone(),
+            waypoints: rt.waypoints.clone(),
+            visited_targets: rt.visited_targets.clone(),
+        };
+        let (pending, answer) = PendingDecision::new(accepted.index, accepted.sequence);
+        ep.pending = Some(pending);
+        // The step's record (pose, path length, steps) is the episode's now; the
+        // observation's row waits for the decision.
+        ep.record = record;
+        drop(ep);
+
+        let decision_started = Instant::now();
+        let deadline = self.settings.decision_timeout();
+        let result = tokio::select! {
+            r = tokio::time::timeout(
+                deadline,
+                decision::run_models(&self.models, &self.prompts, &input),
+            ) => match r {
+                Ok(r) => r.map_err(|e| match e {
+                    decision::DecisionError::Model(m) => model_error(m),
+                    decision::DecisionError::Internal(m) => ServiceError::Internal(m),
+                }),
+                Err(_) => Err(ServiceError::Unavailable(format!(
+                    "the decision did not finish within decision_timeout_s ({} s); send \
+                     the observation again",
+                    deadline.as_secs_f64()
+                ))),
+            },
+            _ = self.stopping.cancelled() => Err(super::shutting_down()),
+        };
+
+        let mut ep = arc.lock_owned().await;
+        ep.last_used = Instant::now();
+        let response = self
+            .apply(
+                &mut ep,
+                accepted,
+                input,
+                result,
+                look_around_trace,
+                decision_started,
+            )
+            .await;
+        if ep.pending.as_ref().is_some_and(|p| p.index == accepted.index) {
+            ep.pending = None;
+        }
+        if response.is_err() && ep.runtime.is_some() {
+            // Nothing of this decision was committed: back to the committed state, so no
+            // map update, waypoint or history entry of it stays behind.
+            ep.runtime = None;
+            self.live.remove(&ep.record.id);
+        }
+        answer.send(response.clone());
+        response
+    }
+
+    async fn apply(
+        &self,
+        ep: &mut LiveEpisode,
+        accepted: Accepted,
+        input: DecisionInput,
+        result: Result<decision::DecisionOutput, ServiceError>,
+        look_around_trace: Option<serde_json::Value>,
+        decision_started: Instant,
+    ) -> Result<pb::ObserveResponse, ServiceError> {
+        if ep.record.status != ACTIVE {
+            return Err(ServiceError::FailedPrecondition(format!(
+                "episode {} ended during the decision ({})",
+                ep.record.id, ep.record.end_reason
+            )));
+        }
+        if ep.runtime.is_none() {
+            // Reset while the models answered (a failed commit of another observation):
+            // what this decision would apply to is gone.
+            return Err(ServiceError::Unavailable(
+                "the episode was reloaded during the decision; send the observation again"
+                    .into(),
+            ));
+        }
+        let out = match result {
+            Ok(out) => out,
+            Err(err) => {
+                if matches!(err, ServiceError::ResourceExhausted(_)) {
+                    self.fail_for_budget(ep, &err).await?;
+                }
+                return Err(err);
+            }
+        };
+        let newest = ep
+            .record
+            .last_pose
+            .map_or(input.pose, |[x, y, yaw]| Pose { x, y, yaw });
+        let mut record = ep.record.clone();
+        let applied = self
+            .on_runtime(ep, move |rt| {
+                let applied = step::apply_decision(
+                    rt,
+                    &mut record,
+                    &input,
+                    out,
+                    newest,
+                    look_around_trace,
+                    decision_started,
+                )?;
+                Ok((record, applied))
+            })
+            .await;
+        let (record, applied) = applied?;
+        let Applied {
+            outcome,
+            state,
+            thumbnail,
+            server_ms,
+        } = applied;
+        self.metrics
+            .decision_server_seconds
+            .observe(server_ms / 1000.0);
+        self.commit(ep, record, accepted, outcome, state, thumbnail)
+            .await
+    }
+
+    /// A budget refusal ends the episode (its row only: the observation is not recorded).
+    async fn fail_for_budget(
+        &self,
+        ep: &mut LiveEpisode,
+        err: &ServiceError,
+    ) -> Result<(), ServiceError> {
+        let mut record = ep.record.clone();
+        record.status = pb::EpisodeStatus::Failed as i32;
+        record.end_reason = format!("budget: {err}");
+        let state = step::snapshot(ep.runtime()?)?;
+        record.state = state;
+        let r = record.clone();
+        self.blocking(move |s| s.update_episode(&r)).await?;
+        ep.record = record;
+        self.release_if_ended(ep);
+        Ok(())
+    }
+
+    /// Moves the runtime to the blocking pool for `f` and back. If `f` fails or its task
+    /// dies, the runtime is not put back: the episode reloads as committed.
+    pub(super) async fn on_runtime<T: Send + 'static>(
+        &self,
+        ep: &mut LiveEpisode,
+        f: impl FnOnce(&mut Runtime) -> Result<T, ServiceError> + Send + 'static,
+    ) -> Result<T, ServiceError> {
+        let mut rt = ep.runtime.take().ok_or_else(|| {
+            ServiceError::Unavailable("episode state was reset; retry the call".into())
+        })?;
+        let joined = tokio::task::spawn_blocking(move || {
+            let result = f(&mut rt);
+            (rt, result)
+        })
+        .await;
+        let (rt, result) = match joined {
+            Ok(r) => r,
+            Err(e) => {
+                self.live.remove(&ep.record.id);
+                return Err(ServiceError::Internal(format!("episode step failed: {e}")));
+            }
+        };
+        match result {
+            Ok(v) => {
+                ep.runtime = Some(rt);
+                Ok(v)
+            }
+            Err(e) => {
+                self.live.remove(&ep.record.id);
+                Err(e)
+            }
+        }
+    }
+
+    /// Persists the observation (with its decision, if any) and the runtime, then answers.
+    /// A failed commit resets the live copy, so memory never runs ahead of the store.
+    async fn commit(
+        &self,
+        ep: &mut LiveEpisode,
+        mut record: EpisodeRecord,
+        accepted: Accepted,
+        outcome: StepOutcome,
+        state: Vec<u8>,
+        thumbnail: Option<Vec<u8>>,
+    ) -> Result<pb::ObserveResponse, ServiceError> {
+        record.state = state;
+        // Later observations may have reserved indices meanwhile; the row keeps the count.
+        record.observations = record.observations.max(ep.record.observations);
+        let response = pb::ObserveResponse {
+            command: Some(outcome.command),
+            decision: outcome.decision,
+            status: record.status,
+            step: record.steps,
+            sequence: accepted.sequence,
+            server_ms: accepted.started.elapsed().as_secs_f64() * 1000.0,
+        };
+        let observation_row = ObservationRecord {
+            index: accepted.index,
+            sequence: accepted.sequence,
+            timestamp_s: accepted.timestamp_s,
+            pose: [accepted.pose.x, accepted.pose.y, accepted.pose.yaw],
+            response: response.encode_to_vec(),
+        };
+        let decision_row = response.decision.as_ref().map(|d| DecisionRecord {
+            index: d.index,
+            decision: d.encode_to_vec(),
+            thumbnail,
+        });
+        let r = record.clone();
+        let committed = self
+            .blocking(move |s| {
+                s.commit_observation(&r, &observation_row, decision_row.as_ref())
+            })
+            .await;
+        if let Err(e) = committed {
+            ep.runtime = None;
+            self.live.remove(&ep.record.id);
+            return Err(e);
+        }
+        ep.record = record;
+        self.metrics
+            .observe_seconds
+            .observe(accepted.started.elapsed().as_secs_f64());
+        self.release_if_ended(ep);
+        Ok(response)
+    }
+}
+

@@ -1,0 +1,378 @@
+//! The synchronous halves of an observation, run on the blocking pool with the episode's
+//! runtime moved in: the robot step (map update, target rules, look-around) and the
+//! application of a finished decision (projection, target, replanning). Both leave the
+//! runtime snapshot to commit; neither touches the store.
+use crate::decision::{self, DecisionInput, DecisionOutput, Runtime};
+use crate::episode_config::EpisodeConfig;
+use crate::error::ServiceError;
+use crate::look_around::{self, CapturedView, FrameAt, LookAround, Next};
+use crate::observation::{Observation, Pose, ViewObservation};
+use crate::robot_action::{CameraModel, DepthImage, Pose2, TargetStatus};
+use crate::store::EpisodeRecord;
+use lavira_proto::v1 as pb;
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+pub struct StepOutcome {
+    pub command: pb::Command,
+    pub decision: Option<pb::Decision>,
+}
+
+/// What the robot step asks for.
+pub enum Step {
+    /// Answer with this outcome; `state` is the runtime snapshot to commit.
+    Answer { outcome: StepOutcome, state: Vec<u8> },
+    /// A decision is due, on these views.
+    Decide(DecisionViews),
+}
+
+pub struct DecisionViews {
+    pub views: Vec<CapturedView>,
+    /// The look-around's turn count and trace, when one gathered the views.
+    pub look_around: Option<(u32, serde_json::Value)>,
+}
+
+pub fn finish(record: &mut EpisodeRecord, reason: &str, status: pb::EpisodeStatus) -> StepOutcome {
+    record.status = status as i32;
+    record.end_reason = reason.into();
+    StepOutcome {
+        command: decision::stop_command(reason),
+        decision: None,
+    }
+}
+
+fn answer(rt: &Runtime, outcome: StepOutcome) -> Result<Step, ServiceError> {
+    Ok(Step::Answer {
+        outcome,
+        state: snapshot(rt)?,
+    })
+}
+
+pub fn snapshot(rt: &Runtime) -> Result<Vec<u8>, ServiceError> {
+    rt.to_bytes()
+        .map_err(|e| ServiceError::Internal(format!("runtime state: {e}")))
+}
+
+/// Pose bookkeeping, the map update, the target rules and, when no target is active, the
+/// views of the next decision (this observation's, or gathered by a look-around).
+/// `deciding`: a decision is already in flight (observations then get HOLD).
+pub fn robot_step(
+    rt: &mut Runtime,
+    record: &mut EpisodeRecord,
+    config: &EpisodeConfig,
+    obs: Observation,
+    deciding: bool,
+) -> Result<Step, ServiceError> {
+    if let Some([x, y, _]) = record.last_pose {
+        record.path_length_m += ((obs.pose.x - x).powi(2) + (obs.pose.y - y).powi(2)).sqrt();
+    }
+    record.last_pose = Some([obs.pose.x, obs.pose.y, obs.pose.yaw]);
+    record.updated_at = super::now_s();
+    let pose2 = Pose2::new(obs.pose.x, obs.pose.y, obs.pose.yaw);
+    let mut cameras: Vec<(CameraModel, DepthImage)> = Vec::with_capacity(obs.views.len());
+    for v in &obs.views {
+        let spec = config
+            .view(&v.name)
+            .ok_or_else(|| ServiceError::Internal(format!("view {} vanished", v.name)))?;
+        cameras.push((decision::camera_model(spec), decision::depth_image(v)));
+    }
+    let views: Vec<_> = cameras.iter().map(|(c, d)| (*c, d)).collect();
+    let step = rt
+        .robot
+        .observe(&pose2, &views)
+        .map_err(|e| ServiceError::invalid("views", e.to_string()))?;
+    drop(cameras);
+    rt.trajectory.push([obs.pose.x as f32, obs.pose.y as f32]);
+    if let Some(plan) = &step.plan {
+        rt.last_path = plan.path.clone();
+    }
+
+    let wall = record.updated_at - record.created_at;
+    let outcome = if wall > config.limits.max_wall_time_s {
+        Some(finish(record, "max_wall_time", pb::EpisodeStatus::Failed))
+    } else if record.steps >= config.limits.max_steps {
+        Some(finish(record, "max_steps", pb::EpisodeStatus::Failed))
+    } else {
+        match &step.target_status {
+            TargetStatus::Active { recovering, .. } => {
+                record.steps += 1;
+                let reason = if *recovering {
+                    "recovery"
+                } else {
+                    "follow path"
+                };
+                Some(StepOutcome {
+                    command: decision::to_pb_command(&step.command, reason),
+                    decision: None,
+                })
+            }
+            TargetStatus::Stopped => Some(finish(record, "stop", pb::EpisodeStatus::Stopped)),
+            TargetStatus::Ended {
+                stop_episode: true, ..
+            } => Some(finish(
+                record,
+                "vision stop target reached",
+                pb::EpisodeStatus::Stopped,
+            )),
+            TargetStatus::NoTarget | TargetStatus::Ended { .. } => {
+                if deciding {
+                    Some(StepOutcome {
+                        command: decision::hold_command("decision in progress"),
+                        decision: None,
+                    })
+                } else if record.decisions >= config.limits.max_decisions {
+                    Some(finish(record, "max_decisions", pb::EpisodeStatus::Failed))
+                } else {
+                    None
+                }
+            }
+        }
+    };
+    if let Some(outcome) = outcome {
+        rt.current_target = rt.robot.target().map(|t| t.point);
+        return answer(rt, outcome);
+    }
+
+    // Only this observation's images are at hand: a live episode keeps no camera images
+    // between observations, except the frames a look-around in progress holds.
+    let latest: BTreeMap<String, Arc<ViewObservation>> = obs
+        .views
+        .into_iter()
+        .map(|v| (v.name.clone(), Arc::new(v)))
+        .collect();
+    let at = FrameAt {
+        pose: obs.pose,
+        step: record.steps,
+    };
+    let (views, look_around) = if !config.look_around || look_around::rig_covers_all(config) {
+        let mut held = BTreeMap::new();
+        look_around::capture(&mut held, config, &latest, at, obs.pose.yaw);
+        (look_around::ordered(&held), None)
+    } else {
+        let la = rt
+            .look_around
+            .get_or_insert_with(|| LookAround::start(config, &latest, at));
+        match la.step(config, &latest, at) {
+            Next::Turn(cmd) => {
+                record.steps += 1;
+                let outcome = StepOutcome {
+                    command: decision::to_pb_command(&cmd, "look-around"),
+                    decision: None,
+                };
+                return answer(rt, outcome);
+            }
+            Next::Done => {
+                let trace = (la.turn_commands, la.trace(config));
+                let held = std::mem::take(&mut la.held);
+                rt.look_around = None;
+                (look_around::ordered(&held), Some(trace))
+            }
+        }
+    };
+    if views.is_empty() {
+        let outcome = StepOutcome {
+            command: decision::hold_command("no view covers a planner direction"),
+            decision: None,
+        };
+        return answer(rt, outcome);
+    }
+    Ok(Step::Decide(DecisionViews { views, look_around }))
+}
+
+/// A decision applied: the answer, and what to commit with it.
+pub struct Applied {
+    pub outcome: StepOutcome,
+    pub state: Vec<u8>,
+    pub thumbnail: Option<Vec<u8>>,
+    /// Server time of the decision, waits on model providers excluded.
+    pub server_ms: f64,
+}
+
+/// Applies a finished decision: the target from the box (or waypoint), the waypoint and
+/// history entries, and a replan from `newest` (the robot may have moved while the models
+/// answered) so the answer already carries a motion.
+pub fn apply_decision(
+    rt: &mut Runtime,
+    record: &mut EpisodeRecord,
+    input: &DecisionInput,
+    mut out: DecisionOutput,
+    newest: Pose,
+    look_around_trace: Option<serde_json::Value>,
+    decision_started: Instant,
+) -> Result<Applied, ServiceError> {
+    let robot_started = Instant::now();
+    let applied = decision::apply(rt, input, &mut out);
+    let waypoint_id = rt.waypoints.len() as u32;
+    rt.waypoints.push(crate::language_action::Waypoint {
+        id: waypoint_id,
+        x: input.pose.x,
+        y: input.pose.y,
+        description: if waypoint_id == 0 {
+            "start".to_string()
+        } else {
+            format!("decision {} position", input.index)
+        },
+    });
+    let action = decision::action_text(&out.language, &applied);
+    let thumbnail = out.thumbnail.take().map(|t| t.jpeg);
+    rt.history.push(decision::HistoryRecord {
+        index: input.index,
+        step: input.step,
+        pose: [input.pose.x, input.pose.y, input.pose.yaw],
+        action: action.clone(),
+        target_description: applied.description.clone(),
+        thumbnail_jpeg: thumbnail.clone(),
+    });
+    if !applied.description.is_empty() {
+        rt.visited_targets.push(applied.description.clone());
+    }
+    record.decisions += 1;
+    let (command, path) = if applied.stop {
+        rt.robot.stop();
+        let o = finish(record, "stop", pb::EpisodeStatus::Stopped);
+        (o.command, Vec::new())
+    } else {
+        let pose2 = Pose2::new(newest.x, newest.y, newest.yaw);
+        match rt.robot.observe(&pose2, &[]) {
+            Ok(s2) => match &s2.target_status {
+                TargetStatus::Active { .. } => {
+                    record.steps += 1;
+                    (
+                        decision::to_pb_command(&s2.command, "follow path"),
+                        s2.plan.map(|p| p.path).unwrap_or_default(),
+                    )
+                }
+                TargetStatus::Ended {
+                    stop_episode: true, ..
+                } => {
+                    let o = finish(
+                        record,
+                        "vision stop target reached",
+                        pb::EpisodeStatus::Stopped,
+                    );
+                    (o.command, Vec::new())
+                }
+                _ => (
+                    decision::hold_command("target already reached; deciding again"),
+                    Vec::new(),
+                ),
+            },
+            Err(e) => {
+                out.fallbacks.push(format!("replanning failed: {e}"));
+                (decision::hold_command("replanning failed"), Vec::new())
+            }
+        }
+    };
+    rt.last_path = path.clone();
+    rt.current_target = rt.robot.target().map(|t| t.point);
+    let robot_ms = robot_started.elapsed().as_secs_f64() * 1000.0;
+    let server_ms =
+        (decision_started.elapsed().as_secs_f64() * 1000.0 - out.model_wait_ms).max(0.0);
+    let decision = decision_record(
+        input,
+        &out,
+        &applied,
+        &path,
+        waypoint_id,
+        DecisionTimes {
+            robot_ms,
+            server_ms,
+        },
+        look_around_trace,
+    );
+    tracing::info!(
+        episode = %record.id,
+        decision = input.index,
+        action = %action,
+        fallbacks = out.fallbacks.len(),
+        "decision"
+    );
+    Ok(Applied {
+        outcome: StepOutcome {
+            command,
+            decision: Some(decision),
+        },
+        state: snapshot(rt)?,
+        thumbnail: thumbnail.map(|t| t.to_vec()),
+        server_ms,
+    })
+}
+
+struct DecisionTimes {
+    robot_ms: f64,
+    server_ms: f64,
+}
+
+/// The wire form of a decision, as the trace and the answer carry it.
+fn decision_record(
+    input: &DecisionInput,
+    out: &DecisionOutput,
+    applied: &decision::AppliedTarget,
+    path: &[[f64; 2]],
+    waypoint_id: u32,
+    times: DecisionTimes,
+    look_around_trace: Option<serde_json::Value>,
+) -> pb::Decision {
+    use crate::language_action::LanguageAction;
+    let to_p2 = |p: [f64; 2]| pb::Point2 { x: p[0], y: p[1] };
+    let mut details = out.details.clone();
+    details["server_ms_excluding_models"] = serde_json::json!(times.server_ms);
+    details["look_around_turns"] = serde_json::json!(input.look_around_turns);
+    if let Some(trace) = look_around_trace {
+        details["look_around"] = trace;
+    }
+    details["views"] = serde_json::json!(
+        input
+            .views
+            .iter()
+            .map(|v| serde_json::json!({
+                "direction": v.direction,
+                "camera": v.spec.name,
+                "heading": v.heading(),
+                "pose": [v.pose.x, v.pose.y, v.pose.yaw],
+                "step": v.step,
+            }))
+            .collect::<Vec<_>>()
+    );
+    pb::Decision {
+        index: input.index,
+        time: super::now_s(),
+        pose: Some(pb::Pose {
+            x: input.pose.x,
+            y: input.pose.y,
+            yaw: input.pose.yaw,
+        }),
+        step: input.step,
+        views: input.views.iter().map(|v| v.direction.clone()).collect(),
+        action: decision::action_name(&out.language.action).into(),
+        direction: match &out.language.action {
+            LanguageAction::Navigate { direction } => direction.clone(),
+            _ => String::new(),
+        },
+        backtrack_waypoint: match &out.language.action {
+            LanguageAction::Backtrack { waypoint_id } => Some(*waypoint_id),
+            _ => None,
+        },
+        progress: out.language.progress.clone(),
+        reasoning: out.language.reasoning.clone(),
+        bbox: out.pixel_box.map(|b| pb::BoundingBox {
+            x1: b.x1,
+            y1: b.y1,
+            x2: b.x2,
+            y2: b.y2,
+        }),
+        target_description: applied.description.clone(),
+        pixel: applied.pixel.map(to_p2),
+        pixel_depth_m: applied.depth,
+        target: applied.target.map(to_p2),
+        path: path.iter().map(|p| to_p2(*p)).collect(),
+        fallbacks: out.fallbacks.clone(),
+        usage: out.usage.clone(),
+        language_ms: out.language_ms,
+        vision_ms: out.vision_ms,
+        robot_ms: times.robot_ms,
+        details_json: details.to_string(),
+        waypoint_id: Some(waypoint_id),
+    }
+}
