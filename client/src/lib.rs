@@ -4,6 +4,7 @@ pub mod api;
 #[cfg(feature = "demo")]
 pub mod demo;
 pub mod eval;
+pub mod load;
 pub mod oracle;
 pub mod sim;
 

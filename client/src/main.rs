@@ -47,6 +47,8 @@ impl Conn {
 enum Command {
     /// Run generated simulator episodes against a running server and report VLN-CE metrics.
     Eval(EvalArgs),
+    /// Memory under many episodes: open, observe, end, cycle; RSS read from the server.
+    Load(LoadArgs),
     /// Server, oracle and one simulated episode in this process; no API key needed.
     #[cfg(feature = "demo")]
     Demo(DemoArgs),
@@ -133,6 +135,116 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+#[derive(clap::Args)]
+struct LoadArgs {
+    #[command(flatten)]
+    conn: Conn,
+    /// The server's HTTP address, for `/metrics`.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    http: String,
+    /// Episodes opened and left active before all are ended.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Observations per episode (at its start pose).
+    #[arg(long, default_value_t = 1)]
+    observations: u32,
+    /// Then this many create / one observation / end cycles.
+    #[arg(long, default_value_t = 0)]
+    cycles: usize,
+    /// Read RSS every this many cycles.
+    #[arg(long, default_value_t = 100)]
+    sample_every: usize,
+    #[arg(long, default_value_t = 8)]
+    concurrency: usize,
+    #[arg(long, value_enum, default_value = "four")]
+    rig: RigChoice,
+    #[arg(long, default_value_t = 640)]
+    width: u32,
+    #[arg(long, default_value_t = 480)]
+    height: u32,
+    #[arg(long = "seed", id = "load_seed", default_value_t = 0)]
+    seed: u64,
+    /// Use this profile for both stages; then no oracle is started.
+    #[arg(long)]
+    profile: Option<String>,
+    #[arg(long, default_value = "127.0.0.1:8090")]
+    oracle_addr: SocketAddr,
+    #[arg(long, default_value = "load.json")]
+    out: PathBuf,
+}
+
+async fn load_cmd(a: LoadArgs) -> anyhow::Result<()> {
+    let client = a.conn.connect().await?;
+    let oracle = match &a.profile {
+        Some(_) => None,
+        None => Some(
+            OracleServer::bind(a.oracle_addr, eval::oracle_config(&OracleNoise::default()))
+                .await
+                .with_context(|| format!("starting the oracle on {}", a.oracle_addr))?,
+        ),
+    };
+    let cfg = lavira_client::load::LoadConfig {
+        episodes: a.episodes,
+        observations: a.observations,
+        cycles: a.cycles,
+        sample_every: a.sample_every,
+        concurrency: a.concurrency,
+        rig: a.rig,
+        width: a.width,
+        height: a.height,
+        seed: a.seed,
+        metrics_url: a.http.clone(),
+        profile: a.profile.clone(),
+    };
+    let progress = |s: &lavira_client::load::RssSample| {
+        eprintln!(
+            "{:>8.1} s  {:<14} RSS {:>8.1} MiB  live episodes {}",
+            s.elapsed_s,
+            s.after,
+            s.rss_bytes as f64 / (1 << 20) as f64,
+            s.live_episodes.map_or("?".into(), |n| n.to_string())
+        );
+    };
+    let handle = oracle.as_ref().map(|o| o.handle());
+    let report = lavira_client::load::run_load(&client, handle.as_ref(), &cfg, &progress).await?;
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    println!(
+        "{} episodes: RSS {:.1} MiB before, {:.1} MiB active, {:.1} MiB after ending ({:.2}x before)",
+        report.episodes,
+        mib(report.rss_before_bytes),
+        mib(report.rss_active_bytes),
+        mib(report.rss_ended_bytes),
+        report.ended_over_before
+    );
+    if let (Some(f), Some(l), Some(m)) = (
+        report.cycle_rss_first_bytes,
+        report.cycle_rss_last_bytes,
+        report.cycle_rss_max_bytes,
+    ) {
+        println!(
+            "{} cycles: RSS first {:.1} MiB, last {:.1} MiB, max {:.1} MiB",
+            report.cycles,
+            mib(f),
+            mib(l),
+            mib(m)
+        );
+    }
+    if !report.errors.is_empty() {
+        println!(
+            "errors (first {}): {:?}",
+            report.errors.len(),
+            report.errors
+        );
+    }
+    std::fs::write(&a.out, serde_json::to_vec_pretty(&report)?)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    println!("results: {}", a.out.display());
+    if let Some(o) = oracle {
+        o.shutdown().await;
+    }
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -304,6 +416,7 @@ async fn eval_cmd(a: EvalArgs) -> anyhow::Result<()> {
 async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Eval(a) => eval_cmd(a).await,
+        Command::Load(a) => load_cmd(a).await,
         #[cfg(feature = "demo")]
         Command::Demo(a) => {
             let opts = lavira_client::demo::DemoOptions {

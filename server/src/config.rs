@@ -29,6 +29,9 @@ pub struct Settings {
     pub episode_idle_s: f64,
     /// Longest a decision's model stages may take before it fails (retryable), seconds.
     pub decision_timeout_s: f64,
+    /// At shutdown, how long the server reports not-ready (and refuses new observations)
+    /// before it stops accepting connections, so load balancers move traffic first, seconds.
+    pub shutdown_drain_s: f64,
 }
 
 impl Default for Settings {
@@ -49,6 +52,7 @@ impl Default for Settings {
             prompts_dir: None,
             episode_idle_s: 300.0,
             decision_timeout_s: 120.0,
+            shutdown_drain_s: 0.0,
         }
     }
 }
@@ -172,7 +176,11 @@ impl Settings {
 /// Seconds as a duration, for settings checked by [`Settings::load`]; a value that slipped
 /// past the check (a `Settings` built in code) is clamped, never a panic.
 fn seconds(s: f64, max: f64) -> std::time::Duration {
-    std::time::Duration::from_secs_f64(if s.is_finite() { s.clamp(0.0, max) } else { max })
+    std::time::Duration::from_secs_f64(if s.is_finite() {
+        s.clamp(0.0, max)
+    } else {
+        max
+    })
 }
 
 /// Largest accepted value of the engine's time settings (one week).
@@ -191,11 +199,16 @@ impl Settings {
         seconds(self.shutdown_grace_s, MAX_ENGINE_S)
     }
 
+    pub fn shutdown_drain(&self) -> std::time::Duration {
+        seconds(self.shutdown_drain_s, MAX_ENGINE_S)
+    }
+
     fn validate_engine(&self) -> Result<(), ConfigError> {
         for (key, v, min) in [
             ("episode_idle_s", self.episode_idle_s, 1.0),
             ("decision_timeout_s", self.decision_timeout_s, 0.1),
             ("shutdown_grace_s", self.shutdown_grace_s, 0.0),
+            ("shutdown_drain_s", self.shutdown_drain_s, 0.0),
         ] {
             if !(v.is_finite() && (min..=MAX_ENGINE_S).contains(&v)) {
                 return Err(ConfigError::Invalid(format!(

@@ -1,4 +1,9 @@
 //! The LaViRA navigation service.
+
+// The test support shared with the integration tests names this crate by its name.
+#[cfg(test)]
+extern crate self as lavira_server;
+
 pub mod config;
 pub mod decision;
 pub mod episode_config;

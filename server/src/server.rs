@@ -40,6 +40,7 @@ pub struct RunningServer {
     pub core: Arc<Core>,
     shutdown: CancellationToken,
     grace: Duration,
+    drain: Duration,
     health: tonic_health::server::HealthReporter,
     tasks: Vec<JoinHandle<()>>,
 }
@@ -161,14 +162,15 @@ impl RunningServer {
             core,
             shutdown,
             grace: settings.shutdown_grace(),
+            drain: settings.shutdown_drain(),
             health: health_reporter,
             tasks: vec![grpc_task, http_task, eviction_task],
         })
     }
 
     /// Shuts down in phases: not ready and health NOT_SERVING, Drive streams answered
-    /// UNAVAILABLE (clients reconnect elsewhere) and no new observations; listeners stop
-    /// accepting; observations and decisions in flight finish within the grace, those
+    /// UNAVAILABLE (clients reconnect elsewhere) and no new observations; after
+    /// `shutdown_drain_s` the listeners stop accepting; observations and decisions in flight finish within the grace, those
     /// still running then fail cleanly; the listeners get what is left of the grace.
     pub async fn shutdown(self) {
         let started = std::time::Instant::now();
@@ -179,6 +181,7 @@ impl RunningServer {
         self.health
             .set_service_status("", tonic_health::ServingStatus::NotServing)
             .await;
+        tokio::time::sleep(self.drain).await;
         self.shutdown.cancel();
         if !self.core.finish_in_flight(self.grace).await {
             tracing::warn!("decisions outlived the grace period; they were failed");

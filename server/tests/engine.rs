@@ -79,7 +79,12 @@ async fn create(c: &mut Client) -> String {
     .id
 }
 
-async fn observe(c: &mut Client, id: &str, x: f64, seq: u64) -> Result<pb::ObserveResponse, tonic::Status> {
+async fn observe(
+    c: &mut Client,
+    id: &str,
+    x: f64,
+    seq: u64,
+) -> Result<pb::ObserveResponse, tonic::Status> {
     c.observe(authed(observation(id, x, Some(seq))))
         .await
         .map(|r| r.into_inner())
@@ -112,7 +117,9 @@ fn kind(r: &pb::ObserveResponse) -> pb::CommandKind {
 async fn observations_and_retries_during_a_slow_decision_lose_nothing() {
     let dir = temp_dir();
     let delay = Arc::new(AtomicU64::new(1000));
-    let server = RunningServer::start(settings(&dir, delay.clone())).await.unwrap();
+    let server = RunningServer::start(settings(&dir, delay.clone()))
+        .await
+        .unwrap();
     let mut c = connect(&server).await;
     let id = create(&mut c).await;
 
@@ -128,9 +135,15 @@ async fn observations_and_retries_during_a_slow_decision_lose_nothing() {
     assert!(other.decision.is_none());
     let first = first.await.unwrap().unwrap();
     let retry = retry.await.unwrap().unwrap();
-    let decision = first.decision.clone().expect("the first observation decided");
+    let decision = first
+        .decision
+        .clone()
+        .expect("the first observation decided");
     assert_eq!(decision.index, 0);
-    assert_eq!(retry, first, "the retry got the decision's answer, not HOLD");
+    assert_eq!(
+        retry, first,
+        "the retry got the decision's answer, not HOLD"
+    );
 
     // The stored answers are the ones given.
     assert_eq!(observe(&mut c, &id, 9.0, 0).await.unwrap(), first);
@@ -142,7 +155,9 @@ async fn observations_and_retries_during_a_slow_decision_lose_nothing() {
     // A restart over the same data dir: the same answers, and the episode goes on.
     server.shutdown().await;
     delay.store(0, Ordering::SeqCst);
-    let server = RunningServer::start(settings(&dir, delay.clone())).await.unwrap();
+    let server = RunningServer::start(settings(&dir, delay.clone()))
+        .await
+        .unwrap();
     let mut c = connect(&server).await;
     assert_eq!(observe(&mut c, &id, 9.0, 0).await.unwrap(), first);
     assert_eq!(observe(&mut c, &id, 9.0, 1).await.unwrap(), other);
@@ -170,7 +185,10 @@ async fn a_decision_past_its_deadline_leaves_the_episode_as_before() {
     let err = observe(&mut c, &id, 0.0, 0).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::Unavailable, "{err:?}");
     assert!(err.message().contains("decision_timeout_s"), "{err:?}");
-    assert!(started.elapsed() < Duration::from_secs(3), "failed at the deadline");
+    assert!(
+        started.elapsed() < Duration::from_secs(3),
+        "failed at the deadline"
+    );
     let ep = episode(&mut c, &id).await;
     assert_eq!(ep.decisions, 0);
     assert!(trace(&mut c, &id).await.decisions.is_empty());
@@ -234,7 +252,281 @@ async fn eight_clients_on_one_episode_stay_consistent() {
     }
     // Every stored row replays the answer that was given for its sequence.
     for (seq, r) in &answered {
-        assert_eq!(&observe(&mut c, &id, 0.0, *seq).await.unwrap(), r, "sequence {seq}");
+        assert_eq!(
+            &observe(&mut c, &id, 0.0, *seq).await.unwrap(),
+            r,
+            "sequence {seq}"
+        );
     }
     server.shutdown().await;
+}
+
+/// Shutdown in phases: not ready and NOT_SERVING first, new observations and open Drive
+/// streams answered UNAVAILABLE, while the decision in flight finishes and is kept.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_drains_before_it_stops() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let dir = temp_dir();
+    let delay = Arc::new(AtomicU64::new(1500));
+    let mut s = settings(&dir, delay.clone());
+    s.shutdown_drain_s = 1.0;
+    let server = RunningServer::start(s).await.unwrap();
+    let http = format!("http://{}", server.http_addr);
+    let channel = Channel::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut c = connect(&server).await;
+    let id = create(&mut c).await;
+    let idle = create(&mut c).await;
+
+    // A Drive stream on the idle episode, one observation answered.
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut drive = c
+        .drive(authed(tokio_stream::wrappers::ReceiverStream::new(rx)))
+        .await
+        .unwrap()
+        .into_inner();
+    delay.store(0, Ordering::SeqCst);
+    tx.send(observation(&idle, 0.0, Some(0))).await.unwrap();
+    drive.message().await.unwrap().unwrap();
+    delay.store(1500, Ordering::SeqCst);
+
+    let mut c1 = c.clone();
+    let i1 = id.clone();
+    let in_flight = tokio::spawn(async move { observe(&mut c1, &i1, 0.0, 0).await });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let stopping = tokio::spawn(server.shutdown());
+    tokio::time::sleep(Duration::from_millis(200)).await;
+
+    let ready = reqwest::get(format!("{http}/readyz")).await.unwrap();
+    assert_eq!(ready.status(), 503);
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let status = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .status;
+    assert_eq!(status, ServingStatus::NotServing as i32);
+    let refused = observe(&mut c, &idle, 0.1, 1).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::Unavailable, "{refused:?}");
+    let ended = drive.message().await.unwrap_err();
+    assert_eq!(ended.code(), tonic::Code::Unavailable, "{ended:?}");
+
+    let decided = in_flight.await.unwrap().unwrap();
+    assert!(decided.decision.is_some(), "{decided:?}");
+    stopping.await.unwrap();
+
+    // The decision was committed before the server went.
+    delay.store(0, Ordering::SeqCst);
+    let server = RunningServer::start(settings(&dir, delay)).await.unwrap();
+    let mut c = connect(&server).await;
+    assert_eq!(episode(&mut c, &id).await.decisions, 1);
+    assert_eq!(observe(&mut c, &id, 9.0, 0).await.unwrap(), decided);
+    server.shutdown().await;
+}
+
+/// An ended episode leaves memory at once; an idle one after `episode_idle_s`, and comes
+/// back from the store on its next call as it was.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ended_and_idle_episodes_leave_memory_and_come_back() {
+    let dir = temp_dir();
+    let mut s = settings(&dir, Arc::new(AtomicU64::new(0)));
+    s.episode_idle_s = 1.0;
+    let server = RunningServer::start(s).await.unwrap();
+    let mut c = connect(&server).await;
+    let a = create(&mut c).await;
+    let b = create(&mut c).await;
+    assert_eq!(server.core.live_episodes(), 2);
+    observe(&mut c, &a, 0.0, 0).await.unwrap();
+    let first_b = observe(&mut c, &b, 0.0, 0).await.unwrap();
+    c.end_episode(authed(pb::EndEpisodeRequest { id: a.clone() }))
+        .await
+        .unwrap();
+    assert_eq!(
+        server.core.live_episodes(),
+        1,
+        "the ended episode left at once"
+    );
+    assert_eq!(
+        episode(&mut c, &a).await.status,
+        pb::EpisodeStatus::Ended as i32
+    );
+    assert_eq!(
+        server.core.live_episodes(),
+        1,
+        "reading it does not load it"
+    );
+
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while server.core.live_episodes() > 0 {
+        assert!(
+            Instant::now() < deadline,
+            "the idle episode was not evicted"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // Back on its next observation, with its decision and target.
+    let next = observe(&mut c, &b, 0.05, 1).await.unwrap();
+    assert_eq!(kind(&next), pb::CommandKind::Move, "{next:?}");
+    assert!(next.decision.is_none(), "the target survived the eviction");
+    assert_eq!(server.core.live_episodes(), 1);
+    assert_eq!(observe(&mut c, &b, 0.0, 0).await.unwrap(), first_b);
+    let ep = episode(&mut c, &b).await;
+    assert_eq!((ep.observations, ep.decisions), (2, 1));
+    server.shutdown().await;
+}
+
+/// Out-of-range usage windows are refused with the field named, on both transports (they
+/// overflowed the time arithmetic and killed the connection).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn usage_windows_out_of_range_are_invalid_arguments() {
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, Arc::new(AtomicU64::new(0))))
+        .await
+        .unwrap();
+    let mut c = connect(&server).await;
+    for (since, until, field) in [
+        (1e19, 0.0, "since"),
+        (0.0, 1e19, "until"),
+        (-1.0, 0.0, "since"),
+    ] {
+        let err = c
+            .get_usage(authed(pb::GetUsageRequest {
+                since,
+                until,
+                ..Default::default()
+            }))
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err:?}");
+        assert!(err.message().starts_with(field), "{err:?}");
+    }
+    let resp = reqwest::Client::new()
+        .get(format!("http://{}/v1/usage?since=1e19", server.http_addr))
+        .header("authorization", "Bearer dev-key")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 400);
+    let body: serde_json::Value = resp.json().await.unwrap();
+    assert_eq!(body["error"]["field"], "since", "{body}");
+    // The server is still there.
+    assert!(
+        c.get_usage(authed(pb::GetUsageRequest::default()))
+            .await
+            .is_ok()
+    );
+    server.shutdown().await;
+}
+
+/// A store that takes 200 ms per write holds up neither `/healthz` nor another episode's
+/// observations beyond 50 ms, on a two-worker runtime.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_store_blocks_no_async_worker() {
+    use lavira_server::store::sqlite::SqliteStore;
+    let dir = temp_dir();
+    let url = support::model_stub();
+    let settings = Arc::new(settings_for(&dir, &url));
+    let mut store =
+        support::HookedStore::new(SqliteStore::open(&dir.join("episodes.sqlite3")).unwrap());
+    store.write_delay = Duration::from_millis(200);
+    let mut registry = prometheus_client::registry::Registry::default();
+    let metrics = Arc::new(lavira_server::service::ServiceMetrics::register(
+        &mut registry,
+    ));
+    let mut models_table = toml::Table::new();
+    models_table.insert(
+        "profiles".into(),
+        toml::Value::Table(settings.profiles.clone()),
+    );
+    models_table.insert("stages".into(), toml::Value::Table(settings.stages.clone()));
+    let models = lavira_server::model::ModelLayer::open(
+        lavira_server::model::ModelsConfig::from_toml_table(&models_table).unwrap(),
+        &dir,
+        &mut registry,
+    )
+    .unwrap();
+    let tenants =
+        lavira_server::tenants::TenantRegistry::from_settings(&settings, &|_| None).unwrap();
+    let core = Arc::new(lavira_server::service::Core::new(
+        settings.clone(),
+        Arc::new(tenants),
+        Arc::new(store),
+        metrics,
+        models,
+        Arc::new(lavira_server::prompts::PromptSet::load(None).unwrap()),
+    ));
+    let router = lavira_server::transport::http::router(
+        lavira_server::transport::http::HttpState {
+            core: core.clone(),
+            registry: Arc::new(registry),
+        },
+        64 << 20,
+    );
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(async move { axum::serve(listener, router).await });
+    let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let create = || pb::CreateEpisodeRequest {
+        instruction: "walk to the armchair".into(),
+        ..Default::default()
+    };
+    let a = core.create_episode(&tenant, create()).await.unwrap().id;
+    let b = core.create_episode(&tenant, create()).await.unwrap().id;
+    core.observe(&tenant, observation(&b, 0.0, Some(0)))
+        .await
+        .unwrap();
+    // B alone: one follow-path observation (one 200 ms write).
+    let t = Instant::now();
+    core.observe(&tenant, observation(&b, 0.02, Some(1)))
+        .await
+        .unwrap();
+    let alone = t.elapsed();
+
+    // A busy: six overlapping observations, each with its 200 ms write.
+    let busy: Vec<_> = (0..6u64)
+        .map(|i| {
+            let (core, tenant, a) = (core.clone(), tenant.clone(), a.clone());
+            tokio::spawn(async move {
+                core.observe(&tenant, observation(&a, 0.01 * i as f64, Some(i)))
+                    .await
+                    .unwrap()
+            })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let http = reqwest::Client::new();
+    let mut worst_health = Duration::ZERO;
+    for _ in 0..20 {
+        let t = Instant::now();
+        let r = http
+            .get(format!("http://{addr}/healthz"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        worst_health = worst_health.max(t.elapsed());
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let t = Instant::now();
+    core.observe(&tenant, observation(&b, 0.04, Some(2)))
+        .await
+        .unwrap();
+    let beside = t.elapsed();
+    for t in busy {
+        t.await.unwrap();
+    }
+    assert!(
+        worst_health < Duration::from_millis(50),
+        "/healthz took {worst_health:?} beside the slow writes"
+    );
+    assert!(
+        beside < alone + Duration::from_millis(50),
+        "B's observation took {beside:?} beside A, {alone:?} alone"
+    );
 }

@@ -8,12 +8,13 @@
 //! height band was seen there), bit 1 explored (any valid point landed there), bit 2
 //! collision (marked by the rules after a blocked forward step). A second byte per cell
 //! holds the planning mask: obstacles dilated by the robot radius, kept up to date
-//! incrementally as obstacles appear. Memory per episode: 2 bytes per cell plus a 1-byte
-//! scratch layer, i.e. 691 KB for the default 480 × 480 map (the planner adds its own
-//! buffers, see `planner`). A snapshot ([`OccupancyMap::to_bytes`]) stores the layer byte
+//! incrementally as obstacles appear. Memory per episode: 2 bytes per cell, i.e. 461 KB
+//! for the default 480 × 480 map; the 1-byte hit-count layer exists only during an update,
+//! and the per-camera ray tables are shared by every map with the same camera. A snapshot ([`OccupancyMap::to_bytes`]) stores the layer byte
 //! deflated, typically a few KB.
 
 use std::io::{Read, Write};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -115,11 +116,48 @@ pub struct UpdateStats {
 }
 
 /// Per-camera table of sampled pixels and their rays (point = ray · depth).
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 struct RayTable {
     camera: CameraModel,
+    sampling: (u32, u32),
     /// (pixel index into the depth image, ray in the camera frame).
     rays: Vec<(u32, [f32; 3])>,
+}
+
+/// The ray tables in use by any map, so episodes with the same cameras share one table
+/// (≈0.3 MB per 640×480 camera) instead of each holding its own.
+static RAY_TABLES: std::sync::Mutex<Vec<std::sync::Weak<RayTable>>> =
+    std::sync::Mutex::new(Vec::new());
+
+fn shared_ray_table(cam: &CameraModel, sampling: (u32, u32)) -> Arc<RayTable> {
+    let mut tables = RAY_TABLES.lock().unwrap_or_else(|e| e.into_inner());
+    tables.retain(|w| w.strong_count() > 0);
+    if let Some(t) = tables
+        .iter()
+        .filter_map(std::sync::Weak::upgrade)
+        .find(|t| t.camera == *cam && t.sampling == sampling)
+    {
+        return t;
+    }
+    let (sw, sh) = sampling;
+    let mut rays = Vec::new();
+    let mut row = sh / 2;
+    while row < cam.height {
+        let mut col = sw / 2;
+        while col < cam.width {
+            let p = cam.unproject_camera(f64::from(col) + 0.5, f64::from(row) + 0.5, 1.0);
+            rays.push((row * cam.width + col, [p.x as f32, p.y as f32, p.z as f32]));
+            col += sw;
+        }
+        row += sh;
+    }
+    let table = Arc::new(RayTable {
+        camera: *cam,
+        sampling,
+        rays,
+    });
+    tables.push(Arc::downgrade(&table));
+    table
 }
 
 /// The occupancy map of one episode.
@@ -131,10 +169,11 @@ pub struct OccupancyMap {
     origin: [f64; 2],
     cells: Vec<u8>,
     blocked: Vec<u8>,
+    /// Hit counts of the update in progress; empty between updates (memory per episode).
     scratch: Vec<u8>,
     touched: Vec<u32>,
     disc: Vec<(i32, i32)>,
-    rays: Vec<RayTable>,
+    rays: Vec<Arc<RayTable>>,
 }
 
 fn check_config(c: &MapConfig) -> Result<(), MapError> {
@@ -179,7 +218,7 @@ impl OccupancyMap {
             origin: [centre[0] - half, centre[1] - half],
             cells: vec![0; n * n],
             blocked: vec![0; n * n],
-            scratch: vec![0; n * n],
+            scratch: Vec::new(),
             touched: Vec::new(),
             disc,
             rays: Vec::new(),
@@ -416,6 +455,7 @@ impl OccupancyMap {
             self.config.obstacle_max_height as f32,
         );
         let min_hits = self.config.min_obstacle_points.max(1);
+        self.scratch = vec![0; self.rows * self.cols];
         for (cam, img) in views {
             let table = self.ray_table(cam);
             let Some(table) = self.rays.get(table) else {
@@ -488,34 +528,29 @@ impl OccupancyMap {
                 *h = 0;
             }
         }
-        self.touched = touched;
-        self.touched.clear();
+        drop(touched);
+        // Between updates the map keeps only its layers.
+        self.scratch = Vec::new();
+        self.touched = Vec::new();
         Ok(stats)
     }
 
-    /// Index of the ray table for `cam`, building it on first use.
+    /// Index of the ray table for `cam`, found or built on first use.
     fn ray_table(&mut self, cam: &CameraModel) -> usize {
-        if let Some(i) = self.rays.iter().position(|t| t.camera == *cam) {
-            return i;
-        }
         let sw = cam.width.div_ceil(self.config.sample_width.max(1)).max(1);
         let sh = cam.height.div_ceil(self.config.sample_height.max(1)).max(1);
-        let mut rays = Vec::new();
-        let mut row = sh / 2;
-        while row < cam.height {
-            let mut col = sw / 2;
-            while col < cam.width {
-                let p = cam.unproject_camera(f64::from(col) + 0.5, f64::from(row) + 0.5, 1.0);
-                rays.push((row * cam.width + col, [p.x as f32, p.y as f32, p.z as f32]));
-                col += sw;
-            }
-            row += sh;
+        if let Some(i) = self
+            .rays
+            .iter()
+            .position(|t| t.camera == *cam && t.sampling == (sw, sh))
+        {
+            return i;
         }
         // A handful of camera models per episode; drop the oldest beyond that.
         if self.rays.len() >= 8 {
             self.rays.remove(0);
         }
-        self.rays.push(RayTable { camera: *cam, rays });
+        self.rays.push(shared_ray_table(cam, (sw, sh)));
         self.rays.len() - 1
     }
 
@@ -619,7 +654,6 @@ impl OccupancyMap {
         self.rows = rows;
         self.cols = cols;
         self.cells = cells;
-        self.scratch = vec![0; rows * cols];
         self.rebuild_blocked();
     }
 
@@ -687,7 +721,6 @@ impl OccupancyMap {
         map.cols = cols;
         map.origin = origin;
         map.cells = cells;
-        map.scratch = vec![0; rows * cols];
         map.rebuild_blocked();
         Ok(map)
     }

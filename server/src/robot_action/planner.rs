@@ -76,7 +76,9 @@ pub struct Plan {
     pub geodesic_distance: f64,
 }
 
-/// Reusable planner (owns its buffers).
+/// A planner. Its working buffers (field, grid, path cells: up to 9 bytes per marched
+/// cell) are borrowed from a pool shared by all planners for the length of one `plan`, so
+/// memory follows the number of plans running at once, not the number of episodes.
 #[derive(Debug, Default, Clone)]
 pub struct Planner {
     config: PlannerConfig,
@@ -84,6 +86,26 @@ pub struct Planner {
     grid: Vec<u8>,
     win: Window,
     cells: Vec<(usize, usize)>,
+}
+
+/// The buffers a plan works in.
+#[derive(Default)]
+struct Buffers {
+    fmm: FmmSolver,
+    grid: Vec<u8>,
+    cells: Vec<(usize, usize)>,
+}
+
+/// Idle buffers kept for the next plans: a few (plans run on a handful of threads).
+const POOLED_BUFFERS: usize = 4;
+static BUFFERS: std::sync::Mutex<Vec<Buffers>> = std::sync::Mutex::new(Vec::new());
+
+impl Planner {
+    fn swap_buffers(&mut self, b: &mut Buffers) {
+        std::mem::swap(&mut self.fmm, &mut b.fmm);
+        std::mem::swap(&mut self.grid, &mut b.grid);
+        std::mem::swap(&mut self.cells, &mut b.cells);
+    }
 }
 
 /// The part of the map the planner marches on (cells).
@@ -171,12 +193,6 @@ impl Planner {
         &self.config
     }
 
-    /// The last solved field (cells, in the coordinates of the last planning window), for
-    /// diagnostics.
-    pub fn field(&self) -> &FmmSolver {
-        &self.fmm
-    }
-
     /// Fills `self.grid` with the traversability of the map window at (r0, c0) of size
     /// h × w, with the robot's 3×3 cells forced free.
     fn fill_grid(&mut self, map: &OccupancyMap, rc: (usize, usize), win: Window) {
@@ -206,6 +222,28 @@ impl Planner {
 
     /// Plans from `robot` to `goal` on `map`.
     pub fn plan(
+        &mut self,
+        map: &OccupancyMap,
+        robot: &Pose2,
+        goal: [f64; 2],
+    ) -> Result<Plan, PlanError> {
+        let mut buffers = BUFFERS
+            .lock()
+            .ok()
+            .and_then(|mut pool| pool.pop())
+            .unwrap_or_default();
+        self.swap_buffers(&mut buffers);
+        let plan = self.plan_in_buffers(map, robot, goal);
+        self.swap_buffers(&mut buffers);
+        if let Ok(mut pool) = BUFFERS.lock()
+            && pool.len() < POOLED_BUFFERS
+        {
+            pool.push(buffers);
+        }
+        plan
+    }
+
+    fn plan_in_buffers(
         &mut self,
         map: &OccupancyMap,
         robot: &Pose2,
@@ -497,7 +535,7 @@ mod tests {
         let mut p = Planner::new(PlannerConfig::default());
         let robot = Pose2::new(-1.0, 0.0, 0.0);
         let goal = [1.0, 0.0];
-        let plan = p.plan(&map, &robot, goal).unwrap();
+        let plan = p.plan_in_buffers(&map, &robot, goal).unwrap(); // grid kept for the checks below
         assert!(plan.reachable);
         // Must go around the wall end at y = 2.5 (+ dilation): ≥ 2·√(1² + 2.65²).
         let around = 2.0 * (1.0f64 + 2.65f64.powi(2)).sqrt();
@@ -543,7 +581,8 @@ mod tests {
         let robot = Pose2::new(-1.0, 0.0, 0.0);
         let goal = [1.0, 0.0];
         let mut p = Planner::new(PlannerConfig::default());
-        let plan = p.plan(&map, &robot, goal).unwrap();
+        // In the planner's own buffers, so its grid can be checked afterwards.
+        let plan = p.plan_in_buffers(&map, &robot, goal).unwrap();
         assert!(plan.reachable);
         // Over the top: about 2·√(54² + 20²) cells = 5.8 m; the inside detour is > 9 m.
         assert!(

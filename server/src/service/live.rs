@@ -117,7 +117,9 @@ impl PendingDecision {
     }
 
     /// Waits for the answer of the decision behind `rx`.
-    pub async fn wait(mut rx: watch::Receiver<Answer>) -> Result<pb::ObserveResponse, ServiceError> {
+    pub async fn wait(
+        mut rx: watch::Receiver<Answer>,
+    ) -> Result<pb::ObserveResponse, ServiceError> {
         match rx.wait_for(Option::is_some).await {
             Ok(answer) => match answer.as_ref() {
                 Some(result) => result.clone(),

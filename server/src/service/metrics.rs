@@ -1,6 +1,7 @@
 //! Service-level Prometheus metrics (the model layer registers its own into the same registry).
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::Registry;
 
@@ -16,6 +17,10 @@ pub struct ServiceMetrics {
     pub requests: Family<RequestLabels, Counter>,
     pub observe_seconds: Histogram,
     pub decision_server_seconds: Histogram,
+    /// Resident memory of this process, read at each scrape.
+    pub resident_bytes: Gauge,
+    /// Episodes held in memory, read at each scrape.
+    pub live_episodes: Gauge,
 }
 
 impl ServiceMetrics {
@@ -29,7 +34,19 @@ impl ServiceMetrics {
             decision_server_seconds: Histogram::new([
                 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1,
             ]),
+            resident_bytes: Gauge::default(),
+            live_episodes: Gauge::default(),
         };
+        registry.register(
+            "lavira_process_resident_bytes",
+            "Resident memory of the server process (bytes)",
+            m.resident_bytes.clone(),
+        );
+        registry.register(
+            "lavira_live_episodes",
+            "Episodes held in memory (active and recently used)",
+            m.live_episodes.clone(),
+        );
         registry.register(
             "lavira_episodes_created",
             "Episodes created",
@@ -53,6 +70,16 @@ impl ServiceMetrics {
         m
     }
 
+    /// Sets the gauges that are read rather than counted (before a scrape).
+    pub fn refresh(&self, live_episodes: usize) {
+        if let Some(rss) = resident_bytes() {
+            self.resident_bytes
+                .set(i64::try_from(rss).unwrap_or(i64::MAX));
+        }
+        self.live_episodes
+            .set(i64::try_from(live_episodes).unwrap_or(i64::MAX));
+    }
+
     pub fn count(&self, transport: &'static str, method: &str, code: &'static str) {
         self.requests
             .get_or_create(&RequestLabels {
@@ -61,5 +88,27 @@ impl ServiceMetrics {
                 code,
             })
             .inc();
+    }
+}
+
+/// The process's resident set size from `/proc/self/status` (Linux; `None` elsewhere).
+pub fn resident_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    #[test]
+    fn resident_memory_is_read_and_grows_with_touched_memory() {
+        let before = super::resident_bytes().unwrap();
+        assert!(before > 1 << 20, "{before}");
+        let block = vec![1u8; 64 << 20];
+        let after = super::resident_bytes().unwrap();
+        assert!(after >= before + (48 << 20), "{before} -> {after}");
+        drop(std::hint::black_box(block));
     }
 }

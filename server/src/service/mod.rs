@@ -117,8 +117,8 @@ impl Core {
         if !finished {
             self.stopping.cancel();
             // Cancelled decisions only take the episode lock and answer: quick.
-            let _ = tokio::time::timeout(std::time::Duration::from_secs(2), self.tasks.wait())
-                .await;
+            let _ =
+                tokio::time::timeout(std::time::Duration::from_secs(2), self.tasks.wait()).await;
         }
         finished
     }
@@ -223,7 +223,12 @@ impl Core {
             let thumbnails = self.blocking(move |s| s.thumbnails(&i)).await?;
             runtime.attach_thumbnails(thumbnails);
         }
-        Ok(LiveEpisode::new(record, Arc::new(config), resolved, runtime))
+        Ok(LiveEpisode::new(
+            record,
+            Arc::new(config),
+            resolved,
+            runtime,
+        ))
     }
 
     /// The episode locked, with a runtime: from memory, or loaded. An active episode is
@@ -521,9 +526,7 @@ fn unix_time(field: &str, s: f64) -> Result<Option<SystemTime>, ServiceError> {
         .and_then(|d| UNIX_EPOCH.checked_add(d))
         .filter(|_| s.is_finite())
         .map(Some)
-        .ok_or_else(|| {
-            ServiceError::invalid(field, format!("{s} is not unix seconds in range"))
-        })
+        .ok_or_else(|| ServiceError::invalid(field, format!("{s} is not unix seconds in range")))
 }
 
 /// Maps a model-layer failure to the service boundary.

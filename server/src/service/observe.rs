@@ -116,7 +116,9 @@ impl Core {
             .await;
         let (record, views) = match step {
             Ok((record, Step::Answer { outcome, state })) => {
-                return self.commit(&mut ep, record, accepted, outcome, state, None).await;
+                return self
+                    .commit(&mut ep, record, accepted, outcome, state, None)
+                    .await;
             }
             Ok((record, Step::Decide(views))) => (record, views),
             Err(e) => return Err(e),
@@ -192,7 +194,11 @@ impl Core {
                 decision_started,
             )
             .await;
-        if ep.pending.as_ref().is_some_and(|p| p.index == accepted.index) {
+        if ep
+            .pending
+            .as_ref()
+            .is_some_and(|p| p.index == accepted.index)
+        {
             ep.pending = None;
         }
         if response.is_err() && ep.runtime.is_some() {
@@ -224,8 +230,7 @@ impl Core {
             // Reset while the models answered (a failed commit of another observation):
             // what this decision would apply to is gone.
             return Err(ServiceError::Unavailable(
-                "the episode was reloaded during the decision; send the observation again"
-                    .into(),
+                "the episode was reloaded during the decision; send the observation again".into(),
             ));
         }
         let out = match result {
@@ -358,9 +363,7 @@ impl Core {
         });
         let r = record.clone();
         let committed = self
-            .blocking(move |s| {
-                s.commit_observation(&r, &observation_row, decision_row.as_ref())
-            })
+            .blocking(move |s| s.commit_observation(&r, &observation_row, decision_row.as_ref()))
             .await;
         if let Err(e) = committed {
             ep.runtime = None;
@@ -375,4 +378,3 @@ impl Core {
         Ok(response)
     }
 }
-

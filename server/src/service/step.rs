@@ -22,7 +22,10 @@ pub struct StepOutcome {
 /// What the robot step asks for.
 pub enum Step {
     /// Answer with this outcome; `state` is the runtime snapshot to commit.
-    Answer { outcome: StepOutcome, state: Vec<u8> },
+    Answer {
+        outcome: StepOutcome,
+        state: Vec<u8>,
+    },
     /// A decision is due, on these views.
     Decide(DecisionViews),
 }

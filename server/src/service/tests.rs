@@ -3,64 +3,10 @@
 use super::*;
 #[path = "../../tests/support/mod.rs"]
 mod support;
-use crate::store::Page;
 use crate::store::sqlite::SqliteStore;
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use support::observation;
-
-/// The SQLite store, counting the reads of whole decision rows and of thumbnails.
-struct CountingStore {
-    inner: SqliteStore,
-    decision_reads: AtomicUsize,
-    thumbnail_reads: AtomicUsize,
-}
-
-impl EpisodeStore for CountingStore {
-    fn create_episode(&self, r: &EpisodeRecord, max_open: u32) -> Result<(), StoreError> {
-        self.inner.create_episode(r, max_open)
-    }
-    fn get_episode(&self, tenant: &str, id: &str) -> Result<Option<EpisodeRecord>, StoreError> {
-        self.inner.get_episode(tenant, id)
-    }
-    fn list_episodes(
-        &self,
-        tenant: &str,
-        limit: u32,
-        cursor: Option<i64>,
-    ) -> Result<Page, StoreError> {
-        self.inner.list_episodes(tenant, limit, cursor)
-    }
-    fn update_episode(&self, r: &EpisodeRecord) -> Result<(), StoreError> {
-        self.inner.update_episode(r)
-    }
-    fn commit_observation(
-        &self,
-        r: &EpisodeRecord,
-        o: &ObservationRecord,
-        d: Option<&DecisionRecord>,
-    ) -> Result<(), StoreError> {
-        self.inner.commit_observation(r, o, d)
-    }
-    fn observation_by_sequence(
-        &self,
-        episode: &str,
-        sequence: u64,
-    ) -> Result<Option<Vec<u8>>, StoreError> {
-        self.inner.observation_by_sequence(episode, sequence)
-    }
-    fn observations(&self, episode: &str) -> Result<Vec<ObservationRecord>, StoreError> {
-        self.inner.observations(episode)
-    }
-    fn decisions(&self, episode: &str) -> Result<Vec<DecisionRecord>, StoreError> {
-        self.decision_reads.fetch_add(1, Ordering::SeqCst);
-        self.inner.decisions(episode)
-    }
-    fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError> {
-        self.thumbnail_reads.fetch_add(1, Ordering::SeqCst);
-        self.inner.thumbnails(episode)
-    }
-}
+use std::sync::atomic::Ordering;
+use support::{HookedStore, observation};
 
 /// A core as the server builds it (development tenant), over `store`.
 fn core(dir: &Path, model_url: &str, store: Arc<dyn EpisodeStore>) -> Core {
@@ -138,15 +84,15 @@ async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
     };
 
     // A new core over the same file: the episode is loaded on first use.
-    let store = Arc::new(CountingStore {
-        inner: SqliteStore::open(&db).unwrap(),
-        decision_reads: AtomicUsize::new(0),
-        thumbnail_reads: AtomicUsize::new(0),
-    });
+    let store = Arc::new(HookedStore::new(SqliteStore::open(&db).unwrap()));
     let core = core(dir.path(), &url, store.clone());
     let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
     let ep = core.get_episode(&tenant, &id).await.unwrap();
     assert_eq!((ep.observations, ep.decisions), (1, 1));
+    // Reading the row loads nothing; a call that needs the runtime (the map) restores it.
+    assert!(core.live.get(&id).is_none());
+    assert_eq!(store.thumbnail_reads.load(Ordering::SeqCst), 0);
+    core.map(&tenant, &id).await.unwrap();
     assert_eq!(
         history(&core, &id).await,
         before,

@@ -2,6 +2,87 @@
 #![allow(clippy::unwrap_used, dead_code)]
 
 use lavira_proto::v1 as pb;
+use lavira_server::store::sqlite::SqliteStore;
+use lavira_server::store::{
+    DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, Page, StoreError,
+};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Duration;
+
+/// The SQLite store, counting the reads of whole decision rows and of thumbnails, and
+/// sleeping `write_delay` in every write (a slow disk or a remote database).
+pub struct HookedStore {
+    pub inner: SqliteStore,
+    pub write_delay: Duration,
+    pub decision_reads: AtomicUsize,
+    pub thumbnail_reads: AtomicUsize,
+}
+
+impl HookedStore {
+    pub fn new(inner: SqliteStore) -> Self {
+        Self {
+            inner,
+            write_delay: Duration::ZERO,
+            decision_reads: AtomicUsize::new(0),
+            thumbnail_reads: AtomicUsize::new(0),
+        }
+    }
+
+    fn write(&self) {
+        if !self.write_delay.is_zero() {
+            std::thread::sleep(self.write_delay);
+        }
+    }
+}
+
+impl EpisodeStore for HookedStore {
+    fn create_episode(&self, r: &EpisodeRecord, max_open: u32) -> Result<(), StoreError> {
+        self.write();
+        self.inner.create_episode(r, max_open)
+    }
+    fn get_episode(&self, tenant: &str, id: &str) -> Result<Option<EpisodeRecord>, StoreError> {
+        self.inner.get_episode(tenant, id)
+    }
+    fn list_episodes(
+        &self,
+        tenant: &str,
+        limit: u32,
+        cursor: Option<i64>,
+    ) -> Result<Page, StoreError> {
+        self.inner.list_episodes(tenant, limit, cursor)
+    }
+    fn update_episode(&self, r: &EpisodeRecord) -> Result<(), StoreError> {
+        self.write();
+        self.inner.update_episode(r)
+    }
+    fn commit_observation(
+        &self,
+        r: &EpisodeRecord,
+        o: &ObservationRecord,
+        d: Option<&DecisionRecord>,
+    ) -> Result<(), StoreError> {
+        self.write();
+        self.inner.commit_observation(r, o, d)
+    }
+    fn observation_by_sequence(
+        &self,
+        episode: &str,
+        sequence: u64,
+    ) -> Result<Option<Vec<u8>>, StoreError> {
+        self.inner.observation_by_sequence(episode, sequence)
+    }
+    fn observations(&self, episode: &str) -> Result<Vec<ObservationRecord>, StoreError> {
+        self.inner.observations(episode)
+    }
+    fn decisions(&self, episode: &str) -> Result<Vec<DecisionRecord>, StoreError> {
+        self.decision_reads.fetch_add(1, Ordering::SeqCst);
+        self.inner.decisions(episode)
+    }
+    fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError> {
+        self.thumbnail_reads.fetch_add(1, Ordering::SeqCst);
+        self.inner.thumbnails(episode)
+    }
+}
 
 /// A stand-in model provider: the planner always navigates front, the grounder points at the
 /// lower middle of the image. Real HTTP on 127.0.0.1:0.
