@@ -190,7 +190,7 @@ pub async fn run_load(
         .collect();
     let mut samples = Vec::new();
     let mut errors = Vec::new();
-    let mut record = |s: RssSample, samples: &mut Vec<RssSample>| {
+    let record = |s: RssSample, samples: &mut Vec<RssSample>| {
         progress(&s);
         samples.push(s);
     };

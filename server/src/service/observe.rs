@@ -117,7 +117,7 @@ impl Core {
         let (record, views) = match step {
             Ok((record, Step::Answer { outcome, state })) => {
                 return self
-                    .commit(&mut ep, record, accepted, outcome, state, None)
+                    .commit(&mut ep, record, accepted, *outcome, state, None)
                     .await;
             }
             Ok((record, Step::Decide(views))) => (record, views),

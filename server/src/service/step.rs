@@ -23,7 +23,7 @@ pub struct StepOutcome {
 pub enum Step {
     /// Answer with this outcome; `state` is the runtime snapshot to commit.
     Answer {
-        outcome: StepOutcome,
+        outcome: Box<StepOutcome>,
         state: Vec<u8>,
     },
     /// A decision is due, on these views.
@@ -47,7 +47,7 @@ pub fn finish(record: &mut EpisodeRecord, reason: &str, status: pb::EpisodeStatu
 
 fn answer(rt: &Runtime, outcome: StepOutcome) -> Result<Step, ServiceError> {
     Ok(Step::Answer {
-        outcome,
+        outcome: Box::new(outcome),
         state: snapshot(rt)?,
     })
 }
