@@ -1,6 +1,8 @@
 //! `lavira load`: memory under many episodes, read from the server itself.
 //!
-//! Two phases against a running server, with the oracle model answering the decisions:
+//! Two phases against a running server, with the oracle model answering the decisions,
+//! after `warmup` create/observe/end cycles (the server's one-time tables, such as the
+//! tokenizers loaded at the first model call, are then in the baseline):
 //! 1. `episodes` generated episodes are created and sent `observations` observations each
 //!    (rendered at the start pose), `concurrency` at a time, all left active; then all are
 //!    ended. The server's resident memory (`lavira_process_resident_bytes` on `/metrics`)
@@ -23,6 +25,7 @@ use crate::sim::wire;
 pub struct LoadConfig {
     pub episodes: usize,
     pub observations: u32,
+    pub warmup: usize,
     pub cycles: usize,
     pub sample_every: usize,
     pub concurrency: usize,
@@ -195,7 +198,23 @@ pub async fn run_load(
         samples.push(s);
     };
 
-    let before = sample(&http, cfg, "start", started).await?;
+    record(sample(&http, cfg, "start", started).await?, &mut samples);
+    // At the run's concurrency, so the baseline holds the working set of that many
+    // decisions in flight.
+    let warm: Vec<Result<(), ClientError>> = futures::stream::iter((0..cfg.warmup).map(|w| {
+        let ep = eps[w % eps.len()].clone();
+        async move {
+            let id = open_episode(client, oracle, cfg, &ep, &format!("w{w}")).await?;
+            client.end_episode(&id).await.map(|_| ())
+        }
+    }))
+    .buffer_unordered(cfg.concurrency.max(1))
+    .collect()
+    .await;
+    warm.into_iter().collect::<Result<Vec<()>, _>>()?;
+    // Pages of the warm-up episodes go back within a second of their end.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let before = sample(&http, cfg, "warmed up", started).await?;
     let rss_before = before.rss_bytes;
     record(before, &mut samples);
     let opened: Vec<Result<String, ClientError>> =
@@ -227,6 +246,7 @@ pub async fn run_load(
             .filter_map(|r| r.err())
             .map(|e| e.to_string()),
     );
+    tokio::time::sleep(Duration::from_millis(1500)).await;
     let after = sample(&http, cfg, "all ended", started).await?;
     let rss_ended = after.rss_bytes;
     record(after, &mut samples);
@@ -244,6 +264,7 @@ pub async fn run_load(
             Err(e) => errors.push(e.to_string()),
         }
         if (c + 1) % every == 0 || c + 1 == cfg.cycles {
+            tokio::time::sleep(Duration::from_millis(1500)).await;
             let s = sample(&http, cfg, &format!("cycle {}", c + 1), started).await?;
             cycle_samples.push(s.rss_bytes);
             record(s, &mut samples);

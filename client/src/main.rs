@@ -153,6 +153,10 @@ struct LoadArgs {
     /// Then this many create / one observation / end cycles.
     #[arg(long, default_value_t = 0)]
     cycles: usize,
+    /// Cycles run before the baseline is read, `concurrency` at a time (one-time tables
+    /// and the working set of concurrent decisions are not per-episode memory).
+    #[arg(long, default_value_t = 16)]
+    warmup: usize,
     /// Read RSS every this many cycles.
     #[arg(long, default_value_t = 100)]
     sample_every: usize,
@@ -188,6 +192,7 @@ async fn load_cmd(a: LoadArgs) -> anyhow::Result<()> {
     let cfg = lavira_client::load::LoadConfig {
         episodes: a.episodes,
         observations: a.observations,
+        warmup: a.warmup,
         cycles: a.cycles,
         sample_every: a.sample_every,
         concurrency: a.concurrency,

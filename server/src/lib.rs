@@ -11,6 +11,7 @@ pub mod error;
 pub mod language_action;
 pub mod look_around;
 pub mod map_picture;
+pub mod memory;
 pub mod model;
 pub mod observation;
 pub mod prompts;

@@ -44,6 +44,8 @@ pub struct Core {
     /// Set when shutdown begins: no new observations, Drive streams end UNAVAILABLE.
     draining: AtomicBool,
     drain_started: CancellationToken,
+    /// Episodes that left memory, counted so the sweeper knows when to return pages.
+    released: std::sync::atomic::AtomicU64,
 }
 
 pub fn now_s() -> f64 {
@@ -91,6 +93,7 @@ impl Core {
             stopping: CancellationToken::new(),
             draining: AtomicBool::new(false),
             drain_started: CancellationToken::new(),
+            released: std::sync::atomic::AtomicU64::new(0),
         }
     }
 
@@ -130,7 +133,14 @@ impl Core {
 
     /// Evicts the episodes idle for longer than `episode_idle_s`; returns how many.
     pub fn evict_idle(&self) -> usize {
-        self.live.evict_idle(self.settings.episode_idle())
+        let n = self.live.evict_idle(self.settings.episode_idle());
+        self.released.fetch_add(n as u64, Ordering::Relaxed);
+        n
+    }
+
+    /// How many episodes have left memory so far (ended or evicted).
+    pub fn released_episodes(&self) -> u64 {
+        self.released.load(Ordering::Relaxed)
     }
 
     /// Readiness: the store answers.
@@ -302,6 +312,7 @@ impl Core {
             ep.runtime = None;
             ep.pending = None;
             self.live.remove(&ep.record.id);
+            self.released.fetch_add(1, Ordering::Relaxed);
         }
     }
 
