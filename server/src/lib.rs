@@ -6,6 +6,7 @@ pub mod error;
 pub mod language_action;
 pub mod look_around;
 pub mod map_picture;
+pub mod migrations;
 pub mod model;
 pub mod observation;
 pub mod prompts;

@@ -1,6 +1,7 @@
 //! SQLite in WAL mode with `synchronous = NORMAL`: a committed transaction survives a killed
 //! process without an fsync per observation (it may be lost only on power failure).
 use super::{DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, Page, StoreError};
+use crate::migrations::{Migration, has_column};
 use rusqlite::{Connection, OptionalExtension, params};
 use std::path::Path;
 use std::sync::Mutex;
@@ -15,67 +16,77 @@ fn backend(e: impl std::fmt::Display) -> StoreError {
     StoreError::Backend(e.to_string())
 }
 
+/// The schema of `episodes.sqlite3`, in order. Steps 1 and 2 predate versioning and are
+/// idempotent (see [`crate::migrations`]); append new steps, never edit applied ones.
+const MIGRATIONS: &[Migration] = &[
+    Migration {
+        name: "episodes, observations and decisions",
+        apply: |tx| {
+            tx.execute_batch(
+                "CREATE TABLE IF NOT EXISTS episodes (
+                     seq INTEGER PRIMARY KEY AUTOINCREMENT,
+                     id TEXT NOT NULL UNIQUE,
+                     tenant TEXT NOT NULL,
+                     status INTEGER NOT NULL,
+                     end_reason TEXT NOT NULL,
+                     config BLOB NOT NULL,
+                     created_at REAL NOT NULL,
+                     updated_at REAL NOT NULL,
+                     steps INTEGER NOT NULL,
+                     decisions INTEGER NOT NULL,
+                     observations INTEGER NOT NULL,
+                     last_pose TEXT,
+                     path_length_m REAL NOT NULL,
+                     state BLOB NOT NULL
+                 );
+                 CREATE INDEX IF NOT EXISTS episodes_tenant ON episodes (tenant, seq);
+                 CREATE TABLE IF NOT EXISTS observations (
+                     episode_id TEXT NOT NULL REFERENCES episodes(id),
+                     idx INTEGER NOT NULL,
+                     sequence INTEGER,
+                     timestamp_s REAL NOT NULL,
+                     x REAL NOT NULL, y REAL NOT NULL, yaw REAL NOT NULL,
+                     response BLOB NOT NULL,
+                     PRIMARY KEY (episode_id, idx)
+                 );
+                 CREATE UNIQUE INDEX IF NOT EXISTS observations_sequence
+                     ON observations (episode_id, sequence) WHERE sequence IS NOT NULL;
+                 CREATE TABLE IF NOT EXISTS decisions (
+                     episode_id TEXT NOT NULL REFERENCES episodes(id),
+                     idx INTEGER NOT NULL,
+                     decision BLOB NOT NULL,
+                     PRIMARY KEY (episode_id, idx)
+                 );",
+            )
+        },
+    },
+    Migration {
+        name: "decisions.thumbnail",
+        apply: |tx| {
+            if !has_column(tx, "decisions", "thumbnail")? {
+                tx.execute_batch("ALTER TABLE decisions ADD COLUMN thumbnail BLOB;")?;
+            }
+            Ok(())
+        },
+    },
+];
+
 impl SqliteStore {
     pub fn open(path: &Path) -> Result<Self, StoreError> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(backend)?;
         }
-        let conn = Connection::open(path).map_err(backend)?;
+        let mut conn = Connection::open(path).map_err(backend)?;
+        // Connection settings, not schema: outside the migrations' transactions.
         conn.execute_batch(
             "PRAGMA journal_mode = WAL;
              PRAGMA synchronous = NORMAL;
              PRAGMA foreign_keys = ON;
-             PRAGMA busy_timeout = 5000;
-             CREATE TABLE IF NOT EXISTS episodes (
-                 seq INTEGER PRIMARY KEY AUTOINCREMENT,
-                 id TEXT NOT NULL UNIQUE,
-                 tenant TEXT NOT NULL,
-                 status INTEGER NOT NULL,
-                 end_reason TEXT NOT NULL,
-                 config BLOB NOT NULL,
-                 created_at REAL NOT NULL,
-                 updated_at REAL NOT NULL,
-                 steps INTEGER NOT NULL,
-                 decisions INTEGER NOT NULL,
-                 observations INTEGER NOT NULL,
-                 last_pose TEXT,
-                 path_length_m REAL NOT NULL,
-                 state BLOB NOT NULL
-             );
-             CREATE INDEX IF NOT EXISTS episodes_tenant ON episodes (tenant, seq);
-             CREATE TABLE IF NOT EXISTS observations (
-                 episode_id TEXT NOT NULL REFERENCES episodes(id),
-                 idx INTEGER NOT NULL,
-                 sequence INTEGER,
-                 timestamp_s REAL NOT NULL,
-                 x REAL NOT NULL, y REAL NOT NULL, yaw REAL NOT NULL,
-                 response BLOB NOT NULL,
-                 PRIMARY KEY (episode_id, idx)
-             );
-             CREATE UNIQUE INDEX IF NOT EXISTS observations_sequence
-                 ON observations (episode_id, sequence) WHERE sequence IS NOT NULL;
-             CREATE TABLE IF NOT EXISTS decisions (
-                 episode_id TEXT NOT NULL REFERENCES episodes(id),
-                 idx INTEGER NOT NULL,
-                 decision BLOB NOT NULL,
-                 thumbnail BLOB,
-                 PRIMARY KEY (episode_id, idx)
-             );",
+             PRAGMA busy_timeout = 5000;",
         )
         .map_err(backend)?;
-        // Stores made before thumbnails moved here lack the column.
-        let has_thumbnail: bool = conn
-            .query_row(
-                "SELECT COUNT(*) FROM pragma_table_info('decisions') WHERE name = 'thumbnail'",
-                [],
-                |row| row.get::<_, i64>(0),
-            )
-            .map_err(backend)?
-            > 0;
-        if !has_thumbnail {
-            conn.execute_batch("ALTER TABLE decisions ADD COLUMN thumbnail BLOB;")
-                .map_err(backend)?;
-        }
+        crate::migrations::migrate(&mut conn, &path.display().to_string(), MIGRATIONS)
+            .map_err(backend)?;
         Ok(Self {
             conn: Mutex::new(conn),
         })
@@ -408,7 +419,59 @@ mod tests {
         // Opening again finds the column and leaves it be.
         let store = SqliteStore::open(&path).unwrap();
         assert_eq!(store.decisions("e1").unwrap(), vec![d]);
+        drop(store);
+        assert_eq!(version(&path), MIGRATIONS.len() as i64, "upgraded from 0");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    fn version(path: &Path) -> i64 {
+        Connection::open(path)
+            .unwrap()
+            .query_row("PRAGMA user_version", [], |r| r.get(0))
+            .unwrap()
+    }
+
+    #[test]
+    fn a_current_store_reopens_unchanged_and_a_newer_one_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("episodes.sqlite3");
+        let d = DecisionRecord {
+            index: 0,
+            decision: vec![7],
+            thumbnail: Some(vec![3]),
+        };
+        {
+            let store = SqliteStore::open(&path).unwrap();
+            store.create_episode(&record("e1", "a"), 10).unwrap();
+            let obs = ObservationRecord {
+                index: 0,
+                sequence: Some(1),
+                timestamp_s: 0.0,
+                pose: [0.0; 3],
+                response: vec![1],
+            };
+            store
+                .commit_observation(&record("e1", "a"), &obs, Some(&d))
+                .unwrap();
+        }
+        let v = version(&path);
+        assert_eq!(v, MIGRATIONS.len() as i64);
+        let store = SqliteStore::open(&path).unwrap();
+        assert_eq!(store.decisions("e1").unwrap(), vec![d]);
+        assert_eq!(
+            store.observation_by_sequence("e1", 1).unwrap(),
+            Some(vec![1])
+        );
+        drop(store);
+        assert_eq!(version(&path), v, "reopening migrates nothing");
+
+        Connection::open(&path)
+            .unwrap()
+            .execute_batch(&format!("PRAGMA user_version = {}", v + 1))
+            .unwrap();
+        let err = SqliteStore::open(&path).err().unwrap().to_string();
+        assert!(err.contains("is newer than this build knows"), "{err}");
+        assert!(err.contains("episodes.sqlite3"), "{err}");
     }
 
     #[test]
