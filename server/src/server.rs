@@ -41,6 +41,7 @@ pub struct RunningServer {
     shutdown: CancellationToken,
     grace: Duration,
     tasks: Vec<JoinHandle<()>>,
+    _data_dir_lock: crate::store::data_dir_lock::DataDirLock,
 }
 
 impl RunningServer {
@@ -54,6 +55,7 @@ impl RunningServer {
                 "no tenants configured: development tenant `dev` with key `dev-key` (loopback only)"
             );
         }
+        let data_dir_lock = crate::store::data_dir_lock::DataDirLock::acquire(&settings.data_dir)?;
         let store = SqliteStore::open(&settings.data_dir.join("episodes.sqlite3"))?;
         let mut registry = prometheus_client::registry::Registry::default();
         let metrics = Arc::new(ServiceMetrics::register(&mut registry));
@@ -160,6 +162,7 @@ impl RunningServer {
             shutdown,
             grace: Duration::from_secs_f64(settings.shutdown_grace_s.max(0.0)),
             tasks: vec![grpc_task, http_task],
+            _data_dir_lock: data_dir_lock,
         })
     }
 

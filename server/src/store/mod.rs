@@ -2,6 +2,7 @@
 //!
 //! The core talks to an [`EpisodeStore`] trait so a shared store for several replicas can be
 //! added without touching it; the embedded implementation is SQLite ([`sqlite::SqliteStore`]).
+pub mod data_dir_lock;
 pub mod sqlite;
 
 /// One episode row. `config` and `state` are opaque bytes to the store: the encoded
