@@ -158,6 +158,7 @@ impl Settings {
                 )));
             }
         }
+        self.validate_numbers()?;
         Ok(())
     }
 }
@@ -195,6 +196,67 @@ fn set_path(table: &mut toml::Table, path: &[String], value: toml::Value) {
         }
     }
 }
+
+impl Settings {
+    /// Every numeric setting in range (finite, within bounds), naming the key of the
+    /// first that is not: a value that would panic or misbehave later fails at load.
+    fn validate_numbers(&self) -> Result<(), ConfigError> {
+        let bad = |key: &str, why: &str| Err(ConfigError::Invalid(format!("{key}: {why}")));
+        let in_range = |key: &str, v: f64, lo: f64, hi: f64| {
+            crate::episode_config::finite_in(key, v, lo, hi)
+                .map(|_| ())
+                .map_err(|e| ConfigError::Invalid(e.to_string()))
+        };
+        if self.max_message_bytes > MAX_MESSAGE_BYTES {
+            return bad(
+                "max_message_bytes",
+                &format!("must be at most {MAX_MESSAGE_BYTES} bytes"),
+            );
+        }
+        in_range("shutdown_grace_s", self.shutdown_grace_s, 0.0, MAX_GRACE_S)?;
+        if self.max_open_episodes_per_tenant == 0 {
+            return bad("max_open_episodes_per_tenant", "must be at least 1");
+        }
+        let d = &self.episode_defaults;
+        if d.max_decisions == 0 {
+            return bad("episode_defaults.max_decisions", "must be at least 1");
+        }
+        if d.max_steps == 0 {
+            return bad("episode_defaults.max_steps", "must be at least 1");
+        }
+        // The same bounds as an episode's own `limits.max_wall_time_s`.
+        in_range(
+            "episode_defaults.max_wall_time_s",
+            d.max_wall_time_s,
+            0.0,
+            MAX_WALL_TIME_S,
+        )?;
+        if d.max_wall_time_s == 0.0 {
+            return bad("episode_defaults.max_wall_time_s", "must be greater than 0");
+        }
+        for (i, t) in self.tenants.iter().enumerate() {
+            if t.max_open_episodes == Some(0) {
+                return bad(
+                    &format!("tenants[{i}].max_open_episodes"),
+                    "must be at least 1",
+                );
+            }
+            for (key, usd) in [("daily_usd", t.daily_usd), ("total_usd", t.total_usd)] {
+                if let Some(v) = usd {
+                    in_range(&format!("tenants[{i}].{key}"), v, 0.0, f64::MAX)?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Largest `max_message_bytes`: 1 GiB.
+const MAX_MESSAGE_BYTES: usize = 1 << 30;
+/// Longest `shutdown_grace_s`: one hour.
+const MAX_GRACE_S: f64 = 3600.0;
+/// Longest `episode_defaults.max_wall_time_s`: 30 days.
+const MAX_WALL_TIME_S: f64 = 30.0 * 86400.0;
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
@@ -248,5 +310,83 @@ mod tests {
         std::fs::write(&file, "[[tenants]]\nid = \"a\"\n").unwrap();
         let err = Settings::load(Some(&file), Vec::new()).unwrap_err();
         assert!(err.to_string().contains("exactly one"), "{err}");
+    }
+
+    /// The error of loading with one `LAVIRA_<KEY>=value` override.
+    fn load_err(key: &str, value: &str) -> String {
+        Settings::load(None, vec![(format!("LAVIRA_{key}"), value.to_string())])
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_else(|| format!("{key}={value} was accepted"))
+    }
+
+    #[test]
+    fn every_numeric_setting_is_range_checked_naming_its_key() {
+        for (env, value, key) in [
+            ("SHUTDOWN_GRACE_S", "inf", "shutdown_grace_s"),
+            ("SHUTDOWN_GRACE_S", "-1", "shutdown_grace_s"),
+            ("SHUTDOWN_GRACE_S", "nan", "shutdown_grace_s"),
+            ("SHUTDOWN_GRACE_S", "1e300", "shutdown_grace_s"),
+            ("MAX_MESSAGE_BYTES", "10", "max_message_bytes"),
+            ("MAX_MESSAGE_BYTES", "4294967296000", "max_message_bytes"),
+            (
+                "MAX_OPEN_EPISODES_PER_TENANT",
+                "0",
+                "max_open_episodes_per_tenant",
+            ),
+            (
+                "EPISODE_DEFAULTS__MAX_DECISIONS",
+                "0",
+                "episode_defaults.max_decisions",
+            ),
+            (
+                "EPISODE_DEFAULTS__MAX_STEPS",
+                "0",
+                "episode_defaults.max_steps",
+            ),
+            (
+                "EPISODE_DEFAULTS__MAX_WALL_TIME_S",
+                "0",
+                "episode_defaults.max_wall_time_s",
+            ),
+            (
+                "EPISODE_DEFAULTS__MAX_WALL_TIME_S",
+                "inf",
+                "episode_defaults.max_wall_time_s",
+            ),
+            (
+                "EPISODE_DEFAULTS__MAX_WALL_TIME_S",
+                "-5",
+                "episode_defaults.max_wall_time_s",
+            ),
+        ] {
+            let err = load_err(env, value);
+            assert!(err.contains(key), "{env}={value}: {err}");
+        }
+        assert!(
+            Settings::load(None, vec![("LAVIRA_SHUTDOWN_GRACE_S".into(), "2.5".into())]).is_ok()
+        );
+    }
+
+    #[test]
+    fn tenant_numbers_are_range_checked_naming_the_tenant_index() {
+        let dir = tempfile::tempdir().unwrap();
+        for (line, key) in [
+            ("max_open_episodes = 0", "tenants[0].max_open_episodes"),
+            ("daily_usd = -1.0", "tenants[0].daily_usd"),
+            ("total_usd = nan", "tenants[0].total_usd"),
+            ("total_usd = inf", "tenants[0].total_usd"),
+        ] {
+            let file = dir.path().join("c.toml");
+            std::fs::write(
+                &file,
+                format!("[[tenants]]\nid = \"a\"\napi_key_env = \"K\"\n{line}\n"),
+            )
+            .unwrap();
+            let err = Settings::load(Some(&file), Vec::new())
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(key), "{line}: {err}");
+        }
     }
 }

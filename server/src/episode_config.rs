@@ -101,7 +101,7 @@ impl EpisodeConfig {
     }
 }
 
-fn finite_in(field: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ServiceError> {
+pub(crate) fn finite_in(field: &str, v: f64, lo: f64, hi: f64) -> Result<f64, ServiceError> {
     if !v.is_finite() {
         return Err(ServiceError::invalid(field, "must be a finite number"));
     }
