@@ -60,8 +60,8 @@ impl Scope {
         match self {
             Scope::TenantDay { tenant, day } => UsageFilter {
                 tenant: Some(tenant.clone()),
-                since: Some(UNIX_EPOCH + Duration::from_secs(day * 86_400)),
-                until: Some(UNIX_EPOCH + Duration::from_secs((day + 1) * 86_400)),
+                since: Some(day_start(*day)),
+                until: Some(day_start(day.saturating_add(1))),
                 ..Default::default()
             },
             Scope::TenantTotal { tenant } => UsageFilter {
@@ -107,6 +107,13 @@ pub struct Reservation {
     done: bool,
 }
 
+/// Midnight UTC starting `day` (days since the epoch).
+fn day_start(day: u64) -> SystemTime {
+    UNIX_EPOCH
+        .checked_add(Duration::from_secs(day.saturating_mul(86_400)))
+        .unwrap_or(UNIX_EPOCH)
+}
+
 fn today() -> u64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -144,8 +151,9 @@ impl Budgets {
     }
 
     /// Reserves `cost` and `tokens` against every budget that applies, or names the first
-    /// budget already used up.
-    pub fn reserve(
+    /// budget already used up. An account not yet tracked is first seeded from the ledger
+    /// (on the database thread, without holding the accounts' lock).
+    pub async fn reserve(
         &self,
         tenant: &str,
         episode: &str,
@@ -182,25 +190,33 @@ impl Budgets {
                 l,
             ));
         }
-        let mut accounts = self
-            .inner
-            .accounts
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
+        let missing: Vec<Scope> = {
+            let accounts = self.lock_accounts();
+            scoped
+                .iter()
+                .map(|(s, _)| s)
+                .filter(|s| !accounts.contains_key(*s))
+                .cloned()
+                .collect()
+        };
+        let mut seeds = Vec::with_capacity(missing.len());
+        for scope in missing {
+            let spent = self.inner.ledger.spent(&scope.filter()).await?;
+            seeds.push((scope, spent));
+        }
+        let mut accounts = self.lock_accounts();
         // Yesterday's daily accounts are done with.
         accounts.retain(|s, _| !matches!(s, Scope::TenantDay { day: d, .. } if *d < day));
+        // A racing call may have seeded the same account meanwhile: the first seed stays
+        // (it may carry spend settled since).
+        for (scope, (spent_cost, spent_tokens)) in seeds {
+            accounts.entry(scope).or_insert(Account {
+                spent_cost: spent_cost.0,
+                spent_tokens,
+                ..Default::default()
+            });
+        }
         for (scope, limits) in &scoped {
-            if !accounts.contains_key(scope) {
-                let (spent_cost, spent_tokens) = self.inner.ledger.spent(&scope.filter())?;
-                accounts.insert(
-                    scope.clone(),
-                    Account {
-                        spent_cost: spent_cost.0,
-                        spent_tokens,
-                        ..Default::default()
-                    },
-                );
-            }
             let a = accounts.get(scope).copied().unwrap_or_default();
             if let Some(usd) = limits.usd {
                 let limit = Cost::from_usd(usd).0;
@@ -239,6 +255,13 @@ impl Budgets {
         })
     }
 
+    fn lock_accounts(&self) -> std::sync::MutexGuard<'_, HashMap<Scope, Account>> {
+        self.inner
+            .accounts
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+    }
+
     /// Spent (settled) cost and tokens of a tenant's total account, if it is tracked.
     pub fn tenant_spent(&self, tenant: &str) -> Option<(Cost, u64)> {
         let accounts = self
@@ -265,6 +288,30 @@ impl Reservation {
         let cost = cost.unwrap_or(self.cost).0;
         let tokens = tokens.unwrap_or(self.tokens);
         self.apply(cost, tokens);
+    }
+
+    /// A second reservation of the same estimate on the same accounts, admitted whatever
+    /// the limits say: for spend already incurred at the provider (an abandoned attempt)
+    /// that is settled once its figure is known.
+    pub fn sibling(&self) -> Reservation {
+        let mut accounts = self
+            .inner
+            .accounts
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        for s in &self.scopes {
+            if let Some(a) = accounts.get_mut(s) {
+                a.reserved_cost = a.reserved_cost.saturating_add(self.cost.0);
+                a.reserved_tokens = a.reserved_tokens.saturating_add(self.tokens);
+            }
+        }
+        Reservation {
+            inner: self.inner.clone(),
+            scopes: self.scopes.clone(),
+            cost: self.cost,
+            tokens: self.tokens,
+            done: false,
+        }
     }
 
     /// Gives the reservation back (the call failed without using tokens).
@@ -311,8 +358,8 @@ mod tests {
         (dir, b)
     }
 
-    #[test]
-    fn reserve_settle_and_exhaust() {
+    #[tokio::test]
+    async fn reserve_settle_and_exhaust() {
         let (_d, b) = budgets();
         b.set_tenant_budget(
             "t",
@@ -324,12 +371,19 @@ mod tests {
                 ..Default::default()
             },
         );
-        let mut r = b.reserve("t", "e", None, Cost::from_usd(0.6), 10).unwrap();
+        let mut r = b
+            .reserve("t", "e", None, Cost::from_usd(0.6), 10)
+            .await
+            .unwrap();
         // 0.6 reserved, under 1.0: admitted.
-        let mut r2 = b.reserve("t", "e", None, Cost::from_usd(0.6), 10).unwrap();
+        let mut r2 = b
+            .reserve("t", "e", None, Cost::from_usd(0.6), 10)
+            .await
+            .unwrap();
         // 1.2 committed: refused, naming the budget.
         let err = b
             .reserve("t", "e", None, Cost::from_usd(0.6), 10)
+            .await
             .err()
             .unwrap();
         assert!(
@@ -340,20 +394,21 @@ mod tests {
         r2.release();
         assert_eq!(b.tenant_spent("t"), Some((Cost::from_usd(0.1), 5)));
         b.reserve("t", "e", None, Cost::from_usd(0.6), 10)
+            .await
             .unwrap()
             .release();
     }
 
-    #[test]
-    fn episode_token_budget_and_drop_releases() {
+    #[tokio::test]
+    async fn episode_token_budget_and_drop_releases() {
         let (_d, b) = budgets();
         let lim = Some(BudgetLimits {
             usd: None,
             tokens: Some(100),
         });
         {
-            let _r = b.reserve("t", "e", lim, Cost::ZERO, 150).unwrap();
-            let err = b.reserve("t", "e", lim, Cost::ZERO, 1).err().unwrap();
+            let _r = b.reserve("t", "e", lim, Cost::ZERO, 150).await.unwrap();
+            let err = b.reserve("t", "e", lim, Cost::ZERO, 1).await.err().unwrap();
             assert!(
                 err.to_string().contains("episode \"e\" token budget"),
                 "{err}"
@@ -361,10 +416,11 @@ mod tests {
         }
         // Dropped unresolved: released.
         b.reserve("t", "e", lim, Cost::ZERO, 1)
+            .await
             .unwrap()
             .settle(None, Some(100));
-        assert!(b.reserve("t", "e", lim, Cost::ZERO, 1).is_err());
+        assert!(b.reserve("t", "e", lim, Cost::ZERO, 1).await.is_err());
         // Another episode has its own account.
-        assert!(b.reserve("t", "e2", lim, Cost::ZERO, 1).is_ok());
+        assert!(b.reserve("t", "e2", lim, Cost::ZERO, 1).await.is_ok());
     }
 }

@@ -271,19 +271,10 @@ impl ResponseCache {
             .map_or(i64::MIN, |age| (self.now_ms)().saturating_sub(age))
     }
 
-    /// Deletes the expired rows, then the oldest rows beyond the cap.
+    /// Deletes the expired rows, then the oldest rows beyond the cap (waits for it).
     fn trim(&self) -> Result<usize, ModelError> {
-        let db = self.db.lock();
-        let expired = db.execute(
-            "DELETE FROM model_cache WHERE created_ms < ?1",
-            params![self.oldest_fresh_ms()],
-        )?;
-        let deleted = db.execute(
-            "DELETE FROM model_cache WHERE key IN (SELECT key FROM model_cache \
-             ORDER BY created_ms LIMIT max(0, (SELECT count(*) FROM model_cache) - ?1))",
-            params![self.disk_entries as i64],
-        )?;
-        Ok(expired + deleted)
+        let (oldest, cap) = (self.oldest_fresh_ms(), self.disk_entries);
+        self.db.run_blocking(move |c| trim(c, oldest, cap))
     }
 
     /// From memory only (no I/O).
@@ -297,31 +288,36 @@ impl ResponseCache {
         Some(answer.clone())
     }
 
-    /// Memory, then SQLite (promoting what it finds into memory).
+    /// Memory, then SQLite on the database thread (promoting what it finds into memory).
+    pub async fn lookup(&self, key: &CacheKey) -> Result<Option<Arc<CachedAnswer>>, ModelError> {
+        if let Some(a) = self.get_memory(key) {
+            return Ok(Some(a));
+        }
+        let (k, oldest) = (*key, self.oldest_fresh_ms());
+        let row = self.db.run(move |c| read_row(c, &k, oldest)).await?;
+        Ok(self.promote(key, row))
+    }
+
+    /// As [`ResponseCache::lookup`], blocking: for synchronous callers and tests.
     pub fn get(&self, key: &CacheKey) -> Result<Option<Arc<CachedAnswer>>, ModelError> {
         if let Some(a) = self.get_memory(key) {
             return Ok(Some(a));
         }
-        let row: Option<(String, i64)> = self
-            .db
-            .lock()
-            .query_row(
-                "SELECT answer, created_ms FROM model_cache WHERE key = ?1 AND created_ms >= ?2",
-                params![&key.0[..], self.oldest_fresh_ms()],
-                |r| Ok((r.get(0)?, r.get(1)?)),
-            )
-            .optional()?;
-        let Some((text, created_ms)) = row else {
-            return Ok(None);
-        };
+        let (k, oldest) = (*key, self.oldest_fresh_ms());
+        let row = self.db.run_blocking(move |c| read_row(c, &k, oldest))?;
+        Ok(self.promote(key, row))
+    }
+
+    fn promote(&self, key: &CacheKey, row: Option<(String, i64)>) -> Option<Arc<CachedAnswer>> {
+        let (text, created_ms) = row?;
         match serde_json::from_str::<CachedAnswer>(&text) {
             Ok(a) => {
                 let a = Arc::new(a);
                 self.put_memory(*key, created_ms, a.clone());
-                Ok(Some(a))
+                Some(a)
             }
             // An unreadable row (older layout) is a miss; the next write replaces it.
-            Err(_) => Ok(None),
+            Err(_) => None,
         }
     }
 
@@ -332,31 +328,68 @@ impl ResponseCache {
             .put(key, (created_ms, a));
     }
 
+    /// Into memory at once; the SQLite row (and, every few writes, a trim) is queued for
+    /// the database thread.
     pub fn put(&self, key: CacheKey, answer: Arc<CachedAnswer>) -> Result<(), ModelError> {
         let text = serde_json::to_string(&*answer)
             .map_err(|e| ModelError::Storage(format!("encoding cache entry: {e}")))?;
         let now_ms = (self.now_ms)();
-        self.db.lock().execute(
-            "INSERT OR REPLACE INTO model_cache (key, answer, created_ms) VALUES (?1, ?2, ?3)",
-            params![&key.0[..], text, now_ms],
-        )?;
         self.put_memory(key, now_ms, answer);
+        self.db.write("cache insert", move |c| {
+            c.execute(
+                "INSERT OR REPLACE INTO model_cache (key, answer, created_ms) VALUES (?1, ?2, ?3)",
+                params![&key.0[..], text, now_ms],
+            )?;
+            Ok(())
+        });
         use std::sync::atomic::Ordering;
         if self.writes_since_trim.fetch_add(1, Ordering::Relaxed) + 1 >= self.trim_interval() {
             self.writes_since_trim.store(0, Ordering::Relaxed);
-            self.trim()?;
+            let (oldest, cap) = (self.oldest_fresh_ms(), self.disk_entries);
+            self.db
+                .write("cache trim", move |c| trim(c, oldest, cap).map(|_| ()));
         }
         Ok(())
     }
 
-    /// Rows in the persistent table.
+    /// Rows in the persistent table (after the writes queued so far).
     pub fn disk_len(&self) -> Result<usize, ModelError> {
-        let n: i64 = self
-            .db
-            .lock()
-            .query_row("SELECT count(*) FROM model_cache", [], |r| r.get(0))?;
+        let n: i64 = self.db.run_blocking(|c| {
+            Ok(c.query_row("SELECT count(*) FROM model_cache", [], |r| r.get(0))?)
+        })?;
         Ok(n.max(0) as usize)
     }
+}
+
+fn read_row(
+    conn: &rusqlite::Connection,
+    key: &CacheKey,
+    oldest_fresh_ms: i64,
+) -> Result<Option<(String, i64)>, ModelError> {
+    Ok(conn
+        .query_row(
+            "SELECT answer, created_ms FROM model_cache WHERE key = ?1 AND created_ms >= ?2",
+            params![&key.0[..], oldest_fresh_ms],
+            |r| Ok((r.get(0)?, r.get(1)?)),
+        )
+        .optional()?)
+}
+
+fn trim(
+    conn: &rusqlite::Connection,
+    oldest_fresh_ms: i64,
+    disk_entries: usize,
+) -> Result<usize, ModelError> {
+    let expired = conn.execute(
+        "DELETE FROM model_cache WHERE created_ms < ?1",
+        params![oldest_fresh_ms],
+    )?;
+    let deleted = conn.execute(
+        "DELETE FROM model_cache WHERE key IN (SELECT key FROM model_cache \
+         ORDER BY created_ms LIMIT max(0, (SELECT count(*) FROM model_cache) - ?1))",
+        params![i64::try_from(disk_entries).unwrap_or(i64::MAX)],
+    )?;
+    Ok(expired + deleted)
 }
 
 #[cfg(test)]

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use rusqlite::{ToSql, params};
+use rusqlite::{Connection, ToSql, params};
 
 use super::database::ModelDb;
 use super::error::ModelError;
@@ -31,9 +31,17 @@ pub struct LedgerEntry {
     /// On a hit: the usage and cost of the original call, i.e. what the hit saved.
     pub saved_usage: Usage,
     pub saved_cost: Option<Cost>,
-    /// `ok`, or the error's outcome label.
+    /// `ok`, `abandoned` (an attempt we stopped waiting for, billed all the same), or the
+    /// error's outcome label.
     pub outcome: String,
+    /// The usage and cost are our estimate, not the provider's report (an abandoned
+    /// attempt whose answer could not be read).
+    pub estimated: bool,
 }
+
+/// The outcome of a ledger row for an attempt we stopped waiting for (timed out, or
+/// cancelled by shutdown) and accounted in the background.
+pub const ABANDONED: &str = "abandoned";
 
 /// Which calls to sum. Empty filter: all.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -49,10 +57,15 @@ pub struct UsageFilter {
 /// Sums over a set of calls.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct UsageTotals {
+    /// Calls made (abandoned attempts are not calls of their own: see below).
     pub calls: u64,
     pub cache_hits: u64,
     /// Calls that ended in an error (no answer used).
     pub failed_calls: u64,
+    /// Attempts we stopped waiting for; their tokens and cost are in the sums.
+    pub abandoned_attempts: u64,
+    /// Rows whose figures are our estimate (see [`LedgerEntry::estimated`]).
+    pub estimated_entries: u64,
     /// Sums of the reported figures; calls that did not report one add nothing.
     pub input_tokens: u64,
     pub cached_input_tokens: u64,
@@ -104,9 +117,9 @@ pub struct Ledger {
     db: ModelDb,
 }
 
-const SUMS: &str = "COUNT(*),
+const SUMS: &str = "COALESCE(SUM(outcome <> 'abandoned'), 0),
     COALESCE(SUM(cache_hit), 0),
-    COALESCE(SUM(outcome <> 'ok'), 0),
+    COALESCE(SUM(outcome NOT IN ('ok', 'abandoned')), 0),
     COALESCE(SUM(input_tokens), 0),
     COALESCE(SUM(cached_input_tokens), 0),
     COALESCE(SUM(output_tokens), 0),
@@ -114,7 +127,9 @@ const SUMS: &str = "COUNT(*),
     COALESCE(SUM(outcome = 'ok' AND cache_hit = 0 AND (input_tokens IS NULL OR output_tokens IS NULL)), 0),
     COALESCE(SUM(saved_input_tokens), 0),
     COALESCE(SUM(saved_output_tokens), 0),
-    COALESCE(SUM(saved_cost_pico), 0)";
+    COALESCE(SUM(saved_cost_pico), 0),
+    COALESCE(SUM(outcome = 'abandoned'), 0),
+    COALESCE(SUM(estimated), 0)";
 
 fn totals_from_row(r: &rusqlite::Row<'_>, first: usize) -> rusqlite::Result<UsageTotals> {
     let g = |i: usize| -> rusqlite::Result<u64> {
@@ -133,6 +148,8 @@ fn totals_from_row(r: &rusqlite::Row<'_>, first: usize) -> rusqlite::Result<Usag
         saved_input_tokens: g(8)?,
         saved_output_tokens: g(9)?,
         saved_cost: Cost(g(10)?),
+        abandoned_attempts: g(11)?,
+        estimated_entries: g(12)?,
     })
 }
 
@@ -141,154 +158,186 @@ impl Ledger {
         Ledger { db }
     }
 
+    /// Writes `e` and waits for it: for synchronous callers and tests.
     pub fn record(&self, e: &LedgerEntry) -> Result<(), ModelError> {
-        self.db.lock().execute(
-            "INSERT INTO model_calls (at_ms, tenant, episode, stage, profile, model,
-                input_tokens, cached_input_tokens, output_tokens, cost_pico, latency_us, attempts,
-                cache_hit, saved_input_tokens, saved_output_tokens, saved_cost_pico, outcome)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17)",
-            params![
-                millis(e.at),
-                e.tenant,
-                e.episode,
-                e.stage,
-                e.profile,
-                e.model,
-                to_sql_u64(e.usage.input_tokens),
-                to_sql_u64(e.usage.cached_input_tokens),
-                to_sql_u64(e.usage.output_tokens),
-                to_sql_u64(e.cost.map(|c| c.0)),
-                i64::try_from(e.latency.as_micros()).unwrap_or(i64::MAX),
-                e.attempts,
-                e.cache_hit,
-                to_sql_u64(e.saved_usage.input_tokens),
-                to_sql_u64(e.saved_usage.output_tokens),
-                to_sql_u64(e.saved_cost.map(|c| c.0)),
-                e.outcome,
-            ],
-        )?;
-        Ok(())
+        let e = e.clone();
+        self.db.run_blocking(move |c| insert(c, &e))
     }
 
-    fn where_clause(f: &UsageFilter) -> (String, Vec<Box<dyn ToSql>>) {
-        let mut conds = Vec::new();
-        let mut args: Vec<Box<dyn ToSql>> = Vec::new();
-        if let Some(t) = &f.tenant {
-            args.push(Box::new(t.clone()));
-            conds.push(format!("tenant = ?{}", args.len()));
-        }
-        if let Some(e) = &f.episode {
-            args.push(Box::new(e.clone()));
-            conds.push(format!("episode = ?{}", args.len()));
-        }
-        if let Some(s) = f.since {
-            args.push(Box::new(millis(s)));
-            conds.push(format!("at_ms >= ?{}", args.len()));
-        }
-        if let Some(u) = f.until {
-            args.push(Box::new(millis(u)));
-            conds.push(format!("at_ms < ?{}", args.len()));
-        }
-        let w = if conds.is_empty() {
-            String::new()
-        } else {
-            format!("WHERE {}", conds.join(" AND "))
-        };
-        (w, args)
+    /// Queues `e` for the database thread and returns at once (the request path's way).
+    pub fn record_later(&self, e: LedgerEntry) {
+        self.db.write("ledger insert", move |c| insert(c, &e));
     }
 
     pub fn totals(&self, f: &UsageFilter) -> Result<UsageTotals, ModelError> {
-        let (w, args) = Self::where_clause(f);
-        let sql = format!("SELECT {SUMS} FROM model_calls {w}");
-        let conn = self.db.lock();
-        let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
-        Ok(conn.query_row(&sql, refs.as_slice(), |r| totals_from_row(r, 0))?)
-    }
-
-    fn grouped(&self, f: &UsageFilter, column: &str) -> Result<Vec<UsageGroup>, ModelError> {
-        let (w, args) = Self::where_clause(f);
-        // `column` is one of our own constants, never request data.
-        let sql = format!(
-            "SELECT {column}, {SUMS} FROM model_calls {w} GROUP BY {column} ORDER BY {column}"
-        );
-        let conn = self.db.lock();
-        let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
-        let mut stmt = conn.prepare(&sql)?;
-        let rows = stmt.query_map(refs.as_slice(), |r| {
-            Ok(UsageGroup {
-                key: r.get(0)?,
-                totals: totals_from_row(r, 1)?,
-            })
-        })?;
-        let mut out = Vec::new();
-        for row in rows {
-            out.push(row?);
-        }
-        Ok(out)
+        let f = f.clone();
+        self.db.run_blocking(move |c| totals(c, &f))
     }
 
     pub fn summary(&self, f: &UsageFilter) -> Result<UsageSummary, ModelError> {
-        Ok(UsageSummary {
-            totals: self.totals(f)?,
-            by_episode: self.grouped(f, "episode")?,
-            by_tenant: self.grouped(f, "tenant")?,
-            by_model: self.grouped(f, "model")?,
-            by_stage: self.grouped(f, "stage")?,
-            by_profile: self.grouped(f, "profile")?,
+        let f = f.clone();
+        self.db.run_blocking(move |c| {
+            Ok(UsageSummary {
+                totals: totals(c, &f)?,
+                by_episode: grouped(c, &f, "episode")?,
+                by_tenant: grouped(c, &f, "tenant")?,
+                by_model: grouped(c, &f, "model")?,
+                by_stage: grouped(c, &f, "stage")?,
+                by_profile: grouped(c, &f, "profile")?,
+            })
         })
     }
 
-    /// Spent cost and tokens (input + output) of calls matching `f`, for budget seeding.
-    pub fn spent(&self, f: &UsageFilter) -> Result<(Cost, u64), ModelError> {
-        let t = self.totals(f)?;
+    /// Spent cost and tokens (input + output) of calls matching `f`, for budget seeding;
+    /// on the database thread, after the writes queued before it.
+    pub async fn spent(&self, f: &UsageFilter) -> Result<(Cost, u64), ModelError> {
+        let f = f.clone();
+        let t = self.db.run(move |c| totals(c, &f)).await?;
         Ok((t.cost, t.input_tokens.saturating_add(t.output_tokens)))
     }
 
     /// Every entry matching `f`, oldest first (for audits and tests).
     pub fn entries(&self, f: &UsageFilter) -> Result<Vec<LedgerEntry>, ModelError> {
-        let (w, args) = Self::where_clause(f);
-        let sql = format!(
-            "SELECT at_ms, tenant, episode, stage, profile, model, input_tokens, cached_input_tokens,
-                output_tokens, cost_pico, latency_us, attempts, cache_hit, saved_input_tokens,
-                saved_output_tokens, saved_cost_pico, outcome FROM model_calls {w} ORDER BY id"
-        );
-        let conn = self.db.lock();
-        let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
-        let mut stmt = conn.prepare(&sql)?;
-        let u = |v: Option<i64>| v.map(|x| u64::try_from(x).unwrap_or(0));
-        let rows = stmt.query_map(refs.as_slice(), |r| {
-            let at_ms: i64 = r.get(0)?;
-            Ok(LedgerEntry {
-                at: UNIX_EPOCH + Duration::from_millis(u64::try_from(at_ms).unwrap_or(0)),
-                tenant: r.get(1)?,
-                episode: r.get(2)?,
-                stage: r.get(3)?,
-                profile: r.get(4)?,
-                model: r.get(5)?,
-                usage: Usage {
-                    input_tokens: u(r.get(6)?),
-                    cached_input_tokens: u(r.get(7)?),
-                    output_tokens: u(r.get(8)?),
-                },
-                cost: u(r.get(9)?).map(Cost),
-                latency: Duration::from_micros(u(r.get(10)?).unwrap_or(0)),
-                attempts: r.get(11)?,
-                cache_hit: r.get(12)?,
-                saved_usage: Usage {
-                    input_tokens: u(r.get(13)?),
-                    cached_input_tokens: None,
-                    output_tokens: u(r.get(14)?),
-                },
-                saved_cost: u(r.get(15)?).map(Cost),
-                outcome: r.get(16)?,
-            })
-        })?;
-        let mut out = Vec::new();
-        for row in rows {
-            out.push(row?);
-        }
-        Ok(out)
+        let f = f.clone();
+        self.db.run_blocking(move |c| entries(c, &f))
     }
+}
+
+fn insert(conn: &Connection, e: &LedgerEntry) -> Result<(), ModelError> {
+    conn.execute(
+        "INSERT INTO model_calls (at_ms, tenant, episode, stage, profile, model,
+            input_tokens, cached_input_tokens, output_tokens, cost_pico, latency_us, attempts,
+            cache_hit, saved_input_tokens, saved_output_tokens, saved_cost_pico, outcome,
+            estimated)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18)",
+        params![
+            millis(e.at),
+            e.tenant,
+            e.episode,
+            e.stage,
+            e.profile,
+            e.model,
+            to_sql_u64(e.usage.input_tokens),
+            to_sql_u64(e.usage.cached_input_tokens),
+            to_sql_u64(e.usage.output_tokens),
+            to_sql_u64(e.cost.map(|c| c.0)),
+            i64::try_from(e.latency.as_micros()).unwrap_or(i64::MAX),
+            e.attempts,
+            e.cache_hit,
+            to_sql_u64(e.saved_usage.input_tokens),
+            to_sql_u64(e.saved_usage.output_tokens),
+            to_sql_u64(e.saved_cost.map(|c| c.0)),
+            e.outcome,
+            e.estimated,
+        ],
+    )?;
+    Ok(())
+}
+
+fn where_clause(f: &UsageFilter) -> (String, Vec<Box<dyn ToSql>>) {
+    let mut conds = Vec::new();
+    let mut args: Vec<Box<dyn ToSql>> = Vec::new();
+    if let Some(t) = &f.tenant {
+        args.push(Box::new(t.clone()));
+        conds.push(format!("tenant = ?{}", args.len()));
+    }
+    if let Some(e) = &f.episode {
+        args.push(Box::new(e.clone()));
+        conds.push(format!("episode = ?{}", args.len()));
+    }
+    if let Some(s) = f.since {
+        args.push(Box::new(millis(s)));
+        conds.push(format!("at_ms >= ?{}", args.len()));
+    }
+    if let Some(u) = f.until {
+        args.push(Box::new(millis(u)));
+        conds.push(format!("at_ms < ?{}", args.len()));
+    }
+    let w = if conds.is_empty() {
+        String::new()
+    } else {
+        format!("WHERE {}", conds.join(" AND "))
+    };
+    (w, args)
+}
+
+fn totals(conn: &Connection, f: &UsageFilter) -> Result<UsageTotals, ModelError> {
+    let (w, args) = where_clause(f);
+    let sql = format!("SELECT {SUMS} FROM model_calls {w}");
+    let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
+    Ok(conn.query_row(&sql, refs.as_slice(), |r| totals_from_row(r, 0))?)
+}
+
+fn grouped(
+    conn: &Connection,
+    f: &UsageFilter,
+    column: &str,
+) -> Result<Vec<UsageGroup>, ModelError> {
+    let (w, args) = where_clause(f);
+    // `column` is one of our own constants, never request data.
+    let sql =
+        format!("SELECT {column}, {SUMS} FROM model_calls {w} GROUP BY {column} ORDER BY {column}");
+    let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
+    let mut stmt = conn.prepare(&sql)?;
+    let rows = stmt.query_map(refs.as_slice(), |r| {
+        Ok(UsageGroup {
+            key: r.get(0)?,
+            totals: totals_from_row(r, 1)?,
+        })
+    })?;
+    let mut out = Vec::new();
+    for row in rows {
+        out.push(row?);
+    }
+    Ok(out)
+}
+
+fn entries(conn: &Connection, f: &UsageFilter) -> Result<Vec<LedgerEntry>, ModelError> {
+    let (w, args) = where_clause(f);
+    let sql = format!(
+        "SELECT at_ms, tenant, episode, stage, profile, model, input_tokens, cached_input_tokens,
+            output_tokens, cost_pico, latency_us, attempts, cache_hit, saved_input_tokens,
+            saved_output_tokens, saved_cost_pico, outcome, estimated FROM model_calls {w}
+            ORDER BY id"
+    );
+    let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
+    let mut stmt = conn.prepare(&sql)?;
+    let u = |v: Option<i64>| v.map(|x| u64::try_from(x).unwrap_or(0));
+    let rows = stmt.query_map(refs.as_slice(), |r| {
+        let at_ms: i64 = r.get(0)?;
+        Ok(LedgerEntry {
+            at: UNIX_EPOCH
+                .checked_add(Duration::from_millis(u64::try_from(at_ms).unwrap_or(0)))
+                .unwrap_or(UNIX_EPOCH),
+            tenant: r.get(1)?,
+            episode: r.get(2)?,
+            stage: r.get(3)?,
+            profile: r.get(4)?,
+            model: r.get(5)?,
+            usage: Usage {
+                input_tokens: u(r.get(6)?),
+                cached_input_tokens: u(r.get(7)?),
+                output_tokens: u(r.get(8)?),
+            },
+            cost: u(r.get(9)?).map(Cost),
+            latency: Duration::from_micros(u(r.get(10)?).unwrap_or(0)),
+            attempts: r.get(11)?,
+            cache_hit: r.get(12)?,
+            saved_usage: Usage {
+                input_tokens: u(r.get(13)?),
+                cached_input_tokens: None,
+                output_tokens: u(r.get(14)?),
+            },
+            saved_cost: u(r.get(15)?).map(Cost),
+            outcome: r.get(16)?,
+            estimated: r.get(17)?,
+        })
+    })?;
+    let mut out = Vec::new();
+    for row in rows {
+        out.push(row?);
+    }
+    Ok(out)
 }
 
 /// Groups as a map, convenient for callers that look one up.
@@ -323,6 +372,7 @@ mod tests {
             saved_usage: Usage::default(),
             saved_cost: None,
             outcome: "ok".into(),
+            estimated: false,
         }
     }
 

@@ -29,6 +29,9 @@ pub mod telemetry;
 pub mod tokens;
 pub mod usage;
 
+#[cfg(test)]
+mod tests;
+
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
 use std::path::Path;
@@ -183,6 +186,7 @@ struct Inner {
     metrics: Metrics,
     tokenizer: Tokenizer,
     inflight: Mutex<HashMap<CacheKey, Flight>>,
+    db: ModelDb,
 }
 
 /// The façade. Cheap to clone.
@@ -235,7 +239,7 @@ impl ModelLayer {
         Ok(ModelLayer {
             inner: Arc::new(Inner {
                 cache: ResponseCache::new(
-                    db,
+                    db.clone(),
                     config.memory_cache_entries,
                     config.disk_cache_entries,
                     config.cache_max_age(),
@@ -245,6 +249,7 @@ impl ModelLayer {
                 metrics: Metrics::register(registry),
                 tokenizer: Tokenizer::o200k()?,
                 inflight: Mutex::new(HashMap::new()),
+                db,
                 profiles,
                 config,
             }),
@@ -253,6 +258,11 @@ impl ModelLayer {
 
     pub fn config(&self) -> &ModelsConfig {
         &self.inner.config
+    }
+
+    /// Waits until the ledger and cache writes queued so far are in the database.
+    pub async fn flush(&self) {
+        self.inner.db.flush().await;
     }
 
     /// The profile a call with `ctx` uses, and its name.
@@ -447,7 +457,7 @@ impl Inner {
 
         // Served from the cache?
         if let (Some(k), true) = (key, mode.reads()) {
-            let found = match this.cache.get(&k) {
+            let found = match this.cache.lookup(&k).await {
                 Ok(f) => f,
                 Err(e) => {
                     tracing::warn!(error = %e, "model cache read failed; calling the provider");
@@ -460,13 +470,17 @@ impl Inner {
         }
 
         let est = this.estimate(entry, &req);
-        let reservation = match this.budgets.reserve(
-            &ctx.tenant,
-            &ctx.episode,
-            ctx.episode_budget,
-            est.cost,
-            est.input_tokens.saturating_add(est.output_tokens),
-        ) {
+        let reservation = match this
+            .budgets
+            .reserve(
+                &ctx.tenant,
+                &ctx.episode,
+                ctx.episode_budget,
+                est.cost,
+                est.input_tokens.saturating_add(est.output_tokens),
+            )
+            .await
+        {
             Ok(r) => r,
             Err(e) => {
                 this.metrics
@@ -619,6 +633,7 @@ impl Inner {
             saved_usage: Usage::default(),
             saved_cost: None,
             outcome: "ok".to_owned(),
+            estimated: false,
         };
         let response = match posted {
             Ok(r) => r,
@@ -722,6 +737,7 @@ impl Inner {
             saved_usage: answer.usage,
             saved_cost: entry.prices.cost(&answer.usage),
             outcome: "ok".to_owned(),
+            estimated: false,
         });
         self.metrics.record_cache(&labels, true);
         self.metrics.record_request(&labels, "cache_hit", latency);
@@ -746,9 +762,8 @@ impl Inner {
         }
     }
 
+    /// Queued for the database thread: the call does not wait for the row.
     fn record_ledger(&self, e: &LedgerEntry) {
-        if let Err(err) = self.ledger.record(e) {
-            tracing::error!(error = %err, tenant = %e.tenant, episode = %e.episode, "model ledger write failed");
-        }
+        self.ledger.record_later(e.clone());
     }
 }

@@ -1,0 +1,65 @@
+//! The façade's behaviour under test hooks only the crate can reach (slow database
+//! writes, a failing upstream task), against the shared HTTP model stub.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+#[path = "../../tests/support/mod.rs"]
+mod support;
+
+use std::time::{Duration, Instant};
+
+use super::*;
+
+fn layer(dir: &Path) -> ModelLayer {
+    let mut p = ModelProfile::new(support::model_stub(), "stub-model");
+    p.provider = profile::Provider::Vllm;
+    let mut cfg = ModelsConfig::default();
+    cfg.profiles.insert("stub".into(), p);
+    cfg.stages.language_action = "stub".into();
+    cfg.stages.vision_action = "stub".into();
+    ModelLayer::open(cfg, dir, &mut Registry::default()).unwrap()
+}
+
+fn request(text: &str) -> ChatRequest {
+    ChatRequest {
+        messages: vec![Message::text(Role::User, text)],
+        prompt_version: "test@1".into(),
+        ..Default::default()
+    }
+}
+
+fn ctx() -> CallContext {
+    CallContext::new("t", "ep", Stage::LanguageAction)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_ledger_writes_do_not_delay_a_cache_hit() {
+    let dir = tempfile::tempdir().unwrap();
+    let layer = layer(dir.path());
+    layer.call(&ctx(), request("warm")).await.unwrap();
+    layer.flush().await;
+    layer.inner.db.delay_writes(Duration::from_millis(200));
+
+    // Misses and hits at once: every one of them queues writes that each sleep 200 ms.
+    let mut tasks = Vec::new();
+    for i in 0..2 {
+        let l = layer.clone();
+        tasks.push(tokio::spawn(async move {
+            l.call(&ctx(), request(&format!("miss {i}"))).await.unwrap();
+        }));
+    }
+    for _ in 0..4 {
+        let l = layer.clone();
+        let started = Instant::now();
+        let out = l.call(&ctx(), request("warm")).await.unwrap();
+        assert!(out.cache_hit);
+        let took = started.elapsed();
+        assert!(took < Duration::from_millis(50), "a hit took {took:?}");
+    }
+    for t in tasks {
+        t.await.unwrap();
+    }
+    layer.flush().await;
+    let totals = layer.usage(&UsageFilter::default()).unwrap().totals;
+    // Every call is in the ledger once the queue is drained.
+    assert_eq!((totals.calls, totals.cache_hits), (7, 4));
+}
