@@ -359,6 +359,38 @@ async fn retries_429_honouring_retry_after_then_succeeds() {
 }
 
 #[tokio::test]
+async fn an_absurd_retry_after_gives_up_at_once_instead_of_panicking() {
+    for value in ["18446744073709551615", "Fri, 31 Dec 9999 23:59:59 GMT"] {
+        let stub = Stub::start(move |_, _| Reply {
+            status: StatusCode::TOO_MANY_REQUESTS,
+            headers: vec![("retry-after", value.into())],
+            body: json!({"error": {"message": "rate limited"}}),
+            delay: Duration::ZERO,
+        })
+        .await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = stub_profile(&stub);
+        p.retry.max_attempts = 3;
+        let (layer, _reg) = open(config(p), dir.path());
+        let mut c = ctx("ep");
+        c.deadline = Some(Instant::now() + Duration::from_secs(30));
+        let t = Instant::now();
+        let err = layer.call(&c, request("go", image(0))).await.unwrap_err();
+        assert_eq!(err.kind(), ErrorKind::Unavailable, "{value}: {err}");
+        assert!(
+            err.to_string().contains("past the call's deadline"),
+            "{err}"
+        );
+        assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
+        assert_eq!(
+            stub.calls(),
+            1,
+            "{value}: no retry can fit before the deadline"
+        );
+    }
+}
+
+#[tokio::test]
 async fn server_errors_exhaust_attempts_then_breaker_fails_fast() {
     let stub = Stub::start(|_, _| Reply {
         status: StatusCode::SERVICE_UNAVAILABLE,

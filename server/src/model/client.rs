@@ -138,6 +138,13 @@ pub fn retry_after(headers: &HeaderMap) -> Option<Duration> {
     )
 }
 
+/// `now + d`, never panicking: `d` is capped at a year, and a sum past `Instant`'s range
+/// (unreachable with the cap) is `now`.
+fn later(now: Instant, d: Duration) -> Instant {
+    const YEAR: Duration = Duration::from_secs(365 * 86_400);
+    now.checked_add(d.min(YEAR)).unwrap_or(now)
+}
+
 /// A circuit breaker: closed → open after `failure_threshold` failed calls in a row →
 /// half-open after the cool-down (one probe) → closed on success, open again on failure.
 pub struct Breaker {
@@ -174,11 +181,11 @@ impl Admission<'_> {
         let cooldown = secs(b.policy.cooldown_s);
         *st = match *st {
             _ if self.probe => BreakerState::Open {
-                until: Instant::now() + cooldown,
+                until: later(Instant::now(), cooldown),
             },
             BreakerState::Closed { failures } if failures + 1 >= b.policy.failure_threshold => {
                 BreakerState::Open {
-                    until: Instant::now() + cooldown,
+                    until: later(Instant::now(), cooldown),
                 }
             }
             BreakerState::Closed { failures } => BreakerState::Closed {
@@ -227,7 +234,9 @@ impl Breaker {
         let now = Instant::now();
         let probe = match *st {
             BreakerState::Closed { .. } => false,
-            BreakerState::Open { until } if now < until => return Err(until - now),
+            BreakerState::Open { until } if now < until => {
+                return Err(until.saturating_duration_since(now));
+            }
             BreakerState::Open { .. } | BreakerState::HalfOpen { probing: false } => {
                 *st = BreakerState::HalfOpen { probing: true };
                 true
@@ -315,7 +324,7 @@ impl ProfileClient {
         };
         let started = Instant::now();
         let policy = &self.profile.retry;
-        let own_deadline = started + secs(policy.max_total_s);
+        let own_deadline = later(started, secs(policy.max_total_s));
         let deadline = deadline.map_or(own_deadline, |d| d.min(own_deadline));
         let mut attempts = 0u32;
         let mut last_reason = String::new();
@@ -330,7 +339,10 @@ impl ProfileClient {
                 url: self.url.clone(),
                 body: body.clone(),
                 api_key: api_key.clone(),
-                timeout: self.profile.timeout().min(deadline - now),
+                timeout: self
+                    .profile
+                    .timeout()
+                    .min(deadline.saturating_duration_since(now)),
             };
             let outcome = match self.service.clone().oneshot(attempt).await {
                 Ok(o) => o,
@@ -368,7 +380,14 @@ impl ProfileClient {
                         break;
                     }
                     let wait = retry_after.unwrap_or_else(|| backoff(policy, attempts));
-                    if Instant::now() + wait >= deadline {
+                    // A wait past the deadline (however long the provider asks for) means
+                    // giving up now, not sleeping into the caller's timeout.
+                    if wait >= deadline.saturating_duration_since(Instant::now()) {
+                        if retry_after.is_some() {
+                            last_reason = format!(
+                                "{last_reason} (asked to retry after {wait:?}, past the call's deadline)"
+                            );
+                        }
                         break;
                     }
                     tokio::time::sleep(wait).await;
@@ -434,6 +453,20 @@ mod tests {
         );
         h.insert(RETRY_AFTER, HeaderValue::from_static("soon"));
         assert_eq!(retry_after(&h), None);
+        // Absurd values parse without panicking; the retry loop caps them at the deadline.
+        h.insert(
+            RETRY_AFTER,
+            HeaderValue::from_static("18446744073709551615"),
+        );
+        assert_eq!(retry_after(&h), Some(Duration::from_secs(u64::MAX)));
+        h.insert(RETRY_AFTER, HeaderValue::from_static("1e400"));
+        assert_eq!(retry_after(&h), None);
+        h.insert(
+            RETRY_AFTER,
+            HeaderValue::from_static("Fri, 31 Dec 9999 23:59:59 GMT"),
+        );
+        assert!(retry_after(&h).unwrap() > Duration::from_secs(200 * 365 * 86_400));
+        assert!(super::later(Instant::now(), Duration::MAX) > Instant::now());
     }
 
     #[test]

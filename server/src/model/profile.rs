@@ -335,8 +335,8 @@ impl ModelProfile {
         if self.model.is_empty() {
             return field("model", "must not be empty");
         }
-        if !(self.timeout_s.is_finite() && self.timeout_s > 0.0) {
-            return field("timeout_s", "must be a positive number of seconds");
+        if !(self.timeout_s.is_finite() && self.timeout_s > 0.0 && self.timeout_s <= 3600.0) {
+            return field("timeout_s", "must be a number of seconds in (0, 3600]");
         }
         if !(self.temperature.is_finite() && self.temperature >= 0.0) {
             return field("temperature", "must be a non-negative number");
@@ -347,16 +347,25 @@ impl ModelProfile {
         if self.retry.max_attempts == 0 {
             return field("retry.max_attempts", "must be at least 1");
         }
-        if !(self.retry.max_total_s.is_finite() && self.retry.max_total_s > 0.0) {
-            return field("retry.max_total_s", "must be a positive number of seconds");
+        if !(self.retry.max_total_s.is_finite()
+            && self.retry.max_total_s > 0.0
+            && self.retry.max_total_s <= 86_400.0)
+        {
+            return field(
+                "retry.max_total_s",
+                "must be a number of seconds in (0, 86400]",
+            );
         }
         if self.breaker.failure_threshold == 0 {
             return field("breaker.failure_threshold", "must be at least 1");
         }
-        if !(self.breaker.cooldown_s.is_finite() && self.breaker.cooldown_s >= 0.0) {
+        if !(self.breaker.cooldown_s.is_finite()
+            && self.breaker.cooldown_s >= 0.0
+            && self.breaker.cooldown_s <= 86_400.0)
+        {
             return field(
                 "breaker.cooldown_s",
-                "must be a non-negative number of seconds",
+                "must be a number of seconds in [0, 86400]",
             );
         }
         let Prices {
