@@ -187,6 +187,9 @@ struct Inner {
     tokenizer: Tokenizer,
     inflight: Mutex<HashMap<CacheKey, Flight>>,
     db: ModelDb,
+    /// Test hook: the next upstream task panics before calling the provider.
+    #[cfg(test)]
+    fail_next_upstream: std::sync::atomic::AtomicBool,
 }
 
 /// The façade. Cheap to clone.
@@ -206,6 +209,25 @@ struct UpstreamJob {
     write_cache: bool,
     reservation: budget::Reservation,
     deadline: Option<Instant>,
+}
+
+/// Takes a flight's single-flight entry out when dropped. Dropped after the cache write
+/// (the task's last step), so a newcomer finds either the flight or the cached answer.
+struct InflightGuard {
+    inner: Arc<Inner>,
+    key: Option<CacheKey>,
+}
+
+impl Drop for InflightGuard {
+    fn drop(&mut self) {
+        if let Some(k) = self.key {
+            self.inner
+                .inflight
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .remove(&k);
+        }
+    }
 }
 
 impl ModelLayer {
@@ -250,6 +272,8 @@ impl ModelLayer {
                 tokenizer: Tokenizer::o200k()?,
                 inflight: Mutex::new(HashMap::new()),
                 db,
+                #[cfg(test)]
+                fail_next_upstream: std::sync::atomic::AtomicBool::new(false),
                 profiles,
                 config,
             }),
@@ -517,13 +541,13 @@ impl Inner {
                     return Ok(this.record_hit(ctx, profile_name, entry, &answer, started, &span));
                 } else {
                     this.metrics.record_cache(&labels, false);
-                    let f = Inner::spawn_upstream(this, job, span.clone());
+                    let f = Inner::spawn_upstream(this, job, span.clone(), Some(k));
                     inflight.insert(k, f.clone());
                     (f, true)
                 }
             }
             // The cache is not read: neither a hit nor a miss.
-            None => (Inner::spawn_upstream(this, job, span.clone()), true),
+            None => (Inner::spawn_upstream(this, job, span.clone(), None), true),
         };
         let awaited = Instant::now();
         let result = flight.await;
@@ -555,10 +579,28 @@ impl Inner {
     }
 
     /// Runs the upstream call as its own task, so that its accounting (ledger, budget,
-    /// cache) completes even if the caller goes away.
-    fn spawn_upstream(this: &Arc<Inner>, job: UpstreamJob, span: tracing::Span) -> Flight {
+    /// cache) completes even if the caller goes away. The task owns the guard that takes
+    /// its single-flight entry out, so the entry goes however the task ends (returns,
+    /// panics, is aborted): identical requests never keep joining a dead call.
+    /// `shared`: the single-flight key the flight is entered under, if it is.
+    fn spawn_upstream(
+        this: &Arc<Inner>,
+        job: UpstreamJob,
+        span: tracing::Span,
+        shared: Option<CacheKey>,
+    ) -> Flight {
         let inner = this.clone();
-        let handle = tokio::spawn(async move { inner.upstream(job).await }.instrument(span));
+        let guard = InflightGuard {
+            inner: this.clone(),
+            key: shared,
+        };
+        let handle = tokio::spawn(
+            async move {
+                let _guard = guard;
+                inner.upstream(job).await
+            }
+            .instrument(span),
+        );
         async move {
             match handle.await {
                 Ok(r) => r,
@@ -573,24 +615,17 @@ impl Inner {
         .shared()
     }
 
-    async fn upstream(
-        self: Arc<Inner>,
-        job: UpstreamJob,
-    ) -> Result<Arc<UpstreamAnswer>, ModelError> {
-        let key = job.key;
-        let result = self.upstream_inner(job).await;
-        if let Some(k) = key {
-            // After the cache write (inside `upstream_inner`), so a newcomer either finds
-            // the flight or the cached answer.
-            self.inflight
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .remove(&k);
+    async fn upstream(&self, job: UpstreamJob) -> Result<Arc<UpstreamAnswer>, ModelError> {
+        #[cfg(test)]
+        if self
+            .fail_next_upstream
+            .swap(false, std::sync::atomic::Ordering::SeqCst)
+        {
+            #[allow(clippy::panic)]
+            {
+                panic!("test hook: the upstream task fails");
+            }
         }
-        result
-    }
-
-    async fn upstream_inner(&self, job: UpstreamJob) -> Result<Arc<UpstreamAnswer>, ModelError> {
         let started = Instant::now();
         let UpstreamJob {
             tenant,

@@ -63,3 +63,20 @@ async fn slow_ledger_writes_do_not_delay_a_cache_hit() {
     // Every call is in the ledger once the queue is drained.
     assert_eq!((totals.calls, totals.cache_hits), (7, 4));
 }
+
+#[tokio::test]
+async fn a_failed_upstream_task_leaves_no_single_flight_entry_behind() {
+    let dir = tempfile::tempdir().unwrap();
+    let layer = layer(dir.path());
+    layer
+        .inner
+        .fail_next_upstream
+        .store(true, std::sync::atomic::Ordering::SeqCst);
+    let err = layer.call(&ctx(), request("same")).await.unwrap_err();
+    assert!(err.to_string().contains("model call task failed"), "{err}");
+    assert!(layer.inner.inflight.lock().unwrap().is_empty());
+    // The identical request goes upstream again instead of joining the dead call.
+    let out = layer.call(&ctx(), request("same")).await.unwrap();
+    assert!(!out.cache_hit);
+    assert_eq!(out.attempts, 1);
+}
