@@ -1046,3 +1046,90 @@ async fn budget_spend_survives_a_restart() {
             .is_ok()
     );
 }
+
+#[tokio::test]
+async fn answers_arriving_after_the_timeout_are_billed_in_the_ledger_and_the_budget() {
+    // Each attempt is answered 600 ms in, after its 200 ms timeout, with its usage.
+    let stub = Stub::start(|_, _| Reply {
+        delay: Duration::from_millis(600),
+        ..ok(r#"{"action": "STOP"}"#, openai_usage(700, None, 350))
+    })
+    .await;
+    let dir = tempfile::tempdir().unwrap();
+    let mut p = stub_profile(&stub);
+    p.timeout_s = 0.2;
+    p.retry.max_attempts = 2;
+    let (layer, _reg) = open(config(p), dir.path());
+    layer.set_tenant_budget(
+        "tenant-a",
+        TenantBudget {
+            daily: BudgetLimits {
+                usd: None,
+                tokens: Some(2_000),
+            },
+            ..Default::default()
+        },
+    );
+    let err = layer
+        .call(&ctx("ep"), request("slow", image(0)))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, ModelError::Timeout { attempts: 2, .. }),
+        "{err}"
+    );
+    layer.flush().await;
+    let entries = layer.ledger_entries(&UsageFilter::default()).unwrap();
+    let abandoned: Vec<_> = entries
+        .iter()
+        .filter(|e| e.outcome == "abandoned")
+        .collect();
+    assert_eq!(abandoned.len(), 2, "{entries:?}");
+    for e in &abandoned {
+        assert_eq!(e.usage.input_tokens, Some(700));
+        assert_eq!(e.usage.output_tokens, Some(350));
+        assert!(!e.estimated);
+        assert!(e.cost.unwrap().0 > 0);
+    }
+    let totals = layer.usage(&UsageFilter::default()).unwrap().totals;
+    assert_eq!((totals.input_tokens, totals.output_tokens), (1_400, 700));
+    assert_eq!((totals.calls, totals.failed_calls), (1, 1));
+    assert_eq!(
+        (totals.abandoned_attempts, totals.estimated_entries),
+        (2, 0)
+    );
+    // 2,100 tokens settled against a 2,000-token daily budget: the next call is refused.
+    let err = layer
+        .call(&ctx("ep"), request("next", image(0)))
+        .await
+        .unwrap_err();
+    assert_eq!(err.kind(), ErrorKind::ResourceExhausted, "{err}");
+}
+
+#[tokio::test]
+async fn abandoned_attempts_unread_at_shutdown_are_billed_at_the_estimate() {
+    let stub = Stub::start(|_, _| Reply {
+        delay: Duration::from_secs(30),
+        ..ok(r#"{"action": "STOP"}"#, openai_usage(700, None, 350))
+    })
+    .await;
+    let dir = tempfile::tempdir().unwrap();
+    let mut p = stub_profile(&stub);
+    p.timeout_s = 0.2;
+    p.retry.max_attempts = 1;
+    let (layer, _reg) = open(config(p), dir.path());
+    let req = request("slow", image(0));
+    let est = layer.estimate(&ctx("ep"), &req).unwrap();
+    layer.call(&ctx("ep"), req).await.unwrap_err();
+    let t = Instant::now();
+    layer.shutdown(Duration::from_millis(100)).await;
+    assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
+    let entries = layer.ledger_entries(&UsageFilter::default()).unwrap();
+    let e = entries.iter().find(|e| e.outcome == "abandoned").unwrap();
+    assert!(e.estimated);
+    assert_eq!(e.usage.input_tokens, Some(est.input_tokens));
+    assert_eq!(e.usage.output_tokens, Some(est.output_tokens));
+    assert_eq!(e.cost, Some(est.cost));
+    let totals = layer.usage(&UsageFilter::default()).unwrap().totals;
+    assert_eq!(totals.estimated_entries, 1);
+}

@@ -122,6 +122,7 @@ pub fn cache_key(profile: &ModelProfile, req: &ChatRequest) -> CacheKey {
         timeout_s: _,
         cache: _,
         max_concurrency: _,
+        max_response_bytes: _,
         retry: _,
         breaker: _,
     } = profile;

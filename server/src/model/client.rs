@@ -12,6 +12,8 @@ use bytes::Bytes;
 use reqwest::StatusCode;
 use reqwest::header::{AUTHORIZATION, CONTENT_TYPE, HeaderMap, RETRY_AFTER};
 use serde_json::Value;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
 use tower::limit::ConcurrencyLimit;
 use tower::{Service, ServiceExt};
 
@@ -42,45 +44,158 @@ enum AttemptOutcome {
     },
 }
 
+/// How long an abandoned attempt's answer is still read after its timeout, so that what
+/// the provider bills for it can be accounted.
+pub const ABANDONED_READ: Duration = Duration::from_secs(60);
+
+/// Where abandoned attempts go on: tasks tracked for shutdown, and the signal that stops
+/// waiting on them (and on attempts in flight) when the shutdown grace is over.
+#[derive(Clone, Default)]
+pub struct Background {
+    pub tracker: TaskTracker,
+    pub stop: CancellationToken,
+}
+
+/// What the provider sent back for one attempt, read to the end (within the caps).
+pub enum Exchange {
+    Answered {
+        status: StatusCode,
+        retry_after: Option<Duration>,
+        body: Bytes,
+    },
+    /// The request never completed: connection, timeout, or a broken body.
+    Failed(reqwest::Error),
+    /// The body went past the profile's `max_response_bytes`.
+    TooLarge { limit: usize },
+}
+
+impl Exchange {
+    /// The request surely never reached the provider (nothing can have been billed).
+    pub fn never_sent(&self) -> bool {
+        matches!(self, Exchange::Failed(e) if e.is_connect())
+    }
+}
+
+/// An attempt we stopped waiting for (it timed out, or shutdown cancelled it). Its
+/// exchange runs on as a tracked task, read within [`ABANDONED_READ`], so the caller can
+/// account what it cost.
+pub struct Abandoned {
+    pub started: Instant,
+    pub exchange: tokio::task::JoinHandle<Exchange>,
+}
+
 /// reqwest as a tower service, so the concurrency limit is tower's.
 #[derive(Clone)]
 struct HttpService {
     http: reqwest::Client,
+    max_response_bytes: usize,
+    background: Background,
 }
 
 impl Service<Attempt> for HttpService {
-    type Response = AttemptOutcome;
+    type Response = (AttemptOutcome, Option<Abandoned>);
     type Error = Infallible;
-    type Future = Pin<Box<dyn Future<Output = Result<AttemptOutcome, Infallible>> + Send>>;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Infallible>> + Send>>;
 
     fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
         Poll::Ready(Ok(()))
     }
 
     fn call(&mut self, a: Attempt) -> Self::Future {
-        let http = self.http.clone();
-        Box::pin(async move { Ok(run_attempt(&http, a).await) })
+        let svc = self.clone();
+        Box::pin(async move { Ok(svc.run_attempt(a).await) })
     }
 }
 
-async fn run_attempt(http: &reqwest::Client, a: Attempt) -> AttemptOutcome {
-    let mut rb = http
-        .post(&a.url)
-        .timeout(a.timeout)
-        .header(CONTENT_TYPE, "application/json")
-        .body(a.body);
-    if let Some(key) = &a.api_key {
-        rb = rb.header(AUTHORIZATION, format!("Bearer {key}"));
+impl HttpService {
+    /// One attempt: the exchange runs as its own tracked task, so when we stop waiting for
+    /// it (timeout, shutdown) it can go on being read and accounted.
+    async fn run_attempt(&self, a: Attempt) -> (AttemptOutcome, Option<Abandoned>) {
+        let started = Instant::now();
+        let total = a.timeout.saturating_add(ABANDONED_READ);
+        let mut rb = self
+            .http
+            .post(&a.url)
+            .timeout(total)
+            .header(CONTENT_TYPE, "application/json")
+            .body(a.body);
+        if let Some(key) = &a.api_key {
+            rb = rb.header(AUTHORIZATION, format!("Bearer {key}"));
+        }
+        let mut exchange = self
+            .background
+            .tracker
+            .spawn(exchange(rb, self.max_response_bytes));
+        let reason = tokio::select! {
+            done = &mut exchange => {
+                return match done {
+                    Ok(x) => (outcome(x), None),
+                    Err(e) => (
+                        AttemptOutcome::Retryable {
+                            reason: format!("model request task failed: {e}"),
+                            retry_after: None,
+                            timed_out: false,
+                        },
+                        None,
+                    ),
+                };
+            }
+            () = tokio::time::sleep(a.timeout) => "timed out",
+            () = self.background.stop.cancelled() => "cancelled by shutdown",
+        };
+        (
+            AttemptOutcome::Retryable {
+                reason: reason.to_owned(),
+                retry_after: None,
+                timed_out: true,
+            },
+            Some(Abandoned { started, exchange }),
+        )
     }
-    let resp = match rb.send().await {
+}
+
+/// Sends and reads the whole answer, at most `max_bytes` of body.
+async fn exchange(rb: reqwest::RequestBuilder, max_bytes: usize) -> Exchange {
+    let mut resp = match rb.send().await {
         Ok(r) => r,
-        Err(e) => return transport_error(&e),
+        Err(e) => return Exchange::Failed(e),
     };
     let status = resp.status();
     let retry_after = retry_after(resp.headers());
-    let body = match resp.bytes().await {
-        Ok(b) => b,
-        Err(e) => return transport_error(&e),
+    let mut body = bytes::BytesMut::new();
+    loop {
+        match resp.chunk().await {
+            Ok(Some(c)) => {
+                if body.len().saturating_add(c.len()) > max_bytes {
+                    return Exchange::TooLarge { limit: max_bytes };
+                }
+                body.extend_from_slice(&c);
+            }
+            Ok(None) => break,
+            Err(e) => return Exchange::Failed(e),
+        }
+    }
+    Exchange::Answered {
+        status,
+        retry_after,
+        body: body.freeze(),
+    }
+}
+
+fn outcome(x: Exchange) -> AttemptOutcome {
+    let (status, retry_after, body) = match x {
+        Exchange::Answered {
+            status,
+            retry_after,
+            body,
+        } => (status, retry_after, body),
+        Exchange::Failed(e) => return transport_error(&e),
+        Exchange::TooLarge { limit } => {
+            return AttemptOutcome::Fatal {
+                status: 200,
+                body: format!("response body larger than max_response_bytes ({limit})"),
+            };
+        }
     };
     if status.is_success() {
         return match serde_json::from_slice::<Value>(&body) {
@@ -263,12 +378,16 @@ pub struct ClientResponse {
     pub attempts: u32,
     /// Time spent on the provider: the attempts and the waits between them.
     pub waited: Duration,
+    /// Earlier attempts we stopped waiting for, still being read.
+    pub abandoned: Vec<Abandoned>,
 }
 
 /// A failed call: the error and how many attempts were made.
 pub struct ClientFailure {
     pub error: ModelError,
     pub attempts: u32,
+    /// Attempts we stopped waiting for, still being read.
+    pub abandoned: Vec<Abandoned>,
 }
 
 /// The client of one profile.
@@ -278,10 +397,16 @@ pub struct ProfileClient {
     url: String,
     service: ConcurrencyLimit<HttpService>,
     breaker: Breaker,
+    background: Background,
 }
 
 impl ProfileClient {
-    pub fn new(name: &str, profile: &ModelProfile, http: reqwest::Client) -> ProfileClient {
+    pub fn new(
+        name: &str,
+        profile: &ModelProfile,
+        http: reqwest::Client,
+        background: Background,
+    ) -> ProfileClient {
         let url = format!(
             "{}/chat/completions",
             profile.base_url.trim_end_matches('/')
@@ -289,8 +414,16 @@ impl ProfileClient {
         ProfileClient {
             name: name.to_owned(),
             url,
-            service: ConcurrencyLimit::new(HttpService { http }, profile.max_concurrency),
+            service: ConcurrencyLimit::new(
+                HttpService {
+                    http,
+                    max_response_bytes: profile.max_response_bytes,
+                    background: background.clone(),
+                },
+                profile.max_concurrency,
+            ),
             breaker: Breaker::new(profile.breaker.clone()),
+            background,
             profile: profile.clone(),
         }
     }
@@ -305,7 +438,11 @@ impl ProfileClient {
         body: Bytes,
         deadline: Option<Instant>,
     ) -> Result<ClientResponse, ClientFailure> {
-        let fail = |error, attempts| ClientFailure { error, attempts };
+        let fail = |error, attempts| ClientFailure {
+            error,
+            attempts,
+            abandoned: Vec::new(),
+        };
         let admission = self.breaker.admit().map_err(|retry_in| {
             fail(
                 ModelError::BreakerOpen {
@@ -327,6 +464,7 @@ impl ProfileClient {
         let own_deadline = later(started, secs(policy.max_total_s));
         let deadline = deadline.map_or(own_deadline, |d| d.min(own_deadline));
         let mut attempts = 0u32;
+        let mut abandoned = Vec::new();
         let mut last_reason = String::new();
         let mut last_timed_out = false;
         loop {
@@ -345,7 +483,10 @@ impl ProfileClient {
                     .min(deadline.saturating_duration_since(now)),
             };
             let outcome = match self.service.clone().oneshot(attempt).await {
-                Ok(o) => o,
+                Ok((o, gone)) => {
+                    abandoned.extend(gone);
+                    o
+                }
                 Err(never) => match never {},
             };
             match outcome {
@@ -355,18 +496,20 @@ impl ProfileClient {
                         body,
                         attempts,
                         waited: started.elapsed(),
+                        abandoned,
                     });
                 }
                 AttemptOutcome::Fatal { status, body } => {
                     admission.neutral();
-                    return Err(fail(
-                        ModelError::Rejected {
+                    return Err(ClientFailure {
+                        error: ModelError::Rejected {
                             profile: self.name.clone(),
                             status,
                             body,
                         },
                         attempts,
-                    ));
+                        abandoned,
+                    });
                 }
                 AttemptOutcome::Retryable {
                     reason,
@@ -376,7 +519,10 @@ impl ProfileClient {
                     tracing::debug!(profile = %self.name, attempt = attempts, %reason, "model call attempt failed");
                     last_reason = reason;
                     last_timed_out = timed_out;
-                    if attempts >= policy.max_attempts || self.breaker.is_open() {
+                    if attempts >= policy.max_attempts
+                        || self.breaker.is_open()
+                        || self.background.stop.is_cancelled()
+                    {
                         break;
                     }
                     let wait = retry_after.unwrap_or_else(|| backoff(policy, attempts));
@@ -413,7 +559,11 @@ impl ProfileClient {
                 reason: last_reason,
             }
         };
-        Err(fail(error, attempts))
+        Err(ClientFailure {
+            error,
+            attempts,
+            abandoned,
+        })
     }
 }
 

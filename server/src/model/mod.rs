@@ -1,4 +1,4 @@
-//! The model layer (DESIGN.md §5): every model call of the service goes through
+//! The model layer: every model call of the service goes through
 //! [`ModelLayer`]. It resolves the stage's profile, answers from the content-addressed
 //! cache when it can, reserves budget, calls the provider with retries behind a
 //! concurrency limit and a circuit breaker, validates structured output with one
@@ -187,6 +187,8 @@ struct Inner {
     tokenizer: Tokenizer,
     inflight: Mutex<HashMap<CacheKey, Flight>>,
     db: ModelDb,
+    /// Upstream calls and abandoned attempts' reads, for shutdown to wait on.
+    background: client::Background,
     /// Test hook: the next upstream task panics before calling the provider.
     #[cfg(test)]
     fail_next_upstream: std::sync::atomic::AtomicBool,
@@ -208,6 +210,7 @@ struct UpstreamJob {
     key: Option<CacheKey>,
     write_cache: bool,
     reservation: budget::Reservation,
+    estimate: Estimate,
     deadline: Option<Instant>,
 }
 
@@ -243,6 +246,7 @@ impl ModelLayer {
         let http = reqwest::Client::builder()
             .build()
             .map_err(|e| ModelError::Config(format!("building the HTTP client: {e}")))?;
+        let background = client::Background::default();
         let profiles = config
             .profiles
             .iter()
@@ -252,7 +256,7 @@ impl ModelLayer {
                     ProfileEntry {
                         profile: p.clone(),
                         prices: TokenPrices::from(p.prices),
-                        client: ProfileClient::new(name, p, http.clone()),
+                        client: ProfileClient::new(name, p, http.clone(), background.clone()),
                     },
                 )
             })
@@ -272,6 +276,7 @@ impl ModelLayer {
                 tokenizer: Tokenizer::o200k()?,
                 inflight: Mutex::new(HashMap::new()),
                 db,
+                background,
                 #[cfg(test)]
                 fail_next_upstream: std::sync::atomic::AtomicBool::new(false),
                 profiles,
@@ -284,8 +289,39 @@ impl ModelLayer {
         &self.inner.config
     }
 
-    /// Waits until the ledger and cache writes queued so far are in the database.
+    /// Waits until the calls in flight, the abandoned attempts being read (at most
+    /// [`client::ABANDONED_READ`] each) and the ledger and cache writes are all done.
     pub async fn flush(&self) {
+        let tracker = &self.inner.background.tracker;
+        tracker.close();
+        tracker.wait().await;
+        tracker.reopen();
+        self.inner.db.flush().await;
+    }
+
+    /// For server shutdown: [`ModelLayer::flush`] within `grace`; past it, attempts in
+    /// flight are abandoned and abandoned reads stop, each accounted at its estimate,
+    /// and the queued writes are flushed.
+    pub async fn shutdown(&self, grace: Duration) {
+        let bg = &self.inner.background;
+        bg.tracker.close();
+        if tokio::time::timeout(grace, bg.tracker.wait())
+            .await
+            .is_err()
+        {
+            tracing::warn!(
+                tasks = bg.tracker.len(),
+                "model calls outlived the shutdown grace; accounting them at their estimates"
+            );
+            bg.stop.cancel();
+            // What is left only records its estimate now: brief.
+            if tokio::time::timeout(Duration::from_secs(5), bg.tracker.wait())
+                .await
+                .is_err()
+            {
+                tracing::error!("model accounting tasks did not stop after shutdown");
+            }
+        }
         self.inner.db.flush().await;
     }
 
@@ -523,6 +559,7 @@ impl Inner {
             key,
             write_cache: mode.writes(),
             reservation,
+            estimate: est,
             deadline: ctx.deadline,
         };
         // Identical requests in flight share one upstream call (when the cache may be
@@ -594,7 +631,7 @@ impl Inner {
             inner: this.clone(),
             key: shared,
         };
-        let handle = tokio::spawn(
+        let handle = this.background.tracker.spawn(
             async move {
                 let _guard = guard;
                 inner.upstream(job).await
@@ -615,7 +652,10 @@ impl Inner {
         .shared()
     }
 
-    async fn upstream(&self, job: UpstreamJob) -> Result<Arc<UpstreamAnswer>, ModelError> {
+    async fn upstream(
+        self: &Arc<Inner>,
+        job: UpstreamJob,
+    ) -> Result<Arc<UpstreamAnswer>, ModelError> {
         #[cfg(test)]
         if self
             .fail_next_upstream
@@ -636,6 +676,7 @@ impl Inner {
             key,
             write_cache,
             mut reservation,
+            estimate,
             deadline,
         } = job;
         let span = tracing::Span::current();
@@ -651,8 +692,12 @@ impl Inner {
             stage: stage.as_str(),
         };
         let body = request.wire_body(&entry.profile);
-        let posted = entry.client.post(body, deadline).await;
+        let mut posted = entry.client.post(body, deadline).await;
         let latency = started.elapsed();
+        let abandoned = match &mut posted {
+            Ok(r) => std::mem::take(&mut r.abandoned),
+            Err(f) => std::mem::take(&mut f.abandoned),
+        };
         let mut entry_row = LedgerEntry {
             at: SystemTime::now(),
             tenant: tenant.clone(),
@@ -670,6 +715,9 @@ impl Inner {
             outcome: "ok".to_owned(),
             estimated: false,
         };
+        for ab in abandoned {
+            self.account_abandoned(ab, &entry_row, estimate, reservation.sibling());
+        }
         let response = match posted {
             Ok(r) => r,
             Err(f) => {
@@ -740,6 +788,83 @@ impl Inner {
             latency,
             provider_wait: response.waited,
         }))
+    }
+
+    /// Reads an abandoned attempt's answer in the background (tracked, within the read
+    /// cap, until shutdown says stop), then bills it: the provider's usage when the answer
+    /// reports it, else the call's estimate flagged as such. An attempt that never
+    /// connected, or that the provider answered with an error, costs nothing.
+    fn account_abandoned(
+        self: &Arc<Inner>,
+        ab: client::Abandoned,
+        call_row: &LedgerEntry,
+        estimate: Estimate,
+        mut reservation: budget::Reservation,
+    ) {
+        let inner = self.clone();
+        let mut row = call_row.clone();
+        let stop = self.background.stop.clone();
+        self.background.tracker.spawn(async move {
+            let client::Abandoned {
+                started,
+                mut exchange,
+            } = ab;
+            let read = tokio::select! {
+                done = &mut exchange => done.ok(),
+                () = stop.cancelled() => {
+                    exchange.abort();
+                    None
+                }
+            };
+            let reported = match &read {
+                Some(x) if x.never_sent() => return reservation.release(),
+                Some(client::Exchange::Answered { status, .. }) if !status.is_success() => {
+                    return reservation.release();
+                }
+                Some(client::Exchange::Answered { body, .. }) => {
+                    serde_json::from_slice::<Value>(body)
+                        .ok()
+                        .map(|v| usage::parse_usage(&v))
+                        .filter(Usage::is_complete)
+                }
+                _ => None,
+            };
+            let Some(entry) = inner.profiles.get(&row.profile) else {
+                return reservation.release();
+            };
+            let (usage, cost, estimated) = match reported {
+                Some(u) => (u, entry.prices.cost(&u), false),
+                None => (
+                    Usage {
+                        input_tokens: Some(estimate.input_tokens),
+                        cached_input_tokens: None,
+                        output_tokens: Some(estimate.output_tokens),
+                    },
+                    Some(estimate.cost),
+                    true,
+                ),
+            };
+            reservation.settle(cost, usage.total_tokens());
+            let labels = CallLabels {
+                tenant: &row.tenant,
+                profile: &row.profile,
+                stage: &row.stage,
+            };
+            inner.metrics.record_usage(&labels, &usage, cost);
+            tracing::info!(
+                tenant = %row.tenant, episode = %row.episode, profile = %row.profile,
+                input_tokens = ?usage.input_tokens, output_tokens = ?usage.output_tokens,
+                estimated, "abandoned model attempt accounted"
+            );
+            row.at = SystemTime::now();
+            row.usage = usage;
+            row.cost = cost;
+            row.latency = started.elapsed();
+            row.attempts = 1;
+            row.outcome = ledger::ABANDONED.to_owned();
+            row.estimated = estimated;
+            inner.ledger.record_later(row);
+        });
     }
 
     fn record_hit(

@@ -213,6 +213,9 @@ fn default_timeout_s() -> f64 {
 fn default_max_concurrency() -> usize {
     16
 }
+fn default_max_response_bytes() -> usize {
+    8 << 20
+}
 
 /// One model endpoint and everything that decides how it is called and billed.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -245,6 +248,10 @@ pub struct ModelProfile {
     pub cache: CacheMode,
     #[serde(default = "default_max_concurrency")]
     pub max_concurrency: usize,
+    /// Largest response body read; a larger one is refused (and, for an abandoned
+    /// attempt, accounted at the estimate).
+    #[serde(default = "default_max_response_bytes")]
+    pub max_response_bytes: usize,
     #[serde(default)]
     pub retry: RetryPolicy,
     #[serde(default)]
@@ -268,6 +275,7 @@ impl ModelProfile {
             structured_output: StructuredOutput::default(),
             cache: CacheMode::default(),
             max_concurrency: default_max_concurrency(),
+            max_response_bytes: default_max_response_bytes(),
             retry: RetryPolicy::default(),
             breaker: BreakerPolicy::default(),
         }
@@ -343,6 +351,9 @@ impl ModelProfile {
         }
         if self.max_concurrency == 0 {
             return field("max_concurrency", "must be at least 1");
+        }
+        if self.max_response_bytes < 1024 {
+            return field("max_response_bytes", "must be at least 1024");
         }
         if self.retry.max_attempts == 0 {
             return field("retry.max_attempts", "must be at least 1");
