@@ -31,6 +31,9 @@ pub enum ClientError {
     Status(#[from] tonic::Status),
     #[error("the drive stream closed before answering")]
     StreamClosed,
+    /// The stream answered another observation than the one just sent.
+    #[error("the drive stream answered sequence {got:?} to the observation with sequence {sent}")]
+    OutOfOrder { sent: u64, got: Option<u64> },
 }
 
 /// How to reach the service.
@@ -192,16 +195,23 @@ impl NavClient {
             client: self.clone(),
             tx: None,
             responses: None,
+            unread: 0,
         }
     }
 }
 
 /// A control loop over the `Drive` stream: each [`DriveSession::step`] sends one observation
 /// and waits for its answer (the stream answers in order, one response per observation).
+///
+/// `step` is cancellation-safe: a step dropped before its answer arrived (e.g. under a
+/// timeout) leaves that answer owed, and the next step reads and discards it before its
+/// own, so it never returns the previous observation's command.
 pub struct DriveSession {
     client: NavClient,
     tx: Option<mpsc::Sender<pb::ObserveRequest>>,
     responses: Option<tonic::Streaming<pb::ObserveResponse>>,
+    /// Answers owed to observations sent but not yet read (cancelled steps').
+    unread: usize,
 }
 
 impl DriveSession {
@@ -209,22 +219,54 @@ impl DriveSession {
         &mut self,
         req: pb::ObserveRequest,
     ) -> Result<pb::ObserveResponse, ClientError> {
-        if let (Some(tx), Some(_)) = (&self.tx, &self.responses) {
+        // Every await below is cancel-safe: `Sender::send` sends nothing when dropped,
+        // `Streaming::message` keeps a partly read message, and `unread` changes only once
+        // a send or a read has completed.
+        let sent = req.sequence;
+        if let (Some(tx), Some(responses)) = (&self.tx, self.responses.as_mut()) {
+            // First the answers of steps that were cancelled: the stream answers in order.
+            while self.unread > 0 {
+                responses
+                    .message()
+                    .await?
+                    .ok_or(ClientError::StreamClosed)?;
+                self.unread -= 1;
+            }
             tx.send(req).await.map_err(|_| ClientError::StreamClosed)?;
+            self.unread += 1;
         } else {
             // Queue the first message before the call, so a server that waits for it
-            // before sending headers cannot deadlock us.
+            // before sending headers cannot deadlock us. Cancelled before the call
+            // returns, the stream is dropped whole and the next step opens another.
             let (tx, rx) = mpsc::channel(4);
             tx.send(req).await.map_err(|_| ClientError::StreamClosed)?;
             let r = self.client.request(ReceiverStream::new(rx));
             let streaming = self.client.inner.clone().drive(r).await?.into_inner();
             self.tx = Some(tx);
             self.responses = Some(streaming);
+            self.unread = 1;
         }
         let Some(responses) = self.responses.as_mut() else {
             return Err(ClientError::StreamClosed);
         };
-        responses.message().await?.ok_or(ClientError::StreamClosed)
+        let resp = responses
+            .message()
+            .await?
+            .ok_or(ClientError::StreamClosed)?;
+        self.unread -= 1;
+        // The server echoes the sequence: a mismatch means answers and observations no
+        // longer pair up, and no later answer on this stream can be trusted either.
+        if let Some(sent) = sent
+            && resp.sequence != Some(sent)
+        {
+            self.tx = None;
+            self.responses = None;
+            return Err(ClientError::OutOfOrder {
+                sent,
+                got: resp.sequence,
+            });
+        }
+        Ok(resp)
     }
 
     /// Closes the sending side; the server ends the stream.
@@ -265,4 +307,150 @@ pub fn command_kind(cmd: &pb::Command) -> pb::CommandKind {
 /// The episode status, UNSPECIFIED for unknown values.
 pub fn episode_status(value: i32) -> pb::EpisodeStatus {
     pb::EpisodeStatus::try_from(value).unwrap_or(pb::EpisodeStatus::Unspecified)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+    use std::time::Instant;
+    use tonic::{Response, Status, Streaming};
+
+    /// Answers each Drive observation with its own sequence in `command.reason`, the one
+    /// with sequence 1 only after 300 ms.
+    struct SlowFirst;
+
+    type DriveStream = ReceiverStream<Result<pb::ObserveResponse, Status>>;
+
+    #[tonic::async_trait]
+    impl pb::navigation_server::Navigation for SlowFirst {
+        async fn create_episode(
+            &self,
+            _: Request<pb::CreateEpisodeRequest>,
+        ) -> Result<Response<pb::Episode>, Status> {
+            Err(Status::unimplemented("stub"))
+        }
+        async fn get_episode(
+            &self,
+            _: Request<pb::GetEpisodeRequest>,
+        ) -> Result<Response<pb::Episode>, Status> {
+            Err(Status::unimplemented("stub"))
+        }
+        async fn list_episodes(
+            &self,
+            _: Request<pb::ListEpisodesRequest>,
+        ) -> Result<Response<pb::ListEpisodesResponse>, Status> {
+            Err(Status::unimplemented("stub"))
+        }
+        async fn end_episode(
+            &self,
+            _: Request<pb::EndEpisodeRequest>,
+        ) -> Result<Response<pb::Episode>, Status> {
+            Err(Status::unimplemented("stub"))
+        }
+        async fn observe(
+            &self,
+            _: Request<pb::ObserveRequest>,
+        ) -> Result<Response<pb::ObserveResponse>, Status> {
+            Err(Status::unimplemented("stub"))
+        }
+        type DriveStream = DriveStream;
+        async fn drive(
+            &self,
+            request: Request<Streaming<pb::ObserveRequest>>,
+        ) -> Result<Response<DriveStream>, Status> {
+            let mut incoming = request.into_inner();
+            let (tx, rx) = mpsc::channel(8);
+            tokio::spawn(async move {
+                while let Ok(Some(obs)) = incoming.message().await {
+                    if obs.sequence == Some(1) {
+                        tokio::time::sleep(Duration::from_millis(300)).await;
+                    }
+                    let resp = pb::ObserveResponse {
+                        command: Some(pb::Command {
+                            reason: format!("for {:?}", obs.sequence),
+                            ..Default::default()
+                        }),
+                        sequence: obs.sequence,
+                        ..Default::default()
+                    };
+                    if tx.send(Ok(resp)).await.is_err() {
+                        return;
+                    }
+                }
+            });
+            Ok(Response::new(ReceiverStream::new(rx)))
+        }
+        async fn get_usage(
+            &self,
+            _: Request<pb::GetUsageRequest>,
+        ) -> Result<Response<pb::UsageReport>, Status> {
+            Err(Status::unimplemented("stub"))
+        }
+        async fn get_trace(
+            &self,
+            _: Request<pb::GetTraceRequest>,
+        ) -> Result<Response<pb::Trace>, Status> {
+            Err(Status::unimplemented("stub"))
+        }
+        async fn get_map(
+            &self,
+            _: Request<pb::GetMapRequest>,
+        ) -> Result<Response<pb::MapImage>, Status> {
+            Err(Status::unimplemented("stub"))
+        }
+    }
+
+    async fn serve(svc: SlowFirst) -> String {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(pb::navigation_server::NavigationServer::new(svc))
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+        );
+        format!("http://{addr}")
+    }
+
+    fn obs(sequence: u64) -> pb::ObserveRequest {
+        pb::ObserveRequest {
+            episode_id: "e".into(),
+            sequence: Some(sequence),
+            ..Default::default()
+        }
+    }
+
+    fn reason(r: &pb::ObserveResponse) -> &str {
+        r.command.as_ref().map_or("", |c| c.reason.as_str())
+    }
+
+    #[tokio::test]
+    async fn a_step_cancelled_by_a_timeout_does_not_leak_its_answer_into_the_next() {
+        let client = NavClient::connect(&serve(SlowFirst).await, None)
+            .await
+            .unwrap();
+        let mut drive = client.drive();
+        assert_eq!(reason(&drive.step(obs(0)).await.unwrap()), "for Some(0)");
+        // Sequence 1 is answered after 300 ms: the caller gives up at 50.
+        let cancelled = tokio::time::timeout(Duration::from_millis(50), drive.step(obs(1))).await;
+        assert!(cancelled.is_err());
+        let t = Instant::now();
+        let r = drive.step(obs(2)).await.unwrap();
+        assert_eq!(r.sequence, Some(2));
+        assert_eq!(reason(&r), "for Some(2)", "not the cancelled step's answer");
+        assert!(t.elapsed() < Duration::from_secs(2));
+        // Back in step: the next one pairs up as usual.
+        assert_eq!(drive.step(obs(3)).await.unwrap().sequence, Some(3));
+    }
+
+    #[tokio::test]
+    async fn a_cancelled_first_step_leaves_a_usable_session() {
+        let client = NavClient::connect(&serve(SlowFirst).await, None)
+            .await
+            .unwrap();
+        let mut drive = client.drive();
+        let cancelled = tokio::time::timeout(Duration::from_millis(50), drive.step(obs(1))).await;
+        assert!(cancelled.is_err());
+        assert_eq!(drive.step(obs(2)).await.unwrap().sequence, Some(2));
+    }
 }
