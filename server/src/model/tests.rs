@@ -1,16 +1,30 @@
 //! The façade's behaviour under test hooks only the crate can reach (slow database
-//! writes, a failing upstream task), against the shared HTTP model stub.
+//! writes, a failing upstream task), against a real HTTP provider stub.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
-
-#[path = "../../tests/support/mod.rs"]
-mod support;
 
 use std::time::{Duration, Instant};
 
 use super::*;
 
-fn layer(dir: &Path) -> ModelLayer {
-    let mut p = ModelProfile::new(support::model_stub(), "stub-model");
+/// A provider on 127.0.0.1:0 answering every request at once, with usage.
+async fn stub() -> String {
+    let app = axum::Router::new().route(
+        "/v1/chat/completions",
+        axum::routing::post(|| async {
+            axum::Json(serde_json::json!({
+                "choices": [{"message": {"role": "assistant", "content": "{}"}}],
+                "usage": {"prompt_tokens": 10, "completion_tokens": 5}
+            }))
+        }),
+    );
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
+    format!("http://{addr}/v1")
+}
+
+async fn layer(dir: &Path) -> ModelLayer {
+    let mut p = ModelProfile::new(stub().await, "stub-model");
     p.provider = profile::Provider::Vllm;
     let mut cfg = ModelsConfig::default();
     cfg.profiles.insert("stub".into(), p);
@@ -34,7 +48,7 @@ fn ctx() -> CallContext {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn slow_ledger_writes_do_not_delay_a_cache_hit() {
     let dir = tempfile::tempdir().unwrap();
-    let layer = layer(dir.path());
+    let layer = layer(dir.path()).await;
     layer.call(&ctx(), request("warm")).await.unwrap();
     layer.flush().await;
     layer.inner.db.delay_writes(Duration::from_millis(200));
@@ -67,7 +81,7 @@ async fn slow_ledger_writes_do_not_delay_a_cache_hit() {
 #[tokio::test]
 async fn a_failed_upstream_task_leaves_no_single_flight_entry_behind() {
     let dir = tempfile::tempdir().unwrap();
-    let layer = layer(dir.path());
+    let layer = layer(dir.path()).await;
     layer
         .inner
         .fail_next_upstream
