@@ -254,11 +254,16 @@ impl ResponseCache {
             now_ms,
             writes_since_trim: std::sync::atomic::AtomicUsize::new(0),
         };
-        // A lowered cap or age applies at start-up; a failure here only delays the trim.
-        if let Err(e) = cache.trim() {
-            tracing::warn!(error = %e, "trimming the model cache failed");
-        }
+        // A lowered cap or age applies at start-up (queued: opening does not wait for it).
+        cache.queue_trim();
         cache
+    }
+
+    /// Queues deleting the expired rows, then the oldest rows beyond the cap.
+    fn queue_trim(&self) {
+        let (oldest, cap) = (self.oldest_fresh_ms(), self.disk_entries);
+        self.db
+            .write("cache trim", move |c| trim(c, oldest, cap).map(|_| ()));
     }
 
     /// Writes between two trims: an eighth of the cap, at most 1024.
@@ -270,12 +275,6 @@ impl ResponseCache {
     fn oldest_fresh_ms(&self) -> i64 {
         self.max_age_ms
             .map_or(i64::MIN, |age| (self.now_ms)().saturating_sub(age))
-    }
-
-    /// Deletes the expired rows, then the oldest rows beyond the cap (waits for it).
-    fn trim(&self) -> Result<usize, ModelError> {
-        let (oldest, cap) = (self.oldest_fresh_ms(), self.disk_entries);
-        self.db.run_blocking(move |c| trim(c, oldest, cap))
     }
 
     /// From memory only (no I/O).
@@ -346,9 +345,7 @@ impl ResponseCache {
         use std::sync::atomic::Ordering;
         if self.writes_since_trim.fetch_add(1, Ordering::Relaxed) + 1 >= self.trim_interval() {
             self.writes_since_trim.store(0, Ordering::Relaxed);
-            let (oldest, cap) = (self.oldest_fresh_ms(), self.disk_entries);
-            self.db
-                .write("cache trim", move |c| trim(c, oldest, cap).map(|_| ()));
+            self.queue_trim();
         }
         Ok(())
     }
@@ -508,7 +505,8 @@ mod tests {
         assert!(cache.get(&key(1)).unwrap().is_none(), "61 s old on disk");
         assert_eq!(cache.get_memory(&key(2)).unwrap().text, "answer 2");
         assert_eq!(cache.disk_len().unwrap(), 2);
-        assert_eq!(cache.trim().unwrap(), 1);
+        cache.queue_trim();
+        // disk_len queues behind the trim.
         assert_eq!(cache.disk_len().unwrap(), 1);
         advance(30_000);
         assert!(cache.get_memory(&key(2)).is_none(), "61 s old in memory");

@@ -62,7 +62,7 @@ impl Detail {
     }
 }
 
-/// Which formula estimates image tokens before a call (DESIGN.md §5).
+/// Which formula estimates image tokens before a call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum TokenFamily {
@@ -100,7 +100,7 @@ impl Default for ImagePolicy {
     }
 }
 
-/// Bounding-box convention of the model's answers (DESIGN.md §2). Configured, never guessed.
+/// Bounding-box convention of the model's answers. Configured, never guessed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum BoxFormat {

@@ -6,7 +6,7 @@
 //! vocabularies are of similar size and an estimate only has to be close, the ledger
 //! records the provider's real figure.
 //!
-//! Images: each family's formula (DESIGN.md §5).
+//! Images: each family's formula.
 
 use std::sync::{Arc, OnceLock};
 
