@@ -13,6 +13,7 @@
 //! let out = layer.call_structured(&ctx, request, |v| parse_action(v), &repair_template).await?;
 //! // out.value, out.usage, out.cost, out.cache_hit …; errors: ModelError::kind() → gRPC/HTTP
 //! let summary = layer.usage(&UsageFilter { tenant: Some("t1".into()), ..Default::default() })?;
+//! layer.shutdown(grace).await;   // background accounting and queued ledger writes, bounded
 //! ```
 
 pub mod budget;
@@ -291,6 +292,8 @@ impl ModelLayer {
 
     /// Waits until the calls in flight, the abandoned attempts being read (at most
     /// [`client::ABANDONED_READ`] each) and the ledger and cache writes are all done.
+    /// Not meant to run concurrently with itself or [`ModelLayer::shutdown`] (it closes
+    /// and reopens the task tracker).
     pub async fn flush(&self) {
         let tracker = &self.inner.background.tracker;
         tracker.close();
