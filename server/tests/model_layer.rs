@@ -1133,3 +1133,28 @@ async fn abandoned_attempts_unread_at_shutdown_are_billed_at_the_estimate() {
     let totals = layer.usage(&UsageFilter::default()).unwrap().totals;
     assert_eq!(totals.estimated_entries, 1);
 }
+
+#[tokio::test]
+async fn an_abandoned_attempt_still_holds_its_concurrency_slot() {
+    let stub = Stub::start(|_, _| Reply {
+        delay: Duration::from_millis(600),
+        ..ok(r#"{"action": "STOP"}"#, openai_usage(10, None, 5))
+    })
+    .await;
+    let dir = tempfile::tempdir().unwrap();
+    let mut p = stub_profile(&stub);
+    p.timeout_s = 0.2;
+    p.retry.max_attempts = 2;
+    p.max_concurrency = 1;
+    let (layer, _reg) = open(config(p), dir.path());
+    layer
+        .call(&ctx("ep"), request("slow", image(0)))
+        .await
+        .unwrap_err();
+    // The retry waited for the slot the abandoned attempt still held, and gave up.
+    assert_eq!(stub.calls(), 1);
+    layer.flush().await;
+    assert_eq!(stub.state.max_in_flight.load(Ordering::SeqCst), 1);
+    let totals = layer.usage(&UsageFilter::default()).unwrap().totals;
+    assert_eq!(totals.abandoned_attempts, 1);
+}

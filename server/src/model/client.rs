@@ -1,5 +1,5 @@
 //! The HTTP client of one profile: per-attempt timeouts, retries with backoff and
-//! jitter honouring `Retry-After`, a concurrency limit (tower) and a circuit breaker.
+//! jitter honouring `Retry-After`, a concurrency limit and a circuit breaker.
 
 use std::convert::Infallible;
 use std::future::Future;
@@ -12,9 +12,9 @@ use bytes::Bytes;
 use reqwest::StatusCode;
 use reqwest::header::{AUTHORIZATION, CONTENT_TYPE, HeaderMap, RETRY_AFTER};
 use serde_json::Value;
+use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
-use tower::limit::ConcurrencyLimit;
 use tower::{Service, ServiceExt};
 
 use super::error::ModelError;
@@ -84,10 +84,13 @@ pub struct Abandoned {
     pub exchange: tokio::task::JoinHandle<Exchange>,
 }
 
-/// reqwest as a tower service, so the concurrency limit is tower's.
+/// reqwest as a tower service. The concurrency limit is a semaphore whose permit each
+/// exchange holds until it ends, an abandoned one included: the provider is still busy
+/// with it, so it still counts against `max_concurrency`.
 #[derive(Clone)]
 struct HttpService {
     http: reqwest::Client,
+    permits: Arc<Semaphore>,
     max_response_bytes: usize,
     background: Background,
 }
@@ -122,10 +125,27 @@ impl HttpService {
         if let Some(key) = &a.api_key {
             rb = rb.header(AUTHORIZATION, format!("Bearer {key}"));
         }
-        let mut exchange = self
-            .background
-            .tracker
-            .spawn(exchange(rb, self.max_response_bytes));
+        // Waiting for a slot is part of the attempt's time.
+        let permit =
+            match tokio::time::timeout(a.timeout, self.permits.clone().acquire_owned()).await {
+                Ok(Ok(p)) => p,
+                Ok(Err(_)) | Err(_) => {
+                    return (
+                        AttemptOutcome::Retryable {
+                            reason: "timed out waiting for a free request slot (max_concurrency)"
+                                .to_owned(),
+                            retry_after: None,
+                            timed_out: true,
+                        },
+                        None,
+                    );
+                }
+            };
+        let max_bytes = self.max_response_bytes;
+        let mut exchange = self.background.tracker.spawn(async move {
+            let _permit = permit;
+            exchange(rb, max_bytes).await
+        });
         let reason = tokio::select! {
             done = &mut exchange => {
                 return match done {
@@ -395,7 +415,7 @@ pub struct ProfileClient {
     name: String,
     profile: ModelProfile,
     url: String,
-    service: ConcurrencyLimit<HttpService>,
+    service: HttpService,
     breaker: Breaker,
     background: Background,
 }
@@ -414,14 +434,14 @@ impl ProfileClient {
         ProfileClient {
             name: name.to_owned(),
             url,
-            service: ConcurrencyLimit::new(
-                HttpService {
-                    http,
-                    max_response_bytes: profile.max_response_bytes,
-                    background: background.clone(),
-                },
-                profile.max_concurrency,
-            ),
+            service: HttpService {
+                http,
+                permits: Arc::new(Semaphore::new(
+                    profile.max_concurrency.min(Semaphore::MAX_PERMITS),
+                )),
+                max_response_bytes: profile.max_response_bytes,
+                background: background.clone(),
+            },
             breaker: Breaker::new(profile.breaker.clone()),
             background,
             profile: profile.clone(),

@@ -349,8 +349,8 @@ impl ModelProfile {
         if !(self.temperature.is_finite() && self.temperature >= 0.0) {
             return field("temperature", "must be a non-negative number");
         }
-        if self.max_concurrency == 0 {
-            return field("max_concurrency", "must be at least 1");
+        if !(1..=4096).contains(&self.max_concurrency) {
+            return field("max_concurrency", "must be between 1 and 4096");
         }
         if self.max_response_bytes < 1024 {
             return field("max_response_bytes", "must be at least 1024");
