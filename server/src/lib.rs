@@ -12,6 +12,7 @@ pub mod language_action;
 pub mod look_around;
 pub mod map_picture;
 pub mod memory;
+pub mod migrations;
 pub mod model;
 pub mod observation;
 pub mod prompts;

@@ -43,6 +43,7 @@ pub struct RunningServer {
     drain: Duration,
     health: tonic_health::server::HealthReporter,
     tasks: Vec<JoinHandle<()>>,
+    _data_dir_lock: crate::store::data_dir_lock::DataDirLock,
 }
 
 impl RunningServer {
@@ -56,6 +57,7 @@ impl RunningServer {
                 "no tenants configured: development tenant `dev` with key `dev-key` (loopback only)"
             );
         }
+        let data_dir_lock = crate::store::data_dir_lock::DataDirLock::acquire(&settings.data_dir)?;
         let store = SqliteStore::open(&settings.data_dir.join("episodes.sqlite3"))?;
         let mut registry = prometheus_client::registry::Registry::default();
         let metrics = Arc::new(ServiceMetrics::register(&mut registry));
@@ -165,6 +167,7 @@ impl RunningServer {
             drain: settings.shutdown_drain(),
             health: health_reporter,
             tasks: vec![grpc_task, http_task, eviction_task],
+            _data_dir_lock: data_dir_lock,
         })
     }
 
@@ -186,6 +189,12 @@ impl RunningServer {
         if !self.core.finish_in_flight(self.grace).await {
             tracing::warn!("decisions outlived the grace period; they were failed");
         }
+        // Ledger writes queued and abandoned provider answers still being read are
+        // accounted before the process goes (within what is left of the grace).
+        self.core
+            .models
+            .shutdown(self.grace.saturating_sub(started.elapsed()))
+            .await;
         let rest = self.grace.saturating_sub(started.elapsed());
         for task in self.tasks {
             let abort = task.abort_handle();

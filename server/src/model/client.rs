@@ -1,5 +1,5 @@
 //! The HTTP client of one profile: per-attempt timeouts, retries with backoff and
-//! jitter honouring `Retry-After`, a concurrency limit (tower) and a circuit breaker.
+//! jitter honouring `Retry-After`, a concurrency limit and a circuit breaker.
 
 use std::convert::Infallible;
 use std::future::Future;
@@ -12,7 +12,9 @@ use bytes::Bytes;
 use reqwest::StatusCode;
 use reqwest::header::{AUTHORIZATION, CONTENT_TYPE, HeaderMap, RETRY_AFTER};
 use serde_json::Value;
-use tower::limit::ConcurrencyLimit;
+use tokio::sync::Semaphore;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
 use tower::{Service, ServiceExt};
 
 use super::error::ModelError;
@@ -42,45 +44,178 @@ enum AttemptOutcome {
     },
 }
 
-/// reqwest as a tower service, so the concurrency limit is tower's.
+/// How long an abandoned attempt's answer is still read after its timeout, so that what
+/// the provider bills for it can be accounted.
+pub const ABANDONED_READ: Duration = Duration::from_secs(60);
+
+/// Where abandoned attempts go on: tasks tracked for shutdown, and the signal that stops
+/// waiting on them (and on attempts in flight) when the shutdown grace is over.
+#[derive(Clone, Default)]
+pub struct Background {
+    pub tracker: TaskTracker,
+    pub stop: CancellationToken,
+}
+
+/// What the provider sent back for one attempt, read to the end (within the caps).
+pub enum Exchange {
+    Answered {
+        status: StatusCode,
+        retry_after: Option<Duration>,
+        body: Bytes,
+    },
+    /// The request never completed: connection, timeout, or a broken body.
+    Failed(reqwest::Error),
+    /// The body went past the profile's `max_response_bytes`.
+    TooLarge { limit: usize },
+}
+
+impl Exchange {
+    /// The request surely never reached the provider (nothing can have been billed).
+    pub fn never_sent(&self) -> bool {
+        matches!(self, Exchange::Failed(e) if e.is_connect())
+    }
+}
+
+/// An attempt we stopped waiting for (it timed out, or shutdown cancelled it). Its
+/// exchange runs on as a tracked task, read within [`ABANDONED_READ`], so the caller can
+/// account what it cost.
+pub struct Abandoned {
+    pub started: Instant,
+    pub exchange: tokio::task::JoinHandle<Exchange>,
+}
+
+/// reqwest as a tower service. The concurrency limit is a semaphore whose permit each
+/// exchange holds until it ends, an abandoned one included: the provider is still busy
+/// with it, so it still counts against `max_concurrency`.
 #[derive(Clone)]
 struct HttpService {
     http: reqwest::Client,
+    permits: Arc<Semaphore>,
+    max_response_bytes: usize,
+    background: Background,
 }
 
 impl Service<Attempt> for HttpService {
-    type Response = AttemptOutcome;
+    type Response = (AttemptOutcome, Option<Abandoned>);
     type Error = Infallible;
-    type Future = Pin<Box<dyn Future<Output = Result<AttemptOutcome, Infallible>> + Send>>;
+    type Future = Pin<Box<dyn Future<Output = Result<Self::Response, Infallible>> + Send>>;
 
     fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
         Poll::Ready(Ok(()))
     }
 
     fn call(&mut self, a: Attempt) -> Self::Future {
-        let http = self.http.clone();
-        Box::pin(async move { Ok(run_attempt(&http, a).await) })
+        let svc = self.clone();
+        Box::pin(async move { Ok(svc.run_attempt(a).await) })
     }
 }
 
-async fn run_attempt(http: &reqwest::Client, a: Attempt) -> AttemptOutcome {
-    let mut rb = http
-        .post(&a.url)
-        .timeout(a.timeout)
-        .header(CONTENT_TYPE, "application/json")
-        .body(a.body);
-    if let Some(key) = &a.api_key {
-        rb = rb.header(AUTHORIZATION, format!("Bearer {key}"));
+impl HttpService {
+    /// One attempt: the exchange runs as its own tracked task, so when we stop waiting for
+    /// it (timeout, shutdown) it can go on being read and accounted.
+    async fn run_attempt(&self, a: Attempt) -> (AttemptOutcome, Option<Abandoned>) {
+        let started = Instant::now();
+        let total = a.timeout.saturating_add(ABANDONED_READ);
+        let mut rb = self
+            .http
+            .post(&a.url)
+            .timeout(total)
+            .header(CONTENT_TYPE, "application/json")
+            .body(a.body);
+        if let Some(key) = &a.api_key {
+            rb = rb.header(AUTHORIZATION, format!("Bearer {key}"));
+        }
+        // Waiting for a slot is part of the attempt's time.
+        let permit =
+            match tokio::time::timeout(a.timeout, self.permits.clone().acquire_owned()).await {
+                Ok(Ok(p)) => p,
+                Ok(Err(_)) | Err(_) => {
+                    return (
+                        AttemptOutcome::Retryable {
+                            reason: "timed out waiting for a free request slot (max_concurrency)"
+                                .to_owned(),
+                            retry_after: None,
+                            timed_out: true,
+                        },
+                        None,
+                    );
+                }
+            };
+        let max_bytes = self.max_response_bytes;
+        let mut exchange = self.background.tracker.spawn(async move {
+            let _permit = permit;
+            exchange(rb, max_bytes).await
+        });
+        let reason = tokio::select! {
+            done = &mut exchange => {
+                return match done {
+                    Ok(x) => (outcome(x), None),
+                    Err(e) => (
+                        AttemptOutcome::Retryable {
+                            reason: format!("model request task failed: {e}"),
+                            retry_after: None,
+                            timed_out: false,
+                        },
+                        None,
+                    ),
+                };
+            }
+            () = tokio::time::sleep(a.timeout) => "timed out",
+            () = self.background.stop.cancelled() => "cancelled by shutdown",
+        };
+        (
+            AttemptOutcome::Retryable {
+                reason: reason.to_owned(),
+                retry_after: None,
+                timed_out: true,
+            },
+            Some(Abandoned { started, exchange }),
+        )
     }
-    let resp = match rb.send().await {
+}
+
+/// Sends and reads the whole answer, at most `max_bytes` of body.
+async fn exchange(rb: reqwest::RequestBuilder, max_bytes: usize) -> Exchange {
+    let mut resp = match rb.send().await {
         Ok(r) => r,
-        Err(e) => return transport_error(&e),
+        Err(e) => return Exchange::Failed(e),
     };
     let status = resp.status();
     let retry_after = retry_after(resp.headers());
-    let body = match resp.bytes().await {
-        Ok(b) => b,
-        Err(e) => return transport_error(&e),
+    let mut body = bytes::BytesMut::new();
+    loop {
+        match resp.chunk().await {
+            Ok(Some(c)) => {
+                if body.len().saturating_add(c.len()) > max_bytes {
+                    return Exchange::TooLarge { limit: max_bytes };
+                }
+                body.extend_from_slice(&c);
+            }
+            Ok(None) => break,
+            Err(e) => return Exchange::Failed(e),
+        }
+    }
+    Exchange::Answered {
+        status,
+        retry_after,
+        body: body.freeze(),
+    }
+}
+
+fn outcome(x: Exchange) -> AttemptOutcome {
+    let (status, retry_after, body) = match x {
+        Exchange::Answered {
+            status,
+            retry_after,
+            body,
+        } => (status, retry_after, body),
+        Exchange::Failed(e) => return transport_error(&e),
+        Exchange::TooLarge { limit } => {
+            return AttemptOutcome::Fatal {
+                status: 200,
+                body: format!("response body larger than max_response_bytes ({limit})"),
+            };
+        }
     };
     if status.is_success() {
         return match serde_json::from_slice::<Value>(&body) {
@@ -138,6 +273,13 @@ pub fn retry_after(headers: &HeaderMap) -> Option<Duration> {
     )
 }
 
+/// `now + d`, never panicking: `d` is capped at a year, and a sum past `Instant`'s range
+/// (unreachable with the cap) is `now`.
+fn later(now: Instant, d: Duration) -> Instant {
+    const YEAR: Duration = Duration::from_secs(365 * 86_400);
+    now.checked_add(d.min(YEAR)).unwrap_or(now)
+}
+
 /// A circuit breaker: closed → open after `failure_threshold` failed calls in a row →
 /// half-open after the cool-down (one probe) → closed on success, open again on failure.
 pub struct Breaker {
@@ -174,11 +316,11 @@ impl Admission<'_> {
         let cooldown = secs(b.policy.cooldown_s);
         *st = match *st {
             _ if self.probe => BreakerState::Open {
-                until: Instant::now() + cooldown,
+                until: later(Instant::now(), cooldown),
             },
             BreakerState::Closed { failures } if failures + 1 >= b.policy.failure_threshold => {
                 BreakerState::Open {
-                    until: Instant::now() + cooldown,
+                    until: later(Instant::now(), cooldown),
                 }
             }
             BreakerState::Closed { failures } => BreakerState::Closed {
@@ -227,7 +369,9 @@ impl Breaker {
         let now = Instant::now();
         let probe = match *st {
             BreakerState::Closed { .. } => false,
-            BreakerState::Open { until } if now < until => return Err(until - now),
+            BreakerState::Open { until } if now < until => {
+                return Err(until.saturating_duration_since(now));
+            }
             BreakerState::Open { .. } | BreakerState::HalfOpen { probing: false } => {
                 *st = BreakerState::HalfOpen { probing: true };
                 true
@@ -254,12 +398,16 @@ pub struct ClientResponse {
     pub attempts: u32,
     /// Time spent on the provider: the attempts and the waits between them.
     pub waited: Duration,
+    /// Earlier attempts we stopped waiting for, still being read.
+    pub abandoned: Vec<Abandoned>,
 }
 
 /// A failed call: the error and how many attempts were made.
 pub struct ClientFailure {
     pub error: ModelError,
     pub attempts: u32,
+    /// Attempts we stopped waiting for, still being read.
+    pub abandoned: Vec<Abandoned>,
 }
 
 /// The client of one profile.
@@ -267,12 +415,18 @@ pub struct ProfileClient {
     name: String,
     profile: ModelProfile,
     url: String,
-    service: ConcurrencyLimit<HttpService>,
+    service: HttpService,
     breaker: Breaker,
+    background: Background,
 }
 
 impl ProfileClient {
-    pub fn new(name: &str, profile: &ModelProfile, http: reqwest::Client) -> ProfileClient {
+    pub fn new(
+        name: &str,
+        profile: &ModelProfile,
+        http: reqwest::Client,
+        background: Background,
+    ) -> ProfileClient {
         let url = format!(
             "{}/chat/completions",
             profile.base_url.trim_end_matches('/')
@@ -280,8 +434,16 @@ impl ProfileClient {
         ProfileClient {
             name: name.to_owned(),
             url,
-            service: ConcurrencyLimit::new(HttpService { http }, profile.max_concurrency),
+            service: HttpService {
+                http,
+                permits: Arc::new(Semaphore::new(
+                    profile.max_concurrency.min(Semaphore::MAX_PERMITS),
+                )),
+                max_response_bytes: profile.max_response_bytes,
+                background: background.clone(),
+            },
             breaker: Breaker::new(profile.breaker.clone()),
+            background,
             profile: profile.clone(),
         }
     }
@@ -296,7 +458,11 @@ impl ProfileClient {
         body: Bytes,
         deadline: Option<Instant>,
     ) -> Result<ClientResponse, ClientFailure> {
-        let fail = |error, attempts| ClientFailure { error, attempts };
+        let fail = |error, attempts| ClientFailure {
+            error,
+            attempts,
+            abandoned: Vec::new(),
+        };
         let admission = self.breaker.admit().map_err(|retry_in| {
             fail(
                 ModelError::BreakerOpen {
@@ -315,9 +481,10 @@ impl ProfileClient {
         };
         let started = Instant::now();
         let policy = &self.profile.retry;
-        let own_deadline = started + secs(policy.max_total_s);
+        let own_deadline = later(started, secs(policy.max_total_s));
         let deadline = deadline.map_or(own_deadline, |d| d.min(own_deadline));
         let mut attempts = 0u32;
+        let mut abandoned = Vec::new();
         let mut last_reason = String::new();
         let mut last_timed_out = false;
         loop {
@@ -330,10 +497,16 @@ impl ProfileClient {
                 url: self.url.clone(),
                 body: body.clone(),
                 api_key: api_key.clone(),
-                timeout: self.profile.timeout().min(deadline - now),
+                timeout: self
+                    .profile
+                    .timeout()
+                    .min(deadline.saturating_duration_since(now)),
             };
             let outcome = match self.service.clone().oneshot(attempt).await {
-                Ok(o) => o,
+                Ok((o, gone)) => {
+                    abandoned.extend(gone);
+                    o
+                }
                 Err(never) => match never {},
             };
             match outcome {
@@ -343,18 +516,20 @@ impl ProfileClient {
                         body,
                         attempts,
                         waited: started.elapsed(),
+                        abandoned,
                     });
                 }
                 AttemptOutcome::Fatal { status, body } => {
                     admission.neutral();
-                    return Err(fail(
-                        ModelError::Rejected {
+                    return Err(ClientFailure {
+                        error: ModelError::Rejected {
                             profile: self.name.clone(),
                             status,
                             body,
                         },
                         attempts,
-                    ));
+                        abandoned,
+                    });
                 }
                 AttemptOutcome::Retryable {
                     reason,
@@ -364,11 +539,21 @@ impl ProfileClient {
                     tracing::debug!(profile = %self.name, attempt = attempts, %reason, "model call attempt failed");
                     last_reason = reason;
                     last_timed_out = timed_out;
-                    if attempts >= policy.max_attempts || self.breaker.is_open() {
+                    if attempts >= policy.max_attempts
+                        || self.breaker.is_open()
+                        || self.background.stop.is_cancelled()
+                    {
                         break;
                     }
                     let wait = retry_after.unwrap_or_else(|| backoff(policy, attempts));
-                    if Instant::now() + wait >= deadline {
+                    // A wait past the deadline (however long the provider asks for) means
+                    // giving up now, not sleeping into the caller's timeout.
+                    if wait >= deadline.saturating_duration_since(Instant::now()) {
+                        if retry_after.is_some() {
+                            last_reason = format!(
+                                "{last_reason} (asked to retry after {wait:?}, past the call's deadline)"
+                            );
+                        }
                         break;
                     }
                     tokio::time::sleep(wait).await;
@@ -394,7 +579,11 @@ impl ProfileClient {
                 reason: last_reason,
             }
         };
-        Err(fail(error, attempts))
+        Err(ClientFailure {
+            error,
+            attempts,
+            abandoned,
+        })
     }
 }
 
@@ -434,6 +623,20 @@ mod tests {
         );
         h.insert(RETRY_AFTER, HeaderValue::from_static("soon"));
         assert_eq!(retry_after(&h), None);
+        // Absurd values parse without panicking; the retry loop caps them at the deadline.
+        h.insert(
+            RETRY_AFTER,
+            HeaderValue::from_static("18446744073709551615"),
+        );
+        assert_eq!(retry_after(&h), Some(Duration::from_secs(u64::MAX)));
+        h.insert(RETRY_AFTER, HeaderValue::from_static("1e400"));
+        assert_eq!(retry_after(&h), None);
+        h.insert(
+            RETRY_AFTER,
+            HeaderValue::from_static("Fri, 31 Dec 9999 23:59:59 GMT"),
+        );
+        assert!(retry_after(&h).unwrap() > Duration::from_secs(200 * 365 * 86_400));
+        assert!(super::later(Instant::now(), Duration::MAX) > Instant::now());
     }
 
     #[test]

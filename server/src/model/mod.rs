@@ -1,4 +1,4 @@
-//! The model layer (DESIGN.md §5): every model call of the service goes through
+//! The model layer: every model call of the service goes through
 //! [`ModelLayer`]. It resolves the stage's profile, answers from the content-addressed
 //! cache when it can, reserves budget, calls the provider with retries behind a
 //! concurrency limit and a circuit breaker, validates structured output with one
@@ -13,6 +13,7 @@
 //! let out = layer.call_structured(&ctx, request, |v| parse_action(v), &repair_template).await?;
 //! // out.value, out.usage, out.cost, out.cache_hit …; errors: ModelError::kind() → gRPC/HTTP
 //! let summary = layer.usage(&UsageFilter { tenant: Some("t1".into()), ..Default::default() })?;
+//! layer.shutdown(grace).await;   // background accounting and queued ledger writes, bounded
 //! ```
 
 pub mod budget;
@@ -28,6 +29,9 @@ pub mod structured;
 pub mod telemetry;
 pub mod tokens;
 pub mod usage;
+
+#[cfg(test)]
+mod tests;
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
@@ -183,6 +187,12 @@ struct Inner {
     metrics: Metrics,
     tokenizer: Tokenizer,
     inflight: Mutex<HashMap<CacheKey, Flight>>,
+    db: ModelDb,
+    /// Upstream calls and abandoned attempts' reads, for shutdown to wait on.
+    background: client::Background,
+    /// Test hook: the next upstream task panics before calling the provider.
+    #[cfg(test)]
+    fail_next_upstream: std::sync::atomic::AtomicBool,
 }
 
 /// The façade. Cheap to clone.
@@ -201,7 +211,27 @@ struct UpstreamJob {
     key: Option<CacheKey>,
     write_cache: bool,
     reservation: budget::Reservation,
+    estimate: Estimate,
     deadline: Option<Instant>,
+}
+
+/// Takes a flight's single-flight entry out when dropped. Dropped after the cache write
+/// (the task's last step), so a newcomer finds either the flight or the cached answer.
+struct InflightGuard {
+    inner: Arc<Inner>,
+    key: Option<CacheKey>,
+}
+
+impl Drop for InflightGuard {
+    fn drop(&mut self) {
+        if let Some(k) = self.key {
+            self.inner
+                .inflight
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .remove(&k);
+        }
+    }
 }
 
 impl ModelLayer {
@@ -217,6 +247,7 @@ impl ModelLayer {
         let http = reqwest::Client::builder()
             .build()
             .map_err(|e| ModelError::Config(format!("building the HTTP client: {e}")))?;
+        let background = client::Background::default();
         let profiles = config
             .profiles
             .iter()
@@ -226,7 +257,7 @@ impl ModelLayer {
                     ProfileEntry {
                         profile: p.clone(),
                         prices: TokenPrices::from(p.prices),
-                        client: ProfileClient::new(name, p, http.clone()),
+                        client: ProfileClient::new(name, p, http.clone(), background.clone()),
                     },
                 )
             })
@@ -235,7 +266,7 @@ impl ModelLayer {
         Ok(ModelLayer {
             inner: Arc::new(Inner {
                 cache: ResponseCache::new(
-                    db,
+                    db.clone(),
                     config.memory_cache_entries,
                     config.disk_cache_entries,
                     config.cache_max_age(),
@@ -245,6 +276,10 @@ impl ModelLayer {
                 metrics: Metrics::register(registry),
                 tokenizer: Tokenizer::o200k()?,
                 inflight: Mutex::new(HashMap::new()),
+                db,
+                background,
+                #[cfg(test)]
+                fail_next_upstream: std::sync::atomic::AtomicBool::new(false),
                 profiles,
                 config,
             }),
@@ -253,6 +288,44 @@ impl ModelLayer {
 
     pub fn config(&self) -> &ModelsConfig {
         &self.inner.config
+    }
+
+    /// Waits until the calls in flight, the abandoned attempts being read (at most
+    /// [`client::ABANDONED_READ`] each) and the ledger and cache writes are all done.
+    /// Not meant to run concurrently with itself or [`ModelLayer::shutdown`] (it closes
+    /// and reopens the task tracker).
+    pub async fn flush(&self) {
+        let tracker = &self.inner.background.tracker;
+        tracker.close();
+        tracker.wait().await;
+        tracker.reopen();
+        self.inner.db.flush().await;
+    }
+
+    /// For server shutdown: [`ModelLayer::flush`] within `grace`; past it, attempts in
+    /// flight are abandoned and abandoned reads stop, each accounted at its estimate,
+    /// and the queued writes are flushed.
+    pub async fn shutdown(&self, grace: Duration) {
+        let bg = &self.inner.background;
+        bg.tracker.close();
+        if tokio::time::timeout(grace, bg.tracker.wait())
+            .await
+            .is_err()
+        {
+            tracing::warn!(
+                tasks = bg.tracker.len(),
+                "model calls outlived the shutdown grace; accounting them at their estimates"
+            );
+            bg.stop.cancel();
+            // What is left only records its estimate now: brief.
+            if tokio::time::timeout(Duration::from_secs(5), bg.tracker.wait())
+                .await
+                .is_err()
+            {
+                tracing::error!("model accounting tasks did not stop after shutdown");
+            }
+        }
+        self.inner.db.flush().await;
     }
 
     /// The profile a call with `ctx` uses, and its name.
@@ -447,7 +520,7 @@ impl Inner {
 
         // Served from the cache?
         if let (Some(k), true) = (key, mode.reads()) {
-            let found = match this.cache.get(&k) {
+            let found = match this.cache.lookup(&k).await {
                 Ok(f) => f,
                 Err(e) => {
                     tracing::warn!(error = %e, "model cache read failed; calling the provider");
@@ -460,13 +533,17 @@ impl Inner {
         }
 
         let est = this.estimate(entry, &req);
-        let reservation = match this.budgets.reserve(
-            &ctx.tenant,
-            &ctx.episode,
-            ctx.episode_budget,
-            est.cost,
-            est.input_tokens.saturating_add(est.output_tokens),
-        ) {
+        let reservation = match this
+            .budgets
+            .reserve(
+                &ctx.tenant,
+                &ctx.episode,
+                ctx.episode_budget,
+                est.cost,
+                est.input_tokens.saturating_add(est.output_tokens),
+            )
+            .await
+        {
             Ok(r) => r,
             Err(e) => {
                 this.metrics
@@ -485,6 +562,7 @@ impl Inner {
             key,
             write_cache: mode.writes(),
             reservation,
+            estimate: est,
             deadline: ctx.deadline,
         };
         // Identical requests in flight share one upstream call (when the cache may be
@@ -503,13 +581,13 @@ impl Inner {
                     return Ok(this.record_hit(ctx, profile_name, entry, &answer, started, &span));
                 } else {
                     this.metrics.record_cache(&labels, false);
-                    let f = Inner::spawn_upstream(this, job, span.clone());
+                    let f = Inner::spawn_upstream(this, job, span.clone(), Some(k));
                     inflight.insert(k, f.clone());
                     (f, true)
                 }
             }
             // The cache is not read: neither a hit nor a miss.
-            None => (Inner::spawn_upstream(this, job, span.clone()), true),
+            None => (Inner::spawn_upstream(this, job, span.clone(), None), true),
         };
         let awaited = Instant::now();
         let result = flight.await;
@@ -541,10 +619,28 @@ impl Inner {
     }
 
     /// Runs the upstream call as its own task, so that its accounting (ledger, budget,
-    /// cache) completes even if the caller goes away.
-    fn spawn_upstream(this: &Arc<Inner>, job: UpstreamJob, span: tracing::Span) -> Flight {
+    /// cache) completes even if the caller goes away. The task owns the guard that takes
+    /// its single-flight entry out, so the entry goes however the task ends (returns,
+    /// panics, is aborted): identical requests never keep joining a dead call.
+    /// `shared`: the single-flight key the flight is entered under, if it is.
+    fn spawn_upstream(
+        this: &Arc<Inner>,
+        job: UpstreamJob,
+        span: tracing::Span,
+        shared: Option<CacheKey>,
+    ) -> Flight {
         let inner = this.clone();
-        let handle = tokio::spawn(async move { inner.upstream(job).await }.instrument(span));
+        let guard = InflightGuard {
+            inner: this.clone(),
+            key: shared,
+        };
+        let handle = this.background.tracker.spawn(
+            async move {
+                let _guard = guard;
+                inner.upstream(job).await
+            }
+            .instrument(span),
+        );
         async move {
             match handle.await {
                 Ok(r) => r,
@@ -560,23 +656,19 @@ impl Inner {
     }
 
     async fn upstream(
-        self: Arc<Inner>,
+        self: &Arc<Inner>,
         job: UpstreamJob,
     ) -> Result<Arc<UpstreamAnswer>, ModelError> {
-        let key = job.key;
-        let result = self.upstream_inner(job).await;
-        if let Some(k) = key {
-            // After the cache write (inside `upstream_inner`), so a newcomer either finds
-            // the flight or the cached answer.
-            self.inflight
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .remove(&k);
+        #[cfg(test)]
+        if self
+            .fail_next_upstream
+            .swap(false, std::sync::atomic::Ordering::SeqCst)
+        {
+            #[allow(clippy::panic)]
+            {
+                panic!("test hook: the upstream task fails");
+            }
         }
-        result
-    }
-
-    async fn upstream_inner(&self, job: UpstreamJob) -> Result<Arc<UpstreamAnswer>, ModelError> {
         let started = Instant::now();
         let UpstreamJob {
             tenant,
@@ -587,6 +679,7 @@ impl Inner {
             key,
             write_cache,
             mut reservation,
+            estimate,
             deadline,
         } = job;
         let span = tracing::Span::current();
@@ -602,8 +695,12 @@ impl Inner {
             stage: stage.as_str(),
         };
         let body = request.wire_body(&entry.profile);
-        let posted = entry.client.post(body, deadline).await;
+        let mut posted = entry.client.post(body, deadline).await;
         let latency = started.elapsed();
+        let abandoned = match &mut posted {
+            Ok(r) => std::mem::take(&mut r.abandoned),
+            Err(f) => std::mem::take(&mut f.abandoned),
+        };
         let mut entry_row = LedgerEntry {
             at: SystemTime::now(),
             tenant: tenant.clone(),
@@ -619,7 +716,11 @@ impl Inner {
             saved_usage: Usage::default(),
             saved_cost: None,
             outcome: "ok".to_owned(),
+            estimated: false,
         };
+        for ab in abandoned {
+            self.account_abandoned(ab, &entry_row, estimate, reservation.sibling());
+        }
         let response = match posted {
             Ok(r) => r,
             Err(f) => {
@@ -692,6 +793,83 @@ impl Inner {
         }))
     }
 
+    /// Reads an abandoned attempt's answer in the background (tracked, within the read
+    /// cap, until shutdown says stop), then bills it: the provider's usage when the answer
+    /// reports it, else the call's estimate flagged as such. An attempt that never
+    /// connected, or that the provider answered with an error, costs nothing.
+    fn account_abandoned(
+        self: &Arc<Inner>,
+        ab: client::Abandoned,
+        call_row: &LedgerEntry,
+        estimate: Estimate,
+        mut reservation: budget::Reservation,
+    ) {
+        let inner = self.clone();
+        let mut row = call_row.clone();
+        let stop = self.background.stop.clone();
+        self.background.tracker.spawn(async move {
+            let client::Abandoned {
+                started,
+                mut exchange,
+            } = ab;
+            let read = tokio::select! {
+                done = &mut exchange => done.ok(),
+                () = stop.cancelled() => {
+                    exchange.abort();
+                    None
+                }
+            };
+            let reported = match &read {
+                Some(x) if x.never_sent() => return reservation.release(),
+                Some(client::Exchange::Answered { status, .. }) if !status.is_success() => {
+                    return reservation.release();
+                }
+                Some(client::Exchange::Answered { body, .. }) => {
+                    serde_json::from_slice::<Value>(body)
+                        .ok()
+                        .map(|v| usage::parse_usage(&v))
+                        .filter(Usage::is_complete)
+                }
+                _ => None,
+            };
+            let Some(entry) = inner.profiles.get(&row.profile) else {
+                return reservation.release();
+            };
+            let (usage, cost, estimated) = match reported {
+                Some(u) => (u, entry.prices.cost(&u), false),
+                None => (
+                    Usage {
+                        input_tokens: Some(estimate.input_tokens),
+                        cached_input_tokens: None,
+                        output_tokens: Some(estimate.output_tokens),
+                    },
+                    Some(estimate.cost),
+                    true,
+                ),
+            };
+            reservation.settle(cost, usage.total_tokens());
+            let labels = CallLabels {
+                tenant: &row.tenant,
+                profile: &row.profile,
+                stage: &row.stage,
+            };
+            inner.metrics.record_usage(&labels, &usage, cost);
+            tracing::info!(
+                tenant = %row.tenant, episode = %row.episode, profile = %row.profile,
+                input_tokens = ?usage.input_tokens, output_tokens = ?usage.output_tokens,
+                estimated, "abandoned model attempt accounted"
+            );
+            row.at = SystemTime::now();
+            row.usage = usage;
+            row.cost = cost;
+            row.latency = started.elapsed();
+            row.attempts = 1;
+            row.outcome = ledger::ABANDONED.to_owned();
+            row.estimated = estimated;
+            inner.ledger.record_later(row);
+        });
+    }
+
     fn record_hit(
         &self,
         ctx: &CallContext,
@@ -722,6 +900,7 @@ impl Inner {
             saved_usage: answer.usage,
             saved_cost: entry.prices.cost(&answer.usage),
             outcome: "ok".to_owned(),
+            estimated: false,
         });
         self.metrics.record_cache(&labels, true);
         self.metrics.record_request(&labels, "cache_hit", latency);
@@ -746,9 +925,8 @@ impl Inner {
         }
     }
 
+    /// Queued for the database thread: the call does not wait for the row.
     fn record_ledger(&self, e: &LedgerEntry) {
-        if let Err(err) = self.ledger.record(e) {
-            tracing::error!(error = %err, tenant = %e.tenant, episode = %e.episode, "model ledger write failed");
-        }
+        self.ledger.record_later(e.clone());
     }
 }

@@ -62,7 +62,7 @@ impl Detail {
     }
 }
 
-/// Which formula estimates image tokens before a call (DESIGN.md §5).
+/// Which formula estimates image tokens before a call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum TokenFamily {
@@ -100,7 +100,7 @@ impl Default for ImagePolicy {
     }
 }
 
-/// Bounding-box convention of the model's answers (DESIGN.md §2). Configured, never guessed.
+/// Bounding-box convention of the model's answers. Configured, never guessed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum BoxFormat {
@@ -213,6 +213,9 @@ fn default_timeout_s() -> f64 {
 fn default_max_concurrency() -> usize {
     16
 }
+fn default_max_response_bytes() -> usize {
+    8 << 20
+}
 
 /// One model endpoint and everything that decides how it is called and billed.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -245,6 +248,10 @@ pub struct ModelProfile {
     pub cache: CacheMode,
     #[serde(default = "default_max_concurrency")]
     pub max_concurrency: usize,
+    /// Largest response body read; a larger one is refused (and, for an abandoned
+    /// attempt, accounted at the estimate).
+    #[serde(default = "default_max_response_bytes")]
+    pub max_response_bytes: usize,
     #[serde(default)]
     pub retry: RetryPolicy,
     #[serde(default)]
@@ -268,6 +275,7 @@ impl ModelProfile {
             structured_output: StructuredOutput::default(),
             cache: CacheMode::default(),
             max_concurrency: default_max_concurrency(),
+            max_response_bytes: default_max_response_bytes(),
             retry: RetryPolicy::default(),
             breaker: BreakerPolicy::default(),
         }
@@ -335,28 +343,40 @@ impl ModelProfile {
         if self.model.is_empty() {
             return field("model", "must not be empty");
         }
-        if !(self.timeout_s.is_finite() && self.timeout_s > 0.0) {
-            return field("timeout_s", "must be a positive number of seconds");
+        if !(self.timeout_s.is_finite() && self.timeout_s > 0.0 && self.timeout_s <= 3600.0) {
+            return field("timeout_s", "must be a number of seconds in (0, 3600]");
         }
         if !(self.temperature.is_finite() && self.temperature >= 0.0) {
             return field("temperature", "must be a non-negative number");
         }
-        if self.max_concurrency == 0 {
-            return field("max_concurrency", "must be at least 1");
+        if !(1..=4096).contains(&self.max_concurrency) {
+            return field("max_concurrency", "must be between 1 and 4096");
+        }
+        if self.max_response_bytes < 1024 {
+            return field("max_response_bytes", "must be at least 1024");
         }
         if self.retry.max_attempts == 0 {
             return field("retry.max_attempts", "must be at least 1");
         }
-        if !(self.retry.max_total_s.is_finite() && self.retry.max_total_s > 0.0) {
-            return field("retry.max_total_s", "must be a positive number of seconds");
+        if !(self.retry.max_total_s.is_finite()
+            && self.retry.max_total_s > 0.0
+            && self.retry.max_total_s <= 86_400.0)
+        {
+            return field(
+                "retry.max_total_s",
+                "must be a number of seconds in (0, 86400]",
+            );
         }
         if self.breaker.failure_threshold == 0 {
             return field("breaker.failure_threshold", "must be at least 1");
         }
-        if !(self.breaker.cooldown_s.is_finite() && self.breaker.cooldown_s >= 0.0) {
+        if !(self.breaker.cooldown_s.is_finite()
+            && self.breaker.cooldown_s >= 0.0
+            && self.breaker.cooldown_s <= 86_400.0)
+        {
             return field(
                 "breaker.cooldown_s",
-                "must be a non-negative number of seconds",
+                "must be a number of seconds in [0, 86400]",
             );
         }
         let Prices {
