@@ -339,8 +339,26 @@ async fn ended_and_idle_episodes_leave_memory_and_come_back() {
     s.episode_idle_s = 1.0;
     let server = RunningServer::start(s).await.unwrap();
     let mut c = connect(&server).await;
-    let a = create(&mut c).await;
-    let b = create(&mut c).await;
+    // With budgets of their own, so the model layer keeps an account per episode.
+    let create = || {
+        let mut c = c.clone();
+        async move {
+            c.create_episode(authed(pb::CreateEpisodeRequest {
+                instruction: "walk to the armchair".into(),
+                budget: Some(pb::Budget {
+                    max_tokens: Some(1_000_000),
+                    ..Default::default()
+                }),
+                ..Default::default()
+            }))
+            .await
+            .unwrap()
+            .into_inner()
+            .id
+        }
+    };
+    let a = create().await;
+    let b = create().await;
     assert_eq!(server.core.live_episodes(), 2);
     observe(&mut c, &a, 0.0, 0).await.unwrap();
     let first_b = observe(&mut c, &b, 0.0, 0).await.unwrap();
@@ -370,6 +388,7 @@ async fn ended_and_idle_episodes_leave_memory_and_come_back() {
         );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
+    assert_eq!(server.core.models.budget_accounts(), 0);
     // Back on its next observation, with its decision and target.
     let next = observe(&mut c, &b, 0.05, 1).await.unwrap();
     assert_eq!(kind(&next), pb::CommandKind::Move, "{next:?}");

@@ -277,6 +277,38 @@ impl Budgets {
     }
 }
 
+impl Budgets {
+    /// Drops the episode's account once the episode has left memory. One with spend still
+    /// reserved (a call in flight) stays until a later call; the ledger has the rest, so a
+    /// dropped account is rebuilt from it if the episode ever spends again.
+    pub fn forget_episode(&self, tenant: &str, episode: &str) {
+        let scope = Scope::Episode {
+            tenant: tenant.to_owned(),
+            episode: episode.to_owned(),
+        };
+        let mut accounts = self
+            .inner
+            .accounts
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        if accounts
+            .get(&scope)
+            .is_some_and(|a| a.reserved_cost == 0 && a.reserved_tokens == 0)
+        {
+            accounts.remove(&scope);
+        }
+    }
+
+    /// Accounts held in memory (tenants' and episodes').
+    pub fn accounts(&self) -> usize {
+        self.inner
+            .accounts
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .len()
+    }
+}
+
 impl Reservation {
     pub fn estimate(&self) -> (Cost, u64) {
         (self.cost, self.tokens)

@@ -334,6 +334,16 @@ impl ModelLayer {
         Ok((name, &entry.profile))
     }
 
+    /// What the layer keeps per episode goes with the episode (see `Budgets::forget_episode`).
+    pub fn forget_episode(&self, tenant: &str, episode: &str) {
+        self.inner.budgets.forget_episode(tenant, episode);
+    }
+
+    /// Budget accounts held in memory.
+    pub fn budget_accounts(&self) -> usize {
+        self.inner.budgets.accounts()
+    }
+
     pub fn set_tenant_budget(&self, tenant: &str, budget: TenantBudget) {
         self.inner.budgets.set_tenant_budget(tenant, budget);
     }

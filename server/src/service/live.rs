@@ -175,13 +175,14 @@ impl LiveTable {
     }
 
     /// Evicts episodes unused for `idle` that nobody holds and that have no decision in
-    /// flight; returns how many left. Episodes in use are skipped, not waited for.
-    pub fn evict_idle(&self, idle: Duration) -> usize {
+    /// flight; returns the (tenant, id) of those that left. Episodes in use are skipped,
+    /// not waited for.
+    pub fn evict_idle(&self, idle: Duration) -> Vec<(String, String)> {
         let entries: Vec<(String, Shared)> = match self.map.lock() {
             Ok(m) => m.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
             Err(_) => return 0,
         };
-        let mut evicted = 0;
+        let mut evicted = Vec::new();
         for (id, ep) in entries {
             let Ok(mut guard) = ep.try_lock() else {
                 continue;
@@ -191,7 +192,7 @@ impl LiveTable {
             }
             guard.runtime = None;
             self.remove(&id);
-            evicted += 1;
+            evicted.push((guard.record.tenant.clone(), id));
         }
         evicted
     }

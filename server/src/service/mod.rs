@@ -133,9 +133,13 @@ impl Core {
 
     /// Evicts the episodes idle for longer than `episode_idle_s`; returns how many.
     pub fn evict_idle(&self) -> usize {
-        let n = self.live.evict_idle(self.settings.episode_idle());
-        self.released.fetch_add(n as u64, Ordering::Relaxed);
-        n
+        let evicted = self.live.evict_idle(self.settings.episode_idle());
+        for (tenant, id) in &evicted {
+            self.models.forget_episode(tenant, id);
+        }
+        self.released
+            .fetch_add(evicted.len() as u64, Ordering::Relaxed);
+        evicted.len()
     }
 
     /// How many episodes have left memory so far (ended or evicted).
@@ -312,6 +316,7 @@ impl Core {
             ep.runtime = None;
             ep.pending = None;
             self.live.remove(&ep.record.id);
+            self.models.forget_episode(&ep.record.tenant, &ep.record.id);
             self.released.fetch_add(1, Ordering::Relaxed);
         }
     }
