@@ -64,6 +64,15 @@ fn parse_json<T: DeserializeOwned>(body: &Bytes) -> Result<T, ServiceError> {
     })
 }
 
+/// [`parse_json`] on the blocking pool: observation bodies run to megabytes of base64.
+async fn parse_json_off_runtime<T: DeserializeOwned + Send + 'static>(
+    body: Bytes,
+) -> Result<T, ServiceError> {
+    tokio::task::spawn_blocking(move || parse_json(&body))
+        .await
+        .map_err(|e| ServiceError::Internal(format!("parsing task failed: {e}")))?
+}
+
 fn json_response<T: serde::Serialize>(value: &T) -> Response {
     match serde_json::to_vec(value) {
         Ok(bytes) => ([(header::CONTENT_TYPE, "application/json")], bytes).into_response(),
@@ -80,7 +89,7 @@ async fn call<R, Fut>(
     f: impl FnOnce(Arc<Core>, Tenant) -> Fut,
 ) -> Response
 where
-    R: serde::Serialize,
+    R: serde::Serialize + Send + 'static,
     Fut: std::future::Future<Output = Result<R, ServiceError>>,
 {
     let result = match tenant(state, headers) {
@@ -93,7 +102,12 @@ where
     match result {
         Ok(v) => {
             state.core.metrics.count("http", method, "OK");
-            json_response(&v)
+            // Traces and decisions encode to megabytes: off the async workers.
+            tokio::task::spawn_blocking(move || json_response(&v))
+                .await
+                .unwrap_or_else(|e| {
+                    ServiceError::Internal(format!("encoding task failed: {e}")).into_response()
+                })
         }
         Err(e) => {
             state.core.metrics.count("http", method, e.code());
@@ -209,7 +223,7 @@ async fn observe(
     body: Bytes,
 ) -> Response {
     call(&s, &headers, "Observe", &id.clone(), |core, t| async move {
-        let mut req: pb::ObserveRequest = parse_json(&body)?;
+        let mut req: pb::ObserveRequest = parse_json_off_runtime(body).await?;
         if !req.episode_id.is_empty() && req.episode_id != id {
             return Err(ServiceError::invalid(
                 "episode_id",
