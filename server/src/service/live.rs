@@ -197,3 +197,71 @@ impl LiveTable {
         evicted
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::panic)]
+mod tests {
+    use super::*;
+
+    /// A decision task that dies without answering (a panic, a cancelled task) cannot leave
+    /// the episode "deciding": the entry clears itself and a waiting retry is told to retry.
+    #[tokio::test]
+    async fn a_pending_decision_whose_task_died_clears_itself() {
+        let (pending, answer) = PendingDecision::new(3, Some(7));
+        let waiter = tokio::spawn(PendingDecision::wait(pending.subscribe()));
+        let (resolved, config) = crate::episode_config::resolve(
+            pb::CreateEpisodeRequest {
+                instruction: "walk to the sofa".into(),
+                ..Default::default()
+            },
+            &crate::config::EpisodeDefaults::default(),
+        )
+        .unwrap();
+        let runtime = Runtime::new(&config);
+        let mut ep = LiveEpisode::new(
+            EpisodeRecord {
+                id: "e".into(),
+                tenant: "t".into(),
+                status: 1,
+                end_reason: String::new(),
+                config: Vec::new(),
+                created_at: 0.0,
+                updated_at: 0.0,
+                steps: 0,
+                decisions: 0,
+                observations: 4,
+                last_pose: None,
+                path_length_m: 0.0,
+                state: Vec::new(),
+            },
+            Arc::new(config),
+            resolved,
+            runtime,
+        );
+        ep.pending = Some(pending);
+        assert!(ep.deciding());
+        let task = std::thread::spawn(move || {
+            let _answer = answer;
+            panic!("the decision task dies");
+        });
+        assert!(task.join().is_err());
+        assert!(!ep.deciding(), "no longer deciding");
+        assert!(ep.pending.is_none(), "the entry is gone");
+        match waiter.await.unwrap() {
+            Err(ServiceError::Unavailable(m)) => assert!(m.contains("send it again"), "{m}"),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[tokio::test]
+    async fn a_retry_waiting_on_a_decision_gets_its_answer() {
+        let (pending, answer) = PendingDecision::new(0, Some(1));
+        let waiter = tokio::spawn(PendingDecision::wait(pending.subscribe()));
+        let response = pb::ObserveResponse {
+            step: 5,
+            ..Default::default()
+        };
+        answer.send(Ok(response.clone()));
+        assert_eq!(waiter.await.unwrap().unwrap(), response);
+    }
+}
