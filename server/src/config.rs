@@ -114,8 +114,9 @@ pub enum ConfigError {
 }
 
 impl Settings {
-    /// Loads defaults ← file ← environment (`LAVIRA_<KEY>`, `__` for nesting, values parsed
-    /// as TOML scalars when they parse, else taken as strings).
+    /// Loads defaults ← file ← environment (the variables of [`ENV_SETTINGS`]: `LAVIRA_<KEY>`,
+    /// `__` for nesting, each value read as its setting's type; other variables, the
+    /// client's `LAVIRA_API_KEY` or a deployment's own among them, are not settings).
     pub fn load(
         file: Option<&std::path::Path>,
         env: impl IntoIterator<Item = (String, String)>,
@@ -132,15 +133,9 @@ impl Settings {
             None => toml::Table::new(),
         };
         for (key, value) in env {
-            let Some(rest) = key.strip_prefix("LAVIRA_") else {
-                continue;
-            };
-            // Flags' own variables (LAVIRA_CONFIG) are not settings.
-            if rest == "CONFIG" || rest.is_empty() {
-                continue;
+            if let Some((path, value)) = env_setting(&key, &value)? {
+                set_path(&mut root, &path, value);
             }
-            let path: Vec<String> = rest.split("__").map(|p| p.to_ascii_lowercase()).collect();
-            set_path(&mut root, &path, parse_scalar(&value));
         }
         let settings: Settings = toml::Value::Table(root)
             .try_into()
@@ -204,18 +199,78 @@ impl Settings {
     }
 }
 
-fn parse_scalar(raw: &str) -> toml::Value {
-    if let Ok(i) = raw.parse::<i64>() {
-        return toml::Value::Integer(i);
-    }
-    if let Ok(f) = raw.parse::<f64>() {
-        return toml::Value::Float(f);
-    }
-    match raw {
-        "true" => toml::Value::Boolean(true),
-        "false" => toml::Value::Boolean(false),
-        _ => toml::Value::String(raw.to_string()),
-    }
+/// How an environment variable's value is read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EnvType {
+    Text,
+    Integer,
+    Number,
+    Boolean,
+}
+
+/// The settings an environment variable may set, by their dotted path (`*` stands for a
+/// profile's name), with the type each value is read as. `LAVIRA_DATA_DIR=2024` is then a
+/// directory named 2024, not an integer.
+pub const ENV_SETTINGS: &[(&str, EnvType)] = &[
+    ("grpc_addr", EnvType::Text),
+    ("http_addr", EnvType::Text),
+    ("data_dir", EnvType::Text),
+    ("log_format", EnvType::Text),
+    ("max_message_bytes", EnvType::Integer),
+    ("shutdown_grace_s", EnvType::Number),
+    ("shutdown_drain_s", EnvType::Number),
+    ("episode_idle_s", EnvType::Number),
+    ("decision_timeout_s", EnvType::Number),
+    ("max_open_episodes_per_tenant", EnvType::Integer),
+    ("prompts_dir", EnvType::Text),
+    ("episode_defaults.max_decisions", EnvType::Integer),
+    ("episode_defaults.max_steps", EnvType::Integer),
+    ("episode_defaults.max_wall_time_s", EnvType::Number),
+    ("model_cache.memory_entries", EnvType::Integer),
+    ("model_cache.disk_entries", EnvType::Integer),
+    ("model_cache.max_age_s", EnvType::Number),
+    ("stages.language_action", EnvType::Text),
+    ("stages.vision_action", EnvType::Text),
+    ("profiles.*.base_url", EnvType::Text),
+    ("profiles.*.model", EnvType::Text),
+    ("profiles.*.api_key_env", EnvType::Text),
+    ("profiles.*.temperature", EnvType::Number),
+    ("profiles.*.max_tokens", EnvType::Integer),
+    ("profiles.*.timeout_s", EnvType::Number),
+];
+
+/// The setting `key=value` sets, if `key` names one; a value of the wrong type is an error
+/// naming the variable.
+fn env_setting(key: &str, raw: &str) -> Result<Option<(Vec<String>, toml::Value)>, ConfigError> {
+    let Some(rest) = key.strip_prefix("LAVIRA_") else {
+        return Ok(None);
+    };
+    let path: Vec<String> = rest.split("__").map(|p| p.to_ascii_lowercase()).collect();
+    let Some(kind) = ENV_SETTINGS.iter().find_map(|(pattern, kind)| {
+        let parts: Vec<&str> = pattern.split('.').collect();
+        (parts.len() == path.len()
+            && parts
+                .iter()
+                .zip(&path)
+                .all(|(p, k)| *p == "*" && !k.is_empty() || p == k))
+        .then_some(*kind)
+    }) else {
+        return Ok(None);
+    };
+    let bad = |what: &str| ConfigError::Invalid(format!("{key}: expected {what}, got {raw:?}"));
+    let value = match kind {
+        EnvType::Text => toml::Value::String(raw.to_string()),
+        EnvType::Integer => {
+            toml::Value::Integer(raw.trim().parse().map_err(|_| bad("an integer"))?)
+        }
+        EnvType::Number => toml::Value::Float(raw.trim().parse().map_err(|_| bad("a number"))?),
+        EnvType::Boolean => toml::Value::Boolean(match raw.trim() {
+            "true" | "1" => true,
+            "false" | "0" => false,
+            _ => return Err(bad("true or false")),
+        }),
+    };
+    Ok(Some((path, value)))
 }
 
 fn set_path(table: &mut toml::Table, path: &[String], value: toml::Value) {
@@ -350,12 +405,73 @@ mod tests {
         );
     }
 
+    /// The deployment's own file with the environment `docker/compose.yaml` gives the server
+    /// (its variables read from the file), plus a client's variables and a numeric data
+    /// directory: only documented settings are read, each as its type.
+    #[test]
+    fn the_compose_environment_loads_the_docker_config() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let compose = std::fs::read_to_string(root.join("docker/compose.yaml")).unwrap();
+        let mut env: Vec<(String, String)> = compose
+            .lines()
+            .filter_map(|l| {
+                let (k, _) = l.trim().split_once(':')?;
+                let k = k.trim();
+                (k.starts_with("LAVIRA_") || k.starts_with("OTEL_") || k.ends_with("_API_KEY"))
+                    .then(|| (k.to_string(), "value-from-compose".to_string()))
+            })
+            .collect();
+        assert!(env.iter().any(|(k, _)| k == "LAVIRA_TENANT_KEY"), "{env:?}");
+        env.push(("LAVIRA_API_KEY".into(), "client-key".into()));
+        env.push(("LAVIRA_SERVER".into(), "http://127.0.0.1:50051".into()));
+        env.push(("LAVIRA_DATA_DIR".into(), "2024".into()));
+        env.push(("LAVIRA_SHUTDOWN_GRACE_S".into(), "3".into()));
+        let s = Settings::load(Some(&root.join("docker/config.toml")), env).unwrap();
+        assert_eq!(s.data_dir, PathBuf::from("2024"));
+        assert_eq!(s.shutdown_grace_s, 3.0);
+        assert_eq!(s.tenants.len(), 1);
+        assert_eq!(
+            s.tenants[0].api_key_env.as_deref(),
+            Some("LAVIRA_TENANT_KEY")
+        );
+    }
+
+    #[test]
+    fn a_setting_of_the_wrong_type_names_its_variable() {
+        let err = Settings::load(
+            None,
+            vec![("LAVIRA_MAX_MESSAGE_BYTES".into(), "lots".into())],
+        )
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("LAVIRA_MAX_MESSAGE_BYTES"),
+            "{err}"
+        );
+        let s = Settings::load(
+            None,
+            vec![(
+                "LAVIRA_PROFILES__LOCAL__BASE_URL".into(),
+                "http://127.0.0.1:1/v1".into(),
+            )],
+        )
+        .unwrap();
+        assert_eq!(
+            s.profiles["local"]["base_url"].as_str(),
+            Some("http://127.0.0.1:1/v1")
+        );
+    }
+
     #[test]
     fn unknown_keys_and_bad_tenants_are_rejected() {
-        assert!(Settings::load(None, vec![("LAVIRA_NOPE".into(), "1".into())]).is_err());
+        // An unknown variable is not a setting, so not an error; an unknown key in the
+        // file is.
+        assert!(Settings::load(None, vec![("LAVIRA_NOPE".into(), "1".into())]).is_ok());
         let dir = std::env::temp_dir().join(format!("lavira-cfg2-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("c.toml");
+        std::fs::write(&file, "nope = 1\n").unwrap();
+        let err = Settings::load(Some(&file), Vec::new()).unwrap_err();
+        assert!(err.to_string().contains("nope"), "{err}");
         std::fs::write(&file, "[[tenants]]\nid = \"a\"\n").unwrap();
         let err = Settings::load(Some(&file), Vec::new()).unwrap_err();
         assert!(err.to_string().contains("exactly one"), "{err}");

@@ -103,10 +103,15 @@ impl RunningServer {
         health_reporter
             .set_serving::<NavigationServer<GrpcApi>>()
             .await;
-        let reflection = tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(lavira_proto::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-            .build_v1()?;
+        // Both reflection versions: grpcurl and Postman speak v1, Python's grpcio-reflection
+        // still only v1alpha.
+        let reflection_builder = || {
+            tonic_reflection::server::Builder::configure()
+                .register_encoded_file_descriptor_set(lavira_proto::FILE_DESCRIPTOR_SET)
+                .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        };
+        let reflection = reflection_builder().build_v1()?;
+        let reflection_v1alpha = reflection_builder().build_v1alpha()?;
         let max = settings.max_message_bytes;
         let navigation = NavigationServer::new(GrpcApi::new(core.clone()))
             .max_decoding_message_size(max)
@@ -125,6 +130,7 @@ impl RunningServer {
                 .initial_connection_window_size(Some(GRPC_CONNECTION_WINDOW))
                 .add_service(health_service)
                 .add_service(reflection)
+                .add_service(reflection_v1alpha)
                 .add_service(navigation)
                 .serve_with_incoming_shutdown(incoming, token.cancelled_owned())
                 .await;
