@@ -19,7 +19,20 @@ impl Drop for TelemetryGuard {
     }
 }
 
+/// Logs, and spans over OTLP/gRPC when `OTEL_EXPORTER_OTLP_TRACES_ENDPOINT` or
+/// `OTEL_EXPORTER_OTLP_ENDPOINT` is set.
 pub fn init(format: LogFormat) -> anyhow::Result<TelemetryGuard> {
+    let endpoint = std::env::var("OTEL_EXPORTER_OTLP_TRACES_ENDPOINT")
+        .or_else(|_| std::env::var("OTEL_EXPORTER_OTLP_ENDPOINT"))
+        .ok();
+    init_with(format, endpoint)
+}
+
+/// As [`init`], exporting spans to `otlp_endpoint` (an OTLP/gRPC collector URL) if given.
+pub fn init_with(
+    format: LogFormat,
+    otlp_endpoint: Option<String>,
+) -> anyhow::Result<TelemetryGuard> {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
     let fmt = match format {
         LogFormat::Pretty => tracing_subscriber::fmt::layer().with_target(false).boxed(),
@@ -29,10 +42,12 @@ pub fn init(format: LogFormat) -> anyhow::Result<TelemetryGuard> {
             .boxed(),
     };
     let mut provider = None;
-    let otel = if std::env::var_os("OTEL_EXPORTER_OTLP_ENDPOINT").is_some() {
+    let otel = if let Some(endpoint) = otlp_endpoint {
         use opentelemetry::trace::TracerProvider as _;
+        use opentelemetry_otlp::WithExportConfig as _;
         let exporter = opentelemetry_otlp::SpanExporter::builder()
             .with_tonic()
+            .with_endpoint(endpoint)
             .build()?;
         let p = opentelemetry_sdk::trace::SdkTracerProvider::builder()
             .with_batch_exporter(exporter)

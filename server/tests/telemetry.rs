@@ -1,0 +1,152 @@
+//! Spans leave the server over OTLP/gRPC: a real OTLP trace receiver (the collector's own
+//! protocol, from `opentelemetry-proto`) on 127.0.0.1:0 gets the model-call spans of a
+//! decision with their GenAI attributes, tenant and episode.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+mod support;
+
+use lavira_proto::v1 as pb;
+use lavira_proto::v1::navigation_client::NavigationClient;
+use lavira_server::config::{LogFormat, Settings};
+use lavira_server::server::RunningServer;
+use opentelemetry_proto::tonic::collector::trace::v1::trace_service_server::{
+    TraceService, TraceServiceServer,
+};
+use opentelemetry_proto::tonic::collector::trace::v1::{
+    ExportTraceServiceRequest, ExportTraceServiceResponse,
+};
+use opentelemetry_proto::tonic::common::v1::any_value::Value;
+use opentelemetry_proto::tonic::trace::v1::Span;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tonic::Request;
+
+#[derive(Clone, Default)]
+struct Receiver {
+    spans: Arc<Mutex<Vec<Span>>>,
+}
+
+#[tonic::async_trait]
+impl TraceService for Receiver {
+    async fn export(
+        &self,
+        request: tonic::Request<ExportTraceServiceRequest>,
+    ) -> Result<tonic::Response<ExportTraceServiceResponse>, tonic::Status> {
+        let mut spans = self.spans.lock().unwrap();
+        for rs in request.into_inner().resource_spans {
+            for ss in rs.scope_spans {
+                spans.extend(ss.spans);
+            }
+        }
+        Ok(tonic::Response::new(ExportTraceServiceResponse {
+            partial_success: None,
+        }))
+    }
+}
+
+fn attributes(span: &Span) -> HashMap<String, String> {
+    span.attributes
+        .iter()
+        .map(|kv| {
+            let v = match kv.value.as_ref().and_then(|v| v.value.as_ref()) {
+                Some(Value::StringValue(s)) => s.clone(),
+                Some(Value::IntValue(i)) => i.to_string(),
+                Some(Value::DoubleValue(d)) => d.to_string(),
+                Some(Value::BoolValue(b)) => b.to_string(),
+                other => format!("{other:?}"),
+            };
+            (kv.key.clone(), v)
+        })
+        .collect()
+}
+
+fn authed<T>(m: T) -> Request<T> {
+    let mut r = Request::new(m);
+    r.metadata_mut()
+        .insert("authorization", "Bearer dev-key".parse().unwrap());
+    r
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn model_call_spans_reach_an_otlp_receiver() {
+    let receiver = Receiver::default();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let otlp = listener.local_addr().unwrap();
+    let service = TraceServiceServer::new(receiver.clone());
+    tokio::spawn(async move {
+        tonic::transport::Server::builder()
+            .add_service(service)
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+            .await
+    });
+    let guard =
+        lavira_server::telemetry::init_with(LogFormat::Json, Some(format!("http://{otlp}")))
+            .unwrap();
+
+    let url = support::model_stub();
+    let dir = std::env::temp_dir().join(format!("lavira-otlp-{}", uuid::Uuid::new_v4()));
+    let settings = Settings {
+        grpc_addr: "127.0.0.1:0".parse().unwrap(),
+        http_addr: "127.0.0.1:0".parse().unwrap(),
+        data_dir: dir,
+        profiles: format!("[stub]\nbase_url = \"{url}\"\nmodel = \"stub-model\"\n")
+            .parse()
+            .unwrap(),
+        stages: "language_action = \"stub\"\nvision_action = \"stub\"\n"
+            .parse()
+            .unwrap(),
+        ..Settings::default()
+    };
+    let server = RunningServer::start(settings).await.unwrap();
+    let mut c = NavigationClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap()
+        .max_encoding_message_size(64 << 20);
+    let ep = c
+        .create_episode(authed(pb::CreateEpisodeRequest {
+            instruction: "walk to the armchair".into(),
+            ..Default::default()
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    let r = c
+        .observe(authed(support::observation(&ep.id, 0.0, Some(0))))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(r.decision.is_some());
+    server.shutdown().await;
+    // Flushing the batch exporter blocks: off the async workers.
+    tokio::task::spawn_blocking(move || drop(guard))
+        .await
+        .unwrap();
+
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let calls = loop {
+        let calls: Vec<HashMap<String, String>> = receiver
+            .spans
+            .lock()
+            .unwrap()
+            .iter()
+            .map(attributes)
+            .filter(|a| a.get("gen_ai.operation.name").map(String::as_str) == Some("chat"))
+            .collect();
+        if calls.len() >= 2 || Instant::now() > deadline {
+            break calls;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(calls.len(), 2, "one span per stage: {calls:?}");
+    let mut stages: Vec<&str> = calls.iter().map(|a| a["lavira.stage"].as_str()).collect();
+    stages.sort();
+    assert_eq!(stages, ["language_action", "vision_action"]);
+    for a in &calls {
+        assert_eq!(a["gen_ai.request.model"], "stub-model", "{a:?}");
+        assert_eq!(a["gen_ai.usage.input_tokens"], "10", "{a:?}");
+        assert_eq!(a["gen_ai.usage.output_tokens"], "5", "{a:?}");
+        assert_eq!(a["lavira.tenant"], "dev", "{a:?}");
+        assert_eq!(a["lavira.episode"], ep.id, "{a:?}");
+    }
+}
