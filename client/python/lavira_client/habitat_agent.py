@@ -20,6 +20,16 @@ from . import NavigationClient, pb
 STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 
 
+def pose_from_gps_compass(gps, compass) -> Tuple[float, float, float]:
+    """REP 103 pose from habitat-lab's 2-D `EpisodicGPSSensor` and `EpisodicCompassSensor`.
+
+    The GPS sensor gives `[-z, x]` of the agent in the episode's start frame: forward, then
+    **right**; REP 103's y points left, so y = -gps[1]. The compass is counter-clockwise
+    positive, as REP 103's yaw."""
+    g = np.asarray(gps, dtype=float).ravel()
+    return (float(g[0]), float(-g[1]), float(np.asarray(compass, dtype=float).ravel()[0]))
+
+
 def habitat_to_rep103(position: Sequence[float], rotation_wxyz: Sequence[float]) -> Tuple[float, float, float]:
     """Converts a habitat agent position (x, y, z) and rotation quaternion (w, x, y, z) to a
     REP 103 pose (x, y, yaw)."""
@@ -111,8 +121,7 @@ class LaviraVLNCEAgent:
         if pose is None and self.pose_source is not None:
             pose = self.pose_source()
         if pose is None and "gps" in observations and "compass" in observations:
-            gps = observations["gps"]
-            pose = (float(gps[0]), float(gps[1]), float(np.asarray(observations["compass"]).ravel()[0]))
+            pose = pose_from_gps_compass(observations["gps"], observations["compass"])
         if pose is None:
             raise ValueError("no pose: pass pose=, a pose_source, or gps and compass sensors")
         rgb = np.ascontiguousarray(observations["rgb"], dtype=np.uint8)

@@ -8,6 +8,7 @@ import numpy as np
 from lavira_client import NavigationClient
 from lavira_client.habitat_agent import (
     MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, LaviraVLNCEAgent, habitat_to_rep103,
+    pose_from_gps_compass,
 )
 
 TARGET = os.environ.get("LAVIRA_TEST_GRPC", "127.0.0.1:50051")
@@ -47,6 +48,49 @@ def test_pose_conversion_from_habitat():
     x, y, yaw = habitat_to_rep103((1.0, 0.5, -2.0), (s, 0, s, 0))
     assert (x, y) == (2.0, -1.0)
     assert abs(yaw - math.pi / 2) < 1e-9
+
+
+class HabitatSensors:
+    """habitat-lab's episodic GPS (`[-z, x]` in the start frame) and compass (CCW yaw) for
+    an agent moved in habitat's y-up frame, where the agent looks along -z."""
+
+    def __init__(self):
+        self.hx, self.hz, self.heading = 0.0, 0.0, 0.0
+
+    def step(self, action):
+        if action == MOVE_FORWARD:
+            # Forward is -z at heading 0; heading turns counter-clockwise seen from above.
+            self.hx += -0.25 * math.sin(self.heading)
+            self.hz += -0.25 * math.cos(self.heading)
+        elif action == TURN_LEFT:
+            self.heading += math.radians(15)
+        elif action == TURN_RIGHT:
+            self.heading -= math.radians(15)
+
+    def observations(self):
+        return {"gps": np.array([-self.hz, self.hx], np.float32),
+                "compass": np.array([self.heading], np.float32)}
+
+
+def test_gps_and_compass_give_rep103_poses():
+    sensors = HabitatSensors()
+    script = [MOVE_FORWARD] * 4 + [TURN_LEFT] * 6 + [MOVE_FORWARD] * 4
+    for a in script:
+        sensors.step(a)
+    o = sensors.observations()
+    x, y, yaw = pose_from_gps_compass(o["gps"], o["compass"])
+    # One metre forward, a quarter turn left, one metre forward: one metre ahead and one
+    # to the left, facing left.
+    assert abs(x - 1.0) < 1e-5 and abs(y - 1.0) < 1e-5, (x, y)
+    assert abs(yaw - math.pi / 2) < 1e-5
+    # The same turn to the right ends on the right (y < 0).
+    sensors = HabitatSensors()
+    for a in [MOVE_FORWARD] * 4 + [TURN_RIGHT] * 6 + [MOVE_FORWARD] * 4:
+        sensors.step(a)
+    o = sensors.observations()
+    x, y, yaw = pose_from_gps_compass(o["gps"], o["compass"])
+    assert abs(x - 1.0) < 1e-5 and abs(y + 1.0) < 1e-5, (x, y)
+    assert abs(yaw + math.pi / 2) < 1e-5
 
 
 def test_agent_runs_an_episode_to_stop():
