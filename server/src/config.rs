@@ -90,6 +90,10 @@ pub struct EpisodeDefaults {
     pub max_decisions: u32,
     pub max_steps: u32,
     pub max_wall_time_s: f64,
+    /// A decision's target nearer than this (m) is no progress (0: the rule is off).
+    pub min_progress_m: f64,
+    /// Decisions without progress at one place before the next starts with a turn (0: off).
+    pub turn_after_no_progress: u32,
 }
 
 impl Default for EpisodeDefaults {
@@ -98,6 +102,9 @@ impl Default for EpisodeDefaults {
             max_decisions: 20,
             max_steps: 500,
             max_wall_time_s: 1800.0,
+            // The 0.75 m reach distance plus a margin.
+            min_progress_m: 1.0,
+            turn_after_no_progress: 2,
         }
     }
 }
@@ -282,6 +289,19 @@ impl Settings {
         )?;
         if d.max_wall_time_s == 0.0 {
             return bad("episode_defaults.max_wall_time_s", "must be greater than 0");
+        }
+        // The same bounds as an episode's own `progress` rules.
+        in_range(
+            "episode_defaults.min_progress_m",
+            d.min_progress_m,
+            0.0,
+            crate::episode_config::MAX_MIN_PROGRESS_M,
+        )?;
+        if d.turn_after_no_progress > crate::episode_config::MAX_TURN_AFTER_NO_PROGRESS {
+            return bad(
+                "episode_defaults.turn_after_no_progress",
+                "must be at most 20",
+            );
         }
         for (i, t) in self.tenants.iter().enumerate() {
             if t.max_open_episodes == Some(0) {

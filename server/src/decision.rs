@@ -1,4 +1,4 @@
-//! The three-stage decision and the per-episode runtime it works on (DESIGN.md §2).
+//! The three-stage decision and the per-episode runtime it works on.
 //!
 //! Every observation updates the map and asks Robot Action for the command. When there is no
 //! target (or it was reached, timed out or got stuck) a decision runs: Language Action plans,
@@ -12,6 +12,7 @@ use crate::language_action::{
     LanguageInput, PromptMessage, PromptPart, Waypoint,
 };
 pub use crate::look_around::CapturedView;
+use crate::progress::{self, LastDecision, NoProgress, Shortfall};
 use crate::model::{
     self, CallContext, ChatRequest, ImagePart, Message, ModelError, ModelLayer, Part,
     ResponseFormat, Role, Stage, StructuredOutcome,
@@ -85,6 +86,16 @@ struct PersistedRuntime {
     trajectory: Vec<[f32; 2]>,
     current_target: Option<[f64; 2]>,
     last_path: Vec<[f64; 2]>,
+    #[serde(default)]
+    no_progress: Vec<NoProgress>,
+    #[serde(default)]
+    last_decision: Option<LastDecision>,
+    #[serde(default)]
+    turn_to: Option<f64>,
+    #[serde(default)]
+    turn_commands: u32,
+    #[serde(default)]
+    last_fingerprint: Option<u64>,
 }
 
 /// The per-episode runtime.
@@ -98,6 +109,16 @@ pub struct Runtime {
     pub last_path: Vec<[f64; 2]>,
     /// A look-around in progress (not persisted: after a restart it starts again).
     pub look_around: Option<crate::look_around::LookAround>,
+    /// Decisions that got nowhere, where they were taken.
+    pub no_progress: Vec<NoProgress>,
+    /// The last decision, until the next one judges whether it got anywhere.
+    pub last_decision: Option<LastDecision>,
+    /// The world heading an in-place turn before the next decision goes to (a change of
+    /// view after decisions without progress), and the turn commands issued for it.
+    pub turn_to: Option<f64>,
+    pub turn_commands: u32,
+    /// [`crate::progress::fingerprint`] of the last decision's requests.
+    pub last_fingerprint: Option<u64>,
 }
 
 const STATE_MAGIC: &[u8; 4] = b"LVR1";
@@ -113,6 +134,11 @@ impl Runtime {
             current_target: None,
             last_path: Vec::new(),
             look_around: None,
+            no_progress: Vec::new(),
+            last_decision: None,
+            turn_to: None,
+            turn_commands: 0,
+            last_fingerprint: None,
         }
     }
 
@@ -136,6 +162,11 @@ impl Runtime {
             trajectory: self.trajectory.clone(),
             current_target: self.current_target,
             last_path: self.last_path.clone(),
+            no_progress: self.no_progress.clone(),
+            last_decision: self.last_decision.clone(),
+            turn_to: self.turn_to,
+            turn_commands: self.turn_commands,
+            last_fingerprint: self.last_fingerprint,
         };
         let json = serde_json::to_vec(&state).map_err(|e| e.to_string())?;
         let mut out = Vec::with_capacity(8 + json.len() + map.len());
@@ -180,6 +211,11 @@ impl Runtime {
             current_target: state.current_target,
             last_path: state.last_path,
             look_around: None,
+            no_progress: state.no_progress,
+            last_decision: state.last_decision,
+            turn_to: state.turn_to,
+            turn_commands: state.turn_commands,
+            last_fingerprint: state.last_fingerprint,
         })
     }
 }
@@ -440,6 +476,10 @@ pub struct DecisionInput {
     pub history: Vec<HistoryRecord>,
     pub waypoints: Vec<Waypoint>,
     pub visited_targets: Vec<String>,
+    /// Directions of `views` tried at this spot without progress, with what stopped them.
+    pub tried_here: Vec<(String, String)>,
+    /// [`crate::progress::fingerprint`] of this decision's requests.
+    pub fingerprint: u64,
 }
 
 /// What the model stages produced; applied to the runtime under the lock afterwards.
@@ -458,6 +498,181 @@ pub struct DecisionOutput {
     pub details: serde_json::Value,
     /// The front view's history thumbnail, encoded with this decision's images.
     pub thumbnail: Option<ModelImage>,
+    /// What asking the Vision Action again takes (a navigate decision grounded by a model).
+    pub vision_retry: Option<VisionRetry>,
+    /// What the box's target fell short by, when it did and the Vision Action was asked
+    /// again.
+    pub reasked: Option<Shortfall>,
+}
+
+/// The Vision Action's call, kept to ask again with the reason its box was no progress.
+pub struct VisionRetry {
+    ctx: CallContext,
+    request: ChatRequest,
+    profile_name: String,
+    model: String,
+    conv: BoxConvention,
+    sent: (u32, u32),
+    original: (u32, u32),
+    want_point: bool,
+    answer_text: String,
+}
+
+/// The box of a navigate decision and the view it is in: what [`shortfall_of`] checks.
+#[derive(Clone)]
+pub struct Grounded {
+    view: CapturedView,
+    pixel_box: vision_action::PixelBox,
+    model_point: Option<(f64, f64)>,
+    pose: Pose,
+    min_progress_m: f64,
+}
+
+impl DecisionOutput {
+    /// The box to check for progress, when asking again is possible.
+    pub fn grounded(&self, input: &DecisionInput) -> Option<Grounded> {
+        let LanguageAction::Navigate { direction } = &self.language.action else {
+            return None;
+        };
+        let stop_after = self
+            .vision
+            .as_ref()
+            .is_some_and(|v| v.decision == VisionDecision::Stop);
+        let min = input.config.progress.min_progress_m;
+        if stop_after || min <= 0.0 || self.vision_retry.is_none() || self.reasked.is_some() {
+            return None;
+        }
+        Some(Grounded {
+            view: input.views.iter().find(|v| &v.direction == direction)?.clone(),
+            pixel_box: self.pixel_box?,
+            model_point: self.model_point,
+            pose: input.pose,
+            min_progress_m: min,
+        })
+    }
+}
+
+/// Projects a box in `view` as the decision would, without setting a target.
+fn project(
+    robot: &RobotAction,
+    view: &CapturedView,
+    b: vision_action::PixelBox,
+    model_point: Option<(f64, f64)>,
+) -> Result<robot_action::ProjectedTarget, robot_action::RobotActionError> {
+    // Project with the camera and pose the image was taken with (look-around views were
+    // taken at other headings).
+    let camera = camera_model(&view.spec);
+    let depth = depth_image(&view.obs);
+    let pose2 = Pose2::new(view.pose.x, view.pose.y, view.pose.yaw);
+    let (bbox, selection) = match model_point {
+        Some((u, v)) => (
+            BoundingBox::new(u - 1.0, v - 1.0, u + 1.0, v + 1.0),
+            Some(PixelSelection::ModelPoint),
+        ),
+        None => (BoundingBox::new(b.x1, b.y1, b.x2, b.y2), None),
+    };
+    robot.project_target(&camera, &pose2, &bbox, selection, &depth)
+}
+
+/// Whether the grounded box's target would be no progress, and why. Reads the runtime only.
+pub fn shortfall_of(rt: &Runtime, g: &Grounded) -> Option<Shortfall> {
+    let t = project(&rt.robot, &g.view, g.pixel_box, g.model_point).ok()?;
+    progress::shortfall(
+        rt.robot.map(),
+        [g.pose.x, g.pose.y],
+        t.raw_world,
+        t.world,
+        t.free,
+        g.min_progress_m,
+    )
+}
+
+/// Asks the Vision Action once more, with the reason its box was no progress; a usable
+/// answer replaces the box. The call is billed and traced like the first.
+pub async fn reask_vision(
+    models: &ModelLayer,
+    prompts: &PromptSet,
+    out: &mut DecisionOutput,
+    short: Shortfall,
+    min_progress_m: f64,
+) -> Result<(), DecisionError> {
+    let Some(retry) = out.vision_retry.take() else {
+        return Ok(());
+    };
+    let vars = std::collections::BTreeMap::from([
+        ("reason", short.reason.clone()),
+        ("min_progress", format!("{min_progress_m:.1}")),
+    ]);
+    let text: String = prompts
+        .vision_retry
+        .render(&vars, &[])
+        .map_err(DecisionError::Internal)?
+        .into_iter()
+        .filter_map(|p| match p {
+            crate::prompts::Piece::Text(t) => Some(t),
+            crate::prompts::Piece::Slot(_) => None,
+        })
+        .collect();
+    let mut request = retry.request;
+    request.messages.push(Message {
+        role: Role::Assistant,
+        parts: vec![Part::Text(retry.answer_text)],
+    });
+    request.messages.push(Message {
+        role: Role::User,
+        parts: vec![Part::Text(text)],
+    });
+    let (conv, sent, original, want_point) =
+        (retry.conv, retry.sent, retry.original, retry.want_point);
+    let validator = move |v: &serde_json::Value| {
+        let a = vision_action::validate(v, want_point)?;
+        vision_action::to_original(a.raw_box, conv, sent, original)?;
+        Ok(a)
+    };
+    let started = Instant::now();
+    let result = models
+        .call_structured(&retry.ctx, request, validator, &prompts.repair.text)
+        .await;
+    let mut records = StageRecords::default();
+    let settled = records.settle(
+        Stage::VisionAction,
+        &retry.profile_name,
+        &retry.model,
+        result,
+    )?;
+    out.usage.extend(records.usage);
+    out.model_wait_ms += records.model_wait_ms;
+    out.vision_ms += started.elapsed().as_secs_f64() * 1000.0;
+    out.fallbacks.extend(records.fallbacks);
+    if let Some(raw) = records.details.remove("vision_raw") {
+        out.details["vision_retry_raw"] = raw;
+    }
+    let note = format!(
+        "vision_action: target {:.2} m away ({}); asked again",
+        short.distance, short.reason
+    );
+    match settled {
+        Ok(answer) => match vision_action::to_original(answer.raw_box, conv, sent, original) {
+            Ok((b, _)) => {
+                out.fallbacks.push(note);
+                out.pixel_box = Some(b);
+                out.model_point = answer
+                    .raw_point
+                    .and_then(|p| vision_action::point_to_original(p, conv, sent, original).ok());
+                out.details["vision_retry_parsed"] = serde_json::json!({
+                    "bbox_2d": answer.raw_box, "point_2d": answer.raw_point,
+                    "description": answer.description, "decision": answer.decision
+                });
+                out.vision = Some(answer);
+            }
+            Err(e) => out.fallbacks.push(format!("{note}: {e}; first box kept")),
+        },
+        Err(error) => out
+            .fallbacks
+            .push(format!("{note}: invalid after repair ({error}); first box kept")),
+    }
+    out.reasked = Some(short);
+    Ok(())
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -734,6 +949,7 @@ pub async fn run_models(
                 waypoints: &offered,
                 history_mode: history_mode(&input.config),
                 backtrack: BacktrackMode::Any,
+                tried_here: input.tried_here.clone(),
             };
             let messages =
                 language_action::render(prompts, &la_input).map_err(DecisionError::Internal)?;
@@ -791,6 +1007,7 @@ pub async fn run_models(
     let mut pixel_box = None;
     let mut model_point = None;
     let mut view_name = None;
+    let mut vision_retry = None;
     if let LanguageAction::Navigate { direction } = &language.action {
         let (index, view) = views
             .iter()
@@ -856,11 +1073,31 @@ pub async fn run_models(
                 vision_action::to_original(a.raw_box, conv, sent, original)?;
                 Ok(a)
             };
+            let retry_request = request.clone();
             let result = models
                 .call_structured(&ctx, request, validator, &prompts.repair.text)
                 .await;
             match records.settle(Stage::VisionAction, &profile_name, &profile.model, result)? {
                 Ok(answer) => {
+                    let answer_text = records
+                        .details
+                        .get("vision_raw")
+                        .and_then(|r| r.as_array())
+                        .and_then(|r| r.last())
+                        .and_then(|r| r.as_str())
+                        .unwrap_or_default()
+                        .to_string();
+                    vision_retry = Some(VisionRetry {
+                        ctx: ctx.clone(),
+                        request: retry_request,
+                        profile_name: profile_name.clone(),
+                        model: profile.model.clone(),
+                        conv,
+                        sent,
+                        original,
+                        want_point,
+                        answer_text,
+                    });
                     match vision_action::to_original(answer.raw_box, conv, sent, original) {
                         Ok((b, fix)) => {
                             if fix == BoxFix::Clamped {
@@ -921,6 +1158,8 @@ pub async fn run_models(
         model_wait_ms: records.model_wait_ms,
         details: serde_json::Value::Object(records.details),
         thumbnail: thumb,
+        vision_retry,
+        reasked: None,
     })
 }
 
@@ -932,6 +1171,8 @@ pub struct AppliedTarget {
     pub depth: Option<f64>,
     pub description: String,
     pub stop: bool,
+    /// What kept the target short of the episode's minimum progress, when something did.
+    pub limit: Option<String>,
 }
 
 /// Turns the model output into a Robot Action target. Runs under the episode lock.
@@ -948,6 +1189,7 @@ pub fn apply(
             depth: None,
             description: "stop".into(),
             stop: true,
+            limit: None,
         },
         LanguageAction::Backtrack { waypoint_id } => {
             let w = runtime
@@ -958,6 +1200,9 @@ pub fn apply(
             match w {
                 Some(w) => {
                     let p = [w.x, w.y];
+                    let away = ((w.x - input.pose.x).powi(2) + (w.y - input.pose.y).powi(2)).sqrt();
+                    let min = input.config.progress.min_progress_m;
+                    let limit = (away < min).then(|| format!("waypoint W{} only {away:.1} m away", w.id));
                     if let Err(e) = runtime.robot.set_target(p, TargetSource::Backtrack) {
                         out.fallbacks.push(format!("backtrack: {e}"));
                     }
@@ -968,6 +1213,7 @@ pub fn apply(
                         depth: None,
                         description: format!("waypoint W{}", w.id),
                         stop: false,
+                        limit,
                     }
                 }
                 None => {
@@ -980,6 +1226,7 @@ pub fn apply(
                         depth: None,
                         description: String::new(),
                         stop: false,
+                        limit: None,
                     }
                 }
             }
@@ -996,19 +1243,8 @@ pub fn apply(
                     depth: None,
                     description: String::new(),
                     stop: false,
+                    limit: None,
                 };
-            };
-            // Project with the camera and pose the image was taken with (look-around views
-            // were taken at other headings).
-            let camera = camera_model(&view.spec);
-            let depth = depth_image(&view.obs);
-            let pose2 = Pose2::new(view.pose.x, view.pose.y, view.pose.yaw);
-            let (bbox, selection) = match out.model_point {
-                Some((u, v)) => (
-                    BoundingBox::new(u - 1.0, v - 1.0, u + 1.0, v + 1.0),
-                    Some(PixelSelection::ModelPoint),
-                ),
-                None => (BoundingBox::new(b.x1, b.y1, b.x2, b.y2), None),
             };
             let stop_after = out
                 .vision
@@ -1019,11 +1255,9 @@ pub fn apply(
             } else {
                 TargetSource::Vision
             };
-            match runtime
-                .robot
-                .project_target(&camera, &pose2, &bbox, selection, &depth)
-            {
-                Ok(t) => {
+            match project(&runtime.robot, view, b, out.model_point) {
+                Ok(mut t) => {
+                    let mut limit = None;
                     if t.pulled_back {
                         out.fallbacks.push(if t.free {
                             "target pulled back toward the robot onto a free cell".into()
@@ -1035,14 +1269,62 @@ pub fn apply(
                         out.fallbacks
                             .push("no valid depth at the pixel: range limit used".into());
                     }
-                    if let Err(e) = runtime.robot.set_target(t.world, source) {
-                        out.fallbacks.push(format!("target: {e}"));
-                    }
-                    let description = out
+                    let mut description = out
                         .vision
                         .as_ref()
                         .map(|v| v.description.clone())
                         .unwrap_or_default();
+                    let robot = [input.pose.x, input.pose.y];
+                    let min = input.config.progress.min_progress_m;
+                    let short = (!stop_after)
+                        .then(|| {
+                            progress::shortfall(
+                                runtime.robot.map(),
+                                robot,
+                                t.raw_world,
+                                t.world,
+                                t.free,
+                                min,
+                            )
+                        })
+                        .flatten();
+                    if let Some(short) = short {
+                        let aim = if short.distance > 0.05 || t.pulled_back {
+                            (t.raw_world[1] - robot[1]).atan2(t.raw_world[0] - robot[0])
+                        } else {
+                            view.heading()
+                        };
+                        let found = runtime.robot.map().and_then(|m| {
+                            progress::farther_target(m, robot, &input.views, direction, aim, min)
+                        });
+                        match found {
+                            Some(f) => {
+                                out.fallbacks.push(format!(
+                                    "no progress: target {:.2} m away ({}); free floor {:.1} m \
+                                     {} instead",
+                                    short.distance,
+                                    short.reason,
+                                    f.distance,
+                                    if &f.direction == direction {
+                                        format!("farther {direction}")
+                                    } else {
+                                        format!("{} (other direction)", f.direction)
+                                    }
+                                ));
+                                t.world = f.target;
+                                description = format!("free floor {:.1} m {}", f.distance, f.direction);
+                            }
+                            None => out.fallbacks.push(format!(
+                                "no progress: target {:.2} m away ({}); no view has {min:.1} m \
+                                 of free floor, target kept",
+                                short.distance, short.reason
+                            )),
+                        }
+                        limit = Some(short.reason);
+                    }
+                    if let Err(e) = runtime.robot.set_target(t.world, source) {
+                        out.fallbacks.push(format!("target: {e}"));
+                    }
                     AppliedTarget {
                         target: Some(t.world),
                         source: Some(source),
@@ -1050,6 +1332,7 @@ pub fn apply(
                         depth: Some(t.depth),
                         description,
                         stop: false,
+                        limit,
                     }
                 }
                 Err(e) => {
@@ -1061,6 +1344,7 @@ pub fn apply(
                         depth: None,
                         description: String::new(),
                         stop: false,
+                        limit: None,
                     }
                 }
             }

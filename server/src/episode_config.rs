@@ -60,6 +60,19 @@ pub struct CommandSettings {
     pub max_advance_m: f64,
 }
 
+/// Bounds of the `progress` rules (episode and server defaults alike).
+pub const MAX_MIN_PROGRESS_M: f64 = 10.0;
+pub const MAX_TURN_AFTER_NO_PROGRESS: u32 = 20;
+
+/// What a decision must achieve to count as progress (see `ProgressRules` in the proto).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProgressRules {
+    /// Metres; 0 turns the rule off.
+    pub min_progress_m: f64,
+    /// Decisions without progress at one place before a turn; 0 turns it off.
+    pub turn_after_no_progress: u32,
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Limits {
     pub max_decisions: u32,
@@ -86,6 +99,7 @@ pub struct EpisodeConfig {
     pub budget_usd: Option<f64>,
     pub budget_tokens: Option<u64>,
     pub limits: Limits,
+    pub progress: ProgressRules,
     pub ablation: pb::Ablation,
     pub cache_mode: pb::CacheMode,
     pub ground_truth: Option<pb::GroundTruth>,
@@ -400,6 +414,23 @@ pub fn resolve(
         30.0 * 86400.0,
     )?;
 
+    let p = req.progress.get_or_insert_with(Default::default);
+    let min_progress_m = finite_in(
+        "progress.min_progress_m",
+        *p.min_progress_m.get_or_insert(defaults.min_progress_m),
+        0.0,
+        MAX_MIN_PROGRESS_M,
+    )?;
+    let turn_after_no_progress = *p
+        .turn_after_no_progress
+        .get_or_insert(defaults.turn_after_no_progress);
+    if turn_after_no_progress > MAX_TURN_AFTER_NO_PROGRESS {
+        return Err(ServiceError::invalid(
+            "progress.turn_after_no_progress",
+            format!("{turn_after_no_progress} is out of range [0, {MAX_TURN_AFTER_NO_PROGRESS}]"),
+        ));
+    }
+
     let ablation = req.ablation.get_or_insert_with(Default::default);
     resolve_ablation(ablation)?;
     let ablation = *ablation;
@@ -462,6 +493,10 @@ pub fn resolve(
             max_decisions,
             max_steps,
             max_wall_time_s,
+        },
+        progress: ProgressRules {
+            min_progress_m,
+            turn_after_no_progress,
         },
         ablation,
         cache_mode,
@@ -567,6 +602,43 @@ mod tests {
         let (again, cfg2) = resolve(resolved.clone(), &EpisodeDefaults::default()).unwrap();
         assert_eq!(again, resolved);
         assert_eq!(cfg2, cfg);
+    }
+
+    #[test]
+    fn progress_rules_default_from_the_server_and_are_checked() {
+        let d = EpisodeDefaults::default();
+        let (resolved, cfg) = resolve(req("x"), &d).unwrap();
+        assert_eq!(cfg.progress.min_progress_m, 1.0);
+        assert_eq!(cfg.progress.turn_after_no_progress, 2);
+        let p = resolved.progress.unwrap();
+        assert_eq!(
+            (p.min_progress_m, p.turn_after_no_progress),
+            (Some(1.0), Some(2))
+        );
+        let server = EpisodeDefaults {
+            min_progress_m: 0.0,
+            turn_after_no_progress: 0,
+            ..EpisodeDefaults::default()
+        };
+        let (_, cfg) = resolve(req("x"), &server).unwrap();
+        assert_eq!(cfg.progress.min_progress_m, 0.0, "0 turns the rule off");
+        let err = |p: pb::ProgressRules| {
+            let mut r = req("x");
+            r.progress = Some(p);
+            resolve(r, &d).unwrap_err().field().unwrap().to_string()
+        };
+        for bad in [-0.1, 10.5, f64::NAN] {
+            let p = pb::ProgressRules {
+                min_progress_m: Some(bad),
+                ..Default::default()
+            };
+            assert_eq!(err(p), "progress.min_progress_m");
+        }
+        let p = pb::ProgressRules {
+            turn_after_no_progress: Some(21),
+            ..Default::default()
+        };
+        assert_eq!(err(p), "progress.turn_after_no_progress");
     }
 
     #[test]

@@ -65,6 +65,9 @@ pub struct LanguageInput<'a, I> {
     pub waypoints: &'a [Waypoint],
     pub history_mode: HistoryMode,
     pub backtrack: BacktrackMode,
+    /// Directions tried at this spot without progress, each with what stopped it, e.g.
+    /// ("front", "blocked 0.5 m ahead").
+    pub tried_here: Vec<(String, String)>,
 }
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -96,6 +99,19 @@ pub fn offered_waypoints(waypoints: &[Waypoint], mode: BacktrackMode) -> &[Waypo
 
 fn deg(rad: f64) -> f64 {
     rad.to_degrees()
+}
+
+/// The line telling the planner what went nowhere here (empty when nothing did), so it does
+/// not buy the same decision again.
+fn no_progress_note(tried: &[(String, String)]) -> String {
+    if tried.is_empty() {
+        return String::new();
+    }
+    let list: Vec<String> = tried.iter().map(|(d, r)| format!("{d} ({r})")).collect();
+    format!(
+        "Tried here without progress: {}. Choose another direction, backtrack or stop.\n",
+        list.join("; ")
+    )
 }
 
 pub fn render<I: Clone>(
@@ -146,6 +162,7 @@ pub fn render<I: Clone>(
                 .join(", "),
         ),
         ("actions", actions.join(", ")),
+        ("no_progress", no_progress_note(&input.tried_here)),
     ]);
     let mut user = Vec::new();
     for piece in prompts.language_user.render(&vars, &["history", "views"])? {

@@ -15,6 +15,7 @@ pub mod memory;
 pub mod migrations;
 pub mod model;
 pub mod observation;
+pub mod progress;
 pub mod prompts;
 pub mod robot_action;
 pub mod server;

@@ -293,7 +293,7 @@ impl LookAround {
     }
 }
 
-fn tolerance(c: &CommandSettings) -> f64 {
+pub(crate) fn tolerance(c: &CommandSettings) -> f64 {
     match c.form {
         CommandFormKind::Discrete => c.turn_angle_rad / 2.0 + 1e-6,
         _ => 5f64.to_radians(),
@@ -301,7 +301,7 @@ fn tolerance(c: &CommandSettings) -> f64 {
 }
 
 /// One in-place rotation toward `err` radians (CCW positive) in the episode's form.
-fn rotation(c: &CommandSettings, pose: Pose, err: f64) -> robot_action::Command {
+pub(crate) fn rotation(c: &CommandSettings, pose: Pose, err: f64) -> robot_action::Command {
     use robot_action::{Command, DiscreteAction};
     match c.form {
         CommandFormKind::Discrete => Command::Discrete {

@@ -78,10 +78,12 @@ pub struct PromptSet {
     pub vision_system: Template,
     pub vision_user: Template,
     pub repair: Template,
+    /// The Vision Action asked again when its box gives a target that means no progress.
+    pub vision_retry: Template,
 }
 
 /// (file name, built-in text, placeholders it may use)
-const FILES: [(&str, &str, &[&str]); 5] = [
+const FILES: [(&str, &str, &[&str]); 6] = [
     (
         "language_action.system.txt",
         include_str!("../../prompts/language_action.system.txt"),
@@ -98,6 +100,7 @@ const FILES: [(&str, &str, &[&str]); 5] = [
             "headings",
             "actions",
             "views",
+            "no_progress",
         ],
     ),
     (
@@ -123,6 +126,11 @@ const FILES: [(&str, &str, &[&str]); 5] = [
         include_str!("../../prompts/repair.txt"),
         &["error"],
     ),
+    (
+        "vision_action.retry.txt",
+        include_str!("../../prompts/vision_action.retry.txt"),
+        &["reason", "min_progress"],
+    ),
 ];
 
 fn short_hash(parts: &[&str]) -> String {
@@ -147,6 +155,7 @@ impl PromptSet {
             vision_system: t(2),
             vision_user: t(3),
             repair: t(4),
+            vision_retry: t(5),
         }
     }
 
@@ -190,6 +199,7 @@ impl PromptSet {
             vision_system: next()?,
             vision_user: next()?,
             repair: next()?,
+            vision_retry: next()?,
         })
     }
 
@@ -206,6 +216,7 @@ impl PromptSet {
             &self.vision_system.text,
             &self.vision_user.text,
             &self.repair.text,
+            &self.vision_retry.text,
         ])
     }
 }

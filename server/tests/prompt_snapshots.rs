@@ -63,6 +63,7 @@ fn language_action_prompt() {
         waypoints: &waypoints,
         history_mode: HistoryMode::ImagesAndActions,
         backtrack: BacktrackMode::Any,
+        tried_here: vec![("front".into(), "blocked 0.5 m ahead".into())],
     };
     let rendered = language_action::render(&prompts, &input).unwrap();
     insta::assert_snapshot!(show(&rendered));

@@ -136,7 +136,12 @@ impl Core {
         views: DecisionViews,
         tenant: &Tenant,
     ) -> Result<pb::ObserveResponse, ServiceError> {
-        let DecisionViews { views, look_around } = views;
+        let DecisionViews {
+            views,
+            look_around,
+            tried_here,
+            fingerprint,
+        } = views;
         let (look_around_turns, look_around_trace) = match look_around {
             Some((turns, trace)) => (turns, Some(trace)),
             None => (0, None),
@@ -154,6 +159,8 @@ impl Core {
             history: rt.history.clone(),
             waypoints: rt.waypoints.clone(),
             visited_targets: rt.visited_targets.clone(),
+            tried_here,
+            fingerprint,
         };
         let (pending, answer) = PendingDecision::new(accepted.index, accepted.sequence);
         ep.pending = Some(pending);
@@ -163,25 +170,22 @@ impl Core {
         drop(ep);
 
         let decision_started = Instant::now();
-        let deadline = self.settings.decision_timeout();
-        let result = tokio::select! {
-            r = tokio::time::timeout(
-                deadline,
-                decision::run_models(&self.models, &self.prompts, &input),
-            ) => match r {
-                Ok(r) => r.map_err(|e| match e {
-                    decision::DecisionError::Model(m) => model_error(m),
-                    decision::DecisionError::Internal(m) => ServiceError::Internal(m),
-                }),
-                Err(_) => Err(ServiceError::Unavailable(format!(
-                    "the decision did not finish within decision_timeout_s ({} s); send \
-                     the observation again",
-                    deadline.as_secs_f64()
-                ))),
-            },
-            _ = self.stopping.cancelled() => Err(super::shutting_down()),
-        };
-
+        let deadline = decision_started + self.settings.decision_timeout();
+        let mut result = self
+            .models_within(deadline, decision::run_models(&self.models, &self.prompts, &input))
+            .await;
+        // A box whose target means no progress is asked again once, with the reason. The
+        // check reads the map as it is now, under the lock; the call runs without it.
+        if let Ok(out) = &mut result
+            && let Some(grounded) = out.grounded(&input)
+            && let Some(short) = self.shortfall(&arc, grounded).await
+        {
+            let min = input.config.progress.min_progress_m;
+            let reask = decision::reask_vision(&self.models, &self.prompts, out, short, min);
+            if let Err(e) = self.models_within(deadline, reask).await {
+                result = Err(e);
+            }
+        }
         let mut ep = arc.lock_owned().await;
         ep.last_used = Instant::now();
         let response = self
@@ -209,6 +213,46 @@ impl Core {
         }
         answer.send(response.clone());
         response
+    }
+
+    /// Runs model calls until `deadline` or shutdown, with their errors as the service's.
+    async fn models_within<T>(
+        &self,
+        deadline: Instant,
+        calls: impl std::future::Future<Output = Result<T, decision::DecisionError>>,
+    ) -> Result<T, ServiceError> {
+        let limit = self.settings.decision_timeout();
+        tokio::select! {
+            r = tokio::time::timeout_at(deadline.into(), calls) => match r {
+                Ok(r) => r.map_err(|e| match e {
+                    decision::DecisionError::Model(m) => model_error(m),
+                    decision::DecisionError::Internal(m) => ServiceError::Internal(m),
+                }),
+                Err(_) => Err(ServiceError::Unavailable(format!(
+                    "the decision did not finish within decision_timeout_s ({} s); send \
+                     the observation again",
+                    limit.as_secs_f64()
+                ))),
+            },
+            _ = self.stopping.cancelled() => Err(super::shutting_down()),
+        }
+    }
+
+    /// Whether a grounded box would be no progress on the episode's map as it is now. Any
+    /// trouble reaching the runtime is left to the apply step, which reports it.
+    async fn shortfall(
+        &self,
+        arc: &Shared,
+        grounded: decision::Grounded,
+    ) -> Option<crate::progress::Shortfall> {
+        let mut ep = arc.clone().lock_owned().await;
+        if ep.record.status != ACTIVE || ep.runtime.is_none() {
+            return None;
+        }
+        self.on_runtime(&mut ep, move |rt| Ok(decision::shortfall_of(rt, &grounded)))
+            .await
+            .ok()
+            .flatten()
     }
 
     async fn apply(
@@ -341,6 +385,7 @@ impl Core {
         record.state = state;
         // Later observations may have reserved indices meanwhile; the row keeps the count.
         record.observations = record.observations.max(ep.record.observations);
+        let ended = record.status != ACTIVE;
         let response = pb::ObserveResponse {
             command: Some(outcome.command),
             decision: outcome.decision,
@@ -348,6 +393,12 @@ impl Core {
             step: record.steps,
             sequence: accepted.sequence,
             server_ms: accepted.started.elapsed().as_secs_f64() * 1000.0,
+            end_reason: if ended {
+                record.end_reason.clone()
+            } else {
+                String::new()
+            },
+            ended_by_limit: ended && step::ended_by_limit(&record),
         };
         let observation_row = ObservationRecord {
             index: accepted.index,

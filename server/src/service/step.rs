@@ -6,11 +6,13 @@ use crate::decision::{self, DecisionInput, DecisionOutput, Runtime};
 use crate::episode_config::EpisodeConfig;
 use crate::error::ServiceError;
 use crate::look_around::{self, CapturedView, FrameAt, LookAround, Next};
+use crate::progress::{self, LastDecision, NoProgress};
 use crate::observation::{Observation, Pose, ViewObservation};
 use crate::robot_action::{CameraModel, DepthImage, Pose2, TargetStatus};
 use crate::store::EpisodeRecord;
 use lavira_proto::v1 as pb;
 use std::collections::BTreeMap;
+use std::f64::consts::FRAC_PI_4;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -34,6 +36,20 @@ pub struct DecisionViews {
     pub views: Vec<CapturedView>,
     /// The look-around's turn count and trace, when one gathered the views.
     pub look_around: Option<(u32, serde_json::Value)>,
+    /// Directions of `views` tried here without progress, with what stopped them.
+    pub tried_here: Vec<(String, String)>,
+    /// What the decision's requests are made of ([`progress::fingerprint`]).
+    pub fingerprint: u64,
+}
+
+/// End reasons that are limits, not the method's own decision to stop.
+const LIMIT_REASONS: [&str; 4] = ["max_decisions", "max_steps", "max_wall_time", "stuck"];
+
+/// Whether a limit (not the method's stop) ended the episode.
+pub fn ended_by_limit(record: &EpisodeRecord) -> bool {
+    record.status == pb::EpisodeStatus::Failed as i32
+        && (LIMIT_REASONS.contains(&record.end_reason.as_str())
+            || record.end_reason.starts_with("budget"))
 }
 
 pub fn finish(record: &mut EpisodeRecord, reason: &str, status: pb::EpisodeStatus) -> StepOutcome {
@@ -137,6 +153,13 @@ pub fn robot_step(
         return answer(rt, outcome);
     }
 
+    // A decision is due: first judge whether the last one got anywhere, then turn for a
+    // change of view if decisions keep going nowhere here.
+    settle_last_decision(rt, record, config, obs.pose);
+    if let Some(outcome) = change_of_view(rt, record, config, obs.pose) {
+        return answer(rt, outcome);
+    }
+
     // Only this observation's images are at hand: a live episode keeps no camera images
     // between observations, except the frames a look-around in progress holds.
     let latest: BTreeMap<String, Arc<ViewObservation>> = obs
@@ -180,7 +203,108 @@ pub fn robot_step(
         };
         return answer(rt, outcome);
     }
-    Ok(Step::Decide(DecisionViews { views, look_around }))
+    // A direction that failed twice here is not offered again (unless all did).
+    let here = [obs.pose.x, obs.pose.y];
+    let fresh: Vec<CapturedView> = views
+        .iter()
+        .filter(|v| !progress::worn_out(&rt.no_progress, here, v))
+        .cloned()
+        .collect();
+    let views = if fresh.is_empty() { views } else { fresh };
+    let tried_here = progress::tried_here(&rt.no_progress, here, &views);
+    let history: Vec<String> = rt
+        .history
+        .iter()
+        .map(|h| format!("{}|{}|{}", h.index, h.action, h.target_description))
+        .collect();
+    let waypoints: Vec<u32> = rt.waypoints.iter().map(|w| w.id).collect();
+    let fingerprint = progress::fingerprint(&views, &history, &tried_here, &waypoints);
+    if rt.last_fingerprint == Some(fingerprint) {
+        // The same requests as the last decision would buy the same answer again.
+        if config.can_rotate_in_place {
+            rt.turn_to = Some(look_around::wrap(obs.pose.yaw + FRAC_PI_4));
+            rt.turn_commands = 0;
+            if let Some(outcome) = change_of_view(rt, record, config, obs.pose) {
+                return answer(rt, outcome);
+            }
+        }
+        let outcome = finish(record, "stuck", pb::EpisodeStatus::Failed);
+        return answer(rt, outcome);
+    }
+    Ok(Step::Decide(DecisionViews {
+        views,
+        look_around,
+        tried_here,
+        fingerprint,
+    }))
+}
+
+/// Judges the last decision when the next one is due: if the robot travelled less than the
+/// minimum progress since, its history entry says so, the planner's direction is remembered
+/// as tried here without progress, and after `turn_after_no_progress` such decisions here
+/// the next one starts with a turn.
+fn settle_last_decision(
+    rt: &mut Runtime,
+    record: &EpisodeRecord,
+    config: &EpisodeConfig,
+    pose: Pose,
+) {
+    let Some(last) = rt.last_decision.take() else {
+        return;
+    };
+    let min = config.progress.min_progress_m;
+    let moved = (record.path_length_m - last.path_length_m).max(0.0);
+    if min <= 0.0 || moved >= min {
+        return;
+    }
+    let reason = last
+        .limit
+        .unwrap_or_else(|| format!("moved {moved:.1} m"));
+    if let Some(h) = rt.history.iter_mut().rev().find(|h| h.index == last.index) {
+        h.action.push_str(&format!(" (no progress: {reason})"));
+    }
+    if let Some((direction, heading)) = last.direction {
+        rt.no_progress.push(NoProgress {
+            decision: last.index,
+            at: last.at,
+            direction,
+            heading,
+            reason,
+        });
+    }
+    let n = config.progress.turn_after_no_progress as usize;
+    if n > 0
+        && config.can_rotate_in_place
+        && progress::count_here(&rt.no_progress, [pose.x, pose.y]) >= n
+    {
+        rt.turn_to = Some(look_around::wrap(pose.yaw + FRAC_PI_4));
+        rt.turn_commands = 0;
+    }
+}
+
+/// One in-place turn toward the change of view asked for, in the episode's command form;
+/// `None` once the heading is reached (or the robot does not turn as commanded).
+fn change_of_view(
+    rt: &mut Runtime,
+    record: &mut EpisodeRecord,
+    config: &EpisodeConfig,
+    pose: Pose,
+) -> Option<StepOutcome> {
+    let target = rt.turn_to?;
+    let err = look_around::wrap(target - pose.yaw);
+    let per_eighth = (FRAC_PI_4 / config.command.turn_angle_rad.max(1e-3)).ceil() as u32;
+    if err.abs() <= look_around::tolerance(&config.command) || rt.turn_commands > per_eighth + 2 {
+        rt.turn_to = None;
+        rt.turn_commands = 0;
+        return None;
+    }
+    rt.turn_commands += 1;
+    record.steps += 1;
+    let cmd = look_around::rotation(&config.command, pose, err);
+    Some(StepOutcome {
+        command: decision::to_pb_command(&cmd, "change of view: no progress here"),
+        decision: None,
+    })
 }
 
 /// A decision applied: the answer, and what to commit with it.
@@ -230,6 +354,21 @@ pub fn apply_decision(
     if !applied.description.is_empty() {
         rt.visited_targets.push(applied.description.clone());
     }
+    rt.last_fingerprint = Some(input.fingerprint);
+    rt.last_decision = (!applied.stop).then(|| LastDecision {
+        index: input.index,
+        at: [input.pose.x, input.pose.y],
+        path_length_m: record.path_length_m,
+        direction: match &out.language.action {
+            crate::language_action::LanguageAction::Navigate { direction } => input
+                .views
+                .iter()
+                .find(|v| &v.direction == direction)
+                .map(|v| (direction.clone(), v.heading())),
+            _ => None,
+        },
+        limit: applied.limit.clone(),
+    });
     record.decisions += 1;
     let (command, path) = if applied.stop {
         rt.robot.stop();
