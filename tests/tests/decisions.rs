@@ -163,15 +163,22 @@ fn rig() -> pb::CameraRig {
     }
 }
 
-/// An open floor, optionally with a wall `x = wall_x` (world) across the whole map.
+/// An open floor, optionally with a wall `x = wall_x` (world) across the whole map, or
+/// closed in by four walls at `x, y = ±box_half`.
 #[derive(Clone, Copy)]
 struct World {
     wall_x: Option<f64>,
+    box_half: Option<f64>,
 }
 
 impl World {
+    const OPEN: World = World {
+        wall_x: None,
+        box_half: None,
+    };
+
     /// z-depth image of a 90° camera at CAMERA_HEIGHT looking along `heading`.
-    fn depth(&self, x: f64, _y: f64, heading: f64) -> Vec<f32> {
+    fn depth(&self, x: f64, y: f64, heading: f64) -> Vec<f32> {
         let f = f64::from(W) / 2.0;
         let (cx, cy) = (f64::from(W) / 2.0, f64::from(H) / 2.0);
         let mut out = vec![0f32; (W * H) as usize];
@@ -195,7 +202,18 @@ impl World {
                         z = t;
                     }
                 }
-                let _ = dy;
+                if let Some(b) = self.box_half {
+                    for (d, o) in [(dx, x), (dy, y)] {
+                        for wall in [b, -b] {
+                            if d.abs() > 1e-9 {
+                                let t = (wall - o) / d;
+                                if t > 0.0 && t < z {
+                                    z = t;
+                                }
+                            }
+                        }
+                    }
+                }
                 if z.is_finite() && z <= 5.0 {
                     out[(v * W + u) as usize] = z as f32;
                 }
@@ -276,6 +294,9 @@ struct Run {
     episode: pb::Episode,
     decisions: Vec<pb::Decision>,
     poses: Vec<(f64, f64, f64)>,
+    /// The last answer and every command's reason, in order.
+    last: pb::ObserveResponse,
+    reasons: Vec<String>,
 }
 
 async fn run_episode(
@@ -292,16 +313,20 @@ async fn run_episode(
     let mut pose = (0.0, 0.0, 0.0);
     let mut decisions = Vec::new();
     let mut poses = vec![pose];
+    let mut last = pb::ObserveResponse::default();
+    let mut reasons = Vec::new();
     for seq in 0..max_obs {
         let resp = grpc
             .observe(authed(world.observation(&ep.id, pose, seq)))
             .await
             .unwrap()
             .into_inner();
+        last = resp.clone();
         if let Some(d) = resp.decision {
             decisions.push(d);
         }
         let cmd = resp.command.unwrap();
+        reasons.push(cmd.reason.clone());
         if cmd.kind == pb::CommandKind::Stop as i32
             || resp.status != pb::EpisodeStatus::Active as i32
         {
@@ -319,6 +344,8 @@ async fn run_episode(
         episode,
         decisions,
         poses,
+        last,
+        reasons,
     }
 }
 
@@ -358,7 +385,7 @@ async fn navigate_then_stop_calls_each_stage_as_expected() {
     let mut grpc = client(&server).await;
     let run = run_episode(
         &mut grpc,
-        World { wall_x: None },
+        World::OPEN,
         create("go forward and stop"),
         60,
     )
@@ -451,7 +478,7 @@ async fn backtrack_returns_to_a_waypoint_without_a_vision_call() {
     let mut grpc = client(&server).await;
     let run = run_episode(
         &mut grpc,
-        World { wall_x: None },
+        World::OPEN,
         create("go and come back"),
         120,
     )
@@ -495,7 +522,7 @@ async fn every_box_convention_lands_on_the_same_pixel() {
             .await
             .unwrap();
         let mut grpc = client(&server).await;
-        let run = run_episode(&mut grpc, World { wall_x: None }, create("go"), 3).await;
+        let run = run_episode(&mut grpc, World::OPEN, create("go"), 3).await;
         let d = &run.decisions[0];
         let bb = d.bbox.unwrap();
         assert!(
@@ -528,7 +555,7 @@ async fn malformed_answers_are_repaired_or_fall_back() {
         .await
         .unwrap();
     let mut grpc = client(&server).await;
-    let run = run_episode(&mut grpc, World { wall_x: None }, create("go"), 60).await;
+    let run = run_episode(&mut grpc, World::OPEN, create("go"), 60).await;
     let d = &run.decisions[0];
     assert_eq!(d.action, "navigate");
     assert_eq!(d.direction, "front");
@@ -607,7 +634,7 @@ async fn concurrent_episodes_and_the_step_limit() {
         tasks.push(tokio::spawn(async move {
             run_episode(
                 &mut grpc,
-                World { wall_x: None },
+                World::OPEN,
                 create(&format!("episode {i}")),
                 60,
             )
@@ -627,7 +654,7 @@ async fn concurrent_episodes_and_the_step_limit() {
         max_steps: Some(3),
         ..Default::default()
     });
-    let run = run_episode(&mut grpc, World { wall_x: None }, limited, 20).await;
+    let run = run_episode(&mut grpc, World::OPEN, limited, 20).await;
     assert_eq!(run.episode.status, pb::EpisodeStatus::Failed as i32);
     assert_eq!(run.episode.end_reason, "max_steps");
     assert_eq!(run.episode.steps, 3);
@@ -643,7 +670,7 @@ async fn a_restart_in_the_middle_of_an_episode_continues_it() {
     });
     let (url, model) = model_server(script).await;
     let dir = temp_dir();
-    let world = World { wall_x: None };
+    let world = World::OPEN;
     let (id, mut pose, seq) = {
         let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
             .await
@@ -773,7 +800,7 @@ async fn one_camera_rig_looks_around_before_each_decision() {
         look_around_return: None,
     });
     let ep = grpc.create_episode(authed(req)).await.unwrap().into_inner();
-    let world = World { wall_x: None };
+    let world = World::OPEN;
     let mut pose = (0.0, 0.0, 0.0);
     let mut decisions = Vec::new();
     let mut turns_before_first = 0;
@@ -862,7 +889,7 @@ async fn ablation_switches_change_what_the_models_see() {
         max_decisions: Some(2),
         ..Default::default()
     });
-    let run = run_episode(&mut grpc, World { wall_x: None }, req, 40).await;
+    let run = run_episode(&mut grpc, World::OPEN, req, 40).await;
     assert_eq!(
         model.count("language_action") + model.count("vision_action"),
         0
@@ -918,7 +945,7 @@ async fn ablation_switches_change_what_the_models_see() {
         pixel: pb::PixelSelection::ModelPoint as i32,
         ..Default::default()
     });
-    let run = run_episode(&mut grpc, World { wall_x: None }, req, 60).await;
+    let run = run_episode(&mut grpc, World::OPEN, req, 60).await;
     assert_eq!(model.count("language_action"), 2);
     // The pixel is the model's point (500, 800 of 1000 → 80, 96), not the box's bottom-centre.
     let px = run.decisions[0].pixel.unwrap();
@@ -927,5 +954,187 @@ async fn ablation_switches_change_what_the_models_see() {
         "{px:?}"
     );
     assert_eq!(run.episode.status, pb::EpisodeStatus::Stopped as i32);
+    server.shutdown().await;
+}
+
+/// The grounding model's answer when the chosen view is blocked close by: the floor right in
+/// front, whose bottom-centre pixel lands on the obstacle.
+fn va_at_the_feet() -> String {
+    json!({"bbox_2d": [453, 915, 548, 1000], "description": "nothing useful in view", "decision": "NAVIGATE"}).to_string()
+}
+
+fn la_requests(model: &ModelState) -> Vec<String> {
+    model
+        .bodies
+        .lock()
+        .unwrap()
+        .iter()
+        .filter(|b| stage_of(b) == "language_action")
+        .map(|b| b["messages"].to_string())
+        .collect()
+}
+
+#[tokio::test]
+async fn a_box_at_the_feet_of_a_blocked_direction_still_moves_the_robot_on() {
+    // The planner keeps naming the blocked direction; the grounding model keeps boxing the
+    // floor in front of the wall 0.6 m ahead.
+    let script: Arc<Script> = Arc::new(|stage, _ep, n, _body| match (stage, n) {
+        ("language_action", 0..=3) => la("navigate", json!({"direction": "front"})),
+        ("language_action", _) => la("stop", json!({})),
+        _ => va_at_the_feet(),
+    });
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    let world = World {
+        wall_x: Some(0.6),
+        box_half: None,
+    };
+    let run = run_episode(&mut grpc, world, create("go to the kitchen"), 300).await;
+    assert_eq!(
+        run.episode.status,
+        pb::EpisodeStatus::Stopped as i32,
+        "{:?}",
+        run.episode
+    );
+    let first = &run.decisions[0];
+    // Asked again with the reason, then free floor in another direction.
+    assert!(
+        first
+            .fallbacks
+            .iter()
+            .any(|f| f.contains("(blocked 0.4 m ahead); asked again")),
+        "{:?}",
+        first.fallbacks
+    );
+    assert!(
+        first
+            .fallbacks
+            .iter()
+            .any(|f| f.contains("free floor 3.0 m back (other direction) instead")),
+        "{:?}",
+        first.fallbacks
+    );
+    // One planner call and two grounding calls (the second with the reason).
+    assert_eq!(first.usage.len(), 3, "{:?}", first.usage);
+    let t = first.target.unwrap();
+    assert!((t.x.powi(2) + t.y.powi(2)).sqrt() >= 1.0, "target {t:?}");
+    // The episode moves on within three decisions: one of the first three is taken at
+    // least 1 m from the start.
+    let moved = run.decisions.iter().take(3).skip(1).any(|d| {
+        let p = d.pose.unwrap();
+        (p.x.powi(2) + p.y.powi(2)).sqrt() >= 1.0
+    });
+    assert!(moved, "poses {:?}", run.poses.last());
+    assert!(
+        !run
+            .reasons
+            .iter()
+            .any(|r| r == "target already reached; deciding again"),
+        "{:?}",
+        run.reasons
+    );
+    // Bounded: one planner call per decision, at most two grounding calls.
+    let decisions = run.decisions.len();
+    assert_eq!(decisions, 5);
+    assert_eq!(model.count("language_action"), decisions);
+    assert!(model.count("vision_action") <= 2 * (decisions - 1));
+    // The trace keeps the fallbacks, and the retry's request carries the reason.
+    let trace = grpc
+        .get_trace(authed(pb::GetTraceRequest {
+            episode_id: run.episode.id.clone(),
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(trace.decisions[0].fallbacks, first.fallbacks);
+    let retry = model
+        .bodies
+        .lock()
+        .unwrap()
+        .iter()
+        .filter(|b| stage_of(b) == "vision_action")
+        .nth(1)
+        .cloned()
+        .unwrap();
+    let text = retry["messages"].to_string();
+    assert!(text.contains("That box gives no progress: blocked 0."), "{text}");
+    server.shutdown().await;
+}
+
+#[tokio::test]
+async fn decisions_going_nowhere_are_told_to_the_planner_and_turn_the_robot() {
+    // Walls 0.6 m away all around: no target does progress.
+    let script: Arc<Script> = Arc::new(|stage, _ep, _n, _body| match stage {
+        "language_action" => la("navigate", json!({"direction": "front"})),
+        _ => va_at_the_feet(),
+    });
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    let mut req = create("leave the closet");
+    req.limits = Some(pb::EpisodeLimits {
+        max_decisions: Some(6),
+        ..Default::default()
+    });
+    let world = World {
+        wall_x: None,
+        box_half: Some(0.6),
+    };
+    let run = run_episode(&mut grpc, world, req, 300).await;
+    assert_eq!(run.episode.end_reason, "max_decisions");
+    // The limit ending is explicit in the answer.
+    assert!(run.last.ended_by_limit, "{:?}", run.last);
+    assert_eq!(run.last.end_reason, "max_decisions");
+    assert_eq!(run.last.status, pb::EpisodeStatus::Failed as i32);
+    assert_eq!(
+        run.last.command.as_ref().unwrap().kind,
+        pb::CommandKind::Stop as i32
+    );
+    assert_eq!(run.decisions.len(), 6);
+    assert!(
+        run.decisions[0]
+            .fallbacks
+            .iter()
+            .any(|f| f.contains("target kept")),
+        "{:?}",
+        run.decisions[0].fallbacks
+    );
+    // The planner hears what went nowhere.
+    let la = la_requests(&model);
+    assert!(!la[0].contains("Tried here without progress"));
+    assert!(
+        la[1].contains("Tried here without progress: front (blocked 0."),
+        "{}",
+        la[1]
+    );
+    assert!(la[1].contains("(no progress: blocked 0."), "{}", la[1]);
+    // After two decisions without progress here the robot turns before the next one.
+    let turns = run
+        .reasons
+        .iter()
+        .filter(|r| *r == "change of view: no progress here")
+        .count();
+    assert!(turns >= 3, "{:?}", run.reasons);
+    let heading = |d: &pb::Decision| d.pose.unwrap().yaw;
+    assert!(heading(&run.decisions[1]).abs() < 1e-9);
+    assert!((heading(&run.decisions[2]) - std::f64::consts::FRAC_PI_4).abs() < 1e-6);
+    // Heading 0 failed twice here: no view looking that way is offered any more.
+    for d in &run.decisions[2..] {
+        let details: Value = serde_json::from_str(&d.details_json).unwrap();
+        for v in details["views"].as_array().unwrap() {
+            let h = v["heading"].as_f64().unwrap();
+            assert!(h.abs() > 0.3, "decision {} offers heading {h}", d.index);
+        }
+    }
+    // Bounded: one planner call and at most two grounding calls per decision.
+    assert_eq!(model.count("language_action"), 6);
+    assert!(model.count("vision_action") <= 12);
     server.shutdown().await;
 }
