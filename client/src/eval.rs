@@ -107,6 +107,10 @@ pub struct EpisodeResult {
     pub instruction: String,
     pub status: String,
     pub end_reason: String,
+    /// A limit (decisions, steps, wall time, budget) ended the episode, not the method's
+    /// stop. Scored like a stop at the final position, as the Habitat agent's STOP is.
+    #[serde(default)]
+    pub ended_by_limit: bool,
     pub metrics: EpisodeMetrics,
     /// Every position occupied, start first.
     pub trajectory: Vec<Point2>,
@@ -148,6 +152,9 @@ pub struct RepeatSummary {
     pub path_length_m: f64,
     pub steps: f64,
     pub decisions: f64,
+    /// Fraction of the episodes a limit ended.
+    #[serde(default)]
+    pub limit_endings: f64,
     pub la_calls: f64,
     pub va_calls: f64,
     pub calls: f64,
@@ -177,6 +184,7 @@ impl RepeatSummary {
             path_length_m: mean(&|r| r.metrics.path_length_m),
             steps: mean(&|r| f64::from(r.steps)),
             decisions: mean(&|r| f64::from(r.decisions)),
+            limit_endings: mean(&|r| f64::from(u8::from(r.ended_by_limit))),
             la_calls: sum(&|r| r.la_calls as f64),
             va_calls: sum(&|r| r.va_calls as f64),
             calls: sum(&|r| r.calls as f64),
@@ -227,6 +235,9 @@ pub struct Aggregate {
     pub sdtw: f64,
     pub steps: f64,
     pub decisions: f64,
+    /// Fraction of the episodes a limit ended (scored as stops at the final position).
+    #[serde(default)]
+    pub limit_endings: f64,
     pub la_calls: f64,
     pub va_calls: f64,
     pub input_tokens: f64,
@@ -358,6 +369,7 @@ pub async fn run_episode(
         instruction: ep.episode.instruction.clone(),
         status: String::new(),
         end_reason: String::new(),
+        ended_by_limit: false,
         metrics: EpisodeMetrics {
             ne: None,
             success: false,
@@ -404,7 +416,9 @@ pub async fn run_episode(
         o.remove(&model_user);
     }
     if let Some(field) = ep.episode.distance_field(&ep.scene) {
-        let stopped = result.status == "stopped";
+        // A limit ending is the robot's stop where it is (see `ObserveResponse.ended_by_limit`),
+        // as the Habitat agent sends it to VLN-CE.
+        let stopped = result.status == "stopped" || result.ended_by_limit;
         result.metrics = evaluate_episode(
             &field,
             &result.trajectory,
@@ -490,6 +504,7 @@ async fn drive_episode(
             sink(ep, d);
         }
         last_status = api::episode_status(resp.status);
+        result.ended_by_limit = resp.ended_by_limit;
         let Some(cmd) = resp.command else {
             break;
         };
@@ -646,6 +661,7 @@ pub fn summarize(
         sdtw,
         steps,
         decisions,
+        limit_endings,
         la_calls,
         va_calls,
         input_tokens,
@@ -687,7 +703,8 @@ pub fn markdown_table(report: &EvalReport) -> String {
         "| metric | mean ± std ({} repeat(s) × {} episodes) |\n|---|---|\n",
         a.repeats, a.episodes_per_repeat
     );
-    let rows: [(&str, f64, f64, usize); 15] = [
+    let per_episode = |x: f64| x / a.episodes_per_repeat.max(1) as f64;
+    let rows: [(&str, f64, f64, usize); 17] = [
         ("SR", a.sr, s.sr, 3),
         ("SPL", a.spl, s.spl, 3),
         ("OSR", a.osr, s.osr, 3),
@@ -696,6 +713,7 @@ pub fn markdown_table(report: &EvalReport) -> String {
         ("SDTW", a.sdtw, s.sdtw, 3),
         ("steps / episode", a.steps, s.steps, 1),
         ("decisions / episode", a.decisions, s.decisions, 2),
+        ("ended by a limit", a.limit_endings, s.limit_endings, 3),
         ("LA calls", a.la_calls, s.la_calls, 0),
         ("VA calls", a.va_calls, s.va_calls, 0),
         ("cache hits", a.cache_hits, s.cache_hits, 0),
@@ -708,6 +726,12 @@ pub fn markdown_table(report: &EvalReport) -> String {
         ),
         ("output tokens", a.output_tokens, s.output_tokens, 0),
         ("cost (USD)", a.cost_usd, s.cost_usd, 4),
+        (
+            "cost / episode (USD)",
+            per_episode(a.cost_usd),
+            per_episode(s.cost_usd),
+            4,
+        ),
     ];
     for (name, m, d, p) in rows {
         out.push_str(&format!("| {name} | {m:.p$} ± {d:.p$} |\n"));

@@ -310,6 +310,18 @@ async fn noise_knobs_change_the_answers() {
     assert_eq!(server.handle().usage().wrong_directions, 6);
     server.shutdown().await;
 
+    // Near box every time: the floor at the robot's feet, whatever the view shows.
+    let server = start(OracleNoise {
+        near_box: 1.0,
+        ..OracleNoise::default()
+    })
+    .await;
+    server.handle().register("ep", episode(&scene, pose));
+    let (a, _) = answer(&server, &va_body("ep", "front", &imgs[0].1)).await;
+    assert_eq!(a["bbox_2d"], serde_json::json!([453, 915, 548, 1000]), "{a}");
+    assert_eq!(a["decision"], "NAVIGATE");
+    server.shutdown().await;
+
     // Malformed: prose and truncated JSON, still billed.
     let server = start(OracleNoise {
         malformed: 1.0,

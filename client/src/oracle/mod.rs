@@ -83,6 +83,12 @@ pub struct OracleNoise {
     /// Probability of an HTTP error, half 429 (Retry-After: 0), half 500.
     #[arg(long = "oracle-error-rate", default_value_t = 0.0)]
     pub error_rate: f64,
+    /// Probability that a Vision Action answer boxes the floor right in front of the robot
+    /// (the bottom centre of the image, "nothing useful in view") instead of the target, as
+    /// grounding models do when the chosen view is blocked close by.
+    #[arg(long = "oracle-near-box", default_value_t = 0.0)]
+    #[serde(default)]
+    pub near_box: f64,
     /// Seed of the noise.
     #[arg(long = "oracle-seed", default_value_t = 0)]
     pub seed: u64,
@@ -423,6 +429,10 @@ async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Respons
                     ans.bbox_norm[2] + dx,
                     ans.bbox_norm[3] + dy,
                 ];
+            }
+            // Drawn only when asked for, so the other noises keep their sequences.
+            if noise.near_box > 0.0 && rng.random::<f64>() < noise.near_box {
+                ans = policy::near_box(ans);
             }
             (ans.to_json(), false)
         }

@@ -527,6 +527,17 @@ pub fn vision_action(
     }
 }
 
+/// The answer of a grounding model that boxes the floor right in front of the robot (the
+/// bottom centre of the image) rather than the target: the pattern in a blocked view.
+pub fn near_box(ans: VisionAnswer) -> VisionAnswer {
+    VisionAnswer {
+        bbox_norm: [453.0, 915.0, 548.0, 1000.0],
+        description: "nothing useful in view".into(),
+        stop: false,
+        ..ans
+    }
+}
+
 /// Names what stands around the target pixel, from the renderer's object ids.
 fn describe(
     ep: &OracleEpisode,
