@@ -4,6 +4,11 @@
 R2R-CE evaluation loop can use it unchanged: observations in, a discrete action out
 (STOP=0, MOVE_FORWARD=1, TURN_LEFT=2, TURN_RIGHT=3, the VLN-CE numbering the service uses).
 
+An episode the service ends is STOP here, whether the method stopped (status STOPPED) or a
+limit ended it (`ObserveResponse.ended_by_limit`, status FAILED, e.g. `max_decisions`): the
+robot stops where it stands and VLN-CE scores it by its distance to the goal, which is how
+`lavira eval` scores both endings too. `ended_by_limit` and `end_reason` say which it was.
+
 Habitat's world frame is y-up with -z forward; the service speaks ROS REP 103 (x forward,
 y left, z up). The conversion happens here, at the edge:
     x_rep = -z_habitat,  y_rep = -x_habitat,  yaw_rep = heading about +y_habitat.
@@ -50,6 +55,7 @@ class LaviraVLNCEAgent:
         turn_angle_deg: float = 15.0,
         views: Sequence[Tuple[str, float]] = (("front", 0.0),),
         pose_source: Optional[Callable[[], Tuple[float, float, float]]] = None,
+        max_decisions: Optional[int] = None,
     ):
         self.client = client
         self.width, self.height = width, height
@@ -60,9 +66,13 @@ class LaviraVLNCEAgent:
         self.forward_step_m, self.turn_angle_deg = forward_step_m, turn_angle_deg
         self.views = list(views)
         self.pose_source = pose_source
+        self.max_decisions = max_decisions
         self.episode_id: Optional[str] = None
         self.sequence = 0
         self.last_response: Optional[Any] = None
+        # How the last episode ended, once it did.
+        self.ended_by_limit = False
+        self.end_reason = ""
 
     def reset(self, instruction: str = "", **labels: str) -> None:
         """Starts a new service episode for the habitat episode's instruction."""
@@ -91,9 +101,14 @@ class LaviraVLNCEAgent:
             forward_step_m=self.forward_step_m,
             turn_angle_deg=self.turn_angle_deg,
         )
-        ep = self.client.create_episode(instruction, rig=rig, command=command, labels=labels)
+        extra = {}
+        if self.max_decisions:
+            extra["limits"] = pb.EpisodeLimits(max_decisions=self.max_decisions)
+        ep = self.client.create_episode(instruction, rig=rig, command=command, labels=labels, **extra)
         self.episode_id = ep.id
         self.sequence = 0
+        self.ended_by_limit = False
+        self.end_reason = ""
 
     def _depth_metres(self, depth: np.ndarray) -> np.ndarray:
         d = np.asarray(depth, dtype=np.float32).reshape(self.height, self.width)
@@ -139,6 +154,9 @@ class LaviraVLNCEAgent:
     def _to_action(self, resp) -> int:
         cmd = resp.command
         if cmd.kind == pb.COMMAND_KIND_STOP or resp.status != pb.EPISODE_STATUS_ACTIVE:
+            # The method's stop and a limit ending alike: VLN-CE's STOP where the robot is.
+            self.ended_by_limit = bool(resp.ended_by_limit)
+            self.end_reason = resp.end_reason
             return STOP
         if cmd.WhichOneof("body") == "discrete":
             return int(cmd.discrete)

@@ -68,3 +68,40 @@ def test_agent_runs_an_episode_to_stop():
     ep = client.get_episode(agent.episode_id)
     assert ep.decisions == 3
     client.close()
+
+
+def test_a_limit_ending_is_a_stop_and_says_so():
+    client = NavigationClient(TARGET, "dev-key")
+    env = FakeEnv()
+    agent = LaviraVLNCEAgent(
+        client, width=W, height=H, pose_source=lambda: (env.x, env.y, env.yaw), max_decisions=1
+    )
+    agent.reset("walk forward twice and stop", dataset="fake")
+    for _ in range(200):
+        action = agent.act(env.observations())["action"]
+        if action == STOP:
+            break
+        env.step(action)
+    assert action == STOP
+    resp = agent.last_response
+    assert resp.ended_by_limit and resp.end_reason == "max_decisions", resp
+    assert resp.status == 4  # EPISODE_STATUS_FAILED
+    assert agent.ended_by_limit and agent.end_reason == "max_decisions"
+    # The robot moved on the one decision it had, and stops where it is.
+    assert env.x > 1.0, (env.x, env.y)
+    client.close()
+
+
+def test_the_methods_stop_is_not_a_limit_ending():
+    client = NavigationClient(TARGET, "dev-key")
+    env = FakeEnv()
+    agent = LaviraVLNCEAgent(client, width=W, height=H, pose_source=lambda: (env.x, env.y, env.yaw))
+    agent.reset("walk forward twice and stop", dataset="fake")
+    for _ in range(200):
+        action = agent.act(env.observations())["action"]
+        if action == STOP:
+            break
+        env.step(action)
+    assert action == STOP
+    assert not agent.ended_by_limit and agent.end_reason == "stop", agent.end_reason
+    client.close()
