@@ -59,6 +59,12 @@ pub struct Shortfall {
     pub reason: String,
 }
 
+/// The travel a decision with a target at least `min_progress` away guarantees, when a
+/// target counts as reached `reach` short of it (never less than a few centimetres).
+pub fn travel_expected(min_progress: f64, reach: f64) -> f64 {
+    (min_progress - reach).max(0.1)
+}
+
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }

@@ -71,10 +71,14 @@ struct Stack {
 
 impl Stack {
     async fn start(tag: &str) -> Stack {
+        Self::with_noise(tag, OracleNoise::default()).await
+    }
+
+    async fn with_noise(tag: &str, noise: OracleNoise) -> Stack {
         let dir = temp_dir(tag);
         let oracle = OracleServer::bind(
             SocketAddr::from(([127, 0, 0, 1], 0)),
-            eval::oracle_config(&OracleNoise::default()),
+            eval::oracle_config(&noise),
         )
         .await
         .unwrap();
@@ -245,5 +249,57 @@ async fn one_camera_robot_looks_around_and_reaches_the_goal() {
             e.steps
         );
     }
+    stack.stop().await;
+}
+
+/// The oracle boxes the floor right in front of the robot for half its grounding answers
+/// (the pattern of a blocked view): the service asks again or finds free floor farther on,
+/// so episodes still move on, end without running into the decision limit and cost a
+/// bounded number of model calls.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn boxes_at_the_feet_do_not_loop_until_the_decision_limit() {
+    let noise = OracleNoise {
+        near_box: 0.5,
+        seed: 3,
+        ..OracleNoise::default()
+    };
+    let stack = Stack::with_noise("near-box", noise).await;
+    let (client, handle) = (&stack.client, &stack.handle);
+    let cfg = EvalConfig {
+        episodes: 4,
+        concurrency: 4,
+        ..config()
+    };
+    let report = eval::run_eval(client, Some(handle), &cfg, &|_, _, _| {}, None).await;
+    let table = eval::markdown_table(&report);
+    let mut retried = 0;
+    for e in &report.episodes {
+        assert!(e.error.is_none(), "{}: {:?}", e.sim_episode, e.error);
+        assert_ne!(e.end_reason, "max_decisions", "{}\n{table}", e.sim_episode);
+        // At most one planner call and two grounding calls per decision.
+        assert!(e.la_calls <= u64::from(e.decisions), "{e:?}");
+        assert!(e.va_calls <= 2 * u64::from(e.decisions), "{e:?}");
+        let trace = client.trace(&e.episode_id).await.unwrap();
+        retried += trace
+            .decisions
+            .iter()
+            .filter(|d| d.fallbacks.iter().any(|f| f.contains("asked again")))
+            .count();
+        // No decision stays where the last one was for long: a decision without progress
+        // is followed by one that moves on within three.
+        let poses: Vec<(f64, f64)> = trace
+            .decisions
+            .iter()
+            .map(|d| d.pose.map_or((0.0, 0.0), |p| (p.x, p.y)))
+            .collect();
+        for w in poses.windows(4) {
+            let far = w[1..]
+                .iter()
+                .any(|p| ((p.0 - w[0].0).powi(2) + (p.1 - w[0].1).powi(2)).sqrt() > 0.5);
+            assert!(far, "{}: decisions at {w:?}\n{table}", e.sim_episode);
+        }
+    }
+    assert!(retried > 0, "no box was short enough to be asked again");
+    assert!(report.aggregate.sr >= 0.5, "{table}");
     stack.stop().await;
 }

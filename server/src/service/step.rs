@@ -239,8 +239,8 @@ pub fn robot_step(
     }))
 }
 
-/// Judges the last decision when the next one is due: if the robot travelled less than the
-/// minimum progress since, its history entry says so, the planner's direction is remembered
+/// Judges the last decision when the next one is due: if the robot travelled less than an
+/// accepted target guarantees ([`progress::travel_expected`]), its history entry says so, the planner's direction is remembered
 /// as tried here without progress, and after `turn_after_no_progress` such decisions here
 /// the next one starts with a turn.
 fn settle_last_decision(
@@ -253,8 +253,15 @@ fn settle_last_decision(
         return;
     };
     let min = config.progress.min_progress_m;
+    if min <= 0.0 {
+        return;
+    }
+    // An accepted target is at least `min` away and counts as reached `reach_distance` short
+    // of it: that much travel is what it guarantees.
+    let reach = rt.robot.config().rules.reach_distance;
+    let enough = progress::travel_expected(min, reach);
     let moved = (record.path_length_m - last.path_length_m).max(0.0);
-    if min <= 0.0 || moved >= min {
+    if moved >= enough {
         return;
     }
     let reason = last
