@@ -318,7 +318,11 @@ async fn noise_knobs_change_the_answers() {
     .await;
     server.handle().register("ep", episode(&scene, pose));
     let (a, _) = answer(&server, &va_body("ep", "front", &imgs[0].1)).await;
-    assert_eq!(a["bbox_2d"], serde_json::json!([453, 915, 548, 1000]), "{a}");
+    assert_eq!(
+        a["bbox_2d"],
+        serde_json::json!([453, 915, 548, 1000]),
+        "{a}"
+    );
     assert_eq!(a["decision"], "NAVIGATE");
     server.shutdown().await;
 

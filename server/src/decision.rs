@@ -12,12 +12,12 @@ use crate::language_action::{
     LanguageInput, PromptMessage, PromptPart, Waypoint,
 };
 pub use crate::look_around::CapturedView;
-use crate::progress::{self, LastDecision, NoProgress, Shortfall};
 use crate::model::{
     self, CallContext, ChatRequest, ImagePart, Message, ModelError, ModelLayer, Part,
     ResponseFormat, Role, Stage, StructuredOutcome,
 };
 use crate::observation::{Pose, RgbEncoding, RgbImage, ViewObservation};
+use crate::progress::{self, LastDecision, NoProgress, Shortfall};
 use crate::prompts::PromptSet;
 use crate::robot_action::{
     self, BoundingBox, CameraModel, CommandForm, ControllerConfig, DepthImage, DepthSemantics,
@@ -543,7 +543,11 @@ impl DecisionOutput {
             return None;
         }
         Some(Grounded {
-            view: input.views.iter().find(|v| &v.direction == direction)?.clone(),
+            view: input
+                .views
+                .iter()
+                .find(|v| &v.direction == direction)?
+                .clone(),
             pixel_box: self.pixel_box?,
             model_point: self.model_point,
             pose: input.pose,
@@ -667,9 +671,9 @@ pub async fn reask_vision(
             }
             Err(e) => out.fallbacks.push(format!("{note}: {e}; first box kept")),
         },
-        Err(error) => out
-            .fallbacks
-            .push(format!("{note}: invalid after repair ({error}); first box kept")),
+        Err(error) => out.fallbacks.push(format!(
+            "{note}: invalid after repair ({error}); first box kept"
+        )),
     }
     out.reasked = Some(short);
     Ok(())
@@ -1202,7 +1206,8 @@ pub fn apply(
                     let p = [w.x, w.y];
                     let away = ((w.x - input.pose.x).powi(2) + (w.y - input.pose.y).powi(2)).sqrt();
                     let min = input.config.progress.min_progress_m;
-                    let limit = (away < min).then(|| format!("waypoint W{} only {away:.1} m away", w.id));
+                    let limit =
+                        (away < min).then(|| format!("waypoint W{} only {away:.1} m away", w.id));
                     if let Err(e) = runtime.robot.set_target(p, TargetSource::Backtrack) {
                         out.fallbacks.push(format!("backtrack: {e}"));
                     }
@@ -1312,7 +1317,8 @@ pub fn apply(
                                     }
                                 ));
                                 t.world = f.target;
-                                description = format!("free floor {:.1} m {}", f.distance, f.direction);
+                                description =
+                                    format!("free floor {:.1} m {}", f.distance, f.direction);
                             }
                             None => out.fallbacks.push(format!(
                                 "no progress: target {:.2} m away ({}); no view has {min:.1} m \
@@ -1440,6 +1446,52 @@ mod tests {
         assert_eq!((small.width, small.height), (320, 240));
         let decoded = image::load_from_memory(&small.jpeg).unwrap();
         assert_eq!((decoded.width(), decoded.height()), (320, 240));
+    }
+
+    #[test]
+    fn snapshots_without_the_progress_fields_still_load() {
+        let (_, config) = crate::episode_config::resolve(
+            pb::CreateEpisodeRequest {
+                instruction: "go".into(),
+                ..Default::default()
+            },
+            &crate::config::EpisodeDefaults::default(),
+        )
+        .unwrap();
+        let mut rt = Runtime::new(&config);
+        rt.no_progress.push(NoProgress {
+            decision: 3,
+            at: [1.0, 2.0],
+            direction: "front".into(),
+            heading: 0.5,
+            reason: "blocked 0.5 m ahead".into(),
+        });
+        rt.turn_to = Some(0.8);
+        rt.last_fingerprint = Some(7);
+        let bytes = rt.to_bytes().unwrap();
+        let back = Runtime::from_bytes(&config, &bytes).unwrap();
+        assert_eq!(back.no_progress, rt.no_progress);
+        assert_eq!((back.turn_to, back.last_fingerprint), (Some(0.8), Some(7)));
+        // The same snapshot as written before these fields existed.
+        let len = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
+        let mut json: serde_json::Value = serde_json::from_slice(&bytes[8..8 + len]).unwrap();
+        for key in [
+            "no_progress",
+            "last_decision",
+            "turn_to",
+            "turn_commands",
+            "last_fingerprint",
+        ] {
+            json.as_object_mut().unwrap().remove(key).unwrap();
+        }
+        let json = serde_json::to_vec(&json).unwrap();
+        let mut old = STATE_MAGIC.to_vec();
+        old.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        old.extend_from_slice(&json);
+        old.extend_from_slice(&bytes[8 + len..]);
+        let back = Runtime::from_bytes(&config, &old).unwrap();
+        assert!(back.no_progress.is_empty() && back.turn_to.is_none());
+        assert!(back.last_decision.is_none() && back.last_fingerprint.is_none());
     }
 
     #[test]

@@ -218,7 +218,7 @@ pub fn farther_target(
         .max_by(|a, b| a.distance.total_cmp(&b.distance))
 }
 
-fn here<'a>(records: &'a [NoProgress], at: [f64; 2]) -> impl Iterator<Item = &'a NoProgress> {
+fn here(records: &[NoProgress], at: [f64; 2]) -> impl Iterator<Item = &NoProgress> {
     records
         .iter()
         .filter(move |r| dist(r.at, at) <= PLACE_RADIUS_M)

@@ -383,13 +383,7 @@ async fn navigate_then_stop_calls_each_stage_as_expected() {
         .await
         .unwrap();
     let mut grpc = client(&server).await;
-    let run = run_episode(
-        &mut grpc,
-        World::OPEN,
-        create("go forward and stop"),
-        60,
-    )
-    .await;
+    let run = run_episode(&mut grpc, World::OPEN, create("go forward and stop"), 60).await;
     assert_eq!(
         run.episode.status,
         pb::EpisodeStatus::Stopped as i32,
@@ -476,13 +470,7 @@ async fn backtrack_returns_to_a_waypoint_without_a_vision_call() {
         .await
         .unwrap();
     let mut grpc = client(&server).await;
-    let run = run_episode(
-        &mut grpc,
-        World::OPEN,
-        create("go and come back"),
-        120,
-    )
-    .await;
+    let run = run_episode(&mut grpc, World::OPEN, create("go and come back"), 120).await;
     let actions: Vec<_> = run.decisions.iter().map(|d| d.action.as_str()).collect();
     assert_eq!(actions, ["navigate", "backtrack", "stop"]);
     assert_eq!(run.decisions[1].usage.len(), 1, "backtrack makes one call");
@@ -632,13 +620,7 @@ async fn concurrent_episodes_and_the_step_limit() {
     for i in 0..8 {
         let mut grpc = client(&server).await;
         tasks.push(tokio::spawn(async move {
-            run_episode(
-                &mut grpc,
-                World::OPEN,
-                create(&format!("episode {i}")),
-                60,
-            )
-            .await
+            run_episode(&mut grpc, World::OPEN, create(&format!("episode {i}")), 60).await
         }));
     }
     for t in tasks {
@@ -1030,8 +1012,7 @@ async fn a_box_at_the_feet_of_a_blocked_direction_still_moves_the_robot_on() {
     });
     assert!(moved, "poses {:?}", run.poses.last());
     assert!(
-        !run
-            .reasons
+        !run.reasons
             .iter()
             .any(|r| r == "target already reached; deciding again"),
         "{:?}",
@@ -1061,7 +1042,10 @@ async fn a_box_at_the_feet_of_a_blocked_direction_still_moves_the_robot_on() {
         .cloned()
         .unwrap();
     let text = retry["messages"].to_string();
-    assert!(text.contains("That box gives no progress: blocked 0."), "{text}");
+    assert!(
+        text.contains("That box gives no progress: blocked 0."),
+        "{text}"
+    );
     server.shutdown().await;
 }
 

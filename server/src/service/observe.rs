@@ -172,7 +172,10 @@ impl Core {
         let decision_started = Instant::now();
         let deadline = decision_started + self.settings.decision_timeout();
         let mut result = self
-            .models_within(deadline, decision::run_models(&self.models, &self.prompts, &input))
+            .models_within(
+                deadline,
+                decision::run_models(&self.models, &self.prompts, &input),
+            )
             .await;
         // A box whose target means no progress is asked again once, with the reason. The
         // check reads the map as it is now, under the lock; the call runs without it.

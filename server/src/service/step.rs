@@ -6,8 +6,8 @@ use crate::decision::{self, DecisionInput, DecisionOutput, Runtime};
 use crate::episode_config::EpisodeConfig;
 use crate::error::ServiceError;
 use crate::look_around::{self, CapturedView, FrameAt, LookAround, Next};
-use crate::progress::{self, LastDecision, NoProgress};
 use crate::observation::{Observation, Pose, ViewObservation};
+use crate::progress::{self, LastDecision, NoProgress};
 use crate::robot_action::{CameraModel, DepthImage, Pose2, TargetStatus};
 use crate::store::EpisodeRecord;
 use lavira_proto::v1 as pb;
@@ -264,9 +264,7 @@ fn settle_last_decision(
     if moved >= enough {
         return;
     }
-    let reason = last
-        .limit
-        .unwrap_or_else(|| format!("moved {moved:.1} m"));
+    let reason = last.limit.unwrap_or_else(|| format!("moved {moved:.1} m"));
     if let Some(h) = rt.history.iter_mut().rev().find(|h| h.index == last.index) {
         h.action.push_str(&format!(" (no progress: {reason})"));
     }
