@@ -167,17 +167,90 @@ fn check_declared(field: &str, img: &pb::Image, spec: &ViewSpec) -> Result<(), S
     Ok(())
 }
 
-fn check_decoded(field: &str, img: &pb::Image, w: u32, h: u32) -> Result<(), ServiceError> {
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Container {
+    Jpeg,
+    Png,
+}
+
+/// The bytes a decoder may allocate for a `w`×`h` image: 16-bit RGBA (the widest layout a
+/// PNG decodes to) plus a margin for the decoder's own buffers.
+fn decoder_alloc_cap(w: u32, h: u32) -> u64 {
+    u64::from(w) * u64::from(h) * 8 + (1 << 20)
+}
+
+/// Decodes a JPEG or PNG whose declared size already matched the view. The size in the
+/// file's header is compared with the view before a pixel is decoded, and the decoder's
+/// memory is capped at what an image of the view's size needs: a small file declaring a huge
+/// image (a decompression bomb) is refused after reading a few header bytes. Truncated files
+/// and bytes after the end of the image are refused too: decoders fill missing rows in grey
+/// rather than fail, which would hand the model a half-blank picture.
+fn decode_bounded(
+    field: &str,
+    img: &pb::Image,
+    container: Container,
+    spec: &ViewSpec,
+) -> Result<image::DynamicImage, ServiceError> {
+    use image::ImageDecoder;
+    let data_field = format!("{field}.data");
+    let bad = |message: String| ServiceError::invalid(data_field.clone(), message);
+    let (format, name) = match container {
+        Container::Jpeg => (image::ImageFormat::Jpeg, "JPEG"),
+        Container::Png => (image::ImageFormat::Png, "PNG"),
+    };
+    check_complete(&img.data, container).map_err(|m| bad(format!("{name} {m}")))?;
+    // Reading the decoder's header allocates nothing in proportion to the image.
+    let mut decoder = image::ImageReader::with_format(std::io::Cursor::new(&img.data), format)
+        .into_decoder()
+        .map_err(|e| bad(format!("cannot read the {name} header: {e}")))?;
+    let (w, h) = decoder.dimensions();
     if (w, h) != (img.width, img.height) {
-        return Err(ServiceError::invalid(
-            format!("{field}.data"),
-            format!(
-                "decodes to {w}x{h} but {}x{} was declared",
-                img.width, img.height
-            ),
-        ));
+        return Err(bad(format!(
+            "the {name} header says {w}x{h} but {}x{} was declared",
+            img.width, img.height
+        )));
     }
-    Ok(())
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(spec.width);
+    limits.max_image_height = Some(spec.height);
+    limits.max_alloc = Some(decoder_alloc_cap(spec.width, spec.height));
+    decoder
+        .set_limits(limits)
+        .map_err(|e| bad(format!("{name} exceeds the decoder's limits: {e}")))?;
+    #[cfg(test)]
+    decode_counter::bump();
+    image::DynamicImage::from_decoder(decoder)
+        .map_err(|e| bad(format!("cannot decode {name}: {e}")))
+}
+
+/// Whether `data` ends where the format says the image ends: a JPEG with its end-of-image
+/// marker, a PNG with its `IEND` chunk, and nothing after either.
+fn check_complete(data: &[u8], container: Container) -> Result<(), &'static str> {
+    const PNG_IEND: [u8; 12] = [0, 0, 0, 0, b'I', b'E', b'N', b'D', 0xAE, 0x42, 0x60, 0x82];
+    let ok = match container {
+        // Entropy-coded JPEG data never holds an unstuffed 0xFF, so the last two bytes
+        // being EOI means the scan was not cut short.
+        Container::Jpeg => data.ends_with(&[0xFF, 0xD9]),
+        Container::Png => data.ends_with(&PNG_IEND),
+    };
+    if ok {
+        Ok(())
+    } else {
+        Err("is truncated or has bytes after its end")
+    }
+}
+
+/// Counts full decodes on this thread, so tests can tell a header refusal from a decode.
+#[cfg(test)]
+pub(crate) mod decode_counter {
+    use std::cell::Cell;
+    thread_local!(static DECODES: Cell<u64> = const { Cell::new(0) });
+    pub fn bump() {
+        DECODES.with(|c| c.set(c.get() + 1));
+    }
+    pub fn get() -> u64 {
+        DECODES.with(Cell::get)
+    }
 }
 
 fn expect_len(field: &str, img: &pb::Image, bytes_per_px: usize) -> Result<(), ServiceError> {
@@ -213,15 +286,12 @@ fn decode_rgb(field: &str, img: pb::Image, spec: &ViewSpec) -> Result<RgbImage, 
         RgbEncoding::Raw => expect_len(field, &img, 3)?,
         RgbEncoding::Jpeg | RgbEncoding::Png => {
             let format = if encoding == RgbEncoding::Jpeg {
-                image::ImageFormat::Jpeg
+                Container::Jpeg
             } else {
-                image::ImageFormat::Png
+                Container::Png
             };
             // A full decode: a truncated file must be refused now, not at decision time.
-            let decoded = image::load_from_memory_with_format(&img.data, format).map_err(|e| {
-                ServiceError::invalid(format!("{field}.data"), format!("cannot decode image: {e}"))
-            })?;
-            check_decoded(field, &img, decoded.width(), decoded.height())?;
+            decode_bounded(field, &img, format, spec)?;
         }
     }
     Ok(RgbImage {
@@ -255,11 +325,7 @@ fn decode_depth(field: &str, img: &pb::Image, spec: &ViewSpec) -> Result<Depth, 
                 .collect()
         }
         Ok(pb::ImageEncoding::Png) => {
-            let decoded = image::load_from_memory_with_format(&img.data, image::ImageFormat::Png)
-                .map_err(|e| {
-                ServiceError::invalid(format!("{field}.data"), format!("cannot decode PNG: {e}"))
-            })?;
-            check_decoded(field, img, decoded.width(), decoded.height())?;
+            let decoded = decode_bounded(field, img, Container::Png, spec)?;
             match decoded {
                 image::DynamicImage::ImageLuma16(buf) => {
                     buf.into_raw().into_iter().map(mm_to_m).collect()
@@ -322,6 +388,10 @@ mod tests {
     use crate::config::EpisodeDefaults;
 
     fn cfg() -> EpisodeConfig {
+        cfg_sized(4, 2)
+    }
+
+    fn cfg_sized(width: u32, height: u32) -> EpisodeConfig {
         let mut req = pb::CreateEpisodeRequest {
             instruction: "go".into(),
             ..Default::default()
@@ -329,8 +399,8 @@ mod tests {
         req.rig = Some(pb::CameraRig {
             views: vec![pb::CameraView {
                 name: "front".into(),
-                width: Some(4),
-                height: Some(2),
+                width: Some(width),
+                height: Some(height),
                 ..Default::default()
             }],
             can_rotate_in_place: None,
@@ -424,5 +494,162 @@ mod tests {
         v.rgb.as_mut().unwrap().width = 8;
         v.depth.as_mut().unwrap().width = 8;
         assert_eq!(field(request(v)), "views[0].rgb.width");
+    }
+
+    /// A PNG chunk: length, type, data, CRC over type and data.
+    fn chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        out.extend_from_slice(kind);
+        out.extend_from_slice(data);
+        let mut crc = flate2::Crc::new();
+        crc.update(kind);
+        crc.update(data);
+        out.extend_from_slice(&crc.sum().to_be_bytes());
+    }
+
+    /// A well-formed all-zero PNG of `w`×`h` (`colour` 2 = RGB8, 0 = grey), built row by row
+    /// so the test itself never holds the decoded image.
+    fn zero_png(w: u32, h: u32, colour: u8, depth_bits: u8) -> Vec<u8> {
+        use std::io::Write;
+        let channels = if colour == 2 { 3 } else { 1 };
+        let row = vec![0u8; 1 + w as usize * channels * usize::from(depth_bits / 8)];
+        let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::best());
+        for _ in 0..h {
+            z.write_all(&row).unwrap();
+        }
+        let idat = z.finish().unwrap();
+        let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+        let mut ihdr = Vec::new();
+        ihdr.extend_from_slice(&w.to_be_bytes());
+        ihdr.extend_from_slice(&h.to_be_bytes());
+        ihdr.extend_from_slice(&[depth_bits, colour, 0, 0, 0]);
+        chunk(&mut out, b"IHDR", &ihdr);
+        chunk(&mut out, b"IDAT", &idat);
+        chunk(&mut out, b"IEND", &[]);
+        out
+    }
+
+    fn encoded_view(rgb: pb::Image, depth: pb::Image) -> pb::ViewImages {
+        pb::ViewImages {
+            name: "front".into(),
+            rgb: Some(rgb),
+            depth: Some(depth),
+        }
+    }
+
+    fn image(encoding: pb::ImageEncoding, w: u32, h: u32, data: Vec<u8>) -> pb::Image {
+        pb::Image {
+            encoding: encoding as i32,
+            width: w,
+            height: h,
+            data,
+        }
+    }
+
+    fn depth_u16(w: u32, h: u32) -> pb::Image {
+        image(
+            pb::ImageEncoding::DepthU16,
+            w,
+            h,
+            vec![0x10; (w * h * 2) as usize],
+        )
+    }
+
+    /// A noisy JPEG (so it is not all header) of the rig's 128×96.
+    fn jpeg(w: u32, h: u32) -> Vec<u8> {
+        let px: Vec<u8> = (0..w * h * 3)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+            .collect();
+        let img = image::RgbImage::from_raw(w, h, px).unwrap();
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Jpeg).unwrap();
+        out.into_inner()
+    }
+
+    #[test]
+    fn a_png_declaring_a_huge_image_is_refused_from_its_header() {
+        let c = cfg_sized(128, 96);
+        let bomb = zero_png(12_000, 12_000, 2, 8);
+        assert!(bomb.len() < 1 << 20, "a small file: {} bytes", bomb.len());
+        let before = decode_counter::get();
+        let started = std::time::Instant::now();
+        let view = encoded_view(
+            image(pb::ImageEncoding::Png, 128, 96, bomb),
+            depth_u16(128, 96),
+        );
+        let err = decode(request(view), &c).unwrap_err();
+        let elapsed = started.elapsed();
+        assert_eq!(err.code(), "INVALID_ARGUMENT");
+        assert!(err.field().unwrap().starts_with("views[0].rgb"), "{err}");
+        assert!(err.to_string().contains("12000x12000"), "{err}");
+        assert_eq!(decode_counter::get(), before, "no pixel was decoded");
+        eprintln!("12000x12000 PNG refused in {elapsed:?}");
+    }
+
+    #[test]
+    fn a_depth_png_gets_the_same_header_checks() {
+        let c = cfg_sized(128, 96);
+        let before = decode_counter::get();
+        let rgb = image(pb::ImageEncoding::Rgb8, 128, 96, vec![1; 128 * 96 * 3]);
+        let bomb = image(
+            pb::ImageEncoding::Png,
+            128,
+            96,
+            zero_png(8_000, 8_000, 0, 16),
+        );
+        let err = decode(request(encoded_view(rgb.clone(), bomb)), &c).unwrap_err();
+        assert_eq!(err.field(), Some("views[0].depth.data"), "{err}");
+        assert_eq!(decode_counter::get(), before);
+        // A well-formed 16-bit PNG of the right size decodes.
+        let good = image(pb::ImageEncoding::Png, 128, 96, zero_png(128, 96, 0, 16));
+        let obs = decode(request(encoded_view(rgb.clone(), good)), &c).unwrap();
+        assert_eq!(obs.views[0].depth.metres.len(), 128 * 96);
+        let mut cut = zero_png(128, 96, 0, 16);
+        cut.truncate(cut.len() - 12);
+        let err = decode(
+            request(encoded_view(
+                rgb,
+                image(pb::ImageEncoding::Png, 128, 96, cut),
+            )),
+            &c,
+        )
+        .unwrap_err();
+        assert_eq!(err.field(), Some("views[0].depth.data"), "{err}");
+    }
+
+    #[test]
+    fn truncated_or_padded_images_are_refused() {
+        let c = cfg_sized(128, 96);
+        let full = jpeg(128, 96);
+        let good = encoded_view(
+            image(pb::ImageEncoding::Jpeg, 128, 96, full.clone()),
+            depth_u16(128, 96),
+        );
+        decode(request(good), &c).unwrap();
+        for percent in (50..=95).step_by(5) {
+            let cut = full[..full.len() * percent / 100].to_vec();
+            let view = encoded_view(
+                image(pb::ImageEncoding::Jpeg, 128, 96, cut),
+                depth_u16(128, 96),
+            );
+            let err = decode(request(view), &c).unwrap_err();
+            assert_eq!(err.field(), Some("views[0].rgb.data"), "{percent} %: {err}");
+        }
+        let mut padded = full.clone();
+        padded.extend_from_slice(b"trailing");
+        let png = zero_png(128, 96, 2, 8);
+        let mut png_padded = png.clone();
+        png_padded.push(0);
+        for (encoding, data) in [
+            (pb::ImageEncoding::Jpeg, padded),
+            (pb::ImageEncoding::Png, png[..png.len() / 2].to_vec()),
+            (pb::ImageEncoding::Png, png_padded),
+        ] {
+            let view = encoded_view(image(encoding, 128, 96, data), depth_u16(128, 96));
+            let err = decode(request(view), &c).unwrap_err();
+            assert_eq!(err.field(), Some("views[0].rgb.data"), "{err}");
+        }
+        let view = encoded_view(image(pb::ImageEncoding::Png, 128, 96, png), depth_u16(128, 96));
+        decode(request(view), &c).unwrap();
     }
 }

@@ -180,7 +180,7 @@ impl LiveTable {
     pub fn evict_idle(&self, idle: Duration) -> Vec<(String, String)> {
         let entries: Vec<(String, Shared)> = match self.map.lock() {
             Ok(m) => m.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
-            Err(_) => return 0,
+            Err(_) => return Vec::new(),
         };
         let mut evicted = Vec::new();
         for (id, ep) in entries {
