@@ -2,6 +2,7 @@
 //! configuration says exactly what the episode runs with.
 use crate::config::EpisodeDefaults;
 use crate::error::ServiceError;
+use crate::field_limits::{self as limits, check_bytes, check_count, echo};
 use lavira_proto::v1 as pb;
 use std::f64::consts::{FRAC_PI_2, PI};
 
@@ -11,8 +12,7 @@ pub const DEFAULT_VIEWS: [(&str, f64); 4] = [
     ("right", -FRAC_PI_2),
     ("back", PI),
 ];
-pub const MAX_INSTRUCTION_BYTES: usize = 4096;
-pub const MAX_VIEWS: usize = 16;
+pub use crate::field_limits::{MAX_INSTRUCTION_BYTES, MAX_VIEWS};
 pub const MAX_IMAGE_SIDE: u32 = 4096;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -130,10 +130,94 @@ fn valid_view_name(name: &str) -> bool {
             .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
 }
 
-/// Validates `req`, fills every default, and returns the resolved request (to store and to
-/// return to the client) with its domain form. Applying it to an already resolved request
-/// gives the same result, so a stored configuration is re-read with the same function.
+/// Validates a new episode's `req` (its sizes first, see [`check_sizes`]), fills every
+/// default, and returns the resolved request (to store and to return to the client) with its
+/// domain form.
 pub fn resolve(
+    req: pb::CreateEpisodeRequest,
+    defaults: &EpisodeDefaults,
+) -> Result<(pb::CreateEpisodeRequest, EpisodeConfig), ServiceError> {
+    check_sizes(&req)?;
+    resolve_stored(req, defaults)
+}
+
+/// The size limits of a new episode's strings and repeated fields. Checked before anything
+/// else, so no later check walks or echoes an oversized field. Stored configurations are
+/// not re-checked: an episode created before a limit existed stays readable.
+pub fn check_sizes(req: &pb::CreateEpisodeRequest) -> Result<(), ServiceError> {
+    check_bytes("instruction", &req.instruction, limits::MAX_INSTRUCTION_BYTES)?;
+    if let Some(rig) = &req.rig {
+        check_count("rig.views", rig.views.len(), limits::MAX_VIEWS)?;
+        for (i, v) in rig.views.iter().enumerate() {
+            check_bytes(
+                &format!("rig.views[{i}].name"),
+                &v.name,
+                limits::MAX_VIEW_NAME_BYTES,
+            )?;
+        }
+        check_count("rig.directions", rig.directions.len(), limits::MAX_DIRECTIONS)?;
+        for (i, d) in rig.directions.iter().enumerate() {
+            // Longer than any direction name: refused without echoing it.
+            check_bytes(&format!("rig.directions[{i}]"), d, limits::MAX_VIEW_NAME_BYTES)?;
+        }
+    }
+    if let Some(p) = &req.profiles {
+        for (field, name) in [
+            ("profiles.language_action", &p.language_action),
+            ("profiles.vision_action", &p.vision_action),
+        ] {
+            if let Some(n) = name {
+                check_bytes(field, n, limits::MAX_PROFILE_NAME_BYTES)?;
+            }
+        }
+    }
+    if let Some(gt) = &req.ground_truth {
+        check_count(
+            "ground_truth.reference_path",
+            gt.reference_path.len(),
+            limits::MAX_REFERENCE_PATH_POINTS,
+        )?;
+    }
+    check_count("labels", req.labels.len(), limits::MAX_LABELS)?;
+    for (k, v) in &req.labels {
+        if k.len() > limits::MAX_LABEL_KEY_BYTES {
+            return Err(ServiceError::invalid(
+                "labels",
+                format!(
+                    "key {:?} is {} bytes; keys are at most {}",
+                    echo(k),
+                    k.len(),
+                    limits::MAX_LABEL_KEY_BYTES
+                ),
+            ));
+        }
+        check_bytes(&format!("labels.{k}"), v, limits::MAX_LABEL_VALUE_BYTES)?;
+    }
+    if let Some(l) = &req.limits {
+        if let Some(n) = l.max_decisions
+            && n > limits::MAX_DECISIONS
+        {
+            return Err(ServiceError::invalid(
+                "limits.max_decisions",
+                format!("{n} is more than {}", limits::MAX_DECISIONS),
+            ));
+        }
+        if let Some(n) = l.max_steps
+            && n > limits::MAX_STEPS
+        {
+            return Err(ServiceError::invalid(
+                "limits.max_steps",
+                format!("{n} is more than {}", limits::MAX_STEPS),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Validates `req` but its sizes, fills every default, and returns the resolved request with
+/// its domain form. Applying it to an already resolved request gives the same result, so a
+/// stored configuration is re-read with this function.
+pub fn resolve_stored(
     mut req: pb::CreateEpisodeRequest,
     defaults: &EpisodeDefaults,
 ) -> Result<(pb::CreateEpisodeRequest, EpisodeConfig), ServiceError> {
@@ -432,17 +516,6 @@ pub fn resolve(
             )?;
         }
     }
-    for (k, v) in &req.labels {
-        if k.len() > 128 || v.len() > 1024 {
-            return Err(ServiceError::invalid(
-                format!("labels.{k}"),
-                "keys are at most 128 bytes and values 1024",
-            ));
-        }
-    }
-    if req.labels.len() > 64 {
-        return Err(ServiceError::invalid("labels", "at most 64 labels"));
-    }
 
     let config = EpisodeConfig {
         instruction,
@@ -480,13 +553,16 @@ fn resolve_directions(given: &mut Vec<String>) -> Result<Vec<String>, ServiceErr
         if !DEFAULT_VIEWS.iter().any(|(n, _)| n == d) {
             return Err(ServiceError::invalid(
                 format!("rig.directions[{i}]"),
-                format!("{d:?} is not a planner direction (front, left, right, back)"),
+                format!(
+                    "{:?} is not a planner direction (front, left, right, back)",
+                    echo(d)
+                ),
             ));
         }
         if given[..i].contains(d) {
             return Err(ServiceError::invalid(
                 format!("rig.directions[{i}]"),
-                format!("{d:?} is listed twice"),
+                format!("{:?} is listed twice", echo(d)),
             ));
         }
     }

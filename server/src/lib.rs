@@ -8,6 +8,7 @@ pub mod config;
 pub mod decision;
 pub mod episode_config;
 pub mod error;
+pub mod field_limits;
 pub mod language_action;
 pub mod look_around;
 pub mod map_picture;

@@ -101,6 +101,8 @@ pub fn decode(req: pb::ObserveRequest, cfg: &EpisodeConfig) -> Result<Observatio
             "at least one view is required",
         ));
     }
+    // One entry per rig view at most, so nothing below walks an unbounded list.
+    crate::field_limits::check_count("views", req.views.len(), cfg.views.len())?;
     let mut views: Vec<ViewObservation> = Vec::with_capacity(req.views.len());
     for (i, v) in req.views.into_iter().enumerate() {
         let spec = cfg.view(&v.name).ok_or_else(|| {
@@ -108,7 +110,7 @@ pub fn decode(req: pb::ObserveRequest, cfg: &EpisodeConfig) -> Result<Observatio
                 format!("views[{i}].name"),
                 format!(
                     "unknown view {:?}; the rig has {}",
-                    v.name,
+                    crate::field_limits::echo(&v.name),
                     cfg.views
                         .iter()
                         .map(|v| v.name.as_str())

@@ -123,6 +123,9 @@ impl RunningServer {
             let result = tonic::transport::Server::builder()
                 .initial_stream_window_size(Some(GRPC_STREAM_WINDOW))
                 .initial_connection_window_size(Some(GRPC_CONNECTION_WINDOW))
+                .layer(tower::util::MapResponseLayer::new(
+                    crate::transport::grpc_status::promised_response::<tonic::body::Body>,
+                ))
                 .add_service(health_service)
                 .add_service(reflection)
                 .add_service(navigation)

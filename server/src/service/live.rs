@@ -136,15 +136,22 @@ fn abandoned() -> ServiceError {
     )
 }
 
-/// The live table: episode id → its shared live copy.
+/// The live table: episode id → its tenant and shared live copy.
 #[derive(Default)]
 pub struct LiveTable {
-    map: Mutex<HashMap<String, Shared>>,
+    map: Mutex<HashMap<String, (String, Shared)>>,
 }
 
 impl LiveTable {
-    pub fn get(&self, id: &str) -> Option<Shared> {
-        self.map.lock().ok().and_then(|m| m.get(id).cloned())
+    /// The episode, only if it is `tenant`'s: another tenant's id misses like an unknown
+    /// one, without waiting for its lock, so both take the same path (a store lookup) and
+    /// the timing does not tell that the episode exists.
+    pub fn get(&self, tenant: &str, id: &str) -> Option<Shared> {
+        self.map.lock().ok().and_then(|m| {
+            m.get(id)
+                .filter(|(owner, _)| owner == tenant)
+                .map(|(_, ep)| ep.clone())
+        })
     }
 
     /// Inserts unless another loader got in first; returns the copy in the table.
@@ -152,7 +159,11 @@ impl LiveTable {
         match self.map.lock() {
             Ok(mut m) => m
                 .entry(id.to_string())
-                .or_insert_with(|| Arc::new(tokio::sync::Mutex::new(ep)))
+                .or_insert_with(|| {
+                    let tenant = ep.record.tenant.clone();
+                    (tenant, Arc::new(tokio::sync::Mutex::new(ep)))
+                })
+                .1
                 .clone(),
             Err(_) => Arc::new(tokio::sync::Mutex::new(ep)),
         }
@@ -179,7 +190,7 @@ impl LiveTable {
     /// not waited for.
     pub fn evict_idle(&self, idle: Duration) -> Vec<(String, String)> {
         let entries: Vec<(String, Shared)> = match self.map.lock() {
-            Ok(m) => m.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+            Ok(m) => m.iter().map(|(k, (_, v))| (k.clone(), v.clone())).collect(),
             Err(_) => return Vec::new(),
         };
         let mut evicted = Vec::new();

@@ -193,6 +193,7 @@ impl Core {
             last_pose: None,
             path_length_m: 0.0,
             state: Vec::new(),
+            last_timestamp_s: None,
         };
         let max_open = tenant.max_open_episodes;
         let r = record.clone();
@@ -220,7 +221,7 @@ impl Core {
         let stored = pb::CreateEpisodeRequest::decode(record.config.as_slice())
             .map_err(|e| ServiceError::Internal(format!("stored config of {id}: {e}")))?;
         let (resolved, config) =
-            episode_config::resolve(stored, &self.settings.episode_defaults)
+            episode_config::resolve_stored(stored, &self.settings.episode_defaults)
                 .map_err(|e| ServiceError::Internal(format!("stored config of {id}: {e}")))?;
         let needs_thumbnails = !record.state.is_empty();
         let i = id.to_string();
@@ -252,13 +253,11 @@ impl Core {
         tenant: &Tenant,
         id: &str,
     ) -> Result<(live::Shared, OwnedMutexGuard<LiveEpisode>), ServiceError> {
-        if id.is_empty() {
-            return Err(ServiceError::invalid("episode_id", "is required"));
-        }
+        crate::field_limits::check_episode_id("episode_id", id)?;
         // A copy found reset (evicted while we waited for its lock) is left for a fresh
         // load; a few rounds cover any interleaving of evictions and loads.
         for _ in 0..4 {
-            let arc = match self.live.get(id) {
+            let arc = match self.live.get(&tenant.id, id) {
                 Some(arc) => arc,
                 None => {
                     let ep = self.load(tenant, id).await?;
@@ -290,15 +289,10 @@ impl Core {
         tenant: &Tenant,
         id: &str,
     ) -> Result<(EpisodeRecord, pb::CreateEpisodeRequest), ServiceError> {
-        if id.is_empty() {
-            return Err(ServiceError::invalid("episode_id", "is required"));
-        }
-        if let Some(ep) = self.live.get(id) {
+        crate::field_limits::check_episode_id("episode_id", id)?;
+        if let Some(ep) = self.live.get(&tenant.id, id) {
             let ep = ep.lock().await;
-            if ep.record.tenant == tenant.id {
-                return Ok((ep.record.clone(), ep.resolved.clone()));
-            }
-            return Err(ServiceError::not_found(format!("episode {id}")));
+            return Ok((ep.record.clone(), ep.resolved.clone()));
         }
         let (t, i) = (tenant.id.clone(), id.to_string());
         let record = self
@@ -345,6 +339,11 @@ impl Core {
                 ));
             }
         };
+        crate::field_limits::check_bytes(
+            "page_token",
+            &req.page_token,
+            crate::field_limits::MAX_PAGE_TOKEN_BYTES,
+        )?;
         let cursor = if req.page_token.is_empty() {
             None
         } else {
@@ -362,26 +361,35 @@ impl Core {
             .blocking(move |s| s.list_episodes(&t, page_size, cursor))
             .await?;
         let mut episodes = Vec::with_capacity(page.episodes.len());
-        for r in &page.episodes {
+        let mut bytes = 0;
+        let mut next_cursor = page.next_cursor;
+        for (i, r) in page.episodes.iter().enumerate() {
             // Live copies are newer than the rows for episodes in use.
-            match self.live.get(&r.id) {
+            let episode = match self.live.get(&tenant.id, &r.id) {
                 Some(ep) => {
                     let ep = ep.lock().await;
-                    episodes.push(to_pb_episode(&ep.record, &ep.resolved));
+                    to_pb_summary(&ep.record, &ep.resolved)
                 }
                 None => {
                     let cfg =
                         pb::CreateEpisodeRequest::decode(r.config.as_slice()).unwrap_or_default();
-                    episodes.push(to_pb_episode(r, &cfg));
+                    to_pb_summary(r, &cfg)
                 }
+            };
+            // Bounded by size as well as count: the page ends before the episode that
+            // would take it past the limit, and the token resumes there.
+            let len = episode.encoded_len();
+            if !episodes.is_empty() && bytes + len > crate::field_limits::MAX_LIST_RESPONSE_BYTES
+            {
+                next_cursor = i.checked_sub(1).and_then(|j| page.positions.get(j)).copied();
+                break;
             }
+            bytes += len;
+            episodes.push(episode);
         }
         Ok(pb::ListEpisodesResponse {
             episodes,
-            next_page_token: page
-                .next_cursor
-                .map(|c| format!("p{c}"))
-                .unwrap_or_default(),
+            next_page_token: next_cursor.map(|c| format!("p{c}")).unwrap_or_default(),
         })
     }
 
@@ -417,7 +425,8 @@ impl Core {
                 return Err(ServiceError::invalid(
                     field,
                     format!(
-                        "unknown model profile {n:?}; configured: {}",
+                        "unknown model profile {:?}; configured: {}",
+                        crate::field_limits::echo(n),
                         self.models
                             .config()
                             .profiles
@@ -499,6 +508,11 @@ impl Core {
         tenant: &Tenant,
         req: pb::GetUsageRequest,
     ) -> Result<pb::UsageReport, ServiceError> {
+        crate::field_limits::check_bytes(
+            "tenant_id",
+            &req.tenant_id,
+            crate::field_limits::MAX_ID_BYTES,
+        )?;
         if !req.tenant_id.is_empty() && req.tenant_id != tenant.id && !tenant.admin {
             return Err(ServiceError::PermissionDenied(
                 "tenant_id: only admin tenants may read another tenant's usage".into(),
@@ -557,6 +571,20 @@ pub fn model_error(e: ModelError) -> ServiceError {
         ErrorKind::Refused => ServiceError::FailedPrecondition(message),
         ErrorKind::Internal => ServiceError::Internal(message),
     }
+}
+
+/// An episode as `ListEpisodes` shows it: the configuration without its bulky parts (the
+/// ground truth's reference path), which `GetEpisode` returns.
+pub fn to_pb_summary(r: &EpisodeRecord, config: &pb::CreateEpisodeRequest) -> pb::Episode {
+    let mut episode = to_pb_episode(r, config);
+    if let Some(gt) = episode
+        .config
+        .as_mut()
+        .and_then(|c| c.ground_truth.as_mut())
+    {
+        gt.reference_path = Vec::new();
+    }
+    episode
 }
 
 pub fn to_pb_episode(r: &EpisodeRecord, config: &pb::CreateEpisodeRequest) -> pb::Episode {

@@ -94,6 +94,7 @@ impl Core {
         let obs = tokio::task::spawn_blocking(move || observation::decode(req, &config))
             .await
             .map_err(|e| ServiceError::Internal(format!("decoding task failed: {e}")))??;
+        step::check_timestamp(&ep.record, obs.timestamp_s)?;
         let accepted = Accepted {
             index: ep.record.observations,
             sequence: obs.sequence,

@@ -57,6 +57,19 @@ pub fn snapshot(rt: &Runtime) -> Result<Vec<u8>, ServiceError> {
         .map_err(|e| ServiceError::Internal(format!("runtime state: {e}")))
 }
 
+/// Refuses an observation older than the episode's newest: sensor time is non-decreasing
+/// within an episode. Checked by the caller before it reserves the observation's index, so
+/// a refusal changes nothing (an error from [`robot_step`] would reset the live copy).
+pub fn check_timestamp(record: &EpisodeRecord, timestamp_s: f64) -> Result<(), ServiceError> {
+    match record.last_timestamp_s {
+        Some(last) if timestamp_s < last => Err(ServiceError::invalid(
+            "timestamp_s",
+            format!("{timestamp_s} is earlier than the previous observation's {last}"),
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// Pose bookkeeping, the map update, the target rules and, when no target is active, the
 /// views of the next decision (this observation's, or gathered by a look-around).
 /// `deciding`: a decision is already in flight (observations then get HOLD).
@@ -71,6 +84,7 @@ pub fn robot_step(
         record.path_length_m += ((obs.pose.x - x).powi(2) + (obs.pose.y - y).powi(2)).sqrt();
     }
     record.last_pose = Some([obs.pose.x, obs.pose.y, obs.pose.yaw]);
+    record.last_timestamp_s = Some(obs.timestamp_s);
     record.updated_at = super::now_s();
     let pose2 = Pose2::new(obs.pose.x, obs.pose.y, obs.pose.yaw);
     let mut cameras: Vec<(CameraModel, DepthImage)> = Vec::with_capacity(obs.views.len());

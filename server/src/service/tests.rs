@@ -45,7 +45,7 @@ fn create_request() -> pb::CreateEpisodeRequest {
 }
 
 fn live(core: &Core, id: &str) -> live::Shared {
-    core.live.get(id).unwrap()
+    core.live.get(crate::tenants::DEV_TENANT, id).unwrap()
 }
 
 /// The planner history of a loaded episode.
@@ -90,7 +90,7 @@ async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
     let ep = core.get_episode(&tenant, &id).await.unwrap();
     assert_eq!((ep.observations, ep.decisions), (1, 1));
     // Reading the row loads nothing; a call that needs the runtime (the map) restores it.
-    assert!(core.live.get(&id).is_none());
+    assert!(core.live.get(crate::tenants::DEV_TENANT, &id).is_none());
     assert_eq!(store.thumbnail_reads.load(Ordering::SeqCst), 0);
     core.map(&tenant, &id).await.unwrap();
     assert_eq!(
@@ -162,4 +162,81 @@ async fn observations_and_decisions_share_the_episode_config() {
     // Nothing the observations handed off kept a copy.
     drop(live_config);
     assert_eq!(Arc::strong_count(&shared), 3);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn another_tenants_episode_takes_the_unknown_ids_path() {
+    let url = support::model_stub();
+    let dir = tempfile::tempdir().unwrap();
+    let store = Arc::new(HookedStore::new(
+        SqliteStore::open(&dir.path().join("episodes.sqlite3")).unwrap(),
+    ));
+    let core = core(dir.path(), &url, store.clone());
+    let owner = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let ep = core.create_episode(&owner, create_request()).await.unwrap();
+    let other = Tenant {
+        id: "other".into(),
+        ..owner.clone()
+    };
+    // The owner's call is served from memory.
+    let reads = || store.episode_reads.load(Ordering::SeqCst);
+    core.get_episode(&owner, &ep.id).await.unwrap();
+    assert_eq!(reads(), 0);
+    // A foreign id, though live, is looked up in the store like an unknown one, and both
+    // answer the same NOT_FOUND, without the live episode's lock being taken.
+    let held = live(&core, &ep.id).lock_owned().await;
+    let unknown = "0123456789abcdef0123456789abcdef";
+    for id in [ep.id.as_str(), unknown] {
+        let before = reads();
+        let err = tokio::time::timeout(
+            std::time::Duration::from_secs(5),
+            core.get_episode(&other, id),
+        )
+        .await
+        .expect("not blocked by the episode's lock")
+        .unwrap_err();
+        assert_eq!(err, ServiceError::not_found(format!("episode {id}")));
+        assert_eq!(reads(), before + 1, "one store lookup for {id}");
+        let err = tokio::time::timeout(
+            std::time::Duration::from_secs(5),
+            core.end_episode(&other, id),
+        )
+        .await
+        .expect("not blocked by the episode's lock")
+        .unwrap_err();
+        assert_eq!(err.code(), "NOT_FOUND");
+        assert_eq!(reads(), before + 2, "one store lookup for {id}");
+    }
+    drop(held);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_decreasing_timestamp_is_refused_and_changes_nothing() {
+    let url = support::model_stub();
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("episodes.sqlite3");
+    let id = {
+        let core = core(dir.path(), &url, Arc::new(SqliteStore::open(&db).unwrap()));
+        let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+        let ep = core.create_episode(&tenant, create_request()).await.unwrap();
+        core.observe(&tenant, observation(&ep.id, 1.0, Some(0)))
+            .await
+            .unwrap();
+        let mut back = observation(&ep.id, 1.0, Some(1));
+        back.timestamp_s = 0.5;
+        let err = core.observe(&tenant, back).await.unwrap_err();
+        assert_eq!(err.field(), Some("timestamp_s"), "{err}");
+        let same = observation(&ep.id, 1.0, Some(2));
+        core.observe(&tenant, same).await.unwrap();
+        let got = core.get_episode(&tenant, &ep.id).await.unwrap();
+        assert_eq!(got.observations, 2, "the refused one took no index");
+        ep.id
+    };
+    // The newest time survives a restart.
+    let core = core(dir.path(), &url, Arc::new(SqliteStore::open(&db).unwrap()));
+    let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let mut back = observation(&id, 1.0, Some(3));
+    back.timestamp_s = 0.9;
+    let err = core.observe(&tenant, back).await.unwrap_err();
+    assert_eq!(err.field(), Some("timestamp_s"), "{err}");
 }

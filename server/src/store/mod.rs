@@ -22,6 +22,8 @@ pub struct EpisodeRecord {
     pub last_pose: Option<[f64; 3]>,
     pub path_length_m: f64,
     pub state: Vec<u8>,
+    /// The sensor time of the newest observation: the next may not be earlier.
+    pub last_timestamp_s: Option<f64>,
 }
 
 /// One acknowledged observation: what came in (pose, time) and the encoded response.
@@ -54,6 +56,9 @@ pub enum StoreError {
 
 pub struct Page {
     pub episodes: Vec<EpisodeRecord>,
+    /// The cursor that continues after each episode (`positions[i]` resumes after
+    /// `episodes[i]`), so a caller can end its page early.
+    pub positions: Vec<i64>,
     pub next_cursor: Option<i64>,
 }
 

@@ -69,6 +69,20 @@ const MIGRATIONS: &[Migration] = &[
             Ok(())
         },
     },
+    Migration {
+        name: "episodes.last_timestamp_s",
+        apply: |tx| {
+            // Filled from the newest stored observation, so episodes in progress keep their
+            // non-decreasing sensor clock across the upgrade.
+            tx.execute_batch(
+                "ALTER TABLE episodes ADD COLUMN last_timestamp_s REAL;
+                 UPDATE episodes SET last_timestamp_s = (
+                     SELECT o.timestamp_s FROM observations o
+                     WHERE o.episode_id = episodes.id ORDER BY o.idx DESC LIMIT 1
+                 );",
+            )
+        },
+    },
 ];
 
 impl SqliteStore {
@@ -115,7 +129,7 @@ fn parse_pose(text: Option<String>) -> Option<[f64; 3]> {
 }
 
 const EPISODE_COLUMNS: &str = "id, tenant, status, end_reason, config, created_at, updated_at, \
-     steps, decisions, observations, last_pose, path_length_m, state, seq";
+     steps, decisions, observations, last_pose, path_length_m, state, last_timestamp_s, seq";
 
 fn row_to_episode(row: &rusqlite::Row<'_>) -> rusqlite::Result<(EpisodeRecord, i64)> {
     Ok((
@@ -133,8 +147,9 @@ fn row_to_episode(row: &rusqlite::Row<'_>) -> rusqlite::Result<(EpisodeRecord, i
             last_pose: parse_pose(row.get(10)?),
             path_length_m: row.get(11)?,
             state: row.get(12)?,
+            last_timestamp_s: row.get(13)?,
         },
-        row.get(13)?,
+        row.get(14)?,
     ))
 }
 
@@ -142,7 +157,7 @@ fn write_episode(tx: &Connection, r: &EpisodeRecord) -> rusqlite::Result<usize> 
     tx.execute(
         "UPDATE episodes SET status = ?2, end_reason = ?3, config = ?4, updated_at = ?5,
              steps = ?6, decisions = ?7, observations = ?8, last_pose = ?9,
-             path_length_m = ?10, state = ?11
+             path_length_m = ?10, state = ?11, last_timestamp_s = ?12
          WHERE id = ?1",
         params![
             r.id,
@@ -155,7 +170,8 @@ fn write_episode(tx: &Connection, r: &EpisodeRecord) -> rusqlite::Result<usize> 
             r.observations,
             pose_text(r.last_pose),
             r.path_length_m,
-            r.state
+            r.state,
+            r.last_timestamp_s
         ],
     )
 }
@@ -174,8 +190,9 @@ impl EpisodeStore for SqliteStore {
             }
             tx.execute(
                 "INSERT INTO episodes (id, tenant, status, end_reason, config, created_at,
-                     updated_at, steps, decisions, observations, last_pose, path_length_m, state)
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)",
+                     updated_at, steps, decisions, observations, last_pose, path_length_m, state,
+                     last_timestamp_s)
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)",
                 params![
                     r.id,
                     r.tenant,
@@ -189,7 +206,8 @@ impl EpisodeStore for SqliteStore {
                     r.observations,
                     pose_text(r.last_pose),
                     r.path_length_m,
-                    r.state
+                    r.state,
+                    r.last_timestamp_s
                 ],
             )?;
             tx.commit()?;
@@ -238,13 +256,16 @@ impl EpisodeStore for SqliteStore {
         })?;
         let more = rows.len() > limit as usize;
         let mut episodes = Vec::with_capacity(rows.len());
+        let mut positions = Vec::with_capacity(rows.len());
         let mut last_seq = None;
         for (r, seq) in rows.into_iter().take(limit as usize) {
             last_seq = Some(seq);
             episodes.push(r);
+            positions.push(seq);
         }
         Ok(Page {
             episodes,
+            positions,
             next_cursor: if more { last_seq } else { None },
         })
     }
@@ -373,6 +394,7 @@ mod tests {
             decisions: 0,
             observations: 0,
             last_pose: None,
+            last_timestamp_s: None,
             path_length_m: 0.0,
             state: Vec::new(),
         }

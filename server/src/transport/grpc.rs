@@ -161,7 +161,7 @@ impl pb::navigation_server::Navigation for GrpcApi {
                                 core.metrics.count("grpc", "Drive", e.code());
                                 Status::from(e)
                             }),
-                        Err(status) => Err(status),
+                        Err(status) => Err(super::grpc_status::promised(status)),
                     };
                     let failed = result.is_err();
                     if result.is_ok() {

@@ -4,7 +4,7 @@ use crate::error::ServiceError;
 use crate::service::Core;
 use crate::tenants::Tenant;
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, Path, Query, State};
+use axum::extract::{DefaultBodyLimit, FromRequest, Path, Query, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -47,8 +47,34 @@ fn tenant(state: &HttpState, headers: &HeaderMap) -> Result<Tenant, ServiceError
     state.core.authenticate(value)
 }
 
+/// A request body, refused in the API's error shape: 413 RESOURCE_EXHAUSTED over
+/// `max_message_bytes` (as gRPC answers RESOURCE_EXHAUSTED), 400 INVALID_ARGUMENT when it
+/// cannot be read.
+pub struct RawBody(pub Bytes);
+
+impl<S: Send + Sync> FromRequest<S> for RawBody {
+    type Rejection = Response;
+
+    async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, Response> {
+        Bytes::from_request(req, state)
+            .await
+            .map(RawBody)
+            .map_err(|e| {
+                if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                    let err = ServiceError::ResourceExhausted(format!(
+                        "the body is larger than the server's limit: {}",
+                        e.body_text()
+                    ));
+                    (StatusCode::PAYLOAD_TOO_LARGE, Json(err.body())).into_response()
+                } else {
+                    ServiceError::invalid("body", e.body_text()).into_response()
+                }
+            })
+    }
+}
+
 /// Parses a JSON body into a proto message; the error names the JSON path that failed.
-fn parse_json<T: DeserializeOwned>(body: &Bytes) -> Result<T, ServiceError> {
+pub fn parse_json<T: DeserializeOwned>(body: &Bytes) -> Result<T, ServiceError> {
     if body.is_empty() {
         return Err(ServiceError::invalid("body", "a JSON body is required"));
     }
@@ -137,7 +163,11 @@ async fn openapi() -> Response {
     json_response(&super::openapi::document())
 }
 
-async fn create_episode(State(s): State<HttpState>, headers: HeaderMap, body: Bytes) -> Response {
+async fn create_episode(
+    State(s): State<HttpState>,
+    headers: HeaderMap,
+    RawBody(body): RawBody,
+) -> Response {
     call(&s, &headers, "CreateEpisode", "", |core, t| async move {
         let req: pb::CreateEpisodeRequest = parse_json(&body)?;
         core.create_episode(&t, req).await
@@ -206,7 +236,7 @@ async fn observe(
     State(s): State<HttpState>,
     headers: HeaderMap,
     Path(id): Path<String>,
-    body: Bytes,
+    RawBody(body): RawBody,
 ) -> Response {
     call(&s, &headers, "Observe", &id.clone(), |core, t| async move {
         let mut req: pb::ObserveRequest = parse_json(&body)?;

@@ -1,4 +1,5 @@
 //! The two transports. Each handler authenticates, translates, calls the core, translates back.
 pub mod grpc;
+pub mod grpc_status;
 pub mod http;
 pub mod openapi;

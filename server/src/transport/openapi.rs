@@ -79,7 +79,7 @@ pub fn document() -> Value {
                     "type": "object",
                     "required": ["instruction"],
                     "properties": {
-                        "instruction": { "type": "string", "minLength": 1, "maxLength": 4096 },
+                        "instruction": { "type": "string", "minLength": 1, "maxLength": 16384 },
                         "rig": object("lavira.v1.CameraRig: views[] with name, width, height, fx, fy, cx, cy or hfov_deg, mount_height_m, yaw_offset_rad, pitch_rad, depth_semantics, min_depth_m, max_depth_m"),
                         "robot": object("lavira.v1.RobotBody: radius_m (0.18), camera_height_m (0.88)"),
                         "command": object("lavira.v1.CommandSpec: form COMMAND_FORM_DISCRETE | _VELOCITY | _WAYPOINTS | _PRIMITIVE and its parameters"),

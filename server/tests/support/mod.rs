@@ -15,6 +15,7 @@ pub struct HookedStore {
     pub inner: SqliteStore,
     pub write_delay: Duration,
     pub decision_reads: AtomicUsize,
+    pub episode_reads: AtomicUsize,
     pub thumbnail_reads: AtomicUsize,
 }
 
@@ -24,6 +25,7 @@ impl HookedStore {
             inner,
             write_delay: Duration::ZERO,
             decision_reads: AtomicUsize::new(0),
+            episode_reads: AtomicUsize::new(0),
             thumbnail_reads: AtomicUsize::new(0),
         }
     }
@@ -41,6 +43,7 @@ impl EpisodeStore for HookedStore {
         self.inner.create_episode(r, max_open)
     }
     fn get_episode(&self, tenant: &str, id: &str) -> Result<Option<EpisodeRecord>, StoreError> {
+        self.episode_reads.fetch_add(1, Ordering::SeqCst);
         self.inner.get_episode(tenant, id)
     }
     fn list_episodes(
