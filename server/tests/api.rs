@@ -603,7 +603,21 @@ async fn oversized_message_is_refused() {
         .observe(authed(observation(&ep.id, 0.0, None), KEY_A))
         .await
         .unwrap_err();
-    assert_eq!(err.code(), tonic::Code::OutOfRange);
+    assert_eq!(err.code(), tonic::Code::ResourceExhausted, "{err}");
+    // A Drive stream meets the same limit as an item of its inbound stream.
+    let mut stream = grpc
+        .drive(authed(
+            futures::stream::iter([observation(&ep.id, 0.0, None)]),
+            KEY_A,
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+    let err = futures::StreamExt::next(&mut stream)
+        .await
+        .unwrap()
+        .unwrap_err();
+    assert_eq!(err.code(), tonic::Code::ResourceExhausted, "{err}");
     let r = reqwest::Client::new()
         .post(format!(
             "http://{}/v1/episodes/{}/observations",
@@ -615,7 +629,210 @@ async fn oversized_message_is_refused() {
         .await
         .unwrap();
     assert_eq!(r.status(), 413);
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "RESOURCE_EXHAUSTED");
     server.shutdown().await;
+}
+
+/// Sends `bytes` as the request message of `method`, whatever they hold.
+struct RawCodec;
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = ();
+    type Encoder = RawCodec;
+    type Decoder = RawCodec;
+    fn encoder(&mut self) -> Self::Encoder {
+        RawCodec
+    }
+    fn decoder(&mut self) -> Self::Decoder {
+        RawCodec
+    }
+}
+
+impl tonic::codec::Encoder for RawCodec {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn encode(
+        &mut self,
+        item: Vec<u8>,
+        dst: &mut tonic::codec::EncodeBuf<'_>,
+    ) -> Result<(), tonic::Status> {
+        bytes::BufMut::put_slice(dst, &item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Decoder for RawCodec {
+    type Item = ();
+    type Error = tonic::Status;
+    fn decode(
+        &mut self,
+        src: &mut tonic::codec::DecodeBuf<'_>,
+    ) -> Result<Option<()>, tonic::Status> {
+        let n = bytes::Buf::remaining(src);
+        bytes::Buf::advance(src, n);
+        Ok(Some(()))
+    }
+}
+
+#[tokio::test]
+async fn malformed_requests_are_invalid_argument() {
+    let dir = temp_dir();
+    let h = Harness::start(&dir).await;
+    let channel = Channel::from_shared(format!("http://{}", h.server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready().await.unwrap();
+    // A length-delimited field whose length runs past the end of the message.
+    let err = grpc
+        .unary::<_, (), _>(
+            authed(vec![0x0a, 0xff, 0x01, b'x'], KEY_A),
+            tonic::codegen::http::uri::PathAndQuery::from_static(
+                "/lavira.v1.Navigation/GetEpisode",
+            ),
+            RawCodec,
+        )
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err}");
+    let r = h
+        .http
+        .post(h.url("/v1/episodes"))
+        .header("authorization", format!("Bearer {KEY_A}"))
+        .body("{\"instruction\": ")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "INVALID_ARGUMENT");
+    h.server.shutdown().await;
+}
+
+#[tokio::test]
+async fn long_ids_are_refused_without_being_echoed() {
+    let dir = temp_dir();
+    let mut h = Harness::start(&dir).await;
+    let id = "e".repeat(10 * 1024);
+    let err = h
+        .grpc
+        .get_episode(authed(pb::GetEpisodeRequest { id: id.clone() }, KEY_A))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err}");
+    assert!(err.message().len() < 200, "{}", err.message());
+    let err = h
+        .grpc
+        .observe(authed(observation(&id, 0.0, None), KEY_A))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument);
+    assert_eq!(field_of(&err), "episode_id");
+    let r = h
+        .http
+        .get(h.url(&format!("/v1/episodes/{id}")))
+        .header("authorization", format!("Bearer {KEY_A}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    assert!(r.text().await.unwrap().len() < 300);
+    h.server.shutdown().await;
+}
+
+#[tokio::test]
+async fn list_episodes_returns_bounded_summaries() {
+    let dir = temp_dir();
+    let mut h = Harness::start(&dir).await;
+    let path: Vec<pb::Point2> = (0..10_000)
+        .map(|i| pb::Point2 {
+            x: f64::from(i) * 0.01,
+            y: 1.0,
+        })
+        .collect();
+    // Past the limit: refused, naming the field.
+    let mut req = create_req("go");
+    req.ground_truth = Some(pb::GroundTruth {
+        goal: Some(pb::Point2 { x: 1.0, y: 1.0 }),
+        reference_path: vec![pb::Point2::default(); 10_001],
+        geodesic_start_distance_m: None,
+    });
+    let err = h
+        .grpc
+        .create_episode(authed(req, KEY_A))
+        .await
+        .unwrap_err();
+    assert_eq!(field_of(&err), "ground_truth.reference_path");
+    // Twenty episodes with the most labels allowed and a full path.
+    let labels: std::collections::HashMap<String, String> = (0..64)
+        .map(|i| (format!("{i:0>128}"), "v".repeat(1024)))
+        .collect();
+    for _ in 0..20 {
+        let mut req = create_req("go");
+        req.labels = labels.clone();
+        req.ground_truth = Some(pb::GroundTruth {
+            goal: Some(pb::Point2 { x: 1.0, y: 1.0 }),
+            reference_path: path.clone(),
+            geodesic_start_distance_m: None,
+        });
+        h.grpc.create_episode(authed(req, KEY_A)).await.unwrap();
+    }
+    let mut seen = 0;
+    let mut pages = 0;
+    let mut token = String::new();
+    loop {
+        let page = h
+            .grpc
+            .list_episodes(authed(
+                pb::ListEpisodesRequest {
+                    page_size: 500,
+                    page_token: token.clone(),
+                },
+                KEY_A,
+            ))
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(prost::Message::encoded_len(&page) <= 1 << 20);
+        for e in &page.episodes {
+            let gt = e.config.as_ref().unwrap().ground_truth.as_ref().unwrap();
+            assert!(gt.reference_path.is_empty(), "a summary");
+            assert!(gt.goal.is_some());
+        }
+        seen += page.episodes.len();
+        pages += 1;
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        token = page.next_page_token;
+    }
+    assert_eq!(seen, 20);
+    assert!(pages > 1, "cut by size, not count");
+    // The whole configuration stays on GetEpisode.
+    let page = h
+        .grpc
+        .list_episodes(authed(pb::ListEpisodesRequest::default(), KEY_A))
+        .await
+        .unwrap()
+        .into_inner();
+    let full = h
+        .grpc
+        .get_episode(authed(
+            pb::GetEpisodeRequest {
+                id: page.episodes[0].id.clone(),
+            },
+            KEY_A,
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+    let gt = full.config.unwrap().ground_truth.unwrap();
+    assert_eq!(gt.reference_path.len(), 10_000);
+    h.server.shutdown().await;
 }
 
 #[tokio::test]
