@@ -120,17 +120,27 @@ impl Settings {
         file: Option<&std::path::Path>,
         env: impl IntoIterator<Item = (String, String)>,
     ) -> Result<Self, ConfigError> {
-        let mut root = match file {
+        match file {
             Some(path) => {
                 let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
                     path: path.to_path_buf(),
                     source,
                 })?;
-                text.parse::<toml::Table>()
-                    .map_err(|e| ConfigError::Invalid(format!("{}: {e}", path.display())))?
+                Self::from_toml(&path.display().to_string(), &text, env)
             }
-            None => toml::Table::new(),
-        };
+            None => Self::from_toml("", "", env),
+        }
+    }
+
+    /// [`Settings::load`] of a file's text (`name` is what errors call it).
+    pub fn from_toml(
+        name: &str,
+        text: &str,
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, ConfigError> {
+        let mut root = text
+            .parse::<toml::Table>()
+            .map_err(|e| ConfigError::Invalid(format!("{name}: {e}")))?;
         for (key, value) in env {
             let Some(rest) = key.strip_prefix("LAVIRA_") else {
                 continue;
@@ -267,11 +277,19 @@ impl Settings {
             return bad("max_open_episodes_per_tenant", "must be at least 1");
         }
         let d = &self.episode_defaults;
-        if d.max_decisions == 0 {
-            return bad("episode_defaults.max_decisions", "must be at least 1");
+        // The same bounds as an episode's own limits.
+        use crate::field_limits::{MAX_DECISIONS, MAX_STEPS};
+        if !(1..=MAX_DECISIONS).contains(&d.max_decisions) {
+            return bad(
+                "episode_defaults.max_decisions",
+                &format!("must be in 1..={MAX_DECISIONS}"),
+            );
         }
-        if d.max_steps == 0 {
-            return bad("episode_defaults.max_steps", "must be at least 1");
+        if !(1..=MAX_STEPS).contains(&d.max_steps) {
+            return bad(
+                "episode_defaults.max_steps",
+                &format!("must be in 1..={MAX_STEPS}"),
+            );
         }
         // The same bounds as an episode's own `limits.max_wall_time_s`.
         in_range(

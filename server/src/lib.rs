@@ -9,6 +9,7 @@ pub mod decision;
 pub mod episode_config;
 pub mod error;
 pub mod field_limits;
+pub mod fuzz;
 pub mod language_action;
 pub mod look_around;
 pub mod map_picture;

@@ -39,6 +39,16 @@ enum Command {
     Fmm(lavira_server::robot_action::FmmArgs),
     /// Exit 0 when the server at --http-addr answers /healthz (for container health checks).
     Health,
+    /// Run a fuzz target for a number of cases; exits 1 if any case panicked.
+    Fuzz {
+        /// The target; all of them when unset.
+        #[arg(long, value_enum)]
+        target: Option<lavira_server::fuzz::Target>,
+        #[arg(long, default_value_t = 100_000)]
+        cases: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
 }
 
 fn main() -> std::process::ExitCode {
@@ -74,6 +84,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             runtime.block_on(serve(settings))
         }
         Some(Command::Fmm(args)) => lavira_server::robot_action::run_fmm_command(&args),
+        Some(Command::Fuzz {
+            target,
+            cases,
+            seed,
+        }) => fuzz(target, cases, seed),
         Some(Command::Health) => {
             let addr = match cli.http_addr {
                 Some(a) => a,
@@ -128,4 +143,31 @@ async fn wait_for_signal() {
     {
         let _ = ctrl_c.await;
     }
+}
+
+fn fuzz(target: Option<lavira_server::fuzz::Target>, cases: u64, seed: u64) -> anyhow::Result<()> {
+    // Panics are counted by the run; their default report would flood the terminal.
+    std::panic::set_hook(Box::new(|_| {}));
+    let targets = target.map_or(lavira_server::fuzz::TARGETS.to_vec(), |t| vec![t]);
+    let mut failed = false;
+    for t in targets {
+        let r = lavira_server::fuzz::run(t, cases, seed).map_err(anyhow::Error::msg)?;
+        println!(
+            "{:?}: {} cases ({} accepted) in {:.1} s, {} panics{}",
+            r.target,
+            r.cases,
+            r.accepted,
+            r.elapsed.as_secs_f64(),
+            r.panics,
+            r.first_panic
+                .as_ref()
+                .map(|(case, m)| format!("; first at case {case}: {m}"))
+                .unwrap_or_default()
+        );
+        failed |= r.panics > 0;
+    }
+    if failed {
+        anyhow::bail!("a fuzz target panicked");
+    }
+    Ok(())
 }
