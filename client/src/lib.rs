@@ -1,6 +1,7 @@
 //! Thin client library for the LaViRA navigation service.
 
 pub mod api;
+pub mod api_key;
 #[cfg(feature = "demo")]
 pub mod demo;
 pub mod eval;

@@ -23,9 +23,12 @@ struct Conn {
     /// gRPC address of the service (https:// for TLS).
     #[arg(long, default_value = "http://127.0.0.1:50051", env = "LAVIRA_SERVER")]
     server: String,
-    /// API key, sent as `authorization: Bearer <key>`.
-    #[arg(long, env = "LAVIRA_API_KEY", default_value = "dev-key")]
-    key: String,
+    /// File holding the API key (sent as `authorization: Bearer <key>`). Without it the key
+    /// is read from LAVIRA_API_KEY; with neither, the development key `dev-key` is used, and
+    /// only for a server on a loopback address. Never given on the command line, where
+    /// `ps` shows it.
+    #[arg(long)]
+    key_file: Option<PathBuf>,
     /// Extra CA certificate (PEM) to trust for https.
     #[arg(long)]
     ca_cert: Option<PathBuf>,
@@ -33,7 +36,19 @@ struct Conn {
 
 impl Conn {
     async fn connect(&self) -> anyhow::Result<NavClient> {
-        let mut opts = ConnectOptions::new(&self.server, Some(&self.key));
+        let (key, source) = lavira_client::api_key::resolve(
+            &self.server,
+            self.key_file.as_deref(),
+            std::env::var("LAVIRA_API_KEY").ok(),
+        )?;
+        if source == lavira_client::api_key::KeySource::DevelopmentDefault {
+            eprintln!(
+                "lavira: no LAVIRA_API_KEY or --key-file; using the development key for the \
+                 loopback server {}",
+                self.server
+            );
+        }
+        let mut opts = ConnectOptions::new(&self.server, Some(&key));
         if let Some(p) = &self.ca_cert {
             opts = opts.with_ca_cert_file(p)?;
         }
