@@ -50,7 +50,10 @@ pub fn resolve(
         }
         return Ok((key, KeySource::File));
     }
-    if let Some(key) = env_key.map(|k| k.trim().to_string()).filter(|k| !k.is_empty()) {
+    if let Some(key) = env_key
+        .map(|k| k.trim().to_string())
+        .filter(|k| !k.is_empty())
+    {
         return Ok((key, KeySource::Environment));
     }
     if is_loopback(server) {

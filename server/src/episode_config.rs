@@ -145,7 +145,11 @@ pub fn resolve(
 /// else, so no later check walks or echoes an oversized field. Stored configurations are
 /// not re-checked: an episode created before a limit existed stays readable.
 pub fn check_sizes(req: &pb::CreateEpisodeRequest) -> Result<(), ServiceError> {
-    check_bytes("instruction", &req.instruction, limits::MAX_INSTRUCTION_BYTES)?;
+    check_bytes(
+        "instruction",
+        &req.instruction,
+        limits::MAX_INSTRUCTION_BYTES,
+    )?;
     if let Some(rig) = &req.rig {
         check_count("rig.views", rig.views.len(), limits::MAX_VIEWS)?;
         for (i, v) in rig.views.iter().enumerate() {
@@ -155,10 +159,18 @@ pub fn check_sizes(req: &pb::CreateEpisodeRequest) -> Result<(), ServiceError> {
                 limits::MAX_VIEW_NAME_BYTES,
             )?;
         }
-        check_count("rig.directions", rig.directions.len(), limits::MAX_DIRECTIONS)?;
+        check_count(
+            "rig.directions",
+            rig.directions.len(),
+            limits::MAX_DIRECTIONS,
+        )?;
         for (i, d) in rig.directions.iter().enumerate() {
             // Longer than any direction name: refused without echoing it.
-            check_bytes(&format!("rig.directions[{i}]"), d, limits::MAX_VIEW_NAME_BYTES)?;
+            check_bytes(
+                &format!("rig.directions[{i}]"),
+                d,
+                limits::MAX_VIEW_NAME_BYTES,
+            )?;
         }
     }
     if let Some(p) = &req.profiles {

@@ -345,9 +345,28 @@ fn observation_case(rng: &mut StdRng, seeds: &Seeds) -> bool {
 }
 
 const JSON_TOKENS: [&str; 22] = [
-    "{", "}", "[", "]", ",", ":", "\"", "null", "true", "-", "1e308", "-1e999", "0.5",
-    "18446744073709551616", "\"bbox_2d\"", "\"point_2d\"", "\"action\"", "\"navigate left\"",
-    "\"backtrack W3\"", "```json\n", "\n```", "\u{1F600}",
+    "{",
+    "}",
+    "[",
+    "]",
+    ",",
+    ":",
+    "\"",
+    "null",
+    "true",
+    "-",
+    "1e308",
+    "-1e999",
+    "0.5",
+    "18446744073709551616",
+    "\"bbox_2d\"",
+    "\"point_2d\"",
+    "\"action\"",
+    "\"navigate left\"",
+    "\"backtrack W3\"",
+    "```json\n",
+    "\n```",
+    "\u{1F600}",
 ];
 
 fn model_answer_case(rng: &mut StdRng) -> bool {

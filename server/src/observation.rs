@@ -651,7 +651,10 @@ mod tests {
             let err = decode(request(view), &c).unwrap_err();
             assert_eq!(err.field(), Some("views[0].rgb.data"), "{err}");
         }
-        let view = encoded_view(image(pb::ImageEncoding::Png, 128, 96, png), depth_u16(128, 96));
+        let view = encoded_view(
+            image(pb::ImageEncoding::Png, 128, 96, png),
+            depth_u16(128, 96),
+        );
         decode(request(view), &c).unwrap();
     }
 }

@@ -761,11 +761,7 @@ async fn list_episodes_returns_bounded_summaries() {
         reference_path: vec![pb::Point2::default(); 10_001],
         geodesic_start_distance_m: None,
     });
-    let err = h
-        .grpc
-        .create_episode(authed(req, KEY_A))
-        .await
-        .unwrap_err();
+    let err = h.grpc.create_episode(authed(req, KEY_A)).await.unwrap_err();
     assert_eq!(field_of(&err), "ground_truth.reference_path");
     // Twenty episodes with the most labels allowed and a full path.
     let labels: std::collections::HashMap<String, String> = (0..64)

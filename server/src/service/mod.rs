@@ -379,9 +379,11 @@ impl Core {
             // Bounded by size as well as count: the page ends before the episode that
             // would take it past the limit, and the token resumes there.
             let len = episode.encoded_len();
-            if !episodes.is_empty() && bytes + len > crate::field_limits::MAX_LIST_RESPONSE_BYTES
-            {
-                next_cursor = i.checked_sub(1).and_then(|j| page.positions.get(j)).copied();
+            if !episodes.is_empty() && bytes + len > crate::field_limits::MAX_LIST_RESPONSE_BYTES {
+                next_cursor = i
+                    .checked_sub(1)
+                    .and_then(|j| page.positions.get(j))
+                    .copied();
                 break;
             }
             bytes += len;

@@ -218,7 +218,10 @@ async fn a_decreasing_timestamp_is_refused_and_changes_nothing() {
     let id = {
         let core = core(dir.path(), &url, Arc::new(SqliteStore::open(&db).unwrap()));
         let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
-        let ep = core.create_episode(&tenant, create_request()).await.unwrap();
+        let ep = core
+            .create_episode(&tenant, create_request())
+            .await
+            .unwrap();
         core.observe(&tenant, observation(&ep.id, 1.0, Some(0)))
             .await
             .unwrap();
