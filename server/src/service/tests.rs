@@ -222,14 +222,15 @@ async fn a_decreasing_timestamp_is_refused_and_changes_nothing() {
             .create_episode(&tenant, create_request())
             .await
             .unwrap();
-        core.observe(&tenant, observation(&ep.id, 1.0, Some(0)))
-            .await
-            .unwrap();
+        let mut first = observation(&ep.id, 1.0, Some(0));
+        first.timestamp_s = 1.0;
+        core.observe(&tenant, first).await.unwrap();
         let mut back = observation(&ep.id, 1.0, Some(1));
         back.timestamp_s = 0.5;
         let err = core.observe(&tenant, back).await.unwrap_err();
         assert_eq!(err.field(), Some("timestamp_s"), "{err}");
-        let same = observation(&ep.id, 1.0, Some(2));
+        let mut same = observation(&ep.id, 1.0, Some(2));
+        same.timestamp_s = 1.0;
         core.observe(&tenant, same).await.unwrap();
         let got = core.get_episode(&tenant, &ep.id).await.unwrap();
         assert_eq!(got.observations, 2, "the refused one took no index");

@@ -171,7 +171,9 @@ pub fn observation(episode: &str, x: f64, seq: Option<u64>) -> pb::ObserveReques
             y: 0.0,
             yaw: 0.0,
         }),
-        timestamp_s: x,
+        // One sensor time for all: the tests' concurrent clients send in no fixed order, and
+        // the server refuses a time earlier than the episode's last.
+        timestamp_s: 0.0,
         views: ["front", "left", "right", "back"]
             .iter()
             .map(|n| raw_view(n, 640, 480, 2.0))
