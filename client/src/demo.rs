@@ -17,7 +17,7 @@ use crate::eval::{self, DecisionSink, EpisodeResult, EvalConfig};
 use crate::oracle::{OracleNoise, OracleServer};
 
 /// The key of the development tenant a server without tenants accepts.
-const DEV_KEY: &str = "dev-key";
+use crate::api_key::DEV_KEY;
 
 #[derive(Debug, Clone)]
 pub struct DemoOptions {
