@@ -125,7 +125,7 @@ fn bench(c: &mut Criterion) {
     });
     let resolved = req.clone().resolve(&profile);
     g.bench_function("cache_key_4_images", |b| {
-        b.iter(|| cache_key(black_box(&profile), black_box(&resolved)))
+        b.iter(|| cache_key(black_box(&profile), black_box(&resolved), Some("t1")))
     });
     g.finish();
 }

@@ -1,9 +1,12 @@
 //! Budgets per tenant (per UTC day and in total) and per episode, in USD and tokens.
 //!
-//! A call reserves its estimate before it is made and settles the real figure after
-//! (or releases the reservation when it fails without using tokens). A call is admitted
-//! while what is spent plus what is reserved stays under every applicable limit, so
-//! however many calls race, the overshoot is at most one reservation.
+//! A call reserves an upper bound of its spend before it is made (see
+//! `ModelLayer`'s estimate: the input estimate with a margin plus `max_tokens`) and settles
+//! the reported figure after (or releases the reservation when it fails without using
+//! tokens). A call is admitted only when what is spent, plus what is reserved, plus its own
+//! reservation fits under every applicable limit: however many calls race, spend stays
+//! under the limit as long as each call spends at most its reservation, and a call is
+//! refused only once spend is within (calls in flight + 1) reservations of the limit.
 //!
 //! Spend survives a restart: an account is seeded from the ledger the first time it is
 //! touched.
@@ -14,7 +17,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use serde::Deserialize;
 
-use super::error::ModelError;
+use super::error::{BudgetScope, ModelError};
 use super::ledger::{Ledger, UsageFilter};
 use super::usage::Cost;
 
@@ -53,6 +56,13 @@ impl Scope {
             Scope::TenantDay { tenant, .. } => format!("tenant {tenant:?} daily {unit} budget"),
             Scope::TenantTotal { tenant } => format!("tenant {tenant:?} total {unit} budget"),
             Scope::Episode { episode, .. } => format!("episode {episode:?} {unit} budget"),
+        }
+    }
+
+    fn owner(&self) -> BudgetScope {
+        match self {
+            Scope::TenantDay { .. } | Scope::TenantTotal { .. } => BudgetScope::Tenant,
+            Scope::Episode { .. } => BudgetScope::Episode,
         }
     }
 
@@ -216,26 +226,32 @@ impl Budgets {
                 ..Default::default()
             });
         }
+        // The episode's own budget is checked first: when both refuse, the episode is done.
+        scoped.sort_by_key(|(s, _)| s.owner() != BudgetScope::Episode);
         for (scope, limits) in &scoped {
             let a = accounts.get(scope).copied().unwrap_or_default();
             if let Some(usd) = limits.usd {
                 let limit = Cost::from_usd(usd).0;
                 let committed = a.spent_cost.saturating_add(a.reserved_cost);
-                if committed >= limit {
+                if committed.saturating_add(cost.0) > limit {
                     return Err(ModelError::BudgetExceeded {
                         budget: scope.describe("USD"),
                         limit: format!("${usd:.6}"),
                         committed: format!("${:.6}", Cost(committed).usd()),
+                        needed: format!("${:.6}", cost.usd()),
+                        scope: scope.owner(),
                     });
                 }
             }
             if let Some(limit) = limits.tokens {
                 let committed = a.spent_tokens.saturating_add(a.reserved_tokens);
-                if committed >= limit {
+                if committed.saturating_add(tokens) > limit {
                     return Err(ModelError::BudgetExceeded {
                         budget: scope.describe("token"),
                         limit: format!("{limit} tokens"),
                         committed: format!("{committed} tokens"),
+                        needed: format!("{tokens} tokens"),
+                        scope: scope.owner(),
                     });
                 }
             }
@@ -404,17 +420,17 @@ mod tests {
             },
         );
         let mut r = b
-            .reserve("t", "e", None, Cost::from_usd(0.6), 10)
+            .reserve("t", "e", None, Cost::from_usd(0.4), 10)
             .await
             .unwrap();
-        // 0.6 reserved, under 1.0: admitted.
+        // 0.8 committed with this one, under 1.0: admitted.
         let mut r2 = b
-            .reserve("t", "e", None, Cost::from_usd(0.6), 10)
+            .reserve("t", "e", None, Cost::from_usd(0.4), 10)
             .await
             .unwrap();
-        // 1.2 committed: refused, naming the budget.
+        // 1.2 with this one: it does not fit, refused naming the budget and its owner.
         let err = b
-            .reserve("t", "e", None, Cost::from_usd(0.6), 10)
+            .reserve("t", "e", None, Cost::from_usd(0.4), 10)
             .await
             .err()
             .unwrap();
@@ -422,6 +438,7 @@ mod tests {
             err.to_string().contains("tenant \"t\" total USD budget"),
             "{err}"
         );
+        assert!(!err.episode_budget_spent());
         r.settle(Some(Cost::from_usd(0.1)), Some(5));
         r2.release();
         assert_eq!(b.tenant_spent("t"), Some((Cost::from_usd(0.1), 5)));
@@ -429,6 +446,12 @@ mod tests {
             .await
             .unwrap()
             .release();
+        // 0.1 spent + 0.95 does not fit in 1.0.
+        assert!(
+            b.reserve("t", "e", None, Cost::from_usd(0.95), 10)
+                .await
+                .is_err()
+        );
     }
 
     #[tokio::test]
@@ -438,13 +461,15 @@ mod tests {
             usd: None,
             tokens: Some(100),
         });
+        assert!(b.reserve("t", "e", lim, Cost::ZERO, 101).await.is_err());
         {
-            let _r = b.reserve("t", "e", lim, Cost::ZERO, 150).await.unwrap();
-            let err = b.reserve("t", "e", lim, Cost::ZERO, 1).await.err().unwrap();
+            let _r = b.reserve("t", "e", lim, Cost::ZERO, 60).await.unwrap();
+            let err = b.reserve("t", "e", lim, Cost::ZERO, 60).await.err().unwrap();
             assert!(
                 err.to_string().contains("episode \"e\" token budget"),
                 "{err}"
             );
+            assert!(err.episode_budget_spent());
         }
         // Dropped unresolved: released.
         b.reserve("t", "e", lim, Cost::ZERO, 1)
@@ -454,5 +479,28 @@ mod tests {
         assert!(b.reserve("t", "e", lim, Cost::ZERO, 1).await.is_err());
         // Another episode has its own account.
         assert!(b.reserve("t", "e2", lim, Cost::ZERO, 1).await.is_ok());
+    }
+
+    #[tokio::test]
+    async fn the_episode_budget_is_named_when_both_refuse() {
+        let (_d, b) = budgets();
+        b.set_tenant_budget(
+            "t",
+            TenantBudget {
+                total: BudgetLimits {
+                    usd: None,
+                    tokens: Some(10),
+                },
+                ..Default::default()
+            },
+        );
+        let lim = Some(BudgetLimits {
+            usd: None,
+            tokens: Some(10),
+        });
+        let err = b.reserve("t", "e", lim, Cost::ZERO, 20).await.err().unwrap();
+        assert!(err.episode_budget_spent(), "{err}");
+        let err = b.reserve("t", "e", None, Cost::ZERO, 20).await.err().unwrap();
+        assert!(!err.episode_budget_spent(), "{err}");
     }
 }

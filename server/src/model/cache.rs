@@ -100,9 +100,15 @@ fn canonical_json(v: &Value, out: &mut Vec<u8>) {
 }
 
 /// The key of a *resolved* request (see [`ChatRequest::resolve`]) sent with `profile`.
-pub fn cache_key(profile: &ModelProfile, req: &ChatRequest) -> CacheKey {
+/// `tenant`: the tenant the answer is kept for (`None`: shared by every tenant, see
+/// `[model_cache] share_across_tenants`). Scoped by default, so one tenant neither gets
+/// another's paid answer for free nor learns from a hit's latency what the other asked.
+pub fn cache_key(profile: &ModelProfile, req: &ChatRequest, tenant: Option<&str>) -> CacheKey {
     let mut w = KeyWriter(Sha256::new());
     w.field("layout", KEY_LAYOUT_VERSION);
+    if let Some(t) = tenant {
+        w.field("tenant", t.as_bytes());
+    }
 
     let ModelProfile {
         base_url,
@@ -524,34 +530,44 @@ mod tests {
     #[test]
     fn every_field_changes_the_key() {
         let p = ModelProfile::new("http://x/v1", "m");
-        let base = cache_key(&p, &req(b"abc"));
-        assert_eq!(base, cache_key(&p, &req(b"abc")));
-        assert_ne!(base, cache_key(&p, &req(b"abd")), "image bytes");
+        let base = cache_key(&p, &req(b"abc"), None);
+        assert_eq!(base, cache_key(&p, &req(b"abc"), None));
+        assert_ne!(base, cache_key(&p, &req(b"abd"), None), "image bytes");
         let mut r = req(b"abc");
         r.prompt_version = "v2".into();
-        assert_ne!(base, cache_key(&p, &r), "prompt version");
+        assert_ne!(base, cache_key(&p, &r, None), "prompt version");
         let mut r = req(b"abc");
         r.sampling.temperature = Some(0.5);
-        assert_ne!(base, cache_key(&p, &r), "temperature");
+        assert_ne!(base, cache_key(&p, &r, None), "temperature");
         let mut r = req(b"abc");
         r.sampling.seed = Some(1);
-        assert_ne!(base, cache_key(&p, &r), "seed");
+        assert_ne!(base, cache_key(&p, &r, None), "seed");
         let mut r = req(b"abc");
         r.response_format = ResponseFormat::JsonObject;
-        assert_ne!(base, cache_key(&p, &r), "response format");
+        assert_ne!(base, cache_key(&p, &r, None), "response format");
         let mut r = req(b"abc");
         r.response_format = ResponseFormat::JsonSchema {
             name: "vision_action".into(),
             schema: json!({"type": "object", "required": ["b"]}),
             strict: true,
         };
-        assert_ne!(base, cache_key(&p, &r), "schema");
+        assert_ne!(base, cache_key(&p, &r, None), "schema");
         let mut p2 = p.clone();
         p2.model = "m2".into();
-        assert_ne!(base, cache_key(&p2, &req(b"abc")), "model");
+        assert_ne!(base, cache_key(&p2, &req(b"abc"), None), "model");
         let mut p3 = p.clone();
         p3.base_url = "http://y/v1".into();
-        assert_ne!(base, cache_key(&p3, &req(b"abc")), "base url");
+        assert_ne!(base, cache_key(&p3, &req(b"abc"), None), "base url");
+    }
+
+    #[test]
+    fn the_tenant_scopes_the_key_unless_shared() {
+        let p = ModelProfile::new("http://x/v1", "m");
+        let shared = cache_key(&p, &req(b"abc"), None);
+        let a = cache_key(&p, &req(b"abc"), Some("a"));
+        assert_eq!(a, cache_key(&p, &req(b"abc"), Some("a")));
+        assert_ne!(a, cache_key(&p, &req(b"abc"), Some("b")));
+        assert_ne!(a, shared);
     }
 
     #[test]
@@ -561,7 +577,7 @@ mod tests {
         a.messages[0].parts = vec![Part::Text("ab".into()), Part::Text("c".into())];
         let mut b = req(b"abc");
         b.messages[0].parts = vec![Part::Text("a".into()), Part::Text("bc".into())];
-        assert_ne!(cache_key(&p, &a), cache_key(&p, &b));
+        assert_ne!(cache_key(&p, &a, None), cache_key(&p, &b, None));
     }
 
     #[test]
@@ -569,9 +585,9 @@ mod tests {
         let p = ModelProfile::new("http://x/v1", "m");
         let mut other = req(b"abc");
         other.user = Some("ep2".into());
-        assert_eq!(cache_key(&p, &req(b"abc")), cache_key(&p, &other));
+        assert_eq!(cache_key(&p, &req(b"abc"), None), cache_key(&p, &other, None));
         let o = ModelProfile::oracle();
-        assert_ne!(cache_key(&o, &req(b"abc")), cache_key(&o, &other));
+        assert_ne!(cache_key(&o, &req(b"abc"), None), cache_key(&o, &other, None));
     }
 
     #[test]
@@ -589,6 +605,6 @@ mod tests {
             schema: json!({"b": 2, "a": 1}),
             strict: true,
         };
-        assert_eq!(cache_key(&p, &a), cache_key(&p, &b));
+        assert_eq!(cache_key(&p, &a, None), cache_key(&p, &b, None));
     }
 }

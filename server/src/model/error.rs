@@ -20,15 +20,26 @@ pub enum ErrorKind {
     Internal,
 }
 
+/// Whose budget refused a call: the tenant's (its episodes may go on once the budget is
+/// raised or a new day starts) or the episode's own (the episode can spend no more).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BudgetScope {
+    Tenant,
+    Episode,
+}
+
 /// Errors of a model call. Cheap to clone so that single-flight followers can share one.
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum ModelError {
     /// A budget would be exceeded; `budget` names it (e.g. `tenant "t1" daily USD budget`).
-    #[error("{budget} exhausted: limit {limit}, committed {committed}")]
+    /// `committed` is what is spent and reserved; `needed` what this call would reserve.
+    #[error("{budget} exhausted: limit {limit}, committed {committed}, this call needs {needed}")]
     BudgetExceeded {
         budget: String,
         limit: String,
         committed: String,
+        needed: String,
+        scope: BudgetScope,
     },
     /// The provider could not be reached or kept failing after retries.
     #[error("model provider {profile:?} unavailable after {attempts} attempt(s): {reason}")]
@@ -97,6 +108,17 @@ impl ModelError {
                 ErrorKind::Internal
             }
         }
+    }
+
+    /// The episode's own budget refused the call (a tenant budget leaves the episode be).
+    pub fn episode_budget_spent(&self) -> bool {
+        matches!(
+            self,
+            ModelError::BudgetExceeded {
+                scope: BudgetScope::Episode,
+                ..
+            }
+        )
     }
 
     /// Short label for the `outcome` metric label and the ledger.

@@ -151,14 +151,59 @@ pub struct StructuredOutcome<T> {
     pub repaired: bool,
 }
 
-/// A pre-call estimate, as reserved against budgets.
+/// A pre-call estimate, as reserved against budgets: an upper bound of the call's spend.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Estimate {
+    /// The tokenizer's count with [`INPUT_MARGIN`], scaled by the profile's calibration.
     pub input_tokens: u64,
-    /// The call's `max_tokens`: the worst case.
+    /// The call's `max_tokens` (the worst case), scaled by the profile's calibration.
     pub output_tokens: u64,
-    /// Upper bound: all input uncached, all `max_tokens` produced.
+    /// Upper bound: all input uncached, all of `output_tokens` produced.
     pub cost: Cost,
+    /// The reservation before calibration (margin included): what the profile's
+    /// calibration compares reported usage with.
+    pub uncalibrated_tokens: u64,
+}
+
+/// Input is reserved this much above the tokenizer's count: providers frame messages and
+/// count images their own way, and a reservation must be an upper bound.
+pub const INPUT_MARGIN: f64 = 1.25;
+
+/// How far reported usage has run over the uncalibrated reservation on one profile, over
+/// its last [`Calibration::WINDOW`] settled calls: reservations are scaled by the largest
+/// ratio seen, so a provider that counts tokens very differently from our estimate is
+/// still reserved for in full. In memory; a restart learns it again.
+#[derive(Default)]
+struct Calibration {
+    ratios: Mutex<std::collections::VecDeque<f64>>,
+    /// Held by the one call that learns the ratio while a budgeted tenant has none yet, so
+    /// a burst of calls is not all admitted at an estimate nobody has checked.
+    probe: Arc<tokio::sync::Mutex<()>>,
+}
+
+impl Calibration {
+    const WINDOW: usize = 64;
+    /// A provider reporting more than this over our estimate is reserved at this.
+    const MAX_FACTOR: f64 = 100.0;
+
+    /// The factor reservations are scaled by; `None` before any call reported usage.
+    fn factor(&self) -> Option<f64> {
+        let ratios = self.ratios.lock().unwrap_or_else(|e| e.into_inner());
+        ratios
+            .iter()
+            .copied()
+            .reduce(f64::max)
+            .map(|r| r.clamp(1.0, Self::MAX_FACTOR))
+    }
+
+    fn record(&self, reported_tokens: u64, uncalibrated_tokens: u64) {
+        let ratio = reported_tokens as f64 / uncalibrated_tokens.max(1) as f64;
+        let mut ratios = self.ratios.lock().unwrap_or_else(|e| e.into_inner());
+        if ratios.len() == Self::WINDOW {
+            ratios.pop_front();
+        }
+        ratios.push_back(ratio);
+    }
 }
 
 /// What an upstream call produced, shared by single-flight followers.
@@ -176,6 +221,7 @@ struct ProfileEntry {
     profile: ModelProfile,
     prices: TokenPrices,
     client: ProfileClient,
+    calibration: Calibration,
 }
 
 struct Inner {
@@ -213,6 +259,8 @@ struct UpstreamJob {
     reservation: budget::Reservation,
     estimate: Estimate,
     deadline: Option<Instant>,
+    /// The calibration probe, when this call is it: released once its usage is recorded.
+    probe: Option<tokio::sync::OwnedMutexGuard<()>>,
 }
 
 /// Takes a flight's single-flight entry out when dropped. Dropped after the cache write
@@ -258,6 +306,7 @@ impl ModelLayer {
                         profile: p.clone(),
                         prices: TokenPrices::from(p.prices),
                         client: ProfileClient::new(name, p, http.clone(), background.clone()),
+                        calibration: Calibration::default(),
                     },
                 )
             })
@@ -493,15 +542,28 @@ impl Inner {
     }
 
     fn estimate(&self, entry: &ProfileEntry, req: &ChatRequest) -> Estimate {
-        let input = self
+        let counted = self
             .tokenizer
             .estimate_input(req, &entry.profile.image_policy);
-        let output = u64::from(req.sampling.max_tokens.unwrap_or(entry.profile.max_tokens));
+        let input = (counted as f64 * INPUT_MARGIN).ceil();
+        let output = f64::from(req.sampling.max_tokens.unwrap_or(entry.profile.max_tokens));
+        let k = entry.calibration.factor().unwrap_or(1.0);
+        // Float to integer saturates: no overflow whatever the factor.
+        let (input_tokens, output_tokens) = ((input * k).ceil() as u64, (output * k).ceil() as u64);
         Estimate {
-            input_tokens: input,
-            output_tokens: output,
-            cost: entry.prices.estimate(input, output),
+            input_tokens,
+            output_tokens,
+            cost: entry.prices.estimate(input_tokens, output_tokens),
+            uncalibrated_tokens: (input + output) as u64,
         }
+    }
+
+    /// Whether a budget applies to the call (only then is a calibration probe worth it).
+    fn budgeted(&self, ctx: &CallContext) -> bool {
+        let tb = self.budgets.tenant_budget(&ctx.tenant);
+        !tb.daily.is_unlimited()
+            || !tb.total.is_unlimited()
+            || ctx.episode_budget.is_some_and(|l| !l.is_unlimited())
     }
 
     async fn call(
@@ -518,7 +580,8 @@ impl Inner {
         };
         let req = this.prepare(ctx, entry, request)?;
         let mode = ctx.cache_mode.unwrap_or(entry.profile.cache);
-        let key = (mode != CacheMode::Off).then(|| cache::cache_key(&entry.profile, &req));
+        let scope = (!this.config.cache_shared_across_tenants).then_some(ctx.tenant.as_str());
+        let key = (mode != CacheMode::Off).then(|| cache::cache_key(&entry.profile, &req, scope));
         let span = telemetry::call_span(
             &entry.profile.model,
             entry.profile.provider.as_str(),
@@ -542,6 +605,17 @@ impl Inner {
             }
         }
 
+        // Before the profile's calibration is known, one budgeted call at a time learns it
+        // (waiting at most a call's timeout: a stuck probe does not hold the others).
+        let mut probe = None;
+        if entry.calibration.factor().is_none() && this.budgeted(ctx) {
+            let lock = entry.calibration.probe.clone().lock_owned();
+            if let Ok(guard) = tokio::time::timeout(entry.profile.timeout(), lock).await
+                && entry.calibration.factor().is_none()
+            {
+                probe = Some(guard);
+            }
+        }
         let est = this.estimate(entry, &req);
         let reservation = match this
             .budgets
@@ -574,6 +648,7 @@ impl Inner {
             reservation,
             estimate: est,
             deadline: ctx.deadline,
+            probe,
         };
         // Identical requests in flight share one upstream call (when the cache may be
         // read: in write-only and off modes every call goes upstream).
@@ -691,6 +766,7 @@ impl Inner {
             mut reservation,
             estimate,
             deadline,
+            probe,
         } = job;
         let span = tracing::Span::current();
         let Some(entry) = self.profiles.get(&profile_name) else {
@@ -757,6 +833,10 @@ impl Inner {
         entry_row.cost = cost;
         // Billed whether or not the body is usable.
         reservation.settle(cost, usage.total_tokens());
+        if let Some(reported) = usage.total_tokens() {
+            entry.calibration.record(reported, estimate.uncalibrated_tokens);
+        }
+        drop(probe);
         self.metrics.record_usage(&labels, &usage, cost);
         let parsed = match parsed {
             Ok(p) => p,

@@ -442,6 +442,9 @@ pub struct ModelsConfig {
     pub disk_cache_entries: usize,
     /// Seconds a cached answer is served (from memory or disk) and kept; 0: forever.
     pub cache_max_age_s: f64,
+    /// One cache for every tenant (a trusted evaluation server); by default each tenant
+    /// has its own answers.
+    pub cache_shared_across_tenants: bool,
 }
 
 #[derive(Deserialize)]
@@ -461,6 +464,7 @@ struct MemoryCacheFile {
     memory_entries: Option<usize>,
     disk_entries: Option<usize>,
     max_age_s: Option<f64>,
+    share_across_tenants: Option<bool>,
 }
 
 impl<'de> Deserialize<'de> for ModelsConfig {
@@ -473,6 +477,9 @@ impl<'de> Deserialize<'de> for ModelsConfig {
             cfg.memory_cache_entries = c.memory_entries.unwrap_or(cfg.memory_cache_entries);
             cfg.disk_cache_entries = c.disk_entries.unwrap_or(cfg.disk_cache_entries);
             cfg.cache_max_age_s = c.max_age_s.unwrap_or(cfg.cache_max_age_s);
+            cfg.cache_shared_across_tenants = c
+                .share_across_tenants
+                .unwrap_or(cfg.cache_shared_across_tenants);
         }
         Ok(cfg)
     }
@@ -496,6 +503,7 @@ impl Default for ModelsConfig {
             // Generous: a provider may update the model behind a name (`gpt-4o`) without
             // the request changing, so answers older than 30 days are asked again.
             cache_max_age_s: DEFAULT_CACHE_MAX_AGE_S,
+            cache_shared_across_tenants: false,
         }
     }
 }

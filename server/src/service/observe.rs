@@ -164,13 +164,18 @@ impl Core {
 
         let decision_started = Instant::now();
         let deadline = self.settings.decision_timeout();
+        // Only the episode's own budget ends it; a tenant budget refusal is retryable.
+        let mut episode_budget_spent = false;
         let result = tokio::select! {
             r = tokio::time::timeout(
                 deadline,
                 decision::run_models(&self.models, &self.prompts, &input),
             ) => match r {
                 Ok(r) => r.map_err(|e| match e {
-                    decision::DecisionError::Model(m) => model_error(m),
+                    decision::DecisionError::Model(m) => {
+                        episode_budget_spent = m.episode_budget_spent();
+                        model_error(m)
+                    }
                     decision::DecisionError::Internal(m) => ServiceError::Internal(m),
                 }),
                 Err(_) => Err(ServiceError::Unavailable(format!(
@@ -189,7 +194,7 @@ impl Core {
                 &mut ep,
                 accepted,
                 input,
-                result,
+                result.map_err(|e| (e, episode_budget_spent)),
                 look_around_trace,
                 decision_started,
             )
@@ -216,7 +221,8 @@ impl Core {
         ep: &mut LiveEpisode,
         accepted: Accepted,
         input: DecisionInput,
-        result: Result<decision::DecisionOutput, ServiceError>,
+        // The error, and whether it is the episode's own budget running out.
+        result: Result<decision::DecisionOutput, (ServiceError, bool)>,
         look_around_trace: Option<serde_json::Value>,
         decision_started: Instant,
     ) -> Result<pb::ObserveResponse, ServiceError> {
@@ -235,8 +241,8 @@ impl Core {
         }
         let out = match result {
             Ok(out) => out,
-            Err(err) => {
-                if matches!(err, ServiceError::ResourceExhausted(_)) {
+            Err((err, episode_budget_spent)) => {
+                if episode_budget_spent {
                     self.fail_for_budget(ep, &err).await?;
                 }
                 return Err(err);
@@ -275,7 +281,9 @@ impl Core {
             .await
     }
 
-    /// A budget refusal ends the episode (its row only: the observation is not recorded).
+    /// The episode's own budget refusing a call ends the episode (its row only: the
+    /// observation is not recorded). A tenant budget does not: the observation is refused
+    /// RESOURCE_EXHAUSTED and the episode goes on once the tenant may spend again.
     async fn fail_for_budget(
         &self,
         ep: &mut LiveEpisode,
