@@ -14,7 +14,7 @@ use axum::routing::post;
 use bytes::Bytes;
 use lavira_server::model::profile::{ModelProfile, Prices, Provider};
 use lavira_server::model::{
-    BudgetLimits, CacheMode, CallContext, ChatRequest, Cost, ErrorKind, ImagePart, Message,
+    BudgetLimits, INPUT_MARGIN, CacheMode, CallContext, ChatRequest, Cost, ErrorKind, ImagePart, Message,
     ModelError, ModelLayer, ModelsConfig, Part, ResponseFormat, Role, Stage, TenantBudget, Usage,
     UsageFilter,
 };
@@ -751,7 +751,15 @@ async fn hundred_concurrent_calls_overshoot_a_budget_by_at_most_one_reservation(
     let mut p = stub_profile(&stub);
     p.cache = CacheMode::Off;
     let (layer, _reg) = open(config(p), dir.path());
-    let limit_usd = 0.001;
+    layer
+        .call(&ctx("warmup"), request("warm up", image(0)))
+        .await
+        .unwrap();
+    let est = layer
+        .estimate(&ctx("ep"), &request("call 00", image(0)))
+        .unwrap();
+    // $0.00075 spent: exactly one more reservation fits.
+    let limit_usd = 0.00075 + est.cost.usd();
     layer.set_tenant_budget(
         "tenant-a",
         TenantBudget {
@@ -762,14 +770,6 @@ async fn hundred_concurrent_calls_overshoot_a_budget_by_at_most_one_reservation(
             ..Default::default()
         },
     );
-    // Nearly spend it: $0.00075 of $0.001.
-    layer
-        .call(&ctx("warmup"), request("warm up", image(0)))
-        .await
-        .unwrap();
-    let est = layer
-        .estimate(&ctx("ep"), &request("call 00", image(0)))
-        .unwrap();
     let mut tasks = Vec::new();
     for i in 0..100 {
         let layer = layer.clone();
@@ -810,7 +810,7 @@ async fn hundred_concurrent_calls_overshoot_a_budget_by_at_most_one_reservation(
         est.cost.usd()
     );
     // A budget check that ran after the calls would have let all 100 through.
-    assert!(ok_n <= 2, "{ok_n} calls admitted");
+    assert_eq!(ok_n, 1, "{ok_n} calls admitted");
 }
 
 #[tokio::test]
@@ -1001,10 +1001,11 @@ async fn concurrency_limit_per_profile_holds() {
 async fn budget_spend_survives_a_restart() {
     let stub = Stub::start(|_, _| ok(r#"{"action": "STOP"}"#, openai_usage(100, None, 50))).await;
     let dir = tempfile::tempdir().unwrap();
+    // One call's reservation (some 650 tokens) fits; after its 150 spent, another does not.
     let budget = TenantBudget {
         daily: BudgetLimits {
             usd: None,
-            tokens: Some(150),
+            tokens: Some(700),
         },
         ..Default::default()
     };
@@ -1157,4 +1158,131 @@ async fn an_abandoned_attempt_still_holds_its_concurrency_slot() {
     assert_eq!(stub.state.max_in_flight.load(Ordering::SeqCst), 1);
     let totals = layer.usage(&UsageFilter::default()).unwrap().totals;
     assert_eq!(totals.abandoned_attempts, 1);
+}
+
+#[tokio::test]
+async fn the_cache_is_per_tenant_unless_shared() {
+    for shared in [false, true] {
+        let stub =
+            Stub::start(|_, _| ok(r#"{"action": "STOP"}"#, openai_usage(1000, None, 50))).await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = config(stub_profile(&stub));
+        cfg.cache_shared_across_tenants = shared;
+        let (layer, _reg) = open(cfg, dir.path());
+        let a = CallContext::new("tenant-a", "ep-a", Stage::VisionAction);
+        let b = CallContext::new("tenant-b", "ep-b", Stage::VisionAction);
+        assert!(!layer.call(&a, request("go", image(1))).await.unwrap().cache_hit);
+        // The same tenant asking again hits either way.
+        assert!(layer.call(&a, request("go", image(1))).await.unwrap().cache_hit);
+        let other = layer.call(&b, request("go", image(1))).await.unwrap();
+        assert_eq!(other.cache_hit, shared, "shared = {shared}");
+        assert_eq!(stub.calls(), if shared { 1 } else { 2 });
+    }
+    // The setting is read from `[model_cache]`.
+    let cfg = ModelsConfig::from_toml_str("[model_cache]\nshare_across_tenants = true\n").unwrap();
+    assert!(cfg.cache_shared_across_tenants);
+    assert!(!ModelsConfig::default().cache_shared_across_tenants);
+}
+
+/// The figure after `label` in a budget refusal (`… (N spent, M reserved)`).
+fn refusal_figure(message: &str, label: &str) -> u64 {
+    let end = message.find(&format!(" {label}")).unwrap();
+    let start = message[..end].rfind([' ', '(']).unwrap() + 1;
+    message[start..end].parse().unwrap()
+}
+
+/// 100 concurrent calls against a tenant token budget, with a provider reporting a
+/// quarter of our estimate, the estimate, and eight times it. In every case spend stays
+/// within the limit plus one call's reservation, and no call is refused before spend is
+/// within 100 reservations of the limit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn budgets_hold_whatever_the_provider_reports() {
+    use std::sync::atomic::AtomicU64;
+    const CALLS: usize = 100;
+    for (name, input_ratio, output) in [("under", 0.25, 10), ("accurate", 1.0, 50), ("over", 8.0, 100)] {
+        for limit in [100_000u64, 5_000] {
+            let counted = Arc::new(AtomicU64::new(0));
+            let c = counted.clone();
+            let stub = Stub::start(move |_, _| {
+                let input = (c.load(Ordering::SeqCst) as f64 * input_ratio) as u64;
+                Reply {
+                    delay: Duration::from_millis(50),
+                    ..ok(r#"{"action": "STOP"}"#, openai_usage(input, None, output))
+                }
+            })
+            .await;
+            let dir = tempfile::tempdir().unwrap();
+            let mut p = stub_profile(&stub);
+            p.cache = CacheMode::Off;
+            p.max_concurrency = 32;
+            let max_tokens = u64::from(p.max_tokens);
+            let (layer, _reg) = open(config(p), dir.path());
+            layer.set_tenant_budget(
+                "tenant-a",
+                TenantBudget {
+                    total: BudgetLimits {
+                        usd: None,
+                        tokens: Some(limit),
+                    },
+                    ..Default::default()
+                },
+            );
+            let first = layer
+                .estimate(&ctx("ep"), &request("call 000", image(0)))
+                .unwrap();
+            // What the tokenizer counted, before the margin: what an accurate provider reports.
+            counted.store(
+                ((first.uncalibrated_tokens - max_tokens) as f64 / INPUT_MARGIN) as u64,
+                Ordering::SeqCst,
+            );
+            let mut tasks = Vec::new();
+            for i in 0..CALLS {
+                let layer = layer.clone();
+                tasks.push(tokio::spawn(async move {
+                    let r = request(&format!("call {i:03}"), image(0));
+                    let result = layer.call(&ctx(&format!("ep-{i}")), r.clone()).await;
+                    // The reservation this call was (or would have been) made with.
+                    let est = layer.estimate(&ctx("ep"), &r).unwrap();
+                    (result, est)
+                }));
+            }
+            let (mut admitted, mut refused) = (0, 0);
+            let mut spent_at_first_refusal: Option<u64> = None;
+            let mut largest_reservation = 0u64;
+            for t in tasks {
+                let (result, est) = t.await.unwrap();
+                largest_reservation =
+                    largest_reservation.max(est.input_tokens + est.output_tokens);
+                match result {
+                    Ok(_) => admitted += 1,
+                    Err(e) => {
+                        assert_eq!(e.kind(), ErrorKind::ResourceExhausted, "{e}");
+                        assert!(!e.episode_budget_spent(), "{e}");
+                        let spent = refusal_figure(&e.to_string(), "spent");
+                        spent_at_first_refusal =
+                            Some(spent_at_first_refusal.map_or(spent, |s| s.min(spent)));
+                        refused += 1;
+                    }
+                }
+            }
+            layer.flush().await;
+            let t = layer.usage(&UsageFilter::default()).unwrap().totals;
+            let spent = t.input_tokens + t.output_tokens;
+            eprintln!(
+                "{name:>8} limit {limit:>7}: reservation {}..{largest_reservation} tokens, \
+                 {admitted} admitted, {refused} refused, spent {spent}, spent at the first \
+                 refusal {spent_at_first_refusal:?}",
+                first.input_tokens + first.output_tokens
+            );
+            assert_eq!(admitted + refused, CALLS);
+            assert!(
+                spent <= limit + largest_reservation,
+                "{name}: spent {spent} > limit {limit} + one reservation {largest_reservation}"
+            );
+            if let Some(s) = spent_at_first_refusal {
+                let floor = limit.saturating_sub(CALLS as u64 * largest_reservation);
+                assert!(s >= floor, "{name}: refused at {s} spent, under {floor}");
+            }
+        }
+    }
 }

@@ -237,7 +237,12 @@ impl Budgets {
                     return Err(ModelError::BudgetExceeded {
                         budget: scope.describe("USD"),
                         limit: format!("${usd:.6}"),
-                        committed: format!("${:.6}", Cost(committed).usd()),
+                        committed: format!(
+                            "${:.6} (${:.6} spent, ${:.6} reserved)",
+                            Cost(committed).usd(),
+                            Cost(a.spent_cost).usd(),
+                            Cost(a.reserved_cost).usd()
+                        ),
                         needed: format!("${:.6}", cost.usd()),
                         scope: scope.owner(),
                     });
@@ -249,7 +254,10 @@ impl Budgets {
                     return Err(ModelError::BudgetExceeded {
                         budget: scope.describe("token"),
                         limit: format!("{limit} tokens"),
-                        committed: format!("{committed} tokens"),
+                        committed: format!(
+                            "{committed} tokens ({} spent, {} reserved)",
+                            a.spent_tokens, a.reserved_tokens
+                        ),
                         needed: format!("{tokens} tokens"),
                         scope: scope.owner(),
                     });
