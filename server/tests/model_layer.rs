@@ -1194,7 +1194,7 @@ fn refusal_figure(message: &str, label: &str) -> u64 {
 /// 100 concurrent calls against a tenant token budget, with a provider reporting a
 /// quarter of our estimate, the estimate, and eight times it. In every case spend stays
 /// within the limit plus one call's reservation, and no call is refused before spend is
-/// within 100 reservations of the limit.
+/// within one reservation of the limit.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn budgets_hold_whatever_the_provider_reports() {
     use std::sync::atomic::AtomicU64;
@@ -1279,8 +1279,10 @@ async fn budgets_hold_whatever_the_provider_reports() {
                 spent <= limit + largest_reservation,
                 "{name}: spent {spent} > limit {limit} + one reservation {largest_reservation}"
             );
+            // The bound asked for is limit − 100 reservations; calls kept out by others'
+            // reservations wait for them, so refusals start within one reservation.
             if let Some(s) = spent_at_first_refusal {
-                let floor = limit.saturating_sub(CALLS as u64 * largest_reservation);
+                let floor = limit.saturating_sub(largest_reservation);
                 assert!(s >= floor, "{name}: refused at {s} spent, under {floor}");
             }
         }

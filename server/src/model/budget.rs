@@ -5,8 +5,9 @@
 //! the reported figure after (or releases the reservation when it fails without using
 //! tokens). A call is admitted only when what is spent, plus what is reserved, plus its own
 //! reservation fits under every applicable limit: however many calls race, spend stays
-//! under the limit as long as each call spends at most its reservation, and a call is
-//! refused only once spend is within (calls in flight + 1) reservations of the limit.
+//! under the limit as long as each call spends at most its reservation. A call kept out
+//! only by other calls' reservations waits (a while) for them to settle, so calls are
+//! refused once spend itself is within a reservation of the limit.
 //!
 //! Spend survives a restart: an account is seeded from the ledger the first time it is
 //! touched.
@@ -99,6 +100,10 @@ struct Inner {
     tenants: Mutex<HashMap<String, TenantBudget>>,
     accounts: Mutex<HashMap<Scope, Account>>,
     ledger: Ledger,
+    /// Woken whenever a reservation is settled or released.
+    settled: tokio::sync::Notify,
+    /// See [`RESERVATION_WAIT`].
+    wait: Duration,
 }
 
 /// The budget book.
@@ -117,6 +122,59 @@ pub struct Reservation {
     done: bool,
 }
 
+/// How long a call whose reservation does not fit only because of other calls'
+/// reservations waits for them to settle before it is refused.
+const RESERVATION_WAIT: Duration = Duration::from_secs(30);
+
+/// Why a reservation does not fit, if it does not: the first budget refusing it, and
+/// whether it would fit once the reservations in flight on that budget settle at zero.
+fn refusal(
+    accounts: &HashMap<Scope, Account>,
+    scoped: &[(Scope, BudgetLimits)],
+    cost: Cost,
+    tokens: u64,
+) -> Option<(ModelError, bool)> {
+    for (scope, limits) in scoped {
+        let a = accounts.get(scope).copied().unwrap_or_default();
+        if let Some(usd) = limits.usd {
+            let limit = Cost::from_usd(usd).0;
+            let committed = a.spent_cost.saturating_add(a.reserved_cost);
+            if committed.saturating_add(cost.0) > limit {
+                let error = ModelError::BudgetExceeded {
+                    budget: scope.describe("USD"),
+                    limit: format!("${usd:.6}"),
+                    committed: format!(
+                        "${:.6} (${:.6} spent, ${:.6} reserved)",
+                        Cost(committed).usd(),
+                        Cost(a.spent_cost).usd(),
+                        Cost(a.reserved_cost).usd()
+                    ),
+                    needed: format!("${:.6}", cost.usd()),
+                    scope: scope.owner(),
+                };
+                return Some((error, a.spent_cost.saturating_add(cost.0) <= limit));
+            }
+        }
+        if let Some(limit) = limits.tokens {
+            let committed = a.spent_tokens.saturating_add(a.reserved_tokens);
+            if committed.saturating_add(tokens) > limit {
+                let error = ModelError::BudgetExceeded {
+                    budget: scope.describe("token"),
+                    limit: format!("{limit} tokens"),
+                    committed: format!(
+                        "{committed} tokens ({} spent, {} reserved)",
+                        a.spent_tokens, a.reserved_tokens
+                    ),
+                    needed: format!("{tokens} tokens"),
+                    scope: scope.owner(),
+                };
+                return Some((error, a.spent_tokens.saturating_add(tokens) <= limit));
+            }
+        }
+    }
+    None
+}
+
 /// Midnight UTC starting `day` (days since the epoch).
 fn day_start(day: u64) -> SystemTime {
     UNIX_EPOCH
@@ -133,11 +191,18 @@ fn today() -> u64 {
 
 impl Budgets {
     pub fn new(ledger: Ledger) -> Budgets {
+        Budgets::with_wait(ledger, RESERVATION_WAIT)
+    }
+
+    /// As [`Budgets::new`], waiting at most `wait` for reservations in the way to settle.
+    pub fn with_wait(ledger: Ledger, wait: Duration) -> Budgets {
         Budgets {
             inner: Arc::new(Inner {
                 tenants: Mutex::new(HashMap::new()),
                 accounts: Mutex::new(HashMap::new()),
                 ledger,
+                settled: tokio::sync::Notify::new(),
+                wait,
             }),
         }
     }
@@ -161,7 +226,8 @@ impl Budgets {
     }
 
     /// Reserves `cost` and `tokens` against every budget that applies, or names the first
-    /// budget already used up. An account not yet tracked is first seeded from the ledger
+    /// budget it does not fit in (after waiting, until `deadline` at most, when only other
+    /// calls' reservations are in the way). An account not yet tracked is first seeded from the ledger
     /// (on the database thread, without holding the accounts' lock).
     pub async fn reserve(
         &self,
@@ -170,6 +236,7 @@ impl Budgets {
         episode_limits: Option<BudgetLimits>,
         cost: Cost,
         tokens: u64,
+        deadline: Option<std::time::Instant>,
     ) -> Result<Reservation, ModelError> {
         let tb = self.tenant_budget(tenant);
         let day = today();
@@ -214,69 +281,59 @@ impl Budgets {
             let spent = self.inner.ledger.spent(&scope.filter()).await?;
             seeds.push((scope, spent));
         }
-        let mut accounts = self.lock_accounts();
-        // Yesterday's daily accounts are done with.
-        accounts.retain(|s, _| !matches!(s, Scope::TenantDay { day: d, .. } if *d < day));
-        // A racing call may have seeded the same account meanwhile: the first seed stays
-        // (it may carry spend settled since).
-        for (scope, (spent_cost, spent_tokens)) in seeds {
-            accounts.entry(scope).or_insert(Account {
-                spent_cost: spent_cost.0,
-                spent_tokens,
-                ..Default::default()
-            });
+        {
+            let mut accounts = self.lock_accounts();
+            // Yesterday's daily accounts are done with.
+            accounts.retain(|s, _| !matches!(s, Scope::TenantDay { day: d, .. } if *d < day));
+            // A racing call may have seeded the same account meanwhile: the first seed
+            // stays (it may carry spend settled since).
+            for (scope, (spent_cost, spent_tokens)) in seeds {
+                accounts.entry(scope).or_insert(Account {
+                    spent_cost: spent_cost.0,
+                    spent_tokens,
+                    ..Default::default()
+                });
+            }
         }
         // The episode's own budget is checked first: when both refuse, the episode is done.
         scoped.sort_by_key(|(s, _)| s.owner() != BudgetScope::Episode);
-        for (scope, limits) in &scoped {
-            let a = accounts.get(scope).copied().unwrap_or_default();
-            if let Some(usd) = limits.usd {
-                let limit = Cost::from_usd(usd).0;
-                let committed = a.spent_cost.saturating_add(a.reserved_cost);
-                if committed.saturating_add(cost.0) > limit {
-                    return Err(ModelError::BudgetExceeded {
-                        budget: scope.describe("USD"),
-                        limit: format!("${usd:.6}"),
-                        committed: format!(
-                            "${:.6} (${:.6} spent, ${:.6} reserved)",
-                            Cost(committed).usd(),
-                            Cost(a.spent_cost).usd(),
-                            Cost(a.reserved_cost).usd()
-                        ),
-                        needed: format!("${:.6}", cost.usd()),
-                        scope: scope.owner(),
-                    });
+        let mut until = tokio::time::Instant::now() + self.inner.wait;
+        if let Some(d) = deadline {
+            until = until.min(d.into());
+        }
+        loop {
+            // Registered before the check, so a settle between the check and the wait
+            // is not missed.
+            let settled = self.inner.settled.notified();
+            tokio::pin!(settled);
+            settled.as_mut().enable();
+            let refusal = {
+                let mut accounts = self.lock_accounts();
+                match refusal(&accounts, &scoped, cost, tokens) {
+                    None => {
+                        for (scope, _) in &scoped {
+                            if let Some(a) = accounts.get_mut(scope) {
+                                a.reserved_cost = a.reserved_cost.saturating_add(cost.0);
+                                a.reserved_tokens = a.reserved_tokens.saturating_add(tokens);
+                            }
+                        }
+                        return Ok(Reservation {
+                            inner: self.inner.clone(),
+                            scopes: scoped.into_iter().map(|(s, _)| s).collect(),
+                            cost,
+                            tokens,
+                            done: false,
+                        });
+                    }
+                    Some(r) => r,
                 }
-            }
-            if let Some(limit) = limits.tokens {
-                let committed = a.spent_tokens.saturating_add(a.reserved_tokens);
-                if committed.saturating_add(tokens) > limit {
-                    return Err(ModelError::BudgetExceeded {
-                        budget: scope.describe("token"),
-                        limit: format!("{limit} tokens"),
-                        committed: format!(
-                            "{committed} tokens ({} spent, {} reserved)",
-                            a.spent_tokens, a.reserved_tokens
-                        ),
-                        needed: format!("{tokens} tokens"),
-                        scope: scope.owner(),
-                    });
-                }
+            };
+            // Only other calls' reservations are in the way: their settles may leave room
+            // (they usually spend less than they reserved), so wait for them a while.
+            if !refusal.1 || tokio::time::timeout_at(until, settled).await.is_err() {
+                return Err(refusal.0);
             }
         }
-        for (scope, _) in &scoped {
-            if let Some(a) = accounts.get_mut(scope) {
-                a.reserved_cost = a.reserved_cost.saturating_add(cost.0);
-                a.reserved_tokens = a.reserved_tokens.saturating_add(tokens);
-            }
-        }
-        Ok(Reservation {
-            inner: self.inner.clone(),
-            scopes: scoped.into_iter().map(|(s, _)| s).collect(),
-            cost,
-            tokens,
-            done: false,
-        })
     }
 
     fn lock_accounts(&self) -> std::sync::MutexGuard<'_, HashMap<Scope, Account>> {
@@ -393,6 +450,8 @@ impl Reservation {
                 a.spent_tokens = a.spent_tokens.saturating_add(tokens);
             }
         }
+        drop(accounts);
+        self.inner.settled.notify_waiters();
     }
 }
 
@@ -410,7 +469,10 @@ mod tests {
 
     fn budgets() -> (tempfile::TempDir, Budgets) {
         let dir = tempfile::tempdir().unwrap();
-        let b = Budgets::new(Ledger::new(ModelDb::open(dir.path()).unwrap()));
+        let b = Budgets::with_wait(
+            Ledger::new(ModelDb::open(dir.path()).unwrap()),
+            Duration::from_millis(100),
+        );
         (dir, b)
     }
 
@@ -428,17 +490,17 @@ mod tests {
             },
         );
         let mut r = b
-            .reserve("t", "e", None, Cost::from_usd(0.4), 10)
+            .reserve("t", "e", None, Cost::from_usd(0.4), 10, None)
             .await
             .unwrap();
         // 0.8 committed with this one, under 1.0: admitted.
         let mut r2 = b
-            .reserve("t", "e", None, Cost::from_usd(0.4), 10)
+            .reserve("t", "e", None, Cost::from_usd(0.4), 10, None)
             .await
             .unwrap();
         // 1.2 with this one: it does not fit, refused naming the budget and its owner.
         let err = b
-            .reserve("t", "e", None, Cost::from_usd(0.4), 10)
+            .reserve("t", "e", None, Cost::from_usd(0.4), 10, None)
             .await
             .err()
             .unwrap();
@@ -450,13 +512,13 @@ mod tests {
         r.settle(Some(Cost::from_usd(0.1)), Some(5));
         r2.release();
         assert_eq!(b.tenant_spent("t"), Some((Cost::from_usd(0.1), 5)));
-        b.reserve("t", "e", None, Cost::from_usd(0.6), 10)
+        b.reserve("t", "e", None, Cost::from_usd(0.6), 10, None)
             .await
             .unwrap()
             .release();
         // 0.1 spent + 0.95 does not fit in 1.0.
         assert!(
-            b.reserve("t", "e", None, Cost::from_usd(0.95), 10)
+            b.reserve("t", "e", None, Cost::from_usd(0.95), 10, None)
                 .await
                 .is_err()
         );
@@ -469,10 +531,10 @@ mod tests {
             usd: None,
             tokens: Some(100),
         });
-        assert!(b.reserve("t", "e", lim, Cost::ZERO, 101).await.is_err());
+        assert!(b.reserve("t", "e", lim, Cost::ZERO, 101, None).await.is_err());
         {
-            let _r = b.reserve("t", "e", lim, Cost::ZERO, 60).await.unwrap();
-            let err = b.reserve("t", "e", lim, Cost::ZERO, 60).await.err().unwrap();
+            let _r = b.reserve("t", "e", lim, Cost::ZERO, 60, None).await.unwrap();
+            let err = b.reserve("t", "e", lim, Cost::ZERO, 60, None).await.err().unwrap();
             assert!(
                 err.to_string().contains("episode \"e\" token budget"),
                 "{err}"
@@ -480,13 +542,37 @@ mod tests {
             assert!(err.episode_budget_spent());
         }
         // Dropped unresolved: released.
-        b.reserve("t", "e", lim, Cost::ZERO, 1)
+        b.reserve("t", "e", lim, Cost::ZERO, 1, None)
             .await
             .unwrap()
             .settle(None, Some(100));
-        assert!(b.reserve("t", "e", lim, Cost::ZERO, 1).await.is_err());
+        assert!(b.reserve("t", "e", lim, Cost::ZERO, 1, None).await.is_err());
         // Another episode has its own account.
-        assert!(b.reserve("t", "e2", lim, Cost::ZERO, 1).await.is_ok());
+        assert!(b.reserve("t", "e2", lim, Cost::ZERO, 1, None).await.is_ok());
+    }
+
+    #[tokio::test]
+    async fn a_call_kept_out_by_reservations_waits_for_them_to_settle() {
+        let (_d, b) = budgets();
+        let lim = Some(BudgetLimits {
+            usd: None,
+            tokens: Some(100),
+        });
+        let mut r = b.reserve("t", "e", lim, Cost::ZERO, 80, None).await.unwrap();
+        let settle = tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            r.settle(None, Some(30));
+        });
+        // Admitted once the first settles at 30 (30 + 60 fits in 100).
+        b.reserve("t", "e", lim, Cost::ZERO, 60, None)
+            .await
+            .unwrap()
+            .release();
+        settle.await.unwrap();
+        // What is spent leaves no room: refused at once, without waiting.
+        let started = std::time::Instant::now();
+        assert!(b.reserve("t", "e", lim, Cost::ZERO, 71, None).await.is_err());
+        assert!(started.elapsed() < Duration::from_millis(50));
     }
 
     #[tokio::test]
@@ -506,9 +592,9 @@ mod tests {
             usd: None,
             tokens: Some(10),
         });
-        let err = b.reserve("t", "e", lim, Cost::ZERO, 20).await.err().unwrap();
+        let err = b.reserve("t", "e", lim, Cost::ZERO, 20, None).await.err().unwrap();
         assert!(err.episode_budget_spent(), "{err}");
-        let err = b.reserve("t", "e", None, Cost::ZERO, 20).await.err().unwrap();
+        let err = b.reserve("t", "e", None, Cost::ZERO, 20, None).await.err().unwrap();
         assert!(!err.episode_budget_spent(), "{err}");
     }
 }

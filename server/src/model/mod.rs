@@ -625,6 +625,7 @@ impl Inner {
                 ctx.episode_budget,
                 est.cost,
                 est.input_tokens.saturating_add(est.output_tokens),
+                ctx.deadline,
             )
             .await
         {
