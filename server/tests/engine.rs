@@ -549,3 +549,51 @@ async fn a_slow_store_blocks_no_async_worker() {
         "B's observation took {beside:?} beside A, {alone:?} alone"
     );
 }
+
+/// A tenant budget that a decision's reservation does not fit refuses the observation
+/// RESOURCE_EXHAUSTED and leaves the episode ACTIVE (the same observation goes through
+/// once the budget allows); the episode's own budget running out ends the episode FAILED.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn only_the_episodes_own_budget_fails_the_episode() {
+    use lavira_server::model::{BudgetLimits, TenantBudget};
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, Arc::new(AtomicU64::new(0))))
+        .await
+        .unwrap();
+    let mut c = connect(&server).await;
+    let tight = |tokens| TenantBudget {
+        total: BudgetLimits {
+            usd: None,
+            tokens: Some(tokens),
+        },
+        ..Default::default()
+    };
+    server.core.models.set_tenant_budget("dev", tight(10));
+    let id = create(&mut c).await;
+    let err = observe(&mut c, &id, 0.0, 0).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::ResourceExhausted, "{err:?}");
+    assert!(err.message().contains("tenant \"dev\""), "{err:?}");
+    assert_eq!(episode(&mut c, &id).await.status, pb::EpisodeStatus::Active as i32);
+    server.core.models.set_tenant_budget("dev", tight(10_000_000));
+    let ok = observe(&mut c, &id, 0.0, 0).await.unwrap();
+    assert!(ok.decision.is_some(), "{ok:?}");
+
+    let own = c
+        .create_episode(authed(pb::CreateEpisodeRequest {
+            instruction: "walk to the armchair".into(),
+            budget: Some(pb::Budget {
+                max_tokens: Some(10),
+                ..Default::default()
+            }),
+            ..Default::default()
+        }))
+        .await
+        .unwrap()
+        .into_inner()
+        .id;
+    let err = observe(&mut c, &own, 0.0, 0).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::ResourceExhausted, "{err:?}");
+    assert!(err.message().contains("episode"), "{err:?}");
+    assert_eq!(episode(&mut c, &own).await.status, pb::EpisodeStatus::Failed as i32);
+    server.shutdown().await;
+}
