@@ -1288,3 +1288,69 @@ async fn budgets_hold_whatever_the_provider_reports() {
         }
     }
 }
+
+/// A log writer into a shared buffer.
+#[derive(Clone, Default)]
+struct LogBuffer(Arc<Mutex<Vec<u8>>>);
+
+impl std::io::Write for LogBuffer {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// A 401 quoting the key's tail and the organisation: the tenant's error carries a stable
+/// code and our request id, none of the body; the log line has the body, masked, under
+/// the same id.
+#[tokio::test]
+async fn provider_error_bodies_stay_out_of_tenant_messages_and_are_masked_in_logs() {
+    let key_tail = "T3stKeyTail9Zq";
+    let body = json!({"error": {
+        "message": format!("Incorrect API key provided: sk-proj-************{key_tail}. You can find your API key at https://platform.openai.com/account/api-keys."),
+        "type": "invalid_request_error", "code": "invalid_api_key",
+        "organization": "org-Qm7X2pLk9WvR4t",
+    }});
+    let stub = Stub::start(move |_, _| Reply {
+        status: StatusCode::UNAUTHORIZED,
+        headers: vec![],
+        body: body.clone(),
+        delay: Duration::ZERO,
+    })
+    .await;
+    let logs = LogBuffer::default();
+    let writer = logs.clone();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .finish();
+    let _guard = tracing::subscriber::set_default(subscriber);
+    let dir = tempfile::tempdir().unwrap();
+    let (layer, _reg) = open(config(stub_profile(&stub)), dir.path());
+    let err = layer
+        .call(&ctx("ep"), request("go", image(0)))
+        .await
+        .unwrap_err();
+    let message = err.to_string();
+    for leaked in [key_tail, "sk-", "org-", "Incorrect API key", "Qm7X2pLk9WvR4t"] {
+        assert!(!message.contains(leaked), "{leaked} in {message}");
+    }
+    assert!(message.contains("provider_error: unauthorized (request "), "{message}");
+    let id = message
+        .split("(request ")
+        .nth(1)
+        .unwrap()
+        .trim_end_matches(')');
+    let log = String::from_utf8(logs.0.lock().unwrap().clone()).unwrap();
+    let line = log
+        .lines()
+        .find(|l| l.contains("model provider answered an error"))
+        .unwrap_or_else(|| panic!("no provider error logged: {log}"));
+    assert!(line.contains(id), "{line}");
+    assert!(line.contains("Incorrect API key provided: sk-***"), "{line}");
+    assert!(line.contains("org-***"), "{line}");
+    assert!(!log.contains(key_tail) && !log.contains("Qm7X2pLk9WvR4t"), "{log}");
+}

@@ -19,6 +19,7 @@ use tower::{Service, ServiceExt};
 
 use super::error::ModelError;
 use super::profile::{BreakerPolicy, ModelProfile, secs};
+use super::provider_error;
 
 /// One HTTP attempt.
 struct Attempt {
@@ -37,7 +38,8 @@ enum AttemptOutcome {
         retry_after: Option<Duration>,
         timed_out: bool,
     },
-    /// Not worth retrying (other 4xx, a 2xx body that is not JSON).
+    /// Not worth retrying (other 4xx, a 2xx body that is not JSON). `body` says what
+    /// went wrong without the provider's words (see `provider_error`).
     Fatal {
         status: u16,
         body: String,
@@ -226,18 +228,27 @@ fn outcome(x: Exchange) -> AttemptOutcome {
             },
         };
     }
+    // The body is for the operator's log only, masked: it may quote our key or org id.
     let text = String::from_utf8_lossy(&body);
     let snippet: String = text.chars().take(300).collect();
+    let request_id = provider_error::new_request_id();
+    tracing::warn!(
+        status = status.as_u16(),
+        request_id = %request_id,
+        body = %provider_error::mask_secrets(&snippet),
+        "model provider answered an error"
+    );
+    let detail = provider_error::describe(status.as_u16(), &request_id);
     if status == StatusCode::TOO_MANY_REQUESTS || status.is_server_error() {
         AttemptOutcome::Retryable {
-            reason: format!("HTTP {}: {snippet}", status.as_u16()),
+            reason: format!("HTTP {}: {detail}", status.as_u16()),
             retry_after,
             timed_out: false,
         }
     } else {
         AttemptOutcome::Fatal {
             status: status.as_u16(),
-            body: snippet,
+            body: detail,
         }
     }
 }

@@ -61,6 +61,8 @@ pub enum ModelError {
         attempts: u32,
     },
     /// The provider rejected the request (4xx other than 429): retrying will not help.
+    /// `body` is a stable code and our request id, never the provider's body (that is in
+    /// the server log, masked, under the same id).
     #[error("model provider {profile:?} rejected the request with HTTP {status}: {body}")]
     Rejected {
         profile: String,

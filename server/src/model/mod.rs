@@ -24,6 +24,7 @@ pub mod error;
 pub mod image_fit;
 pub mod ledger;
 pub mod profile;
+pub mod provider_error;
 pub mod request;
 pub mod structured;
 pub mod telemetry;
