@@ -54,6 +54,7 @@ pub fn demo_settings(data_dir: &Path, oracle_url: Option<&str>) -> anyhow::Resul
     Ok(Settings {
         grpc_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
         http_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+        admin_addr: SocketAddr::from(([127, 0, 0, 1], 0)),
         data_dir: data_dir.to_path_buf(),
         profiles,
         shutdown_grace_s: 2.0,

@@ -9,6 +9,9 @@ use std::path::PathBuf;
 pub struct Settings {
     pub grpc_addr: SocketAddr,
     pub http_addr: SocketAddr,
+    /// The operator's listener: `/metrics` (every tenant's spend) and health, never on
+    /// the tenant-facing listeners. Loopback by default.
+    pub admin_addr: SocketAddr,
     pub data_dir: PathBuf,
     pub log_format: LogFormat,
     /// Largest accepted gRPC message or HTTP body, bytes.
@@ -32,6 +35,66 @@ pub struct Settings {
     /// At shutdown, how long the server reports not-ready (and refuses new observations)
     /// before it stops accepting connections, so load balancers move traffic first, seconds.
     pub shutdown_drain_s: f64,
+    /// Connection and request limits of the tenant-facing listeners.
+    pub limits: Limits,
+}
+
+/// What one client (or many) may hold of the server at once.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Open connections per listener; beyond it the server stops accepting until one
+    /// closes (new clients wait in the kernel's backlog, not on our file descriptors).
+    pub max_connections: usize,
+    /// Requests handled at once per listener; beyond it a request is refused at once
+    /// (gRPC RESOURCE_EXHAUSTED, HTTP 503 with `Retry-After`).
+    pub max_requests_in_flight: usize,
+    /// An HTTP/1 client must send a request's headers within this, seconds; it also
+    /// bounds how long an idle keep-alive connection stays open.
+    pub header_read_timeout_s: f64,
+    /// HTTP/2 (gRPC) keepalive pings every this many seconds; a peer not answering
+    /// within `keepalive_timeout_s` is disconnected.
+    pub keepalive_interval_s: f64,
+    pub keepalive_timeout_s: f64,
+    /// Longest a unary request may take before the server answers it with an error
+    /// (gRPC DEADLINE_EXCEEDED / HTTP 503), seconds. Longer than `decision_timeout_s`.
+    pub request_timeout_s: f64,
+    /// Observations of one episode in flight at once (the one deciding included); more
+    /// are refused RESOURCE_EXHAUSTED rather than queued with their bodies.
+    pub max_observations_in_flight_per_episode: u32,
+    /// Failed authentications per peer address per minute; beyond it the address is
+    /// refused RESOURCE_EXHAUSTED until the minute is over.
+    pub auth_failures_per_minute: u32,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_connections: 1024,
+            max_requests_in_flight: 512,
+            header_read_timeout_s: 10.0,
+            keepalive_interval_s: 30.0,
+            keepalive_timeout_s: 10.0,
+            request_timeout_s: 600.0,
+            max_observations_in_flight_per_episode: 4,
+            auth_failures_per_minute: 30,
+        }
+    }
+}
+
+impl Limits {
+    pub fn header_read_timeout(&self) -> std::time::Duration {
+        seconds(self.header_read_timeout_s, MAX_ENGINE_S)
+    }
+    pub fn keepalive_interval(&self) -> std::time::Duration {
+        seconds(self.keepalive_interval_s, MAX_ENGINE_S)
+    }
+    pub fn keepalive_timeout(&self) -> std::time::Duration {
+        seconds(self.keepalive_timeout_s, MAX_ENGINE_S)
+    }
+    pub fn request_timeout(&self) -> std::time::Duration {
+        seconds(self.request_timeout_s, MAX_ENGINE_S)
+    }
 }
 
 impl Default for Settings {
@@ -39,6 +102,7 @@ impl Default for Settings {
         Self {
             grpc_addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
             http_addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            admin_addr: SocketAddr::from(([127, 0, 0, 1], 9090)),
             data_dir: PathBuf::from("./data"),
             log_format: LogFormat::Pretty,
             max_message_bytes: 64 * 1024 * 1024,
@@ -53,6 +117,7 @@ impl Default for Settings {
             episode_idle_s: 300.0,
             decision_timeout_s: 120.0,
             shutdown_drain_s: 0.0,
+            limits: Limits::default(),
         }
     }
 }
@@ -81,6 +146,12 @@ pub struct TenantConfig {
     pub daily_tokens: Option<u64>,
     pub total_usd: Option<f64>,
     pub total_tokens: Option<u64>,
+    /// Requests per second the tenant may make (a token bucket holding one second's
+    /// worth); beyond it RESOURCE_EXHAUSTED. Unlimited when unset.
+    pub requests_per_s: Option<f64>,
+    /// Decisions (model stages) the tenant may run at once; an observation needing one
+    /// more is refused RESOURCE_EXHAUSTED. Unlimited when unset.
+    pub max_concurrent_decisions: Option<u32>,
 }
 
 /// Server-wide defaults for per-episode limits.
@@ -263,6 +334,29 @@ impl Settings {
             0.1,
             MAX_ENGINE_S,
         )?;
+        let l = &self.limits;
+        for (key, v) in [
+            ("limits.max_connections", l.max_connections),
+            ("limits.max_requests_in_flight", l.max_requests_in_flight),
+            (
+                "limits.max_observations_in_flight_per_episode",
+                l.max_observations_in_flight_per_episode as usize,
+            ),
+            ("limits.auth_failures_per_minute", l.auth_failures_per_minute as usize),
+        ] {
+            if v == 0 {
+                return bad(key, "must be at least 1");
+            }
+        }
+        if l.max_requests_in_flight > tokio::sync::Semaphore::MAX_PERMITS
+            || l.max_connections > tokio::sync::Semaphore::MAX_PERMITS
+        {
+            return bad("limits", "connection and request limits are too large");
+        }
+        in_range("limits.header_read_timeout_s", l.header_read_timeout_s, 0.1, MAX_GRACE_S)?;
+        in_range("limits.keepalive_interval_s", l.keepalive_interval_s, 0.1, MAX_GRACE_S)?;
+        in_range("limits.keepalive_timeout_s", l.keepalive_timeout_s, 0.1, MAX_GRACE_S)?;
+        in_range("limits.request_timeout_s", l.request_timeout_s, 0.1, MAX_ENGINE_S)?;
         if self.max_open_episodes_per_tenant == 0 {
             return bad("max_open_episodes_per_tenant", "must be at least 1");
         }
@@ -294,6 +388,15 @@ impl Settings {
                 if let Some(v) = usd {
                     in_range(&format!("tenants[{i}].{key}"), v, 0.0, f64::MAX)?;
                 }
+            }
+            if let Some(r) = t.requests_per_s {
+                in_range(&format!("tenants[{i}].requests_per_s"), r, 0.001, 1e6)?;
+            }
+            if t.max_concurrent_decisions == Some(0) {
+                return bad(
+                    &format!("tenants[{i}].max_concurrent_decisions"),
+                    "must be at least 1",
+                );
             }
         }
         Ok(())

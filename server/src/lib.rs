@@ -9,6 +9,7 @@ pub mod decision;
 pub mod episode_config;
 pub mod error;
 pub mod language_action;
+pub mod limits;
 pub mod look_around;
 pub mod map_picture;
 pub mod memory;

@@ -21,6 +21,9 @@ struct Cli {
     /// HTTP listen address (default 127.0.0.1:8080).
     #[arg(long, env = "LAVIRA_HTTP_ADDR", global = true)]
     http_addr: Option<SocketAddr>,
+    /// Admin listen address: `/metrics` and health, for the operator (default 127.0.0.1:9090).
+    #[arg(long, env = "LAVIRA_ADMIN_ADDR", global = true)]
+    admin_addr: Option<SocketAddr>,
     /// Directory of the embedded store (default ./data).
     #[arg(long, env = "LAVIRA_DATA_DIR", global = true)]
     data_dir: Option<PathBuf>,
@@ -63,6 +66,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             if let Some(a) = cli.http_addr {
                 settings.http_addr = a;
+            }
+            if let Some(a) = cli.admin_addr {
+                settings.admin_addr = a;
             }
             if let Some(d) = cli.data_dir {
                 settings.data_dir = d;

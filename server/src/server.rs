@@ -1,10 +1,11 @@
-//! Starting and stopping the two listeners. Every server takes an address and reports the
+//! Starting and stopping the listeners: gRPC and HTTP for tenants, and the admin listener
+//! (metrics, health) for the operator. Every server takes an address and reports the
 //! bound one, so tests bind `127.0.0.1:0`.
 use crate::config::Settings;
 use crate::service::{Core, ServiceMetrics};
 use crate::store::sqlite::SqliteStore;
 use crate::tenants::TenantRegistry;
-use crate::transport::{grpc::GrpcApi, http};
+use crate::transport::{connections, grpc::GrpcApi, http};
 use lavira_proto::v1::navigation_server::NavigationServer;
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -37,6 +38,7 @@ const GRPC_CONNECTION_WINDOW: u32 = 32 << 20;
 pub struct RunningServer {
     pub grpc_addr: SocketAddr,
     pub http_addr: SocketAddr,
+    pub admin_addr: SocketAddr,
     pub core: Arc<Core>,
     shutdown: CancellationToken,
     grace: Duration,
@@ -95,8 +97,11 @@ impl RunningServer {
 
         let grpc_listener = tokio::net::TcpListener::bind(settings.grpc_addr).await?;
         let http_listener = tokio::net::TcpListener::bind(settings.http_addr).await?;
+        let admin_listener = tokio::net::TcpListener::bind(settings.admin_addr).await?;
         let grpc_addr = grpc_listener.local_addr()?;
         let http_addr = http_listener.local_addr()?;
+        let admin_addr = admin_listener.local_addr()?;
+        let limits = settings.limits.clone();
         let shutdown = CancellationToken::new();
 
         let (health_reporter, health_service) = tonic_health::server::health_reporter();
@@ -112,17 +117,30 @@ impl RunningServer {
             .max_decoding_message_size(max)
             .max_encoding_message_size(max);
         let token = shutdown.clone();
+        let grpc_limits = limits.clone();
         let grpc_task = tokio::spawn(async move {
-            // serve_with_incoming ignores the builder's TCP options, so the incoming stream
-            // sets TCP_NODELAY itself: without it Nagle's algorithm holds the small
-            // responses back until the client's delayed ACK, some 40 ms per observation.
-            // Windows sized for image uploads: with HTTP/2's 64 KiB default a 1–8 MB
-            // observation waits for dozens of WINDOW_UPDATE round trips.
+            // The incoming stream caps open connections and sets TCP_NODELAY itself
+            // (serve_with_incoming ignores the builder's TCP options): without it Nagle's
+            // algorithm holds the small responses back until the client's delayed ACK,
+            // some 40 ms per observation. Windows sized for image uploads: with HTTP/2's
+            // 64 KiB default a 1–8 MB observation waits for dozens of WINDOW_UPDATE round
+            // trips. Requests past `max_requests_in_flight` are shed RESOURCE_EXHAUSTED.
+            let l = grpc_limits;
             let incoming =
-                tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true));
+                connections::grpc_incoming(grpc_listener, l.max_connections, token.clone());
+            let shed = tower::ServiceBuilder::new()
+                .load_shed()
+                .layer(tower::limit::GlobalConcurrencyLimitLayer::new(
+                    l.max_requests_in_flight,
+                ))
+                .into_inner();
             let result = tonic::transport::Server::builder()
                 .initial_stream_window_size(Some(GRPC_STREAM_WINDOW))
                 .initial_connection_window_size(Some(GRPC_CONNECTION_WINDOW))
+                .http2_keepalive_interval(Some(l.keepalive_interval()))
+                .http2_keepalive_timeout(Some(l.keepalive_timeout()))
+                .timeout(l.request_timeout())
+                .layer(shed)
                 .add_service(health_service)
                 .add_service(reflection)
                 .add_service(navigation)
@@ -133,40 +151,51 @@ impl RunningServer {
             }
         });
 
-        let router = http::router(
-            http::HttpState {
-                core: core.clone(),
-                registry: Arc::new(registry),
-            },
-            max,
-        )
-        .layer(tower_http::trace::TraceLayer::new_for_http());
-        let token = shutdown.clone();
-        let http_task = tokio::spawn(async move {
-            use axum::serve::ListenerExt;
-            let listener = http_listener.tap_io(|tcp| {
-                if let Err(e) = tcp.set_nodelay(true) {
-                    tracing::debug!(error = %e, "TCP_NODELAY not set on an HTTP connection");
-                }
-            });
-            let result = axum::serve(listener, router)
-                .with_graceful_shutdown(token.cancelled_owned())
-                .await;
-            if let Err(e) = result {
-                tracing::error!(error = %e, "HTTP server failed");
-            }
-        });
+        let state = http::HttpState {
+            core: core.clone(),
+            registry: Arc::new(registry),
+        };
+        let http_connections = connections::HttpConnections {
+            max_connections: limits.max_connections,
+            header_read_timeout: limits.header_read_timeout(),
+            keepalive_interval: limits.keepalive_interval(),
+            keepalive_timeout: limits.keepalive_timeout(),
+        };
+        let router = http::router(state.clone(), max, limits.max_requests_in_flight)
+            .layer(tower_http::timeout::TimeoutLayer::with_status_code(
+                axum::http::StatusCode::SERVICE_UNAVAILABLE,
+                limits.request_timeout(),
+            ))
+            .layer(tower_http::trace::TraceLayer::new_for_http());
+        let http_task = tokio::spawn(connections::serve_http(
+            http_listener,
+            router,
+            http_connections,
+            shutdown.clone(),
+        ));
+        // The operator's listener: a handful of connections is plenty.
+        let admin_connections = connections::HttpConnections {
+            max_connections: 64,
+            ..http_connections
+        };
+        let admin_task = tokio::spawn(connections::serve_http(
+            admin_listener,
+            http::admin_router(state),
+            admin_connections,
+            shutdown.clone(),
+        ));
         let eviction_task = tokio::spawn(evict_idle_episodes(core.clone(), shutdown.clone()));
-        tracing::info!(%grpc_addr, %http_addr, data_dir = %settings.data_dir.display(), "serving");
+        tracing::info!(%grpc_addr, %http_addr, %admin_addr, data_dir = %settings.data_dir.display(), "serving");
         Ok(Self {
             grpc_addr,
             http_addr,
+            admin_addr,
             core,
             shutdown,
             grace: settings.shutdown_grace(),
             drain: settings.shutdown_drain(),
             health: health_reporter,
-            tasks: vec![grpc_task, http_task, eviction_task],
+            tasks: vec![grpc_task, http_task, admin_task, eviction_task],
             _data_dir_lock: data_dir_lock,
         })
     }

@@ -13,6 +13,9 @@ pub struct Tenant {
     pub id: String,
     pub max_open_episodes: u32,
     pub admin: bool,
+    /// See `TenantConfig::requests_per_s` and `max_concurrent_decisions`.
+    pub requests_per_s: Option<f64>,
+    pub max_concurrent_decisions: Option<u32>,
 }
 
 struct Entry {
@@ -69,6 +72,8 @@ impl TenantRegistry {
                         id: DEV_TENANT.into(),
                         max_open_episodes: settings.max_open_episodes_per_tenant,
                         admin: true,
+                        requests_per_s: None,
+                        max_concurrent_decisions: None,
                     },
                     key_digest: digest(DEV_KEY),
                 }],
@@ -84,6 +89,8 @@ impl TenantRegistry {
                         .max_open_episodes
                         .unwrap_or(settings.max_open_episodes_per_tenant),
                     admin: t.admin,
+                    requests_per_s: t.requests_per_s,
+                    max_concurrent_decisions: t.max_concurrent_decisions,
                 },
                 key_digest: tenant_digest(t, env)?,
             });
@@ -183,6 +190,8 @@ mod tests {
                 daily_tokens: None,
                 total_usd: None,
                 total_tokens: None,
+                requests_per_s: None,
+                max_concurrent_decisions: None,
             },
             TenantConfig {
                 id: "b".into(),
@@ -194,6 +203,8 @@ mod tests {
                 daily_tokens: None,
                 total_usd: None,
                 total_tokens: None,
+                requests_per_s: None,
+                max_concurrent_decisions: None,
             },
         ]);
         let reg =

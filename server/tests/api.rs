@@ -41,10 +41,13 @@ fn settings(data_dir: &Path) -> Settings {
         daily_tokens: None,
         total_usd: None,
         total_tokens: None,
+        requests_per_s: None,
+        max_concurrent_decisions: None,
     };
     Settings {
         grpc_addr: "127.0.0.1:0".parse().unwrap(),
         http_addr: "127.0.0.1:0".parse().unwrap(),
+        admin_addr: "127.0.0.1:0".parse().unwrap(),
         data_dir: data_dir.to_path_buf(),
         tenants: vec![tenant("a", KEY_A, 100), tenant("b", KEY_B, 2)],
         shutdown_grace_s: 2.0,
@@ -265,13 +268,21 @@ async fn episode_lifecycle_over_http() {
         .unwrap();
     assert_eq!(ended["status"], "EPISODE_STATUS_ENDED");
 
-    for path in ["/healthz", "/readyz", "/metrics", "/openapi.json"] {
+    for path in ["/healthz", "/readyz", "/openapi.json"] {
         let r = h.http.get(h.url(path)).send().await.unwrap();
         assert_eq!(r.status(), 200, "{path}");
     }
+    // Every tenant's spend is on the metrics: the operator's listener only.
+    let r = h.http.get(h.url("/metrics")).send().await.unwrap();
+    assert_eq!(r.status(), 404, "/metrics on the tenant listener");
+    let admin = format!("http://{}", h.server.admin_addr);
+    for path in ["/healthz", "/readyz", "/metrics"] {
+        let r = h.http.get(format!("{admin}{path}")).send().await.unwrap();
+        assert_eq!(r.status(), 200, "admin {path}");
+    }
     let metrics = h
         .http
-        .get(h.url("/metrics"))
+        .get(format!("{admin}/metrics"))
         .send()
         .await
         .unwrap()

@@ -45,6 +45,7 @@ fn settings_for(dir: &Path, url: &str) -> Settings {
     Settings {
         grpc_addr: "127.0.0.1:0".parse().unwrap(),
         http_addr: "127.0.0.1:0".parse().unwrap(),
+        admin_addr: "127.0.0.1:0".parse().unwrap(),
         data_dir: dir.to_path_buf(),
         shutdown_grace_s: 5.0,
         profiles,
@@ -211,6 +212,8 @@ async fn eight_clients_on_one_episode_stay_consistent() {
     let mut s = settings(&dir, delay);
     s.episode_defaults.max_decisions = 10_000;
     s.episode_defaults.max_steps = 100_000;
+    // Eight at once on one episode, on purpose: past the default of four in flight.
+    s.limits.max_observations_in_flight_per_episode = 8;
     let server = RunningServer::start(s).await.unwrap();
     let mut c = connect(&server).await;
     let id = create(&mut c).await;
@@ -443,17 +446,20 @@ async fn usage_windows_out_of_range_are_invalid_arguments() {
     server.shutdown().await;
 }
 
-/// A store that takes 200 ms per write holds up neither `/healthz` nor another episode's
-/// observations beyond 50 ms, on a two-worker runtime.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_slow_store_blocks_no_async_worker() {
+/// A core (no listeners) over a store taking `write_delay` per write, with `settings`.
+fn core_with_slow_store(
+    dir: &Path,
+    settings: Settings,
+    write_delay: Duration,
+) -> (
+    Arc<lavira_server::service::Core>,
+    prometheus_client::registry::Registry,
+) {
     use lavira_server::store::sqlite::SqliteStore;
-    let dir = temp_dir();
-    let url = support::model_stub();
-    let settings = Arc::new(settings_for(&dir, &url));
+    let settings = Arc::new(settings);
     let mut store =
         support::HookedStore::new(SqliteStore::open(&dir.join("episodes.sqlite3")).unwrap());
-    store.write_delay = Duration::from_millis(200);
+    store.write_delay = write_delay;
     let mut registry = prometheus_client::registry::Registry::default();
     let metrics = Arc::new(lavira_server::service::ServiceMetrics::register(
         &mut registry,
@@ -466,7 +472,7 @@ async fn a_slow_store_blocks_no_async_worker() {
     models_table.insert("stages".into(), toml::Value::Table(settings.stages.clone()));
     let models = lavira_server::model::ModelLayer::open(
         lavira_server::model::ModelsConfig::from_toml_table(&models_table).unwrap(),
-        &dir,
+        dir,
         &mut registry,
     )
     .unwrap();
@@ -480,17 +486,31 @@ async fn a_slow_store_blocks_no_async_worker() {
         models,
         Arc::new(lavira_server::prompts::PromptSet::load(None).unwrap()),
     ));
+    (core, registry)
+}
+
+/// A store that takes 200 ms per write holds up neither `/healthz` nor another episode's
+/// observations beyond 50 ms, on a two-worker runtime.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_store_blocks_no_async_worker() {
+    let dir = temp_dir();
+    let url = support::model_stub();
+    let mut settings = settings_for(&dir, &url);
+    // Six overlapping observations of one episode, on purpose.
+    settings.limits.max_observations_in_flight_per_episode = 8;
+    let (core, registry) = core_with_slow_store(&dir, settings, Duration::from_millis(200));
     let router = lavira_server::transport::http::router(
         lavira_server::transport::http::HttpState {
             core: core.clone(),
             registry: Arc::new(registry),
         },
         64 << 20,
+        512,
     );
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     tokio::spawn(async move { axum::serve(listener, router).await });
-    let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let tenant = core.authenticate(Some("Bearer dev-key"), None).unwrap();
     let create = || pb::CreateEpisodeRequest {
         instruction: "walk to the armchair".into(),
         ..Default::default()
@@ -596,4 +616,73 @@ async fn only_the_episodes_own_budget_fails_the_episode() {
     assert!(err.message().contains("episode"), "{err:?}");
     assert_eq!(episode(&mut c, &own).await.status, pb::EpisodeStatus::Failed as i32);
     server.shutdown().await;
+}
+
+/// While one observation's decision is in flight (a slow model) and each commit takes
+/// 200 ms under the episode's lock (a slow store), ten more observations of the episode
+/// sent at once: `max_observations_in_flight_per_episode` (four, the deciding one
+/// included) are taken, the other seven are refused RESOURCE_EXHAUSTED at once instead of
+/// waiting with their bodies; another episode is unaffected.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn observations_past_the_per_episode_bound_are_refused() {
+    let dir = temp_dir();
+    let url = support::model_stub_delayed(|| Duration::from_millis(1500));
+    let (core, _registry) =
+        core_with_slow_store(&dir, settings_for(&dir, &url), Duration::from_millis(200));
+    let tenant = core.authenticate(Some("Bearer dev-key"), None).unwrap();
+    let create = || pb::CreateEpisodeRequest {
+        instruction: "walk to the armchair".into(),
+        ..Default::default()
+    };
+    let id = core.create_episode(&tenant, create()).await.unwrap().id;
+    let other = core.create_episode(&tenant, create()).await.unwrap().id;
+    let deciding = {
+        let (core, tenant, id) = (core.clone(), tenant.clone(), id.clone());
+        tokio::spawn(async move { core.observe(&tenant, observation(&id, 0.0, Some(0))).await })
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let started = Instant::now();
+    let burst: Vec<_> = (1..=10u64)
+        .map(|seq| {
+            let (core, tenant, id) = (core.clone(), tenant.clone(), id.clone());
+            tokio::spawn(async move {
+                let r = core.observe(&tenant, observation(&id, 0.0, Some(seq))).await;
+                (r, started.elapsed())
+            })
+        })
+        .collect();
+    let (mut answered, mut refused) = (0, 0);
+    let mut slowest_refusal = Duration::ZERO;
+    for t in burst {
+        match t.await.unwrap() {
+            (Ok(r), _) => {
+                assert_eq!(kind(&r), pb::CommandKind::Hold, "{r:?}");
+                answered += 1;
+            }
+            (Err(e), took) => {
+                assert!(
+                    matches!(e, lavira_server::error::ServiceError::ResourceExhausted(_)),
+                    "{e:?}"
+                );
+                assert!(e.to_string().contains("in flight"), "{e}");
+                slowest_refusal = slowest_refusal.max(took);
+                refused += 1;
+            }
+        }
+    }
+    eprintln!(
+        "burst of 10 beside a decision: {answered} answered HOLD, {refused} refused, \
+         the slowest refusal after {slowest_refusal:?}"
+    );
+    assert_eq!((answered, refused), (3, 7));
+    assert!(slowest_refusal < Duration::from_millis(100), "{slowest_refusal:?}");
+    // The decision answers; the episode and its neighbour go on.
+    let decided = deciding.await.unwrap().unwrap();
+    assert!(decided.decision.is_some(), "{decided:?}");
+    core.observe(&tenant, observation(&other, 0.0, Some(0)))
+        .await
+        .unwrap();
+    core.observe(&tenant, observation(&id, 0.0, Some(11)))
+        .await
+        .unwrap();
 }

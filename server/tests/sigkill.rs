@@ -39,6 +39,8 @@ fn spawn(dir: &std::path::Path, grpc: u16, http: u16) -> Server {
                 &format!("127.0.0.1:{grpc}"),
                 "--http-addr",
                 &format!("127.0.0.1:{http}"),
+                "--admin-addr",
+                "127.0.0.1:0",
                 "--data-dir",
                 dir.join("data").to_str().unwrap(),
             ])

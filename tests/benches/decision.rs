@@ -136,6 +136,7 @@ fn bench(c: &mut Criterion) {
         let settings = Settings {
             grpc_addr: "127.0.0.1:0".parse().unwrap(),
             http_addr: "127.0.0.1:0".parse().unwrap(),
+            admin_addr: "127.0.0.1:0".parse().unwrap(),
             data_dir: dir.clone(),
             profiles,
             stages,

@@ -123,6 +123,7 @@ fn settings(dir: &Path, base_url: &str, box_format: &str) -> Settings {
     Settings {
         grpc_addr: "127.0.0.1:0".parse().unwrap(),
         http_addr: "127.0.0.1:0".parse().unwrap(),
+        admin_addr: "127.0.0.1:0".parse().unwrap(),
         data_dir: dir.to_path_buf(),
         profiles,
         stages,

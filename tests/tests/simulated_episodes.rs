@@ -23,6 +23,7 @@ fn settings(dir: &std::path::Path, oracle_url: &str) -> Settings {
     Settings {
         grpc_addr: "127.0.0.1:0".parse().unwrap(),
         http_addr: "127.0.0.1:0".parse().unwrap(),
+        admin_addr: "127.0.0.1:0".parse().unwrap(),
         data_dir: dir.to_path_buf(),
         profiles,
         shutdown_grace_s: 2.0,

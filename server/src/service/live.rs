@@ -140,9 +140,46 @@ fn abandoned() -> ServiceError {
 #[derive(Default)]
 pub struct LiveTable {
     map: Mutex<HashMap<String, Shared>>,
+    /// Observations in flight per episode id (waiting for its lock, stepping, deciding).
+    in_flight: Mutex<HashMap<String, u32>>,
+}
+
+/// One observation's place among its episode's observations in flight; given back on drop.
+pub struct ObservationSlot<'a> {
+    table: &'a LiveTable,
+    id: String,
+}
+
+impl Drop for ObservationSlot<'_> {
+    fn drop(&mut self) {
+        let mut in_flight = self.table.in_flight.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(n) = in_flight.get_mut(&self.id) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                in_flight.remove(&self.id);
+            }
+        }
+    }
 }
 
 impl LiveTable {
+    /// Counts an observation of episode `id` in flight, or refuses it when `max` are
+    /// already: each would hold its body (up to `max_message_bytes`) while it waits.
+    pub fn enter_observation(&self, id: &str, max: u32) -> Result<ObservationSlot<'_>, ServiceError> {
+        let mut in_flight = self.in_flight.lock().unwrap_or_else(|e| e.into_inner());
+        let n = in_flight.entry(id.to_owned()).or_insert(0);
+        if *n >= max {
+            return Err(ServiceError::ResourceExhausted(format!(
+                "{max} observations of this episode are in flight already; send the next when one has been answered"
+            )));
+        }
+        *n += 1;
+        Ok(ObservationSlot {
+            table: self,
+            id: id.to_owned(),
+        })
+    }
+
     pub fn get(&self, id: &str) -> Option<Shared> {
         self.map.lock().ok().and_then(|m| m.get(id).cloned())
     }

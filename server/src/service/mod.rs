@@ -46,6 +46,8 @@ pub struct Core {
     drain_started: CancellationToken,
     /// Episodes that left memory, counted so the sweeper knows when to return pages.
     released: std::sync::atomic::AtomicU64,
+    /// Failed-auth throttling, tenant request rates and concurrent decisions.
+    pub guards: crate::limits::Guards,
 }
 
 pub fn now_s() -> f64 {
@@ -82,7 +84,6 @@ impl Core {
         prompts: Arc<PromptSet>,
     ) -> Self {
         Self {
-            settings,
             tenants,
             store,
             live: live::LiveTable::default(),
@@ -94,6 +95,8 @@ impl Core {
             draining: AtomicBool::new(false),
             drain_started: CancellationToken::new(),
             released: std::sync::atomic::AtomicU64::new(0),
+            guards: crate::limits::Guards::new(settings.limits.auth_failures_per_minute),
+            settings,
         }
     }
 
@@ -156,8 +159,28 @@ impl Core {
             .await
     }
 
-    pub fn authenticate(&self, authorization: Option<&str>) -> Result<Tenant, ServiceError> {
-        self.tenants.authenticate(authorization)
+    /// The caller's tenant, within its request rate. `peer`: the caller's address, whose
+    /// failed attempts are counted and, past `limits.auth_failures_per_minute`, refused.
+    pub fn authenticate(
+        &self,
+        authorization: Option<&str>,
+        peer: Option<std::net::IpAddr>,
+    ) -> Result<Tenant, ServiceError> {
+        if let Some(ip) = peer {
+            self.guards.check_peer(ip)?;
+        }
+        match self.tenants.authenticate(authorization) {
+            Ok(tenant) => {
+                self.guards.admit_request(&tenant)?;
+                Ok(tenant)
+            }
+            Err(e) => {
+                if let Some(ip) = peer {
+                    self.guards.auth_failed(ip);
+                }
+                Err(e)
+            }
+        }
     }
 
     async fn blocking<T: Send + 'static>(

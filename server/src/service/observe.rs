@@ -64,6 +64,10 @@ impl Core {
         req: pb::ObserveRequest,
     ) -> Result<pb::ObserveResponse, ServiceError> {
         let started = Instant::now();
+        let _slot = self.live.enter_observation(
+            &req.episode_id,
+            self.settings.limits.max_observations_in_flight_per_episode,
+        )?;
         let (arc, mut ep) = self.lock_live(tenant, &req.episode_id).await?;
         if let Some(seq) = req.sequence {
             if ep.deciding()
@@ -136,6 +140,16 @@ impl Core {
         views: DecisionViews,
         tenant: &Tenant,
     ) -> Result<pb::ObserveResponse, ServiceError> {
+        // The tenant's concurrent decisions are capped; refused, nothing of this step stays
+        // (the episode reloads as committed) and the observation may be sent again.
+        let _decision_slot = match self.guards.decision_slot(tenant) {
+            Ok(slot) => slot,
+            Err(e) => {
+                ep.runtime = None;
+                self.live.remove(&ep.record.id);
+                return Err(e);
+            }
+        };
         let DecisionViews { views, look_around } = views;
         let (look_around_turns, look_around_trace) = match look_around {
             Some((turns, trace)) => (turns, Some(trace)),

@@ -66,7 +66,7 @@ async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
     let db = dir.path().join("episodes.sqlite3");
     let (id, before) = {
         let core = core(dir.path(), &url, Arc::new(SqliteStore::open(&db).unwrap()));
-        let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+        let tenant = core.authenticate(Some("Bearer dev-key"), None).unwrap();
         let ep = core
             .create_episode(&tenant, create_request())
             .await
@@ -86,7 +86,7 @@ async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
     // A new core over the same file: the episode is loaded on first use.
     let store = Arc::new(HookedStore::new(SqliteStore::open(&db).unwrap()));
     let core = core(dir.path(), &url, store.clone());
-    let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let tenant = core.authenticate(Some("Bearer dev-key"), None).unwrap();
     let ep = core.get_episode(&tenant, &id).await.unwrap();
     assert_eq!((ep.observations, ep.decisions), (1, 1));
     // Reading the row loads nothing; a call that needs the runtime (the map) restores it.
@@ -136,7 +136,7 @@ async fn observations_and_decisions_share_the_episode_config() {
     let dir = tempfile::tempdir().unwrap();
     let store = SqliteStore::open(&dir.path().join("episodes.sqlite3")).unwrap();
     let core = core(dir.path(), &url, Arc::new(store));
-    let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let tenant = core.authenticate(Some("Bearer dev-key"), None).unwrap();
     let ep = core
         .create_episode(&tenant, create_request())
         .await

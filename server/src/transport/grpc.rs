@@ -23,7 +23,8 @@ impl GrpcApi {
             .metadata()
             .get("authorization")
             .map(|v| v.to_str().unwrap_or_default());
-        self.core.authenticate(header)
+        self.core
+            .authenticate(header, req.remote_addr().map(|a| a.ip()))
     }
 
     /// Runs one unary call: authenticate, span with tenant and episode, count, map errors.

@@ -1,11 +1,12 @@
-//! HTTP handlers (axum): health, readiness, metrics, the JSON mirror of the API under `/v1/`,
-//! and the OpenAPI document. Bodies are the proto messages in proto3 JSON form.
+//! HTTP handlers (axum): health, readiness, the JSON mirror of the API under `/v1/` and the
+//! OpenAPI document on the tenant listener; metrics (every tenant's spend) and health on
+//! the admin listener only. Bodies are the proto messages in proto3 JSON form.
 use crate::error::ServiceError;
 use crate::service::Core;
 use crate::tenants::Tenant;
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, Path, Query, State};
-use axum::http::{HeaderMap, StatusCode, header};
+use axum::extract::{ConnectInfo, DefaultBodyLimit, FromRequestParts, Path, Query, State};
+use axum::http::{StatusCode, header, request::Parts};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
@@ -22,11 +23,16 @@ pub struct HttpState {
     pub registry: Arc<Registry>,
 }
 
-pub fn router(state: HttpState, max_body: usize) -> Router {
+/// The tenant-facing router. At most `max_in_flight` requests are handled at once; more
+/// are refused at once with 503 and `Retry-After` (load shedding, not queueing).
+pub fn router(state: HttpState, max_body: usize, max_in_flight: usize) -> Router {
+    let shed = tower::ServiceBuilder::new()
+        .layer(axum::error_handling::HandleErrorLayer::new(overloaded))
+        .load_shed()
+        .layer(tower::limit::GlobalConcurrencyLimitLayer::new(max_in_flight));
     Router::new()
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
         .route("/v1/episodes", post(create_episode).get(list_episodes))
         .route("/v1/episodes/{id}", get(get_episode))
@@ -37,14 +43,61 @@ pub fn router(state: HttpState, max_body: usize) -> Router {
         .route("/v1/usage", get(usage))
         .fallback(|| async { ServiceError::not_found("route").into_response() })
         .layer(DefaultBodyLimit::max(max_body))
+        .layer(shed)
         .with_state(state)
 }
 
-fn tenant(state: &HttpState, headers: &HeaderMap) -> Result<Tenant, ServiceError> {
-    let value = headers
-        .get(header::AUTHORIZATION)
-        .map(|v| v.to_str().unwrap_or_default());
-    state.core.authenticate(value)
+/// The operator's router (the admin listener): metrics and health.
+pub fn admin_router(state: HttpState) -> Router {
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .fallback(|| async { ServiceError::not_found("route").into_response() })
+        .with_state(state)
+}
+
+/// What the load-shedding layer answers when the server is at `max_requests_in_flight`.
+async fn overloaded(_: tower::BoxError) -> Response {
+    let e = ServiceError::ResourceExhausted(
+        "the server is handling as many requests as it may; retry shortly".into(),
+    );
+    (
+        StatusCode::SERVICE_UNAVAILABLE,
+        [(header::RETRY_AFTER, "1")],
+        Json(e.body()),
+    )
+        .into_response()
+}
+
+/// Who is calling: the `authorization` header and the peer address (for failed-auth
+/// throttling; absent when the router is served without connection info, as in tests).
+pub struct Caller {
+    authorization: Option<String>,
+    peer: Option<std::net::IpAddr>,
+}
+
+impl<S: Send + Sync> FromRequestParts<S> for Caller {
+    type Rejection = std::convert::Infallible;
+
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
+        Ok(Caller {
+            authorization: parts
+                .headers
+                .get(header::AUTHORIZATION)
+                .map(|v| v.to_str().unwrap_or_default().to_owned()),
+            peer: parts
+                .extensions
+                .get::<ConnectInfo<std::net::SocketAddr>>()
+                .map(|c| c.0.ip()),
+        })
+    }
+}
+
+fn tenant(state: &HttpState, caller: &Caller) -> Result<Tenant, ServiceError> {
+    state
+        .core
+        .authenticate(caller.authorization.as_deref(), caller.peer)
 }
 
 /// Parses a JSON body into a proto message; the error names the JSON path that failed.
@@ -83,7 +136,7 @@ fn json_response<T: serde::Serialize>(value: &T) -> Response {
 /// Authenticates, runs `f` in a span, counts the outcome, and renders the result.
 async fn call<R, Fut>(
     state: &HttpState,
-    headers: &HeaderMap,
+    caller: &Caller,
     method: &'static str,
     episode: &str,
     f: impl FnOnce(Arc<Core>, Tenant) -> Fut,
@@ -92,7 +145,7 @@ where
     R: serde::Serialize + Send + 'static,
     Fut: std::future::Future<Output = Result<R, ServiceError>>,
 {
-    let result = match tenant(state, headers) {
+    let result = match tenant(state, caller) {
         Ok(t) => {
             let span = tracing::info_span!("http", method, tenant = %t.id, episode = %episode);
             f(state.core.clone(), t).instrument(span).await
@@ -151,8 +204,8 @@ async fn openapi() -> Response {
     json_response(&super::openapi::document())
 }
 
-async fn create_episode(State(s): State<HttpState>, headers: HeaderMap, body: Bytes) -> Response {
-    call(&s, &headers, "CreateEpisode", "", |core, t| async move {
+async fn create_episode(State(s): State<HttpState>, caller: Caller, body: Bytes) -> Response {
+    call(&s, &caller, "CreateEpisode", "", |core, t| async move {
         let req: pb::CreateEpisodeRequest = parse_json(&body)?;
         core.create_episode(&t, req).await
     })
@@ -169,10 +222,10 @@ struct ListQuery {
 
 async fn list_episodes(
     State(s): State<HttpState>,
-    headers: HeaderMap,
+    caller: Caller,
     query: Result<Query<ListQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Response {
-    call(&s, &headers, "ListEpisodes", "", |core, t| async move {
+    call(&s, &caller, "ListEpisodes", "", |core, t| async move {
         let Query(q) = query.map_err(|e| ServiceError::invalid("page_size", e.body_text()))?;
         core.list_episodes(
             &t,
@@ -188,12 +241,12 @@ async fn list_episodes(
 
 async fn get_episode(
     State(s): State<HttpState>,
-    headers: HeaderMap,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Response {
     call(
         &s,
-        &headers,
+        &caller,
         "GetEpisode",
         &id.clone(),
         |core, t| async move { core.get_episode(&t, &id).await },
@@ -203,12 +256,12 @@ async fn get_episode(
 
 async fn end_episode(
     State(s): State<HttpState>,
-    headers: HeaderMap,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Response {
     call(
         &s,
-        &headers,
+        &caller,
         "EndEpisode",
         &id.clone(),
         |core, t| async move { core.end_episode(&t, &id).await },
@@ -218,11 +271,11 @@ async fn end_episode(
 
 async fn observe(
     State(s): State<HttpState>,
-    headers: HeaderMap,
+    caller: Caller,
     Path(id): Path<String>,
     body: Bytes,
 ) -> Response {
-    call(&s, &headers, "Observe", &id.clone(), |core, t| async move {
+    call(&s, &caller, "Observe", &id.clone(), |core, t| async move {
         let mut req: pb::ObserveRequest = parse_json_off_runtime(body).await?;
         if !req.episode_id.is_empty() && req.episode_id != id {
             return Err(ServiceError::invalid(
@@ -236,10 +289,10 @@ async fn observe(
     .await
 }
 
-async fn trace(State(s): State<HttpState>, headers: HeaderMap, Path(id): Path<String>) -> Response {
+async fn trace(State(s): State<HttpState>, caller: Caller, Path(id): Path<String>) -> Response {
     call(
         &s,
-        &headers,
+        &caller,
         "GetTrace",
         &id.clone(),
         |core, t| async move { core.trace(&t, &id).await },
@@ -249,10 +302,10 @@ async fn trace(State(s): State<HttpState>, headers: HeaderMap, Path(id): Path<St
 
 async fn map_png(
     State(s): State<HttpState>,
-    headers: HeaderMap,
+    caller: Caller,
     Path(id): Path<String>,
 ) -> Response {
-    let result = match tenant(&s, &headers) {
+    let result = match tenant(&s, &caller) {
         Ok(t) => s.core.map(&t, &id).await,
         Err(e) => Err(e),
     };
@@ -282,10 +335,10 @@ struct UsageQuery {
 
 async fn usage(
     State(s): State<HttpState>,
-    headers: HeaderMap,
+    caller: Caller,
     query: Result<Query<UsageQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Response {
-    call(&s, &headers, "GetUsage", "", |core, t| async move {
+    call(&s, &caller, "GetUsage", "", |core, t| async move {
         let Query(q) = query.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
         core.usage(
             &t,
