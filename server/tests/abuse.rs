@@ -1,0 +1,315 @@
+//! The server's guards against hostile or unlucky clients, through the real listeners on
+//! 127.0.0.1:0: half-sent HTTP requests (slowloris), failed-auth throttling, load shedding
+//! at the in-flight cap, and per-tenant request rates and concurrent decisions.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+mod support;
+
+use lavira_proto::v1 as pb;
+use lavira_proto::v1::navigation_client::NavigationClient;
+use lavira_server::config::{Settings, TenantConfig};
+use lavira_server::server::RunningServer;
+use sha2::{Digest, Sha256};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tonic::Request;
+use tonic::transport::Channel;
+
+const KEY_A: &str = "key-of-tenant-a";
+const KEY_B: &str = "key-of-tenant-b";
+
+fn temp_dir() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("lavira-abuse-{}", uuid::Uuid::new_v4()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn tenant(id: &str, key: &str) -> TenantConfig {
+    TenantConfig {
+        id: id.into(),
+        api_key_sha256: Some(hex::encode(Sha256::digest(key.as_bytes()))),
+        api_key_env: None,
+        max_open_episodes: Some(100),
+        admin: false,
+        daily_usd: None,
+        daily_tokens: None,
+        total_usd: None,
+        total_tokens: None,
+        requests_per_s: None,
+        max_concurrent_decisions: None,
+    }
+}
+
+/// Tenants `a` and `b`; model calls take `model_delay`.
+fn settings(model_delay: Duration) -> Settings {
+    let url = support::model_stub_delayed(move || model_delay);
+    let profiles: toml::Table = format!(
+        "[stub]\nbase_url = \"{url}\"\nmodel = \"stub\"\ntimeout_s = 30\ncache = \"off\"\n"
+    )
+    .parse()
+    .unwrap();
+    let stages: toml::Table = "language_action = \"stub\"\nvision_action = \"stub\"\n"
+        .parse()
+        .unwrap();
+    Settings {
+        grpc_addr: "127.0.0.1:0".parse().unwrap(),
+        http_addr: "127.0.0.1:0".parse().unwrap(),
+        admin_addr: "127.0.0.1:0".parse().unwrap(),
+        data_dir: temp_dir(),
+        tenants: vec![tenant("a", KEY_A), tenant("b", KEY_B)],
+        shutdown_grace_s: 5.0,
+        profiles,
+        stages,
+        ..Settings::default()
+    }
+}
+
+async fn grpc(server: &RunningServer) -> NavigationClient<Channel> {
+    NavigationClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap()
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20)
+}
+
+fn authed<T>(key: &str, msg: T) -> Request<T> {
+    let mut r = Request::new(msg);
+    r.metadata_mut()
+        .insert("authorization", format!("Bearer {key}").parse().unwrap());
+    r
+}
+
+async fn create(c: &mut NavigationClient<Channel>, key: &str) -> String {
+    c.create_episode(authed(
+        key,
+        pb::CreateEpisodeRequest {
+            instruction: "walk to the armchair".into(),
+            ..Default::default()
+        },
+    ))
+    .await
+    .unwrap()
+    .into_inner()
+    .id
+}
+
+/// 300 HTTP requests sent up to the middle of their headers and left there: other clients
+/// are served at once beside them (HTTP and gRPC), and the server closes every one of them
+/// once the header-read timeout (1 s here) is over. A keep-alive connection left idle
+/// after a request is closed too.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn half_sent_requests_are_closed_after_the_header_timeout_and_block_nobody() {
+    const SLOW: usize = 300;
+    let mut s = settings(Duration::ZERO);
+    s.limits.header_read_timeout_s = 1.0;
+    let server = RunningServer::start(s).await.unwrap();
+    let addr = server.http_addr;
+    let opened = Instant::now();
+    let mut slow = Vec::with_capacity(SLOW);
+    for _ in 0..SLOW {
+        let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+        tcp.write_all(b"GET /healthz HTTP/1.1\r\nHost: lavira\r\nX-Slow: ")
+            .await
+            .unwrap();
+        slow.push(tcp);
+    }
+    // An idle keep-alive connection: one full request answered, then nothing.
+    let mut idle = tokio::net::TcpStream::connect(addr).await.unwrap();
+    idle.write_all(b"GET /healthz HTTP/1.1\r\nHost: lavira\r\n\r\n")
+        .await
+        .unwrap();
+    let mut buf = [0u8; 1024];
+    let n = idle.read(&mut buf).await.unwrap();
+    assert!(buf[..n].starts_with(b"HTTP/1.1 200"), "{:?}", &buf[..n]);
+
+    // Others are served beside them.
+    let http = reqwest::Client::new();
+    let t = Instant::now();
+    let r = http
+        .get(format!("http://{addr}/healthz"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let http_beside = t.elapsed();
+    let t = Instant::now();
+    let mut c = grpc(&server).await;
+    create(&mut c, KEY_A).await;
+    let grpc_beside = t.elapsed();
+    assert!(http_beside < Duration::from_millis(500), "{http_beside:?}");
+    assert!(grpc_beside < Duration::from_millis(500), "{grpc_beside:?}");
+
+    // Every half-sent request is closed by the server (EOF or reset) soon after 1 s.
+    let mut last_closed = Duration::ZERO;
+    for mut tcp in slow {
+        let read = tokio::time::timeout(Duration::from_secs(5), tcp.read(&mut buf)).await;
+        match read {
+            Ok(Ok(_)) | Ok(Err(_)) => last_closed = last_closed.max(opened.elapsed()),
+            Err(_) => panic!("a half-sent request was still open after 5 s"),
+        }
+    }
+    let idle_read = tokio::time::timeout(Duration::from_secs(5), idle.read(&mut buf)).await;
+    assert!(
+        matches!(idle_read, Ok(Ok(0)) | Ok(Err(_))),
+        "the idle keep-alive connection was not closed: {idle_read:?}"
+    );
+    eprintln!(
+        "{SLOW} half-sent requests: HTTP beside them {http_beside:?}, gRPC {grpc_beside:?}, \
+         the last closed {last_closed:?} after they were opened"
+    );
+    assert!(last_closed < Duration::from_secs(4), "{last_closed:?}");
+    server.shutdown().await;
+}
+
+/// Past `auth_failures_per_minute` wrong keys from one address, that address is refused
+/// RESOURCE_EXHAUSTED, even with a right key, over gRPC and HTTP alike.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn failed_authentications_are_throttled_per_address() {
+    let mut s = settings(Duration::ZERO);
+    s.limits.auth_failures_per_minute = 5;
+    let server = RunningServer::start(s).await.unwrap();
+    let mut c = grpc(&server).await;
+    let list = || pb::ListEpisodesRequest::default();
+    for _ in 0..5 {
+        let e = c.list_episodes(authed("wrong", list())).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e:?}");
+    }
+    let e = c.list_episodes(authed("wrong", list())).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    let e = c.list_episodes(authed(KEY_A, list())).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("failed authentications"), "{e:?}");
+    let r = reqwest::Client::new()
+        .get(format!("http://{}/v1/episodes", server.http_addr))
+        .header("authorization", format!("Bearer {KEY_A}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 429);
+    server.shutdown().await;
+}
+
+/// At `max_requests_in_flight` (two slow decisions), a third request is refused at once:
+/// HTTP 503 with `Retry-After`, gRPC RESOURCE_EXHAUSTED. Once they answer, it is served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_past_the_in_flight_cap_are_shed() {
+    let mut s = settings(Duration::from_millis(1500));
+    s.limits.max_requests_in_flight = 2;
+    let server = RunningServer::start(s).await.unwrap();
+    let mut c = grpc(&server).await;
+    let (e1, e2) = (create(&mut c, KEY_A).await, create(&mut c, KEY_A).await);
+    let http = reqwest::Client::new();
+    let observe_http = |id: String| {
+        let http = http.clone();
+        let url = format!("http://{}/v1/episodes/{id}/observations", server.http_addr);
+        let body = serde_json::to_vec(&support::observation(&id, 0.0, Some(0))).unwrap();
+        tokio::spawn(async move {
+            http.post(url)
+                .header("authorization", format!("Bearer {KEY_A}"))
+                .header("content-type", "application/json")
+                .body(body)
+                .send()
+                .await
+                .unwrap()
+                .status()
+        })
+    };
+    let (d1, d2) = (observe_http(e1), observe_http(e2));
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let t = Instant::now();
+    let r = http
+        .get(format!("http://{}/v1/episodes", server.http_addr))
+        .header("authorization", format!("Bearer {KEY_A}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 503);
+    assert_eq!(r.headers()["retry-after"], "1");
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "RESOURCE_EXHAUSTED", "{body}");
+    assert!(t.elapsed() < Duration::from_millis(300), "{:?}", t.elapsed());
+    assert_eq!(d1.await.unwrap(), 200);
+    assert_eq!(d2.await.unwrap(), 200);
+    let r = http
+        .get(format!("http://{}/v1/episodes", server.http_addr))
+        .header("authorization", format!("Bearer {KEY_A}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+
+    // gRPC: the same with two slow observations on the gRPC listener.
+    let (g1, g2) = (create(&mut c, KEY_A).await, create(&mut c, KEY_A).await);
+    let observe_grpc = |id: String| {
+        let mut c = c.clone();
+        tokio::spawn(async move {
+            c.observe(authed(KEY_A, support::observation(&id, 0.0, Some(0))))
+                .await
+                .map(|_| ())
+        })
+    };
+    let (o1, o2) = (observe_grpc(g1), observe_grpc(g2));
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let e = c
+        .list_episodes(authed(KEY_A, pb::ListEpisodesRequest::default()))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    o1.await.unwrap().unwrap();
+    o2.await.unwrap().unwrap();
+    server.shutdown().await;
+}
+
+/// A tenant's `requests_per_s` and `max_concurrent_decisions` refuse it RESOURCE_EXHAUSTED
+/// past them; the other tenant is unaffected, and a refused decision leaves its episode
+/// to be observed again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tenant_rate_and_decision_limits() {
+    let mut s = settings(Duration::from_millis(1000));
+    s.tenants[0].requests_per_s = Some(4.0);
+    s.tenants[1].max_concurrent_decisions = Some(1);
+    let server = RunningServer::start(s).await.unwrap();
+    let mut c = grpc(&server).await;
+    let list = || pb::ListEpisodesRequest::default();
+    let mut refused = 0;
+    for _ in 0..8 {
+        match c.list_episodes(authed(KEY_A, list())).await {
+            Ok(_) => {}
+            Err(e) => {
+                assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+                assert!(e.message().contains("requests/s"), "{e:?}");
+                refused += 1;
+            }
+        }
+    }
+    assert!(refused >= 3, "{refused} of 8 refused at 4 requests/s");
+    for _ in 0..8 {
+        c.list_episodes(authed(KEY_B, list())).await.unwrap();
+    }
+
+    let (b1, b2) = (create(&mut c, KEY_B).await, create(&mut c, KEY_B).await);
+    let first = {
+        let mut c = c.clone();
+        tokio::spawn(async move {
+            c.observe(authed(KEY_B, support::observation(&b1, 0.0, Some(0))))
+                .await
+        })
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let e = c
+        .observe(authed(KEY_B, support::observation(&b2, 0.0, Some(0))))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("decisions at once"), "{e:?}");
+    assert!(first.await.unwrap().unwrap().into_inner().decision.is_some());
+    // The refused observation goes through once the first decision has answered.
+    let again = c
+        .observe(authed(KEY_B, support::observation(&b2, 0.0, Some(0))))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(again.decision.is_some(), "{again:?}");
+    server.shutdown().await;
+}
