@@ -17,11 +17,14 @@ USER 10001:10001
 WORKDIR /var/lib/lavira
 # Inside a container the server must listen on all interfaces, which requires [[tenants]]
 # in the configuration file (the development tenant is loopback-only).
+# The admin listener (metrics) is reachable from outside the container too; publish it to a
+# private network or the host's loopback only (compose.yaml does).
 ENV LAVIRA_GRPC_ADDR=0.0.0.0:50051 \
     LAVIRA_HTTP_ADDR=0.0.0.0:8080 \
+    LAVIRA_ADMIN_ADDR=0.0.0.0:9090 \
     LAVIRA_DATA_DIR=/var/lib/lavira/data \
     LAVIRA_LOG_FORMAT=json
-EXPOSE 50051 8080
+EXPOSE 50051 8080 9090
 VOLUME ["/var/lib/lavira/data"]
 ENTRYPOINT ["/usr/local/bin/lavira-server"]
 CMD ["serve"]

@@ -17,6 +17,8 @@ services:
     ports:
       - "50051:50051"
       - "8080:8080"
+      # Metrics carry every tenant's spend: published on the host's loopback only.
+      - "127.0.0.1:9090:9090"
     depends_on:
       - otel-collector
     healthcheck:

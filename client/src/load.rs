@@ -5,8 +5,8 @@
 //! tokenizers loaded at the first model call, are then in the baseline):
 //! 1. `episodes` generated episodes are created and sent `observations` observations each
 //!    (rendered at the start pose), `concurrency` at a time, all left active; then all are
-//!    ended. The server's resident memory (`lavira_process_resident_bytes` on `/metrics`)
-//!    is read before, with all active, and after the ends.
+//!    ended. The server's resident memory (`lavira_process_resident_bytes` on `/metrics`,
+//!    served on the server's admin listener) is read before, with all active, and after the ends.
 //! 2. `cycles` × (create, one observation, end), RSS read every `sample_every` cycles.
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -33,7 +33,7 @@ pub struct LoadConfig {
     pub width: u32,
     pub height: u32,
     pub seed: u64,
-    /// The server's HTTP base URL, for `/metrics`.
+    /// The server's admin base URL (its `admin_addr`), for `/metrics`.
     pub metrics_url: String,
     pub profile: Option<String>,
 }

@@ -141,9 +141,10 @@ enum Command {
 struct LoadArgs {
     #[command(flatten)]
     conn: Conn,
-    /// The server's HTTP address, for `/metrics`.
-    #[arg(long, default_value = "http://127.0.0.1:8080")]
-    http: String,
+    /// The server's admin listener (`admin_addr`), for `/metrics`: metrics are not served
+    /// to tenants.
+    #[arg(long, default_value = "http://127.0.0.1:9090")]
+    admin: String,
     /// Episodes opened and left active before all are ended.
     #[arg(long, default_value_t = 100)]
     episodes: usize,
@@ -200,7 +201,7 @@ async fn load_cmd(a: LoadArgs) -> anyhow::Result<()> {
         width: a.width,
         height: a.height,
         seed: a.seed,
-        metrics_url: a.http.clone(),
+        metrics_url: a.admin.clone(),
         profile: a.profile.clone(),
     };
     let progress = |s: &lavira_client::load::RssSample| {

@@ -342,7 +342,10 @@ impl Settings {
                 "limits.max_observations_in_flight_per_episode",
                 l.max_observations_in_flight_per_episode as usize,
             ),
-            ("limits.auth_failures_per_minute", l.auth_failures_per_minute as usize),
+            (
+                "limits.auth_failures_per_minute",
+                l.auth_failures_per_minute as usize,
+            ),
         ] {
             if v == 0 {
                 return bad(key, "must be at least 1");
@@ -353,10 +356,30 @@ impl Settings {
         {
             return bad("limits", "connection and request limits are too large");
         }
-        in_range("limits.header_read_timeout_s", l.header_read_timeout_s, 0.1, MAX_GRACE_S)?;
-        in_range("limits.keepalive_interval_s", l.keepalive_interval_s, 0.1, MAX_GRACE_S)?;
-        in_range("limits.keepalive_timeout_s", l.keepalive_timeout_s, 0.1, MAX_GRACE_S)?;
-        in_range("limits.request_timeout_s", l.request_timeout_s, 0.1, MAX_ENGINE_S)?;
+        in_range(
+            "limits.header_read_timeout_s",
+            l.header_read_timeout_s,
+            0.1,
+            MAX_GRACE_S,
+        )?;
+        in_range(
+            "limits.keepalive_interval_s",
+            l.keepalive_interval_s,
+            0.1,
+            MAX_GRACE_S,
+        )?;
+        in_range(
+            "limits.keepalive_timeout_s",
+            l.keepalive_timeout_s,
+            0.1,
+            MAX_GRACE_S,
+        )?;
+        in_range(
+            "limits.request_timeout_s",
+            l.request_timeout_s,
+            0.1,
+            MAX_ENGINE_S,
+        )?;
         if self.max_open_episodes_per_tenant == 0 {
             return bad("max_open_episodes_per_tenant", "must be at least 1");
         }
@@ -480,6 +503,32 @@ mod tests {
             ("SHUTDOWN_GRACE_S", "nan", "shutdown_grace_s"),
             ("SHUTDOWN_GRACE_S", "1e300", "shutdown_grace_s"),
             ("MAX_MESSAGE_BYTES", "10", "max_message_bytes"),
+            ("LIMITS__MAX_CONNECTIONS", "0", "limits.max_connections"),
+            (
+                "LIMITS__MAX_REQUESTS_IN_FLIGHT",
+                "0",
+                "limits.max_requests_in_flight",
+            ),
+            (
+                "LIMITS__HEADER_READ_TIMEOUT_S",
+                "0",
+                "limits.header_read_timeout_s",
+            ),
+            (
+                "LIMITS__REQUEST_TIMEOUT_S",
+                "inf",
+                "limits.request_timeout_s",
+            ),
+            (
+                "LIMITS__MAX_OBSERVATIONS_IN_FLIGHT_PER_EPISODE",
+                "0",
+                "limits.max_observations_in_flight_per_episode",
+            ),
+            (
+                "LIMITS__AUTH_FAILURES_PER_MINUTE",
+                "0",
+                "limits.auth_failures_per_minute",
+            ),
             ("MAX_MESSAGE_BYTES", "4294967296000", "max_message_bytes"),
             (
                 "MAX_OPEN_EPISODES_PER_TENANT",
@@ -528,6 +577,12 @@ mod tests {
             ("daily_usd = -1.0", "tenants[0].daily_usd"),
             ("total_usd = nan", "tenants[0].total_usd"),
             ("total_usd = inf", "tenants[0].total_usd"),
+            ("requests_per_s = 0.0", "tenants[0].requests_per_s"),
+            ("requests_per_s = nan", "tenants[0].requests_per_s"),
+            (
+                "max_concurrent_decisions = 0",
+                "tenants[0].max_concurrent_decisions",
+            ),
         ] {
             let file = dir.path().join("c.toml");
             std::fs::write(

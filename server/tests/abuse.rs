@@ -228,7 +228,11 @@ async fn requests_past_the_in_flight_cap_are_shed() {
     assert_eq!(r.headers()["retry-after"], "1");
     let body: serde_json::Value = r.json().await.unwrap();
     assert_eq!(body["error"]["code"], "RESOURCE_EXHAUSTED", "{body}");
-    assert!(t.elapsed() < Duration::from_millis(300), "{:?}", t.elapsed());
+    assert!(
+        t.elapsed() < Duration::from_millis(300),
+        "{:?}",
+        t.elapsed()
+    );
     assert_eq!(d1.await.unwrap(), 200);
     assert_eq!(d2.await.unwrap(), 200);
     let r = http
@@ -303,7 +307,15 @@ async fn tenant_rate_and_decision_limits() {
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
     assert!(e.message().contains("decisions at once"), "{e:?}");
-    assert!(first.await.unwrap().unwrap().into_inner().decision.is_some());
+    assert!(
+        first
+            .await
+            .unwrap()
+            .unwrap()
+            .into_inner()
+            .decision
+            .is_some()
+    );
     // The refused observation goes through once the first decision has answered.
     let again = c
         .observe(authed(KEY_B, support::observation(&b2, 0.0, Some(0))))

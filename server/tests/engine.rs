@@ -593,8 +593,14 @@ async fn only_the_episodes_own_budget_fails_the_episode() {
     let err = observe(&mut c, &id, 0.0, 0).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::ResourceExhausted, "{err:?}");
     assert!(err.message().contains("tenant \"dev\""), "{err:?}");
-    assert_eq!(episode(&mut c, &id).await.status, pb::EpisodeStatus::Active as i32);
-    server.core.models.set_tenant_budget("dev", tight(10_000_000));
+    assert_eq!(
+        episode(&mut c, &id).await.status,
+        pb::EpisodeStatus::Active as i32
+    );
+    server
+        .core
+        .models
+        .set_tenant_budget("dev", tight(10_000_000));
     let ok = observe(&mut c, &id, 0.0, 0).await.unwrap();
     assert!(ok.decision.is_some(), "{ok:?}");
 
@@ -614,7 +620,10 @@ async fn only_the_episodes_own_budget_fails_the_episode() {
     let err = observe(&mut c, &own, 0.0, 0).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::ResourceExhausted, "{err:?}");
     assert!(err.message().contains("episode"), "{err:?}");
-    assert_eq!(episode(&mut c, &own).await.status, pb::EpisodeStatus::Failed as i32);
+    assert_eq!(
+        episode(&mut c, &own).await.status,
+        pb::EpisodeStatus::Failed as i32
+    );
     server.shutdown().await;
 }
 
@@ -646,7 +655,9 @@ async fn observations_past_the_per_episode_bound_are_refused() {
         .map(|seq| {
             let (core, tenant, id) = (core.clone(), tenant.clone(), id.clone());
             tokio::spawn(async move {
-                let r = core.observe(&tenant, observation(&id, 0.0, Some(seq))).await;
+                let r = core
+                    .observe(&tenant, observation(&id, 0.0, Some(seq)))
+                    .await;
                 (r, started.elapsed())
             })
         })
@@ -675,7 +686,10 @@ async fn observations_past_the_per_episode_bound_are_refused() {
          the slowest refusal after {slowest_refusal:?}"
     );
     assert_eq!((answered, refused), (3, 7));
-    assert!(slowest_refusal < Duration::from_millis(100), "{slowest_refusal:?}");
+    assert!(
+        slowest_refusal < Duration::from_millis(100),
+        "{slowest_refusal:?}"
+    );
     // The decision answers; the episode and its neighbour go on.
     let decided = deciding.await.unwrap().unwrap();
     assert!(decided.decision.is_some(), "{decided:?}");

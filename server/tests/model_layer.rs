@@ -14,9 +14,9 @@ use axum::routing::post;
 use bytes::Bytes;
 use lavira_server::model::profile::{ModelProfile, Prices, Provider};
 use lavira_server::model::{
-    BudgetLimits, INPUT_MARGIN, CacheMode, CallContext, ChatRequest, Cost, ErrorKind, ImagePart, Message,
-    ModelError, ModelLayer, ModelsConfig, Part, ResponseFormat, Role, Stage, TenantBudget, Usage,
-    UsageFilter,
+    BudgetLimits, CacheMode, CallContext, ChatRequest, Cost, ErrorKind, INPUT_MARGIN, ImagePart,
+    Message, ModelError, ModelLayer, ModelsConfig, Part, ResponseFormat, Role, Stage, TenantBudget,
+    Usage, UsageFilter,
 };
 use prometheus_client::registry::Registry;
 use serde_json::{Value, json};
@@ -1171,9 +1171,21 @@ async fn the_cache_is_per_tenant_unless_shared() {
         let (layer, _reg) = open(cfg, dir.path());
         let a = CallContext::new("tenant-a", "ep-a", Stage::VisionAction);
         let b = CallContext::new("tenant-b", "ep-b", Stage::VisionAction);
-        assert!(!layer.call(&a, request("go", image(1))).await.unwrap().cache_hit);
+        assert!(
+            !layer
+                .call(&a, request("go", image(1)))
+                .await
+                .unwrap()
+                .cache_hit
+        );
         // The same tenant asking again hits either way.
-        assert!(layer.call(&a, request("go", image(1))).await.unwrap().cache_hit);
+        assert!(
+            layer
+                .call(&a, request("go", image(1)))
+                .await
+                .unwrap()
+                .cache_hit
+        );
         let other = layer.call(&b, request("go", image(1))).await.unwrap();
         assert_eq!(other.cache_hit, shared, "shared = {shared}");
         assert_eq!(stub.calls(), if shared { 1 } else { 2 });
@@ -1199,7 +1211,11 @@ fn refusal_figure(message: &str, label: &str) -> u64 {
 async fn budgets_hold_whatever_the_provider_reports() {
     use std::sync::atomic::AtomicU64;
     const CALLS: usize = 100;
-    for (name, input_ratio, output) in [("under", 0.25, 10), ("accurate", 1.0, 50), ("over", 8.0, 100)] {
+    for (name, input_ratio, output) in [
+        ("under", 0.25, 10),
+        ("accurate", 1.0, 50),
+        ("over", 8.0, 100),
+    ] {
         for limit in [100_000u64, 5_000] {
             let counted = Arc::new(AtomicU64::new(0));
             let c = counted.clone();
@@ -1251,8 +1267,7 @@ async fn budgets_hold_whatever_the_provider_reports() {
             let mut largest_reservation = 0u64;
             for t in tasks {
                 let (result, est) = t.await.unwrap();
-                largest_reservation =
-                    largest_reservation.max(est.input_tokens + est.output_tokens);
+                largest_reservation = largest_reservation.max(est.input_tokens + est.output_tokens);
                 match result {
                     Ok(_) => admitted += 1,
                     Err(e) => {
@@ -1335,10 +1350,19 @@ async fn provider_error_bodies_stay_out_of_tenant_messages_and_are_masked_in_log
         .await
         .unwrap_err();
     let message = err.to_string();
-    for leaked in [key_tail, "sk-", "org-", "Incorrect API key", "Qm7X2pLk9WvR4t"] {
+    for leaked in [
+        key_tail,
+        "sk-",
+        "org-",
+        "Incorrect API key",
+        "Qm7X2pLk9WvR4t",
+    ] {
         assert!(!message.contains(leaked), "{leaked} in {message}");
     }
-    assert!(message.contains("provider_error: unauthorized (request "), "{message}");
+    assert!(
+        message.contains("provider_error: unauthorized (request "),
+        "{message}"
+    );
     let id = message
         .split("(request ")
         .nth(1)
@@ -1350,7 +1374,13 @@ async fn provider_error_bodies_stay_out_of_tenant_messages_and_are_masked_in_log
         .find(|l| l.contains("model provider answered an error"))
         .unwrap_or_else(|| panic!("no provider error logged: {log}"));
     assert!(line.contains(id), "{line}");
-    assert!(line.contains("Incorrect API key provided: sk-***"), "{line}");
+    assert!(
+        line.contains("Incorrect API key provided: sk-***"),
+        "{line}"
+    );
     assert!(line.contains("org-***"), "{line}");
-    assert!(!log.contains(key_tail) && !log.contains("Qm7X2pLk9WvR4t"), "{log}");
+    assert!(
+        !log.contains(key_tail) && !log.contains("Qm7X2pLk9WvR4t"),
+        "{log}"
+    );
 }

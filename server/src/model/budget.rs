@@ -531,10 +531,21 @@ mod tests {
             usd: None,
             tokens: Some(100),
         });
-        assert!(b.reserve("t", "e", lim, Cost::ZERO, 101, None).await.is_err());
+        assert!(
+            b.reserve("t", "e", lim, Cost::ZERO, 101, None)
+                .await
+                .is_err()
+        );
         {
-            let _r = b.reserve("t", "e", lim, Cost::ZERO, 60, None).await.unwrap();
-            let err = b.reserve("t", "e", lim, Cost::ZERO, 60, None).await.err().unwrap();
+            let _r = b
+                .reserve("t", "e", lim, Cost::ZERO, 60, None)
+                .await
+                .unwrap();
+            let err = b
+                .reserve("t", "e", lim, Cost::ZERO, 60, None)
+                .await
+                .err()
+                .unwrap();
             assert!(
                 err.to_string().contains("episode \"e\" token budget"),
                 "{err}"
@@ -558,7 +569,10 @@ mod tests {
             usd: None,
             tokens: Some(100),
         });
-        let mut r = b.reserve("t", "e", lim, Cost::ZERO, 80, None).await.unwrap();
+        let mut r = b
+            .reserve("t", "e", lim, Cost::ZERO, 80, None)
+            .await
+            .unwrap();
         let settle = tokio::spawn(async move {
             tokio::time::sleep(Duration::from_millis(20)).await;
             r.settle(None, Some(30));
@@ -571,7 +585,11 @@ mod tests {
         settle.await.unwrap();
         // What is spent leaves no room: refused at once, without waiting.
         let started = std::time::Instant::now();
-        assert!(b.reserve("t", "e", lim, Cost::ZERO, 71, None).await.is_err());
+        assert!(
+            b.reserve("t", "e", lim, Cost::ZERO, 71, None)
+                .await
+                .is_err()
+        );
         assert!(started.elapsed() < Duration::from_millis(50));
     }
 
@@ -592,9 +610,17 @@ mod tests {
             usd: None,
             tokens: Some(10),
         });
-        let err = b.reserve("t", "e", lim, Cost::ZERO, 20, None).await.err().unwrap();
+        let err = b
+            .reserve("t", "e", lim, Cost::ZERO, 20, None)
+            .await
+            .err()
+            .unwrap();
         assert!(err.episode_budget_spent(), "{err}");
-        let err = b.reserve("t", "e", None, Cost::ZERO, 20, None).await.err().unwrap();
+        let err = b
+            .reserve("t", "e", None, Cost::ZERO, 20, None)
+            .await
+            .err()
+            .unwrap();
         assert!(!err.episode_budget_spent(), "{err}");
     }
 }

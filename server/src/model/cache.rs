@@ -585,9 +585,15 @@ mod tests {
         let p = ModelProfile::new("http://x/v1", "m");
         let mut other = req(b"abc");
         other.user = Some("ep2".into());
-        assert_eq!(cache_key(&p, &req(b"abc"), None), cache_key(&p, &other, None));
+        assert_eq!(
+            cache_key(&p, &req(b"abc"), None),
+            cache_key(&p, &other, None)
+        );
         let o = ModelProfile::oracle();
-        assert_ne!(cache_key(&o, &req(b"abc"), None), cache_key(&o, &other, None));
+        assert_ne!(
+            cache_key(&o, &req(b"abc"), None),
+            cache_key(&o, &other, None)
+        );
     }
 
     #[test]

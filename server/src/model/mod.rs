@@ -836,7 +836,9 @@ impl Inner {
         // Billed whether or not the body is usable.
         reservation.settle(cost, usage.total_tokens());
         if let Some(reported) = usage.total_tokens() {
-            entry.calibration.record(reported, estimate.uncalibrated_tokens);
+            entry
+                .calibration
+                .record(reported, estimate.uncalibrated_tokens);
         }
         drop(probe);
         self.metrics.record_usage(&labels, &usage, cost);

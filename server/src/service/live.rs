@@ -152,7 +152,11 @@ pub struct ObservationSlot<'a> {
 
 impl Drop for ObservationSlot<'_> {
     fn drop(&mut self) {
-        let mut in_flight = self.table.in_flight.lock().unwrap_or_else(|e| e.into_inner());
+        let mut in_flight = self
+            .table
+            .in_flight
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         if let Some(n) = in_flight.get_mut(&self.id) {
             *n = n.saturating_sub(1);
             if *n == 0 {
@@ -165,7 +169,11 @@ impl Drop for ObservationSlot<'_> {
 impl LiveTable {
     /// Counts an observation of episode `id` in flight, or refuses it when `max` are
     /// already: each would hold its body (up to `max_message_bytes`) while it waits.
-    pub fn enter_observation(&self, id: &str, max: u32) -> Result<ObservationSlot<'_>, ServiceError> {
+    pub fn enter_observation(
+        &self,
+        id: &str,
+        max: u32,
+    ) -> Result<ObservationSlot<'_>, ServiceError> {
         let mut in_flight = self.in_flight.lock().unwrap_or_else(|e| e.into_inner());
         let n = in_flight.entry(id.to_owned()).or_insert(0);
         if *n >= max {

@@ -29,7 +29,9 @@ pub fn router(state: HttpState, max_body: usize, max_in_flight: usize) -> Router
     let shed = tower::ServiceBuilder::new()
         .layer(axum::error_handling::HandleErrorLayer::new(overloaded))
         .load_shed()
-        .layer(tower::limit::GlobalConcurrencyLimitLayer::new(max_in_flight));
+        .layer(tower::limit::GlobalConcurrencyLimitLayer::new(
+            max_in_flight,
+        ));
     Router::new()
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
@@ -290,21 +292,13 @@ async fn observe(
 }
 
 async fn trace(State(s): State<HttpState>, caller: Caller, Path(id): Path<String>) -> Response {
-    call(
-        &s,
-        &caller,
-        "GetTrace",
-        &id.clone(),
-        |core, t| async move { core.trace(&t, &id).await },
-    )
+    call(&s, &caller, "GetTrace", &id.clone(), |core, t| async move {
+        core.trace(&t, &id).await
+    })
     .await
 }
 
-async fn map_png(
-    State(s): State<HttpState>,
-    caller: Caller,
-    Path(id): Path<String>,
-) -> Response {
+async fn map_png(State(s): State<HttpState>, caller: Caller, Path(id): Path<String>) -> Response {
     let result = match tenant(&s, &caller) {
         Ok(t) => s.core.map(&t, &id).await,
         Err(e) => Err(e),

@@ -109,7 +109,6 @@ pub fn document() -> Value {
         "paths": {
             "/healthz": { "get": { "summary": "Liveness", "security": [], "responses": { "200": { "description": "alive" } } } },
             "/readyz": { "get": { "summary": "Readiness (the store answers)", "security": [], "responses": { "200": { "description": "ready" }, "503": { "description": "not ready" } } } },
-            "/metrics": { "get": { "summary": "Prometheus metrics", "security": [], "responses": { "200": { "description": "OpenMetrics text" } } } },
             "/v1/episodes": {
                 "post": op("Create an episode", Some("CreateEpisodeRequest"), "Episode", json!([])),
                 "get": op("List the tenant's episodes, newest first", None, "ListEpisodesResponse", json!([
