@@ -11,6 +11,7 @@ pub mod error;
 pub mod field_limits;
 pub mod fuzz;
 pub mod language_action;
+pub mod limits;
 pub mod look_around;
 pub mod map_picture;
 pub mod memory;

@@ -64,6 +64,10 @@ impl Core {
         req: pb::ObserveRequest,
     ) -> Result<pb::ObserveResponse, ServiceError> {
         let started = Instant::now();
+        let _slot = self.live.enter_observation(
+            &req.episode_id,
+            self.settings.limits.max_observations_in_flight_per_episode,
+        )?;
         let (arc, mut ep) = self.lock_live(tenant, &req.episode_id).await?;
         if let Some(seq) = req.sequence {
             if ep.deciding()
@@ -137,6 +141,16 @@ impl Core {
         views: DecisionViews,
         tenant: &Tenant,
     ) -> Result<pb::ObserveResponse, ServiceError> {
+        // The tenant's concurrent decisions are capped; refused, nothing of this step stays
+        // (the episode reloads as committed) and the observation may be sent again.
+        let _decision_slot = match self.guards.decision_slot(tenant) {
+            Ok(slot) => slot,
+            Err(e) => {
+                ep.runtime = None;
+                self.live.remove(&ep.record.id);
+                return Err(e);
+            }
+        };
         let DecisionViews {
             views,
             look_around,
@@ -224,21 +238,29 @@ impl Core {
         &self,
         deadline: Instant,
         calls: impl std::future::Future<Output = Result<T, decision::DecisionError>>,
-    ) -> Result<T, ServiceError> {
+    ) -> Result<T, (ServiceError, bool)> {
         let limit = self.settings.decision_timeout();
         tokio::select! {
             r = tokio::time::timeout_at(deadline.into(), calls) => match r {
                 Ok(r) => r.map_err(|e| match e {
-                    decision::DecisionError::Model(m) => model_error(m),
-                    decision::DecisionError::Internal(m) => ServiceError::Internal(m),
+                    decision::DecisionError::Model(m) => {
+                        // Only the episode's own budget ends it; a tenant budget refusal
+                        // is retryable.
+                        let own = m.episode_budget_spent();
+                        (model_error(m), own)
+                    }
+                    decision::DecisionError::Internal(m) => (ServiceError::Internal(m), false),
                 }),
-                Err(_) => Err(ServiceError::Unavailable(format!(
-                    "the decision did not finish within decision_timeout_s ({} s); send \
-                     the observation again",
-                    limit.as_secs_f64()
-                ))),
+                Err(_) => Err((
+                    ServiceError::Unavailable(format!(
+                        "the decision did not finish within decision_timeout_s ({} s); send \
+                         the observation again",
+                        limit.as_secs_f64()
+                    )),
+                    false,
+                )),
             },
-            _ = self.stopping.cancelled() => Err(super::shutting_down()),
+            _ = self.stopping.cancelled() => Err((super::shutting_down(), false)),
         }
     }
 
@@ -264,7 +286,8 @@ impl Core {
         ep: &mut LiveEpisode,
         accepted: Accepted,
         input: DecisionInput,
-        result: Result<decision::DecisionOutput, ServiceError>,
+        // The error, and whether it is the episode's own budget running out.
+        result: Result<decision::DecisionOutput, (ServiceError, bool)>,
         look_around_trace: Option<serde_json::Value>,
         decision_started: Instant,
     ) -> Result<pb::ObserveResponse, ServiceError> {
@@ -283,8 +306,8 @@ impl Core {
         }
         let out = match result {
             Ok(out) => out,
-            Err(err) => {
-                if matches!(err, ServiceError::ResourceExhausted(_)) {
+            Err((err, episode_budget_spent)) => {
+                if episode_budget_spent {
                     self.fail_for_budget(ep, &err).await?;
                 }
                 return Err(err);
@@ -323,7 +346,9 @@ impl Core {
             .await
     }
 
-    /// A budget refusal ends the episode (its row only: the observation is not recorded).
+    /// The episode's own budget refusing a call ends the episode (its row only: the
+    /// observation is not recorded). A tenant budget does not: the observation is refused
+    /// RESOURCE_EXHAUSTED and the episode goes on once the tenant may spend again.
     async fn fail_for_budget(
         &self,
         ep: &mut LiveEpisode,
