@@ -172,7 +172,7 @@ async fn another_tenants_episode_takes_the_unknown_ids_path() {
         SqliteStore::open(&dir.path().join("episodes.sqlite3")).unwrap(),
     ));
     let core = core(dir.path(), &url, store.clone());
-    let owner = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let owner = core.authenticate(Some("Bearer dev-key"), None).unwrap();
     let ep = core.create_episode(&owner, create_request()).await.unwrap();
     let other = Tenant {
         id: "other".into(),
@@ -217,7 +217,7 @@ async fn a_decreasing_timestamp_is_refused_and_changes_nothing() {
     let db = dir.path().join("episodes.sqlite3");
     let id = {
         let core = core(dir.path(), &url, Arc::new(SqliteStore::open(&db).unwrap()));
-        let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+        let tenant = core.authenticate(Some("Bearer dev-key"), None).unwrap();
         let ep = core
             .create_episode(&tenant, create_request())
             .await
@@ -238,7 +238,7 @@ async fn a_decreasing_timestamp_is_refused_and_changes_nothing() {
     };
     // The newest time survives a restart.
     let core = core(dir.path(), &url, Arc::new(SqliteStore::open(&db).unwrap()));
-    let tenant = core.authenticate(Some("Bearer dev-key")).unwrap();
+    let tenant = core.authenticate(Some("Bearer dev-key"), None).unwrap();
     let mut back = observation(&id, 1.0, Some(3));
     back.timestamp_s = 0.9;
     let err = core.observe(&tenant, back).await.unwrap_err();
