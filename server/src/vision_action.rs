@@ -5,7 +5,7 @@ use crate::prompts::{Piece, PromptSet};
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 
-/// How a model family writes boxes (DESIGN.md §2); configured per profile, never guessed.
+/// How a model family writes boxes (ARCHITECTURE.md §3, "Boxes"); configured per profile, never guessed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BoxConvention {
     /// Qwen2.5-VL: absolute pixels of the image after its processor resized it.

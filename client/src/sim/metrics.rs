@@ -1,4 +1,4 @@
-//! VLN-CE episode metrics (DESIGN.md §6; habitat-lab `nav.py`, VLN-CE `measures.py`).
+//! VLN-CE episode metrics (ARCHITECTURE.md §5; habitat-lab `nav.py`, VLN-CE `measures.py`).
 //!
 //! - NE: geodesic distance from the stop position to the goal.
 //! - SR: the agent called STOP and NE < 3 m. OSR: some trajectory point came within 3 m

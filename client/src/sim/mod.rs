@@ -1,7 +1,7 @@
 //! Built-in simulator: procedural indoor scenes, RGB-D rendering, robot motion, ground-truth
 //! geodesics, episode generation and the VLN-CE metrics.
 //!
-//! Frames follow DESIGN.md §3: the world is ROS REP 103 (x forward, y left, z up, yaw
+//! Frames follow ARCHITECTURE.md §3: the world is ROS REP 103 (x forward, y left, z up, yaw
 //! counter-clockwise from +x, metres and radians); the camera optical frame is z forward,
 //! x right, y down. The floor is the plane z = 0.
 //!

@@ -1,4 +1,4 @@
-//! The four command forms (DESIGN.md §4) produced from a plan.
+//! The four command forms (ARCHITECTURE.md §4) produced from a plan.
 //!
 //! - discrete (VLN-CE): FORWARD one step, or TURN toward the short-term goal when it is
 //!   more than half a turn angle off the heading;

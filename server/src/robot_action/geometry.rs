@@ -1,6 +1,6 @@
 //! Camera geometry: intrinsics, mounting, pixel ↔ world, target pixel and depth selection.
 //!
-//! Frames (DESIGN.md §3): world and robot base follow ROS REP 103 (x forward, y left, z up,
+//! Frames (ARCHITECTURE.md §3): world and robot base follow ROS REP 103 (x forward, y left, z up,
 //! yaw counter-clockwise from x); the camera optical frame has z forward, x right, y down.
 //! Pixel coordinates are continuous: pixel (column i, row j) covers [i, i+1) × [j, j+1), so
 //! its centre is (i + 0.5, j + 0.5) and an image spans [0, width] × [0, height].
@@ -273,7 +273,7 @@ impl DepthImage {
         Ok(img)
     }
 
-    /// From uint16 millimetres (0 = invalid), the other depth encoding of DESIGN.md §3.
+    /// From uint16 millimetres (0 = invalid), the other depth encoding of ARCHITECTURE.md §3.
     pub fn from_millimetres(width: u32, height: u32, mm: &[u16]) -> Result<Self, GeometryError> {
         Self::new(
             width,

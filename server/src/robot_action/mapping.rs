@@ -28,7 +28,7 @@ pub const EXPLORED: u8 = 2;
 /// Collision bit of a cell.
 pub const COLLISION: u8 = 4;
 
-/// Mapping parameters (DESIGN.md §2 "Mapping").
+/// Mapping parameters (ARCHITECTURE.md §4).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct MapConfig {

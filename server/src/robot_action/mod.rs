@@ -1,5 +1,5 @@
-//! Robot Action: the deterministic bottom stage of LaViRA (DESIGN.md §2 "Robot Action" and
-//! "Mapping", §4 command forms). Pure library code, no I/O, no async.
+//! Robot Action: the deterministic bottom stage of LaViRA (ARCHITECTURE.md §2, the flow;
+//! §4, its parameters and command forms). Pure library code, no I/O, no async.
 //!
 //! Modules:
 //! - [`geometry`]: [`Intrinsics`], [`CameraModel`], [`Pose2`], [`DepthImage`],
@@ -56,7 +56,7 @@ use thiserror::Error;
 
 use rules::RuleDecision;
 
-/// Every Robot Action parameter, with DESIGN.md defaults.
+/// Every Robot Action parameter, with the defaults of ARCHITECTURE.md §4.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RobotActionConfig {

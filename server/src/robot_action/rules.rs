@@ -1,4 +1,4 @@
-//! Episode-level rules for one target (DESIGN.md §2 Robot Action, step 7).
+//! Episode-level rules for one target (ARCHITECTURE.md §4, "target rules").
 //!
 //! A target is reached within `reach_distance`; it times out after `timeout_steps`
 //! low-level commands; a translation that moved less than `collision_min_move` (scaled to
