@@ -1,5 +1,5 @@
 //! The evaluation harness behind `lavira eval`: generated simulator episodes driven through a
-//! running service, VLN-CE metrics (habitat-lab and VLN-CE definitions) per episode and over repeats.
+//! running service, VLN-CE metrics per episode and over repeats.
 //!
 //! Per episode: create it with the simulator's rig and ground truth, then loop — render every
 //! view at the robot pose, tell the oracle (when it runs in this process) the pose, send the
