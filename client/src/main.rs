@@ -259,13 +259,7 @@ async fn load_cmd(a: LoadArgs) -> anyhow::Result<()> {
             report.errors
         );
     }
-    std::fs::write(&a.out, serde_json::to_vec_pretty(&report)?)
-        .with_context(|| format!("writing {}", a.out.display()))?;
-    println!("results: {}", a.out.display());
-    if let Some(o) = oracle {
-        o.shutdown().await;
-    }
-    Ok(())
+    finish_run(&a.out, &report, oracle).await
 }
 
 #[derive(clap::Args)]
@@ -425,9 +419,18 @@ async fn eval_cmd(a: EvalArgs) -> anyhow::Result<()> {
             t.cache_hits
         );
     }
-    std::fs::write(&a.out, serde_json::to_vec_pretty(&report)?)
-        .with_context(|| format!("writing {}", a.out.display()))?;
-    println!("results: {}", a.out.display());
+    finish_run(&a.out, &report, oracle).await
+}
+
+/// The end of `eval` and `load`: the report as JSON to `out`, then the oracle stopped.
+async fn finish_run<T: serde::Serialize>(
+    out: &Path,
+    report: &T,
+    oracle: Option<OracleServer>,
+) -> anyhow::Result<()> {
+    std::fs::write(out, serde_json::to_vec_pretty(report)?)
+        .with_context(|| format!("writing {}", out.display()))?;
+    println!("results: {}", out.display());
     if let Some(o) = oracle {
         o.shutdown().await;
     }

@@ -367,11 +367,7 @@ impl Budgets {
             tenant: tenant.to_owned(),
             episode: episode.to_owned(),
         };
-        let mut accounts = self
-            .inner
-            .accounts
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
+        let mut accounts = self.lock_accounts();
         if accounts
             .get(&scope)
             .is_some_and(|a| a.reserved_cost == 0 && a.reserved_tokens == 0)
@@ -382,11 +378,7 @@ impl Budgets {
 
     /// Accounts held in memory (tenants' and episodes').
     pub fn accounts(&self) -> usize {
-        self.inner
-            .accounts
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .len()
+        self.lock_accounts().len()
     }
 }
 

@@ -68,7 +68,7 @@ impl LiveEpisode {
     }
 }
 
-fn evicted() -> ServiceError {
+pub(super) fn evicted() -> ServiceError {
     ServiceError::Unavailable("episode state was reset; retry the call".into())
 }
 

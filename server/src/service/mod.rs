@@ -327,6 +327,12 @@ impl Core {
         Ok((record, resolved))
     }
 
+    /// Drops the live copy: whoever holds the episode next reloads it as committed.
+    fn reset(&self, ep: &mut LiveEpisode) {
+        ep.runtime = None;
+        self.live.remove(&ep.record.id);
+    }
+
     /// An ended episode leaves memory at once (a later call reads it from the store).
     fn release_if_ended(&self, ep: &mut LiveEpisode) {
         if ep.record.status != ACTIVE {

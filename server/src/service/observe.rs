@@ -146,8 +146,7 @@ impl Core {
         let _decision_slot = match self.guards.decision_slot(tenant) {
             Ok(slot) => slot,
             Err(e) => {
-                ep.runtime = None;
-                self.live.remove(&ep.record.id);
+                self.reset(&mut ep);
                 return Err(e);
             }
         };
@@ -226,8 +225,7 @@ impl Core {
         if response.is_err() && ep.runtime.is_some() {
             // Nothing of this decision was committed: back to the committed state, so no
             // map update, waypoint or history entry of it stays behind.
-            ep.runtime = None;
-            self.live.remove(&ep.record.id);
+            self.reset(&mut ep);
         }
         answer.send(response.clone());
         response
@@ -373,9 +371,7 @@ impl Core {
         ep: &mut LiveEpisode,
         f: impl FnOnce(&mut Runtime) -> Result<T, ServiceError> + Send + 'static,
     ) -> Result<T, ServiceError> {
-        let mut rt = ep.runtime.take().ok_or_else(|| {
-            ServiceError::Unavailable("episode state was reset; retry the call".into())
-        })?;
+        let mut rt = ep.runtime.take().ok_or_else(super::live::evicted)?;
         let joined = tokio::task::spawn_blocking(move || {
             let result = f(&mut rt);
             (rt, result)
@@ -384,7 +380,7 @@ impl Core {
         let (rt, result) = match joined {
             Ok(r) => r,
             Err(e) => {
-                self.live.remove(&ep.record.id);
+                self.reset(ep);
                 return Err(ServiceError::Internal(format!("episode step failed: {e}")));
             }
         };
@@ -394,7 +390,7 @@ impl Core {
                 Ok(v)
             }
             Err(e) => {
-                self.live.remove(&ep.record.id);
+                self.reset(ep);
                 Err(e)
             }
         }
@@ -446,8 +442,7 @@ impl Core {
             .blocking(move |s| s.commit_observation(&r, &observation_row, decision_row.as_ref()))
             .await;
         if let Err(e) = committed {
-            ep.runtime = None;
-            self.live.remove(&ep.record.id);
+            self.reset(ep);
             return Err(e);
         }
         ep.record = record;
