@@ -324,7 +324,7 @@ impl ModelLayer {
                 budgets: Budgets::new(ledger.clone()),
                 ledger,
                 metrics: Metrics::register(registry),
-                tokenizer: Tokenizer::o200k()?,
+                tokenizer: Tokenizer,
                 inflight: Mutex::new(HashMap::new()),
                 db,
                 background,
@@ -420,7 +420,7 @@ impl ModelLayer {
     ) -> Result<Estimate, ModelError> {
         let (_, entry) = self.inner.entry(ctx)?;
         let req = self.inner.prepare(ctx, entry, request.clone())?;
-        Ok(self.inner.estimate(entry, &req))
+        self.inner.estimate(entry, &req)
     }
 
     /// One round-trip (or cache hit), returning the model's text.
@@ -542,21 +542,21 @@ impl Inner {
         Ok(req.resolve(&entry.profile))
     }
 
-    fn estimate(&self, entry: &ProfileEntry, req: &ChatRequest) -> Estimate {
+    fn estimate(&self, entry: &ProfileEntry, req: &ChatRequest) -> Result<Estimate, ModelError> {
         let counted = self
             .tokenizer
-            .estimate_input(req, &entry.profile.image_policy);
+            .estimate_input(req, &entry.profile.image_policy)?;
         let input = (counted as f64 * INPUT_MARGIN).ceil();
         let output = f64::from(req.sampling.max_tokens.unwrap_or(entry.profile.max_tokens));
         let k = entry.calibration.factor().unwrap_or(1.0);
         // Float to integer saturates: no overflow whatever the factor.
         let (input_tokens, output_tokens) = ((input * k).ceil() as u64, (output * k).ceil() as u64);
-        Estimate {
+        Ok(Estimate {
             input_tokens,
             output_tokens,
             cost: entry.prices.estimate(input_tokens, output_tokens),
             uncalibrated_tokens: (input + output) as u64,
-        }
+        })
     }
 
     /// Whether a budget applies to the call (only then is a calibration probe worth it).
@@ -617,7 +617,8 @@ impl Inner {
                 probe = Some(guard);
             }
         }
-        let est = this.estimate(entry, &req);
+        this.tokenizer.ready().await?;
+        let est = this.estimate(entry, &req)?;
         let reservation = match this
             .budgets
             .reserve(

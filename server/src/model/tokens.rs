@@ -8,50 +8,63 @@
 //!
 //! Images: each family's formula.
 
-use std::sync::{Arc, OnceLock};
+use std::sync::OnceLock;
 
 use tiktoken_rs::CoreBPE;
 
 use super::error::ModelError;
 use super::profile::{Detail, ImagePolicy, QWEN_MAX_PIXELS, QWEN_MIN_PIXELS, TokenFamily};
-use super::request::{ChatRequest, Message, Part};
+use super::request::{ChatRequest, Part};
 
 /// Per-message framing tokens of the chat format (role markers), and the reply priming.
 const TOKENS_PER_MESSAGE: u64 = 3;
 const REPLY_PRIMING: u64 = 3;
 
-/// The o200k_base tokenizer, built once (it takes ~100 ms to load).
-#[derive(Clone)]
-pub struct Tokenizer {
-    bpe: Arc<CoreBPE>,
+/// The o200k_base vocabulary, parsed on first use (~100 ms and ~30 MB): a server whose calls
+/// are all answered from the cache, and the many short-lived servers of the tests, never pay
+/// for it.
+static BPE: OnceLock<Result<CoreBPE, String>> = OnceLock::new();
+
+fn vocabulary() -> Result<&'static CoreBPE, ModelError> {
+    BPE.get_or_init(|| tiktoken_rs::o200k_base().map_err(|e| e.to_string()))
+        .as_ref()
+        .map_err(|e| ModelError::Config(format!("loading the o200k_base tokenizer: {e}")))
 }
 
+/// The o200k_base tokenizer; a handle onto the one vocabulary of the process.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Tokenizer;
+
 impl Tokenizer {
-    pub fn o200k() -> Result<Tokenizer, ModelError> {
-        static BPE: OnceLock<Result<Arc<CoreBPE>, String>> = OnceLock::new();
-        let bpe = BPE
-            .get_or_init(|| {
-                tiktoken_rs::o200k_base()
-                    .map(Arc::new)
-                    .map_err(|e| e.to_string())
-            })
-            .clone()
-            .map_err(|e| ModelError::Config(format!("loading the o200k_base tokenizer: {e}")))?;
-        Ok(Tokenizer { bpe })
+    /// Parses the vocabulary on the blocking pool unless it is there already, so the first
+    /// estimate does not stall an async worker.
+    pub async fn ready(self) -> Result<(), ModelError> {
+        if BPE.get().is_none() {
+            tokio::task::spawn_blocking(vocabulary)
+                .await
+                .map_err(|e| {
+                    ModelError::Config(format!("loading the o200k_base tokenizer: {e}"))
+                })??;
+        }
+        vocabulary().map(|_| ())
     }
 
-    pub fn count(&self, text: &str) -> u64 {
-        self.bpe.encode_ordinary(text).len() as u64
+    pub fn count(self, text: &str) -> Result<u64, ModelError> {
+        Ok(vocabulary()?.encode_ordinary(text).len() as u64)
     }
 
     /// Estimated prompt tokens of a request: text, image and framing tokens.
-    pub fn estimate_input(&self, req: &ChatRequest, policy: &ImagePolicy) -> u64 {
-        let per_message = |m: &Message| -> u64 {
-            let parts: u64 = m
-                .parts
-                .iter()
-                .map(|p| match p {
-                    Part::Text(t) => self.count(t),
+    pub fn estimate_input(
+        self,
+        req: &ChatRequest,
+        policy: &ImagePolicy,
+    ) -> Result<u64, ModelError> {
+        let mut total = REPLY_PRIMING;
+        for m in &req.messages {
+            total += TOKENS_PER_MESSAGE;
+            for p in &m.parts {
+                total += match p {
+                    Part::Text(t) => self.count(t)?,
                     Part::Image(img) => image_tokens(
                         policy.token_family,
                         img.detail.unwrap_or(policy.detail),
@@ -59,11 +72,10 @@ impl Tokenizer {
                         img.height,
                         policy,
                     ),
-                })
-                .sum();
-            parts + TOKENS_PER_MESSAGE
-        };
-        req.messages.iter().map(per_message).sum::<u64>() + REPLY_PRIMING
+                };
+            }
+        }
+        Ok(total)
     }
 }
 
@@ -149,7 +161,7 @@ fn round_half_even(x: f64) -> f64 {
 #[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 mod tests {
     use super::*;
-    use crate::model::request::Role;
+    use crate::model::request::{Message, Role};
 
     #[test]
     fn gpt4o_examples() {
@@ -190,12 +202,15 @@ mod tests {
 
     #[test]
     fn o200k_counts_offline() {
-        let t = Tokenizer::o200k().unwrap();
-        assert_eq!(t.count("hello world"), 2);
+        let t = Tokenizer;
+        assert_eq!(t.count("hello world").unwrap(), 2);
         let req = ChatRequest {
             messages: vec![Message::text(Role::User, "hello world")],
             ..Default::default()
         };
-        assert_eq!(t.estimate_input(&req, &ImagePolicy::default()), 2 + 3 + 3);
+        assert_eq!(
+            t.estimate_input(&req, &ImagePolicy::default()).unwrap(),
+            2 + 3 + 3
+        );
     }
 }
