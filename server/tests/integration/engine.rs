@@ -3,7 +3,7 @@
 //! after both, a decision past its deadline, and many clients on one episode.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-mod support;
+use crate::support;
 
 use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;
@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
-use support::observation;
+use crate::support::observation;
 use tonic::Request;
 use tonic::transport::Channel;
 

@@ -1,9 +1,9 @@
 //! The real server in-process on 127.0.0.1:0, driven by the generated tonic client and reqwest.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-mod support;
+use crate::support;
 
-use support::{observation, raw_view};
+use crate::support::{observation, raw_view};
 
 use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;

@@ -3,7 +3,7 @@
 //! at the in-flight cap, and per-tenant request rates and concurrent decisions.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-mod support;
+use crate::support;
 
 use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;

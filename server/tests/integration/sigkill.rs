@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 #![cfg(unix)]
 
-mod support;
+use crate::support;
 
 use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;

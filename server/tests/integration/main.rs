@@ -1,0 +1,15 @@
+//! The server's integration tests, gathered into one test binary: each file under this
+//! directory used to be a binary of its own, linking the whole server again. Run one part
+//! with a filter, e.g. `cargo test -p lavira-server --test integration engine::`.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+mod support;
+
+mod abuse;
+mod api;
+mod engine;
+mod model_layer;
+mod prompt_snapshots;
+mod robot_action;
+mod sigkill;
+mod telemetry;
