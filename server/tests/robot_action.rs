@@ -5,7 +5,7 @@
 use std::f64::consts::{FRAC_PI_2, PI};
 use std::path::PathBuf;
 
-use lavira_server::robot_action::fmm_command::Npy;
+use lavira_server::robot_action::fmm::command::{read_field, read_grid};
 use lavira_server::robot_action::geometry::Intrinsics;
 use lavira_server::robot_action::*;
 
@@ -15,16 +15,14 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
-fn load(name: &str) -> (usize, usize, Vec<u8>, Vec<f32>) {
-    let bytes = std::fs::read(fixture(name)).unwrap();
-    let npy = Npy::parse(&bytes).unwrap();
-    let (r, c, t) = npy.traversability().unwrap();
-    let f = if npy.descr == "<f4" {
-        npy.to_f32().unwrap()
-    } else {
-        Vec::new()
-    };
-    (r, c, t, f)
+/// A fixture grid: (rows, cols, traversability).
+fn load_grid(name: &str) -> (usize, usize, Vec<u8>) {
+    read_grid(&fixture(name)).unwrap()
+}
+
+/// A fixture field (float32), row-major.
+fn load_field(name: &str) -> Vec<f32> {
+    read_field(&fixture(name)).unwrap().2
 }
 
 #[test]
@@ -39,9 +37,9 @@ fn matches_scikit_fmm_fixtures_within_one_percent() {
             case["goal"][0].as_u64().unwrap() as usize,
             case["goal"][1].as_u64().unwrap() as usize,
         );
-        let (rows, cols, grid, _) = load(&format!("{name}_grid.npy"));
+        let (rows, cols, grid) = load_grid(&format!("{name}_grid.npy"));
         for (order, tag) in [(FmmOrder::First, 1), (FmmOrder::Second, 2)] {
-            let (_, _, _, reference) = load(&format!("{name}_order{tag}.npy"));
+            let reference = load_field(&format!("{name}_order{tag}.npy"));
             assert_eq!(reference.len(), rows * cols);
             let mut solver = FmmSolver::new();
             solver
@@ -95,7 +93,7 @@ fn matches_scikit_fmm_fixtures_within_one_percent() {
 fn rust_grid_generator_matches_the_python_one() {
     // The benches and `skfmm_side_by_side.py` rely on both producing identical grids.
     for (name, rows, cols, seed) in [("rects64", 64, 64, 7), ("rects96x128", 96, 128, 11)] {
-        let (r, c, grid, _) = load(&format!("{name}_grid.npy"));
+        let (r, c, grid) = load_grid(&format!("{name}_grid.npy"));
         assert_eq!((r, c), (rows, cols));
         let ours = lavira_server::robot_action::fmm::rectangle_obstacle_grid(rows, cols, 0.2, seed);
         assert_eq!(ours, grid, "{name}");

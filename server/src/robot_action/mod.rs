@@ -7,11 +7,11 @@
 //!   3/5/7/9 window, range-limit fallback).
 //! - [`mapping`]: [`OccupancyMap`] from posed depth views (obstacle/explored/collision
 //!   layers, dilation, speck removal, growth/recentring, compact snapshots).
-//! - [`fmm`]: [`FmmSolver`], first- and second-order Fast Marching with early stop.
+//! - [`fmm`]: [`FmmSolver`], first- and second-order Fast Marching with early stop; its
+//!   `command` module is the `lavira-server fmm` diagnostics command.
 //! - [`planner`]: [`Planner`] → [`Plan`] (path, short-term goal, reachability).
 //! - [`controller`]: [`Command`] in the four forms of [`CommandForm`].
 //! - [`rules`]: [`TargetTracker`]: reached / timeout / stuck-with-recovery / collisions.
-//! - [`fmm_command`]: the `lavira-server fmm` diagnostics command.
 //!
 //! The episode orchestration drives one [`RobotAction`] per episode:
 //! 1. [`RobotAction::project_target`] turns a Vision Action box into a world point on the
@@ -34,15 +34,14 @@
 
 pub mod controller;
 pub mod fmm;
-pub mod fmm_command;
 pub mod geometry;
 pub mod mapping;
 pub mod planner;
 pub mod rules;
 
 pub use controller::{Command, CommandForm, ControllerConfig, DiscreteAction};
+pub use fmm::command::{FmmArgs, run_fmm_command};
 pub use fmm::{EarlyStop, FmmOptions, FmmOrder, FmmSolver};
-pub use fmm_command::{FmmArgs, run_fmm_command};
 pub use geometry::{
     BoundingBox, CameraModel, DepthImage, DepthSemantics, GeometryError, Intrinsics,
     PixelSelection, Pose2,

@@ -1,14 +1,14 @@
-//! One server per data directory: an exclusive `flock` on `<data_dir>/lock`, taken at
-//! start-up and held for the life of the process.
+//! One server per data directory: an exclusive lock on `<data_dir>/lock` (std's
+//! `File::try_lock`, `flock` on Linux), taken at start-up and held for the life of the
+//! process.
 //!
 //! Two servers on one directory would each keep their own budget accounts and in-memory
 //! episode state over the same SQLite files. The lock file holds the owner's pid, so the
 //! refusal can name it. `flock` locks go with the open file: they are released when the
 //! process exits, however it exits, so a stale file never blocks a restart.
 
-use std::fs::File;
+use std::fs::{File, TryLockError};
 use std::io::{Read, Seek, Write};
-use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
 
 pub const FILE_NAME: &str = "lock";
@@ -54,32 +54,33 @@ impl DataDirLock {
             .truncate(false)
             .open(&path)
             .map_err(io)?;
-        // SAFETY: flock on a descriptor we own and keep open; no memory is involved.
-        let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
-        if rc != 0 {
-            let err = std::io::Error::last_os_error();
-            if err.kind() != std::io::ErrorKind::WouldBlock {
-                return Err(io(err));
-            }
-            let mut text = String::new();
-            let owner = match file.read_to_string(&mut text) {
-                Ok(_) => match text.trim().parse::<u32>() {
-                    Ok(pid) => format!("pid {pid}"),
-                    Err(_) => "pid not yet written".to_owned(),
-                },
-                Err(e) => format!("pid unreadable: {e}"),
-            };
-            return Err(DataDirLockError::InUse {
-                dir: data_dir.to_path_buf(),
-                lock: path,
-                owner,
-            });
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(TryLockError::Error(e)) => return Err(io(e)),
+            Err(TryLockError::WouldBlock) => return Err(Self::in_use(data_dir, path, &mut file)),
         }
         file.set_len(0).map_err(io)?;
         file.rewind().map_err(io)?;
         writeln!(file, "{}", std::process::id()).map_err(io)?;
         file.sync_all().map_err(io)?;
         Ok(DataDirLock { _file: file, path })
+    }
+
+    /// The refusal when another process holds the lock, naming its pid from the file.
+    fn in_use(data_dir: &Path, lock: PathBuf, file: &mut File) -> DataDirLockError {
+        let mut text = String::new();
+        let owner = match file.read_to_string(&mut text) {
+            Ok(_) => match text.trim().parse::<u32>() {
+                Ok(pid) => format!("pid {pid}"),
+                Err(_) => "pid not yet written".to_owned(),
+            },
+            Err(e) => format!("pid unreadable: {e}"),
+        };
+        DataDirLockError::InUse {
+            dir: data_dir.to_path_buf(),
+            lock,
+            owner,
+        }
     }
 
     pub fn path(&self) -> &Path {
