@@ -225,7 +225,7 @@ impl FmmSolver {
     }
 }
 
-/// [`bucket_of`] in sixteen lanes.
+/// [`bucket_of`](super::queue::bucket_of) in sixteen lanes.
 #[target_feature(enable = "avx512f")]
 #[inline]
 fn bucket_x16(t: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512i {
@@ -239,7 +239,7 @@ fn bucket_x16(t: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512i {
     )
 }
 
-/// [`axis`] in sixteen lanes.
+/// `scalar::axis` in sixteen lanes.
 #[target_feature(enable = "avx512f")]
 #[inline]
 fn axis_x16<const SECOND: bool>(

@@ -17,13 +17,13 @@
 //! lies within about one cell of the front; an entry is just a cell index, filed again
 //! only when an update moves the cell to another bucket, and stale entries are skipped
 //! when popped. Cells of one bucket may be accepted in any order (an "untidy" queue), so
-//! up to [`BATCH`] of them are frozen together and their neighbours' updates computed side
-//! by side: with AVX-512 sixteen at a time (gathers for the stencils, compares into masks,
-//! one square root for all), otherwise one by one with the very same arithmetic — both
-//! paths give bit-identical fields. A [`FmmSolver`] keeps its buffers between calls, so
+//! up to sixteen of them (`scalar::BATCH`) are frozen together and their neighbours'
+//! updates computed side by side: with AVX-512 sixteen at a time (gathers for the
+//! stencils, compares into masks, one square root for all), otherwise one by one with the
+//! very same arithmetic — both paths give bit-identical fields. A [`FmmSolver`] keeps its buffers between calls, so
 //! replanning allocates nothing.
 //!
-//! Modules: [`queue`] (the bucket queue), [`scalar`] (the march and the portable lanes),
+//! Modules: `queue` (the bucket queue), `scalar` (the march and the portable lanes),
 //! `avx512` (the AVX-512 lanes, the workspace's only `unsafe`, reached through a token that
 //! only feature detection makes), [`grids`] (benchmark and test grids), [`command`] (the
 //! `lavira-server fmm` diagnostics command).
