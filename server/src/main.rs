@@ -55,6 +55,8 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    // Before any thread of the runtime allocates: see `memory`.
+    lavira_server::memory::limit_arenas();
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -249,12 +249,13 @@ impl RunningServer {
     }
 }
 
-/// Until shutdown: sweeps idle episodes out of memory (the allocator returns their pages
-/// to the system on its own, see `memory`).
+/// Until shutdown: sweeps idle episodes out of memory, and returns the pages of episodes
+/// that left (ended or evicted) to the system within a second.
 async fn evict_idle_episodes(core: Arc<Core>, stop: CancellationToken) {
     let idle = core.settings.episode_idle();
     let period = (idle / 4).clamp(Duration::from_secs(1), Duration::from_secs(30));
     let mut next_sweep = tokio::time::Instant::now() + period;
+    let mut trimmed_at = core.released_episodes();
     loop {
         tokio::select! {
             _ = tokio::time::sleep(Duration::from_secs(1)) => {}
@@ -266,6 +267,11 @@ async fn evict_idle_episodes(core: Arc<Core>, stop: CancellationToken) {
             if n > 0 {
                 tracing::debug!(evicted = n, "idle episodes left memory");
             }
+        }
+        let released = core.released_episodes();
+        if released != trimmed_at {
+            trimmed_at = released;
+            let _ = tokio::task::spawn_blocking(crate::memory::release_free_pages).await;
         }
     }
 }
