@@ -7,6 +7,12 @@
 //! caps the arenas at two: with one per thread that touched the heap (the blocking pool
 //! runs dozens), each keeps its own fragments (measured: 165 MiB after the same 1000
 //! episodes ended, against 93 MiB with two arenas; the same RSS with all active).
+//!
+//! The one module besides `robot_action/fmm/avx512.rs` allowed `unsafe`: std has no safe
+//! wrapper for these two glibc calls, and mimalloc as the global allocator (safe to
+//! declare) kept far more resident under `lavira load` (300 episodes, debug build:
+//! 356 MiB after the warm-up against 81, 603 MiB still after all ended against 80).
+#![allow(unsafe_code)]
 
 /// Returns free heap pages to the system (glibc); a no-op elsewhere.
 pub fn release_free_pages() {
