@@ -13,6 +13,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     std::fs::write(&descriptor_path, fds.encode_to_vec())?;
 
     tonic_prost_build::configure()
+        // Only the server crate asks for the service side (the `server` feature).
+        .server_mod_attribute(".", "#[cfg(feature = \"server\")]")
         .file_descriptor_set_path(&descriptor_path)
         .compile_fds(fds)?;
 

@@ -52,7 +52,7 @@ async fn model_server() -> String {
 /// per-pixel sensor noise (±4 levels) so the JPEG encoder sees camera-like texture rather
 /// than flat shading (noise alone is JPEG's worst case and no camera's output).
 fn rendered_views() -> (pb::Pose, Vec<pb::ViewImages>) {
-    use lavira_client::sim::{self, Rig, Scene, SceneConfig};
+    use lavira_sim::{self as sim, Rig, Scene, SceneConfig};
     let scene = Scene::generate(7, &SceneConfig::default());
     let episode = sim::generate_episode(&scene, 7, &sim::EpisodeConfig::default())
         .expect("an episode in scene 7");

@@ -1,0 +1,4 @@
+//! The end-to-end tests, one binary (one link of the server and the clients) for all of them.
+
+mod decisions;
+mod simulated_episodes;
