@@ -1,7 +1,7 @@
 //! The core over a real SQLite store and a stand-in model provider on 127.0.0.1:0: what an
 //! episode restored after a restart reads, and what it holds.
 use super::*;
-#[path = "../../tests/integration/support.rs"]
+#[path = "../../tests/it/support.rs"]
 mod support;
 use crate::store::sqlite::SqliteStore;
 use std::path::Path;

@@ -1,6 +1,6 @@
 //! The server's integration tests, gathered into one test binary: each file under this
 //! directory used to be a binary of its own, linking the whole server again. Run one part
-//! with a filter, e.g. `cargo test -p lavira-server --test integration engine::`.
+//! with a filter, e.g. `cargo test -p lavira-server --test it engine::`.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod support;
