@@ -399,6 +399,8 @@ fn set_path(table: &mut toml::Table, path: &[String], value: toml::Value) {
 impl Settings {
     /// Every numeric setting in range (finite, within bounds), naming the key of the
     /// first that is not: a value that would panic or misbehave later fails at load.
+    // Long by design: one check per numeric setting, in the sections' order; a flat list
+    // is easier to audit against the settings than one split by section.
     fn validate_numbers(&self) -> Result<(), ConfigError> {
         let bad = |key: &str, why: &str| Err(ConfigError::Invalid(format!("{key}: {why}")));
         let in_range = |key: &str, v: f64, lo: f64, hi: f64| {

@@ -243,6 +243,8 @@ pub fn check_sizes(req: &pb::CreateEpisodeRequest) -> Result<(), ServiceError> {
 /// Validates `req` but its sizes, fills every default, and returns the resolved request with
 /// its domain form. Applying it to an already resolved request gives the same result, so a
 /// stored configuration is re-read with this function.
+// Long by design: one block per request field in the proto's order, each field's default
+// and check where the field is; splitting would scatter the defaults.
 pub fn resolve_stored(
     mut req: pb::CreateEpisodeRequest,
     defaults: &EpisodeDefaults,

@@ -1,8 +1,17 @@
-//! The service boundary's one error type, with its exhaustive mappings to gRPC and HTTP.
-use axum::http::StatusCode;
-use axum::response::{IntoResponse, Response};
+//! The service boundary's one error type. Its mappings to gRPC and HTTP live with the
+//! transports (`transport/grpc_status.rs`, `transport/http_error.rs`); this module knows
+//! neither.
 
-#[derive(Debug, Clone, thiserror::Error, PartialEq)]
+use std::sync::Arc;
+
+/// A lower error, as the constructors take it (any error, or a message).
+pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+/// A lower error kept as the cause of a service error; shared, because a decision's answer
+/// goes to the observation and to each of its retries (`service::live::PendingDecision`).
+pub type Cause = Arc<dyn std::error::Error + Send + Sync>;
+
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum ServiceError {
     /// The request is malformed; `field` is the path of the offending field.
     #[error("{field}: {message}")]
@@ -21,10 +30,18 @@ pub enum ServiceError {
     #[error("{0}")]
     FailedPrecondition(String),
     /// A dependency (model provider, store) cannot serve now; retrying later may work.
-    #[error("{0}")]
-    Unavailable(String),
-    #[error("internal error: {0}")]
-    Internal(String),
+    #[error("{message}")]
+    Unavailable {
+        message: String,
+        #[source]
+        source: Option<Cause>,
+    },
+    #[error("internal error: {message}")]
+    Internal {
+        message: String,
+        #[source]
+        source: Option<Cause>,
+    },
 }
 
 impl ServiceError {
@@ -39,6 +56,36 @@ impl ServiceError {
         Self::NotFound { what: what.into() }
     }
 
+    pub fn unavailable(message: impl Into<String>) -> Self {
+        Self::Unavailable {
+            message: message.into(),
+            source: None,
+        }
+    }
+
+    /// Unavailable because of `source`; `context` says what was being done.
+    pub fn unavailable_from(context: impl Into<String>, source: impl Into<BoxError>) -> Self {
+        Self::Unavailable {
+            message: context.into(),
+            source: Some(Arc::from(source.into())),
+        }
+    }
+
+    pub fn internal(message: impl Into<String>) -> Self {
+        Self::Internal {
+            message: message.into(),
+            source: None,
+        }
+    }
+
+    /// Internal because of `source`; `context` says what was being done.
+    pub fn internal_from(context: impl Into<String>, source: impl Into<BoxError>) -> Self {
+        Self::Internal {
+            message: context.into(),
+            source: Some(Arc::from(source.into())),
+        }
+    }
+
     /// Stable machine-readable code, shared by both transports.
     pub fn code(&self) -> &'static str {
         match self {
@@ -48,8 +95,8 @@ impl ServiceError {
             Self::PermissionDenied(_) => "PERMISSION_DENIED",
             Self::ResourceExhausted(_) => "RESOURCE_EXHAUSTED",
             Self::FailedPrecondition(_) => "FAILED_PRECONDITION",
-            Self::Unavailable(_) => "UNAVAILABLE",
-            Self::Internal(_) => "INTERNAL",
+            Self::Unavailable { .. } => "UNAVAILABLE",
+            Self::Internal { .. } => "INTERNAL",
         }
     }
 
@@ -60,61 +107,36 @@ impl ServiceError {
         }
     }
 
-    pub fn http_status(&self) -> StatusCode {
-        match self {
-            Self::InvalidArgument { .. } => StatusCode::BAD_REQUEST,
-            Self::NotFound { .. } => StatusCode::NOT_FOUND,
-            Self::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
-            Self::PermissionDenied(_) => StatusCode::FORBIDDEN,
-            Self::ResourceExhausted(_) => StatusCode::TOO_MANY_REQUESTS,
-            Self::FailedPrecondition(_) => StatusCode::CONFLICT,
-            Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
-            Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+    /// The message with its causes, `what: cause: cause's cause`: what both transports send
+    /// and the log records. Causes are our own errors' texts, which carry no secrets (model
+    /// providers' bodies are masked in the model layer).
+    pub fn detail(&self) -> String {
+        let mut text = self.to_string();
+        let mut cause = std::error::Error::source(self);
+        while let Some(c) = cause {
+            text.push_str(": ");
+            text.push_str(&c.to_string());
+            cause = c.source();
         }
+        text
     }
 
-    pub fn grpc_code(&self) -> tonic::Code {
-        match self {
-            Self::InvalidArgument { .. } => tonic::Code::InvalidArgument,
-            Self::NotFound { .. } => tonic::Code::NotFound,
-            Self::Unauthenticated(_) => tonic::Code::Unauthenticated,
-            Self::PermissionDenied(_) => tonic::Code::PermissionDenied,
-            Self::ResourceExhausted(_) => tonic::Code::ResourceExhausted,
-            Self::FailedPrecondition(_) => tonic::Code::FailedPrecondition,
-            Self::Unavailable(_) => tonic::Code::Unavailable,
-            Self::Internal(_) => tonic::Code::Internal,
-        }
-    }
-
+    /// The HTTP error body: `{"error": {"code", "message", "field"}}`.
     pub fn body(&self) -> serde_json::Value {
         serde_json::json!({
             "error": {
                 "code": self.code(),
-                "message": self.to_string(),
+                "message": self.detail(),
                 "field": self.field(),
             }
         })
     }
-}
 
-impl From<ServiceError> for tonic::Status {
-    fn from(err: ServiceError) -> Self {
-        let mut status = tonic::Status::new(err.grpc_code(), err.to_string());
-        if let Some(field) = err.field()
-            && let Ok(value) = field.parse()
-        {
-            status.metadata_mut().insert("lavira-field", value);
+    /// Logs an internal error with its chain; the transports call it before answering.
+    pub fn log_if_internal(&self) {
+        if matches!(self, Self::Internal { .. }) {
+            tracing::error!(error = %self.detail(), "internal error");
         }
-        status
-    }
-}
-
-impl IntoResponse for ServiceError {
-    fn into_response(self) -> Response {
-        if matches!(self, Self::Internal(_)) {
-            tracing::error!(error = %self, "internal error");
-        }
-        (self.http_status(), axum::Json(self.body())).into_response()
     }
 }
 
@@ -124,39 +146,19 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_variant_maps_consistently() {
-        let all = [
-            ServiceError::invalid("views[0].rgb", "bad"),
-            ServiceError::not_found("episode x"),
-            ServiceError::Unauthenticated("no key".into()),
-            ServiceError::PermissionDenied("admin only".into()),
-            ServiceError::ResourceExhausted("budget".into()),
-            ServiceError::FailedPrecondition("ended".into()),
-            ServiceError::Unavailable("provider".into()),
-            ServiceError::Internal("bug".into()),
-        ];
-        let expected = [
-            (400, tonic::Code::InvalidArgument),
-            (404, tonic::Code::NotFound),
-            (401, tonic::Code::Unauthenticated),
-            (403, tonic::Code::PermissionDenied),
-            (429, tonic::Code::ResourceExhausted),
-            (409, tonic::Code::FailedPrecondition),
-            (503, tonic::Code::Unavailable),
-            (500, tonic::Code::Internal),
-        ];
-        for (e, (http, grpc)) in all.iter().zip(expected) {
-            assert_eq!(e.http_status().as_u16(), http, "{e:?}");
-            assert_eq!(e.grpc_code(), grpc, "{e:?}");
-            let status: tonic::Status = e.clone().into();
-            assert_eq!(status.code(), grpc);
-            assert_eq!(e.body()["error"]["code"], e.code());
-        }
-        let status: tonic::Status = all[0].clone().into();
+    fn causes_are_kept_and_told() {
+        let io = std::io::Error::other("disk full");
+        let e = ServiceError::internal_from("writing the snapshot", io);
+        assert_eq!(e.to_string(), "internal error: writing the snapshot");
         assert_eq!(
-            status.metadata().get("lavira-field").unwrap(),
-            "views[0].rgb"
+            e.detail(),
+            "internal error: writing the snapshot: disk full"
         );
-        assert!(status.message().contains("views[0].rgb"));
+        let source = std::error::Error::source(&e).unwrap();
+        assert_eq!(source.to_string(), "disk full");
+        assert_eq!(e.body()["error"]["message"], e.detail());
+        let e = ServiceError::unavailable("provider");
+        assert_eq!(e.detail(), "provider");
+        assert!(std::error::Error::source(&e).is_none());
     }
 }

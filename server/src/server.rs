@@ -50,6 +50,8 @@ pub struct RunningServer {
 
 impl RunningServer {
     /// Opens the store, binds both listeners and starts serving.
+    // Long by design: the start-up sequence in order (store, models, listeners, tasks), with
+    // the reason for each transport setting next to it.
     pub async fn start(settings: Settings) -> anyhow::Result<Self> {
         let settings = Arc::new(settings);
         let tenants = TenantRegistry::from_settings(&settings, &|v| std::env::var(v).ok())

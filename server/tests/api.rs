@@ -465,12 +465,18 @@ async fn authentication_and_tenant_isolation() {
     h.server.shutdown().await;
 }
 
+/// The field a status's `google.rpc.BadRequest` names (the gRPC rich error model); there
+/// is exactly one violation, and its field is also in the message.
 fn field_of(status: &tonic::Status) -> String {
-    status
-        .metadata()
-        .get("lavira-field")
-        .map(|v| v.to_str().unwrap().to_string())
-        .unwrap_or_default()
+    use tonic_types::StatusExt;
+    let Some(bad) = status.get_details_bad_request() else {
+        return String::new();
+    };
+    assert_eq!(bad.field_violations.len(), 1, "{bad:?}");
+    let field = bad.field_violations[0].field.clone();
+    assert!(status.message().contains(&field), "{status:?}");
+    assert!(status.metadata().get("lavira-field").is_none());
+    field
 }
 
 #[tokio::test]

@@ -967,7 +967,7 @@ async fn unknown_profile_names_the_field() {
     c.profile = Some("nope".into());
     let err = layer.call(&c, request("go", image(0))).await.unwrap_err();
     assert_eq!(err.kind(), ErrorKind::InvalidArgument);
-    assert!(err.to_string().contains("vision_action.profile"), "{err}");
+    assert!(err.to_string().contains("profiles.vision_action"), "{err}");
 }
 
 #[tokio::test]

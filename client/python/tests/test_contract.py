@@ -4,8 +4,10 @@ import os
 
 import grpc
 import pytest
+from google.rpc import error_details_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+from grpc_status import rpc_status
 
 from lavira_client import NavigationClient, pb
 
@@ -62,6 +64,12 @@ def test_episode_round_trip_and_errors():
         client.create_episode("")
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert "instruction" in err.value.details()
+    # The field for programs: a google.rpc.BadRequest in grpc-status-details-bin.
+    status = rpc_status.from_call(err.value)
+    assert status is not None
+    bad_request = error_details_pb2.BadRequest()
+    assert status.details[0].Unpack(bad_request)
+    assert [v.field for v in bad_request.field_violations] == ["instruction"]
     bad = NavigationClient(TARGET, "not-a-key")
     with pytest.raises(grpc.RpcError) as err:
         bad.get_episode(ep.id)

@@ -464,6 +464,8 @@ impl ProfileClient {
     }
 
     /// Posts the JSON `body` with retries. `deadline` caps the whole call (retries and waits).
+    // Long by design: the retry loop handles each outcome (answer, retryable status,
+    // transport error, deadline) in place, with the breaker and backoff it feeds.
     pub async fn post(
         &self,
         body: Bytes,

@@ -112,6 +112,16 @@ impl ModelError {
         }
     }
 
+    /// The request field an `InvalidArgument` error is about.
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            ModelError::UnknownProfile { field, .. } | ModelError::InvalidRequest { field, .. } => {
+                Some(field)
+            }
+            _ => None,
+        }
+    }
+
     /// The episode's own budget refused the call (a tenant budget leaves the episode be).
     pub fn episode_budget_spent(&self) -> bool {
         matches!(

@@ -77,6 +77,15 @@ impl Stage {
             Stage::VisionAction => "vision_action",
         }
     }
+
+    /// The request field that names the stage's profile (`CreateEpisodeRequest.profiles`):
+    /// the one name every error about it uses.
+    pub fn profile_field(self) -> &'static str {
+        match self {
+            Stage::LanguageAction => "profiles.language_action",
+            Stage::VisionAction => "profiles.vision_action",
+        }
+    }
 }
 
 impl fmt::Display for Stage {
@@ -514,7 +523,7 @@ impl Inner {
             .get_key_value(name)
             .map(|(k, v)| (k.as_str(), v))
             .ok_or_else(|| ModelError::UnknownProfile {
-                field: format!("{}.profile", ctx.stage.as_str()),
+                field: ctx.stage.profile_field().to_owned(),
                 name: name.to_owned(),
             })
     }
@@ -567,6 +576,8 @@ impl Inner {
             || ctx.episode_budget.is_some_and(|l| !l.is_unlimited())
     }
 
+    // Long by design: the call's steps in order (cache, calibration probe, reservation,
+    // single flight, settlement), each using the state the previous one left.
     async fn call(
         this: &Arc<Inner>,
         ctx: &CallContext,
@@ -742,6 +753,8 @@ impl Inner {
         .shared()
     }
 
+    // Long by design: one provider call from post to ledger row, cost and cache entry; the
+    // ledger row is filled as the call goes and written once on every path.
     async fn upstream(
         self: &Arc<Inner>,
         job: UpstreamJob,
@@ -773,7 +786,7 @@ impl Inner {
         let span = tracing::Span::current();
         let Some(entry) = self.profiles.get(&profile_name) else {
             return Err(ModelError::UnknownProfile {
-                field: format!("{}.profile", stage.as_str()),
+                field: stage.profile_field().to_owned(),
                 name: profile_name.clone(),
             });
         };

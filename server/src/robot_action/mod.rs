@@ -341,6 +341,8 @@ impl RobotAction {
     }
 
     /// One observation: map update, rules, replanning, command.
+    // Long by design: the Robot Action step in its order (validate, map, rules, replan,
+    // command), each stage reading what the previous one decided.
     pub fn observe(
         &mut self,
         pose: &Pose2,

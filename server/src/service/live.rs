@@ -69,7 +69,7 @@ impl LiveEpisode {
 }
 
 pub(super) fn evicted() -> ServiceError {
-    ServiceError::Unavailable("episode state was reset; retry the call".into())
+    ServiceError::unavailable("episode state was reset; retry the call")
 }
 
 /// The answer of a decision in flight, for a retry of the observation that started it.
@@ -131,9 +131,7 @@ impl PendingDecision {
 }
 
 fn abandoned() -> ServiceError {
-    ServiceError::Unavailable(
-        "the decision for this observation did not complete; send it again".into(),
-    )
+    ServiceError::unavailable("the decision for this observation did not complete; send it again")
 }
 
 /// The live table: episode id → its tenant and shared live copy.
@@ -305,7 +303,9 @@ mod tests {
         assert!(!ep.deciding(), "no longer deciding");
         assert!(ep.pending.is_none(), "the entry is gone");
         match waiter.await.unwrap() {
-            Err(ServiceError::Unavailable(m)) => assert!(m.contains("send it again"), "{m}"),
+            Err(e @ ServiceError::Unavailable { .. }) => {
+                assert!(e.to_string().contains("send it again"), "{e}")
+            }
             other => panic!("{other:?}"),
         }
     }

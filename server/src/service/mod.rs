@@ -7,7 +7,7 @@ use crate::config::Settings;
 use crate::decision::Runtime;
 use crate::episode_config::{self, EpisodeConfig};
 use crate::error::ServiceError;
-use crate::model::{ModelError, ModelLayer};
+use crate::model::{ModelError, ModelLayer, Stage};
 use crate::prompts::PromptSet;
 use crate::store::{EpisodeRecord, EpisodeStore, ObservationRecord, StoreError};
 use crate::tenants::{Tenant, TenantRegistry};
@@ -63,7 +63,7 @@ impl From<StoreError> for ServiceError {
             StoreError::OpenLimit { tenant, limit } => ServiceError::ResourceExhausted(format!(
                 "tenant {tenant} has reached its limit of {limit} open episodes; end one first"
             )),
-            StoreError::Backend(m) => ServiceError::Unavailable(format!("episode store: {m}")),
+            e @ StoreError::Backend(_) => ServiceError::unavailable_from("episode store", e),
         }
     }
 }
@@ -71,7 +71,7 @@ impl From<StoreError> for ServiceError {
 const ACTIVE: i32 = pb::EpisodeStatus::Active as i32;
 
 pub(crate) fn shutting_down() -> ServiceError {
-    ServiceError::Unavailable("the server is shutting down; send this to another replica".into())
+    ServiceError::unavailable("the server is shutting down; send this to another replica")
 }
 
 impl Core {
@@ -190,7 +190,7 @@ impl Core {
         let store = self.store.clone();
         tokio::task::spawn_blocking(move || f(store.as_ref()))
             .await
-            .map_err(|e| ServiceError::Internal(format!("store task failed: {e}")))?
+            .map_err(|e| ServiceError::internal_from("store task failed", e))?
             .map_err(ServiceError::from)
     }
 
@@ -242,10 +242,10 @@ impl Core {
             .await?
             .ok_or_else(|| ServiceError::not_found(format!("episode {id}")))?;
         let stored = pb::CreateEpisodeRequest::decode(record.config.as_slice())
-            .map_err(|e| ServiceError::Internal(format!("stored config of {id}: {e}")))?;
+            .map_err(|e| ServiceError::internal_from(format!("stored config of {id}"), e))?;
         let (resolved, config) =
             episode_config::resolve_stored(stored, &self.settings.episode_defaults)
-                .map_err(|e| ServiceError::Internal(format!("stored config of {id}: {e}")))?;
+                .map_err(|e| ServiceError::internal_from(format!("stored config of {id}"), e))?;
         let needs_thumbnails = !record.state.is_empty();
         let i = id.to_string();
         let (config, record, runtime) = tokio::task::spawn_blocking(move || {
@@ -253,9 +253,9 @@ impl Core {
             (config, record, runtime)
         })
         .await
-        .map_err(|e| ServiceError::Internal(format!("restoring {id}: {e}")))?;
+        .map_err(|e| ServiceError::internal_from(format!("restoring {id}"), e))?;
         let mut runtime =
-            runtime.map_err(|e| ServiceError::Internal(format!("stored state of {id}: {e}")))?;
+            runtime.map_err(|e| ServiceError::internal_from(format!("stored state of {id}"), e))?;
         if needs_thumbnails && !runtime.history.is_empty() {
             // Only the thumbnails: the decisions themselves are read when a trace asks.
             let thumbnails = self.blocking(move |s| s.thumbnails(&i)).await?;
@@ -301,7 +301,7 @@ impl Core {
                 return Ok((arc, guard));
             }
         }
-        Err(ServiceError::Unavailable(format!(
+        Err(ServiceError::unavailable(format!(
             "episode {id} is being reloaded; retry"
         )))
     }
@@ -323,7 +323,7 @@ impl Core {
             .await?
             .ok_or_else(|| ServiceError::not_found(format!("episode {id}")))?;
         let resolved = pb::CreateEpisodeRequest::decode(record.config.as_slice())
-            .map_err(|e| ServiceError::Internal(format!("stored config of {id}: {e}")))?;
+            .map_err(|e| ServiceError::internal_from(format!("stored config of {id}"), e))?;
         Ok((record, resolved))
     }
 
@@ -447,8 +447,11 @@ impl Core {
 
     fn check_profiles(&self, config: &EpisodeConfig) -> Result<(), ServiceError> {
         for (field, name) in [
-            ("profiles.language_action", &config.language_profile),
-            ("profiles.vision_action", &config.vision_profile),
+            (
+                Stage::LanguageAction.profile_field(),
+                &config.language_profile,
+            ),
+            (Stage::VisionAction.profile_field(), &config.vision_profile),
         ] {
             if let Some(n) = name
                 && !self.models.config().profiles.contains_key(n)
@@ -480,7 +483,7 @@ impl Core {
         for r in rows {
             decisions.push(
                 pb::Decision::decode(r.decision.as_slice())
-                    .map_err(|e| ServiceError::Internal(format!("stored decision: {e}")))?,
+                    .map_err(|e| ServiceError::internal_from("stored decision", e))?,
             );
         }
         Ok(pb::Trace {
@@ -512,7 +515,7 @@ impl Core {
             let map = rt
                 .robot
                 .map()
-                .ok_or_else(|| ServiceError::Internal("map vanished".into()))?;
+                .ok_or_else(|| ServiceError::internal("map vanished"))?;
             let waypoints: Vec<(u32, [f64; 2])> =
                 rt.waypoints.iter().map(|w| (w.id, [w.x, w.y])).collect();
             let overlay = crate::map_picture::Overlay {
@@ -523,7 +526,7 @@ impl Core {
                 robot,
             };
             let (png, width, height) =
-                crate::map_picture::draw(map, &overlay).map_err(ServiceError::Internal)?;
+                crate::map_picture::draw(map, &overlay).map_err(ServiceError::internal)?;
             Ok(pb::MapImage {
                 png,
                 width,
@@ -566,7 +569,7 @@ impl Core {
         let models = self.models.clone();
         let summary = tokio::task::spawn_blocking(move || models.usage(&filter))
             .await
-            .map_err(|e| ServiceError::Internal(format!("usage task: {e}")))?
+            .map_err(|e| ServiceError::internal_from("usage task", e))?
             .map_err(model_error)?;
         Ok(crate::service::usage::to_pb(
             tenant_id,
@@ -593,14 +596,17 @@ fn unix_time(field: &str, s: f64) -> Result<Option<SystemTime>, ServiceError> {
 /// Maps a model-layer failure to the service boundary.
 pub fn model_error(e: ModelError) -> ServiceError {
     use crate::model::ErrorKind;
-    let message = e.to_string();
     match e.kind() {
-        ErrorKind::ResourceExhausted => ServiceError::ResourceExhausted(message),
-        ErrorKind::Unavailable => ServiceError::Unavailable(message),
-        ErrorKind::InvalidArgument => ServiceError::invalid("profiles", message),
-        ErrorKind::InvalidOutput => ServiceError::Unavailable(message),
-        ErrorKind::Refused => ServiceError::FailedPrecondition(message),
-        ErrorKind::Internal => ServiceError::Internal(message),
+        ErrorKind::ResourceExhausted => ServiceError::ResourceExhausted(e.to_string()),
+        ErrorKind::Unavailable | ErrorKind::InvalidOutput => {
+            ServiceError::unavailable_from("model call", e)
+        }
+        ErrorKind::InvalidArgument => match e.field() {
+            Some(field) => ServiceError::invalid(field, e.to_string()),
+            None => ServiceError::internal_from("model call", e),
+        },
+        ErrorKind::Refused => ServiceError::FailedPrecondition(e.to_string()),
+        ErrorKind::Internal => ServiceError::internal_from("model layer", e),
     }
 }
 

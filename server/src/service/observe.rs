@@ -55,7 +55,7 @@ impl Core {
         core.tasks
             .spawn(async move { task.observe(&tenant, req).await }.in_current_span())
             .await
-            .map_err(|e| ServiceError::Internal(format!("observation task failed: {e}")))?
+            .map_err(|e| ServiceError::internal_from("observation task failed", e))?
     }
 
     pub async fn observe(
@@ -83,7 +83,7 @@ impl Core {
                 .await?
             {
                 return pb::ObserveResponse::decode(bytes.as_slice())
-                    .map_err(|e| ServiceError::Internal(format!("stored response: {e}")));
+                    .map_err(|e| ServiceError::internal_from("stored response", e));
             }
         }
         if ep.record.status != ACTIVE {
@@ -97,7 +97,7 @@ impl Core {
         let config = Arc::clone(&ep.config);
         let obs = tokio::task::spawn_blocking(move || observation::decode(req, &config))
             .await
-            .map_err(|e| ServiceError::Internal(format!("decoding task failed: {e}")))??;
+            .map_err(|e| ServiceError::internal_from("decoding task failed", e))??;
         step::check_timestamp(&ep.record, obs.timestamp_s)?;
         let accepted = Accepted {
             index: ep.record.observations,
@@ -247,10 +247,12 @@ impl Core {
                         let own = m.episode_budget_spent();
                         (model_error(m), own)
                     }
-                    decision::DecisionError::Internal(m) => (ServiceError::Internal(m), false),
+                    e @ decision::DecisionError::Internal { .. } => {
+                        (ServiceError::internal_from("decision", e), false)
+                    }
                 }),
                 Err(_) => Err((
-                    ServiceError::Unavailable(format!(
+                    ServiceError::unavailable(format!(
                         "the decision did not finish within decision_timeout_s ({} s); send \
                          the observation again",
                         limit.as_secs_f64()
@@ -298,8 +300,8 @@ impl Core {
         if ep.runtime.is_none() {
             // Reset while the models answered (a failed commit of another observation):
             // what this decision would apply to is gone.
-            return Err(ServiceError::Unavailable(
-                "the episode was reloaded during the decision; send the observation again".into(),
+            return Err(ServiceError::unavailable(
+                "the episode was reloaded during the decision; send the observation again",
             ));
         }
         let out = match result {
@@ -381,7 +383,7 @@ impl Core {
             Ok(r) => r,
             Err(e) => {
                 self.reset(ep);
-                return Err(ServiceError::Internal(format!("episode step failed: {e}")));
+                return Err(ServiceError::internal_from("episode step failed", e));
             }
         };
         match result {

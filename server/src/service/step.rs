@@ -8,7 +8,7 @@ use crate::error::ServiceError;
 use crate::look_around::{self, CapturedView, FrameAt, LookAround, Next};
 use crate::observation::{Observation, Pose, ViewObservation};
 use crate::progress::{self, LastDecision, NoProgress};
-use crate::robot_action::{CameraModel, DepthImage, Pose2, TargetStatus};
+use crate::robot_action::{CameraModel, DepthImage, Pose2, StepOutput, TargetStatus};
 use crate::store::EpisodeRecord;
 use lavira_proto::v1 as pb;
 use std::collections::BTreeMap;
@@ -70,7 +70,7 @@ fn answer(rt: &Runtime, outcome: StepOutcome) -> Result<Step, ServiceError> {
 
 pub fn snapshot(rt: &Runtime) -> Result<Vec<u8>, ServiceError> {
     rt.to_bytes()
-        .map_err(|e| ServiceError::Internal(format!("runtime state: {e}")))
+        .map_err(|e| ServiceError::internal_from("runtime state", e))
 }
 
 /// Refuses an observation older than the episode's newest: sensor time is non-decreasing
@@ -107,7 +107,7 @@ pub fn robot_step(
     for v in &obs.views {
         let spec = config
             .view(&v.name)
-            .ok_or_else(|| ServiceError::Internal(format!("view {} vanished", v.name)))?;
+            .ok_or_else(|| ServiceError::internal(format!("view {} vanished", v.name)))?;
         cameras.push((decision::camera_model(spec), decision::depth_image(v)));
     }
     let views: Vec<_> = cameras.iter().map(|(c, d)| (*c, d)).collect();
@@ -121,8 +121,24 @@ pub fn robot_step(
         rt.last_path = plan.path.clone();
     }
 
+    if let Some(outcome) = rules_outcome(record, config, &step, deciding) {
+        rt.current_target = rt.robot.target().map(|t| t.point);
+        return answer(rt, outcome);
+    }
+
+    decision_views(rt, record, config, obs)
+}
+
+/// The episode's limits and the target rules' verdict on this step: a command, or `None`
+/// when a decision is due.
+fn rules_outcome(
+    record: &mut EpisodeRecord,
+    config: &EpisodeConfig,
+    step: &StepOutput,
+    deciding: bool,
+) -> Option<StepOutcome> {
     let wall = record.updated_at - record.created_at;
-    let outcome = if wall > config.limits.max_wall_time_s {
+    if wall > config.limits.max_wall_time_s {
         Some(finish(record, "max_wall_time", pb::EpisodeStatus::Failed))
     } else if record.steps >= config.limits.max_steps {
         Some(finish(record, "max_steps", pb::EpisodeStatus::Failed))
@@ -161,12 +177,17 @@ pub fn robot_step(
                 }
             }
         }
-    };
-    if let Some(outcome) = outcome {
-        rt.current_target = rt.robot.target().map(|t| t.point);
-        return answer(rt, outcome);
     }
+}
 
+/// A decision is due: the views it will see, or a command first (a change of view, a
+/// look-around turn, HOLD when no view covers a direction, the end when stuck).
+fn decision_views(
+    rt: &mut Runtime,
+    record: &mut EpisodeRecord,
+    config: &EpisodeConfig,
+    obs: Observation,
+) -> Result<Step, ServiceError> {
     // A decision is due: first judge whether the last one got anywhere, then turn for a
     // change of view if decisions keep going nowhere here.
     settle_last_decision(rt, record, config, obs.pose);
@@ -394,49 +415,20 @@ pub fn apply_decision(
         let o = finish(record, "stop", pb::EpisodeStatus::Stopped);
         (o.command, Vec::new())
     } else {
-        let pose2 = Pose2::new(newest.x, newest.y, newest.yaw);
-        match rt.robot.observe(&pose2, &[]) {
-            Ok(s2) => match &s2.target_status {
-                TargetStatus::Active { .. } => {
-                    record.steps += 1;
-                    (
-                        decision::to_pb_command(&s2.command, "follow path"),
-                        s2.plan.map(|p| p.path).unwrap_or_default(),
-                    )
-                }
-                TargetStatus::Ended {
-                    stop_episode: true, ..
-                } => {
-                    let o = finish(
-                        record,
-                        "vision stop target reached",
-                        pb::EpisodeStatus::Stopped,
-                    );
-                    (o.command, Vec::new())
-                }
-                _ => (
-                    decision::hold_command("target already reached; deciding again"),
-                    Vec::new(),
-                ),
-            },
-            Err(e) => {
-                out.fallbacks.push(format!("replanning failed: {e}"));
-                (decision::hold_command("replanning failed"), Vec::new())
-            }
-        }
+        replan(rt, record, newest, &mut out.fallbacks)
     };
     rt.last_path = path.clone();
     rt.current_target = rt.robot.target().map(|t| t.point);
     let robot_ms = robot_started.elapsed().as_secs_f64() * 1000.0;
     let server_ms =
         (decision_started.elapsed().as_secs_f64() * 1000.0 - out.model_wait_ms).max(0.0);
-    let decision = decision_record(
+    let decision = decision::decision_record(
         input,
         &out,
         &applied,
         &path,
         waypoint_id,
-        DecisionTimes {
+        decision::DecisionTimes {
             robot_ms,
             server_ms,
         },
@@ -460,80 +452,42 @@ pub fn apply_decision(
     })
 }
 
-struct DecisionTimes {
-    robot_ms: f64,
-    server_ms: f64,
-}
-
-/// The wire form of a decision, as the trace and the answer carry it.
-fn decision_record(
-    input: &DecisionInput,
-    out: &DecisionOutput,
-    applied: &decision::AppliedTarget,
-    path: &[[f64; 2]],
-    waypoint_id: u32,
-    times: DecisionTimes,
-    look_around_trace: Option<serde_json::Value>,
-) -> pb::Decision {
-    use crate::language_action::LanguageAction;
-    let to_p2 = |p: [f64; 2]| pb::Point2 { x: p[0], y: p[1] };
-    let mut details = out.details.clone();
-    details["server_ms_excluding_models"] = serde_json::json!(times.server_ms);
-    details["look_around_turns"] = serde_json::json!(input.look_around_turns);
-    if let Some(trace) = look_around_trace {
-        details["look_around"] = trace;
-    }
-    details["views"] = serde_json::json!(
-        input
-            .views
-            .iter()
-            .map(|v| serde_json::json!({
-                "direction": v.direction,
-                "camera": v.spec.name,
-                "heading": v.heading(),
-                "pose": [v.pose.x, v.pose.y, v.pose.yaw],
-                "step": v.step,
-            }))
-            .collect::<Vec<_>>()
-    );
-    pb::Decision {
-        index: input.index,
-        time: super::now_s(),
-        pose: Some(pb::Pose {
-            x: input.pose.x,
-            y: input.pose.y,
-            yaw: input.pose.yaw,
-        }),
-        step: input.step,
-        views: input.views.iter().map(|v| v.direction.clone()).collect(),
-        action: decision::action_name(&out.language.action).into(),
-        direction: match &out.language.action {
-            LanguageAction::Navigate { direction } => direction.clone(),
-            _ => String::new(),
+/// The first motion toward a new target, planned from the newest pose (the robot may have
+/// moved while the models answered).
+fn replan(
+    rt: &mut Runtime,
+    record: &mut EpisodeRecord,
+    newest: Pose,
+    fallbacks: &mut Vec<String>,
+) -> (pb::Command, Vec<[f64; 2]>) {
+    let pose2 = Pose2::new(newest.x, newest.y, newest.yaw);
+    match rt.robot.observe(&pose2, &[]) {
+        Ok(s2) => match &s2.target_status {
+            TargetStatus::Active { .. } => {
+                record.steps += 1;
+                (
+                    decision::to_pb_command(&s2.command, "follow path"),
+                    s2.plan.map(|p| p.path).unwrap_or_default(),
+                )
+            }
+            TargetStatus::Ended {
+                stop_episode: true, ..
+            } => {
+                let o = finish(
+                    record,
+                    "vision stop target reached",
+                    pb::EpisodeStatus::Stopped,
+                );
+                (o.command, Vec::new())
+            }
+            _ => (
+                decision::hold_command("target already reached; deciding again"),
+                Vec::new(),
+            ),
         },
-        backtrack_waypoint: match &out.language.action {
-            LanguageAction::Backtrack { waypoint_id } => Some(*waypoint_id),
-            _ => None,
-        },
-        progress: out.language.progress.clone(),
-        reasoning: out.language.reasoning.clone(),
-        bbox: out.pixel_box.map(|b| pb::BoundingBox {
-            x1: b.x1,
-            y1: b.y1,
-            x2: b.x2,
-            y2: b.y2,
-        }),
-        target_description: applied.description.clone(),
-        pixel: applied.pixel.map(to_p2),
-        pixel_depth_m: applied.depth,
-        target: applied.target.map(to_p2),
-        path: path.iter().map(|p| to_p2(*p)).collect(),
-        fallbacks: out.fallbacks.clone(),
-        usage: out.usage.clone(),
-        language_ms: out.language_ms,
-        vision_ms: out.vision_ms,
-        robot_ms: times.robot_ms,
-        details_json: details.to_string(),
-        waypoint_id: Some(waypoint_id),
+        Err(e) => {
+            fallbacks.push(format!("replanning failed: {e}"));
+            (decision::hold_command("replanning failed"), Vec::new())
+        }
     }
 }

@@ -195,7 +195,10 @@ async fn another_tenants_episode_takes_the_unknown_ids_path() {
         .await
         .expect("not blocked by the episode's lock")
         .unwrap_err();
-        assert_eq!(err, ServiceError::not_found(format!("episode {id}")));
+        assert!(
+            matches!(&err, ServiceError::NotFound { what } if *what == format!("episode {id}")),
+            "{err:?}"
+        );
         assert_eq!(reads(), before + 1, "one store lookup for {id}");
         let err = tokio::time::timeout(
             std::time::Duration::from_secs(5),

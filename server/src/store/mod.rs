@@ -50,8 +50,9 @@ pub struct DecisionRecord {
 pub enum StoreError {
     #[error("tenant {tenant} already has {limit} open episodes")]
     OpenLimit { tenant: String, limit: u32 },
-    #[error("store failure: {0}")]
-    Backend(String),
+    /// SQLite or the file system failed; the cause says how.
+    #[error("store failure")]
+    Backend(#[source] crate::error::BoxError),
 }
 
 pub struct Page {

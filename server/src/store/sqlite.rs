@@ -12,8 +12,8 @@ pub struct SqliteStore {
 
 const ACTIVE: i32 = 1;
 
-fn backend(e: impl std::fmt::Display) -> StoreError {
-    StoreError::Backend(e.to_string())
+fn backend(e: impl Into<crate::error::BoxError>) -> StoreError {
+    StoreError::Backend(e.into())
 }
 
 /// The schema of `episodes.sqlite3`, in order. Steps 1 and 2 predate versioning and are
@@ -113,7 +113,7 @@ impl SqliteStore {
         let mut guard = self
             .conn
             .lock()
-            .map_err(|_| StoreError::Backend("store lock poisoned".into()))?;
+            .map_err(|_| backend("store lock poisoned"))?;
         f(&mut guard).map_err(backend)
     }
 }
@@ -491,7 +491,11 @@ mod tests {
             .unwrap()
             .execute_batch(&format!("PRAGMA user_version = {}", v + 1))
             .unwrap();
-        let err = SqliteStore::open(&path).err().unwrap().to_string();
+        // As the server reports it at start-up: the error with its causes.
+        let err = format!(
+            "{:#}",
+            anyhow::Error::from(SqliteStore::open(&path).err().unwrap())
+        );
         assert!(err.contains("is newer than this build knows"), "{err}");
         assert!(err.contains("episodes.sqlite3"), "{err}");
     }

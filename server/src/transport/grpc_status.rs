@@ -1,12 +1,47 @@
-//! The status codes the proto promises for requests tonic refuses before a handler runs.
+//! The gRPC side of the service's errors: the status of each [`ServiceError`], with a
+//! `google.rpc.BadRequest` naming the field of an INVALID_ARGUMENT, and the status codes the
+//! proto promises for requests tonic refuses before a handler runs.
 //!
 //! tonic answers a request that is not valid protobuf with INTERNAL (the prost codec's
 //! choice) and one over `max_message_bytes` with OUT_OF_RANGE (its decoder's); the API
 //! promises INVALID_ARGUMENT and RESOURCE_EXHAUSTED. Unary refusals are trailers-only
 //! responses, rewritten here by a layer over the gRPC server; a `Drive` stream meets the
 //! same statuses as items of its inbound stream, mapped with [`promised`].
+use crate::error::ServiceError;
 use axum::http::{HeaderMap, HeaderValue, Response};
 use tonic::{Code, Status};
+use tonic_types::{ErrorDetails, StatusExt};
+
+/// The gRPC code of each error (ARCHITECTURE.md §3, "Errors").
+pub fn grpc_code(e: &ServiceError) -> Code {
+    match e {
+        ServiceError::InvalidArgument { .. } => Code::InvalidArgument,
+        ServiceError::NotFound { .. } => Code::NotFound,
+        ServiceError::Unauthenticated(_) => Code::Unauthenticated,
+        ServiceError::PermissionDenied(_) => Code::PermissionDenied,
+        ServiceError::ResourceExhausted(_) => Code::ResourceExhausted,
+        ServiceError::FailedPrecondition(_) => Code::FailedPrecondition,
+        ServiceError::Unavailable { .. } => Code::Unavailable,
+        ServiceError::Internal { .. } => Code::Internal,
+    }
+}
+
+/// The message names the field for people; the `BadRequest` detail names it for programs
+/// (the gRPC rich error model, read by every gRPC ecosystem's status helpers).
+impl From<ServiceError> for Status {
+    fn from(err: ServiceError) -> Self {
+        err.log_if_internal();
+        let code = grpc_code(&err);
+        match &err {
+            ServiceError::InvalidArgument { field, message } => Status::with_error_details(
+                code,
+                err.detail(),
+                ErrorDetails::with_bad_request_violation(field.clone(), message.clone()),
+            ),
+            _ => Status::new(code, err.detail()),
+        }
+    }
+}
 
 /// What prost's `DecodeError` says first; the service's own INTERNAL errors say
 /// "internal error: …", so nothing of ours is rewritten.

@@ -153,13 +153,13 @@ async fn parse_json_off_runtime<T: DeserializeOwned + Send + 'static>(
 ) -> Result<T, ServiceError> {
     tokio::task::spawn_blocking(move || parse_json(&body))
         .await
-        .map_err(|e| ServiceError::Internal(format!("parsing task failed: {e}")))?
+        .map_err(|e| ServiceError::internal_from("parsing task failed", e))?
 }
 
 fn json_response<T: serde::Serialize>(value: &T) -> Response {
     match serde_json::to_vec(value) {
         Ok(bytes) => ([(header::CONTENT_TYPE, "application/json")], bytes).into_response(),
-        Err(e) => ServiceError::Internal(format!("encoding response: {e}")).into_response(),
+        Err(e) => ServiceError::internal_from("encoding response", e).into_response(),
     }
 }
 
@@ -189,7 +189,7 @@ where
             tokio::task::spawn_blocking(move || json_response(&v))
                 .await
                 .unwrap_or_else(|e| {
-                    ServiceError::Internal(format!("encoding task failed: {e}")).into_response()
+                    ServiceError::internal_from("encoding task failed", e).into_response()
                 })
         }
         Err(e) => {
@@ -226,7 +226,7 @@ async fn metrics(State(state): State<HttpState>) -> Response {
             text,
         )
             .into_response(),
-        Err(e) => ServiceError::Internal(format!("encoding metrics: {e}")).into_response(),
+        Err(e) => ServiceError::internal_from("encoding metrics", e).into_response(),
     }
 }
 

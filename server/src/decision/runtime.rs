@@ -1,0 +1,340 @@
+//! The per-episode runtime: what an episode holds between observations, and its snapshot.
+use crate::episode_config::{CommandFormKind, EpisodeConfig};
+use crate::language_action::Waypoint;
+use crate::progress::{LastDecision, NoProgress};
+use crate::robot_action::{
+    self, CommandForm, ControllerConfig, PixelSelection, RobotAction, RobotActionConfig,
+    RobotActionSnapshot,
+};
+use lavira_proto::v1 as pb;
+use serde::{Deserialize, Serialize};
+
+/// One earlier decision, as kept for the planner's history.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct HistoryRecord {
+    pub index: u32,
+    pub step: u32,
+    pub pose: [f64; 3],
+    pub action: String,
+    pub target_description: String,
+    /// JPEG of the front view at that decision, encoded once when it was taken. Persisted
+    /// with the decision's row ([`Runtime::attach_thumbnails`]); runtime snapshots from
+    /// before that carry it here as base64.
+    #[serde(rename = "thumbnail_jpeg_b64", with = "thumbnail_b64", default)]
+    pub thumbnail_jpeg: Option<bytes::Bytes>,
+}
+
+/// `Option<Bytes>` as an optional base64 string.
+mod thumbnail_b64 {
+    use base64::Engine as _;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<bytes::Bytes>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(b) => s.serialize_some(&base64::engine::general_purpose::STANDARD.encode(b)),
+            None => s.serialize_none(),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<bytes::Bytes>, D::Error> {
+        let text: Option<String> = Option::deserialize(d)?;
+        text.map(|t| {
+            base64::engine::general_purpose::STANDARD
+                .decode(t)
+                .map(bytes::Bytes::from)
+                .map_err(serde::de::Error::custom)
+        })
+        .transpose()
+    }
+}
+
+/// The snapshot format this server writes. 1: before the field existed (read as 1);
+/// 2: the same fields, versioned. A newer format than this is refused, not misread.
+const FORMAT_VERSION: u32 = 2;
+
+fn unversioned() -> u32 {
+    1
+}
+
+/// What survives a restart (with the map, stored next to it).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct PersistedRuntime {
+    #[serde(default = "unversioned")]
+    format: u32,
+    robot: RobotActionSnapshot,
+    waypoints: Vec<Waypoint>,
+    history: Vec<HistoryRecord>,
+    visited_targets: Vec<String>,
+    trajectory: Vec<[f32; 2]>,
+    current_target: Option<[f64; 2]>,
+    last_path: Vec<[f64; 2]>,
+    #[serde(default)]
+    no_progress: Vec<NoProgress>,
+    #[serde(default)]
+    last_decision: Option<LastDecision>,
+    #[serde(default)]
+    turn_to: Option<f64>,
+    #[serde(default)]
+    turn_commands: u32,
+    #[serde(default)]
+    last_fingerprint: Option<u64>,
+}
+
+/// The per-episode runtime.
+pub struct Runtime {
+    pub robot: RobotAction,
+    pub waypoints: Vec<Waypoint>,
+    pub history: Vec<HistoryRecord>,
+    pub visited_targets: Vec<String>,
+    pub trajectory: Vec<[f32; 2]>,
+    pub current_target: Option<[f64; 2]>,
+    pub last_path: Vec<[f64; 2]>,
+    /// A look-around in progress (not persisted: after a restart it starts again).
+    pub look_around: Option<crate::look_around::LookAround>,
+    /// Decisions that got nowhere, where they were taken.
+    pub no_progress: Vec<NoProgress>,
+    /// The last decision, until the next one judges whether it got anywhere.
+    pub last_decision: Option<LastDecision>,
+    /// The world heading an in-place turn before the next decision goes to (a change of
+    /// view after decisions without progress), and the turn commands issued for it.
+    pub turn_to: Option<f64>,
+    pub turn_commands: u32,
+    /// [`crate::progress::fingerprint`] of the last decision's requests.
+    pub last_fingerprint: Option<u64>,
+}
+
+const STATE_MAGIC: &[u8; 4] = b"LVR1";
+
+/// Why a runtime snapshot could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum SnapshotError {
+    #[error("runtime state has an unknown format")]
+    UnknownFormat,
+    #[error("runtime state is truncated")]
+    Truncated,
+    #[error("runtime state is format {0}; this server reads up to {max}", max = FORMAT_VERSION)]
+    Newer(u32),
+    #[error("runtime state JSON")]
+    Json(#[from] serde_json::Error),
+    #[error("Robot Action state")]
+    Robot(#[from] robot_action::RobotActionError),
+}
+
+impl Runtime {
+    pub fn new(config: &EpisodeConfig) -> Self {
+        Self {
+            robot: RobotAction::new(robot_config(config)),
+            waypoints: Vec::new(),
+            history: Vec::new(),
+            visited_targets: Vec::new(),
+            trajectory: Vec::new(),
+            current_target: None,
+            last_path: Vec::new(),
+            look_around: None,
+            no_progress: Vec::new(),
+            last_decision: None,
+            turn_to: None,
+            turn_commands: 0,
+            last_fingerprint: None,
+        }
+    }
+
+    /// Encodes the runtime: magic, JSON length, JSON, then the map's own compact bytes.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, SnapshotError> {
+        let mut robot = self.robot.snapshot()?;
+        let map = robot.map.take().unwrap_or_default();
+        let state = PersistedRuntime {
+            format: FORMAT_VERSION,
+            robot,
+            waypoints: self.waypoints.clone(),
+            // The thumbnails are stored once, with their decisions' rows.
+            history: self
+                .history
+                .iter()
+                .map(|h| HistoryRecord {
+                    thumbnail_jpeg: None,
+                    ..h.clone()
+                })
+                .collect(),
+            visited_targets: self.visited_targets.clone(),
+            trajectory: self.trajectory.clone(),
+            current_target: self.current_target,
+            last_path: self.last_path.clone(),
+            no_progress: self.no_progress.clone(),
+            last_decision: self.last_decision.clone(),
+            turn_to: self.turn_to,
+            turn_commands: self.turn_commands,
+            last_fingerprint: self.last_fingerprint,
+        };
+        let json = serde_json::to_vec(&state)?;
+        let mut out = Vec::with_capacity(8 + json.len() + map.len());
+        out.extend_from_slice(STATE_MAGIC);
+        out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        out.extend_from_slice(&json);
+        out.extend_from_slice(&map);
+        Ok(out)
+    }
+
+    /// Puts back the history thumbnails stored with the decisions (index, JPEG).
+    pub fn attach_thumbnails(&mut self, thumbnails: impl IntoIterator<Item = (u32, Vec<u8>)>) {
+        for (index, jpeg) in thumbnails {
+            if let Some(h) = self.history.iter_mut().find(|h| h.index == index) {
+                h.thumbnail_jpeg = Some(bytes::Bytes::from(jpeg));
+            }
+        }
+    }
+
+    pub fn from_bytes(config: &EpisodeConfig, bytes: &[u8]) -> Result<Self, SnapshotError> {
+        if bytes.is_empty() {
+            return Ok(Self::new(config));
+        }
+        if bytes.len() < 8 || &bytes[..4] != STATE_MAGIC {
+            return Err(SnapshotError::UnknownFormat);
+        }
+        let len = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
+        let json = bytes.get(8..8 + len).ok_or(SnapshotError::Truncated)?;
+        let map = &bytes[8 + len..];
+        let mut state: PersistedRuntime = serde_json::from_slice(json)?;
+        if state.format > FORMAT_VERSION {
+            return Err(SnapshotError::Newer(state.format));
+        }
+        if !map.is_empty() {
+            state.robot.map = Some(map.to_vec());
+        }
+        let robot = RobotAction::restore(state.robot)?;
+        Ok(Self {
+            robot,
+            waypoints: state.waypoints,
+            history: state.history,
+            visited_targets: state.visited_targets,
+            trajectory: state.trajectory,
+            current_target: state.current_target,
+            last_path: state.last_path,
+            look_around: None,
+            no_progress: state.no_progress,
+            last_decision: state.last_decision,
+            turn_to: state.turn_to,
+            turn_commands: state.turn_commands,
+            last_fingerprint: state.last_fingerprint,
+        })
+    }
+}
+
+pub fn robot_config(c: &EpisodeConfig) -> RobotActionConfig {
+    let form = match c.command.form {
+        CommandFormKind::Discrete => CommandForm::Discrete,
+        CommandFormKind::Velocity => CommandForm::Velocity,
+        CommandFormKind::Waypoints => CommandForm::Waypoints,
+        CommandFormKind::Primitive => CommandForm::Primitive,
+    };
+    let mut rc = RobotActionConfig::with_form(form);
+    rc.pixel_selection = match pb::PixelSelection::try_from(c.ablation.pixel) {
+        Ok(pb::PixelSelection::ModelPoint) => PixelSelection::ModelPoint,
+        Ok(pb::PixelSelection::BoxMedianDepth) => PixelSelection::BoxMedianDepth,
+        _ => PixelSelection::BottomCentre,
+    };
+    let cc: &mut ControllerConfig = &mut rc.controller;
+    cc.forward_step = c.command.forward_step_m;
+    cc.turn_angle = c.command.turn_angle_rad;
+    cc.max_linear = c.command.max_linear_mps;
+    cc.max_angular = c.command.max_angular_radps;
+    cc.max_linear_accel = c.command.max_linear_accel_mps2;
+    cc.control_period = c.command.control_period_s;
+    cc.waypoint_max_spacing = c.command.waypoint_spacing_m;
+    cc.max_advance = c.command.max_advance_m;
+    rc.map.robot_radius = c.robot_radius_m;
+    rc
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn snapshots_without_the_progress_fields_still_load() {
+        let (_, config) = crate::episode_config::resolve(
+            pb::CreateEpisodeRequest {
+                instruction: "go".into(),
+                ..Default::default()
+            },
+            &crate::config::EpisodeDefaults::default(),
+        )
+        .unwrap();
+        let mut rt = Runtime::new(&config);
+        rt.no_progress.push(NoProgress {
+            decision: 3,
+            at: [1.0, 2.0],
+            direction: "front".into(),
+            heading: 0.5,
+            reason: "blocked 0.5 m ahead".into(),
+        });
+        rt.turn_to = Some(0.8);
+        rt.last_fingerprint = Some(7);
+        let bytes = rt.to_bytes().unwrap();
+        let back = Runtime::from_bytes(&config, &bytes).unwrap();
+        assert_eq!(back.no_progress, rt.no_progress);
+        assert_eq!((back.turn_to, back.last_fingerprint), (Some(0.8), Some(7)));
+        // The same snapshot as written before these fields existed.
+        let len = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
+        let mut json: serde_json::Value = serde_json::from_slice(&bytes[8..8 + len]).unwrap();
+        assert_eq!(json["format"], FORMAT_VERSION);
+        for key in [
+            "format",
+            "no_progress",
+            "last_decision",
+            "turn_to",
+            "turn_commands",
+            "last_fingerprint",
+        ] {
+            json.as_object_mut().unwrap().remove(key).unwrap();
+        }
+        let json = serde_json::to_vec(&json).unwrap();
+        let mut old = STATE_MAGIC.to_vec();
+        old.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        old.extend_from_slice(&json);
+        old.extend_from_slice(&bytes[8 + len..]);
+        let back = Runtime::from_bytes(&config, &old).unwrap();
+        assert!(back.no_progress.is_empty() && back.turn_to.is_none());
+        assert!(back.last_decision.is_none() && back.last_fingerprint.is_none());
+        // A snapshot of a newer format is refused rather than misread.
+        let newer = json_with_format(&bytes, len, FORMAT_VERSION + 1).unwrap();
+        let err = Runtime::from_bytes(&config, &newer).err();
+        assert!(matches!(err, Some(SnapshotError::Newer(_))), "{err:?}");
+    }
+
+    /// `bytes` (a snapshot whose JSON is `len` long) with its format set to `format`.
+    fn json_with_format(bytes: &[u8], len: usize, format: u32) -> Option<Vec<u8>> {
+        let mut json: serde_json::Value = serde_json::from_slice(&bytes[8..8 + len]).ok()?;
+        json["format"] = serde_json::json!(format);
+        let json = serde_json::to_vec(&json).ok()?;
+        let mut out = STATE_MAGIC.to_vec();
+        out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        out.extend_from_slice(&json);
+        out.extend_from_slice(&bytes[8 + len..]);
+        Some(out)
+    }
+
+    #[test]
+    fn history_thumbnails_persist_as_base64_under_their_old_name() {
+        let h = HistoryRecord {
+            index: 1,
+            step: 2,
+            pose: [0.0, 1.0, 0.5],
+            action: "navigate front".into(),
+            target_description: "door".into(),
+            thumbnail_jpeg: Some(bytes::Bytes::from_static(b"\xff\xd8jpeg")),
+        };
+        let v = serde_json::to_value(&h).unwrap();
+        assert_eq!(v["thumbnail_jpeg_b64"], "/9hqcGVn");
+        let back: HistoryRecord = serde_json::from_value(v).unwrap();
+        assert_eq!(back, h);
+        let none = HistoryRecord {
+            thumbnail_jpeg: None,
+            ..h
+        };
+        let back: HistoryRecord =
+            serde_json::from_value(serde_json::to_value(&none).unwrap()).unwrap();
+        assert_eq!(back, none);
+    }
+}
