@@ -135,7 +135,9 @@ impl NavClient {
     }
 
     pub async fn get_episode(&self, id: &str) -> Result<pb::Episode, ClientError> {
-        let r = self.request(pb::GetEpisodeRequest { id: id.into() });
+        let r = self.request(pb::GetEpisodeRequest {
+            episode_id: id.into(),
+        });
         Ok(self.inner.clone().get_episode(r).await?.into_inner())
     }
 
@@ -162,7 +164,9 @@ impl NavClient {
 
     /// Ends an episode (idempotent).
     pub async fn end_episode(&self, id: &str) -> Result<pb::Episode, ClientError> {
-        let r = self.request(pb::EndEpisodeRequest { id: id.into() });
+        let r = self.request(pb::EndEpisodeRequest {
+            episode_id: id.into(),
+        });
         Ok(self.inner.clone().end_episode(r).await?.into_inner())
     }
 

@@ -62,10 +62,22 @@ pub fn demo_settings(data_dir: &Path, oracle_url: Option<&str>) -> anyhow::Resul
     })
 }
 
+/// The planner's action as the prompt and the oracle name it.
+fn decision_action_name(a: pb::DecisionAction) -> &'static str {
+    match a {
+        pb::DecisionAction::Navigate => "navigate",
+        pb::DecisionAction::Backtrack => "backtrack",
+        pb::DecisionAction::Stop => "stop",
+        pb::DecisionAction::Unspecified => "unspecified",
+    }
+}
+
 fn describe(d: &pb::Decision) -> String {
     let mut s = format!(
         "decision {:>2} at step {:>3}: {}",
-        d.index, d.step, d.action
+        d.index,
+        d.step,
+        decision_action_name(d.action())
     );
     if !d.direction.is_empty() {
         s.push_str(&format!(" {}", d.direction));

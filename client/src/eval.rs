@@ -7,7 +7,7 @@
 //! STOP, the episode ends, or `max_observations`. Then read the trace (model calls per stage)
 //! and the episode's usage, and end it.
 //!
-//! Oracle identity: each episode carries the label `model_user` =
+//! Oracle identity: each episode's `model_user` is
 //! `eval-s<seed>-e<index>-r<repeat>-n<noise hash>`, which the service sends as the model
 //! calls' `user` and under which the harness registers the episode with the oracle. It is
 //! stable across runs with the same arguments, so re-running an evaluation against the same
@@ -446,7 +446,6 @@ async fn drive_episode(
     labels.insert("dataset".to_string(), "lavira-sim".to_string());
     labels.insert("sim_episode".to_string(), sim.id.clone());
     labels.insert("repeat".to_string(), repeat_label(result.repeat));
-    labels.insert("model_user".to_string(), model_user.to_string());
     let create = pb::CreateEpisodeRequest {
         instruction: sim.instruction.clone(),
         rig: Some(wire::rig_to_proto(rig)),
@@ -461,6 +460,7 @@ async fn drive_episode(
             pb::CacheMode::Unspecified as i32
         },
         labels,
+        model_user: Some(model_user.to_string()),
         ..Default::default()
     };
     if let Some(o) = oracle {
@@ -532,10 +532,10 @@ async fn drive_episode(
     let trace = client.trace(&created.id).await?;
     for d in &trace.decisions {
         for u in d.usage.iter().filter(|u| !u.cache_hit) {
-            match u.stage.as_str() {
-                "language_action" => result.la_calls += 1,
-                "vision_action" => result.va_calls += 1,
-                _ => {}
+            match u.stage() {
+                pb::Stage::LanguageAction => result.la_calls += 1,
+                pb::Stage::VisionAction => result.va_calls += 1,
+                pb::Stage::Unspecified => {}
             }
         }
     }

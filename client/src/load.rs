@@ -129,7 +129,6 @@ async fn open_episode(
     let rig = cfg.rig.rig(cfg.width, cfg.height);
     let model_user = format!("load-{tag}-{}", ep.index);
     let mut labels = std::collections::HashMap::new();
-    labels.insert("model_user".to_string(), model_user.clone());
     labels.insert("dataset".to_string(), "lavira-load".to_string());
     if let Some(o) = oracle
         && let Some(oe) = OracleEpisode::from_episode(ep.scene.clone(), &ep.episode, rig.clone(), 0)
@@ -146,6 +145,7 @@ async fn open_episode(
                 vision_action: Some(p.clone()),
             }),
             labels,
+            model_user: Some(model_user.clone()),
             ..Default::default()
         })
         .await?;

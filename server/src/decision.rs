@@ -736,7 +736,7 @@ fn stage_usage(
     calls
         .iter()
         .map(|c| pb::StageUsage {
-            stage: stage.as_str().into(),
+            stage: pb_stage(stage).into(),
             profile: profile.into(),
             model: c
                 .response_model
@@ -745,7 +745,8 @@ fn stage_usage(
             input_tokens: c.usage.input_tokens,
             cached_input_tokens: c.usage.cached_input_tokens,
             output_tokens: c.usage.output_tokens,
-            cost_usd: c.cost.map(|x| x.usd()).unwrap_or(0.0),
+            // Unknown stays unknown (ARCHITECTURE.md §3, usage).
+            cost_usd: c.cost.map(|x| x.usd()),
             cache_hit: c.cache_hit,
             latency_ms: c.latency.as_secs_f64() * 1000.0,
             attempts: c.attempts,
@@ -1372,11 +1373,20 @@ pub fn action_text(l: &LanguageDecision, target: &AppliedTarget) -> String {
     }
 }
 
-pub fn action_name(l: &LanguageAction) -> &'static str {
+/// The trace's form of the planner's action.
+pub fn pb_action(l: &LanguageAction) -> pb::DecisionAction {
     match l {
-        LanguageAction::Navigate { .. } => "navigate",
-        LanguageAction::Backtrack { .. } => "backtrack",
-        LanguageAction::Stop => "stop",
+        LanguageAction::Navigate { .. } => pb::DecisionAction::Navigate,
+        LanguageAction::Backtrack { .. } => pb::DecisionAction::Backtrack,
+        LanguageAction::Stop => pb::DecisionAction::Stop,
+    }
+}
+
+/// The trace's form of a model stage.
+pub fn pb_stage(s: Stage) -> pb::Stage {
+    match s {
+        Stage::LanguageAction => pb::Stage::LanguageAction,
+        Stage::VisionAction => pb::Stage::VisionAction,
     }
 }
 

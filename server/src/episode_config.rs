@@ -103,8 +103,8 @@ pub struct EpisodeConfig {
     pub ablation: pb::Ablation,
     pub cache_mode: pb::CacheMode,
     pub ground_truth: Option<pb::GroundTruth>,
-    /// The `user` sent with model calls: the label `model_user` when set, else the episode
-    /// id. Lets an evaluation give a re-run the same identity, so the oracle's cache (keyed
+    /// The `user` sent with model calls: the request's `model_user` when set, else the
+    /// episode id. Lets an evaluation give a re-run the same identity, so the oracle's cache (keyed
     /// by `user`) hits on a second identical run.
     pub model_user: Option<String>,
 }
@@ -218,6 +218,9 @@ pub fn check_sizes(req: &pb::CreateEpisodeRequest) -> Result<(), ServiceError> {
             ));
         }
         check_bytes(&format!("labels.{k}"), v, limits::MAX_LABEL_VALUE_BYTES)?;
+    }
+    if let Some(u) = &req.model_user {
+        check_bytes("model_user", u, limits::MAX_MODEL_USER_BYTES)?;
     }
     if let Some(l) = &req.limits {
         if let Some(n) = l.max_decisions
@@ -586,7 +589,7 @@ pub fn resolve_stored(
         ablation,
         cache_mode,
         ground_truth: req.ground_truth.clone(),
-        model_user: req.labels.get("model_user").cloned(),
+        model_user: req.model_user.clone(),
     };
     Ok((req, config))
 }

@@ -23,6 +23,9 @@ pub const MAX_REFERENCE_PATH_POINTS: usize = 10_000;
 pub const MAX_LABELS: usize = 64;
 pub const MAX_LABEL_KEY_BYTES: usize = 128;
 pub const MAX_LABEL_VALUE_BYTES: usize = 1024;
+/// `CreateEpisodeRequest.model_user`: what a label value allowed when it was the label
+/// `model_user`.
+pub const MAX_MODEL_USER_BYTES: usize = 1024;
 /// `EpisodeLimits.max_decisions` and `max_steps`: they bound the trace and the stored
 /// observations, which are returned whole.
 pub const MAX_DECISIONS: u32 = 1_000;

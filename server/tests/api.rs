@@ -117,7 +117,12 @@ async fn episode_lifecycle_over_grpc() {
 
     let got = h
         .grpc
-        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id.clone() }, KEY_A))
+        .get_episode(authed(
+            pb::GetEpisodeRequest {
+                episode_id: ep.id.clone(),
+            },
+            KEY_A,
+        ))
         .await
         .unwrap()
         .into_inner();
@@ -172,7 +177,12 @@ async fn episode_lifecycle_over_grpc() {
 
     let ended = h
         .grpc
-        .end_episode(authed(pb::EndEpisodeRequest { id: ep.id.clone() }, KEY_A))
+        .end_episode(authed(
+            pb::EndEpisodeRequest {
+                episode_id: ep.id.clone(),
+            },
+            KEY_A,
+        ))
         .await
         .unwrap()
         .into_inner();
@@ -197,7 +207,8 @@ async fn episode_lifecycle_over_http() {
         .header("authorization", &auth)
         .json(&serde_json::json!({
             "instruction": "go through the door on the left",
-            "command": { "form": "COMMAND_FORM_VELOCITY" }
+            "command": { "form": "COMMAND_FORM_VELOCITY" },
+            "model_user": "http-run-1"
         }))
         .send()
         .await
@@ -207,6 +218,8 @@ async fn episode_lifecycle_over_http() {
     let id = ep["id"].as_str().unwrap().to_string();
     assert_eq!(ep["config"]["command"]["form"], "COMMAND_FORM_VELOCITY");
     assert_eq!(ep["status"], "EPISODE_STATUS_ACTIVE");
+    assert_eq!(ep["config"]["model_user"], "http-run-1");
+    assert!(ep["created_at_unix_s"].as_f64().unwrap() > 1.6e9, "{ep}");
 
     let got: serde_json::Value = h
         .http
@@ -255,6 +268,13 @@ async fn episode_lifecycle_over_http() {
         .await
         .unwrap();
     assert_eq!(trace.status(), 200);
+    // Enums by name; a cache hit or a priced call has a cost, an unpriced one none.
+    let trace: serde_json::Value = trace.json().await.unwrap();
+    let d = &trace["decisions"][0];
+    assert_eq!(d["action"], "DECISION_ACTION_NAVIGATE", "{trace}");
+    assert!(d["time_unix_s"].as_f64().unwrap() > 1.6e9, "{trace}");
+    assert_eq!(d["usage"][0]["stage"], "STAGE_LANGUAGE_ACTION", "{trace}");
+    assert_eq!(d["usage"][1]["stage"], "STAGE_VISION_ACTION", "{trace}");
 
     let ended: serde_json::Value = h
         .http
@@ -409,7 +429,12 @@ async fn authentication_and_tenant_isolation() {
     // Tenant b cannot see a's episode: NOT_FOUND, exactly like an unknown id.
     let err = h
         .grpc
-        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id.clone() }, KEY_B))
+        .get_episode(authed(
+            pb::GetEpisodeRequest {
+                episode_id: ep.id.clone(),
+            },
+            KEY_B,
+        ))
         .await
         .unwrap_err();
     assert_eq!(err.code(), tonic::Code::NotFound);
@@ -593,7 +618,12 @@ async fn bad_input_is_rejected_naming_the_field_and_leaves_the_episode_untouched
     }
     let after = h
         .grpc
-        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id.clone() }, KEY_A))
+        .get_episode(authed(
+            pb::GetEpisodeRequest {
+                episode_id: ep.id.clone(),
+            },
+            KEY_A,
+        ))
         .await
         .unwrap()
         .into_inner();
@@ -760,7 +790,12 @@ async fn long_ids_are_refused_without_being_echoed() {
     let id = "e".repeat(10 * 1024);
     let err = h
         .grpc
-        .get_episode(authed(pb::GetEpisodeRequest { id: id.clone() }, KEY_A))
+        .get_episode(authed(
+            pb::GetEpisodeRequest {
+                episode_id: id.clone(),
+            },
+            KEY_A,
+        ))
         .await
         .unwrap_err();
     assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err}");
@@ -859,7 +894,7 @@ async fn list_episodes_returns_bounded_summaries() {
         .grpc
         .get_episode(authed(
             pb::GetEpisodeRequest {
-                id: page.episodes[0].id.clone(),
+                episode_id: page.episodes[0].id.clone(),
             },
             KEY_A,
         ))
@@ -894,7 +929,12 @@ async fn restart_keeps_episodes_and_observations() {
     let mut h = Harness::start(&dir).await;
     let ep = h
         .grpc
-        .get_episode(authed(pb::GetEpisodeRequest { id: id.clone() }, KEY_A))
+        .get_episode(authed(
+            pb::GetEpisodeRequest {
+                episode_id: id.clone(),
+            },
+            KEY_A,
+        ))
         .await
         .unwrap()
         .into_inner();
@@ -916,7 +956,7 @@ async fn restart_keeps_episodes_and_observations() {
         .unwrap();
     let ep = h
         .grpc
-        .get_episode(authed(pb::GetEpisodeRequest { id }, KEY_A))
+        .get_episode(authed(pb::GetEpisodeRequest { episode_id: id }, KEY_A))
         .await
         .unwrap()
         .into_inner();

@@ -92,10 +92,12 @@ async fn observe(
 }
 
 async fn episode(c: &mut Client, id: &str) -> pb::Episode {
-    c.get_episode(authed(pb::GetEpisodeRequest { id: id.into() }))
-        .await
-        .unwrap()
-        .into_inner()
+    c.get_episode(authed(pb::GetEpisodeRequest {
+        episode_id: id.into(),
+    }))
+    .await
+    .unwrap()
+    .into_inner()
 }
 
 async fn trace(c: &mut Client, id: &str) -> pb::Trace {
@@ -365,9 +367,11 @@ async fn ended_and_idle_episodes_leave_memory_and_come_back() {
     assert_eq!(server.core.live_episodes(), 2);
     observe(&mut c, &a, 0.0, 0).await.unwrap();
     let first_b = observe(&mut c, &b, 0.0, 0).await.unwrap();
-    c.end_episode(authed(pb::EndEpisodeRequest { id: a.clone() }))
-        .await
-        .unwrap();
+    c.end_episode(authed(pb::EndEpisodeRequest {
+        episode_id: a.clone(),
+    }))
+    .await
+    .unwrap();
     assert_eq!(
         server.core.live_episodes(),
         1,
@@ -412,15 +416,15 @@ async fn usage_windows_out_of_range_are_invalid_arguments() {
         .await
         .unwrap();
     let mut c = connect(&server).await;
-    for (since, until, field) in [
-        (1e19, 0.0, "since"),
-        (0.0, 1e19, "until"),
-        (-1.0, 0.0, "since"),
+    for (since_unix_s, until_unix_s, field) in [
+        (1e19, 0.0, "since_unix_s"),
+        (0.0, 1e19, "until_unix_s"),
+        (-1.0, 0.0, "since_unix_s"),
     ] {
         let err = c
             .get_usage(authed(pb::GetUsageRequest {
-                since,
-                until,
+                since_unix_s,
+                until_unix_s,
                 ..Default::default()
             }))
             .await
@@ -429,14 +433,17 @@ async fn usage_windows_out_of_range_are_invalid_arguments() {
         assert!(err.message().starts_with(field), "{err:?}");
     }
     let resp = reqwest::Client::new()
-        .get(format!("http://{}/v1/usage?since=1e19", server.http_addr))
+        .get(format!(
+            "http://{}/v1/usage?since_unix_s=1e19",
+            server.http_addr
+        ))
         .header("authorization", "Bearer dev-key")
         .send()
         .await
         .unwrap();
     assert_eq!(resp.status(), 400);
     let body: serde_json::Value = resp.json().await.unwrap();
-    assert_eq!(body["error"]["field"], "since", "{body}");
+    assert_eq!(body["error"]["field"], "since_unix_s", "{body}");
     // The server is still there.
     assert!(
         c.get_usage(authed(pb::GetUsageRequest::default()))

@@ -312,6 +312,7 @@ async fn usage_parsing_for_openai_vllm_and_gemini_shapes() {
     let totals = layer.usage(&UsageFilter::default()).unwrap().totals;
     assert_eq!(totals.calls, 5);
     assert_eq!(totals.calls_without_usage, 1);
+    assert_eq!(totals.calls_without_cost, 1, "its cost is unknown, not 0");
     assert_eq!(totals.input_tokens, 1000 + 1000 + 700 + 700);
     assert_eq!(totals.cached_input_tokens, 400 + 512);
     assert_eq!(totals.output_tokens, 100 + 100 + 40 + 40);

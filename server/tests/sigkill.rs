@@ -144,7 +144,9 @@ async fn sigkill_loses_no_acknowledged_observation() {
     let child = spawn(&dir, grpc, http);
     let mut client = connect(grpc).await;
     let got = client
-        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id.clone() }))
+        .get_episode(authed(pb::GetEpisodeRequest {
+            episode_id: ep.id.clone(),
+        }))
         .await
         .unwrap()
         .into_inner();
@@ -173,7 +175,7 @@ async fn sigkill_loses_no_acknowledged_observation() {
         .into_inner();
     assert_eq!(next.status, pb::EpisodeStatus::Active as i32);
     let got = client
-        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id }))
+        .get_episode(authed(pb::GetEpisodeRequest { episode_id: ep.id }))
         .await
         .unwrap()
         .into_inner();

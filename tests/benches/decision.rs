@@ -205,7 +205,7 @@ fn bench(c: &mut Criterion) {
                         server_ms.push(details["server_ms_excluding_models"].as_f64().unwrap());
                         encode_ms.push(details["image_encoding_ms"].as_f64().unwrap());
                         robot_ms.push(d.robot_ms);
-                        grpc.end_episode(authed(pb::EndEpisodeRequest { id: ep.id }))
+                        grpc.end_episode(authed(pb::EndEpisodeRequest { episode_id: ep.id }))
                             .await
                             .unwrap();
                     }

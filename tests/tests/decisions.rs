@@ -337,7 +337,9 @@ async fn run_episode(
         poses.push(pose);
     }
     let episode = grpc
-        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id.clone() }))
+        .get_episode(authed(pb::GetEpisodeRequest {
+            episode_id: ep.id.clone(),
+        }))
         .await
         .unwrap()
         .into_inner();
@@ -392,8 +394,8 @@ async fn navigate_then_stop_calls_each_stage_as_expected() {
         run.episode
     );
     assert_eq!(run.decisions.len(), 2);
-    assert_eq!(run.decisions[0].action, "navigate");
-    assert_eq!(run.decisions[1].action, "stop");
+    assert_eq!(run.decisions[0].action(), pb::DecisionAction::Navigate);
+    assert_eq!(run.decisions[1].action(), pb::DecisionAction::Stop);
     // Exactly 2 calls for the navigate decision, 1 for the stop.
     assert_eq!(
         run.decisions[0].usage.len(),
@@ -472,8 +474,15 @@ async fn backtrack_returns_to_a_waypoint_without_a_vision_call() {
         .unwrap();
     let mut grpc = client(&server).await;
     let run = run_episode(&mut grpc, World::OPEN, create("go and come back"), 120).await;
-    let actions: Vec<_> = run.decisions.iter().map(|d| d.action.as_str()).collect();
-    assert_eq!(actions, ["navigate", "backtrack", "stop"]);
+    let actions: Vec<_> = run.decisions.iter().map(|d| d.action()).collect();
+    assert_eq!(
+        actions,
+        [
+            pb::DecisionAction::Navigate,
+            pb::DecisionAction::Backtrack,
+            pb::DecisionAction::Stop
+        ]
+    );
     assert_eq!(run.decisions[1].usage.len(), 1, "backtrack makes one call");
     assert_eq!(run.decisions[1].backtrack_waypoint, Some(0));
     assert_eq!(model.count("vision_action"), 1);
@@ -546,7 +555,7 @@ async fn malformed_answers_are_repaired_or_fall_back() {
     let mut grpc = client(&server).await;
     let run = run_episode(&mut grpc, World::OPEN, create("go"), 60).await;
     let d = &run.decisions[0];
-    assert_eq!(d.action, "navigate");
+    assert_eq!(d.action(), pb::DecisionAction::Navigate);
     assert_eq!(d.direction, "front");
     assert!(
         d.fallbacks
@@ -564,14 +573,14 @@ async fn malformed_answers_are_repaired_or_fall_back() {
     );
     assert_eq!(model.count("vision_action"), 2);
     // Every round-trip is in the trace, the two unusable planner answers included.
-    let stages: Vec<&str> = d.usage.iter().map(|u| u.stage.as_str()).collect();
+    let stages: Vec<pb::Stage> = d.usage.iter().map(|u| u.stage()).collect();
     assert_eq!(
         stages,
         [
-            "language_action",
-            "language_action",
-            "vision_action",
-            "vision_action"
+            pb::Stage::LanguageAction,
+            pb::Stage::LanguageAction,
+            pb::Stage::VisionAction,
+            pb::Stage::VisionAction
         ]
     );
     assert!(
@@ -844,7 +853,7 @@ async fn one_camera_rig_looks_around_before_each_decision() {
     assert!((t.x - 1.96).abs() < 0.15 && t.y.abs() < 0.1, "target {t:?}");
     assert!(pose.0 > 1.2, "the robot went to the target: {pose:?}");
     let ep = grpc
-        .get_episode(authed(pb::GetEpisodeRequest { id: ep.id }))
+        .get_episode(authed(pb::GetEpisodeRequest { episode_id: ep.id }))
         .await
         .unwrap()
         .into_inner();
@@ -880,7 +889,7 @@ async fn ablation_switches_change_what_the_models_see() {
     assert!(
         run.decisions
             .iter()
-            .all(|d| d.action == "navigate" && d.direction == "front")
+            .all(|d| d.action() == pb::DecisionAction::Navigate && d.direction == "front")
     );
     assert!(
         run.decisions[0]

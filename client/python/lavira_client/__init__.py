@@ -40,10 +40,10 @@ class NavigationClient:
         )
 
     def get_episode(self, episode_id: str) -> "pb.Episode":
-        return self.stub.GetEpisode(pb.GetEpisodeRequest(id=episode_id), metadata=self._metadata)
+        return self.stub.GetEpisode(pb.GetEpisodeRequest(episode_id=episode_id), metadata=self._metadata)
 
     def end_episode(self, episode_id: str) -> "pb.Episode":
-        return self.stub.EndEpisode(pb.EndEpisodeRequest(id=episode_id), metadata=self._metadata)
+        return self.stub.EndEpisode(pb.EndEpisodeRequest(episode_id=episode_id), metadata=self._metadata)
 
     def observe(self, request: "pb.ObserveRequest") -> "pb.ObserveResponse":
         return self.stub.Observe(request, metadata=self._metadata)

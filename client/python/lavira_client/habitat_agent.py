@@ -84,8 +84,12 @@ class LaviraVLNCEAgent:
         self.ended_by_limit = False
         self.end_reason = ""
 
-    def reset(self, instruction: str = "", **labels: str) -> None:
-        """Starts a new service episode for the habitat episode's instruction."""
+    def reset(self, instruction: str = "", *, model_user: Optional[str] = None, **labels: str) -> None:
+        """Starts a new service episode for the habitat episode's instruction.
+
+        `model_user` (e.g. the habitat episode id) is sent as the `user` of the episode's model
+        calls, so a re-run of the same episode hits the model cache; `labels` are kept with
+        the episode and never read."""
         if self.episode_id is not None:
             try:
                 self.client.end_episode(self.episode_id)
@@ -114,6 +118,8 @@ class LaviraVLNCEAgent:
         extra = {}
         if self.max_decisions:
             extra["limits"] = pb.EpisodeLimits(max_decisions=self.max_decisions)
+        if model_user is not None:
+            extra["model_user"] = model_user
         ep = self.client.create_episode(instruction, rig=rig, command=command, labels=labels, **extra)
         self.episode_id = ep.id
         self.sequence = 0

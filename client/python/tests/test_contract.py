@@ -58,6 +58,9 @@ def test_episode_round_trip_and_errors():
     assert ep.id
     assert [v.name for v in ep.config.rig.views] == ["front", "left", "right", "back"]
     assert client.get_episode(ep.id).id == ep.id
+    # Unset when the request leaves it: the model calls' `user` is then the episode id.
+    assert not ep.config.HasField("model_user")
+    assert ep.created_at_unix_s > 0 and ep.updated_at_unix_s >= ep.created_at_unix_s
     with pytest.raises(grpc.RpcError) as err:
         client.create_episode("")
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT

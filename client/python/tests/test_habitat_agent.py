@@ -5,7 +5,7 @@ import os
 
 import numpy as np
 
-from lavira_client import NavigationClient
+from lavira_client import NavigationClient, pb
 from lavira_client.habitat_agent import (
     MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, LaviraVLNCEAgent, habitat_to_rep103,
     pose_from_gps_compass,
@@ -97,7 +97,7 @@ def test_agent_runs_an_episode_to_stop():
     client = NavigationClient(TARGET, "dev-key")
     env = FakeEnv()
     agent = LaviraVLNCEAgent(client, width=W, height=H, pose_source=lambda: (env.x, env.y, env.yaw))
-    agent.reset("walk forward twice and stop", dataset="fake")
+    agent.reset("walk forward twice and stop", model_user="habitat-ep-1", dataset="fake")
     actions = []
     for _ in range(200):
         action = agent.act(env.observations())["action"]
@@ -111,6 +111,21 @@ def test_agent_runs_an_episode_to_stop():
     assert env.x > 1.0, (env.x, env.y)
     ep = client.get_episode(agent.episode_id)
     assert ep.decisions == 3
+    assert ep.config.model_user == "habitat-ep-1"
+    assert dict(ep.config.labels) == {"dataset": "fake"}
+    assert ep.created_at_unix_s > 1.6e9
+    trace = client.trace(agent.episode_id)
+    assert [d.action for d in trace.decisions] == [
+        pb.DECISION_ACTION_NAVIGATE,
+        pb.DECISION_ACTION_NAVIGATE,
+        pb.DECISION_ACTION_STOP,
+    ], trace
+    assert {u.stage for d in trace.decisions for u in d.usage} == {
+        pb.STAGE_LANGUAGE_ACTION,
+        pb.STAGE_VISION_ACTION,
+    }
+    # The stub profile has no prices: its calls' cost is unknown, not 0.
+    assert not any(u.HasField("cost_usd") for d in trace.decisions for u in d.usage)
     client.close()
 
 

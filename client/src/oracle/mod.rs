@@ -4,7 +4,7 @@
 //! # Contract with the service
 //!
 //! - `POST /v1/chat/completions`. The request's `user` field is the service's episode id,
-//!   or the episode's `model_user` label when it has one (the evaluation harness sets it,
+//!   or the episode's `model_user` when it has one (the evaluation harness sets it,
 //!   see [`crate::eval`]); the harness (same process) registers each episode under it with
 //!   [`OracleHandle::register`] and updates its pose with [`OracleHandle::set_pose`]
 //!   before every observation it sends.

@@ -73,6 +73,9 @@ pub struct UsageTotals {
     pub cost: Cost,
     /// Calls (not hits) whose provider left input or output tokens unreported.
     pub calls_without_usage: u64,
+    /// Answered calls of unknown cost (no prices, or tokens unreported): `cost` leaves them
+    /// out, so it is a lower bound when this is not 0.
+    pub calls_without_cost: u64,
     pub saved_input_tokens: u64,
     pub saved_output_tokens: u64,
     pub saved_cost: Cost,
@@ -129,7 +132,8 @@ const SUMS: &str = "COALESCE(SUM(outcome <> 'abandoned'), 0),
     COALESCE(SUM(saved_output_tokens), 0),
     COALESCE(SUM(saved_cost_pico), 0),
     COALESCE(SUM(outcome = 'abandoned'), 0),
-    COALESCE(SUM(estimated), 0)";
+    COALESCE(SUM(estimated), 0),
+    COALESCE(SUM(outcome = 'ok' AND cost_pico IS NULL), 0)";
 
 fn totals_from_row(r: &rusqlite::Row<'_>, first: usize) -> rusqlite::Result<UsageTotals> {
     let g = |i: usize| -> rusqlite::Result<u64> {
@@ -150,6 +154,7 @@ fn totals_from_row(r: &rusqlite::Row<'_>, first: usize) -> rusqlite::Result<Usag
         saved_cost: Cost(g(10)?),
         abandoned_attempts: g(11)?,
         estimated_entries: g(12)?,
+        calls_without_cost: g(13)?,
     })
 }
 

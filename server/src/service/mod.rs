@@ -560,8 +560,8 @@ impl Core {
         let filter = crate::model::UsageFilter {
             tenant: Some(tenant_id.clone()),
             episode: (!req.episode_id.is_empty()).then(|| req.episode_id.clone()),
-            since: unix_time("since", req.since)?,
-            until: unix_time("until", req.until)?,
+            since: unix_time("since_unix_s", req.since_unix_s)?,
+            until: unix_time("until_unix_s", req.until_unix_s)?,
         };
         let models = self.models.clone();
         let summary = tokio::task::spawn_blocking(move || models.usage(&filter))
@@ -625,8 +625,8 @@ pub fn to_pb_episode(r: &EpisodeRecord, config: &pb::CreateEpisodeRequest) -> pb
         status: r.status,
         end_reason: r.end_reason.clone(),
         config: Some(config.clone()),
-        created_at: r.created_at,
-        updated_at: r.updated_at,
+        created_at_unix_s: r.created_at,
+        updated_at_unix_s: r.updated_at,
         steps: r.steps,
         decisions: r.decisions,
         observations: r.observations,

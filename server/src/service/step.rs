@@ -498,7 +498,7 @@ fn decision_record(
     );
     pb::Decision {
         index: input.index,
-        time: super::now_s(),
+        time_unix_s: super::now_s(),
         pose: Some(pb::Pose {
             x: input.pose.x,
             y: input.pose.y,
@@ -506,7 +506,7 @@ fn decision_record(
         }),
         step: input.step,
         views: input.views.iter().map(|v| v.direction.clone()).collect(),
-        action: decision::action_name(&out.language.action).into(),
+        action: decision::pb_action(&out.language.action).into(),
         direction: match &out.language.action {
             LanguageAction::Navigate { direction } => direction.clone(),
             _ => String::new(),

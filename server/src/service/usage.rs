@@ -11,6 +11,7 @@ fn totals(t: &UsageTotals) -> pb::UsageTotals {
         output_tokens: t.output_tokens,
         cost_usd: t.cost.usd(),
         calls_without_usage: t.calls_without_usage,
+        calls_without_cost: t.calls_without_cost,
     }
 }
 

@@ -3,10 +3,12 @@
 //! The core talks to an [`EpisodeStore`] trait so a shared store for several replicas can be
 //! added without touching it; the embedded implementation is SQLite ([`sqlite::SqliteStore`]).
 pub mod data_dir_lock;
+mod legacy_rows;
 pub mod sqlite;
 
 /// One episode row. `config` and `state` are opaque bytes to the store: the encoded
-/// `CreateEpisodeRequest` (defaults resolved) and the core's runtime snapshot.
+/// `CreateEpisodeRequest` (defaults resolved) and the core's runtime snapshot. (One
+/// migration looks inside the stored messages, to rewrite an older form: `legacy_rows`.)
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeRecord {
     pub id: String,

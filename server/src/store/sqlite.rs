@@ -1,8 +1,9 @@
 //! SQLite in WAL mode with `synchronous = NORMAL`: a committed transaction survives a killed
 //! process without an fsync per observation (it may be lost only on power failure).
+use super::legacy_rows;
 use super::{DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, Page, StoreError};
 use crate::migrations::{Migration, has_column};
-use rusqlite::{Connection, OptionalExtension, params};
+use rusqlite::{Connection, OptionalExtension, Transaction, params};
 use std::path::Path;
 use std::sync::Mutex;
 
@@ -83,7 +84,61 @@ const MIGRATIONS: &[Migration] = &[
             )
         },
     },
+    Migration {
+        name: "lavira.v1 cleanup: decision action and stage enums, model_user a field",
+        apply: |tx| {
+            rewrite_blobs(tx, "decisions", "decision", legacy_rows::upgrade_decision)?;
+            rewrite_blobs(
+                tx,
+                "observations",
+                "response",
+                legacy_rows::upgrade_response,
+            )?;
+            rewrite_blobs(tx, "episodes", "config", legacy_rows::upgrade_config)
+        },
+    },
 ];
+
+/// Rewrites the messages in `table.column` with `upgrade`, in batches by rowid so a large
+/// file is not read into memory at once. A blob that does not decode is left as it is: it
+/// was unreadable before too, and one bad row must not keep the server from starting.
+fn rewrite_blobs(
+    tx: &Transaction<'_>,
+    table: &str,
+    column: &str,
+    upgrade: fn(&[u8]) -> Result<Vec<u8>, prost::DecodeError>,
+) -> rusqlite::Result<()> {
+    const BATCH: i64 = 256;
+    let mut select = tx.prepare(&format!(
+        "SELECT rowid, {column} FROM {table} WHERE rowid > ?1 ORDER BY rowid LIMIT ?2"
+    ))?;
+    let mut update = tx.prepare(&format!(
+        "UPDATE {table} SET {column} = ?2 WHERE rowid = ?1"
+    ))?;
+    let mut after = i64::MIN;
+    loop {
+        let rows = select
+            .query_map(params![after, BATCH], |r| {
+                Ok((r.get::<_, i64>(0)?, r.get::<_, Vec<u8>>(1)?))
+            })?
+            .collect::<rusqlite::Result<Vec<_>>>()?;
+        let Some(&(last, _)) = rows.last() else {
+            return Ok(());
+        };
+        for (rowid, bytes) in rows {
+            match upgrade(&bytes) {
+                Ok(new) if new != bytes => {
+                    update.execute(params![rowid, new])?;
+                }
+                Ok(_) => {}
+                Err(error) => {
+                    tracing::warn!(table, rowid, %error, "stored message does not decode; left as it was");
+                }
+            }
+        }
+        after = last;
+    }
+}
 
 impl SqliteStore {
     pub fn open(path: &Path) -> Result<Self, StoreError> {
@@ -494,6 +549,59 @@ mod tests {
         let err = SqliteStore::open(&path).err().unwrap().to_string();
         assert!(err.contains("is newer than this build knows"), "{err}");
         assert!(err.contains("episodes.sqlite3"), "{err}");
+    }
+
+    #[test]
+    fn a_store_of_the_previous_version_reads_in_the_current_form() {
+        use super::legacy_rows::tests::{old_decision, old_response};
+        use lavira_proto::v1 as pb;
+        use prost::Message;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("episodes.sqlite3");
+        let decision = old_decision(0, "stop", &[("language_action", true, 0.0)]);
+        {
+            // The file as the build before the cleanup left it: three steps.
+            let mut conn = Connection::open(&path).unwrap();
+            crate::migrations::migrate(&mut conn, "old", &MIGRATIONS[..3]).unwrap();
+            let mut r = record("e1", "a");
+            r.config = pb::CreateEpisodeRequest {
+                instruction: "go".into(),
+                labels: [("model_user".to_string(), "eval-1".to_string())].into(),
+                ..Default::default()
+            }
+            .encode_to_vec();
+            conn.execute(
+                "INSERT INTO episodes (id, tenant, status, end_reason, config, created_at,
+                     updated_at, steps, decisions, observations, path_length_m, state)
+                 VALUES (?1, ?2, ?3, '', ?4, 1.0, 1.0, 1, 1, 1, 0.0, x'')",
+                params![r.id, r.tenant, r.status, r.config],
+            )
+            .unwrap();
+            conn.execute(
+                "INSERT INTO observations VALUES ('e1', 0, 4, 0.0, 0.0, 0.0, 0.0, ?1)",
+                params![old_response(1, decision.clone())],
+            )
+            .unwrap();
+            conn.execute(
+                "INSERT INTO decisions VALUES ('e1', 0, ?1, NULL)",
+                params![decision],
+            )
+            .unwrap();
+        }
+        let store = SqliteStore::open(&path).unwrap();
+        let config = store.get_episode("a", "e1").unwrap().unwrap().config;
+        let config = pb::CreateEpisodeRequest::decode(config.as_slice()).unwrap();
+        assert_eq!(config.model_user.as_deref(), Some("eval-1"));
+        let d = &store.decisions("e1").unwrap()[0].decision;
+        let d = pb::Decision::decode(d.as_slice()).unwrap();
+        assert_eq!(d.action(), pb::DecisionAction::Stop);
+        assert_eq!(d.usage[0].stage(), pb::Stage::LanguageAction);
+        assert_eq!(d.usage[0].cost_usd, Some(0.0), "a cache hit costs nothing");
+        let response = store.observation_by_sequence("e1", 4).unwrap().unwrap();
+        let response = pb::ObserveResponse::decode(response.as_slice()).unwrap();
+        assert_eq!(response.decision, Some(d));
+        drop(store);
+        assert_eq!(version(&path), MIGRATIONS.len() as i64);
     }
 
     #[test]

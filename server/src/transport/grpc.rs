@@ -85,8 +85,8 @@ impl pb::navigation_server::Navigation for GrpcApi {
         self.unary(
             "GetEpisode",
             req,
-            |r| r.id.clone(),
-            |core, t, r| async move { core.get_episode(&t, &r.id).await },
+            |r| r.episode_id.clone(),
+            |core, t, r| async move { core.get_episode(&t, &r.episode_id).await },
         )
         .await
     }
@@ -111,8 +111,8 @@ impl pb::navigation_server::Navigation for GrpcApi {
         self.unary(
             "EndEpisode",
             req,
-            |r| r.id.clone(),
-            |core, t, r| async move { core.end_episode(&t, &r.id).await },
+            |r| r.episode_id.clone(),
+            |core, t, r| async move { core.end_episode(&t, &r.episode_id).await },
         )
         .await
     }

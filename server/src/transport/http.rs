@@ -354,9 +354,9 @@ struct UsageQuery {
     #[serde(default)]
     tenant_id: String,
     #[serde(default)]
-    since: f64,
+    since_unix_s: f64,
     #[serde(default)]
-    until: f64,
+    until_unix_s: f64,
 }
 
 async fn usage(
@@ -371,8 +371,8 @@ async fn usage(
             pb::GetUsageRequest {
                 episode_id: q.episode_id,
                 tenant_id: q.tenant_id,
-                since: q.since,
-                until: q.until,
+                since_unix_s: q.since_unix_s,
+                until_unix_s: q.until_unix_s,
             },
         )
         .await

@@ -89,10 +89,11 @@ pub fn document() -> Value {
                         "limits": object("lavira.v1.EpisodeLimits: max_decisions, max_steps, max_wall_time_s"),
                         "ablation": object("lavira.v1.Ablation: the paper's Table III switches"),
                         "cache_mode": { "type": "string" },
-                        "labels": { "type": "object", "additionalProperties": { "type": "string" } }
+                        "labels": { "type": "object", "additionalProperties": { "type": "string" } },
+                        "model_user": { "type": "string", "maxLength": 1024, "description": "the `user` of the episode's model calls; default: the episode id" }
                     }
                 },
-                "Episode": object("lavira.v1.Episode: id, tenant_id, status, end_reason, config (defaults resolved), created_at, updated_at, steps, decisions, observations, last_pose, path_length_m"),
+                "Episode": object("lavira.v1.Episode: id, tenant_id, status, end_reason, config (defaults resolved), created_at_unix_s, updated_at_unix_s, steps, decisions, observations, last_pose, path_length_m"),
                 "ListEpisodesResponse": {
                     "type": "object",
                     "properties": {
@@ -102,7 +103,7 @@ pub fn document() -> Value {
                 },
                 "ObserveRequest": object("lavira.v1.ObserveRequest: pose {x, y, yaw}, timestamp_s, views[] {name, rgb, depth} with images {encoding, width, height, data (base64)}, sequence"),
                 "ObserveResponse": object("lavira.v1.ObserveResponse: command {kind, discrete | velocity | waypoints | primitive, reason}, decision, status, step, sequence"),
-                "Trace": object("lavira.v1.Trace: episode_id, decisions[]"),
+                "Trace": object("lavira.v1.Trace: episode_id, decisions[] {index, time_unix_s, action DECISION_ACTION_NAVIGATE | _BACKTRACK | _STOP, direction, …, usage[] {stage STAGE_LANGUAGE_ACTION | STAGE_VISION_ACTION, cost_usd (absent when unknown), …}}"),
                 "UsageReport": object("lavira.v1.UsageReport: tenant_id, episode_id, totals, groups[]")
             }
         },
@@ -124,8 +125,8 @@ pub fn document() -> Value {
             "/v1/usage": { "get": op("Token and cost totals", None, "UsageReport", json!([
                 { "name": "episode_id", "in": "query", "schema": { "type": "string" } },
                 { "name": "tenant_id", "in": "query", "description": "admins only", "schema": { "type": "string" } },
-                { "name": "since", "in": "query", "schema": { "type": "number" } },
-                { "name": "until", "in": "query", "schema": { "type": "number" } }
+                { "name": "since_unix_s", "in": "query", "description": "seconds since the Unix epoch, inclusive; 0 or absent: unbounded", "schema": { "type": "number" } },
+                { "name": "until_unix_s", "in": "query", "description": "seconds since the Unix epoch, exclusive; 0 or absent: unbounded", "schema": { "type": "number" } }
             ])) }
         }
     })
