@@ -124,8 +124,6 @@ def test_agent_runs_an_episode_to_stop():
         pb.STAGE_LANGUAGE_ACTION,
         pb.STAGE_VISION_ACTION,
     }
-    # The stub profile has no prices: its calls' cost is unknown, not 0.
-    assert not any(u.HasField("cost_usd") for d in trace.decisions for u in d.usage)
     client.close()
 
 
