@@ -310,10 +310,3 @@ pub fn action_text(l: &LanguageDecision, target: &AppliedTarget) -> String {
     }
 }
 
-pub fn action_name(l: &LanguageAction) -> &'static str {
-    match l {
-        LanguageAction::Navigate { .. } => "navigate",
-        LanguageAction::Backtrack { .. } => "backtrack",
-        LanguageAction::Stop => "stop",
-    }
-}

@@ -23,7 +23,7 @@ mod stages;
 mod wire;
 
 pub use apply::{
-    AppliedTarget, Grounded, action_name, action_text, apply, camera_model, depth_image,
+    AppliedTarget, Grounded, action_text, apply, camera_model, depth_image,
     shortfall_of,
 };
 pub use media::{ModelImage, model_image, thumbnail};

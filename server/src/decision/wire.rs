@@ -1,6 +1,7 @@
 //! The decision's wire conversions: commands, stage usage, the `Decision` record.
-use super::{AppliedTarget, DecisionInput, DecisionOutput, action_name};
+use super::{AppliedTarget, DecisionInput, DecisionOutput};
 use crate::model::{self, Stage};
+use crate::language_action::LanguageAction;
 use crate::robot_action::{self};
 use lavira_proto::v1 as pb;
 
@@ -88,7 +89,7 @@ pub(super) fn stage_usage(
     calls
         .iter()
         .map(|c| pb::StageUsage {
-            stage: stage.as_str().into(),
+            stage: pb_stage(stage).into(),
             profile: profile.into(),
             model: c
                 .response_model
@@ -97,7 +98,8 @@ pub(super) fn stage_usage(
             input_tokens: c.usage.input_tokens,
             cached_input_tokens: c.usage.cached_input_tokens,
             output_tokens: c.usage.output_tokens,
-            cost_usd: c.cost.map(|x| x.usd()).unwrap_or(0.0),
+            // Unknown stays unknown (ARCHITECTURE.md §3, usage).
+            cost_usd: c.cost.map(|x| x.usd()),
             cache_hit: c.cache_hit,
             latency_ms: c.latency.as_secs_f64() * 1000.0,
             attempts: c.attempts,
@@ -121,7 +123,6 @@ pub fn decision_record(
     times: DecisionTimes,
     look_around_trace: Option<serde_json::Value>,
 ) -> pb::Decision {
-    use crate::language_action::LanguageAction;
     let to_p2 = |p: [f64; 2]| pb::Point2 { x: p[0], y: p[1] };
     let mut details = out.details.clone();
     details["server_ms_excluding_models"] = serde_json::json!(times.server_ms);
@@ -144,7 +145,7 @@ pub fn decision_record(
     );
     pb::Decision {
         index: input.index,
-        time: crate::service::now_s(),
+        time_unix_s: crate::service::now_s(),
         pose: Some(pb::Pose {
             x: input.pose.x,
             y: input.pose.y,
@@ -152,7 +153,7 @@ pub fn decision_record(
         }),
         step: input.step,
         views: input.views.iter().map(|v| v.direction.clone()).collect(),
-        action: action_name(&out.language.action).into(),
+        action: pb_action(&out.language.action).into(),
         direction: match &out.language.action {
             LanguageAction::Navigate { direction } => direction.clone(),
             _ => String::new(),
@@ -181,5 +182,22 @@ pub fn decision_record(
         robot_ms: times.robot_ms,
         details_json: details.to_string(),
         waypoint_id: Some(waypoint_id),
+    }
+}
+
+/// The trace's form of the planner's action.
+fn pb_action(l: &LanguageAction) -> pb::DecisionAction {
+    match l {
+        LanguageAction::Navigate { .. } => pb::DecisionAction::Navigate,
+        LanguageAction::Backtrack { .. } => pb::DecisionAction::Backtrack,
+        LanguageAction::Stop => pb::DecisionAction::Stop,
+    }
+}
+
+/// The trace's form of a model stage.
+fn pb_stage(s: Stage) -> pb::Stage {
+    match s {
+        Stage::LanguageAction => pb::Stage::LanguageAction,
+        Stage::VisionAction => pb::Stage::VisionAction,
     }
 }
