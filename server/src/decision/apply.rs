@@ -309,4 +309,3 @@ pub fn action_text(l: &LanguageDecision, target: &AppliedTarget) -> String {
         LanguageAction::Stop => "stop".into(),
     }
 }
-

@@ -23,8 +23,7 @@ mod stages;
 mod wire;
 
 pub use apply::{
-    AppliedTarget, Grounded, action_text, apply, camera_model, depth_image,
-    shortfall_of,
+    AppliedTarget, Grounded, action_text, apply, camera_model, depth_image, shortfall_of,
 };
 pub use media::{ModelImage, model_image, thumbnail};
 pub use runtime::{HistoryRecord, Runtime, SnapshotError, robot_config};

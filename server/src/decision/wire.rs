@@ -1,7 +1,7 @@
 //! The decision's wire conversions: commands, stage usage, the `Decision` record.
 use super::{AppliedTarget, DecisionInput, DecisionOutput};
-use crate::model::{self, Stage};
 use crate::language_action::LanguageAction;
+use crate::model::{self, Stage};
 use crate::robot_action::{self};
 use lavira_proto::v1 as pb;
 

@@ -5,6 +5,7 @@
 
 use crate::support;
 
+use crate::support::observation;
 use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;
 use lavira_server::config::Settings;
@@ -14,7 +15,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
-use crate::support::observation;
 use tonic::Request;
 use tonic::transport::Channel;
 
@@ -635,16 +635,18 @@ async fn only_the_episodes_own_budget_fails_the_episode() {
 }
 
 /// While one observation's decision is in flight (a slow model) and each commit takes
-/// 200 ms under the episode's lock (a slow store), ten more observations of the episode
+/// 400 ms under the episode's lock (a slow store), ten more observations of the episode
 /// sent at once: `max_observations_in_flight_per_episode` (four, the deciding one
 /// included) are taken, the other seven are refused RESOURCE_EXHAUSTED at once instead of
 /// waiting with their bodies; another episode is unaffected.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn observations_past_the_per_episode_bound_are_refused() {
     let dir = temp_dir();
-    let url = support::model_stub_delayed(|| Duration::from_millis(1500));
-    let (core, _registry) =
-        core_with_slow_store(&dir, settings_for(&dir, &url), Duration::from_millis(200));
+    let url = support::model_stub_delayed(|| Duration::from_millis(3000));
+    // A refusal that waited behind even one commit would take this long; one that did not
+    // is far quicker, however loaded the machine.
+    let commit = Duration::from_millis(400);
+    let (core, _registry) = core_with_slow_store(&dir, settings_for(&dir, &url), commit);
     let tenant = core.authenticate(Some("Bearer dev-key"), None).unwrap();
     let create = || pb::CreateEpisodeRequest {
         instruction: "walk to the armchair".into(),
@@ -656,7 +658,7 @@ async fn observations_past_the_per_episode_bound_are_refused() {
         let (core, tenant, id) = (core.clone(), tenant.clone(), id.clone());
         tokio::spawn(async move { core.observe(&tenant, observation(&id, 0.0, Some(0))).await })
     };
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    tokio::time::sleep(commit + Duration::from_millis(150)).await;
     let started = Instant::now();
     let burst: Vec<_> = (1..=10u64)
         .map(|seq| {
@@ -693,10 +695,7 @@ async fn observations_past_the_per_episode_bound_are_refused() {
          the slowest refusal after {slowest_refusal:?}"
     );
     assert_eq!((answered, refused), (3, 7));
-    assert!(
-        slowest_refusal < Duration::from_millis(100),
-        "{slowest_refusal:?}"
-    );
+    assert!(slowest_refusal < commit, "{slowest_refusal:?}");
     // The decision answers; the episode and its neighbour go on.
     let decided = deciding.await.unwrap().unwrap();
     assert!(decided.decision.is_some(), "{decided:?}");
