@@ -186,6 +186,7 @@ fn heading(a: Point2, b: Point2) -> f64 {
 
 /// Writes the instruction from the route: the start room and the side of its exit door,
 /// the rooms passed and the turns into them, up to two landmarks passed, and the goal.
+// Long by design: one clause per part of the route, in the order they are spoken.
 pub fn write_instruction(scene: &Scene, start: Pose, path: &[Point2], goal_object: u32) -> String {
     let goal_label = scene
         .object(goal_object)

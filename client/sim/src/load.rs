@@ -165,6 +165,8 @@ async fn open_episode(
     Ok(created.id)
 }
 
+// Long by design: the phases of the load (warm-up, all active, ended, cycling) in the order
+// they run, each followed by its memory sample.
 pub async fn run_load(
     client: &NavClient,
     oracle: Option<&OracleHandle>,

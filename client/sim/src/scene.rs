@@ -612,6 +612,9 @@ struct WallLine {
     gaps: Vec<(f64, f64)>,
 }
 
+// Long by design: the plan is drawn in one pass (rooms, walls and doors, furniture) that
+// reads the seeded generator in a fixed order, so a seed keeps its scene; pieces would have
+// to hand the generator and the half-built plan along.
 fn generate_plan(seed: u64, config: &SceneConfig) -> ScenePlan {
     let mut rng = StdRng::seed_from_u64(seed);
     let lo = config.min_columns.max(1);

@@ -323,6 +323,8 @@ pub(crate) fn mix_from(start: u64, values: &[u64]) -> u64 {
     h
 }
 
+// Long by design: one request answered in order: parse, find the episode, draw the noise
+// (latency, errors), answer the stage, then malform the answer when the noise asks.
 async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Response {
     let req = match protocol::parse_request(&body) {
         Ok(r) => r,

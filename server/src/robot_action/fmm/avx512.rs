@@ -60,6 +60,9 @@ impl FmmSolver {
     /// batch cells (sixteen directions) at a time and packed, then updated sixteen at a
     /// time. Bit-identical to [`Self::lanes_scalar`] (same operations in the same order);
     /// a lane whose quadratic has no root takes the scalar [`Self::value`].
+    // Long by design: one kernel body, so the packed lanes stay in registers from the
+    // gathers to the stores; helpers would each need the target feature and inlining
+    // across that boundary is not guaranteed.
     #[target_feature(enable = "avx512f")]
     #[inline]
     fn lanes_avx512<const SECOND: bool>(&self, batch: &[usize], lanes: &mut Lanes) {
