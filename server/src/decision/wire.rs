@@ -109,6 +109,8 @@ pub(super) fn stage_usage(
 
 /// The decision's times the record carries.
 pub struct DecisionTimes {
+    /// When the decision was applied, unix seconds (the service's clock).
+    pub at_unix_s: f64,
     pub robot_ms: f64,
     pub server_ms: f64,
 }
@@ -145,7 +147,7 @@ pub fn decision_record(
     );
     pb::Decision {
         index: input.index,
-        time_unix_s: crate::service::now_s(),
+        time_unix_s: times.at_unix_s,
         pose: Some(pb::Pose {
             x: input.pose.x,
             y: input.pose.y,

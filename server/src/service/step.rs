@@ -429,6 +429,7 @@ pub fn apply_decision(
         &path,
         waypoint_id,
         decision::DecisionTimes {
+            at_unix_s: super::now_s(),
             robot_ms,
             server_ms,
         },
