@@ -165,17 +165,22 @@ pub struct EpisodeDefaults {
     pub min_progress_m: f64,
     /// Decisions without progress at one place before the next starts with a turn (0: off).
     pub turn_after_no_progress: u32,
+    /// The method preset of episodes that name none (README, "Presets").
+    pub preset: crate::episode_config::Preset,
 }
 
 impl Default for EpisodeDefaults {
     fn default() -> Self {
         Self {
-            max_decisions: 20,
+            // Room for RxR-CE's long paths (≈15 m on average, some over 30 m, a few metres
+            // per decision, plus backtracks); the step and wall-time limits still bound it.
+            max_decisions: 50,
             max_steps: 500,
             max_wall_time_s: 1800.0,
             // The 0.75 m reach distance plus a margin.
             min_progress_m: 1.0,
             turn_after_no_progress: 2,
+            preset: crate::episode_config::Preset::Lavira,
         }
     }
 }
@@ -317,6 +322,7 @@ pub const ENV_SETTINGS: &[(&str, EnvType)] = &[
     ("episode_defaults.max_wall_time_s", EnvType::Number),
     ("episode_defaults.min_progress_m", EnvType::Number),
     ("episode_defaults.turn_after_no_progress", EnvType::Integer),
+    ("episode_defaults.preset", EnvType::Text),
     ("limits.max_connections", EnvType::Integer),
     ("limits.max_requests_in_flight", EnvType::Integer),
     ("limits.header_read_timeout_s", EnvType::Number),
@@ -339,6 +345,7 @@ pub const ENV_SETTINGS: &[(&str, EnvType)] = &[
     ("profiles.*.api_key_env", EnvType::Text),
     ("profiles.*.temperature", EnvType::Number),
     ("profiles.*.max_tokens", EnvType::Integer),
+    ("profiles.*.reasoning", EnvType::Boolean),
     ("profiles.*.timeout_s", EnvType::Number),
 ];
 

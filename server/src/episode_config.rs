@@ -73,6 +73,59 @@ pub struct ProgressRules {
     pub turn_after_no_progress: u32,
 }
 
+/// A set of method defaults (README, "Presets"; the proto's `MethodPreset`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// The economical default.
+    #[default]
+    Lavira,
+    /// The authors' setup, as their published code runs it.
+    Paper,
+}
+
+/// Sampling of one stage; `None` takes the profile's value.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Sampling {
+    pub temperature: Option<f64>,
+    pub max_output_tokens: Option<u32>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HistoryImages {
+    FrontThumbnail,
+    ArrivalAndChosen,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GroundingAnswer {
+    BoxFirst,
+    ReasonFirst,
+}
+
+/// The method's switches with the preset applied (the proto's `MethodOptions`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MethodSettings {
+    pub preset: Preset,
+    pub language_sampling: Sampling,
+    pub vision_sampling: Sampling,
+    pub planner_may_stop: bool,
+    pub history_images: HistoryImages,
+    pub grounding_answer: GroundingAnswer,
+    pub backtrack_cuts_history: bool,
+    pub drop_timed_out: bool,
+    pub give_up_when_stuck: bool,
+    pub inflation_m: f64,
+}
+
+/// R2R-CE's agent radius (VLN-CE task configuration), the paper preset's robot radius.
+pub const PAPER_ROBOT_RADIUS_M: f64 = 0.1;
+/// The authors' sampling: planner 0.7 / 8192 output tokens, grounding 0.0 / 4096.
+pub const PAPER_LANGUAGE_SAMPLING: (f64, u32) = (0.7, 8192);
+pub const PAPER_VISION_SAMPLING: (f64, u32) = (0.0, 4096);
+/// Bounds of a stage's output cap.
+pub const MAX_OUTPUT_TOKENS: u32 = 65_536;
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Limits {
     pub max_decisions: u32,
@@ -107,6 +160,7 @@ pub struct EpisodeConfig {
     /// episode id. Lets an evaluation give a re-run the same identity, so the oracle's cache (keyed
     /// by `user`) hits on a second identical run.
     pub model_user: Option<String>,
+    pub method: MethodSettings,
 }
 
 impl EpisodeConfig {
@@ -264,8 +318,17 @@ pub fn resolve_stored(
     }
     req.instruction = instruction.clone();
 
+    let preset = resolve_preset(&mut req.preset, defaults.preset)?;
     let robot = req.robot.get_or_insert_with(Default::default);
-    let robot_radius_m = positive("robot.radius_m", *robot.radius_m.get_or_insert(0.18), 2.0)?;
+    let default_radius = match preset {
+        Preset::Lavira => 0.18,
+        Preset::Paper => PAPER_ROBOT_RADIUS_M,
+    };
+    let robot_radius_m = positive(
+        "robot.radius_m",
+        *robot.radius_m.get_or_insert(default_radius),
+        2.0,
+    )?;
     let camera_height_m = positive(
         "robot.camera_height_m",
         *robot.camera_height_m.get_or_insert(0.88),
@@ -565,6 +628,12 @@ pub fn resolve_stored(
         }
     }
 
+    let method = resolve_method(
+        req.method.get_or_insert_with(Default::default),
+        preset,
+        robot_radius_m,
+    )?;
+
     let config = EpisodeConfig {
         instruction,
         views,
@@ -592,8 +661,133 @@ pub fn resolve_stored(
         cache_mode,
         ground_truth: req.ground_truth.clone(),
         model_user: req.model_user.clone(),
+        method,
     };
     Ok((req, config))
+}
+
+/// The episode's preset: the request's, else the server's default (written back, so the
+/// stored configuration names it).
+fn resolve_preset(given: &mut i32, default: Preset) -> Result<Preset, ServiceError> {
+    let preset = match pb::MethodPreset::try_from(*given) {
+        Ok(pb::MethodPreset::Unspecified) => default,
+        Ok(pb::MethodPreset::Lavira) => Preset::Lavira,
+        Ok(pb::MethodPreset::Paper) => Preset::Paper,
+        Err(_) => {
+            return Err(ServiceError::invalid(
+                "preset",
+                format!("unknown preset {given}"),
+            ));
+        }
+    };
+    *given = match preset {
+        Preset::Lavira => pb::MethodPreset::Lavira,
+        Preset::Paper => pb::MethodPreset::Paper,
+    } as i32;
+    Ok(preset)
+}
+
+/// One stage's sampling: the request's values, else the preset's, each checked.
+fn resolve_sampling(
+    field: &str,
+    given: &mut Option<pb::StageSampling>,
+    paper: (f64, u32),
+    preset: Preset,
+) -> Result<Sampling, ServiceError> {
+    let s = given.get_or_insert_with(Default::default);
+    if preset == Preset::Paper {
+        s.temperature.get_or_insert(paper.0);
+        s.max_output_tokens.get_or_insert(paper.1);
+    }
+    let temperature = s
+        .temperature
+        .map(|t| finite_in(&format!("{field}.temperature"), t, 0.0, 2.0))
+        .transpose()?;
+    if let Some(n) = s.max_output_tokens
+        && !(1..=MAX_OUTPUT_TOKENS).contains(&n)
+    {
+        return Err(ServiceError::invalid(
+            format!("{field}.max_output_tokens"),
+            format!("{n} is out of range [1, {MAX_OUTPUT_TOKENS}]"),
+        ));
+    }
+    Ok(Sampling {
+        temperature,
+        max_output_tokens: s.max_output_tokens,
+    })
+}
+
+/// The method's switches: each as given, else the preset's value (written back).
+fn resolve_method(
+    m: &mut pb::MethodOptions,
+    preset: Preset,
+    robot_radius_m: f64,
+) -> Result<MethodSettings, ServiceError> {
+    let paper = preset == Preset::Paper;
+    let language_sampling = resolve_sampling(
+        "method.language_action_sampling",
+        &mut m.language_action_sampling,
+        PAPER_LANGUAGE_SAMPLING,
+        preset,
+    )?;
+    let vision_sampling = resolve_sampling(
+        "method.vision_action_sampling",
+        &mut m.vision_action_sampling,
+        PAPER_VISION_SAMPLING,
+        preset,
+    )?;
+    let history_images = match pb::HistoryImages::try_from(m.history_images) {
+        Ok(pb::HistoryImages::Unspecified) if paper => HistoryImages::ArrivalAndChosen,
+        Ok(pb::HistoryImages::Unspecified | pb::HistoryImages::FrontThumbnail) => {
+            HistoryImages::FrontThumbnail
+        }
+        Ok(pb::HistoryImages::ArrivalAndChosen) => HistoryImages::ArrivalAndChosen,
+        Err(_) => {
+            return Err(ServiceError::invalid(
+                "method.history_images",
+                format!("unknown value {}", m.history_images),
+            ));
+        }
+    };
+    m.history_images = match history_images {
+        HistoryImages::FrontThumbnail => pb::HistoryImages::FrontThumbnail,
+        HistoryImages::ArrivalAndChosen => pb::HistoryImages::ArrivalAndChosen,
+    } as i32;
+    let grounding_answer = match pb::GroundingAnswer::try_from(m.grounding_answer) {
+        Ok(pb::GroundingAnswer::Unspecified) if paper => GroundingAnswer::ReasonFirst,
+        Ok(pb::GroundingAnswer::Unspecified | pb::GroundingAnswer::BoxFirst) => {
+            GroundingAnswer::BoxFirst
+        }
+        Ok(pb::GroundingAnswer::ReasonFirst) => GroundingAnswer::ReasonFirst,
+        Err(_) => {
+            return Err(ServiceError::invalid(
+                "method.grounding_answer",
+                format!("unknown value {}", m.grounding_answer),
+            ));
+        }
+    };
+    m.grounding_answer = match grounding_answer {
+        GroundingAnswer::BoxFirst => pb::GroundingAnswer::BoxFirst,
+        GroundingAnswer::ReasonFirst => pb::GroundingAnswer::ReasonFirst,
+    } as i32;
+    let inflation_m = finite_in(
+        "method.inflation_m",
+        *m.inflation_m.get_or_insert(robot_radius_m),
+        0.0,
+        2.0,
+    )?;
+    Ok(MethodSettings {
+        preset,
+        language_sampling,
+        vision_sampling,
+        planner_may_stop: *m.planner_may_stop.get_or_insert(!paper),
+        history_images,
+        grounding_answer,
+        backtrack_cuts_history: *m.backtrack_cuts_history.get_or_insert(paper),
+        drop_timed_out: *m.drop_timed_out.get_or_insert(paper),
+        give_up_when_stuck: *m.give_up_when_stuck.get_or_insert(!paper),
+        inflation_m,
+    })
 }
 
 /// Validates `rig.directions` (empty = all four) and returns them in the planner's order.
@@ -695,6 +889,103 @@ mod tests {
         let (again, cfg2) = resolve(resolved.clone(), &EpisodeDefaults::default()).unwrap();
         assert_eq!(again, resolved);
         assert_eq!(cfg2, cfg);
+    }
+
+    #[test]
+    fn presets_set_the_method_and_every_switch_wins_over_its_preset() {
+        let d = EpisodeDefaults::default();
+        let (resolved, lavira) = resolve(req("go"), &d).unwrap();
+        assert_eq!(resolved.preset, pb::MethodPreset::Lavira as i32);
+        let m = &lavira.method;
+        assert_eq!(m.preset, Preset::Lavira);
+        assert!(m.planner_may_stop && m.give_up_when_stuck);
+        assert!(!m.backtrack_cuts_history && !m.drop_timed_out);
+        assert_eq!(m.history_images, HistoryImages::FrontThumbnail);
+        assert_eq!(m.grounding_answer, GroundingAnswer::BoxFirst);
+        assert_eq!(
+            m.language_sampling,
+            Sampling::default(),
+            "the profile's sampling"
+        );
+        assert_eq!((lavira.robot_radius_m, m.inflation_m), (0.18, 0.18));
+        assert_eq!(lavira.limits.max_decisions, 50);
+
+        let mut r = req("go");
+        r.preset = pb::MethodPreset::Paper as i32;
+        let (resolved, paper) = resolve(r, &d).unwrap();
+        let m = &paper.method;
+        assert_eq!(m.preset, Preset::Paper);
+        assert!(!m.planner_may_stop && !m.give_up_when_stuck);
+        assert!(m.backtrack_cuts_history && m.drop_timed_out);
+        assert_eq!(m.history_images, HistoryImages::ArrivalAndChosen);
+        assert_eq!(m.grounding_answer, GroundingAnswer::ReasonFirst);
+        assert_eq!(
+            (
+                m.language_sampling.temperature,
+                m.language_sampling.max_output_tokens
+            ),
+            (Some(0.7), Some(8192))
+        );
+        assert_eq!(
+            (
+                m.vision_sampling.temperature,
+                m.vision_sampling.max_output_tokens
+            ),
+            (Some(0.0), Some(4096))
+        );
+        assert_eq!((paper.robot_radius_m, m.inflation_m), (0.1, 0.1));
+        let (again, paper2) = resolve(resolved.clone(), &d).unwrap();
+        assert_eq!((again, paper2), (resolved, paper), "idempotent");
+
+        // Each switch on its own, over the preset.
+        let mut r = req("go");
+        r.preset = pb::MethodPreset::Paper as i32;
+        r.method = Some(pb::MethodOptions {
+            planner_may_stop: Some(true),
+            history_images: pb::HistoryImages::FrontThumbnail as i32,
+            language_action_sampling: Some(pb::StageSampling {
+                temperature: Some(0.2),
+                max_output_tokens: None,
+            }),
+            inflation_m: Some(0.0),
+            ..Default::default()
+        });
+        let (_, mixed) = resolve(r, &d).unwrap();
+        assert!(mixed.method.planner_may_stop && mixed.method.backtrack_cuts_history);
+        assert_eq!(mixed.method.history_images, HistoryImages::FrontThumbnail);
+        assert_eq!(mixed.method.language_sampling.temperature, Some(0.2));
+        assert_eq!(mixed.method.language_sampling.max_output_tokens, Some(8192));
+        assert_eq!(mixed.method.inflation_m, 0.0);
+
+        // The server's default preset applies to requests that name none.
+        let server = EpisodeDefaults {
+            preset: Preset::Paper,
+            ..EpisodeDefaults::default()
+        };
+        assert_eq!(
+            resolve(req("go"), &server).unwrap().1.method.preset,
+            Preset::Paper
+        );
+
+        let err = |r| resolve(r, &d).unwrap_err().field().unwrap().to_string();
+        let mut r = req("go");
+        r.preset = 9;
+        assert_eq!(err(r), "preset");
+        let mut r = req("go");
+        r.method = Some(pb::MethodOptions {
+            vision_action_sampling: Some(pb::StageSampling {
+                temperature: None,
+                max_output_tokens: Some(0),
+            }),
+            ..Default::default()
+        });
+        assert_eq!(err(r), "method.vision_action_sampling.max_output_tokens");
+        let mut r = req("go");
+        r.method = Some(pb::MethodOptions {
+            inflation_m: Some(-1.0),
+            ..Default::default()
+        });
+        assert_eq!(err(r), "method.inflation_m");
     }
 
     #[test]

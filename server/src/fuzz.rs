@@ -391,7 +391,7 @@ fn model_answer_case(rng: &mut StdRng) -> bool {
         .map(|s| (*s).to_string())
         .collect();
     let ids: Vec<u32> = (0..rng.random_range(0..4)).collect();
-    let language = crate::language_action::validate(&v, &directions, &ids).is_ok();
+    let language = crate::language_action::validate(&v, &directions, &ids, true).is_ok();
     let want_point = rng.random();
     let Ok(answer) = crate::vision_action::validate(&v, want_point) else {
         return language;

@@ -43,8 +43,11 @@ pub struct HistoryEntry<I> {
     pub action: String,
     /// A short text description of what was seen (for the text-observation mode).
     pub observation_text: String,
-    /// Small image of the front view at that decision.
-    pub image: Option<I>,
+    /// What became of the decision's target, once known (e.g. "reached", "timed out").
+    pub outcome: Option<String>,
+    /// The decision's images with their labels: the front view's thumbnail, or the view on
+    /// arrival and the chosen direction's view.
+    pub images: Vec<(String, I)>,
 }
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -68,6 +71,8 @@ pub struct LanguageInput<'a, I> {
     /// Directions tried at this spot without progress, each with what stopped it, e.g.
     /// ("front", "blocked 0.5 m ahead").
     pub tried_here: Vec<(String, String)>,
+    /// Whether `stop` is offered (the paper preset leaves stopping to the grounding model).
+    pub allow_stop: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -103,15 +108,58 @@ fn deg(rad: f64) -> f64 {
 
 /// The line telling the planner what went nowhere here (empty when nothing did), so it does
 /// not buy the same decision again.
-fn no_progress_note(tried: &[(String, String)]) -> String {
+fn no_progress_note(tried: &[(String, String)], allow_stop: bool) -> String {
     if tried.is_empty() {
         return String::new();
     }
     let list: Vec<String> = tried.iter().map(|(d, r)| format!("{d} ({r})")).collect();
+    let choices = if allow_stop {
+        "another direction, backtrack or stop"
+    } else {
+        "another direction or backtrack"
+    };
     format!(
-        "Tried here without progress: {}. Choose another direction, backtrack or stop.\n",
+        "Tried here without progress: {}. Choose {choices}.\n",
         list.join("; ")
     )
+}
+
+/// The answers the planner may give, each as the one string its `action` holds:
+/// `navigate <direction>`, `backtrack W<id>`, `stop`. One enumerated field keeps the schema
+/// valid under OpenAI's strict mode and Gemini's schema subset (no optional fields).
+pub fn offered_actions(
+    directions: &[String],
+    waypoint_ids: &[u32],
+    allow_stop: bool,
+) -> Vec<String> {
+    let mut out: Vec<String> = directions.iter().map(|d| format!("navigate {d}")).collect();
+    out.extend(waypoint_ids.iter().map(|id| format!("backtrack W{id}")));
+    if allow_stop {
+        out.push("stop".into());
+    }
+    out
+}
+
+/// The allowed actions as the prompt lists them, e.g.
+/// `"navigate front|left", "backtrack W0|W2", "stop"`.
+fn actions_line(directions: &[&str], waypoint_ids: &[u32], allow_stop: bool) -> String {
+    let mut parts = vec![format!("\"navigate {}\"", directions.join("|"))];
+    if !waypoint_ids.is_empty() {
+        let ids: Vec<String> = waypoint_ids.iter().map(|i| format!("W{i}")).collect();
+        parts.push(format!("\"backtrack {}\"", ids.join("|")));
+    }
+    if allow_stop {
+        parts.push("\"stop\"".into());
+    }
+    parts.join(", ")
+}
+
+/// What became of a decision's target, as the history line says it.
+fn outcome_note(outcome: &Option<String>) -> String {
+    outcome
+        .as_deref()
+        .map(|o| format!(" [{o}]"))
+        .unwrap_or_default()
 }
 
 pub fn render<I: Clone>(
@@ -120,11 +168,8 @@ pub fn render<I: Clone>(
 ) -> Result<Vec<PromptMessage<I>>, String> {
     let offered = offered_waypoints(input.waypoints, input.backtrack);
     let directions: Vec<&str> = input.views.iter().map(|(n, _)| n.as_str()).collect();
-    let mut actions = vec!["navigate"];
-    if !offered.is_empty() {
-        actions.push("backtrack");
-    }
-    actions.push("stop");
+    let offered_ids: Vec<u32> = offered.iter().map(|w| w.id).collect();
+    let actions = actions_line(&directions, &offered_ids, input.allow_stop);
 
     let with_images = matches!(
         input.history_mode,
@@ -161,8 +206,11 @@ pub fn render<I: Clone>(
                 .collect::<Vec<_>>()
                 .join(", "),
         ),
-        ("actions", actions.join(", ")),
-        ("no_progress", no_progress_note(&input.tried_here)),
+        ("actions", actions),
+        (
+            "no_progress",
+            no_progress_note(&input.tried_here, input.allow_stop),
+        ),
     ]);
     let mut user = Vec::new();
     for piece in prompts.language_user.render(&vars, &["history", "views"])? {
@@ -185,7 +233,7 @@ pub fn render<I: Clone>(
                         deg(h.pose.2)
                     );
                     if with_actions {
-                        line.push_str(&format!(": {}", h.action));
+                        line.push_str(&format!(": {}{}", h.action, outcome_note(&h.outcome)));
                     }
                     if input.history_mode == HistoryMode::TextAndActions
                         && !h.observation_text.is_empty()
@@ -194,8 +242,11 @@ pub fn render<I: Clone>(
                     }
                     line.push('\n');
                     user.push(PromptPart::Text(line));
-                    if with_images && let Some(img) = &h.image {
-                        user.push(PromptPart::Image(img.clone()));
+                    if with_images {
+                        for (label, img) in &h.images {
+                            user.push(PromptPart::Text(format!("  {label}:")));
+                            user.push(PromptPart::Image(img.clone()));
+                        }
                     }
                 }
             }
@@ -236,21 +287,19 @@ fn merge_text<I>(parts: Vec<PromptPart<I>>) -> Vec<PromptPart<I>> {
     out
 }
 
-/// The JSON schema sent as `response_format` (name `language_action`).
-pub fn schema(directions: &[String], waypoint_ids: &[u32]) -> Value {
-    let mut actions = vec!["navigate"];
-    if !waypoint_ids.is_empty() {
-        actions.push("backtrack");
-    }
-    actions.push("stop");
+/// The JSON schema sent as `response_format` (name `language_action`): progress and
+/// reasoning before the action, so a model under guided decoding reasons first; every
+/// property required, none optional (OpenAI strict mode, Gemini's subset).
+pub fn schema(directions: &[String], waypoint_ids: &[u32], allow_stop: bool) -> Value {
     json!({
         "type": "object",
         "properties": {
             "progress": { "type": "string" },
             "reasoning": { "type": "string" },
-            "action": { "type": "string", "enum": actions },
-            "direction": { "type": "string", "enum": directions },
-            "waypoint_id": { "type": "integer" }
+            "action": {
+                "type": "string",
+                "enum": offered_actions(directions, waypoint_ids, allow_stop)
+            }
         },
         "required": ["progress", "reasoning", "action"],
         "additionalProperties": false
@@ -262,6 +311,7 @@ pub fn validate(
     v: &Value,
     directions: &[String],
     waypoint_ids: &[u32],
+    allow_stop: bool,
 ) -> Result<LanguageDecision, String> {
     let obj = v.as_object().ok_or("the answer must be a JSON object")?;
     let text = |k: &str| {
@@ -323,6 +373,12 @@ pub fn validate(
             }
             LanguageAction::Backtrack { waypoint_id: id }
         }
+        "stop" if !allow_stop => {
+            return Err(format!(
+                "stop is not offered; choose one of {}",
+                offered_actions(directions, waypoint_ids, false).join(", ")
+            ));
+        }
         "stop" => LanguageAction::Stop,
         other => {
             return Err(format!(
@@ -355,6 +411,7 @@ mod tests {
             &json!({"progress": "p", "reasoning": "r", "action": "navigate", "direction": "Left"}),
             &d,
             &[],
+            true,
         )
         .unwrap();
         assert_eq!(
@@ -363,7 +420,7 @@ mod tests {
                 direction: "left".into()
             }
         );
-        let ok = validate(&json!({"action": "navigate to right"}), &d, &[]).unwrap();
+        let ok = validate(&json!({"action": "navigate to right"}), &d, &[], true).unwrap();
         assert_eq!(
             ok.action,
             LanguageAction::Navigate {
@@ -374,25 +431,86 @@ mod tests {
             &json!({"action": "backtrack", "waypoint_id": "W2"}),
             &d,
             &[1, 2],
+            true,
         )
         .unwrap();
         assert_eq!(ok.action, LanguageAction::Backtrack { waypoint_id: 2 });
         assert_eq!(
-            validate(&json!({"action": "stop"}), &d, &[])
+            validate(&json!({"action": "stop"}), &d, &[], true)
                 .unwrap()
                 .action,
             LanguageAction::Stop
         );
         assert!(
-            validate(&json!({"action": "navigate", "direction": "up"}), &d, &[])
-                .unwrap_err()
-                .contains("not offered")
+            validate(
+                &json!({"action": "navigate", "direction": "up"}),
+                &d,
+                &[],
+                true
+            )
+            .unwrap_err()
+            .contains("not offered")
         );
-        assert!(validate(&json!({"action": "backtrack", "waypoint_id": 9}), &d, &[1]).is_err());
-        assert!(validate(&json!({"action": "backtrack", "waypoint_id": 1}), &d, &[]).is_err());
-        assert!(validate(&json!({"action": "fly"}), &d, &[]).is_err());
-        assert!(validate(&json!(["stop"]), &d, &[]).is_err());
-        assert!(validate(&json!({"progress": "x"}), &d, &[]).is_err());
+        assert!(
+            validate(
+                &json!({"action": "backtrack", "waypoint_id": 9}),
+                &d,
+                &[1],
+                true
+            )
+            .is_err()
+        );
+        assert!(
+            validate(
+                &json!({"action": "backtrack", "waypoint_id": 1}),
+                &d,
+                &[],
+                true
+            )
+            .is_err()
+        );
+        assert!(validate(&json!({"action": "fly"}), &d, &[], true).is_err());
+        assert!(validate(&json!(["stop"]), &d, &[], true).is_err());
+        assert!(validate(&json!({"progress": "x"}), &d, &[], true).is_err());
+    }
+
+    #[test]
+    fn the_one_string_form_of_the_schema_validates_and_stop_can_be_withheld() {
+        let d = dirs();
+        let s = schema(&d, &[0, 3], false);
+        let actions: Vec<&str> = s["properties"]["action"]["enum"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap())
+            .collect();
+        assert_eq!(
+            actions,
+            [
+                "navigate front",
+                "navigate left",
+                "navigate right",
+                "navigate back",
+                "backtrack W0",
+                "backtrack W3"
+            ]
+        );
+        let keys: Vec<&String> = s["properties"].as_object().unwrap().keys().collect();
+        assert_eq!(keys, ["progress", "reasoning", "action"], "reasoning first");
+        for a in &actions {
+            assert!(
+                validate(&json!({"action": a}), &d, &[0, 3], false).is_ok(),
+                "{a}"
+            );
+        }
+        let err = validate(&json!({"action": "stop"}), &d, &[0, 3], false).unwrap_err();
+        assert!(err.contains("stop is not offered"), "{err}");
+        assert!(
+            schema(&d, &[], true)["properties"]["action"]["enum"]
+                .as_array()
+                .unwrap()
+                .contains(&json!("stop"))
+        );
     }
 
     #[test]

@@ -82,16 +82,11 @@ pub struct PromptSet {
     pub vision_retry: Template,
 }
 
-/// (file name, built-in text, placeholders it may use)
-const FILES: [(&str, &str, &[&str]); 6] = [
-    (
-        "language_action.system.txt",
-        include_str!("../../prompts/language_action.system.txt"),
-        &[],
-    ),
+/// (file name, placeholders it may use)
+const FILES: [(&str, &[&str]); 6] = [
+    ("language_action.system.txt", &[]),
     (
         "language_action.user.txt",
-        include_str!("../../prompts/language_action.user.txt"),
         &[
             "instruction",
             "history",
@@ -103,14 +98,9 @@ const FILES: [(&str, &str, &[&str]); 6] = [
             "no_progress",
         ],
     ),
-    (
-        "vision_action.system.txt",
-        include_str!("../../prompts/vision_action.system.txt"),
-        &["box_format"],
-    ),
+    ("vision_action.system.txt", &["box_format"]),
     (
         "vision_action.user.txt",
-        include_str!("../../prompts/vision_action.user.txt"),
         &[
             "instruction",
             "progress",
@@ -119,19 +109,66 @@ const FILES: [(&str, &str, &[&str]); 6] = [
             "image_size",
             "visited_targets",
             "image",
+            "step",
         ],
     ),
-    (
-        "repair.txt",
-        include_str!("../../prompts/repair.txt"),
-        &["error"],
-    ),
-    (
-        "vision_action.retry.txt",
-        include_str!("../../prompts/vision_action.retry.txt"),
-        &["reason", "min_progress"],
-    ),
+    ("repair.txt", &["error"]),
+    ("vision_action.retry.txt", &["reason", "min_progress"]),
 ];
+
+/// The built-in texts of the `lavira` preset, in the order of [`FILES`].
+const LAVIRA_TEXTS: [&str; 6] = [
+    include_str!("../../prompts/language_action.system.txt"),
+    include_str!("../../prompts/language_action.user.txt"),
+    include_str!("../../prompts/vision_action.system.txt"),
+    include_str!("../../prompts/vision_action.user.txt"),
+    include_str!("../../prompts/repair.txt"),
+    include_str!("../../prompts/vision_action.retry.txt"),
+];
+
+/// The `paper` preset's texts (`prompts/paper/`): the authors' prompt structure in our
+/// words. The repair and re-ask messages are shared.
+const PAPER_TEXTS: [&str; 6] = [
+    include_str!("../../prompts/paper/language_action.system.txt"),
+    include_str!("../../prompts/paper/language_action.user.txt"),
+    include_str!("../../prompts/paper/vision_action.system.txt"),
+    include_str!("../../prompts/paper/vision_action.user.txt"),
+    include_str!("../../prompts/repair.txt"),
+    include_str!("../../prompts/vision_action.retry.txt"),
+];
+
+/// The prompt sets of both presets.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prompts {
+    pub lavira: PromptSet,
+    pub paper: PromptSet,
+}
+
+impl Prompts {
+    pub fn builtin() -> Self {
+        Self {
+            lavira: PromptSet::from_texts(LAVIRA_TEXTS.map(str::to_string)),
+            paper: PromptSet::from_texts(PAPER_TEXTS.map(str::to_string)),
+        }
+    }
+
+    /// The built-in sets with files in `dir` (lavira) and `dir/paper` (paper) replacing
+    /// their built-in twins.
+    pub fn load(dir: Option<&Path>) -> Result<Self, String> {
+        Ok(Self {
+            lavira: PromptSet::load_over(dir, LAVIRA_TEXTS)?,
+            paper: PromptSet::load_over(dir.map(|d| d.join("paper")).as_deref(), PAPER_TEXTS)?,
+        })
+    }
+
+    /// The set an episode of `preset` uses.
+    pub fn for_preset(&self, preset: crate::episode_config::Preset) -> &PromptSet {
+        match preset {
+            crate::episode_config::Preset::Lavira => &self.lavira,
+            crate::episode_config::Preset::Paper => &self.paper,
+        }
+    }
+}
 
 fn short_hash(parts: &[&str]) -> String {
     let mut h = Sha256::new();
@@ -143,27 +180,38 @@ fn short_hash(parts: &[&str]) -> String {
 }
 
 impl PromptSet {
+    /// The `lavira` preset's built-in set.
     pub fn builtin() -> Self {
-        // The built-in texts are checked by the tests; loading them cannot fail.
-        let t = |i: usize| Template {
+        Self::from_texts(LAVIRA_TEXTS.map(str::to_string))
+    }
+
+    /// The built-in `lavira` set with any file present in `dir` replacing its twin.
+    pub fn load(dir: Option<&Path>) -> Result<Self, String> {
+        Self::load_over(dir, LAVIRA_TEXTS)
+    }
+
+    // The texts are in the order of `FILES`, checked by the tests for the built-in ones.
+    fn from_texts(texts: [String; 6]) -> Self {
+        let [a, b, c, d, e, f] = texts;
+        let t = |i: usize, text: String| Template {
             name: FILES[i].0,
-            text: FILES[i].1.to_string(),
+            text,
         };
         Self {
-            language_system: t(0),
-            language_user: t(1),
-            vision_system: t(2),
-            vision_user: t(3),
-            repair: t(4),
-            vision_retry: t(5),
+            language_system: t(0, a),
+            language_user: t(1, b),
+            vision_system: t(2, c),
+            vision_user: t(3, d),
+            repair: t(4, e),
+            vision_retry: t(5, f),
         }
     }
 
-    /// The built-in set with any file present in `dir` replacing its built-in twin.
-    pub fn load(dir: Option<&Path>) -> Result<Self, String> {
-        let mut texts: Vec<String> = FILES.iter().map(|f| f.1.to_string()).collect();
+    /// `builtin` with any file present in `dir` replacing its twin; every placeholder checked.
+    fn load_over(dir: Option<&Path>, builtin: [&str; 6]) -> Result<Self, String> {
+        let mut texts = builtin.map(str::to_string);
         if let Some(dir) = dir {
-            for (i, (name, _, _)) in FILES.iter().enumerate() {
+            for (i, (name, _)) in FILES.iter().enumerate() {
                 let path = dir.join(name);
                 if path.exists() {
                     texts[i] = std::fs::read_to_string(&path)
@@ -171,7 +219,7 @@ impl PromptSet {
                 }
             }
         }
-        for (i, (name, _, allowed)) in FILES.iter().enumerate() {
+        for (i, (name, allowed)) in FILES.iter().enumerate() {
             let t = Template {
                 name,
                 text: texts[i].clone(),
@@ -185,22 +233,7 @@ impl PromptSet {
                 }
             }
         }
-        let mut it = texts
-            .into_iter()
-            .zip(FILES.iter())
-            .map(|(text, f)| Template { name: f.0, text });
-        let mut next = || {
-            it.next()
-                .ok_or_else(|| "prompt set is incomplete".to_string())
-        };
-        Ok(Self {
-            language_system: next()?,
-            language_user: next()?,
-            vision_system: next()?,
-            vision_user: next()?,
-            repair: next()?,
-            vision_retry: next()?,
-        })
+        Ok(Self::from_texts(texts))
     }
 
     pub fn language_version(&self) -> String {
@@ -238,6 +271,30 @@ mod tests {
         assert_ne!(over.language_version(), builtin.language_version());
         std::fs::write(dir.join("repair.txt"), "Fix it: {{oops}}").unwrap();
         assert!(PromptSet::load(Some(&dir)).unwrap_err().contains("oops"));
+    }
+
+    #[test]
+    fn both_presets_load_and_a_paper_override_lives_in_its_own_folder() {
+        let all = Prompts::load(None).unwrap();
+        assert_eq!(all, Prompts::builtin());
+        assert_ne!(all.paper.language_version(), all.lavira.language_version());
+        assert_ne!(all.paper.vision_version(), all.lavira.vision_version());
+        // No test-harness marker reaches a real model.
+        for set in [&all.lavira, &all.paper] {
+            for t in [&set.language_system, &set.vision_system] {
+                assert!(!t.text.contains("Stage:"), "{}", t.name);
+            }
+        }
+        let dir = std::env::temp_dir().join(format!("lavira-prompts-{}", uuid::Uuid::new_v4()));
+        std::fs::create_dir_all(dir.join("paper")).unwrap();
+        std::fs::write(
+            dir.join("paper").join("vision_action.system.txt"),
+            "Box it. {{box_format}}",
+        )
+        .unwrap();
+        let over = Prompts::load(Some(&dir)).unwrap();
+        assert_eq!(over.lavira, all.lavira);
+        assert_eq!(over.paper.vision_system.text, "Box it. {{box_format}}");
     }
 
     #[test]

@@ -86,7 +86,7 @@ impl RunningServer {
                 },
             );
         }
-        let prompts = crate::prompts::PromptSet::load(settings.prompts_dir.as_deref())
+        let prompts = crate::prompts::Prompts::load(settings.prompts_dir.as_deref())
             .map_err(|e| anyhow::anyhow!("prompts: {e}"))?;
         let core = Arc::new(Core::new(
             settings.clone(),

@@ -86,6 +86,9 @@ pub struct VisionAnswer {
     pub raw_point: Option<[f64; 2]>,
     pub description: String,
     pub decision: VisionDecision,
+    /// The reason-first answer's own progress estimate and reasoning (empty otherwise).
+    pub progress: String,
+    pub reasoning: String,
 }
 
 /// Why a box was changed or replaced; recorded in the trace.
@@ -196,6 +199,8 @@ pub struct VisionInput<'a, I> {
     pub convention: BoxConvention,
     /// Ask for a point as well (the "direct point" ablation).
     pub want_point: bool,
+    /// The episode's low-level step count at the decision.
+    pub step: u32,
 }
 
 pub fn render<I: Clone>(
@@ -240,6 +245,7 @@ pub fn render<I: Clone>(
             format!("{}x{}", input.sent_size.0, input.sent_size.1),
         ),
         ("visited_targets", visited),
+        ("step", input.step.to_string()),
     ]);
     let mut user = Vec::new();
     for piece in prompts.vision_user.render(&vars, &["image"])? {
@@ -260,18 +266,36 @@ pub fn render<I: Clone>(
     ])
 }
 
-pub fn schema(want_point: bool) -> Value {
-    let mut props = json!({
-        "bbox_2d": { "type": "array", "items": { "type": "number" }, "minItems": 4, "maxItems": 4 },
-        "description": { "type": "string" },
-        "decision": { "type": "string", "enum": ["NAVIGATE", "STOP"] }
-    });
-    let mut required = vec!["bbox_2d", "description", "decision"];
-    if want_point {
-        props["point_2d"] =
-            json!({ "type": "array", "items": { "type": "number" }, "minItems": 2, "maxItems": 2 });
-        required.push("point_2d");
+/// The grounding schema (name `vision_action`) in the episode's answer form. Properties are
+/// written in the order the answer should be: the box first (short answers), or progress
+/// and reasoning before the action and box (the authors' order). Every property required.
+pub fn schema(want_point: bool, reason_first: bool) -> Value {
+    let numbers = |n: usize| json!({ "type": "array", "items": { "type": "number" }, "minItems": n, "maxItems": n });
+    let mut props = serde_json::Map::new();
+    if reason_first {
+        props.insert("progress".into(), json!({ "type": "string" }));
+        props.insert("reasoning".into(), json!({ "type": "string" }));
+        props.insert(
+            "action".into(),
+            json!({ "type": "string", "enum": ["NAVIGATE", "STOP"] }),
+        );
+        props.insert("bbox_2d".into(), numbers(4));
+        if want_point {
+            props.insert("point_2d".into(), numbers(2));
+        }
+        props.insert("target".into(), json!({ "type": "string" }));
+    } else {
+        props.insert("bbox_2d".into(), numbers(4));
+        if want_point {
+            props.insert("point_2d".into(), numbers(2));
+        }
+        props.insert("description".into(), json!({ "type": "string" }));
+        props.insert(
+            "decision".into(),
+            json!({ "type": "string", "enum": ["NAVIGATE", "STOP"] }),
+        );
     }
+    let required: Vec<String> = props.keys().cloned().collect();
     json!({
         "type": "object",
         "properties": props,
@@ -320,8 +344,18 @@ pub fn validate(v: &Value, want_point: bool) -> Result<VisionAnswer, String> {
         None if want_point => return Err("missing field `point_2d`".into()),
         None => None,
     };
+    // Both answer forms are read: `decision`/`description` (box first) and
+    // `action`/`target` (reason first).
+    let text = |keys: [&str; 2]| {
+        keys.iter()
+            .find_map(|k| obj.get(*k).and_then(Value::as_str))
+            .unwrap_or("")
+            .trim()
+            .to_string()
+    };
     let decision = match obj
         .get("decision")
+        .or_else(|| obj.get("action"))
         .and_then(Value::as_str)
         .map(|s| s.trim().to_ascii_uppercase())
         .as_deref()
@@ -337,13 +371,10 @@ pub fn validate(v: &Value, want_point: bool) -> Result<VisionAnswer, String> {
     Ok(VisionAnswer {
         raw_box,
         raw_point,
-        description: obj
-            .get("description")
-            .and_then(Value::as_str)
-            .unwrap_or("")
-            .trim()
-            .to_string(),
+        description: text(["description", "target"]),
         decision,
+        progress: text(["progress", "progress"]),
+        reasoning: text(["reasoning", "reasoning"]),
     })
 }
 

@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use lavira_client::api::{ConnectOptions, NavClient};
 use lavira_proto::v1 as pb;
-use lavira_sim::eval::{self, EvalConfig, RigChoice};
+use lavira_sim::eval::{self, EvalConfig, Preset, RigChoice};
 use lavira_sim::oracle::{OracleNoise, OracleServer};
 
 #[cfg(feature = "demo")]
@@ -290,6 +290,9 @@ struct EvalArgs {
     /// Bypass the model cache (CACHE_MODE_OFF), e.g. for independent repeats.
     #[arg(long)]
     no_cache: bool,
+    /// The episodes' method preset (README, "Presets"); default: the server's.
+    #[arg(long, value_enum)]
+    preset: Option<Preset>,
     #[arg(long, default_value = "results.json")]
     out: PathBuf,
     /// No per-episode progress lines.
@@ -368,6 +371,7 @@ async fn eval_cmd(a: EvalArgs) -> anyhow::Result<()> {
         height: a.height,
         noise: a.noise.clone(),
         cache_off: a.no_cache,
+        preset: a.preset,
         ..EvalConfig::default()
     };
     let quiet = a.quiet;

@@ -59,6 +59,15 @@ impl RigChoice {
     }
 }
 
+/// The method presets a run can ask for (the proto's `MethodPreset`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    Lavira,
+    Paper,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalConfig {
     pub episodes: usize,
@@ -76,6 +85,9 @@ pub struct EvalConfig {
     pub noise: OracleNoise,
     /// Per-episode cache mode; None leaves the profile's.
     pub cache_off: bool,
+    /// The episodes' method preset; None leaves the server's default.
+    #[serde(default)]
+    pub preset: Option<Preset>,
     pub scene: SceneConfig,
     pub episode: EpisodeConfig,
 }
@@ -94,6 +106,7 @@ impl Default for EvalConfig {
             max_observations: 2000,
             noise: OracleNoise::default(),
             cache_off: false,
+            preset: None,
             scene: SceneConfig::default(),
             episode: EpisodeConfig::default(),
         }
@@ -477,6 +490,11 @@ async fn drive_episode(
         },
         labels,
         model_user: Some(model_user.to_string()),
+        preset: match cfg.preset {
+            None => pb::MethodPreset::Unspecified,
+            Some(Preset::Lavira) => pb::MethodPreset::Lavira,
+            Some(Preset::Paper) => pb::MethodPreset::Paper,
+        } as i32,
         ..Default::default()
     };
     if let Some(o) = oracle {

@@ -110,6 +110,74 @@ pub fn thumbnail(rgb: &RgbImage) -> Option<ModelImage> {
     encode_jpeg(&small, THUMB_W, THUMB_H).ok()
 }
 
+/// The history images of one decision as stored with its row: a bare JPEG is the front
+/// view's thumbnail (what every server before the paper preset wrote); several labelled
+/// images are framed as `LVH1`, then per image: label length (u8), label, width and height
+/// (u16 LE each), JPEG length (u32 LE), JPEG. A JPEG never starts with `LVH1`.
+const HISTORY_MAGIC: &[u8; 4] = b"LVH1";
+
+pub fn pack_history_images(images: &[(String, ModelImage)]) -> Vec<u8> {
+    let mut out = HISTORY_MAGIC.to_vec();
+    for (label, img) in images {
+        let label = &label.as_bytes()[..label.len().min(255)];
+        out.push(label.len() as u8);
+        out.extend_from_slice(label);
+        out.extend_from_slice(&(img.width.min(u32::from(u16::MAX)) as u16).to_le_bytes());
+        out.extend_from_slice(&(img.height.min(u32::from(u16::MAX)) as u16).to_le_bytes());
+        out.extend_from_slice(&(img.jpeg.len() as u32).to_le_bytes());
+        out.extend_from_slice(&img.jpeg);
+    }
+    out
+}
+
+/// Reads what [`pack_history_images`] wrote, or a bare thumbnail JPEG. A damaged frame
+/// yields the images before it.
+pub fn unpack_history_images(blob: &bytes::Bytes) -> Vec<(String, ModelImage)> {
+    if !blob.starts_with(HISTORY_MAGIC) {
+        let thumb = ModelImage {
+            jpeg: blob.clone(),
+            width: THUMB_W,
+            height: THUMB_H,
+        };
+        return vec![("front view".to_string(), thumb)];
+    }
+    let mut out = Vec::new();
+    let mut at = HISTORY_MAGIC.len();
+    let take = |at: &mut usize, n: usize| -> Option<std::ops::Range<usize>> {
+        let r = *at..at.checked_add(n)?;
+        (r.end <= blob.len()).then(|| {
+            *at = r.end;
+            r
+        })
+    };
+    while at < blob.len() {
+        let Some(frame) = (|| {
+            let n = usize::from(*blob.get(take(&mut at, 1)?.start)?);
+            let label = String::from_utf8_lossy(&blob[take(&mut at, n)?]).into_owned();
+            let dims = &blob[take(&mut at, 4)?];
+            let (w, h) = (
+                u16::from_le_bytes([dims[0], dims[1]]),
+                u16::from_le_bytes([dims[2], dims[3]]),
+            );
+            let len = &blob[take(&mut at, 4)?];
+            let len = u32::from_le_bytes([len[0], len[1], len[2], len[3]]) as usize;
+            let jpeg = blob.slice(take(&mut at, len)?);
+            Some((
+                label,
+                ModelImage {
+                    jpeg,
+                    width: u32::from(w),
+                    height: u32::from(h),
+                },
+            ))
+        })() else {
+            break;
+        };
+        out.push(frame);
+    }
+    out
+}
+
 /// Runs CPU-heavy image work (JPEG encoding: milliseconds per view) on the blocking pool,
 /// so other episodes' requests are not held up behind it on the async workers.
 pub(super) async fn off_runtime<T: Send + 'static>(
@@ -159,6 +227,28 @@ mod tests {
         assert!(shrink(&px[..5], 4, 2, 2, 1).is_err(), "short buffer");
         // Sides that do not divide evenly take the filtered path, at the asked size.
         assert_eq!(shrink(&px, 4, 2, 3, 1).unwrap().len(), 9);
+    }
+
+    #[test]
+    fn history_images_round_trip_and_a_bare_jpeg_is_the_thumbnail() {
+        let img = |b: &'static [u8], w| ModelImage {
+            jpeg: bytes::Bytes::from_static(b),
+            width: w,
+            height: 480,
+        };
+        let images = vec![
+            ("view on arrival".to_string(), img(b"\xff\xd8one", 640)),
+            ("chosen view (left)".to_string(), img(b"\xff\xd8two!", 320)),
+        ];
+        let blob = bytes::Bytes::from(pack_history_images(&images));
+        assert_eq!(unpack_history_images(&blob), images);
+        // Cut anywhere: the whole frames before the cut survive.
+        let cut = blob.slice(..blob.len() - 2);
+        assert_eq!(unpack_history_images(&cut), images[..1].to_vec());
+        let bare = bytes::Bytes::from_static(b"\xff\xd8jpeg");
+        let thumb = unpack_history_images(&bare);
+        assert_eq!(thumb.len(), 1);
+        assert_eq!((thumb[0].1.width, thumb[0].1.height), (THUMB_W, THUMB_H));
     }
 
     #[test]

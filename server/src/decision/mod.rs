@@ -25,7 +25,7 @@ mod wire;
 pub use apply::{
     AppliedTarget, Grounded, action_text, apply, camera_model, depth_image, shortfall_of,
 };
-pub use media::{ModelImage, model_image, thumbnail};
+pub use media::{ModelImage, model_image, pack_history_images, thumbnail, unpack_history_images};
 pub use runtime::{HistoryRecord, Runtime, SnapshotError, robot_config};
 pub use stages::{VisionRetry, reask_vision, run_models};
 pub use wire::{DecisionTimes, decision_record, hold_command, stop_command, to_pb_command};
@@ -65,8 +65,8 @@ pub struct DecisionOutput {
     /// Time spent waiting on model providers (excluded from server time).
     pub model_wait_ms: f64,
     pub details: serde_json::Value,
-    /// The front view's history thumbnail, encoded with this decision's images.
-    pub thumbnail: Option<ModelImage>,
+    /// The images this decision leaves in the planner's history (stored with its row).
+    pub history_images: Option<bytes::Bytes>,
     /// What asking the Vision Action again takes (a navigate decision grounded by a model).
     pub vision_retry: Option<VisionRetry>,
     /// What the box's target fell short by, when it did and the Vision Action was asked

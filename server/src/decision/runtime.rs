@@ -4,7 +4,7 @@ use crate::language_action::Waypoint;
 use crate::progress::{LastDecision, NoProgress};
 use crate::robot_action::{
     self, CommandForm, ControllerConfig, PixelSelection, RobotAction, RobotActionConfig,
-    RobotActionSnapshot,
+    RobotActionSnapshot, TargetOutcome,
 };
 use lavira_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
@@ -17,11 +17,35 @@ pub struct HistoryRecord {
     pub pose: [f64; 3],
     pub action: String,
     pub target_description: String,
-    /// JPEG of the front view at that decision, encoded once when it was taken. Persisted
-    /// with the decision's row ([`Runtime::attach_thumbnails`]); runtime snapshots from
-    /// before that carry it here as base64.
+    /// The history images of that decision, encoded once when it was taken: the front
+    /// view's thumbnail (a bare JPEG) or the labelled views of [`super::media::pack_history_images`].
+    /// Persisted with the decision's row ([`Runtime::attach_thumbnails`]); runtime snapshots
+    /// from before that carry it here as base64.
     #[serde(rename = "thumbnail_jpeg_b64", with = "thumbnail_b64", default)]
     pub thumbnail_jpeg: Option<bytes::Bytes>,
+    /// What became of the decision's target, once it ended.
+    #[serde(default)]
+    pub outcome: Option<TargetOutcome>,
+    /// The waypoint made where the decision was taken (none when a backtrack cut it).
+    #[serde(default)]
+    pub waypoint: Option<u32>,
+}
+
+impl HistoryRecord {
+    /// The outcome as the planner reads it.
+    pub fn outcome_text(&self) -> Option<String> {
+        self.outcome.map(|o| {
+            match o {
+                TargetOutcome::Reached => "target reached",
+                TargetOutcome::ClosestReached => {
+                    "target unreachable; got as close as the map allows"
+                }
+                TargetOutcome::TimedOut => "timed out before reaching the target",
+                TargetOutcome::Stuck => "given up: no progress toward the target",
+            }
+            .to_string()
+        })
+    }
 }
 
 /// `Option<Bytes>` as an optional base64 string.
@@ -175,6 +199,41 @@ impl Runtime {
         Ok(out)
     }
 
+    /// Forgets everything after waypoint `id` (a backtrack there, paper preset): the later
+    /// history entries, waypoints and visited targets.
+    pub fn cut_back_to(&mut self, id: u32) {
+        if let Some(at) = self.history.iter().position(|h| h.waypoint == Some(id)) {
+            self.history.truncate(at + 1);
+        }
+        self.waypoints.retain(|w| w.id <= id);
+        self.rebuild_visited_targets();
+    }
+
+    /// Forgets the decision `index` (its target timed out, paper preset): its history entry,
+    /// its waypoint and its visited target.
+    pub fn drop_decision(&mut self, index: u32) {
+        let waypoint = self
+            .history
+            .iter()
+            .find(|h| h.index == index)
+            .and_then(|h| h.waypoint);
+        self.history.retain(|h| h.index != index);
+        if let Some(id) = waypoint {
+            self.waypoints.retain(|w| w.id != id);
+        }
+        self.rebuild_visited_targets();
+    }
+
+    /// The visited targets are those of the history's decisions, in order.
+    fn rebuild_visited_targets(&mut self) {
+        self.visited_targets = self
+            .history
+            .iter()
+            .filter(|h| !h.target_description.is_empty())
+            .map(|h| h.target_description.clone())
+            .collect();
+    }
+
     /// Puts back the history thumbnails stored with the decisions (index, JPEG).
     pub fn attach_thumbnails(&mut self, thumbnails: impl IntoIterator<Item = (u32, Vec<u8>)>) {
         for (index, jpeg) in thumbnails {
@@ -242,7 +301,7 @@ pub fn robot_config(c: &EpisodeConfig) -> RobotActionConfig {
     cc.control_period = c.command.control_period_s;
     cc.waypoint_max_spacing = c.command.waypoint_spacing_m;
     cc.max_advance = c.command.max_advance_m;
-    rc.map.robot_radius = c.robot_radius_m;
+    rc.map.robot_radius = c.method.inflation_m;
     rc
 }
 
@@ -315,6 +374,67 @@ mod tests {
         Some(out)
     }
 
+    fn config() -> EpisodeConfig {
+        crate::episode_config::resolve(
+            pb::CreateEpisodeRequest {
+                instruction: "go".into(),
+                ..Default::default()
+            },
+            &crate::config::EpisodeDefaults::default(),
+        )
+        .unwrap()
+        .1
+    }
+
+    /// A runtime after decisions 0..n, each with its waypoint and target.
+    fn runtime_with(n: u32) -> Runtime {
+        let mut rt = Runtime::new(&config());
+        for i in 0..n {
+            rt.waypoints.push(Waypoint {
+                id: i,
+                x: f64::from(i),
+                y: 0.0,
+                description: format!("decision {i} position"),
+            });
+            rt.history.push(HistoryRecord {
+                index: i,
+                step: i * 10,
+                pose: [f64::from(i), 0.0, 0.0],
+                action: format!("navigate front -> target {i}"),
+                target_description: format!("target {i}"),
+                thumbnail_jpeg: None,
+                outcome: Some(TargetOutcome::Reached),
+                waypoint: Some(i),
+            });
+            rt.visited_targets.push(format!("target {i}"));
+        }
+        rt
+    }
+
+    #[test]
+    fn a_cut_back_forgets_the_dead_end_and_a_drop_forgets_one_decision() {
+        let mut rt = runtime_with(5);
+        rt.cut_back_to(2);
+        let ids: Vec<u32> = rt.waypoints.iter().map(|w| w.id).collect();
+        assert_eq!(ids, [0, 1, 2]);
+        assert_eq!(rt.history.len(), 3);
+        assert_eq!(rt.visited_targets, ["target 0", "target 1", "target 2"]);
+
+        let mut rt = runtime_with(4);
+        rt.drop_decision(3);
+        assert_eq!(rt.waypoints.len(), 3);
+        assert!(rt.history.iter().all(|h| h.index != 3));
+        assert_eq!(
+            rt.visited_targets.last().map(String::as_str),
+            Some("target 2")
+        );
+        // Outcomes and waypoints survive a snapshot.
+        rt.history[0].outcome = Some(TargetOutcome::Stuck);
+        let back = Runtime::from_bytes(&config(), &rt.to_bytes().unwrap()).unwrap();
+        assert_eq!(back.history[0].outcome, Some(TargetOutcome::Stuck));
+        assert_eq!(back.history[2].waypoint, Some(2));
+    }
+
     #[test]
     fn history_thumbnails_persist_as_base64_under_their_old_name() {
         let h = HistoryRecord {
@@ -324,6 +444,8 @@ mod tests {
             action: "navigate front".into(),
             target_description: "door".into(),
             thumbnail_jpeg: Some(bytes::Bytes::from_static(b"\xff\xd8jpeg")),
+            outcome: Some(TargetOutcome::TimedOut),
+            waypoint: Some(1),
         };
         let v = serde_json::to_value(&h).unwrap();
         assert_eq!(v["thumbnail_jpeg_b64"], "/9hqcGVn");

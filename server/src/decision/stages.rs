@@ -1,8 +1,10 @@
 //! The two model stages of a decision: the planner call, the grounding call, the re-ask.
-use super::media::{ModelImage, THUMB_H, THUMB_W, model_image, off_runtime, thumbnail};
+use super::media::{
+    ModelImage, model_image, off_runtime, pack_history_images, thumbnail, unpack_history_images,
+};
 use super::wire::stage_usage;
 use super::{DecisionError, DecisionInput, DecisionOutput};
-use crate::episode_config::EpisodeConfig;
+use crate::episode_config::{EpisodeConfig, GroundingAnswer, HistoryImages, Sampling};
 use crate::language_action::{
     self, BacktrackMode, HistoryEntry, HistoryMode, LanguageAction, LanguageDecision,
     LanguageInput, PromptMessage, PromptPart, Waypoint,
@@ -267,6 +269,48 @@ async fn encode_views(
     Ok((images, thumb))
 }
 
+/// The images this decision leaves in the planner's history, stored with its row: the
+/// front view's thumbnail, or (paper preset) the view on arrival and the chosen direction's
+/// view as the planner saw them.
+fn history_images(
+    input: &DecisionInput,
+    language: &LanguageDecision,
+    view_images: &[ModelImage],
+    thumb: Option<ModelImage>,
+) -> Option<bytes::Bytes> {
+    if input.config.method.history_images == HistoryImages::ArrivalAndChosen
+        && !view_images.is_empty()
+    {
+        let at = |d: &str| {
+            input
+                .views
+                .iter()
+                .position(|v| v.direction == d)
+                .and_then(|i| view_images.get(i))
+        };
+        let mut images = Vec::new();
+        if let Some(img) = at("front").or(view_images.first()) {
+            images.push(("view on arrival".to_string(), img.clone()));
+        }
+        if let LanguageAction::Navigate { direction } = &language.action
+            && let Some(img) = at(direction)
+        {
+            images.push((format!("view after turning {direction}"), img.clone()));
+        }
+        return Some(bytes::Bytes::from(pack_history_images(&images)));
+    }
+    thumb.map(|t| t.jpeg)
+}
+
+/// The episode's sampling of a stage as the request carries it (unset: the profile's).
+fn sampling(s: Sampling) -> model::Sampling {
+    model::Sampling {
+        temperature: s.temperature,
+        max_tokens: s.max_output_tokens,
+        ..Default::default()
+    }
+}
+
 /// Runs the model stages of one decision. No episode lock is held here.
 pub async fn run_models(
     models: &ModelLayer,
@@ -340,6 +384,7 @@ pub async fn run_models(
     records
         .details
         .insert("language_parsed".into(), serde_json::json!(language));
+    let history_images = history_images(input, &language, &view_images, thumb);
 
     // Vision Action, for navigate only.
     let va_started = Instant::now();
@@ -363,6 +408,7 @@ pub async fn run_models(
         records.details.insert(
             "vision_parsed".into(),
             serde_json::json!({
+                "progress": v.progress, "reasoning": v.reasoning,
                 "bbox_2d": v.raw_box, "point_2d": v.raw_point,
                 "description": v.description, "decision": v.decision
             }),
@@ -380,7 +426,7 @@ pub async fn run_models(
         vision_ms,
         model_wait_ms: records.model_wait_ms,
         details: serde_json::Value::Object(records.details),
-        thumbnail: thumb,
+        history_images,
         vision_retry: grounding.retry,
         reasked: None,
     })
@@ -427,13 +473,15 @@ async fn plan(
             pose: (h.pose[0], h.pose[1], h.pose[2]),
             action: h.action.clone(),
             observation_text: h.target_description.clone(),
-            image: h.thumbnail_jpeg.clone().map(|jpeg| ModelImage {
-                jpeg,
-                width: THUMB_W,
-                height: THUMB_H,
-            }),
+            outcome: h.outcome_text(),
+            images: h
+                .thumbnail_jpeg
+                .as_ref()
+                .map(unpack_history_images)
+                .unwrap_or_default(),
         })
         .collect();
+    let allow_stop = input.config.method.planner_may_stop;
     // Offer exactly the filtered waypoints (the prompt applies no further filter).
     let la_input = LanguageInput {
         instruction: &input.config.instruction,
@@ -448,6 +496,7 @@ async fn plan(
         history_mode: history_mode(&input.config),
         backtrack: BacktrackMode::Any,
         tried_here: input.tried_here.clone(),
+        allow_stop,
     };
     let messages = language_action::render(prompts, &la_input)
         .map_err(|e| DecisionError::internal("rendering the planner prompt", e))?;
@@ -455,15 +504,16 @@ async fn plan(
         messages: to_messages(messages),
         response_format: ResponseFormat::JsonSchema {
             name: Stage::LanguageAction.as_str().into(),
-            schema: language_action::schema(&directions, &offered_ids),
-            strict: false,
+            schema: language_action::schema(&directions, &offered_ids, allow_stop),
+            strict: true,
         },
+        sampling: sampling(input.config.method.language_sampling),
         user: call.user.clone(),
         prompt_version: prompts.language_version(),
-        ..Default::default()
     };
     let dirs = directions.clone();
-    let validator = move |v: &serde_json::Value| language_action::validate(v, &dirs, &offered_ids);
+    let validator =
+        move |v: &serde_json::Value| language_action::validate(v, &dirs, &offered_ids, allow_stop);
     let result = call
         .models
         .call_structured(&call.ctx, request, validator, &prompts.repair.text)
@@ -642,6 +692,7 @@ fn grounding_request(
         visited_targets: &input.visited_targets,
         convention,
         want_point,
+        step: input.step,
     };
     let messages = vision_action::render(prompts, &va_input)
         .map_err(|e| DecisionError::internal("rendering the grounding prompt", e))?;
@@ -649,12 +700,15 @@ fn grounding_request(
         messages: to_messages(messages),
         response_format: ResponseFormat::JsonSchema {
             name: Stage::VisionAction.as_str().into(),
-            schema: vision_action::schema(want_point),
-            strict: false,
+            schema: vision_action::schema(
+                want_point,
+                input.config.method.grounding_answer == GroundingAnswer::ReasonFirst,
+            ),
+            strict: true,
         },
+        sampling: sampling(input.config.method.vision_sampling),
         user: asked.user.clone(),
         prompt_version: prompts.vision_version(),
-        ..Default::default()
     })
 }
 

@@ -121,7 +121,7 @@ pub fn decision_record(
     out: &DecisionOutput,
     applied: &AppliedTarget,
     path: &[[f64; 2]],
-    waypoint_id: u32,
+    waypoint_id: Option<u32>,
     times: DecisionTimes,
     look_around_trace: Option<serde_json::Value>,
 ) -> pb::Decision {
@@ -183,7 +183,7 @@ pub fn decision_record(
         vision_ms: out.vision_ms,
         robot_ms: times.robot_ms,
         details_json: details.to_string(),
-        waypoint_id: Some(waypoint_id),
+        waypoint_id,
     }
 }
 

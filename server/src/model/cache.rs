@@ -131,8 +131,11 @@ pub fn cache_key(profile: &ModelProfile, req: &ChatRequest, tenant: Option<&str>
         max_response_bytes: _,
         retry: _,
         breaker: _,
+        reasoning,
     } = profile;
     w.field("provider", provider.as_str().as_bytes());
+    // Reasoning models are sent other parameters (no temperature).
+    w.field("reasoning", &[u8::from(*reasoning)]);
     w.field("base_url", base_url.trim_end_matches('/').as_bytes());
     w.field("model", model.as_bytes());
 

@@ -26,6 +26,7 @@ pub mod ledger;
 pub mod profile;
 pub mod provider_error;
 pub mod request;
+pub mod schema_rules;
 pub mod structured;
 pub mod telemetry;
 pub mod tokens;
@@ -141,6 +142,8 @@ pub struct CallOutcome {
     /// The part of `latency` spent waiting on the provider (zero on a cache hit); the rest
     /// is our own work (request body, cache key, accounting).
     pub provider_wait: Duration,
+    /// The provider cut the answer at the output cap (`finish_reason: "length"`).
+    pub truncated: bool,
 }
 
 /// A validated structured answer and everything it took to get it.
@@ -219,6 +222,8 @@ impl Calibration {
 /// What an upstream call produced, shared by single-flight followers.
 struct UpstreamAnswer {
     answer: Arc<CachedAnswer>,
+    /// The answer hit the output cap (never cached: the same request would be cut again).
+    truncated: bool,
     cost: Option<Cost>,
     attempts: u32,
     latency: Duration,
@@ -472,6 +477,31 @@ impl ModelLayer {
             }
             Err(e) => e,
         };
+        if first.truncated {
+            // A repair would hit the same cap: report the cut, not a parse error.
+            let cap = request
+                .sampling
+                .max_tokens
+                .map(|n| format!(" of {n} tokens"))
+                .unwrap_or_default();
+            let error = if first.text.trim().is_empty() {
+                format!(
+                    "the answer was empty: the output cap{cap} was used up (finish_reason \"length\"), \
+                     likely by the model's thinking; raise max_tokens"
+                )
+            } else {
+                format!(
+                    "the answer was cut off at the output cap{cap} (finish_reason \"length\"); raise max_tokens"
+                )
+            };
+            tracing::info!(stage = %ctx.stage, episode = %ctx.episode, error = %error, "model output truncated");
+            return Err(ModelError::InvalidOutput {
+                stage: ctx.stage.as_str().to_owned(),
+                error,
+                raw_text: first.text.clone(),
+                calls: vec![first],
+            });
+        }
         tracing::info!(stage = %ctx.stage, episode = %ctx.episode, error = %first_error, "model output invalid; asking for a repair");
         let mut repair = request;
         repair
@@ -556,7 +586,11 @@ impl Inner {
             .tokenizer
             .estimate_input(req, &entry.profile.image_policy)?;
         let input = (counted as f64 * INPUT_MARGIN).ceil();
-        let output = f64::from(req.sampling.max_tokens.unwrap_or(entry.profile.max_tokens));
+        let output = f64::from(
+            req.sampling
+                .max_tokens
+                .unwrap_or(entry.profile.output_cap()),
+        );
         let k = entry.calibration.factor().unwrap_or(1.0);
         // Float to integer saturates: no overflow whatever the factor.
         let (input_tokens, output_tokens) = ((input * k).ceil() as u64, (output * k).ceil() as u64);
@@ -701,10 +735,12 @@ impl Inner {
                 cache_hit: false,
                 latency: started.elapsed().max(up.latency),
                 provider_wait: up.provider_wait,
+                truncated: up.truncated,
             }),
             // A follower waited on the leader's provider call all along.
             Ok(up) => Ok(CallOutcome {
                 provider_wait: awaited.elapsed(),
+                truncated: up.truncated,
                 ..this.record_hit(ctx, profile_name, entry, &up.answer, started, &span)
             }),
             Err(e) => {
@@ -882,18 +918,20 @@ impl Inner {
             false,
             response.attempts,
         );
+        let truncated = parsed.truncated;
         let answer = Arc::new(CachedAnswer {
             text: parsed.text,
             response_model: parsed.response_model,
             usage,
         });
-        if let (Some(k), true) = (key, write_cache)
+        if let (Some(k), true, false) = (key, write_cache, truncated)
             && let Err(e) = self.cache.put(k, answer.clone())
         {
             tracing::warn!(error = %e, "model cache write failed");
         }
         Ok(Arc::new(UpstreamAnswer {
             answer,
+            truncated,
             cost,
             attempts: response.attempts,
             latency,
@@ -1030,6 +1068,7 @@ impl Inner {
             cache_hit: true,
             latency,
             provider_wait: Duration::ZERO,
+            truncated: false,
         }
     }
 

@@ -40,6 +40,19 @@ impl Provider {
             Provider::Oracle => "lavira.oracle",
         }
     }
+
+    /// Whether the provider holds answers to a schema sent with `strict: true` (OpenAI's
+    /// structured outputs, and OpenRouter passing them through). Others get `strict: false`
+    /// (vLLM and SGLang enforce a schema through guided decoding either way).
+    pub fn enforces_strict_schemas(self) -> bool {
+        matches!(self, Provider::Openai | Provider::Openrouter)
+    }
+
+    /// Whether the provider's models count thinking against the output cap and cannot turn
+    /// it off (Gemini 2.5 Pro): the default cap must leave room for it.
+    pub fn thinks_by_default(self) -> bool {
+        matches!(self, Provider::Gemini)
+    }
 }
 
 /// OpenAI's image `detail` setting.
@@ -204,9 +217,11 @@ impl Default for BreakerPolicy {
 fn default_temperature() -> f64 {
     0.0
 }
-fn default_max_tokens() -> u32 {
-    1024
-}
+/// The output cap of a profile that sets none: room for a short JSON answer.
+const DEFAULT_MAX_TOKENS: u32 = 1024;
+/// The output cap of a thinking model that sets none: its thinking counts against the cap,
+/// so a short cap leaves the answer empty.
+pub const THINKING_MAX_TOKENS: u32 = 16_384;
 fn default_timeout_s() -> f64 {
     60.0
 }
@@ -231,8 +246,15 @@ pub struct ModelProfile {
     pub provider: Provider,
     #[serde(default = "default_temperature")]
     pub temperature: f64,
-    #[serde(default = "default_max_tokens")]
-    pub max_tokens: u32,
+    /// Output token cap; unset: 1024, or 16384 for a model that thinks first (`reasoning`, or
+    /// a provider whose models always think, Gemini). See [`ModelProfile::output_cap`].
+    #[serde(default)]
+    pub max_tokens: Option<u32>,
+    /// The model reasons before it answers (OpenAI o-series and GPT-5, Qwen3 thinking...):
+    /// the default output cap leaves room for it, and OpenAI's endpoint is sent
+    /// `max_completion_tokens` and no temperature, as its reasoning models require.
+    #[serde(default)]
+    pub reasoning: bool,
     /// Timeout of one HTTP attempt.
     #[serde(default = "default_timeout_s")]
     pub timeout_s: f64,
@@ -267,7 +289,8 @@ impl ModelProfile {
             api_key_env: None,
             provider: Provider::Openai,
             temperature: default_temperature(),
-            max_tokens: default_max_tokens(),
+            max_tokens: None,
+            reasoning: false,
             timeout_s: default_timeout_s(),
             image_policy: ImagePolicy::default(),
             box_format: BoxFormat::default(),
@@ -314,6 +337,21 @@ impl ModelProfile {
         p.image_policy.max_pixels = Some(QWEN_MAX_PIXELS);
         p.box_format = BoxFormat::Qwen25VlAbsoluteResized;
         p
+    }
+
+    /// The output token cap calls are made with when the request sets none.
+    pub fn output_cap(&self) -> u32 {
+        self.max_tokens
+            .unwrap_or(if self.reasoning || self.provider.thinks_by_default() {
+                THINKING_MAX_TOKENS
+            } else {
+                DEFAULT_MAX_TOKENS
+            })
+    }
+
+    /// Whether the endpoint wants OpenAI's reasoning-model parameters.
+    pub fn openai_reasoning(&self) -> bool {
+        self.reasoning && self.provider == Provider::Openai
     }
 
     pub fn timeout(&self) -> Duration {

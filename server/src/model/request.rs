@@ -4,7 +4,7 @@ use base64::Engine as _;
 use bytes::Bytes;
 use serde_json::{Value, json};
 
-use super::profile::{Detail, ModelProfile, StructuredOutput};
+use super::profile::{Detail, ModelProfile, Provider, StructuredOutput};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Role {
@@ -102,7 +102,7 @@ impl ChatRequest {
             self.sampling.temperature = Some(profile.temperature);
         }
         if self.sampling.max_tokens.is_none() {
-            self.sampling.max_tokens = Some(profile.max_tokens);
+            self.sampling.max_tokens = Some(profile.output_cap());
         }
         for m in &mut self.messages {
             for p in &mut m.parts {
@@ -117,6 +117,22 @@ impl ChatRequest {
             (_, ResponseFormat::Text) => ResponseFormat::Text,
             (StructuredOutput::None, _) => ResponseFormat::Text,
             (StructuredOutput::JsonObject, _) => ResponseFormat::JsonObject,
+            // Strict only where the provider enforces it; Gemini gets its schema subset.
+            (
+                StructuredOutput::JsonSchema,
+                ResponseFormat::JsonSchema {
+                    name,
+                    schema,
+                    strict,
+                },
+            ) => ResponseFormat::JsonSchema {
+                name,
+                schema: match profile.provider {
+                    Provider::Gemini => super::schema_rules::for_gemini(&schema),
+                    _ => schema,
+                },
+                strict: strict && profile.provider.enforces_strict_schemas(),
+            },
             (StructuredOutput::JsonSchema, f) => f,
         };
         self
@@ -183,14 +199,20 @@ impl ChatRequest {
             }
             w.raw("}");
         }
-        w.raw("],\"temperature\":");
-        w.value(&json!(
-            self.sampling.temperature.unwrap_or(profile.temperature)
-        ));
-        w.raw(",\"max_tokens\":");
-        w.value(&json!(
-            self.sampling.max_tokens.unwrap_or(profile.max_tokens)
-        ));
+        w.raw("]");
+        let cap = self.sampling.max_tokens.unwrap_or(profile.output_cap());
+        if profile.openai_reasoning() {
+            // OpenAI's reasoning models refuse `max_tokens` and any temperature but 1.
+            w.raw(",\"max_completion_tokens\":");
+            w.value(&json!(cap));
+        } else {
+            w.raw(",\"temperature\":");
+            w.value(&json!(
+                self.sampling.temperature.unwrap_or(profile.temperature)
+            ));
+            w.raw(",\"max_tokens\":");
+            w.value(&json!(cap));
+        }
         if let Some(top_p) = self.sampling.top_p {
             w.raw(",\"top_p\":");
             w.value(&json!(top_p));
@@ -266,13 +288,18 @@ pub struct ChatResponse {
     /// `model` of the response (may differ from the requested one, e.g. a dated snapshot).
     pub response_model: Option<String>,
     pub usage: super::usage::Usage,
+    /// `choices[0].finish_reason` was `length`: the answer hit the output cap.
+    pub truncated: bool,
 }
 
 /// Reads `choices[0].message.content` (a string, or an array of text parts) and usage.
 pub fn parse_response(body: &Value) -> Result<ChatResponse, String> {
-    let message = body
-        .get("choices")
-        .and_then(|c| c.get(0))
+    let choice = body.get("choices").and_then(|c| c.get(0));
+    let truncated = choice
+        .and_then(|c| c.get("finish_reason"))
+        .and_then(Value::as_str)
+        == Some("length");
+    let message = choice
         .and_then(|c| c.get("message"))
         .ok_or("response has no choices[0].message")?;
     let text = match message.get("content") {
@@ -282,6 +309,8 @@ pub fn parse_response(body: &Value) -> Result<ChatResponse, String> {
             .filter_map(|p| p.get("text").and_then(Value::as_str))
             .collect::<Vec<_>>()
             .join(""),
+        // A thinking model that used its whole cap thinking may send no content at all.
+        _ if truncated => String::new(),
         _ => {
             // Some reasoning servers put the answer in `reasoning_content` only when
             // content is null; surface that rather than failing outright.
@@ -295,6 +324,7 @@ pub fn parse_response(body: &Value) -> Result<ChatResponse, String> {
         text,
         response_model: body.get("model").and_then(Value::as_str).map(str::to_owned),
         usage: super::usage::parse_usage(body),
+        truncated,
     })
 }
 
@@ -434,5 +464,15 @@ mod tests {
         let r = parse_response(&json!({"choices": [{"message": {"content": [{"type": "text", "text": "a"}, {"type": "text", "text": "b"}]}}]})).unwrap();
         assert_eq!(r.text, "ab");
         assert!(parse_response(&json!({"choices": []})).is_err());
+        let cut = parse_response(
+            &json!({"choices": [{"finish_reason": "length", "message": {"content": null}}]}),
+        )
+        .unwrap();
+        assert!(cut.truncated && cut.text.is_empty());
+        let whole = parse_response(
+            &json!({"choices": [{"finish_reason": "stop", "message": {"content": "{}"}}]}),
+        )
+        .unwrap();
+        assert!(!whole.truncated);
     }
 }

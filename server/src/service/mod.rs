@@ -8,7 +8,7 @@ use crate::decision::Runtime;
 use crate::episode_config::{self, EpisodeConfig};
 use crate::error::ServiceError;
 use crate::model::{ModelError, ModelLayer, Stage};
-use crate::prompts::PromptSet;
+use crate::prompts::Prompts;
 use crate::store::{EpisodeRecord, EpisodeStore, ObservationRecord, StoreError};
 use crate::tenants::{Tenant, TenantRegistry};
 use lavira_proto::v1 as pb;
@@ -36,7 +36,7 @@ pub struct Core {
     live: live::LiveTable,
     pub metrics: Arc<ServiceMetrics>,
     pub models: ModelLayer,
-    pub prompts: Arc<PromptSet>,
+    pub prompts: Arc<Prompts>,
     /// Detached observation tasks; shutdown waits for them within its grace.
     tasks: TaskTracker,
     /// Cancelled when the grace is over: decisions still running fail cleanly.
@@ -81,7 +81,7 @@ impl Core {
         store: Arc<dyn EpisodeStore>,
         metrics: Arc<ServiceMetrics>,
         models: ModelLayer,
-        prompts: Arc<PromptSet>,
+        prompts: Arc<Prompts>,
     ) -> Self {
         Self {
             tenants,

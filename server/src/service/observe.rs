@@ -185,10 +185,11 @@ impl Core {
 
         let decision_started = Instant::now();
         let deadline = decision_started + self.settings.decision_timeout();
+        let prompts = self.prompts.for_preset(input.config.method.preset);
         let mut result = self
             .models_within(
                 deadline,
-                decision::run_models(&self.models, &self.prompts, &input),
+                decision::run_models(&self.models, prompts, &input),
             )
             .await;
         // A box whose target means no progress is asked again once, with the reason. The
@@ -198,7 +199,7 @@ impl Core {
             && let Some(short) = self.shortfall(&arc, grounded).await
         {
             let min = input.config.progress.min_progress_m;
-            let reask = decision::reask_vision(&self.models, &self.prompts, out, short, min);
+            let reask = decision::reask_vision(&self.models, prompts, out, short, min);
             if let Err(e) = self.models_within(deadline, reask).await {
                 result = Err(e);
             }

@@ -5,10 +5,13 @@
 use crate::decision::{self, DecisionInput, DecisionOutput, Runtime};
 use crate::episode_config::EpisodeConfig;
 use crate::error::ServiceError;
+use crate::language_action::LanguageAction;
 use crate::look_around::{self, CapturedView, FrameAt, LookAround, Next};
 use crate::observation::{Observation, Pose, ViewObservation};
 use crate::progress::{self, LastDecision, NoProgress};
-use crate::robot_action::{CameraModel, DepthImage, Pose2, StepOutput, TargetStatus};
+use crate::robot_action::{
+    CameraModel, DepthImage, Pose2, StepOutput, TargetOutcome, TargetStatus,
+};
 use crate::store::EpisodeRecord;
 use lavira_proto::v1 as pb;
 use std::collections::BTreeMap;
@@ -119,6 +122,9 @@ pub fn robot_step(
     rt.trajectory.push([obs.pose.x as f32, obs.pose.y as f32]);
     if let Some(plan) = &step.plan {
         rt.last_path = plan.path.clone();
+    }
+    if let TargetStatus::Ended { outcome, .. } = step.target_status {
+        record_outcome(rt, config, outcome);
     }
 
     if let Some(outcome) = rules_outcome(record, config, &step, deciding) {
@@ -347,6 +353,21 @@ fn change_of_view(
     })
 }
 
+/// Notes what became of the newest decision's target in its history entry, so the planner
+/// reads it; a timed-out one is forgotten instead when the episode drops those (paper
+/// preset). A target set by a cut-back backtrack has no entry of its own: nothing changes.
+fn record_outcome(rt: &mut Runtime, config: &EpisodeConfig, outcome: TargetOutcome) {
+    let Some(last) = rt.history.last_mut().filter(|h| h.outcome.is_none()) else {
+        return;
+    };
+    if outcome == TargetOutcome::TimedOut && config.method.drop_timed_out {
+        let index = last.index;
+        rt.drop_decision(index);
+    } else {
+        last.outcome = Some(outcome);
+    }
+}
+
 /// A decision applied: the answer, and what to commit with it.
 pub struct Applied {
     pub outcome: StepOutcome,
@@ -370,30 +391,47 @@ pub fn apply_decision(
 ) -> Result<Applied, ServiceError> {
     let robot_started = Instant::now();
     let applied = decision::apply(rt, input, &mut out);
-    let waypoint_id = rt.waypoints.len() as u32;
-    rt.waypoints.push(crate::language_action::Waypoint {
-        id: waypoint_id,
-        x: input.pose.x,
-        y: input.pose.y,
-        description: if waypoint_id == 0 {
-            "start".to_string()
-        } else {
-            format!("decision {} position", input.index)
-        },
-    });
     let action = decision::action_text(&out.language, &applied);
-    let thumbnail = out.thumbnail.take().map(|t| t.jpeg);
-    rt.history.push(decision::HistoryRecord {
-        index: input.index,
-        step: input.step,
-        pose: [input.pose.x, input.pose.y, input.pose.yaw],
-        action: action.clone(),
-        target_description: applied.description.clone(),
-        thumbnail_jpeg: thumbnail.clone(),
-    });
-    if !applied.description.is_empty() {
-        rt.visited_targets.push(applied.description.clone());
-    }
+    let thumbnail = out.history_images.take();
+    let cut_back = match &out.language.action {
+        LanguageAction::Backtrack { waypoint_id } if config_cuts(input) => Some(*waypoint_id),
+        _ => None,
+    };
+    // A waypoint's id is the index of the decision taken there: unique even after cuts.
+    let waypoint_id = match cut_back {
+        Some(id) => {
+            // The dead end is forgotten: no waypoint or history entry for this decision.
+            rt.cut_back_to(id);
+            None
+        }
+        None => {
+            let id = input.index;
+            rt.waypoints.push(crate::language_action::Waypoint {
+                id,
+                x: input.pose.x,
+                y: input.pose.y,
+                description: if rt.waypoints.is_empty() {
+                    "start".to_string()
+                } else {
+                    format!("decision {} position", input.index)
+                },
+            });
+            rt.history.push(decision::HistoryRecord {
+                index: input.index,
+                step: input.step,
+                pose: [input.pose.x, input.pose.y, input.pose.yaw],
+                action: action.clone(),
+                target_description: applied.description.clone(),
+                thumbnail_jpeg: thumbnail.clone(),
+                outcome: None,
+                waypoint: Some(id),
+            });
+            if !applied.description.is_empty() {
+                rt.visited_targets.push(applied.description.clone());
+            }
+            Some(id)
+        }
+    };
     rt.last_fingerprint = Some(input.fingerprint);
     rt.last_decision = (!applied.stop).then(|| LastDecision {
         index: input.index,
@@ -415,7 +453,7 @@ pub fn apply_decision(
         let o = finish(record, "stop", pb::EpisodeStatus::Stopped);
         (o.command, Vec::new())
     } else {
-        replan(rt, record, newest, &mut out.fallbacks)
+        replan(rt, record, &input.config, newest, &mut out.fallbacks)
     };
     rt.last_path = path.clone();
     rt.current_target = rt.robot.target().map(|t| t.point);
@@ -453,16 +491,30 @@ pub fn apply_decision(
     })
 }
 
+/// Whether a backtrack forgets what came after the waypoint returned to.
+fn config_cuts(input: &DecisionInput) -> bool {
+    input.config.method.backtrack_cuts_history
+}
+
 /// The first motion toward a new target, planned from the newest pose (the robot may have
 /// moved while the models answered).
 fn replan(
     rt: &mut Runtime,
     record: &mut EpisodeRecord,
+    config: &EpisodeConfig,
     newest: Pose,
     fallbacks: &mut Vec<String>,
 ) -> (pb::Command, Vec<[f64; 2]>) {
     let pose2 = Pose2::new(newest.x, newest.y, newest.yaw);
-    match rt.robot.observe(&pose2, &[]) {
+    let step = rt.robot.observe(&pose2, &[]);
+    if let Ok(StepOutput {
+        target_status: TargetStatus::Ended { outcome, .. },
+        ..
+    }) = &step
+    {
+        record_outcome(rt, config, *outcome);
+    }
+    match step {
         Ok(s2) => match &s2.target_status {
             TargetStatus::Active { .. } => {
                 record.steps += 1;

@@ -33,7 +33,7 @@ fn core(dir: &Path, model_url: &str, store: Arc<dyn EpisodeStore>) -> Core {
         store,
         metrics,
         models,
-        Arc::new(PromptSet::load(None).unwrap()),
+        Arc::new(crate::prompts::Prompts::load(None).unwrap()),
     )
 }
 

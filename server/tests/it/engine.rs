@@ -491,7 +491,7 @@ fn core_with_slow_store(
         Arc::new(store),
         metrics,
         models,
-        Arc::new(lavira_server::prompts::PromptSet::load(None).unwrap()),
+        Arc::new(lavira_server::prompts::Prompts::load(None).unwrap()),
     ));
     (core, registry)
 }

@@ -139,7 +139,7 @@ fn stub_profile(stub: &Stub) -> ModelProfile {
         cached_input: 1.25,
         output: 10.00,
     };
-    p.max_tokens = 100;
+    p.max_tokens = Some(100);
     p.timeout_s = 5.0;
     p.retry.initial_backoff_ms = 10;
     p.retry.max_backoff_ms = 50;
@@ -1232,7 +1232,7 @@ async fn budgets_hold_whatever_the_provider_reports() {
             let mut p = stub_profile(&stub);
             p.cache = CacheMode::Off;
             p.max_concurrency = 32;
-            let max_tokens = u64::from(p.max_tokens);
+            let max_tokens = u64::from(p.output_cap());
             let (layer, _reg) = open(config(p), dir.path());
             layer.set_tenant_budget(
                 "tenant-a",

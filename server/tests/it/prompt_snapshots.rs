@@ -1,10 +1,11 @@
-//! Snapshots of both rendered prompts, so every prompt change shows in review.
+//! Snapshots of both rendered prompts of both presets, so every prompt change shows in
+//! review.
 #![allow(clippy::unwrap_used)]
 
 use lavira_server::language_action::{
     self, BacktrackMode, HistoryEntry, HistoryMode, LanguageInput, PromptPart, Waypoint,
 };
-use lavira_server::prompts::PromptSet;
+use lavira_server::prompts::{PromptSet, Prompts};
 use lavira_server::vision_action::{self, BoxConvention, VisionInput};
 use std::f64::consts::{FRAC_PI_2, PI};
 
@@ -28,10 +29,8 @@ fn show(messages: &[language_action::PromptMessage<&str>]) -> String {
     out
 }
 
-#[test]
-fn language_action_prompt() {
-    let prompts = PromptSet::builtin();
-    let waypoints = vec![
+fn waypoints() -> Vec<Waypoint> {
+    vec![
         Waypoint {
             id: 0,
             x: 0.0,
@@ -44,27 +43,73 @@ fn language_action_prompt() {
             y: -1.25,
             description: "decision 1 position".into(),
         },
-    ];
-    let input = LanguageInput {
+    ]
+}
+
+/// The planner's input after two decisions: the first reached its target, the second timed
+/// out; `images` are each decision's history images.
+fn planner_input<'a>(
+    waypoints: &'a [Waypoint],
+    images: [Vec<(String, &'static str)>; 2],
+    allow_stop: bool,
+) -> LanguageInput<'a, &'static str> {
+    let [first, second] = images;
+    LanguageInput {
         instruction: "Leave the kitchen through the door on your right and stop at the red armchair.",
         views: ["front", "left", "right", "back"]
             .iter()
             .map(|n| (n.to_string(), *n))
             .collect(),
         headings: vec![0.0, FRAC_PI_2, -FRAC_PI_2, PI],
-        history: vec![HistoryEntry {
-            index: 0,
-            step: 0,
-            pose: (0.0, 0.0, 0.0),
-            action: "navigate right -> the kitchen door".into(),
-            observation_text: "the kitchen door".into(),
-            image: Some("history-0"),
-        }],
-        waypoints: &waypoints,
+        history: vec![
+            HistoryEntry {
+                index: 0,
+                step: 0,
+                pose: (0.0, 0.0, 0.0),
+                action: "navigate right -> the kitchen door".into(),
+                observation_text: "the kitchen door".into(),
+                outcome: Some("target reached".into()),
+                images: first,
+            },
+            HistoryEntry {
+                index: 1,
+                step: 14,
+                pose: (2.5, -1.25, -FRAC_PI_2),
+                action: "navigate front -> the hallway".into(),
+                observation_text: "the hallway".into(),
+                outcome: Some("timed out before reaching the target".into()),
+                images: second,
+            },
+        ],
+        waypoints,
         history_mode: HistoryMode::ImagesAndActions,
         backtrack: BacktrackMode::Any,
         tried_here: vec![("front".into(), "blocked 0.5 m ahead".into())],
-    };
+        allow_stop,
+    }
+}
+
+fn grounding_input<'a>(visited: &'a [String]) -> VisionInput<'a, &'static str> {
+    VisionInput {
+        instruction: "Leave the kitchen through the door on your right and stop at the red armchair.",
+        progress: "Left the kitchen; the armchair is next.",
+        direction: "left",
+        heading: FRAC_PI_2,
+        image: "left",
+        sent_size: (640, 480),
+        visited_targets: visited,
+        convention: BoxConvention::Normalized1000Xyxy,
+        want_point: false,
+        step: 28,
+    }
+}
+
+#[test]
+fn language_action_prompt() {
+    let prompts = PromptSet::builtin();
+    let wp = waypoints();
+    let thumb = |n| vec![("front view".to_string(), n)];
+    let input = planner_input(&wp, [thumb("history-0"), thumb("history-1")], true);
     let rendered = language_action::render(&prompts, &input).unwrap();
     insta::assert_snapshot!(show(&rendered));
 }
@@ -73,17 +118,44 @@ fn language_action_prompt() {
 fn vision_action_prompt() {
     let prompts = PromptSet::builtin();
     let visited = vec!["the kitchen door".to_string()];
-    let input = VisionInput {
-        instruction: "Leave the kitchen through the door on your right and stop at the red armchair.",
-        progress: "Left the kitchen; the armchair is next.",
-        direction: "left",
-        heading: FRAC_PI_2,
-        image: "left",
-        sent_size: (640, 480),
-        visited_targets: &visited,
-        convention: BoxConvention::Normalized1000Xyxy,
-        want_point: false,
-    };
-    let rendered = vision_action::render(&prompts, &input).unwrap();
+    let rendered = vision_action::render(&prompts, &grounding_input(&visited)).unwrap();
     insta::assert_snapshot!(show(&rendered));
+}
+
+/// The paper preset: two full views per earlier decision, no stop on offer.
+#[test]
+fn paper_language_action_prompt() {
+    let prompts = Prompts::builtin();
+    let wp = waypoints();
+    let views = |a, b| {
+        vec![
+            ("view on arrival".to_string(), a),
+            ("view after turning right".to_string(), b),
+        ]
+    };
+    let input = planner_input(
+        &wp,
+        [
+            views("arrival-0", "chosen-0"),
+            views("arrival-1", "chosen-1"),
+        ],
+        false,
+    );
+    let rendered = language_action::render(&prompts.paper, &input).unwrap();
+    let text = show(&rendered);
+    assert!(
+        !text.contains("\"stop\""),
+        "the paper planner is not offered stop"
+    );
+    insta::assert_snapshot!(text);
+}
+
+#[test]
+fn paper_vision_action_prompt() {
+    let prompts = Prompts::builtin();
+    let visited = vec!["the kitchen door".to_string()];
+    let rendered = vision_action::render(&prompts.paper, &grounding_input(&visited)).unwrap();
+    let text = show(&rendered);
+    assert!(text.contains("Step: 28"));
+    insta::assert_snapshot!(text);
 }

@@ -407,7 +407,14 @@ async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Respons
             let dirs = protocol::directions(&req.user_text);
             let wps = protocol::waypoints(&req.user_text);
             let heads = protocol::headings(&req.user_text);
-            let mut ans = policy::language_action(&episode, policy_cfg, &dirs, &wps, &heads);
+            let mut ans = policy::language_action(
+                &episode,
+                policy_cfg,
+                &dirs,
+                &wps,
+                &heads,
+                req.stop_allowed(),
+            );
             let mut wrong = false;
             if let LanguageAction::Navigate(best) = &ans.action
                 && dirs.len() > 1
@@ -449,7 +456,7 @@ async fn chat_completions(State(h): State<OracleHandle>, body: Bytes) -> Respons
             if noise.near_box > 0.0 && rng.random::<f64>() < noise.near_box {
                 ans = policy::near_box(ans);
             }
-            (ans.to_json(), false)
+            (ans.to_json(req.reason_first()), false)
         }
     };
     let mut content = answer_json.to_string();

@@ -240,34 +240,35 @@ impl LanguageAnswer {
             "progress": self.progress,
             "reasoning": self.reasoning,
         });
-        match &self.action {
-            LanguageAction::Navigate(d) => {
-                v["action"] = "navigate".into();
-                v["direction"] = d.clone().into();
-            }
-            LanguageAction::Backtrack(id) => {
-                v["action"] = "backtrack".into();
-                v["waypoint_id"] = (*id).into();
-            }
-            LanguageAction::Stop => v["action"] = "stop".into(),
+        // The one-string form the service's schema enumerates.
+        v["action"] = match &self.action {
+            LanguageAction::Navigate(d) => format!("navigate {d}"),
+            LanguageAction::Backtrack(id) => format!("backtrack W{id}"),
+            LanguageAction::Stop => "stop".to_string(),
         }
+        .into();
         v
     }
 }
 
 /// The noise-free Language Action answer.
+// Long by design: the oracle's one decision procedure (stop, backtrack, rank directions,
+// pick the one showing the route), each step falling through to the next.
 pub fn language_action(
     ep: &OracleEpisode,
     cfg: &PolicyConfig,
     directions: &[String],
     waypoints: &[(u32, Point2)],
     prompt_headings: &[(String, f64)],
+    stop_allowed: bool,
 ) -> LanguageAnswer {
     let pos = ep.pose.position();
     let g = ep.geodesic_to_goal();
     let pct = (ep.progress() * 100.0).round();
     let progress = format!("About {pct}% of the route is done; the goal is {g:.1} m away.");
-    if g <= cfg.stop_radius_m {
+    // Without stop on offer (the paper preset), the planner heads for the goal and leaves
+    // stopping to the grounding.
+    if g <= cfg.stop_radius_m && stop_allowed {
         return LanguageAnswer {
             action: LanguageAction::Stop,
             progress: "The goal is reached.".to_string(),
@@ -330,8 +331,18 @@ pub fn language_action(
             progress,
             reasoning: format!("The route continues to the {d}."),
         },
-        None => LanguageAnswer {
+        None if stop_allowed => LanguageAnswer {
             action: LanguageAction::Stop,
+            progress,
+            reasoning: "No direction I know was offered.".to_string(),
+        },
+        None => LanguageAnswer {
+            action: LanguageAction::Navigate(
+                directions
+                    .first()
+                    .cloned()
+                    .unwrap_or_else(|| "front".into()),
+            ),
             progress,
             reasoning: "No direction I know was offered.".to_string(),
         },
@@ -450,13 +461,26 @@ pub struct VisionAnswer {
 }
 
 impl VisionAnswer {
-    pub fn to_json(&self) -> serde_json::Value {
+    /// The answer in the form the schema asks: the box first, or reasoning first with the
+    /// authors' field names.
+    pub fn to_json(&self, reason_first: bool) -> serde_json::Value {
         let b = self.bbox_norm.map(|v| v.round().clamp(0.0, 1000.0) as i64);
-        serde_json::json!({
-            "bbox_2d": b,
-            "description": self.description,
-            "decision": if self.stop { "STOP" } else { "NAVIGATE" },
-        })
+        let decision = if self.stop { "STOP" } else { "NAVIGATE" };
+        if reason_first {
+            serde_json::json!({
+                "progress": if self.stop { "The goal is in front of me." } else { "On the way." },
+                "reasoning": format!("The route continues at {}.", self.description),
+                "action": decision,
+                "bbox_2d": b,
+                "target": self.description,
+            })
+        } else {
+            serde_json::json!({
+                "bbox_2d": b,
+                "description": self.description,
+                "decision": decision,
+            })
+        }
     }
 }
 
@@ -501,12 +525,17 @@ pub fn vision_action(
         }
         chosen = far;
     }
-    let (target, (u, v), stop) = chosen.unwrap_or_else(|| {
-        // Nothing visible at all: the bottom centre of the image.
-        let (w, h) = (cam.width as f64, cam.height as f64);
-        (pose.position(), (w / 2.0, h - 1.0), false)
-    });
     let (w, h) = (cam.width as f64, cam.height as f64);
+    let (target, (u, v), stop) = match chosen {
+        // At the goal but it is out of view (too close under the camera): stop on the
+        // nearest floor ahead. The planner leaves stopping to this stage when it may not.
+        Some((_, _, false)) | None if ep.geodesic_to_goal() <= cfg.stop_radius_m => {
+            (pose.position(), (w / 2.0, h - 1.0), true)
+        }
+        Some(c) => c,
+        // Nothing visible at all: the bottom centre of the image.
+        None => (pose.position(), (w / 2.0, h - 1.0), false),
+    };
     let x1 = (u - BOX_HALF_WIDTH_PX).max(0.0);
     let x2 = (u + BOX_HALF_WIDTH_PX).min(w);
     // Keep the box symmetric about u so its bottom-centre stays on the target pixel.

@@ -47,6 +47,32 @@ pub struct ParsedRequest {
     /// Characters of text across all messages (for the prompt token estimate).
     pub text_chars: usize,
     pub images: Vec<ImageInfo>,
+    /// The answer schema sent (`response_format.json_schema.schema`), if any.
+    pub schema: Option<Value>,
+}
+
+impl ParsedRequest {
+    /// Whether the planner may stop: the schema's `action` enum lists `stop`, or no schema
+    /// constrains it.
+    pub fn stop_allowed(&self) -> bool {
+        match self
+            .schema
+            .as_ref()
+            .and_then(|s| s.pointer("/properties/action/enum"))
+            .and_then(Value::as_array)
+        {
+            Some(actions) => actions.iter().any(|a| a.as_str() == Some("stop")),
+            None => true,
+        }
+    }
+
+    /// Whether the grounding answer is asked for reasoning first (its schema has `target`).
+    pub fn reason_first(&self) -> bool {
+        self.schema
+            .as_ref()
+            .and_then(|s| s.pointer("/properties/target"))
+            .is_some()
+    }
 }
 
 /// A request the oracle refuses: status 400 with this message and parameter.
@@ -83,7 +109,6 @@ pub fn parse_request(body: &[u8]) -> Result<ParsedRequest, RequestError> {
         .ok_or_else(|| bad("messages", "`messages` must be an array"))?;
     let mut text_chars = 0usize;
     let mut user_text = String::new();
-    let mut system_first_line: Option<String> = None;
     let mut images = vec![];
     for (mi, m) in messages.iter().enumerate() {
         let role = m.get("role").and_then(Value::as_str).unwrap_or("");
@@ -128,12 +153,6 @@ pub fn parse_request(body: &[u8]) -> Result<ParsedRequest, RequestError> {
         for t in &texts {
             text_chars += t.chars().count();
         }
-        if role == "system" && system_first_line.is_none() {
-            system_first_line = texts
-                .first()
-                .and_then(|t| t.lines().next())
-                .map(str::to_string);
-        }
         if role == "user" {
             for t in texts {
                 user_text.push_str(t);
@@ -141,9 +160,11 @@ pub fn parse_request(body: &[u8]) -> Result<ParsedRequest, RequestError> {
             }
         }
     }
-    let schema_name = v
+    let json_schema = v
         .get("response_format")
-        .and_then(|rf| rf.get("json_schema"))
+        .and_then(|rf| rf.get("json_schema"));
+    // The stage is the schema's name; the service sends no test marker in the prompts.
+    let schema_name = json_schema
         .and_then(|js| js.get("name"))
         .and_then(Value::as_str);
     let stage = match schema_name {
@@ -153,16 +174,13 @@ pub fn parse_request(body: &[u8]) -> Result<ParsedRequest, RequestError> {
                 format!("unknown stage `{name}` in response_format.json_schema.name"),
             )
         })?,
-        None => system_first_line
-            .as_deref()
-            .and_then(|l| l.strip_prefix("Stage:"))
-            .and_then(Stage::parse)
-            .ok_or_else(|| {
-                bad(
-                    "messages",
-                    "no stage: neither response_format.json_schema.name nor a `Stage:` system line",
-                )
-            })?,
+        None => {
+            return Err(bad(
+                "response_format",
+                "no stage: response_format.json_schema.name must be language_action or \
+                 vision_action",
+            ));
+        }
     };
     Ok(ParsedRequest {
         episode_id,
@@ -171,6 +189,7 @@ pub fn parse_request(body: &[u8]) -> Result<ParsedRequest, RequestError> {
         user_text,
         text_chars,
         images,
+        schema: json_schema.and_then(|js| js.get("schema")).cloned(),
     })
 }
 

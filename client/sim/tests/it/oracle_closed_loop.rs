@@ -69,7 +69,7 @@ fn run(seed: u64, n: usize, wrong_p: f64) -> Vec<Outcome> {
         for _ in 0..25 {
             decisions += 1;
             waypoints.push((waypoints.len() as u32, oe.pose.position()));
-            let la = policy::language_action(&oe, &cfg, &dirs, &waypoints, &[]);
+            let la = policy::language_action(&oe, &cfg, &dirs, &waypoints, &[], true);
             if std::env::var("SIM_DEBUG").is_ok() {
                 println!(
                     "  pose ({:.2},{:.2},{:.2}) g {:.2} {:?}",
