@@ -6,9 +6,11 @@
 //!
 //! Layers, one byte per cell in [`OccupancyMap::cells`]: bit 0 obstacle (a point in the
 //! height band was seen there), bit 1 explored (any valid point landed there), bit 2
-//! collision (marked by the rules after a blocked forward step). A second byte per cell
-//! holds the planning mask: obstacles dilated by the robot radius, kept up to date
-//! incrementally as obstacles appear. Memory per episode: 2 bytes per cell, i.e. 461 KB
+//! collision (marked by the rules after a blocked forward step), bit 3 visited (the robot's
+//! centre passed through it). A second byte per cell holds the planning mask: obstacles
+//! dilated by the robot radius, kept up to date incrementally as obstacles appear. The
+//! mask is what target selection sees; the planner opens the robot's own footprint and the
+//! visited cells on top of it ([`OccupancyMap::opened_for`]). Memory per episode: 2 bytes per cell, i.e. 461 KB
 //! for the default 480 × 480 map; the 1-byte hit-count layer exists only during an update,
 //! and the per-camera ray tables are shared by every map with the same camera. A snapshot ([`OccupancyMap::to_bytes`]) stores the layer byte
 //! deflated, typically a few KB.
@@ -27,6 +29,8 @@ pub const OBSTACLE: u8 = 1;
 pub const EXPLORED: u8 = 2;
 /// Collision bit of a cell.
 pub const COLLISION: u8 = 4;
+/// Visited bit of a cell: the robot's centre was there, so the floor is known to carry it.
+pub const VISITED: u8 = 8;
 
 /// Mapping parameters (ARCHITECTURE.md §4).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -58,6 +62,10 @@ pub struct MapConfig {
     pub remove_specks: bool,
     /// Robot radius for dilation (m).
     pub robot_radius: f64,
+    /// Longest move between two poses whose straight segment is marked visited (m);
+    /// beyond it (a jump, or a long waypoint run that may have turned corners) only the
+    /// new pose's cell is.
+    pub visited_max_step: f64,
 }
 
 impl Default for MapConfig {
@@ -76,6 +84,7 @@ impl Default for MapConfig {
             min_obstacle_points: 1,
             remove_specks: true,
             robot_radius: 0.15,
+            visited_max_step: 1.0,
         }
     }
 }
@@ -198,6 +207,14 @@ fn check_config(c: &MapConfig) -> Result<(), MapError> {
     Ok(())
 }
 
+/// Radius (cells) of the dilation disc, which is also the robot's footprint.
+fn disc_radius(c: &MapConfig) -> i32 {
+    (c.robot_radius / c.cell_size).round() as i32
+}
+
+/// Bits no footprint or visited rule may open: something was seen or hit there.
+const HARD: u8 = OBSTACLE | COLLISION;
+
 impl OccupancyMap {
     /// An empty map of `initial_cells` square centred on `centre` (world x, y).
     pub fn new(config: MapConfig, centre: [f64; 2]) -> Result<Self, MapError> {
@@ -207,7 +224,7 @@ impl OccupancyMap {
         }
         let n = config.initial_cells;
         let half = n as f64 * config.cell_size / 2.0;
-        let r = (config.robot_radius / config.cell_size).round() as i32;
+        let r = disc_radius(&config);
         let disc = (-r..=r)
             .flat_map(|dr| (-r..=r).map(move |dc| (dr, dc)))
             .filter(|(dr, dc)| dr * dr + dc * dc <= r * r)
@@ -246,7 +263,8 @@ impl OccupancyMap {
     pub fn origin(&self) -> [f64; 2] {
         self.origin
     }
-    /// The layer bytes (row-major; bits [`OBSTACLE`], [`EXPLORED`], [`COLLISION`]).
+    /// The layer bytes (row-major; bits [`OBSTACLE`], [`EXPLORED`], [`COLLISION`],
+    /// [`VISITED`]).
     pub fn cells(&self) -> &[u8] {
         &self.cells
     }
@@ -305,16 +323,121 @@ impl OccupancyMap {
     pub fn collision(&self, row: usize, col: usize) -> bool {
         self.bits(row, col) & COLLISION != 0
     }
-    /// Whether planning must avoid the cell (outside the map counts as blocked).
+    /// Whether the robot's centre passed through the cell.
+    pub fn visited(&self, row: usize, col: usize) -> bool {
+        self.bits(row, col) & VISITED != 0
+    }
+    /// Whether the cell is blocked in the planning mask (dilated obstacles and collisions;
+    /// outside the map counts as blocked). Target selection (pull-back, free floor) uses
+    /// this strict mask, so a target never lands in the inflation away from the robot.
     pub fn blocked(&self, row: usize, col: usize) -> bool {
         self.index(row, col)
             .and_then(|i| self.blocked.get(i).copied())
             .is_none_or(|b| b != 0)
     }
-    /// Whether the world point's cell is free for planning.
+    /// Whether the world point's cell is free in the planning mask ([`Self::blocked`]).
     pub fn traversable_at(&self, p: [f64; 2]) -> bool {
         self.world_to_cell(p)
             .is_some_and(|(r, c)| !self.blocked(r, c))
+    }
+
+    /// The dilation disc (cell offsets), which is also the robot's footprint.
+    pub fn footprint(&self) -> &[(i32, i32)] {
+        &self.disc
+    }
+
+    /// Whether the planner treats a cell as free for a robot at cell `robot` although the
+    /// mask may block it: a cell that is neither a raw obstacle nor a collision mark, and
+    /// is either visited or under the robot's footprint. The robot stands in its own
+    /// footprint, and it has been on its visited cells, so the inflation must not wall it
+    /// in when an obstacle is first seen close by.
+    pub fn opened_for(&self, robot: (usize, usize), row: usize, col: usize) -> bool {
+        let bits = self.bits(row, col);
+        if self.index(row, col).is_none() || bits & HARD != 0 {
+            return false;
+        }
+        let (dr, dc) = (row as i64 - robot.0 as i64, col as i64 - robot.1 as i64);
+        let r = i64::from(disc_radius(&self.config));
+        bits & VISITED != 0 || dr * dr + dc * dc <= r * r
+    }
+
+    /// Marks the robot's centre cell at `to` visited, and the cells the straight segment
+    /// from `from` crosses (4-connected, so the Fast Marching front can follow it) when
+    /// the move is at most `visited_max_step` and crosses no raw obstacle or collision
+    /// mark (a longer or blocked segment is not a path the robot is known to have taken).
+    /// Returns cells newly marked.
+    pub fn mark_visited(&mut self, from: Option<[f64; 2]>, to: [f64; 2]) -> usize {
+        if !(to[0].is_finite() && to[1].is_finite()) {
+            return 0;
+        }
+        let mut cells = Vec::new();
+        if let Some(a) = from
+            && a[0].is_finite()
+            && a[1].is_finite()
+            && (to[0] - a[0]).hypot(to[1] - a[1]) <= self.config.visited_max_step
+        {
+            cells = self.segment_cells(a, to);
+            if cells.iter().any(|&(r, c)| self.bits(r, c) & HARD != 0) {
+                cells.clear();
+            }
+        }
+        if cells.is_empty() {
+            cells.extend(self.world_to_cell(to));
+        }
+        let mut marked = 0;
+        for (r, c) in cells {
+            if let Some(i) = self.index(r, c)
+                && let Some(b) = self.cells.get_mut(i)
+            {
+                if *b & VISITED == 0 {
+                    marked += 1;
+                }
+                *b |= VISITED;
+            }
+        }
+        marked
+    }
+
+    /// Cells crossed by the segment a→b, in order (grid traversal, one axis step at a
+    /// time); cells outside the map are left out.
+    fn segment_cells(&self, a: [f64; 2], b: [f64; 2]) -> Vec<(usize, usize)> {
+        let s = self.config.cell_size;
+        let (mut r, mut c) = self.world_to_cell_signed(a);
+        let (er, ec) = self.world_to_cell_signed(b);
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let (sc, sr) = ((ec - c).signum(), (er - r).signum());
+        // Parameter t ∈ [0, 1] along the segment at which the next column / row boundary
+        // is crossed, and the t between boundaries.
+        let first = |p: f64, o: f64, idx: i64, step: i64, d: f64| {
+            if step == 0 || d == 0.0 {
+                return f64::INFINITY;
+            }
+            let edge = o + (idx + i64::from(step > 0)) as f64 * s;
+            (edge - p) / d
+        };
+        let mut tx = first(a[0], self.origin[0], c, sc, dx);
+        let mut ty = first(a[1], self.origin[1], r, sr, dy);
+        let (ddx, ddy) = (s / dx.abs(), s / dy.abs());
+        let steps = (er - r).unsigned_abs() + (ec - c).unsigned_abs();
+        let mut out = Vec::with_capacity(steps as usize + 1);
+        let push = |r: i64, c: i64, out: &mut Vec<(usize, usize)>| {
+            if r >= 0 && c >= 0 && (r as usize) < self.rows && (c as usize) < self.cols {
+                out.push((r as usize, c as usize));
+            }
+        };
+        push(r, c, &mut out);
+        for _ in 0..steps {
+            // Rounding may pick the wrong axis at the very end: never step past the end cell.
+            if r == er || (c != ec && tx < ty) {
+                c += sc;
+                tx += ddx;
+            } else {
+                r += sr;
+                ty += ddy;
+            }
+            push(r, c, &mut out);
+        }
+        out
     }
 
     /// Number of cells with the given bit set.
@@ -448,6 +571,7 @@ impl OccupancyMap {
             reframed: self.ensure_room(pose),
             ..UpdateStats::default()
         };
+        self.mark_visited(None, [pose.x, pose.y]);
         let s = self.config.cell_size as f32;
         let (ox, oy) = (self.origin[0], self.origin[1]);
         let (zmin, zmax) = (
@@ -874,6 +998,124 @@ mod tests {
             ..MapConfig::default()
         };
         assert!(OccupancyMap::from_bytes(other, &bytes).is_err());
+    }
+
+    #[test]
+    fn updates_mark_the_robot_cell_visited_and_the_trail_is_4_connected() {
+        let mut map = OccupancyMap::new(MapConfig::default(), [0.0, 0.0]).unwrap();
+        map.update(&Pose2::new(0.02, 0.02, 0.0), &[]).unwrap();
+        let (r, c) = map.world_to_cell([0.02, 0.02]).unwrap();
+        assert!(map.visited(r, c) && !map.explored(r, c));
+        assert_eq!(map.count(VISITED), 1);
+        // A diagonal move of 0.5 m: every crossed cell, each one a 4-neighbour of the last.
+        let n = map.mark_visited(Some([0.02, 0.02]), [0.37, 0.37]);
+        assert!(n >= 14, "{n}");
+        let trail: Vec<(usize, usize)> = (0..map.rows())
+            .flat_map(|r| (0..map.cols()).map(move |c| (r, c)))
+            .filter(|&(r, c)| map.visited(r, c))
+            .collect();
+        for &(r, c) in &trail {
+            let linked = trail
+                .iter()
+                .any(|&(r2, c2)| r.abs_diff(r2) + c.abs_diff(c2) == 1);
+            assert!(linked, "({r}, {c}) has no 4-neighbour on the trail");
+        }
+        let end = map.world_to_cell([0.37, 0.37]).unwrap();
+        assert!(map.visited(end.0, end.1));
+    }
+
+    #[test]
+    fn jumps_and_moves_through_obstacles_mark_only_the_new_cell() {
+        let mut map = OccupancyMap::new(MapConfig::default(), [0.0, 0.0]).unwrap();
+        // Longer than visited_max_step (1 m): a relocalisation, not a path.
+        assert_eq!(map.mark_visited(Some([0.0, 0.0]), [2.0, 0.0]), 1);
+        // Through a wall: the robot went around it, not along the segment.
+        let (r, c) = map.world_to_cell([3.0, 0.0]).unwrap();
+        map.set_obstacle(r, c);
+        assert_eq!(map.mark_visited(Some([2.6, 0.0]), [3.4, 0.0]), 1);
+        assert!(!map.visited(r, c));
+        assert_eq!(map.count(VISITED), 2);
+        assert_eq!(map.mark_visited(None, [f64::NAN, 0.0]), 0);
+    }
+
+    #[test]
+    fn visited_cells_survive_snapshots_and_growth() {
+        let cfg = MapConfig {
+            initial_cells: 200,
+            max_cells: 320,
+            edge_margin: 2.0,
+            grow_cells: 60,
+            ..MapConfig::default()
+        };
+        let mut map = OccupancyMap::new(cfg.clone(), [0.0, 0.0]).unwrap();
+        let trail = [[0.0, 0.0], [0.25, 0.0], [0.5, 0.1]];
+        let mut prev = None;
+        for p in trail {
+            map.update(&Pose2::new(p[0], p[1], 0.0), &[]).unwrap();
+            map.mark_visited(prev, p);
+            prev = Some(p);
+        }
+        map.set_obstacle(100, 110);
+        let visited = map.count(VISITED);
+        assert!(visited >= 10, "{visited}");
+        let back = OccupancyMap::from_bytes(cfg, &map.to_bytes().unwrap()).unwrap();
+        assert_eq!(back.cells(), map.cells());
+        assert_eq!(back.count(VISITED), visited);
+        // Walk east: the map grows (the trail keeps its world place), then recentres (what
+        // stays in frame keeps its bit).
+        let (mut grown, mut recentred) = (false, false);
+        for k in 1..40 {
+            let origin = map.origin();
+            let cols = map.cols();
+            let x = 0.5 * f64::from(k);
+            if !map.update(&Pose2::new(x, 0.1, 0.0), &[]).unwrap().reframed {
+                continue;
+            }
+            if map.cols() > cols {
+                grown = true;
+                for p in trail {
+                    let (r, c) = map.world_to_cell(p).unwrap();
+                    assert!(map.visited(r, c), "{p:?} after growing");
+                }
+            } else if map.origin() != origin {
+                recentred = true;
+            }
+            let (r, c) = map.world_to_cell([x - 0.5, 0.1]).unwrap();
+            assert!(map.visited(r, c), "last pose before reframing at {x}");
+        }
+        assert!(grown && recentred && map.cols() == 320);
+        // The visited bit is not an obstacle: the mask is the dilation alone.
+        let mut only_obstacles = map.clone();
+        for b in &mut only_obstacles.cells {
+            *b &= !VISITED;
+        }
+        only_obstacles.rebuild_blocked();
+        assert_eq!(only_obstacles.blocked_layer(), map.blocked_layer());
+    }
+
+    #[test]
+    fn the_footprint_and_visited_cells_open_only_what_nothing_was_seen_on() {
+        let cfg = MapConfig {
+            robot_radius: 0.18,
+            ..MapConfig::default()
+        };
+        let mut map = OccupancyMap::new(cfg, [0.0, 0.0]).unwrap();
+        assert_eq!(map.footprint().len(), 49); // r = 4 cells
+        let robot = map.world_to_cell([0.02, 0.02]).unwrap();
+        let (r, c) = robot;
+        map.set_obstacle(r, c + 2);
+        assert!(map.blocked(r, c + 1) && map.opened_for(robot, r, c + 1));
+        assert!(
+            !map.opened_for(robot, r, c + 2),
+            "a raw obstacle stays shut"
+        );
+        assert!(map.blocked(r, c + 6) && !map.opened_for(robot, r, c + 6));
+        map.mark_visited(None, map.cell_to_world(r, c + 6));
+        assert!(map.opened_for(robot, r, c + 6));
+        map.mark_collision(&Pose2::new(0.02, 0.02, 0.0), (0.05, 0.05), 0.0);
+        let (cr, cc) = map.world_to_cell([0.07, 0.02]).unwrap();
+        assert_eq!((cr, cc), (r, c + 1));
+        assert!(map.collision(cr, cc) && !map.opened_for(robot, cr, cc));
     }
 
     #[test]

@@ -5,8 +5,8 @@
 //! - [`geometry`]: [`Intrinsics`], [`CameraModel`], [`Pose2`], [`DepthImage`],
 //!   [`BoundingBox`], [`PixelSelection`]; unproject/project; depth at a pixel (median of a
 //!   3/5/7/9 window, range-limit fallback).
-//! - [`mapping`]: [`OccupancyMap`] from posed depth views (obstacle/explored/collision
-//!   layers, dilation, speck removal, growth/recentring, compact snapshots).
+//! - [`mapping`]: [`OccupancyMap`] from posed depth views (obstacle/explored/collision/
+//!   visited layers, dilation, speck removal, growth/recentring, compact snapshots).
 //! - [`fmm`]: [`FmmSolver`], first- and second-order Fast Marching with early stop; its
 //!   `command` module is the `lavira-server fmm` diagnostics command.
 //! - [`planner`]: [`Planner`] → [`Plan`] (path, short-term goal, reachability).
@@ -363,6 +363,9 @@ impl RobotAction {
             )?),
         };
         map.update(pose, views)?;
+        // The trail between observations, from the persisted last pose, so a restored
+        // episode marks the same cells as one that never left memory.
+        map.mark_visited(self.last_pose.map(|p| [p.x, p.y]), [pose.x, pose.y]);
 
         let mut collision_cells = 0;
         let mut last_was_translation = false;

@@ -1,9 +1,13 @@
 //! Path planning on the occupancy map with the Fast Marching field.
 //!
 //! The geodesic field is computed from the goal over the planning mask (dilated obstacles
-//! and collision cells blocked; the robot's own 3×3 cells forced free, as SemExp does, so a
-//! robot grazing an inflated wall can still leave). March stops early once the robot's
-//! neighbourhood is settled. The path is a steepest descent on the field from the robot's
+//! and collision cells blocked), with cells opened where the robot is known to fit: its
+//! own 3×3 cells (as SemExp does), its footprint (the dilation disc around it) and the
+//! cells it visited, the last two except raw obstacle and collision cells. Without that, a
+//! robot that first sees an obstacle within the inflation radius is walled in by the
+//! inflation and every target ends at once as "closest reached". Only the planner's grid
+//! is opened; the map's mask stays strict for choosing targets (ARCHITECTURE.md §4,
+//! "blocked target"). March stops early once the robot's neighbourhood is settled. The path is a steepest descent on the field from the robot's
 //! cell (8-connected, no corner cutting), shortened by line-of-sight; the short-term goal
 //! is the first path cell at least `ring_cells` from the robot (5 cells = 25 cm), or the
 //! goal if nearer. An unreachable goal (blocked, outside the map, or disconnected) is
@@ -17,7 +21,7 @@ use thiserror::Error;
 
 use super::fmm::{EarlyStop, FmmError, FmmOptions, FmmOrder, FmmSolver};
 use super::geometry::Pose2;
-use super::mapping::OccupancyMap;
+use super::mapping::{COLLISION, OBSTACLE, OccupancyMap, VISITED};
 
 /// Planner parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -194,15 +198,35 @@ impl Planner {
     }
 
     /// Fills `self.grid` with the traversability of the map window at (r0, c0) of size
-    /// h × w, with the robot's 3×3 cells forced free.
+    /// h × w: the planning mask, opened on visited cells and the robot's footprint
+    /// ([`OccupancyMap::opened_for`]), with the robot's 3×3 cells forced free.
     fn fill_grid(&mut self, map: &OccupancyMap, rc: (usize, usize), win: Window) {
         self.win = win;
         self.grid.clear();
         let blocked = map.blocked_layer();
+        let layers = map.cells();
+        let hard = OBSTACLE | COLLISION;
         for r in win.r0..win.r0 + win.rows {
             let start = r * map.cols() + win.c0;
-            if let Some(row) = blocked.get(start..start + win.cols) {
-                self.grid.extend(row.iter().map(|&b| u8::from(b == 0)));
+            if let (Some(row), Some(bits)) = (
+                blocked.get(start..start + win.cols),
+                layers.get(start..start + win.cols),
+            ) {
+                self.grid.extend(row.iter().zip(bits).map(|(&b, &bits)| {
+                    u8::from(b == 0 || (bits & VISITED != 0 && bits & hard == 0))
+                }));
+            }
+        }
+        for &(dr, dc) in map.footprint() {
+            let (r, c) = (rc.0 as i64 + i64::from(dr), rc.1 as i64 + i64::from(dc));
+            if r >= 0
+                && c >= 0
+                && map.opened_for(rc, r as usize, c as usize)
+                && let Some(i) =
+                    cell_index(r - win.r0 as i64, c - win.c0 as i64, win.rows, win.cols)
+                && let Some(g) = self.grid.get_mut(i)
+            {
+                *g = 1;
             }
         }
         for dr in -1i64..=1 {
@@ -263,9 +287,11 @@ impl Planner {
             cols,
         };
         let near_robot = |(r, c): (usize, usize)| r.abs_diff(rc.0) <= 1 && c.abs_diff(rc.1) <= 1;
+        // The goal is judged by the planning grid's rule, so a target the robot has stood
+        // on (a backtrack waypoint by a wall) is still reachable.
         let goal_cell = map
             .world_to_cell(goal)
-            .filter(|&(r, c)| !map.blocked(r, c) || near_robot((r, c)));
+            .filter(|&(r, c)| !map.blocked(r, c) || near_robot((r, c)) || map.opened_for(rc, r, c));
         let margin = (self.config.ring_cells + 3.0) as f32;
         let order = self.config.order;
         let early = self.config.early_stop;
@@ -673,6 +699,119 @@ mod tests {
             p.plan(&map, &Pose2::new(0.0, 0.0, 0.0), [f64::NAN, 0.0])
                 .is_err()
         );
+    }
+
+    /// 200 × 200 cells (10 m) around the origin, obstacles dilated by the episode default
+    /// robot radius, 0.18 m = 4 cells.
+    fn map_r18() -> OccupancyMap {
+        let cfg = MapConfig {
+            initial_cells: 200,
+            edge_margin: 1.0,
+            robot_radius: 0.18,
+            ..MapConfig::default()
+        };
+        OccupancyMap::new(cfg, [0.0, 0.0]).unwrap()
+    }
+
+    /// Distance to the goal from the robot's cell on the grid planning used before the
+    /// footprint and visited cells were opened: the mask with only the robot's 3×3 free.
+    fn distance_on_the_mask_alone(map: &OccupancyMap, robot: [f64; 2], goal: [f64; 2]) -> f32 {
+        let (rr, rc) = map.world_to_cell(robot).unwrap();
+        let (gr, gc) = map.world_to_cell(goal).unwrap();
+        let mut grid: Vec<u8> = map
+            .blocked_layer()
+            .iter()
+            .map(|&b| u8::from(b == 0))
+            .collect();
+        for r in rr - 1..=rr + 1 {
+            for c in rc - 1..=rc + 1 {
+                grid[r * map.cols() + c] = 1;
+            }
+        }
+        let mut fmm = FmmSolver::new();
+        fmm.solve(
+            map.rows(),
+            map.cols(),
+            &grid,
+            &[(gr, gc)],
+            &FmmOptions::default(),
+        )
+        .unwrap();
+        fmm.distance(rr, rc)
+    }
+
+    #[test]
+    fn a_robot_beside_a_newly_mapped_wall_plans_away_from_it() {
+        let mut map = map_r18();
+        // The robot stands at the centre of cell (100, 100) when the wall is first seen:
+        // 4 m along column 102, 0.1 m (2 cells) to its east, so the dilation covers
+        // columns 98..=106 beside the robot.
+        let robot = Pose2::new(0.025, 0.025, 0.0);
+        map.update(&robot, &[]).unwrap();
+        for r in 60..140 {
+            map.set_obstacle(r, 102);
+        }
+        let goal = [0.125 - 2.0, 0.025]; // 2 m west of the wall
+        let (r0, c0) = map.world_to_cell([robot.x, robot.y]).unwrap();
+        assert!(map.blocked(r0, c0) && map.blocked(r0, c0 - 2));
+        // Before: the robot's 3×3 cells were an island in the inflation, the goal was
+        // unreachable, the nearest reachable cell was the robot's own, and the target
+        // ended at once as "closest reached".
+        assert!(distance_on_the_mask_alone(&map, [robot.x, robot.y], goal).is_infinite());
+        let mut p = Planner::new(PlannerConfig::default());
+        let plan = p.plan_in_buffers(&map, &robot, goal).unwrap();
+        assert!(plan.reachable, "{plan:?}");
+        assert!(
+            (1.85..2.1).contains(&plan.geodesic_distance),
+            "{}",
+            plan.geodesic_distance
+        );
+        // The first move leaves the wall, along a path the grid allows.
+        let first = plan.path[1];
+        assert!(first[0] < robot.x - 0.1, "{:?}", plan.path);
+        assert!(plan.short_term_goal[0] < robot.x - 0.2, "{plan:?}");
+        for w in plan.path.windows(2) {
+            assert!(p.line_free(&map, w[0], w[1]));
+        }
+        // The wall itself stays shut, even under the footprint.
+        assert!(p.grid[(r0 - p.win.r0) * p.win.cols + (c0 + 2 - p.win.c0)] == 0);
+        // Target selection still sees the strict mask beside the robot.
+        assert!(!map.traversable_at([robot.x - 0.1, robot.y]));
+    }
+
+    #[test]
+    fn visited_cells_open_a_door_the_inflation_closed() {
+        let mut map = map_r18();
+        // A wall across the whole map along column 100 with a 0.3 m door (rows 98..=103):
+        // the 4-cell dilation closes it, though the robot drove through along row 100.
+        for r in (0..98).chain(104..200) {
+            map.set_obstacle(r, 100);
+        }
+        let y = 0.025;
+        let mut prev = None;
+        for k in 0..=8 {
+            let p = [-1.0 + 0.25 * f64::from(k), y];
+            map.update(&Pose2::new(p[0], p[1], 0.0), &[]).unwrap();
+            map.mark_visited(prev, p);
+            prev = Some(p);
+        }
+        let robot = Pose2::new(1.0, y, std::f64::consts::PI);
+        let goal = [-1.0, y];
+        let mut p = Planner::new(PlannerConfig::default());
+        let plan = p.plan(&map, &robot, goal).unwrap();
+        assert!(plan.reachable, "{plan:?}");
+        assert!((1.95..2.1).contains(&plan.geodesic_distance), "{plan:?}");
+        // Without the trail the door is shut.
+        let mut unvisited = map_r18();
+        for r in (0..98).chain(104..200) {
+            unvisited.set_obstacle(r, 100);
+        }
+        assert!(!p.plan(&unvisited, &robot, goal).unwrap().reachable);
+        // A goal on the trail beside the door counts as reachable too (a backtrack target).
+        let (dr, dc) = map.world_to_cell([0.0, y]).unwrap();
+        assert!(map.blocked(dr, dc - 1) && map.visited(dr, dc - 1));
+        let on_trail = map.cell_to_world(dr, dc - 1);
+        assert!(p.plan(&map, &robot, on_trail).unwrap().reachable);
     }
 
     #[test]
