@@ -5,7 +5,9 @@
 //! the intended advance; 0.2 m of a 0.25 m FORWARD) marks collision cells ahead; if
 //! translations stop bringing the robot closer for `stuck_steps` commands, a recovery
 //! (back off where the form can, turn in place) runs, and after `max_recoveries` the
-//! target is given up as stuck. Every ending is a [`TargetOutcome`]: ask for the next
+//! target is given up as stuck — unless `give_up_when_stuck` is off, when only the timeout
+//! ends it (the LaViRA authors' code has no stuck rule: a 30-step timeout and collision
+//! marks). Every ending is a [`TargetOutcome`]: ask for the next
 //! decision.
 
 use serde::{Deserialize, Serialize};
@@ -33,6 +35,10 @@ pub struct RulesConfig {
     pub stuck_steps: u32,
     /// Recoveries before giving up.
     pub max_recoveries: u32,
+    /// End a target as [`TargetOutcome::Stuck`] once its recoveries are spent; when false
+    /// it keeps following the plan until reached or timed out. Snapshots written before
+    /// this field load with the default (true, the earlier behaviour).
+    pub give_up_when_stuck: bool,
     /// Back-off distance of a recovery (m).
     pub backoff_distance: f64,
     /// Turn of a recovery (rad, CCW).
@@ -50,6 +56,7 @@ impl Default for RulesConfig {
             progress_epsilon: 0.05,
             stuck_steps: 6,
             max_recoveries: 1,
+            give_up_when_stuck: true,
             backoff_distance: 0.25,
             recovery_turn: 90f64.to_radians(),
         }
@@ -209,7 +216,12 @@ impl TargetTracker {
         }
         if self.no_progress >= config.stuck_steps {
             if self.recoveries >= config.max_recoveries {
-                return RuleDecision::End(TargetOutcome::Stuck);
+                if config.give_up_when_stuck {
+                    return RuleDecision::End(TargetOutcome::Stuck);
+                }
+                // Recoveries spent and giving up is off: follow the plan; the timeout
+                // ends the target.
+                return RuleDecision::Continue;
             }
             self.recoveries += 1;
             self.no_progress = 0;
@@ -345,6 +357,48 @@ mod tests {
         }
         assert_eq!(recovered, 6); // 90° in 15° turns
         assert_eq!(outcome, Some(TargetOutcome::Stuck));
+        assert!(
+            t.steps < r.timeout_steps,
+            "ended by the timeout, not the stuck rule"
+        );
+    }
+
+    #[test]
+    fn without_giving_up_a_stuck_target_recovers_then_times_out() {
+        let (mut r, c) = cfgs();
+        r.give_up_when_stuck = false;
+        let mut t = TargetTracker::new([5.0, 0.0], TargetSource::Vision);
+        let mut recovered = 0;
+        let mut outcome = None;
+        for _ in 0..40 {
+            match t.decide(
+                &r,
+                &c,
+                CommandForm::Discrete,
+                &Progress::new(5.0, 5.0, false, true),
+            ) {
+                RuleDecision::Recover(_) => recovered += 1,
+                RuleDecision::End(o) => {
+                    outcome = Some(o);
+                    break;
+                }
+                RuleDecision::Continue => {}
+            }
+            t.steps += 1;
+        }
+        // The same recovery as with giving up on (90° in 15° turns), then the timeout.
+        assert_eq!(recovered, 6);
+        assert_eq!(outcome, Some(TargetOutcome::TimedOut));
+        assert_eq!(t.steps, r.timeout_steps);
+    }
+
+    #[test]
+    fn rules_of_an_older_snapshot_give_up_when_stuck() {
+        let mut old = serde_json::to_value(RulesConfig::default()).unwrap();
+        old.as_object_mut().unwrap().remove("give_up_when_stuck");
+        let back: RulesConfig = serde_json::from_value(old).unwrap();
+        assert!(back.give_up_when_stuck);
+        assert_eq!(back, RulesConfig::default());
     }
 
     #[test]
