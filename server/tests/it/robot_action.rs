@@ -415,8 +415,19 @@ fn snapshot_restores_the_episode() {
 
 #[test]
 fn blocked_forward_marks_a_collision_and_stuck_ends_the_target() {
-    // An invisible obstacle (nothing in the depth) stops every FORWARD: the rules must
-    // mark collision cells ahead, try a recovery, and finally give the target up.
+    let outcome = drive_into_an_invisible_obstacle(true);
+    assert_eq!(outcome, TargetOutcome::Stuck);
+}
+
+#[test]
+fn without_giving_up_when_stuck_the_timeout_ends_the_target() {
+    let outcome = drive_into_an_invisible_obstacle(false);
+    assert_eq!(outcome, TargetOutcome::TimedOut);
+}
+
+/// An invisible obstacle (nothing in the depth) stops every FORWARD: the rules must mark
+/// collision cells ahead, try a recovery, and finally give the target up.
+fn drive_into_an_invisible_obstacle(give_up_when_stuck: bool) -> TargetOutcome {
     let cams = cameras();
     let empty: Vec<DepthImage> = cams
         .iter()
@@ -425,12 +436,16 @@ fn blocked_forward_marks_a_collision_and_stuck_ends_the_target() {
         })
         .collect();
     let views: Vec<(CameraModel, &DepthImage)> = cams.iter().copied().zip(empty.iter()).collect();
-    let mut ra = RobotAction::new(RobotActionConfig::with_form(CommandForm::Discrete));
+    let mut config = RobotActionConfig::with_form(CommandForm::Discrete);
+    config.rules.give_up_when_stuck = give_up_when_stuck;
+    // Long enough for the stuck rule to act first when it may.
+    config.rules.timeout_steps = 100;
+    let mut ra = RobotAction::new(config);
     let mut pose = Pose2::new(0.0, 0.0, 0.0);
     ra.set_target([3.0, 0.0], TargetSource::Vision).unwrap();
     let mut collisions = 0;
     let mut outcome = None;
-    for _ in 0..40 {
+    for _ in 0..150 {
         let out = ra.observe(&pose, &views).unwrap();
         collisions += out.collision_cells;
         if let TargetStatus::Ended { outcome: o, .. } = out.target_status {
@@ -449,12 +464,90 @@ fn blocked_forward_marks_a_collision_and_stuck_ends_the_target() {
     assert!(collisions > 0, "no collision cells marked");
     let map = ra.map().unwrap();
     assert!(map.count(lavira_server::robot_action::mapping::COLLISION) > 0);
-    assert!(
-        matches!(
-            outcome,
-            Some(TargetOutcome::Stuck) | Some(TargetOutcome::TimedOut)
-        ),
-        "{outcome:?}"
-    );
     assert_eq!(ra.target(), None);
+    outcome.expect("the target did not end")
+}
+
+#[test]
+fn a_robot_next_to_a_newly_mapped_wall_still_plans_out() {
+    // A 6 m room (outside the world grid counts as occupied) and a 6 m wall whose face
+    // is 0.1 m from the robot's centre (y = 0.1, robot at y = 0.025), not seen until the
+    // robot stands beside it: the first views have no returns.
+    let mut world = World {
+        origin: [-3.0, -3.0],
+        cell: 0.05,
+        rows: 120,
+        cols: 120,
+        blocked: vec![false; 120 * 120],
+    };
+    world.rect([-2.0, 0.1], [2.9, 0.15]);
+    let cams = cameras();
+    let mut config = RobotActionConfig::with_form(CommandForm::Discrete);
+    // The episode default (robot.radius_m): obstacles dilated by 4 cells.
+    config.map.robot_radius = 0.18;
+    let (turn, step) = (config.controller.turn_angle, config.controller.forward_step);
+    let mut ra = RobotAction::new(config);
+    let mut pose = Pose2::new(0.025, 0.025, 0.0);
+    let blank: Vec<DepthImage> = cams
+        .iter()
+        .map(|c| {
+            DepthImage::new(c.width, c.height, vec![0.0; (c.width * c.height) as usize]).unwrap()
+        })
+        .collect();
+    let views: Vec<(CameraModel, &DepthImage)> = cams.iter().copied().zip(blank.iter()).collect();
+    ra.observe(&pose, &views).unwrap();
+    let goal = [1.5, -2.0]; // 2.1 m from the wall
+    ra.set_target(goal, TargetSource::Vision).unwrap();
+    let wall_y = 0.1;
+    let mut reached = None;
+    for k in 0..120 {
+        let images: Vec<DepthImage> = cams.iter().map(|c| world.render(c, &pose)).collect();
+        let views: Vec<(CameraModel, &DepthImage)> =
+            cams.iter().copied().zip(images.iter()).collect();
+        let out = ra.observe(&pose, &views).unwrap();
+        if k == 0 {
+            // The wall is mapped now and its inflation covers the robot's cell and the
+            // ring around its 3×3 cells. Before the footprint and visited cells were
+            // opened for planning, that ring walled the robot in: the goal was
+            // unreachable, the nearest reachable cell was the robot's own, and the
+            // target ended here as "closest reached".
+            let map = ra.map().unwrap();
+            let (r, c) = map.world_to_cell([pose.x, pose.y]).unwrap();
+            let (wr, wc) = map.world_to_cell([pose.x, wall_y + 0.01]).unwrap();
+            let near = (wc - 10..=wc + 10).filter(|&c| map.obstacle(wr, c)).count();
+            assert!(near >= 10, "wall not mapped beside the robot: {near} cells");
+            assert!(map.blocked(r, c) && map.blocked(r - 2, c));
+            let TargetStatus::Active { reachable, .. } = out.target_status else {
+                panic!("target ended beside the wall: {:?}", out.target_status);
+            };
+            assert!(reachable);
+            // The plan's first move leaves the wall.
+            let plan = out.plan.as_ref().unwrap();
+            assert!(plan.path[1][1] < pose.y - 0.1, "{:?}", plan.path);
+            assert!(plan.short_term_goal[1] < pose.y - 0.1, "{plan:?}");
+        }
+        match out.target_status {
+            TargetStatus::Ended {
+                outcome: TargetOutcome::Reached,
+                ..
+            } => {
+                reached = Some(k);
+                break;
+            }
+            TargetStatus::Active { .. } => {}
+            other => panic!("step {k}: {other:?} at {pose:?}"),
+        }
+        assert!(
+            !execute(&world, &mut pose, &out.command, turn, step),
+            "step {k}: {:?} from {pose:?} ran into the wall",
+            out.command
+        );
+        assert!(pose.y < wall_y);
+    }
+    assert!(reached.is_some(), "goal not reached, robot at {pose:?}");
+    // The robot's trail is on the map.
+    let map = ra.map().unwrap();
+    let (r, c) = map.world_to_cell([0.025, 0.025]).unwrap();
+    assert!(map.visited(r, c));
+    assert!(map.count(lavira_server::robot_action::mapping::VISITED) > 20);
 }
