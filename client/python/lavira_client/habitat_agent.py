@@ -48,7 +48,28 @@ def habitat_to_rep103(position: Sequence[float], rotation_wxyz: Sequence[float])
 
 
 class LaviraVLNCEAgent:
-    """One habitat episode at a time, one camera (the look-around is the service's job)."""
+    """One habitat episode at a time, one camera (the look-around is the service's job).
+
+    The defaults are R2R-CE's agent and sensors as the LaViRA authors ran it: their habitat
+    task config for R2R-CE and RxR-CE (`habitat_extensions/config/r2r.yaml` and `rxr.yaml`
+    in NJU-R-L-Group-Embodied-Lab/lavira-code, a VLN-CE task config). Pass the values of
+    your own task config when it differs; VLN-CE's stock `vlnce_task.yaml`, for one, has
+    15° turns and 224 × 224 RGB / 256 × 256 depth sensors with a 90° HFOV.
+
+    - `width`, `height` = 640 × 480: `RGB_SENSOR` and `DEPTH_SENSOR` `WIDTH` / `HEIGHT`;
+      the RGB and depth frames must be the same size here.
+    - `hfov_deg` = 79: both sensors' `HFOV`.
+    - `camera_height_m` = 0.88: the sensors' `POSITION` `[0, 0.88, 0]` (and
+      `AGENT_0.HEIGHT`); sent as the episode's `robot.camera_height_m` and each view's
+      mount height.
+    - `min_depth_m`, `max_depth_m` = 0.1, 5.0: `DEPTH_SENSOR` `MIN_DEPTH` / `MAX_DEPTH`.
+      With `depth_normalized` (habitat's default `NORMALIZE_DEPTH: True`), a depth value d
+      in [0, 1] is `min + d · (max − min)` metres; the range ends mean no return.
+    - `radius_m` = 0.1: `AGENT_0.RADIUS`, sent as `robot.radius_m` (the service dilates
+      obstacles by it; its own default, 0.18 m, is for larger robots).
+    - `forward_step_m` = 0.25, `turn_angle_deg` = 30: `FORWARD_STEP_SIZE` and
+      `TURN_ANGLE`; they must match the simulator's, since the service plans with them.
+    """
 
     def __init__(
         self,
@@ -56,13 +77,14 @@ class LaviraVLNCEAgent:
         *,
         width: int = 640,
         height: int = 480,
-        hfov_deg: float = 90.0,
+        hfov_deg: float = 79.0,
         camera_height_m: float = 0.88,
-        min_depth_m: float = 0.5,
+        min_depth_m: float = 0.1,
         max_depth_m: float = 5.0,
         depth_normalized: bool = True,
+        radius_m: float = 0.1,
         forward_step_m: float = 0.25,
-        turn_angle_deg: float = 15.0,
+        turn_angle_deg: float = 30.0,
         views: Sequence[Tuple[str, float]] = (("front", 0.0),),
         pose_source: Optional[Callable[[], Tuple[float, float, float]]] = None,
         max_decisions: Optional[int] = None,
@@ -71,6 +93,7 @@ class LaviraVLNCEAgent:
         self.width, self.height = width, height
         self.hfov_deg = hfov_deg
         self.camera_height_m = camera_height_m
+        self.radius_m = radius_m
         self.min_depth_m, self.max_depth_m = min_depth_m, max_depth_m
         self.depth_normalized = depth_normalized
         self.forward_step_m, self.turn_angle_deg = forward_step_m, turn_angle_deg
@@ -115,12 +138,15 @@ class LaviraVLNCEAgent:
             forward_step_m=self.forward_step_m,
             turn_angle_deg=self.turn_angle_deg,
         )
+        robot = pb.RobotBody(radius_m=self.radius_m, camera_height_m=self.camera_height_m)
         extra = {}
         if self.max_decisions:
             extra["limits"] = pb.EpisodeLimits(max_decisions=self.max_decisions)
         if model_user is not None:
             extra["model_user"] = model_user
-        ep = self.client.create_episode(instruction, rig=rig, command=command, labels=labels, **extra)
+        ep = self.client.create_episode(
+            instruction, rig=rig, robot=robot, command=command, labels=labels, **extra
+        )
         self.episode_id = ep.id
         self.sequence = 0
         self.ended_by_limit = False

@@ -4,6 +4,7 @@ import math
 import os
 
 import numpy as np
+import pytest
 
 from lavira_client import NavigationClient, pb
 from lavira_client.habitat_agent import (
@@ -16,28 +17,45 @@ W, H = 160, 120
 
 
 class FakeEnv:
-    """Agent on an infinite floor; depth normalised like habitat's VLN-CE sensor."""
+    """Agent on an infinite floor, seen by a camera with the adapter's defaults (R2R-CE's:
+    79° HFOV, 0.88 m high, depth 0.1–5 m normalised as habitat does, 30° turns), at W × H."""
 
     def __init__(self):
+        d = LaviraVLNCEAgent(None)
+        self.hfov, self.height = d.hfov_deg, d.camera_height_m
+        self.dmin, self.dmax = d.min_depth_m, d.max_depth_m
+        self.step_m, self.turn = d.forward_step_m, math.radians(d.turn_angle_deg)
         self.x, self.y, self.yaw = 0.0, 0.0, 0.0
-        f = W / 2.0
+        f = (W / 2.0) / math.tan(math.radians(self.hfov) / 2.0)
         v = (np.arange(H) + 0.5 - H / 2.0) / f
-        rows = np.where(v > 1e-6, 0.88 / np.maximum(v, 1e-6), np.inf)
+        rows = np.where(v > 1e-6, self.height / np.maximum(v, 1e-6), np.inf)
         depth = np.repeat(rows[:, None], W, axis=1)
-        depth = np.clip(depth, 0.5, 5.0)
-        self.depth = ((depth - 0.5) / 4.5).astype(np.float32)[:, :, None]
+        depth = np.clip(depth, self.dmin, self.dmax)
+        self.depth = ((depth - self.dmin) / (self.dmax - self.dmin)).astype(np.float32)[:, :, None]
 
     def observations(self):
         return {"rgb": np.full((H, W, 3), 128, np.uint8), "depth": self.depth}
 
     def step(self, action):
         if action == MOVE_FORWARD:
-            self.x += 0.25 * math.cos(self.yaw)
-            self.y += 0.25 * math.sin(self.yaw)
+            self.x += self.step_m * math.cos(self.yaw)
+            self.y += self.step_m * math.sin(self.yaw)
         elif action == TURN_LEFT:
-            self.yaw += math.radians(15)
+            self.yaw += self.turn
         elif action == TURN_RIGHT:
-            self.yaw -= math.radians(15)
+            self.yaw -= self.turn
+
+
+def test_defaults_are_r2r_ce_agent_and_sensors():
+    a = LaviraVLNCEAgent(None)
+    # The LaViRA authors' habitat task config for R2R-CE / RxR-CE.
+    assert (a.width, a.height, a.hfov_deg) == (640, 480, 79.0)
+    assert (a.min_depth_m, a.max_depth_m, a.depth_normalized) == (0.1, 5.0, True)
+    assert (a.camera_height_m, a.radius_m) == (0.88, 0.1)
+    assert (a.forward_step_m, a.turn_angle_deg) == (0.25, 30.0)
+    # Normalised depth: metres = min + d·(max − min); the range ends are "no return".
+    d = a._depth_metres(np.array([0.0, 0.5, 1.0, 0.2] + [0.5] * (640 * 480 - 4), np.float32))
+    assert d.ravel()[:4].tolist() == pytest.approx([0.0, 2.55, 0.0, 1.08], abs=1e-5)
 
 
 def test_pose_conversion_from_habitat():
@@ -54,8 +72,9 @@ class HabitatSensors:
     """habitat-lab's episodic GPS (`[-z, x]` in the start frame) and compass (CCW yaw) for
     an agent moved in habitat's y-up frame, where the agent looks along -z."""
 
-    def __init__(self):
+    def __init__(self, turn_deg=15.0):
         self.hx, self.hz, self.heading = 0.0, 0.0, 0.0
+        self.turn = math.radians(turn_deg)
 
     def step(self, action):
         if action == MOVE_FORWARD:
@@ -63,13 +82,43 @@ class HabitatSensors:
             self.hx += -0.25 * math.sin(self.heading)
             self.hz += -0.25 * math.cos(self.heading)
         elif action == TURN_LEFT:
-            self.heading += math.radians(15)
+            self.heading += self.turn
         elif action == TURN_RIGHT:
-            self.heading -= math.radians(15)
+            self.heading -= self.turn
 
     def observations(self):
         return {"gps": np.array([-self.hz, self.hx], np.float32),
                 "compass": np.array([self.heading], np.float32)}
+
+    def agent_state(self):
+        """Position (x, y, z) and rotation (w, x, y, z) about +y, as habitat-sim reports."""
+        h = self.heading / 2.0
+        return (self.hx, 0.0, self.hz), (math.cos(h), 0.0, math.sin(h), 0.0)
+
+
+def test_every_pose_of_a_turn_and_move_script_is_rep103():
+    # R2R-CE's 30° turns: a zig-zag whose REP 103 poses are integrated independently
+    # (x forward, y left, yaw CCW) and compared after every action, through both the
+    # sensor path and the raw agent state.
+    sensors = HabitatSensors(turn_deg=30.0)
+    x = y = yaw = 0.0
+    script = [MOVE_FORWARD, TURN_LEFT, TURN_LEFT, MOVE_FORWARD, MOVE_FORWARD, TURN_RIGHT,
+              TURN_RIGHT, TURN_RIGHT, TURN_RIGHT, MOVE_FORWARD, TURN_LEFT, MOVE_FORWARD]
+    for k, a in enumerate(script):
+        sensors.step(a)
+        if a == MOVE_FORWARD:
+            x, y = x + 0.25 * math.cos(yaw), y + 0.25 * math.sin(yaw)
+        elif a == TURN_LEFT:
+            yaw += math.radians(30)
+        elif a == TURN_RIGHT:
+            yaw -= math.radians(30)
+        o = sensors.observations()
+        got = pose_from_gps_compass(o["gps"], o["compass"])
+        assert got == pytest.approx((x, y, yaw), abs=1e-5), (k, got, (x, y, yaw))
+        position, rotation = sensors.agent_state()
+        raw = habitat_to_rep103(position, rotation)
+        assert raw[:2] == pytest.approx((x, y), abs=1e-9), (k, raw)
+        assert math.isclose(math.cos(raw[2] - yaw), 1.0, abs_tol=1e-9), (k, raw)
 
 
 def test_gps_and_compass_give_rep103_poses():
@@ -111,6 +160,13 @@ def test_agent_runs_an_episode_to_stop():
     assert env.x > 1.0, (env.x, env.y)
     ep = client.get_episode(agent.episode_id)
     assert ep.decisions == 3
+    # The adapter's R2R-CE agent reached the service.
+    assert ep.config.robot.radius_m == pytest.approx(0.1)
+    assert ep.config.robot.camera_height_m == pytest.approx(0.88)
+    view = ep.config.rig.views[0]
+    assert (view.hfov_deg, view.min_depth_m, view.max_depth_m) == pytest.approx((79.0, 0.1, 5.0))
+    assert view.mount_height_m == pytest.approx(0.88)
+    assert ep.config.command.turn_angle_deg == pytest.approx(30.0)
     assert ep.config.model_user == "habitat-ep-1"
     assert dict(ep.config.labels) == {"dataset": "fake"}
     assert ep.created_at_unix_s > 1.6e9
