@@ -10,8 +10,8 @@
 //! centre passed through it). A second byte per cell holds the planning mask: obstacles
 //! dilated by the robot radius, kept up to date incrementally as obstacles appear. The
 //! mask is what target selection sees; the planner opens the robot's own footprint and the
-//! visited cells on top of it ([`OccupancyMap::opened_for`]). Memory per episode: 2 bytes per cell, i.e. 461 KB
-//! for the default 480 × 480 map; the 1-byte hit-count layer exists only during an update,
+//! visited cells on top of it ([`OccupancyMap::opened_for`]). Memory per episode: 2 bytes
+//! per cell, i.e. 461 KB for the default 480 × 480 map; the 1-byte hit-count layer exists only during an update,
 //! and the per-camera ray tables are shared by every map with the same camera. A snapshot ([`OccupancyMap::to_bytes`]) stores the layer byte
 //! deflated, typically a few KB.
 
@@ -204,6 +204,12 @@ fn check_config(c: &MapConfig) -> Result<(), MapError> {
     if !(c.robot_radius.is_finite() && c.robot_radius >= 0.0 && c.robot_radius < 2.0) {
         return Err(MapError::Config("robot_radius must be in [0, 2) m".into()));
     }
+    // Bounds the cells one trail segment walks.
+    if !(c.visited_max_step.is_finite() && (0.0..=10.0).contains(&c.visited_max_step)) {
+        return Err(MapError::Config(
+            "visited_max_step must be in [0, 10] m".into(),
+        ));
+    }
     Ok(())
 }
 
@@ -328,8 +334,11 @@ impl OccupancyMap {
         self.bits(row, col) & VISITED != 0
     }
     /// Whether the cell is blocked in the planning mask (dilated obstacles and collisions;
-    /// outside the map counts as blocked). Target selection (pull-back, free floor) uses
-    /// this strict mask, so a target never lands in the inflation away from the robot.
+    /// outside the map counts as blocked). Choosing a target keeps to this strict mask —
+    /// the projection's pull-back and `progress.rs`'s free floor — so a target never lands
+    /// in the inflation, not even on the robot's trail beside a wall; only the planner
+    /// opens cells ([`Self::opened_for`]), and the velocity form's clearance reads the raw
+    /// obstacle bits.
     pub fn blocked(&self, row: usize, col: usize) -> bool {
         self.index(row, col)
             .and_then(|i| self.blocked.get(i).copied())

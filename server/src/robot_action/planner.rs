@@ -7,10 +7,11 @@
 //! robot that first sees an obstacle within the inflation radius is walled in by the
 //! inflation and every target ends at once as "closest reached". Only the planner's grid
 //! is opened; the map's mask stays strict for choosing targets (ARCHITECTURE.md §4,
-//! "blocked target"). March stops early once the robot's neighbourhood is settled. The path is a steepest descent on the field from the robot's
-//! cell (8-connected, no corner cutting), shortened by line-of-sight; the short-term goal
-//! is the first path cell at least `ring_cells` from the robot (5 cells = 25 cm), or the
-//! goal if nearer. An unreachable goal (blocked, outside the map, or disconnected) is
+//! "blocked target"). March stops early once the robot's neighbourhood is settled. The
+//! path is a steepest descent on the field from the robot's cell (8-connected, no corner
+//! cutting), shortened by line-of-sight on the same opened grid; the short-term goal is the
+//! first path cell at least `ring_cells` from the robot (5 cells = 25 cm), or the goal if
+//! nearer. An unreachable goal (blocked, outside the map, or disconnected) is
 //! replaced by the reachable cell nearest to it in a straight line, and the plan says so.
 //!
 //! Memory: the planner keeps a traversability copy (1 byte per cell) and the FMM buffers
