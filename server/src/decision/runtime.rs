@@ -302,6 +302,7 @@ pub fn robot_config(c: &EpisodeConfig) -> RobotActionConfig {
     cc.waypoint_max_spacing = c.command.waypoint_spacing_m;
     cc.max_advance = c.command.max_advance_m;
     rc.map.robot_radius = c.method.inflation_m;
+    rc.rules.give_up_when_stuck = c.method.give_up_when_stuck;
     rc
 }
 

@@ -482,6 +482,7 @@ impl ModelLayer {
             let cap = request
                 .sampling
                 .max_tokens
+                .or_else(|| self.resolve_profile(ctx).ok().map(|(_, p)| p.output_cap()))
                 .map(|n| format!(" of {n} tokens"))
                 .unwrap_or_default();
             let error = if first.text.trim().is_empty() {

@@ -576,6 +576,52 @@ async fn invalid_after_repair_is_a_typed_error_after_exactly_two_calls() {
     );
 }
 
+/// A thinking model that spends its whole cap thinking answers with no content and
+/// `finish_reason: "length"` (Gemini 2.5 Pro under a short cap): reported as a cut, with
+/// no repair (it would hit the same cap) and nothing cached.
+#[tokio::test]
+async fn an_answer_cut_at_the_output_cap_is_reported_as_such_not_repaired_not_cached() {
+    let stub = Stub::start(|_, _| Reply {
+        status: StatusCode::OK,
+        headers: vec![],
+        body: json!({
+            "model": "gemini-2.5-pro",
+            "choices": [{"index": 0, "message": {"role": "assistant", "content": null}, "finish_reason": "length"}],
+            "usage": {"prompt_tokens": 900, "completion_tokens": 100, "total_tokens": 1000}
+        }),
+        delay: Duration::ZERO,
+    })
+    .await;
+    let dir = tempfile::tempdir().unwrap();
+    let (layer, _reg) = open(config(stub_profile(&stub)), dir.path());
+    for round in 0..2 {
+        let err = layer
+            .call_structured(
+                &ctx("ep"),
+                request("go", image(0)),
+                action_validator,
+                REPAIR,
+            )
+            .await
+            .unwrap_err();
+        let ModelError::InvalidOutput { error, calls, .. } = &err else {
+            panic!("unexpected {err}");
+        };
+        assert!(error.contains("answer was empty"), "{error}");
+        assert!(error.contains("output cap of 100 tokens"), "{error}");
+        assert!(!error.contains("no JSON"), "not a parse error: {error}");
+        assert_eq!(calls.len(), 1, "no repair round-trip");
+        assert!(calls[0].truncated && !calls[0].cache_hit, "round {round}");
+    }
+    assert_eq!(stub.calls(), 2, "the cut answer was not cached");
+    // A thinking model's default cap leaves room: 16384 unless the profile sets one.
+    let mut p = stub_profile(&stub);
+    p.max_tokens = None;
+    assert_eq!(p.output_cap(), 1024);
+    p.provider = Provider::Gemini;
+    assert_eq!(p.output_cap(), 16384);
+}
+
 #[tokio::test]
 async fn cache_hit_makes_no_upstream_call_and_costs_nothing() {
     let stub =
