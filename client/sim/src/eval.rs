@@ -481,6 +481,11 @@ async fn drive_episode(
     let create = pb::CreateEpisodeRequest {
         instruction: sim.instruction.clone(),
         rig: Some(wire::rig_to_proto(rig)),
+        // The simulated robot's body: presets differ in the radius they assume.
+        robot: Some(pb::RobotBody {
+            radius_m: Some(cfg.scene.robot_radius),
+            camera_height_m: None,
+        }),
         ground_truth: Some(wire::ground_truth(sim)),
         profiles: wire::stage_profiles(cfg.profile.as_deref()),
         cache_mode: if cfg.cache_off {

@@ -116,9 +116,9 @@ pub async fn reask_vision(
             }
             Err(e) => out.fallbacks.push(format!("{note}: {e}; first box kept")),
         },
-        Err(error) => out.fallbacks.push(format!(
-            "{note}: invalid after repair ({error}); first box kept"
-        )),
+        Err(error) => out
+            .fallbacks
+            .push(format!("{note}: {error}; first box kept")),
     }
     out.reasked = Some(short);
     Ok(())
@@ -193,7 +193,13 @@ impl StageRecords {
             // Both round-trips were made and paid for: they belong in the trace too.
             Err(ModelError::InvalidOutput { error, calls, .. }) => {
                 let raw = calls.iter().map(|c| c.text.clone()).collect();
-                (calls, raw, Err(error))
+                // A cut answer was not repaired: say what happened, not "invalid".
+                let why = if calls.last().is_some_and(|c| c.truncated) {
+                    error
+                } else {
+                    format!("invalid after repair ({error})")
+                };
+                (calls, raw, Err(why))
             }
             Err(e) => return Err(e.into()),
         };
@@ -523,9 +529,9 @@ async fn plan(
         match records.settle(Stage::LanguageAction, profile_name, &profile.model, result)? {
             Ok(decision) => decision,
             Err(error) => {
-                records.fallbacks.push(format!(
-                    "language_action: invalid after repair ({error}); navigate front"
-                ));
+                records
+                    .fallbacks
+                    .push(format!("language_action: {error}; navigate front"));
                 LanguageDecision {
                     progress: String::new(),
                     reasoning: "fallback".into(),
@@ -657,9 +663,9 @@ async fn ground(
             out.retry = Some(retry);
         }
         Err(error) => {
-            records.fallbacks.push(format!(
-                "vision_action: invalid after repair ({error}); lower centre of the image"
-            ));
+            records
+                .fallbacks
+                .push(format!("vision_action: {error}; lower centre of the image"));
             out.pixel_box = Some(vision_action::fallback_box(original));
         }
     }

@@ -43,6 +43,9 @@ impl ModelState {
     }
 }
 
+/// A script answer the model server sends as no content with `finish_reason: "length"`.
+const CUT: &str = "<cut at the output cap>";
+
 async fn chat(State(st): State<ModelState>, Json(body): Json<Value>) -> Json<Value> {
     let stage = body["response_format"]["json_schema"]["name"]
         .as_str()
@@ -57,11 +60,17 @@ async fn chat(State(st): State<ModelState>, Json(body): Json<Value>) -> Json<Val
     };
     st.bodies.lock().unwrap().push(body.clone());
     let content = (st.script)(&stage, &episode, n, &body);
+    // `CUT` stands for a thinking model that used its whole output cap thinking.
+    let (content, finish) = if content == CUT {
+        (Value::Null, "length")
+    } else {
+        (Value::String(content), "stop")
+    };
     Json(json!({
         "id": "scripted",
         "object": "chat.completion",
         "model": "scripted-model",
-        "choices": [{ "index": 0, "message": { "role": "assistant", "content": content }, "finish_reason": "stop" }],
+        "choices": [{ "index": 0, "message": { "role": "assistant", "content": content }, "finish_reason": finish }],
         "usage": { "prompt_tokens": 1000, "completion_tokens": 50, "total_tokens": 1050 }
     }))
 }
@@ -535,6 +544,143 @@ async fn every_box_convention_lands_on_the_same_pixel() {
         assert!(d.fallbacks.is_empty(), "{format}: {:?}", d.fallbacks);
         server.shutdown().await;
     }
+}
+
+/// The paper preset end to end: the planner is sent the authors' sampling and a schema
+/// without `stop`, the grounding is asked to reason first; the history carries two images
+/// per decision; a backtrack to W0 forgets the decisions after it; the grounding's STOP ends
+/// the episode once the robot is at its box.
+#[tokio::test]
+async fn the_paper_preset_runs_as_the_authors_code_does() {
+    let script: Arc<Script> = Arc::new(|stage, _ep, n, _body| match (stage, n) {
+        ("language_action", 0 | 1) => la("navigate front", json!({})),
+        ("language_action", 2) => la("backtrack W0", json!({})),
+        ("language_action", _) => la("navigate front", json!({})),
+        ("vision_action", 0 | 1) => va_box_1000(),
+        _ => json!({"progress": "done", "reasoning": "the goal is ahead", "action": "STOP",
+                    "bbox_2d": [450, 500, 550, 800], "target": "the goal"})
+        .to_string(),
+    });
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    let mut req = create("go forward twice, come back, then go forward");
+    req.preset = pb::MethodPreset::Paper as i32;
+    let run = run_episode(&mut grpc, World::OPEN, req, 200).await;
+    assert_eq!(
+        run.episode.status,
+        pb::EpisodeStatus::Stopped as i32,
+        "{:?}",
+        run.episode
+    );
+    assert_eq!(run.episode.end_reason, "vision stop target reached");
+    let actions: Vec<pb::DecisionAction> = run.decisions.iter().map(|d| d.action()).collect();
+    use pb::DecisionAction::{Backtrack, Navigate};
+    assert_eq!(actions, [Navigate, Navigate, Backtrack, Navigate]);
+    assert_eq!(
+        run.decisions[2].waypoint_id, None,
+        "the dead end made no waypoint"
+    );
+    let bodies = model.bodies.lock().unwrap().clone();
+    let planner: Vec<&Value> = bodies
+        .iter()
+        .filter(|b| b["response_format"]["json_schema"]["name"] == "language_action")
+        .collect();
+    for b in &planner {
+        assert_eq!(
+            (b["temperature"].as_f64(), b["max_tokens"].as_u64()),
+            (Some(0.7), Some(8192))
+        );
+        let actions = b["response_format"]["json_schema"]["schema"]["properties"]["action"]["enum"]
+            .as_array()
+            .unwrap();
+        assert!(!actions.contains(&json!("stop")), "{actions:?}");
+    }
+    let grounding = bodies
+        .iter()
+        .find(|b| b["response_format"]["json_schema"]["name"] == "vision_action")
+        .unwrap();
+    assert_eq!(
+        (
+            grounding["temperature"].as_f64(),
+            grounding["max_tokens"].as_u64()
+        ),
+        (Some(0.0), Some(4096))
+    );
+    let keys: Vec<&String> = grounding["response_format"]["json_schema"]["schema"]["properties"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .collect();
+    assert_eq!(
+        keys,
+        ["progress", "reasoning", "action", "bbox_2d", "target"]
+    );
+    // The third planner call sees two decisions, each with its two views (4 history images
+    // and 4 current views); the fourth, after the backtrack to W0, only decision 0.
+    let text = |b: &Value| -> String {
+        b["messages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|m| m["content"].as_array())
+            .flatten()
+            .filter_map(|p| p["text"].as_str())
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    assert_eq!(image_urls(planner[2]).len(), 8);
+    assert!(text(planner[2]).contains("- Decision 1 at"));
+    assert!(text(planner[2]).contains("view after turning front"));
+    let after = text(planner[3]);
+    assert!(
+        after.contains("- Decision 0 at") && !after.contains("- Decision 1 at"),
+        "{after}"
+    );
+    assert!(!after.contains("W1 at"), "{after}");
+    assert_eq!(image_urls(planner[3]).len(), 6);
+    server.shutdown().await;
+}
+
+/// A planner answer cut at the output cap is named as such in the decision's fallbacks and
+/// not repaired (the repair would hit the same cap); the episode goes on.
+#[tokio::test]
+async fn an_answer_cut_at_the_output_cap_is_named_in_the_fallbacks() {
+    let script: Arc<Script> = Arc::new(|stage, _ep, n, _body| match (stage, n) {
+        ("language_action", 0) => CUT.into(),
+        ("language_action", _) => la("stop", json!({})),
+        _ => va_box_1000(),
+    });
+    let (url, model) = model_server(script).await;
+    let dir = temp_dir();
+    let server = RunningServer::start(settings(&dir, &url, "normalized_1000_xyxy"))
+        .await
+        .unwrap();
+    let mut grpc = client(&server).await;
+    let run = run_episode(&mut grpc, World::OPEN, create("go"), 60).await;
+    let d = &run.decisions[0];
+    assert_eq!(d.direction, "front", "the fallback direction");
+    let note = d
+        .fallbacks
+        .iter()
+        .find(|f| f.starts_with("language_action:"))
+        .unwrap_or_else(|| panic!("{:?}", d.fallbacks));
+    assert!(
+        note.contains("answer was empty") && note.contains("output cap"),
+        "{note}"
+    );
+    assert!(!note.contains("invalid after repair"), "{note}");
+    let planner_calls = d
+        .usage
+        .iter()
+        .filter(|u| u.stage() == pb::Stage::LanguageAction)
+        .count();
+    assert_eq!(planner_calls, 1, "no repair of a cut answer");
+    assert!(model.count("language_action") >= 2, "the episode went on");
+    server.shutdown().await;
 }
 
 #[tokio::test]

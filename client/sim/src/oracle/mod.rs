@@ -9,8 +9,9 @@
 //!   [`OracleHandle::register`] and updates its pose with [`OracleHandle::set_pose`]
 //!   before every observation it sends.
 //! - The stage is `response_format.json_schema.name` (`language_action` or
-//!   `vision_action`); without a `response_format`, the first line of the first system
-//!   message reads `Stage: language_action` or `Stage: vision_action`.
+//!   `vision_action`); a request without one is refused (the prompts carry no test marker).
+//!   The schema also tells whether `stop` is offered (its `action` enum) and which answer
+//!   form the grounding wants (reason first when it has a `target` property).
 //! - Language Action: the user content has a line `Directions: front, left, right, back`
 //!   (the offered names, comma-separated), a line `Visited waypoints:` followed by lines
 //!   `- W<id> at (x=<metres>, y=<metres>)...` (or `- none`), and the images, each after a
@@ -20,11 +21,12 @@
 //!   for that name, or the standard one (front 0, left +π/2, right −π/2, back π). When a
 //!   line occurs more than once (history), the last one counts.
 //!   Answer (message content): `{"progress": "...", "reasoning": "...", "action":
-//!   "navigate" | "backtrack" | "stop", "direction": "<name>", "waypoint_id": <int>}`
-//!   (`direction` for navigate, `waypoint_id` for backtrack).
+//!   "navigate <name>" | "backtrack W<id>" | "stop"}`. Without `stop` on offer it heads for
+//!   the goal and leaves stopping to the grounding.
 //! - Vision Action: the user content has `Direction: <name>`, `Image size: <w>x<h>` (the
 //!   image as sent), optionally `Heading: <rad>`, and one image. Answer: `{"bbox_2d": [x1,
-//!   y1, x2, y2], "description": "...", "decision": "NAVIGATE" | "STOP"}`, the box in
+//!   y1, x2, y2], "description": "...", "decision": "NAVIGATE" | "STOP"}` (reason first:
+//!   `progress`, `reasoning`, `action`, `bbox_2d`, `target`), the box in
 //!   normalised 0–1000 coordinates of the image; its bottom-centre `((x1+x2)/2, y2)` is the
 //!   floor point of the route the robot should go to.
 //! - `usage`: `prompt_tokens` = ⌈characters of all text parts / 4⌉ + per image the GPT-4o
