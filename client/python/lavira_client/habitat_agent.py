@@ -88,6 +88,7 @@ class LaviraVLNCEAgent:
         views: Sequence[Tuple[str, float]] = (("front", 0.0),),
         pose_source: Optional[Callable[[], Tuple[float, float, float]]] = None,
         max_decisions: Optional[int] = None,
+        preset: Optional[str] = None,
     ):
         self.client = client
         self.width, self.height = width, height
@@ -100,6 +101,11 @@ class LaviraVLNCEAgent:
         self.views = list(views)
         self.pose_source = pose_source
         self.max_decisions = max_decisions
+        # "lavira" or "paper" (the README's "Presets"); None: the server's default.
+        presets = {None: None, "lavira": pb.METHOD_PRESET_LAVIRA, "paper": pb.METHOD_PRESET_PAPER}
+        if preset not in presets:
+            raise ValueError(f"preset must be 'lavira' or 'paper', not {preset!r}")
+        self.preset = presets[preset]
         self.episode_id: Optional[str] = None
         self.sequence = 0
         self.last_response: Optional[Any] = None
@@ -144,6 +150,8 @@ class LaviraVLNCEAgent:
             extra["limits"] = pb.EpisodeLimits(max_decisions=self.max_decisions)
         if model_user is not None:
             extra["model_user"] = model_user
+        if self.preset is not None:
+            extra["preset"] = self.preset
         ep = self.client.create_episode(
             instruction, rig=rig, robot=robot, command=command, labels=labels, **extra
         )

@@ -142,6 +142,21 @@ def test_gps_and_compass_give_rep103_poses():
     assert abs(yaw + math.pi / 2) < 1e-5
 
 
+def test_the_paper_preset_reaches_the_episode():
+    client = NavigationClient(TARGET, "dev-key")
+    agent = LaviraVLNCEAgent(client, width=W, height=H, pose_source=lambda: (0.0, 0.0, 0.0), preset="paper")
+    agent.reset("go to the kitchen")
+    ep = client.get_episode(agent.episode_id)
+    assert ep.config.preset == pb.METHOD_PRESET_PAPER
+    assert ep.config.method.planner_may_stop is False
+    assert ep.config.method.history_images == pb.HISTORY_IMAGES_ARRIVAL_AND_CHOSEN
+    assert ep.config.method.language_action_sampling.max_output_tokens == 8192
+    client.end_episode(agent.episode_id)
+    with pytest.raises(ValueError):
+        LaviraVLNCEAgent(client, preset="fast")
+    client.close()
+
+
 def test_agent_runs_an_episode_to_stop():
     client = NavigationClient(TARGET, "dev-key")
     env = FakeEnv()
@@ -168,6 +183,7 @@ def test_agent_runs_an_episode_to_stop():
     assert view.mount_height_m == pytest.approx(0.88)
     assert ep.config.command.turn_angle_deg == pytest.approx(30.0)
     assert ep.config.model_user == "habitat-ep-1"
+    assert ep.config.preset == pb.METHOD_PRESET_LAVIRA, "the server's default preset"
     assert dict(ep.config.labels) == {"dataset": "fake"}
     assert ep.created_at_unix_s > 1.6e9
     trace = client.trace(agent.episode_id)

@@ -152,15 +152,43 @@ async fn language_action_points_along_the_route() {
         h.register("ep-1", episode(&scene, pose));
         let imgs = views(&scene, pose);
         let (a, _) = answer(&server, &la_body("ep-1", &imgs, "- none", true)).await;
-        assert_eq!(a["action"], "navigate", "{a}");
-        assert_eq!(a["direction"], expected, "yaw {yaw}: {a}");
+        assert_eq!(
+            a["action"],
+            format!("navigate {expected}"),
+            "yaw {yaw}: {a}"
+        );
         assert!(a["progress"].as_str().is_some() && a["reasoning"].as_str().is_some());
     }
-    // Near the goal: stop. Stage read from the system line (no response_format).
+    // Near the goal: stop.
     h.set_pose("ep-1", Pose::new(8.0, 2.0, 0.0));
     let imgs = views(&scene, Pose::new(8.0, 2.0, 0.0));
-    let (a, _) = answer(&server, &la_body("ep-1", &imgs, "- none", false)).await;
+    let (a, _) = answer(&server, &la_body("ep-1", &imgs, "- none", true)).await;
     assert_eq!(a["action"], "stop", "{a}");
+    // Without stop in the schema (the paper preset) it heads on and the grounding stops.
+    let mut no_stop = la_body("ep-1", &imgs, "- none", true);
+    no_stop["response_format"]["json_schema"]["schema"] = json!({
+        "type": "object",
+        "properties": {"action": {"type": "string", "enum": ["navigate front", "navigate left", "navigate right", "navigate back"]}}
+    });
+    let (a, _) = answer(&server, &no_stop).await;
+    assert!(
+        a["action"].as_str().unwrap().starts_with("navigate "),
+        "{a}"
+    );
+    let mut reasoned = va_body("ep-1", "front", &imgs[0].1);
+    reasoned["response_format"]["json_schema"]["schema"] = json!({"type": "object", "properties": {"progress": {}, "reasoning": {}, "action": {}, "bbox_2d": {}, "target": {}}});
+    let (v, _) = answer(&server, &reasoned).await;
+    assert_eq!(v["action"], "STOP", "{v}");
+    let keys: Vec<&String> = v.as_object().unwrap().keys().collect();
+    assert_eq!(
+        keys,
+        ["progress", "reasoning", "action", "bbox_2d", "target"]
+    );
+    // No schema name, no stage: the prompts carry no test marker to fall back on.
+    let resp = post(&server, &la_body("ep-1", &imgs, "- none", false)).await;
+    assert_eq!(resp.status(), 400);
+    let err: Value = resp.json().await.unwrap();
+    assert_eq!(err["error"]["param"], "response_format", "{err}");
     server.shutdown().await;
 }
 
@@ -178,8 +206,7 @@ async fn language_action_backtracks_when_far_off_the_route() {
     let imgs = views(&scene, pose);
     let wps = "- W0 at (x=1.00, y=1.00) step 0\n- W1 at (x=3.00, y=1.10) step 4\n- W2 at (x=2.00, y=4.50) step 9";
     let (a, _) = answer(&server, &la_body("ep-b", &imgs, wps, true)).await;
-    assert_eq!(a["action"], "backtrack", "{a}");
-    assert_eq!(a["waypoint_id"], 1, "{a}");
+    assert_eq!(a["action"], "backtrack W1", "{a}");
     server.shutdown().await;
 }
 
@@ -304,7 +331,7 @@ async fn noise_knobs_change_the_answers() {
     server.handle().register("ep", episode(&scene, pose));
     for _ in 0..6 {
         let (a, _) = answer(&server, &la_body("ep", &imgs, "- none", true)).await;
-        let d = a["direction"].as_str().unwrap();
+        let d = direction_of(&a);
         assert!(["left", "right", "back"].contains(&d), "{a}");
     }
     assert_eq!(server.handle().usage().wrong_directions, 6);
@@ -414,7 +441,7 @@ async fn noise_is_deterministic_given_the_seed() {
         let mut dirs = vec![];
         for _ in 0..12 {
             let (a, _) = answer(&server, &la_body("ep", &imgs, "- none", true)).await;
-            dirs.push(a["direction"].as_str().unwrap().to_string());
+            dirs.push(direction_of(&a).to_string());
         }
         runs.push(dirs);
         server.shutdown().await;
@@ -457,4 +484,12 @@ async fn bad_requests_are_refused_with_the_field() {
     assert_eq!(server.handle().usage().rejected, 4);
     assert_eq!(server.handle().usage().total.calls, 0);
     server.shutdown().await;
+}
+
+/// The direction of a `navigate <direction>` answer.
+fn direction_of(a: &Value) -> &str {
+    a["action"]
+        .as_str()
+        .and_then(|s| s.strip_prefix("navigate "))
+        .unwrap_or_else(|| panic!("not a navigate answer: {a}"))
 }
