@@ -39,6 +39,7 @@ enum Command {
     /// Serve gRPC and HTTP (the default).
     Serve,
     /// Fast Marching distance field of a .npy grid (diagnostics and comparisons).
+    #[cfg(feature = "fmm-cli")]
     Fmm(lavira_server::robot_action::FmmArgs),
     /// Exit 0 when the server at --http-addr answers /healthz (for container health checks).
     Health,
@@ -89,6 +90,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let runtime = tokio::runtime::Runtime::new()?;
             runtime.block_on(serve(settings))
         }
+        #[cfg(feature = "fmm-cli")]
         Some(Command::Fmm(args)) => lavira_server::robot_action::run_fmm_command(&args),
         Some(Command::Fuzz {
             target,

@@ -40,6 +40,7 @@ pub mod planner;
 pub mod rules;
 
 pub use controller::{Command, CommandForm, ControllerConfig, DiscreteAction};
+#[cfg(feature = "fmm-cli")]
 pub use fmm::command::{FmmArgs, run_fmm_command};
 pub use fmm::{EarlyStop, FmmOptions, FmmOrder, FmmSolver};
 pub use geometry::{

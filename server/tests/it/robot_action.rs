@@ -3,100 +3,111 @@
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::f64::consts::{FRAC_PI_2, PI};
-use std::path::PathBuf;
 
-use lavira_server::robot_action::fmm::command::{read_field, read_grid};
 use lavira_server::robot_action::geometry::Intrinsics;
 use lavira_server::robot_action::*;
 
-fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/fmm")
-        .join(name)
-}
+/// Fixtures are `.npy` files, read with the `fmm` command's reader: run with
+/// `--features fmm-cli` (`.ci/run` does).
+#[cfg(feature = "fmm-cli")]
+mod scikit_fmm {
+    use std::path::PathBuf;
 
-/// A fixture grid: (rows, cols, traversability).
-fn load_grid(name: &str) -> (usize, usize, Vec<u8>) {
-    read_grid(&fixture(name)).unwrap()
-}
+    use lavira_server::robot_action::fmm::command::{read_field, read_grid};
+    use lavira_server::robot_action::{FmmOptions, FmmOrder, FmmSolver};
 
-/// A fixture field (float32), row-major.
-fn load_field(name: &str) -> Vec<f32> {
-    read_field(&fixture(name)).unwrap().2
-}
+    fn fixture(name: &str) -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/fmm")
+            .join(name)
+    }
 
-#[test]
-fn matches_scikit_fmm_fixtures_within_one_percent() {
-    let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture("cases.json")).unwrap()).unwrap();
-    let cases = meta["cases"].as_array().unwrap();
-    assert!(cases.len() >= 3);
-    for case in cases {
-        let name = case["name"].as_str().unwrap();
-        let goal = (
-            case["goal"][0].as_u64().unwrap() as usize,
-            case["goal"][1].as_u64().unwrap() as usize,
-        );
-        let (rows, cols, grid) = load_grid(&format!("{name}_grid.npy"));
-        for (order, tag) in [(FmmOrder::First, 1), (FmmOrder::Second, 2)] {
-            let reference = load_field(&format!("{name}_order{tag}.npy"));
-            assert_eq!(reference.len(), rows * cols);
-            let mut solver = FmmSolver::new();
-            solver
-                .solve(
-                    rows,
-                    cols,
-                    &grid,
-                    &[goal],
-                    &FmmOptions {
-                        order,
-                        early_stop: None,
-                    },
-                )
-                .unwrap();
-            let ours = solver.field();
-            let mut worst = 0.0f64;
-            let mut compared = 0;
-            for (k, (&a, &b)) in ours.iter().zip(&reference).enumerate() {
-                if b.is_infinite() {
+    /// A fixture grid: (rows, cols, traversability).
+    fn load_grid(name: &str) -> (usize, usize, Vec<u8>) {
+        read_grid(&fixture(name)).unwrap()
+    }
+
+    /// A fixture field (float32), row-major.
+    fn load_field(name: &str) -> Vec<f32> {
+        read_field(&fixture(name)).unwrap().2
+    }
+
+    #[test]
+    fn matches_scikit_fmm_fixtures_within_one_percent() {
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(fixture("cases.json")).unwrap()).unwrap();
+        let cases = meta["cases"].as_array().unwrap();
+        assert!(cases.len() >= 3);
+        for case in cases {
+            let name = case["name"].as_str().unwrap();
+            let goal = (
+                case["goal"][0].as_u64().unwrap() as usize,
+                case["goal"][1].as_u64().unwrap() as usize,
+            );
+            let (rows, cols, grid) = load_grid(&format!("{name}_grid.npy"));
+            for (order, tag) in [(FmmOrder::First, 1), (FmmOrder::Second, 2)] {
+                let reference = load_field(&format!("{name}_order{tag}.npy"));
+                assert_eq!(reference.len(), rows * cols);
+                let mut solver = FmmSolver::new();
+                solver
+                    .solve(
+                        rows,
+                        cols,
+                        &grid,
+                        &[goal],
+                        &FmmOptions {
+                            order,
+                            early_stop: None,
+                        },
+                    )
+                    .unwrap();
+                let ours = solver.field();
+                let mut worst = 0.0f64;
+                let mut compared = 0;
+                for (k, (&a, &b)) in ours.iter().zip(&reference).enumerate() {
+                    if b.is_infinite() {
+                        assert!(
+                            a.is_infinite(),
+                            "{name} order {tag}: cell {k} should be unreachable"
+                        );
+                        continue;
+                    }
                     assert!(
-                        a.is_infinite(),
-                        "{name} order {tag}: cell {k} should be unreachable"
+                        a.is_finite(),
+                        "{name} order {tag}: cell {k} unreachable, ref {b}"
                     );
-                    continue;
+                    compared += 1;
+                    if b > 0.0 {
+                        worst = worst.max(f64::from((a - b).abs() / b));
+                    } else {
+                        assert_eq!(a, 0.0);
+                    }
                 }
                 assert!(
-                    a.is_finite(),
-                    "{name} order {tag}: cell {k} unreachable, ref {b}"
+                    compared > rows * cols / 2,
+                    "{name}: too few reachable cells"
                 );
-                compared += 1;
-                if b > 0.0 {
-                    worst = worst.max(f64::from((a - b).abs() / b));
-                } else {
-                    assert_eq!(a, 0.0);
-                }
+                eprintln!(
+                    "{name} order {tag}: worst relative difference to scikit-fmm {worst:.2e}"
+                );
+                assert!(
+                    worst <= 0.01,
+                    "{name} order {tag}: worst relative difference {worst}"
+                );
             }
-            assert!(
-                compared > rows * cols / 2,
-                "{name}: too few reachable cells"
-            );
-            eprintln!("{name} order {tag}: worst relative difference to scikit-fmm {worst:.2e}");
-            assert!(
-                worst <= 0.01,
-                "{name} order {tag}: worst relative difference {worst}"
-            );
         }
     }
-}
 
-#[test]
-fn rust_grid_generator_matches_the_python_one() {
-    // The benches and `skfmm_side_by_side.py` rely on both producing identical grids.
-    for (name, rows, cols, seed) in [("rects64", 64, 64, 7), ("rects96x128", 96, 128, 11)] {
-        let (r, c, grid) = load_grid(&format!("{name}_grid.npy"));
-        assert_eq!((r, c), (rows, cols));
-        let ours = lavira_server::robot_action::fmm::rectangle_obstacle_grid(rows, cols, 0.2, seed);
-        assert_eq!(ours, grid, "{name}");
+    #[test]
+    fn rust_grid_generator_matches_the_python_one() {
+        // The benches and `skfmm_side_by_side.py` rely on both producing identical grids.
+        for (name, rows, cols, seed) in [("rects64", 64, 64, 7), ("rects96x128", 96, 128, 11)] {
+            let (r, c, grid) = load_grid(&format!("{name}_grid.npy"));
+            assert_eq!((r, c), (rows, cols));
+            let ours =
+                lavira_server::robot_action::fmm::rectangle_obstacle_grid(rows, cols, 0.2, seed);
+            assert_eq!(ours, grid, "{name}");
+        }
     }
 }
 

@@ -25,9 +25,10 @@
 //!
 //! Modules: `queue` (the bucket queue), `scalar` (the march and the portable lanes),
 //! `avx512` (the AVX-512 lanes, the workspace's only `unsafe`, reached through a token that
-//! only feature detection makes), [`grids`] (benchmark and test grids), [`command`] (the
-//! `lavira-server fmm` diagnostics command).
+//! only feature detection makes), [`grids`] (benchmark and test grids), `command` (the
+//! `lavira-server fmm` diagnostics command, with the `fmm-cli` feature).
 
+#[cfg(feature = "fmm-cli")]
 pub mod command;
 pub mod grids;
 mod queue;
