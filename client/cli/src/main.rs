@@ -61,6 +61,23 @@ impl Conn {
     }
 }
 
+/// The simulated cameras of `create`, `eval` and `load`.
+#[derive(clap::Args, Clone, Copy)]
+struct RigArgs {
+    #[arg(long, value_enum, default_value = "four")]
+    rig: RigChoice,
+    #[arg(long, default_value_t = 640)]
+    width: u32,
+    #[arg(long, default_value_t = 480)]
+    height: u32,
+}
+
+impl RigArgs {
+    fn to_proto(self) -> pb::CameraRig {
+        lavira_sim::wire::rig_to_proto(&self.rig.rig(self.width, self.height))
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run generated simulator episodes against a running server and report VLN-CE metrics.
@@ -83,12 +100,8 @@ enum Command {
         conn: Conn,
         #[arg(long)]
         instruction: String,
-        #[arg(long, value_enum, default_value = "four")]
-        rig: RigChoice,
-        #[arg(long, default_value_t = 640)]
-        width: u32,
-        #[arg(long, default_value_t = 480)]
-        height: u32,
+        #[command(flatten)]
+        rig: RigArgs,
         /// Profile for both stages (default: the server's `[stages]`).
         #[arg(long)]
         profile: Option<String>,
@@ -181,12 +194,8 @@ struct LoadArgs {
     sample_every: usize,
     #[arg(long, default_value_t = 8)]
     concurrency: usize,
-    #[arg(long, value_enum, default_value = "four")]
-    rig: RigChoice,
-    #[arg(long, default_value_t = 640)]
-    width: u32,
-    #[arg(long, default_value_t = 480)]
-    height: u32,
+    #[command(flatten)]
+    rig: RigArgs,
     #[arg(long = "seed", id = "load_seed", default_value_t = 0)]
     seed: u64,
     /// Use this profile for both stages; then no oracle is started.
@@ -210,9 +219,9 @@ async fn load_cmd(a: LoadArgs) -> anyhow::Result<()> {
         cycles: a.cycles,
         sample_every: a.sample_every,
         concurrency: a.concurrency,
-        rig: a.rig,
-        width: a.width,
-        height: a.height,
+        rig: a.rig.rig,
+        width: a.rig.width,
+        height: a.rig.height,
         seed: a.seed,
         metrics_url: a.admin.clone(),
         profile: a.profile.clone(),
@@ -281,12 +290,8 @@ struct EvalArgs {
     oracle_addr: SocketAddr,
     #[command(flatten)]
     noise: OracleNoise,
-    #[arg(long, value_enum, default_value = "four")]
-    rig: RigChoice,
-    #[arg(long, default_value_t = 640)]
-    width: u32,
-    #[arg(long, default_value_t = 480)]
-    height: u32,
+    #[command(flatten)]
+    rig: RigArgs,
     /// Bypass the model cache (CACHE_MODE_OFF), e.g. for independent repeats.
     #[arg(long)]
     no_cache: bool,
@@ -363,9 +368,9 @@ async fn eval_cmd(a: EvalArgs) -> anyhow::Result<()> {
         seed: a.seed,
         repeats: a.repeats,
         profile: a.profile.clone(),
-        rig: a.rig,
-        width: a.width,
-        height: a.height,
+        rig: a.rig.rig,
+        width: a.rig.width,
+        height: a.rig.height,
         noise: a.noise.clone(),
         cache_off: a.no_cache,
         ..EvalConfig::default()
@@ -458,15 +463,13 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             conn,
             instruction,
             rig,
-            width,
-            height,
             profile,
         } => {
             let client = conn.connect().await?;
             let ep = client
                 .create_episode(pb::CreateEpisodeRequest {
                     instruction,
-                    rig: Some(lavira_sim::wire::rig_to_proto(&rig.rig(width, height))),
+                    rig: Some(rig.to_proto()),
                     profiles: lavira_sim::wire::stage_profiles(profile.as_deref()),
                     ..Default::default()
                 })
