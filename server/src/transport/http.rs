@@ -246,6 +246,22 @@ async fn create_episode(
     .await
 }
 
+/// Refuses a query key the endpoint does not read, naming it: an old or misspelt key
+/// (`since` for `since_unix_s`) would otherwise be dropped and widen the answer silently.
+fn known_query_keys(
+    pairs: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    known: &[&str],
+) -> Result<(), ServiceError> {
+    let Query(pairs) = pairs.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
+    match pairs.iter().find(|(k, _)| !known.contains(&k.as_str())) {
+        Some((key, _)) => Err(ServiceError::invalid(
+            key.as_str(),
+            format!("unknown query parameter; expected {}", known.join(", ")),
+        )),
+        None => Ok(()),
+    }
+}
+
 #[derive(Deserialize)]
 struct ListQuery {
     #[serde(default)]
@@ -257,9 +273,11 @@ struct ListQuery {
 async fn list_episodes(
     State(s): State<HttpState>,
     caller: Caller,
+    pairs: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
     query: Result<Query<ListQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Response {
     call(&s, &caller, "ListEpisodes", "", |core, t| async move {
+        known_query_keys(pairs, &["page_size", "page_token"])?;
         let Query(q) = query.map_err(|e| ServiceError::invalid("page_size", e.body_text()))?;
         core.list_episodes(
             &t,
@@ -362,9 +380,14 @@ struct UsageQuery {
 async fn usage(
     State(s): State<HttpState>,
     caller: Caller,
+    pairs: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
     query: Result<Query<UsageQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Response {
     call(&s, &caller, "GetUsage", "", |core, t| async move {
+        known_query_keys(
+            pairs,
+            &["episode_id", "tenant_id", "since_unix_s", "until_unix_s"],
+        )?;
         let Query(q) = query.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
         core.usage(
             &t,

@@ -752,6 +752,45 @@ impl tonic::codec::Decoder for RawCodec {
     }
 }
 
+/// An old or misspelt query key is refused naming it, not ignored: `?since=` (the key
+/// before `since_unix_s`) would otherwise report all time.
+#[tokio::test]
+async fn unknown_query_keys_are_refused_naming_the_key() {
+    let dir = temp_dir();
+    let h = Harness::start(&dir).await;
+    for (path, key) in [
+        ("/v1/usage?since=1700000000", "since"),
+        ("/v1/usage?since_unix_s=0&until=1", "until"),
+        ("/v1/episodes?page_size=10&page=2", "page"),
+    ] {
+        let r = h
+            .http
+            .get(h.url(path))
+            .header("authorization", format!("Bearer {KEY_A}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400, "{path}");
+        let body: serde_json::Value = r.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "INVALID_ARGUMENT", "{body}");
+        assert_eq!(body["error"]["field"], key, "{body}");
+    }
+    for path in [
+        "/v1/usage?since_unix_s=0&until_unix_s=0&episode_id=&tenant_id=",
+        "/v1/episodes?page_size=10&page_token=",
+    ] {
+        let r = h
+            .http
+            .get(h.url(path))
+            .header("authorization", format!("Bearer {KEY_A}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200, "{path}: {}", r.text().await.unwrap());
+    }
+    h.server.shutdown().await;
+}
+
 #[tokio::test]
 async fn malformed_requests_are_invalid_argument() {
     let dir = temp_dir();
