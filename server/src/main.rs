@@ -5,6 +5,10 @@ use lavira_server::server::RunningServer;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
+// Returns freed pages to the system on its own: see `lavira_server::memory`.
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 #[derive(Parser)]
 #[command(
     name = "lavira-server",
@@ -56,8 +60,10 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
-    // Before any thread of the runtime allocates: see `memory`.
-    lavira_server::memory::limit_arenas();
+    // Before the runtime's threads start allocating: see `memory`.
+    if let Err(e) = lavira_server::memory::start_background_purge() {
+        eprintln!("lavira-server: jemalloc background threads not started: {e}");
+    }
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,

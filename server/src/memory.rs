@@ -1,36 +1,21 @@
 //! Giving freed memory back to the system.
 //!
-//! glibc keeps what a thread freed in that thread's arena, so a server that ended a
-//! thousand episodes kept most of their pages resident (measured: 549 MiB after ending
-//! 1000 episodes that had taken it from 60 to 689 MiB). `malloc_trim` hands free pages of
-//! every arena back; the server calls it shortly after episodes leave memory. It also
-//! caps the arenas at two: with one per thread that touched the heap (the blocking pool
-//! runs dozens), each keeps its own fragments (measured: 165 MiB after the same 1000
-//! episodes ended, against 93 MiB with two arenas; the same RSS with all active).
+//! The server binary's allocator is jemalloc (`#[global_allocator]` in `main.rs`). glibc
+//! kept what a thread freed in that thread's arena, so a server that ended a thousand
+//! episodes kept most of their pages resident until it called `malloc_trim`, an `unsafe`
+//! FFI call. jemalloc purges unused dirty pages by itself after `dirty_decay_ms`, set to
+//! one second at build time (`JEMALLOC_SYS_WITH_MALLOC_CONF` in `.cargo/config.toml`), and
+//! its background threads, started here through `tikv-jemalloc-ctl`'s safe API, do it while
+//! no allocation happens as well, so an idle server shrinks too.
 //!
-//! The one module besides `robot_action/fmm/avx512.rs` allowed `unsafe`: std has no safe
-//! wrapper for these two glibc calls, and mimalloc as the global allocator (safe to
-//! declare) kept far more resident under `lavira load` (300 episodes, debug build:
-//! 356 MiB after the warm-up against 81, 603 MiB still after all ended against 80).
-#![allow(unsafe_code)]
+//! Measured with `lavira load --episodes 1000 --observations 1 --concurrency 8 --warmup 200`
+//! (release build, the 2-core machine): jemalloc 68 MiB after the warm-up, 546 MiB with
+//! 1000 episodes active, 86 MiB 1.5 s after all ended (73 MiB after 20 s); glibc with two
+//! arenas and `malloc_trim` 83 / 672 / 96 (95) MiB. mimalloc, tried before, kept far more
+//! (debug build, 300 episodes: 603 MiB after all ended against glibc's 80).
 
-/// Returns free heap pages to the system (glibc); a no-op elsewhere.
-pub fn release_free_pages() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only walks the allocator's own free lists under its locks; it
-    // takes no pointers from us and is safe to call from any thread at any time.
-    unsafe {
-        libc::malloc_trim(0);
-    }
-}
-
-/// Limits the allocator's arenas (glibc). Called once at start-up, before the runtime's
-/// threads exist; a no-op elsewhere.
-pub fn limit_arenas() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only sets an allocator parameter (under the allocator's own lock);
-    // M_ARENA_MAX takes any positive value.
-    unsafe {
-        libc::mallopt(libc::M_ARENA_MAX, 2);
-    }
+/// Starts jemalloc's background purging threads; a server without them still purges, but
+/// only when it allocates. Called once at start-up by the binary.
+pub fn start_background_purge() -> Result<(), tikv_jemalloc_ctl::Error> {
+    tikv_jemalloc_ctl::background_thread::write(true)
 }

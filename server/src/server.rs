@@ -251,29 +251,19 @@ impl RunningServer {
     }
 }
 
-/// Until shutdown: sweeps idle episodes out of memory, and returns the pages of episodes
-/// that left (ended or evicted) to the system within a second.
+/// Until shutdown: sweeps idle episodes out of memory (the allocator returns their pages,
+/// see `memory`).
 async fn evict_idle_episodes(core: Arc<Core>, stop: CancellationToken) {
     let idle = core.settings.episode_idle();
     let period = (idle / 4).clamp(Duration::from_secs(1), Duration::from_secs(30));
-    let mut next_sweep = tokio::time::Instant::now() + period;
-    let mut trimmed_at = core.released_episodes();
     loop {
         tokio::select! {
-            _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+            _ = tokio::time::sleep(period) => {}
             _ = stop.cancelled() => return,
         }
-        if tokio::time::Instant::now() >= next_sweep {
-            next_sweep += period;
-            let n = core.evict_idle();
-            if n > 0 {
-                tracing::debug!(evicted = n, "idle episodes left memory");
-            }
-        }
-        let released = core.released_episodes();
-        if released != trimmed_at {
-            trimmed_at = released;
-            let _ = tokio::task::spawn_blocking(crate::memory::release_free_pages).await;
+        let n = core.evict_idle();
+        if n > 0 {
+            tracing::debug!(evicted = n, "idle episodes left memory");
         }
     }
 }

@@ -44,8 +44,6 @@ pub struct Core {
     /// Set when shutdown begins: no new observations, Drive streams end UNAVAILABLE.
     draining: AtomicBool,
     drain_started: CancellationToken,
-    /// Episodes that left memory, counted so the sweeper knows when to return pages.
-    released: std::sync::atomic::AtomicU64,
     /// Failed-auth throttling, tenant request rates and concurrent decisions.
     pub guards: crate::limits::Guards,
 }
@@ -94,7 +92,6 @@ impl Core {
             stopping: CancellationToken::new(),
             draining: AtomicBool::new(false),
             drain_started: CancellationToken::new(),
-            released: std::sync::atomic::AtomicU64::new(0),
             guards: crate::limits::Guards::new(settings.limits.auth_failures_per_minute),
             settings,
         }
@@ -140,14 +137,7 @@ impl Core {
         for (tenant, id) in &evicted {
             self.models.forget_episode(tenant, id);
         }
-        self.released
-            .fetch_add(evicted.len() as u64, Ordering::Relaxed);
         evicted.len()
-    }
-
-    /// How many episodes have left memory so far (ended or evicted).
-    pub fn released_episodes(&self) -> u64 {
-        self.released.load(Ordering::Relaxed)
     }
 
     /// Readiness: the store answers.
@@ -340,7 +330,6 @@ impl Core {
             ep.pending = None;
             self.live.remove(&ep.record.id);
             self.models.forget_episode(&ep.record.tenant, &ep.record.id);
-            self.released.fetch_add(1, Ordering::Relaxed);
         }
     }
 
