@@ -107,6 +107,8 @@ pub enum GroundingAnswer {
 #[derive(Debug, Clone, PartialEq)]
 pub struct MethodSettings {
     pub preset: Preset,
+    /// The prompt texts the stages are given (`prompts/` or `prompts/paper/`).
+    pub prompts: Preset,
     pub language_sampling: Sampling,
     pub vision_sampling: Sampling,
     pub planner_may_stop: bool,
@@ -770,6 +772,12 @@ fn resolve_method(
         GroundingAnswer::BoxFirst => pb::GroundingAnswer::BoxFirst,
         GroundingAnswer::ReasonFirst => pb::GroundingAnswer::ReasonFirst,
     } as i32;
+    let prompts = resolve_preset(&mut m.prompts, preset).map_err(|_| {
+        ServiceError::invalid(
+            "method.prompts",
+            format!("unknown prompt set {}", m.prompts),
+        )
+    })?;
     let inflation_m = finite_in(
         "method.inflation_m",
         *m.inflation_m.get_or_insert(robot_radius_m),
@@ -778,6 +786,7 @@ fn resolve_method(
     )?;
     Ok(MethodSettings {
         preset,
+        prompts,
         language_sampling,
         vision_sampling,
         planner_may_stop: *m.planner_may_stop.get_or_insert(!paper),
@@ -914,7 +923,7 @@ mod tests {
         r.preset = pb::MethodPreset::Paper as i32;
         let (resolved, paper) = resolve(r, &d).unwrap();
         let m = &paper.method;
-        assert_eq!(m.preset, Preset::Paper);
+        assert_eq!((m.preset, m.prompts), (Preset::Paper, Preset::Paper));
         assert!(!m.planner_may_stop && !m.give_up_when_stuck);
         assert!(m.backtrack_cuts_history && m.drop_timed_out);
         assert_eq!(m.history_images, HistoryImages::ArrivalAndChosen);
@@ -948,9 +957,14 @@ mod tests {
                 max_output_tokens: None,
             }),
             inflation_m: Some(0.0),
+            prompts: pb::MethodPreset::Lavira as i32,
             ..Default::default()
         });
         let (_, mixed) = resolve(r, &d).unwrap();
+        assert_eq!(
+            (mixed.method.preset, mixed.method.prompts),
+            (Preset::Paper, Preset::Lavira)
+        );
         assert!(mixed.method.planner_may_stop && mixed.method.backtrack_cuts_history);
         assert_eq!(mixed.method.history_images, HistoryImages::FrontThumbnail);
         assert_eq!(mixed.method.language_sampling.temperature, Some(0.2));

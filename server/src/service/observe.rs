@@ -185,7 +185,7 @@ impl Core {
 
         let decision_started = Instant::now();
         let deadline = decision_started + self.settings.decision_timeout();
-        let prompts = self.prompts.for_preset(input.config.method.preset);
+        let prompts = self.prompts.for_preset(input.config.method.prompts);
         let mut result = self
             .models_within(
                 deadline,
