@@ -204,10 +204,18 @@ fn valid_view_name(name: &str) -> bool {
 /// default, and returns the resolved request (to store and to return to the client) with its
 /// domain form.
 pub fn resolve(
-    req: pb::CreateEpisodeRequest,
+    mut req: pb::CreateEpisodeRequest,
     defaults: &EpisodeDefaults,
 ) -> Result<(pb::CreateEpisodeRequest, EpisodeConfig), ServiceError> {
     check_sizes(&req)?;
+    // A new episode without a preset takes the server's; a stored one without (created
+    // before presets existed) keeps running as it did, as `lavira`.
+    if req.preset == pb::MethodPreset::Unspecified as i32 {
+        req.preset = match defaults.preset {
+            Preset::Lavira => pb::MethodPreset::Lavira,
+            Preset::Paper => pb::MethodPreset::Paper,
+        } as i32;
+    }
     resolve_stored(req, defaults)
 }
 
@@ -320,7 +328,7 @@ pub fn resolve_stored(
     }
     req.instruction = instruction.clone();
 
-    let preset = resolve_preset(&mut req.preset, defaults.preset)?;
+    let preset = resolve_preset(&mut req.preset, Preset::Lavira)?;
     let robot = req.robot.get_or_insert_with(Default::default);
     let default_radius = match preset {
         Preset::Lavira => 0.18,

@@ -6,6 +6,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 
 // Returns freed pages to the system on its own: see `lavira_server::memory`.
+#[cfg(feature = "jemalloc")]
 #[global_allocator]
 static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
@@ -61,6 +62,7 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     // Before the runtime's threads start allocating: see `memory`.
+    #[cfg(feature = "jemalloc")]
     if let Err(e) = lavira_server::memory::start_background_purge() {
         eprintln!("lavira-server: jemalloc background threads not started: {e}");
     }

@@ -16,6 +16,7 @@
 
 /// Starts jemalloc's background purging threads; a server without them still purges, but
 /// only when it allocates. Called once at start-up by the binary.
+#[cfg(feature = "jemalloc")]
 pub fn start_background_purge() -> Result<(), tikv_jemalloc_ctl::Error> {
     tikv_jemalloc_ctl::background_thread::write(true)
 }
