@@ -154,36 +154,9 @@ pub struct TenantConfig {
     pub max_concurrent_decisions: Option<u32>,
 }
 
-/// Server-wide defaults for per-episode limits.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct EpisodeDefaults {
-    pub max_decisions: u32,
-    pub max_steps: u32,
-    pub max_wall_time_s: f64,
-    /// A decision's target nearer than this (m) is no progress (0: the rule is off).
-    pub min_progress_m: f64,
-    /// Decisions without progress at one place before the next starts with a turn (0: off).
-    pub turn_after_no_progress: u32,
-    /// The method preset of episodes that name none (README, "Presets").
-    pub preset: crate::episode_config::Preset,
-}
-
-impl Default for EpisodeDefaults {
-    fn default() -> Self {
-        Self {
-            // Room for RxR-CE's long paths (≈15 m on average, some over 30 m, a few metres
-            // per decision, plus backtracks); the step and wall-time limits still bound it.
-            max_decisions: 50,
-            max_steps: 500,
-            max_wall_time_s: 1800.0,
-            // The 0.75 m reach distance plus a margin.
-            min_progress_m: 1.0,
-            turn_after_no_progress: 2,
-            preset: crate::episode_config::Preset::Lavira,
-        }
-    }
-}
+// The per-episode defaults live with the episode options they default (one direction of
+// import between the two modules).
+pub use crate::episode_config::EpisodeDefaults;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {

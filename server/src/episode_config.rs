@@ -1,6 +1,5 @@
 //! Validation of `CreateEpisodeRequest` and resolution of every default, so the stored
 //! configuration says exactly what the episode runs with.
-use crate::config::EpisodeDefaults;
 use crate::error::ServiceError;
 use crate::field_limits::{self as limits, check_bytes, check_count, echo};
 use lavira_proto::v1 as pb;
@@ -127,6 +126,37 @@ pub const PAPER_LANGUAGE_SAMPLING: (f64, u32) = (0.7, 8192);
 pub const PAPER_VISION_SAMPLING: (f64, u32) = (0.0, 4096);
 /// Bounds of a stage's output cap.
 pub const MAX_OUTPUT_TOKENS: u32 = 65_536;
+
+/// Server-wide defaults for per-episode limits.
+#[derive(Debug, Clone, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EpisodeDefaults {
+    pub max_decisions: u32,
+    pub max_steps: u32,
+    pub max_wall_time_s: f64,
+    /// A decision's target nearer than this (m) is no progress (0: the rule is off).
+    pub min_progress_m: f64,
+    /// Decisions without progress at one place before the next starts with a turn (0: off).
+    pub turn_after_no_progress: u32,
+    /// The method preset of episodes that name none (README, "Presets").
+    pub preset: Preset,
+}
+
+impl Default for EpisodeDefaults {
+    fn default() -> Self {
+        Self {
+            // Room for RxR-CE's long paths (≈15 m on average, some over 30 m, a few metres
+            // per decision, plus backtracks); the step and wall-time limits still bound it.
+            max_decisions: 50,
+            max_steps: 500,
+            max_wall_time_s: 1800.0,
+            // The 0.75 m reach distance plus a margin.
+            min_progress_m: 1.0,
+            turn_after_no_progress: 2,
+            preset: Preset::Lavira,
+        }
+    }
+}
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Limits {
