@@ -83,6 +83,15 @@ pub enum Preset {
     Paper,
 }
 
+impl Preset {
+    fn to_pb(self) -> pb::MethodPreset {
+        match self {
+            Preset::Lavira => pb::MethodPreset::Lavira,
+            Preset::Paper => pb::MethodPreset::Paper,
+        }
+    }
+}
+
 /// Sampling of one stage; `None` takes the profile's value.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Sampling {
@@ -241,10 +250,7 @@ pub fn resolve(
     // A new episode without a preset takes the server's; a stored one without (created
     // before presets existed) keeps running as it did, as `lavira`.
     if req.preset == pb::MethodPreset::Unspecified as i32 {
-        req.preset = match defaults.preset {
-            Preset::Lavira => pb::MethodPreset::Lavira,
-            Preset::Paper => pb::MethodPreset::Paper,
-        } as i32;
+        req.preset = defaults.preset.to_pb() as i32;
     }
     resolve_stored(req, defaults)
 }
@@ -720,10 +726,7 @@ fn resolve_preset(given: &mut i32, default: Preset) -> Result<Preset, ServiceErr
             ));
         }
     };
-    *given = match preset {
-        Preset::Lavira => pb::MethodPreset::Lavira,
-        Preset::Paper => pb::MethodPreset::Paper,
-    } as i32;
+    *given = preset.to_pb() as i32;
     Ok(preset)
 }
 
@@ -776,40 +779,34 @@ fn resolve_method(
         PAPER_VISION_SAMPLING,
         preset,
     )?;
-    let history_images = match pb::HistoryImages::try_from(m.history_images) {
-        Ok(pb::HistoryImages::Unspecified) if paper => HistoryImages::ArrivalAndChosen,
-        Ok(pb::HistoryImages::Unspecified | pb::HistoryImages::FrontThumbnail) => {
-            HistoryImages::FrontThumbnail
-        }
-        Ok(pb::HistoryImages::ArrivalAndChosen) => HistoryImages::ArrivalAndChosen,
-        Err(_) => {
-            return Err(ServiceError::invalid(
-                "method.history_images",
-                format!("unknown value {}", m.history_images),
-            ));
-        }
+    fill_enum::<pb::HistoryImages>(
+        "method.history_images",
+        &mut m.history_images,
+        if paper {
+            pb::HistoryImages::ArrivalAndChosen
+        } else {
+            pb::HistoryImages::FrontThumbnail
+        } as i32,
+    )?;
+    let history_images = if m.history_images == pb::HistoryImages::ArrivalAndChosen as i32 {
+        HistoryImages::ArrivalAndChosen
+    } else {
+        HistoryImages::FrontThumbnail
     };
-    m.history_images = match history_images {
-        HistoryImages::FrontThumbnail => pb::HistoryImages::FrontThumbnail,
-        HistoryImages::ArrivalAndChosen => pb::HistoryImages::ArrivalAndChosen,
-    } as i32;
-    let grounding_answer = match pb::GroundingAnswer::try_from(m.grounding_answer) {
-        Ok(pb::GroundingAnswer::Unspecified) if paper => GroundingAnswer::ReasonFirst,
-        Ok(pb::GroundingAnswer::Unspecified | pb::GroundingAnswer::BoxFirst) => {
-            GroundingAnswer::BoxFirst
-        }
-        Ok(pb::GroundingAnswer::ReasonFirst) => GroundingAnswer::ReasonFirst,
-        Err(_) => {
-            return Err(ServiceError::invalid(
-                "method.grounding_answer",
-                format!("unknown value {}", m.grounding_answer),
-            ));
-        }
+    fill_enum::<pb::GroundingAnswer>(
+        "method.grounding_answer",
+        &mut m.grounding_answer,
+        if paper {
+            pb::GroundingAnswer::ReasonFirst
+        } else {
+            pb::GroundingAnswer::BoxFirst
+        } as i32,
+    )?;
+    let grounding_answer = if m.grounding_answer == pb::GroundingAnswer::ReasonFirst as i32 {
+        GroundingAnswer::ReasonFirst
+    } else {
+        GroundingAnswer::BoxFirst
     };
-    m.grounding_answer = match grounding_answer {
-        GroundingAnswer::BoxFirst => pb::GroundingAnswer::BoxFirst,
-        GroundingAnswer::ReasonFirst => pb::GroundingAnswer::ReasonFirst,
-    } as i32;
     let prompts = resolve_preset(&mut m.prompts, preset).map_err(|_| {
         ServiceError::invalid(
             "method.prompts",
@@ -866,37 +863,40 @@ fn resolve_directions(given: &mut Vec<String>) -> Result<Vec<String>, ServiceErr
         .collect())
 }
 
-fn resolve_ablation(a: &mut pb::Ablation) -> Result<(), ServiceError> {
-    fn check<E: TryFrom<i32>>(field: &str, v: &mut i32, default: i32) -> Result<(), ServiceError> {
-        if E::try_from(*v).is_err() {
-            return Err(ServiceError::invalid(field, format!("unknown value {v}")));
-        }
-        if *v == 0 {
-            *v = default;
-        }
-        Ok(())
+/// An enum field: a value `E` does not know is refused naming the field; unspecified (0)
+/// becomes `default`, written back.
+fn fill_enum<E: TryFrom<i32>>(field: &str, v: &mut i32, default: i32) -> Result<(), ServiceError> {
+    if E::try_from(*v).is_err() {
+        return Err(ServiceError::invalid(field, format!("unknown value {v}")));
     }
-    check::<pb::LanguageActionMode>(
+    if *v == 0 {
+        *v = default;
+    }
+    Ok(())
+}
+
+fn resolve_ablation(a: &mut pb::Ablation) -> Result<(), ServiceError> {
+    fill_enum::<pb::LanguageActionMode>(
         "ablation.language_action",
         &mut a.language_action,
         pb::LanguageActionMode::Model as i32,
     )?;
-    check::<pb::VisionActionMode>(
+    fill_enum::<pb::VisionActionMode>(
         "ablation.vision_action",
         &mut a.vision_action,
         pb::VisionActionMode::Model as i32,
     )?;
-    check::<pb::HistoryMode>(
+    fill_enum::<pb::HistoryMode>(
         "ablation.history",
         &mut a.history,
         pb::HistoryMode::ImagesAndActions as i32,
     )?;
-    check::<pb::BacktrackMode>(
+    fill_enum::<pb::BacktrackMode>(
         "ablation.backtrack",
         &mut a.backtrack,
         pb::BacktrackMode::Any as i32,
     )?;
-    check::<pb::PixelSelection>(
+    fill_enum::<pb::PixelSelection>(
         "ablation.pixel",
         &mut a.pixel,
         pb::PixelSelection::BottomCentre as i32,

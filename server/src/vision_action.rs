@@ -346,7 +346,7 @@ pub fn validate(v: &Value, want_point: bool) -> Result<VisionAnswer, String> {
     };
     // Both answer forms are read: `decision`/`description` (box first) and
     // `action`/`target` (reason first).
-    let text = |keys: [&str; 2]| {
+    let text = |keys: &[&str]| {
         keys.iter()
             .find_map(|k| obj.get(*k).and_then(Value::as_str))
             .unwrap_or("")
@@ -371,10 +371,10 @@ pub fn validate(v: &Value, want_point: bool) -> Result<VisionAnswer, String> {
     Ok(VisionAnswer {
         raw_box,
         raw_point,
-        description: text(["description", "target"]),
+        description: text(&["description", "target"]),
         decision,
-        progress: text(["progress", "progress"]),
-        reasoning: text(["reasoning", "reasoning"]),
+        progress: text(&["progress"]),
+        reasoning: text(&["reasoning"]),
     })
 }
 

@@ -934,15 +934,20 @@ mod tests {
         assert_eq!(stats.specks_removed, 1);
     }
 
-    #[test]
-    fn grows_near_the_edge_and_keeps_what_it_saw() {
-        let cfg = MapConfig {
+    /// A small map that grows soon (200 cells, 2 m margin, up to 320).
+    fn growing_config() -> MapConfig {
+        MapConfig {
             initial_cells: 200,
             max_cells: 320,
             edge_margin: 2.0,
             grow_cells: 60,
             ..MapConfig::default()
-        };
+        }
+    }
+
+    #[test]
+    fn grows_near_the_edge_and_keeps_what_it_saw() {
+        let cfg = growing_config();
         let mut map = OccupancyMap::new(cfg, [0.0, 0.0]).unwrap();
         map.set_obstacle(100, 100);
         map.set_obstacle(100, 101);
@@ -1049,13 +1054,7 @@ mod tests {
 
     #[test]
     fn visited_cells_survive_snapshots_and_growth() {
-        let cfg = MapConfig {
-            initial_cells: 200,
-            max_cells: 320,
-            edge_margin: 2.0,
-            grow_cells: 60,
-            ..MapConfig::default()
-        };
+        let cfg = growing_config();
         let mut map = OccupancyMap::new(cfg.clone(), [0.0, 0.0]).unwrap();
         let trail = [[0.0, 0.0], [0.25, 0.0], [0.5, 0.1]];
         let mut prev = None;

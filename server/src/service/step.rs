@@ -394,7 +394,9 @@ pub fn apply_decision(
     let action = decision::action_text(&out.language, &applied);
     let thumbnail = out.history_images.take();
     let cut_back = match &out.language.action {
-        LanguageAction::Backtrack { waypoint_id } if config_cuts(input) => Some(*waypoint_id),
+        LanguageAction::Backtrack { waypoint_id } if input.config.method.backtrack_cuts_history => {
+            Some(*waypoint_id)
+        }
         _ => None,
     };
     // A waypoint's id is the index of the decision taken there: unique even after cuts.
@@ -489,11 +491,6 @@ pub fn apply_decision(
         thumbnail: thumbnail.map(|t| t.to_vec()),
         server_ms,
     })
-}
-
-/// Whether a backtrack forgets what came after the waypoint returned to.
-fn config_cuts(input: &DecisionInput) -> bool {
-    input.config.method.backtrack_cuts_history
 }
 
 /// The first motion toward a new target, planned from the newest pose (the robot may have

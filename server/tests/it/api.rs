@@ -81,6 +81,16 @@ impl Harness {
     fn url(&self, path: &str) -> String {
         format!("http://{}{path}", self.server.http_addr)
     }
+
+    /// An HTTP GET of `path` with tenant A's key.
+    async fn get_as_a(&self, path: &str) -> reqwest::Response {
+        self.http
+            .get(self.url(path))
+            .header("authorization", format!("Bearer {KEY_A}"))
+            .send()
+            .await
+            .unwrap()
+    }
 }
 
 fn authed<T>(msg: T, key: &str) -> Request<T> {
@@ -763,13 +773,7 @@ async fn unknown_query_keys_are_refused_naming_the_key() {
         ("/v1/usage?since_unix_s=0&until=1", "until"),
         ("/v1/episodes?page_size=10&page=2", "page"),
     ] {
-        let r = h
-            .http
-            .get(h.url(path))
-            .header("authorization", format!("Bearer {KEY_A}"))
-            .send()
-            .await
-            .unwrap();
+        let r = h.get_as_a(path).await;
         assert_eq!(r.status(), 400, "{path}");
         let body: serde_json::Value = r.json().await.unwrap();
         assert_eq!(body["error"]["code"], "INVALID_ARGUMENT", "{body}");
@@ -779,13 +783,7 @@ async fn unknown_query_keys_are_refused_naming_the_key() {
         "/v1/usage?since_unix_s=0&until_unix_s=0&episode_id=&tenant_id=",
         "/v1/episodes?page_size=10&page_token=",
     ] {
-        let r = h
-            .http
-            .get(h.url(path))
-            .header("authorization", format!("Bearer {KEY_A}"))
-            .send()
-            .await
-            .unwrap();
+        let r = h.get_as_a(path).await;
         assert_eq!(r.status(), 200, "{path}: {}", r.text().await.unwrap());
     }
     h.server.shutdown().await;
@@ -852,13 +850,7 @@ async fn long_ids_are_refused_without_being_echoed() {
         .unwrap_err();
     assert_eq!(err.code(), tonic::Code::InvalidArgument);
     assert_eq!(field_of(&err), "episode_id");
-    let r = h
-        .http
-        .get(h.url(&format!("/v1/episodes/{id}")))
-        .header("authorization", format!("Bearer {KEY_A}"))
-        .send()
-        .await
-        .unwrap();
+    let r = h.get_as_a(&format!("/v1/episodes/{id}")).await;
     assert_eq!(r.status(), 400);
     assert!(r.text().await.unwrap().len() < 300);
     h.server.shutdown().await;
