@@ -13,6 +13,9 @@ pub struct Settings {
     /// the tenant-facing listeners. Loopback by default.
     pub admin_addr: SocketAddr,
     pub data_dir: PathBuf,
+    /// PostgreSQL shared by several replicas (`postgres://user:password@host/db`); unset:
+    /// SQLite files in `data_dir`, one process per directory.
+    pub database_url: Option<DatabaseUrl>,
     pub log_format: LogFormat,
     /// Largest accepted gRPC message or HTTP body, bytes.
     pub max_message_bytes: usize,
@@ -104,6 +107,7 @@ impl Default for Settings {
             http_addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
             admin_addr: SocketAddr::from(([127, 0, 0, 1], 9090)),
             data_dir: PathBuf::from("./data"),
+            database_url: None,
             log_format: LogFormat::Pretty,
             max_message_bytes: 64 * 1024 * 1024,
             shutdown_grace_s: 10.0,
@@ -229,8 +233,34 @@ impl Settings {
                 )));
             }
         }
+        if let Some(url) = &self.database_url
+            && !(url.0.starts_with("postgres://") || url.0.starts_with("postgresql://"))
+        {
+            return Err(ConfigError::Invalid(format!(
+                "database_url must be a postgres:// or postgresql:// URL, not {}",
+                url.redacted()
+            )));
+        }
         self.validate_numbers()?;
         Ok(())
+    }
+}
+
+/// A database connection URL. It may carry a password: `Debug` and [`DatabaseUrl::redacted`]
+/// show it masked, so logging the settings never prints it.
+#[derive(Clone, PartialEq, Eq, Deserialize)]
+#[serde(transparent)]
+pub struct DatabaseUrl(pub String);
+
+impl DatabaseUrl {
+    pub fn redacted(&self) -> String {
+        crate::store::postgres::redacted(&self.0)
+    }
+}
+
+impl std::fmt::Debug for DatabaseUrl {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.redacted())
     }
 }
 
@@ -282,6 +312,7 @@ pub const ENV_SETTINGS: &[(&str, EnvType)] = &[
     ("http_addr", EnvType::Text),
     ("admin_addr", EnvType::Text),
     ("data_dir", EnvType::Text),
+    ("database_url", EnvType::Text),
     ("log_format", EnvType::Text),
     ("max_message_bytes", EnvType::Integer),
     ("shutdown_grace_s", EnvType::Number),

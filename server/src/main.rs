@@ -32,6 +32,15 @@ struct Cli {
     /// Directory of the embedded store (default ./data).
     #[arg(long, env = "LAVIRA_DATA_DIR", global = true)]
     data_dir: Option<PathBuf>,
+    /// PostgreSQL shared by several replicas, e.g. postgres://lavira:secret@db:5432/lavira
+    /// (default: SQLite files in the data dir).
+    #[arg(
+        long,
+        env = "LAVIRA_DATABASE_URL",
+        global = true,
+        hide_env_values = true
+    )]
+    database_url: Option<String>,
     /// Log format (default pretty).
     #[arg(long, env = "LAVIRA_LOG_FORMAT", value_enum, global = true)]
     log_format: Option<LogFormat>,
@@ -91,6 +100,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             if let Some(d) = cli.data_dir {
                 settings.data_dir = d;
+            }
+            if let Some(u) = cli.database_url {
+                settings.database_url = Some(lavira_server::config::DatabaseUrl(u));
             }
             if let Some(f) = cli.log_format {
                 settings.log_format = f;

@@ -3,6 +3,8 @@
 //! bound one, so tests bind `127.0.0.1:0`.
 use crate::config::Settings;
 use crate::service::{Core, ServiceMetrics};
+use crate::store::EpisodeStore;
+use crate::store::postgres::{PgDatabase, PgStore};
 use crate::store::sqlite::SqliteStore;
 use crate::tenants::TenantRegistry;
 use crate::transport::{connections, grpc::GrpcApi, http};
@@ -45,7 +47,8 @@ pub struct RunningServer {
     drain: Duration,
     health: tonic_health::server::HealthReporter,
     tasks: Vec<JoinHandle<()>>,
-    _data_dir_lock: crate::store::data_dir_lock::DataDirLock,
+    /// SQLite only: one process per data directory. With PostgreSQL replicas share by design.
+    _data_dir_lock: Option<crate::store::data_dir_lock::DataDirLock>,
 }
 
 impl RunningServer {
@@ -61,8 +64,23 @@ impl RunningServer {
                 "no tenants configured: development tenant `dev` with key `dev-key` (loopback only)"
             );
         }
-        let data_dir_lock = crate::store::data_dir_lock::DataDirLock::acquire(&settings.data_dir)?;
-        let store = SqliteStore::open(&settings.data_dir.join("episodes.sqlite3"))?;
+        let (store, data_dir_lock, database): (Arc<dyn EpisodeStore>, _, _) = match &settings
+            .database_url
+        {
+            Some(url) => {
+                let db = PgDatabase::connect(&url.0)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("database {}: {e}", url.redacted()))?;
+                tracing::info!(database = %url.redacted(), "episodes in PostgreSQL");
+                (Arc::new(PgStore::new(db.clone())), None, Some(db))
+            }
+            None => {
+                let lock = crate::store::data_dir_lock::DataDirLock::acquire(&settings.data_dir)?;
+                let store = SqliteStore::open(&settings.data_dir.join("episodes.sqlite3"))?;
+                (Arc::new(store), Some(lock), None)
+            }
+        };
+        let _ = &database;
         let mut registry = prometheus_client::registry::Registry::default();
         let metrics = Arc::new(ServiceMetrics::register(&mut registry));
         let models = crate::model::ModelLayer::open(
@@ -91,7 +109,7 @@ impl RunningServer {
         let core = Arc::new(Core::new(
             settings.clone(),
             Arc::new(tenants),
-            Arc::new(store),
+            store,
             metrics,
             models,
             Arc::new(prompts),

@@ -286,6 +286,7 @@ mod tests {
                 observations: 4,
                 last_pose: None,
                 last_timestamp_s: None,
+                version: 0,
                 path_length_m: 0.0,
                 state: Vec::new(),
             },

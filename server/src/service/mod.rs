@@ -20,6 +20,7 @@ use tokio::sync::OwnedMutexGuard;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
+mod lease;
 pub mod live;
 pub mod metrics;
 mod observe;
@@ -33,6 +34,9 @@ pub struct Core {
     pub settings: Arc<Settings>,
     pub tenants: Arc<TenantRegistry>,
     store: Arc<dyn EpisodeStore>,
+    /// The store is shared with other replicas: episodes are leased before they are served
+    /// and rows, not live copies, answer reads (see `lease`).
+    shared: bool,
     live: live::LiveTable,
     pub metrics: Arc<ServiceMetrics>,
     pub models: ModelLayer,
@@ -61,6 +65,9 @@ impl From<StoreError> for ServiceError {
             StoreError::OpenLimit { tenant, limit } => ServiceError::ResourceExhausted(format!(
                 "tenant {tenant} has reached its limit of {limit} open episodes; end one first"
             )),
+            e @ StoreError::Fenced { .. } => {
+                ServiceError::unavailable(format!("{e}; send the call again"))
+            }
             e @ StoreError::Backend(_) => ServiceError::unavailable_from("episode store", e),
         }
     }
@@ -83,6 +90,7 @@ impl Core {
     ) -> Self {
         Self {
             tenants,
+            shared: store.shared(),
             store,
             live: live::LiveTable::default(),
             metrics,
@@ -207,6 +215,7 @@ impl Core {
             path_length_m: 0.0,
             state: Vec::new(),
             last_timestamp_s: None,
+            version: 0,
         };
         let max_open = tenant.max_open_episodes;
         let r = record.clone();
@@ -303,7 +312,8 @@ impl Core {
         id: &str,
     ) -> Result<(EpisodeRecord, pb::CreateEpisodeRequest), ServiceError> {
         crate::field_limits::check_episode_id("episode_id", id)?;
-        if let Some(ep) = self.live.get(&tenant.id, id) {
+        // On a shared store another replica may have moved the episode on: the row tells.
+        if let Some(ep) = self.live.get(&tenant.id, id).filter(|_| !self.shared) {
             let ep = ep.lock().await;
             return Ok((ep.record.clone(), ep.resolved.clone()));
         }
@@ -383,7 +393,7 @@ impl Core {
         let mut next_cursor = page.next_cursor;
         for (i, r) in page.episodes.iter().enumerate() {
             // Live copies are newer than the rows for episodes in use.
-            let episode = match self.live.get(&tenant.id, &r.id) {
+            let episode = match self.live.get(&tenant.id, &r.id).filter(|_| !self.shared) {
                 Some(ep) => {
                     let ep = ep.lock().await;
                     to_pb_summary(&ep.record, &ep.resolved)
@@ -418,16 +428,22 @@ impl Core {
         tenant: &Tenant,
         id: &str,
     ) -> Result<pb::Episode, ServiceError> {
-        let (_, mut ep) = self.lock_live(tenant, id).await?;
+        let (_, mut ep) = self.lock_leased(tenant, id).await?;
         if ep.record.status == ACTIVE {
             let mut record = ep.record.clone();
             record.status = pb::EpisodeStatus::Ended as i32;
             record.end_reason = "ended by client".into();
             record.updated_at = now_s();
             let r = record.clone();
-            self.blocking(move |s| s.update_episode(&r)).await?;
+            if let Err(e) = self.blocking(move |s| s.update_episode(&r)).await {
+                self.release_lease(id).await;
+                return Err(e);
+            }
+            record.version += 1;
             ep.record = record;
             tracing::info!(episode = %id, "episode ended by client");
+        } else {
+            self.release_lease(id).await;
         }
         let episode = to_pb_episode(&ep.record, &ep.resolved);
         self.release_if_ended(&mut ep);
@@ -492,7 +508,9 @@ impl Core {
     }
 
     pub async fn map(&self, tenant: &Tenant, id: &str) -> Result<pb::MapImage, ServiceError> {
-        let (_, mut ep) = self.lock_live(tenant, id).await?;
+        let (_, mut ep) = self.lock_leased(tenant, id).await?;
+        // Drawn from the copy as leased; the lease is not needed for the drawing itself.
+        self.release_lease(id).await;
         if ep.runtime()?.robot.map().is_none() {
             return Err(ServiceError::FailedPrecondition(format!(
                 "episode {id} has no map yet: send an observation"

@@ -63,12 +63,27 @@ impl Core {
         tenant: &Tenant,
         req: pb::ObserveRequest,
     ) -> Result<pb::ObserveResponse, ServiceError> {
-        let started = Instant::now();
         let _slot = self.live.enter_observation(
             &req.episode_id,
             self.settings.limits.max_observations_in_flight_per_episode,
         )?;
-        let (arc, mut ep) = self.lock_live(tenant, &req.episode_id).await?;
+        let id = req.episode_id.clone();
+        let result = self.observe_leased(tenant, req).await;
+        if result.is_err() {
+            self.release_after_failure(&tenant.id, &id).await;
+        }
+        result
+    }
+
+    async fn observe_leased(
+        &self,
+        tenant: &Tenant,
+        req: pb::ObserveRequest,
+    ) -> Result<pb::ObserveResponse, ServiceError> {
+        let started = Instant::now();
+        // Leased before anything is read, so a replay finds the answer another replica
+        // committed, and a step never runs on a copy another replica has moved on from.
+        let (arc, mut ep) = self.lock_leased(tenant, &req.episode_id).await?;
         if let Some(seq) = req.sequence {
             if ep.deciding()
                 && let Some(p) = ep.pending.as_ref().filter(|p| p.sequence == Some(seq))
@@ -82,6 +97,9 @@ impl Core {
                 .blocking(move |s| s.observation_by_sequence(&id, seq))
                 .await?
             {
+                if !ep.deciding() {
+                    self.release_lease(&ep.record.id).await;
+                }
                 return pb::ObserveResponse::decode(bytes.as_slice())
                     .map_err(|e| ServiceError::internal_from("stored response", e));
             }
@@ -181,6 +199,7 @@ impl Core {
         // The step's record (pose, path length, steps) is the episode's now; the
         // observation's row waits for the decision.
         ep.record = record;
+        let _lease = self.renew_lease_while_deciding(&ep.record.id);
         drop(ep);
 
         let decision_started = Instant::now();
@@ -298,9 +317,14 @@ impl Core {
                 ep.record.id, ep.record.end_reason
             )));
         }
-        if ep.runtime.is_none() {
-            // Reset while the models answered (a failed commit of another observation):
-            // what this decision would apply to is gone.
+        if ep.runtime.is_none()
+            || !ep
+                .pending
+                .as_ref()
+                .is_some_and(|p| p.index == accepted.index)
+        {
+            // Reset while the models answered (a failed commit of another observation), or
+            // reloaded from a newer row: what this decision would apply to is gone.
             return Err(ServiceError::unavailable(
                 "the episode was reloaded during the decision; send the observation again",
             ));
@@ -362,6 +386,7 @@ impl Core {
         record.state = state;
         let r = record.clone();
         self.blocking(move |s| s.update_episode(&r)).await?;
+        record.version += 1;
         ep.record = record;
         self.release_if_ended(ep);
         Ok(())
@@ -413,6 +438,14 @@ impl Core {
         record.state = state;
         // Later observations may have reserved indices meanwhile; the row keeps the count.
         record.observations = record.observations.max(ep.record.observations);
+        // Written at the version of the copy as it is now (observations answered during a
+        // decision committed meanwhile). The lease stays while another observation's
+        // decision runs here.
+        record.version = ep.record.version;
+        let keep_lease = ep
+            .pending
+            .as_ref()
+            .is_some_and(|p| p.index != accepted.index);
         let ended = record.status != ACTIVE;
         let response = pb::ObserveResponse {
             command: Some(outcome.command),
@@ -442,12 +475,15 @@ impl Core {
         });
         let r = record.clone();
         let committed = self
-            .blocking(move |s| s.commit_observation(&r, &observation_row, decision_row.as_ref()))
+            .blocking(move |s| {
+                s.commit_observation(&r, &observation_row, decision_row.as_ref(), keep_lease)
+            })
             .await;
         if let Err(e) = committed {
             self.reset(ep);
             return Err(e);
         }
+        record.version += 1;
         ep.record = record;
         self.metrics
             .observe_seconds

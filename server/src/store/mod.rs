@@ -1,9 +1,13 @@
 //! Persistence of episodes, their observations and decisions.
 //!
-//! The core talks to an [`EpisodeStore`] trait so a shared store for several replicas can be
-//! added without touching it; the embedded implementation is SQLite ([`sqlite::SqliteStore`]).
+//! The core talks to an [`EpisodeStore`] trait: SQLite embedded ([`sqlite::SqliteStore`], the
+//! default, one process per data directory) or PostgreSQL shared by several replicas
+//! ([`postgres::PgStore`], `database_url`), where each episode is leased to one replica at
+//! a time (see `postgres`).
+use std::time::Duration;
 pub mod data_dir_lock;
 mod legacy_rows;
+pub mod postgres;
 pub mod sqlite;
 
 /// One episode row. `config` and `state` are opaque bytes to the store: the encoded
@@ -26,6 +30,9 @@ pub struct EpisodeRecord {
     pub state: Vec<u8>,
     /// The sensor time of the newest observation: the next may not be earlier.
     pub last_timestamp_s: Option<f64>,
+    /// The row's generation on a shared store: every write bumps it, and a write is refused
+    /// unless it names the version it was read at (always 0 on SQLite, which has one writer).
+    pub version: i64,
 }
 
 /// One acknowledged observation: what came in (pose, time) and the encoded response.
@@ -52,9 +59,24 @@ pub struct DecisionRecord {
 pub enum StoreError {
     #[error("tenant {tenant} already has {limit} open episodes")]
     OpenLimit { tenant: String, limit: u32 },
-    /// SQLite or the file system failed; the cause says how.
+    /// The write names a version or lease this replica no longer holds: another replica
+    /// served the episode since (or holds it now). Nothing was written.
+    #[error("episode {episode} changed on another replica")]
+    Fenced { episode: String },
+    /// The database or the file system failed; the cause says how.
     #[error("store failure")]
     Backend(#[source] crate::error::BoxError),
+}
+
+/// What taking an episode's lease found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lease {
+    /// Held by this replica now; the row is at `version`.
+    Taken { version: i64 },
+    /// Another replica holds it and its lease has not run out.
+    Busy,
+    /// No such episode for this tenant.
+    Missing,
 }
 
 pub struct Page {
@@ -63,6 +85,25 @@ pub struct Page {
     /// `episodes[i]`), so a caller can end its page early.
     pub positions: Vec<i64>,
     pub next_cursor: Option<i64>,
+}
+
+/// A page of at most `limit` from rows read with one more than `limit` (the extra one tells
+/// that more follow), each with its `seq`.
+pub(crate) fn page(rows: Vec<(EpisodeRecord, i64)>, limit: u32) -> Page {
+    let more = rows.len() > limit as usize;
+    let mut episodes = Vec::with_capacity(rows.len());
+    let mut positions = Vec::with_capacity(rows.len());
+    let mut last_seq = None;
+    for (r, seq) in rows.into_iter().take(limit as usize) {
+        last_seq = Some(seq);
+        episodes.push(r);
+        positions.push(seq);
+    }
+    Page {
+        episodes,
+        positions,
+        next_cursor: if more { last_seq } else { None },
+    }
 }
 
 /// Synchronous by design: the core calls it from `spawn_blocking`.
@@ -78,14 +119,19 @@ pub trait EpisodeStore: Send + Sync + 'static {
         limit: u32,
         cursor: Option<i64>,
     ) -> Result<Page, StoreError>;
-    /// Replaces the episode row (status changes, state snapshots).
+    /// Replaces the episode row (status changes, state snapshots); on a shared store it
+    /// gives the lease back.
     fn update_episode(&self, record: &EpisodeRecord) -> Result<(), StoreError>;
-    /// Atomically: the updated episode row, the observation, and the decision if one was taken.
+    /// Atomically: the updated episode row, the observation, and the decision if one was
+    /// taken. On a shared store only under this replica's lease at `record.version`
+    /// ([`StoreError::Fenced`] otherwise), giving the lease back unless `keep_lease` (a
+    /// decision still runs here).
     fn commit_observation(
         &self,
         record: &EpisodeRecord,
         observation: &ObservationRecord,
         decision: Option<&DecisionRecord>,
+        keep_lease: bool,
     ) -> Result<(), StoreError>;
     /// The stored response to an earlier observation with this client sequence number.
     fn observation_by_sequence(
@@ -99,4 +145,23 @@ pub trait EpisodeStore: Send + Sync + 'static {
     /// Only the history thumbnails (decision index, JPEG), in decision order: what restoring
     /// an episode needs, without reading the decisions themselves.
     fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError>;
+
+    /// Whether several processes share this store: the core then leases each episode
+    /// before it serves it, and reads rows rather than trusting its own copies.
+    fn shared(&self) -> bool {
+        false
+    }
+    /// Takes (or extends) the episode's lease for `ttl` unless another replica holds it.
+    /// One process per store needs none: always taken.
+    fn take_lease(&self, _tenant: &str, _id: &str, _ttl: Duration) -> Result<Lease, StoreError> {
+        Ok(Lease::Taken { version: 0 })
+    }
+    /// Extends a lease this replica holds; `false` when it holds it no longer.
+    fn renew_lease(&self, _id: &str, _ttl: Duration) -> Result<bool, StoreError> {
+        Ok(true)
+    }
+    /// Gives a lease this replica holds back, so another may serve the episode at once.
+    fn release_lease(&self, _id: &str) -> Result<(), StoreError> {
+        Ok(())
+    }
 }

@@ -203,6 +203,7 @@ fn row_to_episode(row: &rusqlite::Row<'_>) -> rusqlite::Result<(EpisodeRecord, i
             path_length_m: row.get(11)?,
             state: row.get(12)?,
             last_timestamp_s: row.get(13)?,
+            version: 0,
         },
         row.get(14)?,
     ))
@@ -309,20 +310,7 @@ impl EpisodeStore for SqliteStore {
                 .collect::<rusqlite::Result<Vec<_>>>()?;
             Ok(rows)
         })?;
-        let more = rows.len() > limit as usize;
-        let mut episodes = Vec::with_capacity(rows.len());
-        let mut positions = Vec::with_capacity(rows.len());
-        let mut last_seq = None;
-        for (r, seq) in rows.into_iter().take(limit as usize) {
-            last_seq = Some(seq);
-            episodes.push(r);
-            positions.push(seq);
-        }
-        Ok(Page {
-            episodes,
-            positions,
-            next_cursor: if more { last_seq } else { None },
-        })
+        Ok(super::page(rows, limit))
     }
 
     fn update_episode(&self, r: &EpisodeRecord) -> Result<(), StoreError> {
@@ -334,6 +322,8 @@ impl EpisodeStore for SqliteStore {
         r: &EpisodeRecord,
         o: &ObservationRecord,
         d: Option<&DecisionRecord>,
+        // One process per file: no lease to keep or give back.
+        _keep_lease: bool,
     ) -> Result<(), StoreError> {
         self.with(|conn| {
             let tx = conn.transaction()?;
@@ -450,6 +440,7 @@ mod tests {
             observations: 0,
             last_pose: None,
             last_timestamp_s: None,
+            version: 0,
             path_length_m: 0.0,
             state: Vec::new(),
         }
@@ -490,7 +481,7 @@ mod tests {
             thumbnail: Some(vec![1, 2]),
         };
         store
-            .commit_observation(&record("e1", "a"), &obs, Some(&d))
+            .commit_observation(&record("e1", "a"), &obs, Some(&d), false)
             .unwrap();
         drop(store);
         // Opening again finds the column and leaves it be.
@@ -528,7 +519,7 @@ mod tests {
                 response: vec![1],
             };
             store
-                .commit_observation(&record("e1", "a"), &obs, Some(&d))
+                .commit_observation(&record("e1", "a"), &obs, Some(&d), false)
                 .unwrap();
         }
         let v = version(&path);
@@ -606,76 +597,5 @@ mod tests {
         assert_eq!(response.decision, Some(d));
         drop(store);
         assert_eq!(version(&path), MIGRATIONS.len() as i64);
-    }
-
-    #[test]
-    fn tenant_scoping_paging_limits_and_reopen() {
-        let dir = std::env::temp_dir().join(format!("lavira-store-{}", uuid::Uuid::new_v4()));
-        let path = dir.join("episodes.sqlite3");
-        {
-            let store = SqliteStore::open(&path).unwrap();
-            for i in 0..5 {
-                store
-                    .create_episode(&record(&format!("e{i}"), "a"), 10)
-                    .unwrap();
-            }
-            store.create_episode(&record("other", "b"), 10).unwrap();
-            assert!(matches!(
-                store.create_episode(&record("e9", "b"), 1),
-                Err(StoreError::OpenLimit { .. })
-            ));
-            assert!(store.get_episode("a", "other").unwrap().is_none());
-            let p1 = store.list_episodes("a", 2, None).unwrap();
-            assert_eq!(
-                p1.episodes
-                    .iter()
-                    .map(|e| e.id.as_str())
-                    .collect::<Vec<_>>(),
-                ["e4", "e3"]
-            );
-            let p2 = store.list_episodes("a", 2, p1.next_cursor).unwrap();
-            let p3 = store.list_episodes("a", 2, p2.next_cursor).unwrap();
-            assert_eq!(p3.episodes.len(), 1);
-            assert!(p3.next_cursor.is_none());
-
-            let mut r = record("e0", "a");
-            r.steps = 1;
-            r.last_pose = Some([1.5, -2.0, 0.25]);
-            let obs = ObservationRecord {
-                index: 0,
-                sequence: Some(7),
-                timestamp_s: 3.0,
-                pose: [1.5, -2.0, 0.25],
-                response: vec![9],
-            };
-            store
-                .commit_observation(
-                    &r,
-                    &obs,
-                    Some(&DecisionRecord {
-                        index: 0,
-                        decision: vec![4],
-                        thumbnail: Some(vec![0xff, 0xd8]),
-                    }),
-                )
-                .unwrap();
-            // The same sequence twice is refused by the unique index.
-            assert!(store.commit_observation(&r, &obs, None).is_err());
-        }
-        let store = SqliteStore::open(&path).unwrap();
-        let r = store.get_episode("a", "e0").unwrap().unwrap();
-        assert_eq!(r.steps, 1);
-        assert_eq!(r.last_pose, Some([1.5, -2.0, 0.25]));
-        assert_eq!(
-            store.observation_by_sequence("e0", 7).unwrap(),
-            Some(vec![9])
-        );
-        assert_eq!(store.observations("e0").unwrap().len(), 1);
-        assert_eq!(store.decisions("e0").unwrap()[0].decision, vec![4]);
-        assert_eq!(
-            store.decisions("e0").unwrap()[0].thumbnail,
-            Some(vec![0xff, 0xd8])
-        );
-        assert_eq!(store.thumbnails("e0").unwrap(), vec![(0, vec![0xff, 0xd8])]);
     }
 }

@@ -10,6 +10,8 @@ mod api;
 mod engine;
 mod model_layer;
 mod prompt_snapshots;
+mod replicas;
 mod robot_action;
 mod sigkill;
+mod store_suite;
 mod telemetry;

@@ -11,7 +11,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 use tonic::Request;
 
-fn free_port() -> u16 {
+pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -20,7 +20,7 @@ fn free_port() -> u16 {
 }
 
 /// Kills the server if the test fails half-way, so no process outlives it.
-struct Server(Child);
+pub struct Server(pub Child);
 
 impl Drop for Server {
     fn drop(&mut self) {
@@ -30,6 +30,18 @@ impl Drop for Server {
 }
 
 fn spawn(dir: &std::path::Path, grpc: u16, http: u16) -> Server {
+    spawn_with(
+        dir,
+        grpc,
+        http,
+        &["--data-dir", dir.join("data").to_str().unwrap()],
+    )
+}
+
+/// The server binary on `dir/config.toml` and the given ports, with `extra` flags; its
+/// log goes to `dir/server-<grpc>.log`.
+pub fn spawn_with(dir: &std::path::Path, grpc: u16, http: u16, extra: &[&str]) -> Server {
+    let log = std::fs::File::create(dir.join(format!("server-{grpc}.log"))).unwrap();
     Server(
         Command::new(env!("CARGO_BIN_EXE_lavira-server"))
             .args([
@@ -41,17 +53,16 @@ fn spawn(dir: &std::path::Path, grpc: u16, http: u16) -> Server {
                 &format!("127.0.0.1:{http}"),
                 "--admin-addr",
                 "127.0.0.1:0",
-                "--data-dir",
-                dir.join("data").to_str().unwrap(),
             ])
+            .args(extra)
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(Stdio::from(log))
             .spawn()
             .unwrap(),
     )
 }
 
-async fn connect(grpc: u16) -> NavigationClient<tonic::transport::Channel> {
+pub async fn connect(grpc: u16) -> NavigationClient<tonic::transport::Channel> {
     for _ in 0..200 {
         if let Ok(c) = NavigationClient::connect(format!("http://127.0.0.1:{grpc}")).await {
             return c;
@@ -61,14 +72,14 @@ async fn connect(grpc: u16) -> NavigationClient<tonic::transport::Channel> {
     panic!("server did not come up");
 }
 
-fn authed<T>(msg: T) -> Request<T> {
+pub fn authed<T>(msg: T) -> Request<T> {
     let mut r = Request::new(msg);
     r.metadata_mut()
         .insert("authorization", "Bearer dev-key".parse().unwrap());
     r
 }
 
-fn observation(id: &str, x: f64, seq: u64) -> pb::ObserveRequest {
+pub fn observation(id: &str, x: f64, seq: u64) -> pb::ObserveRequest {
     let (w, h) = (64u32, 48u32);
     let depth: Vec<u8> = (0..w * h)
         .flat_map(|i| {
@@ -94,22 +105,23 @@ fn observation(id: &str, x: f64, seq: u64) -> pb::ObserveRequest {
     }
 }
 
-#[tokio::test]
-async fn sigkill_loses_no_acknowledged_observation() {
-    let dir = std::env::temp_dir().join(format!("lavira-kill-{}", uuid::Uuid::new_v4()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let url = support::model_stub();
+/// `dir/config.toml` with both stages on the stub model at `model_url`, then `extra` TOML.
+pub fn write_config(dir: &std::path::Path, model_url: &str, extra: &str) {
     std::fs::write(
         dir.join("config.toml"),
         format!(
-            "[profiles.stub]\nbase_url = \"{url}\"\nmodel = \"stub\"\n\
-             [stages]\nlanguage_action = \"stub\"\nvision_action = \"stub\"\n"
+            "[profiles.stub]\nbase_url = \"{model_url}\"\nmodel = \"stub\"\n\
+             [stages]\nlanguage_action = \"stub\"\nvision_action = \"stub\"\n{extra}"
         ),
     )
     .unwrap();
-    let (grpc, http) = (free_port(), free_port());
-    let mut child = spawn(&dir, grpc, http);
-    let mut client = connect(grpc).await;
+}
+
+/// An episode with one 64×48 front camera that cannot turn in place: one decision at the
+/// first observation, then the path is followed.
+pub async fn create_episode(
+    client: &mut NavigationClient<tonic::transport::Channel>,
+) -> pb::Episode {
     let rig = pb::CameraRig {
         views: vec![pb::CameraView {
             name: "front".into(),
@@ -122,7 +134,7 @@ async fn sigkill_loses_no_acknowledged_observation() {
         directions: vec![],
         look_around_return: None,
     };
-    let ep = client
+    client
         .create_episode(authed(pb::CreateEpisodeRequest {
             instruction: "keep going".into(),
             rig: Some(rig),
@@ -130,7 +142,18 @@ async fn sigkill_loses_no_acknowledged_observation() {
         }))
         .await
         .unwrap()
-        .into_inner();
+        .into_inner()
+}
+
+#[tokio::test]
+async fn sigkill_loses_no_acknowledged_observation() {
+    let dir = std::env::temp_dir().join(format!("lavira-kill-{}", uuid::Uuid::new_v4()));
+    std::fs::create_dir_all(&dir).unwrap();
+    write_config(&dir, &support::model_stub(), "");
+    let (grpc, http) = (free_port(), free_port());
+    let mut child = spawn(&dir, grpc, http);
+    let mut client = connect(grpc).await;
+    let ep = create_episode(&mut client).await;
     for seq in 0..5u64 {
         client
             .observe(authed(observation(&ep.id, seq as f64 * 0.25, seq)))

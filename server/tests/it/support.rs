@@ -63,9 +63,10 @@ impl EpisodeStore for HookedStore {
         r: &EpisodeRecord,
         o: &ObservationRecord,
         d: Option<&DecisionRecord>,
+        keep_lease: bool,
     ) -> Result<(), StoreError> {
         self.write();
-        self.inner.commit_observation(r, o, d)
+        self.inner.commit_observation(r, o, d, keep_lease)
     }
     fn observation_by_sequence(
         &self,
@@ -180,4 +181,65 @@ pub fn observation(episode: &str, x: f64, seq: Option<u64>) -> pb::ObserveReques
             .collect(),
         sequence: seq,
     }
+}
+
+/// A database of its own on the test PostgreSQL (`LAVIRA_TEST_DATABASE_URL`, which `.ci/run`
+/// sets from `.ci/postgres-start`), so tests run in parallel without meeting. `None`, with
+/// the reason printed, when no server is given; with `LAVIRA_REQUIRE_POSTGRES=1` (CI) that
+/// is a failure instead.
+pub fn fresh_database(test: &str) -> Option<String> {
+    let Ok(base) = std::env::var("LAVIRA_TEST_DATABASE_URL") else {
+        assert!(
+            std::env::var("LAVIRA_REQUIRE_POSTGRES").as_deref() != Ok("1"),
+            "{test}: LAVIRA_REQUIRE_POSTGRES=1 but LAVIRA_TEST_DATABASE_URL is unset"
+        );
+        eprintln!(
+            "SKIPPED {test}: needs PostgreSQL; set LAVIRA_TEST_DATABASE_URL \
+             (eval \"$(.ci/postgres-start)\" starts one)"
+        );
+        return None;
+    };
+    let name = format!("lavira_t_{}", uuid::Uuid::new_v4().simple());
+    let create = format!("CREATE DATABASE {name}");
+    let base_for_thread = base.clone();
+    // Its own thread and runtime: callable from sync and async tests alike.
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move {
+            let (client, conn) = tokio_postgres::connect(&base_for_thread, tokio_postgres::NoTls)
+                .await
+                .unwrap();
+            let conn = tokio::spawn(conn);
+            client.batch_execute(&create).await.unwrap();
+            drop(client);
+            let _ = conn.await;
+        });
+    })
+    .join()
+    .unwrap();
+    let (prefix, _) = base.rsplit_once('/').unwrap();
+    Some(format!("{prefix}/{name}"))
+}
+
+/// Runs one SQL query on `url` and returns the rows (for checks of what replicas stored).
+pub fn query(url: &str, sql: &str) -> Vec<tokio_postgres::Row> {
+    let (url, sql) = (url.to_owned(), sql.to_owned());
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move {
+            let (client, conn) = tokio_postgres::connect(&url, tokio_postgres::NoTls)
+                .await
+                .unwrap();
+            tokio::spawn(conn);
+            client.query(&sql, &[]).await.unwrap()
+        })
+    })
+    .join()
+    .unwrap()
 }
