@@ -80,14 +80,20 @@ impl RunningServer {
                 (Arc::new(store), Some(lock), None)
             }
         };
-        let _ = &database;
         let mut registry = prometheus_client::registry::Registry::default();
         let metrics = Arc::new(ServiceMetrics::register(&mut registry));
-        let models = crate::model::ModelLayer::open(
-            models_config(&settings)?,
-            &settings.data_dir,
-            &mut registry,
-        )
+        let models = match &database {
+            Some(db) => crate::model::ModelLayer::open_shared(
+                models_config(&settings)?,
+                db.clone(),
+                &mut registry,
+            ),
+            None => crate::model::ModelLayer::open(
+                models_config(&settings)?,
+                &settings.data_dir,
+                &mut registry,
+            ),
+        }
         .map_err(|e| anyhow::anyhow!("model layer: {e}"))?;
         for t in &settings.tenants {
             models.set_tenant_budget(

@@ -11,6 +11,14 @@
 //!
 //! Spend survives a restart: an account is seeded from the ledger the first time it is
 //! touched.
+//!
+//! On PostgreSQL (replicas sharing one database) the book is rows, not memory: accounts in
+//! `budget_accounts`, reservations in `budget_reservations` with an expiry (a killed
+//! replica's reservations run out after [`SHARED_RESERVATION_TTL`]). A reservation is checked
+//! and written in one transaction holding the accounts' advisory locks, so replicas admit
+//! calls one after another against the same figures: no more overshoot across replicas
+//! than within one. A settlement moves the reservation into the account's spend in one
+//! transaction, so spend is never in neither.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -18,9 +26,11 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use serde::Deserialize;
 
+use super::database::{PgModelDb, pg_error};
 use super::error::{BudgetScope, ModelError};
 use super::ledger::{Ledger, UsageFilter};
 use super::usage::Cost;
+use crate::store::postgres::PgError;
 
 /// A limit in USD and/or tokens (input + output). `None`: unlimited.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize)]
@@ -67,6 +77,15 @@ impl Scope {
         }
     }
 
+    /// The account's name in the shared book.
+    fn key(&self) -> String {
+        match self {
+            Scope::TenantDay { tenant, day } => format!("day/{day}/{tenant}"),
+            Scope::TenantTotal { tenant } => format!("total/{tenant}"),
+            Scope::Episode { tenant, episode } => format!("episode/{tenant}/{episode}"),
+        }
+    }
+
     fn filter(&self) -> UsageFilter {
         match self {
             Scope::TenantDay { tenant, day } => UsageFilter {
@@ -104,6 +123,8 @@ struct Inner {
     settled: tokio::sync::Notify,
     /// See [`RESERVATION_WAIT`].
     wait: Duration,
+    /// The shared book (PostgreSQL); `None`: the accounts above, in this process.
+    shared: Option<PgModelDb>,
 }
 
 /// The budget book.
@@ -120,11 +141,20 @@ pub struct Reservation {
     cost: Cost,
     tokens: u64,
     done: bool,
+    /// Its id in the shared book, when there is one.
+    shared_id: Option<String>,
 }
+
+/// How long a reservation in the shared book counts unless settled: longer than any call
+/// may take (`limits.request_timeout_s` is 600 s by default), so only a dead replica's run out.
+pub const SHARED_RESERVATION_TTL: Duration = Duration::from_secs(900);
+
+/// How often a call kept out by other replicas' reservations looks again.
+const SHARED_POLL: Duration = Duration::from_millis(25);
 
 /// How long a call whose reservation does not fit only because of other calls'
 /// reservations waits for them to settle before it is refused.
-const RESERVATION_WAIT: Duration = Duration::from_secs(30);
+pub const RESERVATION_WAIT: Duration = Duration::from_secs(30);
 
 /// Why a reservation does not fit, if it does not: the first budget refusing it, and
 /// whether it would fit once the reservations in flight on that budget settle at zero.
@@ -196,6 +226,15 @@ impl Budgets {
 
     /// As [`Budgets::new`], waiting at most `wait` for reservations in the way to settle.
     pub fn with_wait(ledger: Ledger, wait: Duration) -> Budgets {
+        Self::build(ledger, wait, None)
+    }
+
+    /// The book in the database replicas share (see the module docs).
+    pub fn shared(ledger: Ledger, db: PgModelDb, wait: Duration) -> Budgets {
+        Self::build(ledger, wait, Some(db))
+    }
+
+    fn build(ledger: Ledger, wait: Duration, shared: Option<PgModelDb>) -> Budgets {
         Budgets {
             inner: Arc::new(Inner {
                 tenants: Mutex::new(HashMap::new()),
@@ -203,6 +242,7 @@ impl Budgets {
                 ledger,
                 settled: tokio::sync::Notify::new(),
                 wait,
+                shared,
             }),
         }
     }
@@ -267,6 +307,15 @@ impl Budgets {
                 l,
             ));
         }
+        // The episode's own budget is checked first: when both refuse, the episode is done.
+        scoped.sort_by_key(|(s, _)| s.owner() != BudgetScope::Episode);
+        let mut until = tokio::time::Instant::now() + self.inner.wait;
+        if let Some(d) = deadline {
+            until = until.min(d.into());
+        }
+        if let Some(db) = &self.inner.shared {
+            return self.reserve_shared(db, scoped, cost, tokens, until).await;
+        }
         let missing: Vec<Scope> = {
             let accounts = self.lock_accounts();
             scoped
@@ -295,12 +344,6 @@ impl Budgets {
                 });
             }
         }
-        // The episode's own budget is checked first: when both refuse, the episode is done.
-        scoped.sort_by_key(|(s, _)| s.owner() != BudgetScope::Episode);
-        let mut until = tokio::time::Instant::now() + self.inner.wait;
-        if let Some(d) = deadline {
-            until = until.min(d.into());
-        }
         loop {
             // Registered before the check, so a settle between the check and the wait
             // is not missed.
@@ -323,6 +366,7 @@ impl Budgets {
                             cost,
                             tokens,
                             done: false,
+                            shared_id: None,
                         });
                     }
                     Some(r) => r,
@@ -333,6 +377,44 @@ impl Budgets {
             if !refusal.1 || tokio::time::timeout_at(until, settled).await.is_err() {
                 return Err(refusal.0);
             }
+        }
+    }
+
+    /// [`Budgets::reserve`] in the shared book: checked and written in one transaction,
+    /// looked at again every [`SHARED_POLL`] while only reservations are in the way.
+    async fn reserve_shared(
+        &self,
+        db: &PgModelDb,
+        scoped: Vec<(Scope, BudgetLimits)>,
+        cost: Cost,
+        tokens: u64,
+        until: tokio::time::Instant,
+    ) -> Result<Reservation, ModelError> {
+        let scoped = Arc::new(scoped);
+        loop {
+            let (pg, s, ledger) = (db.clone(), scoped.clone(), self.inner.ledger.clone());
+            let attempt = db
+                .db
+                .run(async move { try_reserve(&pg, &ledger, &s, cost, tokens).await })
+                .await
+                .map_err(pg_error)?;
+            let (error, would_fit) = match attempt {
+                Ok(id) => {
+                    return Ok(Reservation {
+                        inner: self.inner.clone(),
+                        scopes: scoped.iter().map(|(s, _)| s.clone()).collect(),
+                        cost,
+                        tokens,
+                        done: false,
+                        shared_id: Some(id),
+                    });
+                }
+                Err(refused) => refused,
+            };
+            if !would_fit || tokio::time::Instant::now() + SHARED_POLL > until {
+                return Err(error);
+            }
+            tokio::time::sleep(SHARED_POLL).await;
         }
     }
 
@@ -410,12 +492,15 @@ impl Reservation {
                 a.reserved_tokens = a.reserved_tokens.saturating_add(self.tokens);
             }
         }
+        // In the shared book the sibling has no row of its own: its spend is added when it
+        // settles (while the abandoned answer is read, other replicas do not see it).
         Reservation {
             inner: self.inner.clone(),
             scopes: self.scopes.clone(),
             cost: self.cost,
             tokens: self.tokens,
             done: false,
+            shared_id: self.shared_id.as_ref().map(|_| String::new()),
         }
     }
 
@@ -429,6 +514,14 @@ impl Reservation {
             return;
         }
         self.done = true;
+        if let (Some(id), Some(db)) = (self.shared_id.take(), self.inner.shared.as_ref()) {
+            let pg = db.clone();
+            let keys: Vec<String> = self.scopes.iter().map(Scope::key).collect();
+            db.write("budget settlement", async move {
+                settle_shared(&pg, &id, &keys, cost, tokens).await
+            });
+            return;
+        }
         let mut accounts = self
             .inner
             .accounts
@@ -451,6 +544,135 @@ impl Drop for Reservation {
     fn drop(&mut self) {
         self.apply(0, 0);
     }
+}
+
+/// One attempt at a reservation in the shared book: its id, or why it does not fit (as
+/// [`refusal`] says, on the figures read under the accounts' locks).
+async fn try_reserve(
+    db: &PgModelDb,
+    ledger: &Ledger,
+    scoped: &[(Scope, BudgetLimits)],
+    cost: Cost,
+    tokens: u64,
+) -> Result<Result<String, (ModelError, bool)>, PgError> {
+    let mut client = db.db.pool().get().await?;
+    let tx = client.transaction().await?;
+    let mut keys: Vec<String> = scoped.iter().map(|(s, _)| s.key()).collect();
+    // Locked in one order by every replica: no deadlock between two calls' scopes.
+    keys.sort();
+    for k in &keys {
+        tx.execute(
+            "SELECT pg_advisory_xact_lock(hashtext('budget:' || $1))",
+            &[k],
+        )
+        .await?;
+    }
+    let mut accounts = HashMap::new();
+    for (scope, _) in scoped {
+        let k = scope.key();
+        let row = tx
+            .query_opt(
+                "SELECT spent_cost_pico, spent_tokens FROM budget_accounts WHERE scope = $1",
+                &[&k],
+            )
+            .await?;
+        let (spent_cost, spent_tokens) = match row {
+            Some(r) => (r.try_get::<_, i64>(0)?, r.try_get::<_, i64>(1)?),
+            None => {
+                // First use: seeded from the ledger, as on one replica.
+                let (c, t) = ledger
+                    .spent(&scope.filter())
+                    .await
+                    .map_err(|e| PgError::Setup(e.to_string()))?;
+                let (c, t) = (
+                    i64::try_from(c.0).unwrap_or(i64::MAX),
+                    i64::try_from(t).unwrap_or(i64::MAX),
+                );
+                tx.execute(
+                    "INSERT INTO budget_accounts (scope, spent_cost_pico, spent_tokens)
+                     VALUES ($1, $2, $3)",
+                    &[&k, &c, &t],
+                )
+                .await?;
+                (c, t)
+            }
+        };
+        tx.execute(
+            "DELETE FROM budget_reservations WHERE scope = $1 AND expires_at < clock_timestamp()",
+            &[&k],
+        )
+        .await?;
+        let reserved = tx
+            .query_one(
+                "SELECT CAST(COALESCE(SUM(cost_pico), 0) AS BIGINT),
+                        CAST(COALESCE(SUM(tokens), 0) AS BIGINT)
+                 FROM budget_reservations WHERE scope = $1",
+                &[&k],
+            )
+            .await?;
+        let u = |v: i64| u64::try_from(v).unwrap_or(0);
+        accounts.insert(
+            scope.clone(),
+            Account {
+                spent_cost: u(spent_cost),
+                spent_tokens: u(spent_tokens),
+                reserved_cost: u(reserved.try_get(0)?),
+                reserved_tokens: u(reserved.try_get(1)?),
+            },
+        );
+    }
+    if let Some(refused) = refusal(&accounts, scoped, cost, tokens) {
+        // Dropped unfinished: rolled back.
+        return Ok(Err(refused));
+    }
+    let id = uuid::Uuid::new_v4().simple().to_string();
+    let ttl = SHARED_RESERVATION_TTL.as_secs_f64();
+    let (c, t) = (
+        i64::try_from(cost.0).unwrap_or(i64::MAX),
+        i64::try_from(tokens).unwrap_or(i64::MAX),
+    );
+    for k in &keys {
+        tx.execute(
+            "INSERT INTO budget_reservations (id, scope, cost_pico, tokens, expires_at)
+             VALUES ($1, $2, $3, $4, clock_timestamp() + make_interval(secs => $5))",
+            &[&id, k, &c, &t, &ttl],
+        )
+        .await?;
+    }
+    tx.commit().await?;
+    Ok(Ok(id))
+}
+
+/// Moves a reservation into its accounts' spend (or gives it back, at zero) in one
+/// transaction.
+async fn settle_shared(
+    db: &PgModelDb,
+    id: &str,
+    keys: &[String],
+    cost: u64,
+    tokens: u64,
+) -> Result<(), PgError> {
+    let mut client = db.db.pool().get().await?;
+    let tx = client.transaction().await?;
+    tx.execute("DELETE FROM budget_reservations WHERE id = $1", &[&id])
+        .await?;
+    let (c, t) = (
+        i64::try_from(cost).unwrap_or(i64::MAX),
+        i64::try_from(tokens).unwrap_or(i64::MAX),
+    );
+    if c > 0 || t > 0 {
+        for k in keys {
+            tx.execute(
+                "UPDATE budget_accounts SET spent_cost_pico = spent_cost_pico + $2,
+                     spent_tokens = spent_tokens + $3
+                 WHERE scope = $1",
+                &[k, &c, &t],
+            )
+            .await?;
+        }
+    }
+    tx.commit().await?;
+    Ok(())
 }
 
 #[cfg(test)]

@@ -1,4 +1,6 @@
-//! Content-addressed response cache: an in-memory LRU in front of a SQLite table.
+//! Content-addressed response cache: an in-memory LRU in front of a table, in SQLite or in
+//! the PostgreSQL database replicas share (a miss in one replica's memory reads the table,
+//! so an answer one replica paid for is a hit on the others).
 //!
 //! The key is SHA-256 over every input that shapes the answer. Each field is written as
 //! (tag length, tag, value length, value), so fields cannot run together, and the
@@ -16,11 +18,12 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
-use super::database::ModelDb;
+use super::database::{ModelStore, PgModelDb, pg_error};
 use super::error::ModelError;
 use super::profile::{ModelProfile, Provider};
 use super::request::{ChatRequest, ImagePart, Message, Part, ResponseFormat, Sampling};
 use super::usage::Usage;
+use crate::store::postgres::PgError;
 
 /// Bumped when the key layout changes, so old entries stop matching.
 const KEY_LAYOUT_VERSION: &[u8] = b"lavira.model.cache.v1";
@@ -228,7 +231,7 @@ fn system_now_ms() -> i64 {
 pub struct ResponseCache {
     /// Each answer with the time it was written to SQLite (a disk hit keeps that time).
     memory: Mutex<LruCache<CacheKey, (i64, Arc<CachedAnswer>)>>,
-    db: ModelDb,
+    db: ModelStore,
     disk_entries: usize,
     /// Milliseconds; `None`: entries never expire.
     max_age_ms: Option<i64>,
@@ -238,7 +241,7 @@ pub struct ResponseCache {
 
 impl ResponseCache {
     pub fn new(
-        db: ModelDb,
+        db: impl Into<ModelStore>,
         memory_entries: usize,
         disk_entries: usize,
         max_age: Option<Duration>,
@@ -248,7 +251,7 @@ impl ResponseCache {
 
     /// As [`ResponseCache::new`], telling the time with `now_ms` (Unix milliseconds).
     pub fn with_clock(
-        db: ModelDb,
+        db: impl Into<ModelStore>,
         memory_entries: usize,
         disk_entries: usize,
         max_age: Option<Duration>,
@@ -257,7 +260,7 @@ impl ResponseCache {
         let cap = NonZeroUsize::new(memory_entries).unwrap_or(NonZeroUsize::MIN);
         let cache = ResponseCache {
             memory: Mutex::new(LruCache::new(cap)),
-            db,
+            db: db.into(),
             disk_entries: disk_entries.max(1),
             max_age_ms: max_age.map(|a| i64::try_from(a.as_millis()).unwrap_or(i64::MAX)),
             now_ms,
@@ -271,8 +274,15 @@ impl ResponseCache {
     /// Queues deleting the expired rows, then the oldest rows beyond the cap.
     fn queue_trim(&self) {
         let (oldest, cap) = (self.oldest_fresh_ms(), self.disk_entries);
-        self.db
-            .write("cache trim", move |c| trim(c, oldest, cap).map(|_| ()));
+        match &self.db {
+            ModelStore::Sqlite(db) => {
+                db.write("cache trim", move |c| trim(c, oldest, cap).map(|_| ()))
+            }
+            ModelStore::Postgres(db) => {
+                let pg = db.clone();
+                db.write("cache trim", async move { trim_pg(&pg, oldest, cap).await })
+            }
+        }
     }
 
     /// Writes between two trims: an eighth of the cap, at most 1024.
@@ -303,7 +313,16 @@ impl ResponseCache {
             return Ok(Some(a));
         }
         let (k, oldest) = (*key, self.oldest_fresh_ms());
-        let row = self.db.run(move |c| read_row(c, &k, oldest)).await?;
+        let row = match &self.db {
+            ModelStore::Sqlite(db) => db.run(move |c| read_row(c, &k, oldest)).await?,
+            ModelStore::Postgres(db) => {
+                let pg = db.clone();
+                db.db
+                    .run(async move { read_row_pg(&pg, &k, oldest).await })
+                    .await
+                    .map_err(pg_error)?
+            }
+        };
         Ok(self.promote(key, row))
     }
 
@@ -313,7 +332,12 @@ impl ResponseCache {
             return Ok(Some(a));
         }
         let (k, oldest) = (*key, self.oldest_fresh_ms());
-        let row = self.db.run_blocking(move |c| read_row(c, &k, oldest))?;
+        let row = match &self.db {
+            ModelStore::Sqlite(db) => db.run_blocking(move |c| read_row(c, &k, oldest))?,
+            ModelStore::Postgres(db) => {
+                db.db.block(read_row_pg(db, &k, oldest)).map_err(pg_error)?
+            }
+        };
         Ok(self.promote(key, row))
     }
 
@@ -344,13 +368,30 @@ impl ResponseCache {
             .map_err(|e| ModelError::Storage(format!("encoding cache entry: {e}")))?;
         let now_ms = (self.now_ms)();
         self.put_memory(key, now_ms, answer);
-        self.db.write("cache insert", move |c| {
-            c.execute(
-                "INSERT OR REPLACE INTO model_cache (key, answer, created_ms) VALUES (?1, ?2, ?3)",
-                params![&key.0[..], text, now_ms],
-            )?;
-            Ok(())
-        });
+        match &self.db {
+            ModelStore::Sqlite(db) => db.write("cache insert", move |c| {
+                c.execute(
+                    "INSERT OR REPLACE INTO model_cache (key, answer, created_ms) VALUES (?1, ?2, ?3)",
+                    params![&key.0[..], text, now_ms],
+                )?;
+                Ok(())
+            }),
+            ModelStore::Postgres(db) => {
+                let pg = db.clone();
+                db.write("cache insert", async move {
+                    let client = pg.db.pool().get().await?;
+                    client
+                        .execute(
+                            "INSERT INTO model_cache (key, answer, created_ms) VALUES ($1, $2, $3)
+                             ON CONFLICT (key) DO UPDATE
+                             SET answer = EXCLUDED.answer, created_ms = EXCLUDED.created_ms",
+                            &[&&key.0[..], &text, &now_ms],
+                        )
+                        .await?;
+                    Ok(())
+                })
+            }
+        }
         use std::sync::atomic::Ordering;
         if self.writes_since_trim.fetch_add(1, Ordering::Relaxed) + 1 >= self.trim_interval() {
             self.writes_since_trim.store(0, Ordering::Relaxed);
@@ -361,9 +402,21 @@ impl ResponseCache {
 
     /// Rows in the persistent table (after the writes queued so far).
     pub fn disk_len(&self) -> Result<usize, ModelError> {
-        let n: i64 = self.db.run_blocking(|c| {
-            Ok(c.query_row("SELECT count(*) FROM model_cache", [], |r| r.get(0))?)
-        })?;
+        let n: i64 = match &self.db {
+            ModelStore::Sqlite(db) => db.run_blocking(|c| {
+                Ok(c.query_row("SELECT count(*) FROM model_cache", [], |r| r.get(0))?)
+            })?,
+            ModelStore::Postgres(db) => db
+                .db
+                .block(async {
+                    let client = db.db.pool().get().await?;
+                    Ok(client
+                        .query_one("SELECT count(*) FROM model_cache", &[])
+                        .await?
+                        .try_get(0)?)
+                })
+                .map_err(pg_error)?,
+        };
         Ok(n.max(0) as usize)
     }
 }
@@ -380,6 +433,45 @@ fn read_row(
             |r| Ok((r.get(0)?, r.get(1)?)),
         )
         .optional()?)
+}
+
+async fn read_row_pg(
+    db: &PgModelDb,
+    key: &CacheKey,
+    oldest_fresh_ms: i64,
+) -> Result<Option<(String, i64)>, PgError> {
+    let client = db.db.pool().get().await?;
+    let stmt = client
+        .prepare_cached(
+            "SELECT answer, created_ms FROM model_cache WHERE key = $1 AND created_ms >= $2",
+        )
+        .await?;
+    let rows = client
+        .query(&stmt, &[&&key.0[..], &oldest_fresh_ms])
+        .await?;
+    match rows.first() {
+        Some(r) => Ok(Some((r.try_get(0)?, r.try_get(1)?))),
+        None => Ok(None),
+    }
+}
+
+/// As [`trim`], on PostgreSQL: replicas trimming at once delete the same oldest rows.
+async fn trim_pg(db: &PgModelDb, oldest_fresh_ms: i64, disk_entries: usize) -> Result<(), PgError> {
+    let client = db.db.pool().get().await?;
+    client
+        .execute(
+            "DELETE FROM model_cache WHERE created_ms < $1",
+            &[&oldest_fresh_ms],
+        )
+        .await?;
+    client
+        .execute(
+            "DELETE FROM model_cache WHERE key IN (SELECT key FROM model_cache
+                 ORDER BY created_ms DESC OFFSET $1)",
+            &[&i64::try_from(disk_entries).unwrap_or(i64::MAX)],
+        )
+        .await?;
+    Ok(())
 }
 
 fn trim(

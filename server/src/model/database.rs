@@ -1,6 +1,8 @@
-//! The model layer's SQLite file (`<data_dir>/model.sqlite3`, WAL): the response cache
-//! and the usage ledger.
+//! Where the model layer keeps the response cache, the usage ledger and (on PostgreSQL) the
+//! budget book: [`ModelStore`], either the SQLite file `<data_dir>/model.sqlite3` (WAL) of
+//! one process, or the PostgreSQL database replicas share ([`PgModelDb`]).
 //!
+//! SQLite:
 //! One connection, owned by one thread of its own: every statement runs there, in the
 //! order it was submitted, so no rusqlite call blocks a tokio worker and a read always
 //! sees the writes submitted before it. Writes (ledger rows, cache rows, trims) are
@@ -15,8 +17,76 @@ use rusqlite::Connection;
 
 use super::error::ModelError;
 use crate::migrations::{Migration, has_column};
+use crate::store::postgres::{PgDatabase, PgError};
 
 pub const FILE_NAME: &str = "model.sqlite3";
+
+/// The model layer's storage.
+#[derive(Clone)]
+pub enum ModelStore {
+    Sqlite(ModelDb),
+    Postgres(PgModelDb),
+}
+
+impl From<ModelDb> for ModelStore {
+    fn from(db: ModelDb) -> Self {
+        ModelStore::Sqlite(db)
+    }
+}
+
+impl ModelStore {
+    /// Waits until the writes queued so far are done.
+    pub async fn flush(&self) {
+        match self {
+            ModelStore::Sqlite(db) => db.flush().await,
+            ModelStore::Postgres(db) => db.flush().await,
+        }
+    }
+}
+
+/// The model layer's tables in the shared PostgreSQL database (its schema is in
+/// `store::postgres::MIGRATIONS`). Writes (ledger rows, cache rows, trims, budget
+/// settlements) run on the database runtime without the caller waiting; [`PgModelDb::flush`]
+/// waits for those started so far.
+#[derive(Clone)]
+pub struct PgModelDb {
+    pub db: Arc<PgDatabase>,
+    writes: tokio_util::task::TaskTracker,
+}
+
+/// A PostgreSQL failure as the model layer reports it.
+pub fn pg_error(e: PgError) -> ModelError {
+    ModelError::Storage(e.to_string())
+}
+
+impl PgModelDb {
+    pub fn new(db: Arc<PgDatabase>) -> Self {
+        Self {
+            db,
+            writes: tokio_util::task::TaskTracker::new(),
+        }
+    }
+
+    /// Starts a write and returns at once; a failure is logged naming `what`.
+    pub fn write(
+        &self,
+        what: &'static str,
+        f: impl std::future::Future<Output = Result<(), PgError>> + Send + 'static,
+    ) {
+        let tracked = self.writes.track_future(f);
+        self.db.handle().spawn(async move {
+            if let Err(e) = tracked.await {
+                tracing::error!(error = %e, "model database: {what} failed");
+            }
+        });
+    }
+
+    pub async fn flush(&self) {
+        self.writes.close();
+        self.writes.wait().await;
+        self.writes.reopen();
+    }
+}
 
 /// The schema of `model.sqlite3`, in order. Step 1 predates versioning and is idempotent
 /// (see [`crate::migrations`]); append new steps, never edit applied ones.

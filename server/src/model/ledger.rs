@@ -2,15 +2,19 @@
 //!
 //! Tokens are summed as integers and cost as integer picodollars, so totals are exact
 //! sums of what the providers reported.
+//!
+//! The same SQL serves SQLite and PostgreSQL ([`SUMS`], [`where_clause`]: only the
+//! placeholders differ); a grouping is one key expression ([`GROUPINGS`]), passed to both.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use rusqlite::{Connection, ToSql, params};
 
-use super::database::ModelDb;
+use super::database::{ModelStore, PgModelDb, pg_error};
 use super::error::ModelError;
 use super::usage::{Cost, Usage};
+use crate::store::postgres::PgError;
 
 /// One call as recorded.
 #[derive(Debug, Clone, PartialEq)]
@@ -117,23 +121,42 @@ fn to_sql_u64(v: Option<u64>) -> Option<i64> {
 
 #[derive(Clone)]
 pub struct Ledger {
-    db: ModelDb,
+    db: ModelStore,
 }
 
-const SUMS: &str = "COALESCE(SUM(outcome <> 'abandoned'), 0),
-    COALESCE(SUM(cache_hit), 0),
-    COALESCE(SUM(outcome NOT IN ('ok', 'abandoned')), 0),
-    COALESCE(SUM(input_tokens), 0),
-    COALESCE(SUM(cached_input_tokens), 0),
-    COALESCE(SUM(output_tokens), 0),
-    COALESCE(SUM(cost_pico), 0),
-    COALESCE(SUM(outcome = 'ok' AND cache_hit = 0 AND (input_tokens IS NULL OR output_tokens IS NULL)), 0),
-    COALESCE(SUM(saved_input_tokens), 0),
-    COALESCE(SUM(saved_output_tokens), 0),
-    COALESCE(SUM(saved_cost_pico), 0),
-    COALESCE(SUM(outcome = 'abandoned'), 0),
-    COALESCE(SUM(estimated), 0),
-    COALESCE(SUM(outcome = 'ok' AND cost_pico IS NULL), 0)";
+/// The sums of [`UsageTotals`], in SQL both dialects read alike: conditions counted with
+/// `CASE`, flags tested as truth values (SQLite's 0/1, PostgreSQL's booleans), every sum cast
+/// to a 64-bit integer (PostgreSQL sums big integers as `numeric`).
+const SUMS: &str = "CAST(COALESCE(SUM(CASE WHEN outcome <> 'abandoned' THEN 1 ELSE 0 END), 0) AS BIGINT),
+    CAST(COALESCE(SUM(CASE WHEN cache_hit THEN 1 ELSE 0 END), 0) AS BIGINT),
+    CAST(COALESCE(SUM(CASE WHEN outcome NOT IN ('ok', 'abandoned') THEN 1 ELSE 0 END), 0) AS BIGINT),
+    CAST(COALESCE(SUM(input_tokens), 0) AS BIGINT),
+    CAST(COALESCE(SUM(cached_input_tokens), 0) AS BIGINT),
+    CAST(COALESCE(SUM(output_tokens), 0) AS BIGINT),
+    CAST(COALESCE(SUM(cost_pico), 0) AS BIGINT),
+    CAST(COALESCE(SUM(CASE WHEN outcome = 'ok' AND NOT cache_hit AND (input_tokens IS NULL OR output_tokens IS NULL) THEN 1 ELSE 0 END), 0) AS BIGINT),
+    CAST(COALESCE(SUM(saved_input_tokens), 0) AS BIGINT),
+    CAST(COALESCE(SUM(saved_output_tokens), 0) AS BIGINT),
+    CAST(COALESCE(SUM(saved_cost_pico), 0) AS BIGINT),
+    CAST(COALESCE(SUM(CASE WHEN outcome = 'abandoned' THEN 1 ELSE 0 END), 0) AS BIGINT),
+    CAST(COALESCE(SUM(CASE WHEN estimated THEN 1 ELSE 0 END), 0) AS BIGINT),
+    CAST(COALESCE(SUM(CASE WHEN outcome = 'ok' AND cost_pico IS NULL THEN 1 ELSE 0 END), 0) AS BIGINT)";
+
+/// The breakdowns of a [`UsageSummary`]: the key expression of each grouping (our own
+/// constants, never request data), the same on both backends.
+const GROUPINGS: [&str; 5] = ["episode", "tenant", "model", "stage", "profile"];
+
+fn summary_from(totals: UsageTotals, mut groups: Vec<Vec<UsageGroup>>) -> UsageSummary {
+    let mut take = || groups.remove(0);
+    UsageSummary {
+        totals,
+        by_episode: take(),
+        by_tenant: take(),
+        by_model: take(),
+        by_stage: take(),
+        by_profile: take(),
+    }
+}
 
 fn totals_from_row(r: &rusqlite::Row<'_>, first: usize) -> rusqlite::Result<UsageTotals> {
     let g = |i: usize| -> rusqlite::Result<u64> {
@@ -159,52 +182,85 @@ fn totals_from_row(r: &rusqlite::Row<'_>, first: usize) -> rusqlite::Result<Usag
 }
 
 impl Ledger {
-    pub fn new(db: ModelDb) -> Ledger {
-        Ledger { db }
+    pub fn new(db: impl Into<ModelStore>) -> Ledger {
+        Ledger { db: db.into() }
     }
 
     /// Writes `e` and waits for it: for synchronous callers and tests.
     pub fn record(&self, e: &LedgerEntry) -> Result<(), ModelError> {
         let e = e.clone();
-        self.db.run_blocking(move |c| insert(c, &e))
+        match &self.db {
+            ModelStore::Sqlite(db) => db.run_blocking(move |c| insert(c, &e)),
+            ModelStore::Postgres(db) => db.db.block(insert_pg(db, &e)).map_err(pg_error),
+        }
     }
 
-    /// Queues `e` for the database thread and returns at once (the request path's way).
+    /// Queues `e` for the database and returns at once (the request path's way).
     pub fn record_later(&self, e: LedgerEntry) {
-        self.db.write("ledger insert", move |c| insert(c, &e));
+        match &self.db {
+            ModelStore::Sqlite(db) => db.write("ledger insert", move |c| insert(c, &e)),
+            ModelStore::Postgres(db) => {
+                let pg = db.clone();
+                db.write("ledger insert", async move { insert_pg(&pg, &e).await })
+            }
+        }
     }
 
     pub fn totals(&self, f: &UsageFilter) -> Result<UsageTotals, ModelError> {
         let f = f.clone();
-        self.db.run_blocking(move |c| totals(c, &f))
+        match &self.db {
+            ModelStore::Sqlite(db) => db.run_blocking(move |c| totals(c, &f)),
+            ModelStore::Postgres(db) => db.db.block(totals_pg(db, &f)).map_err(pg_error),
+        }
     }
 
     pub fn summary(&self, f: &UsageFilter) -> Result<UsageSummary, ModelError> {
         let f = f.clone();
-        self.db.run_blocking(move |c| {
-            Ok(UsageSummary {
-                totals: totals(c, &f)?,
-                by_episode: grouped(c, &f, "episode")?,
-                by_tenant: grouped(c, &f, "tenant")?,
-                by_model: grouped(c, &f, "model")?,
-                by_stage: grouped(c, &f, "stage")?,
-                by_profile: grouped(c, &f, "profile")?,
-            })
-        })
+        match &self.db {
+            ModelStore::Sqlite(db) => db.run_blocking(move |c| {
+                let groups = GROUPINGS
+                    .iter()
+                    .map(|key| grouped(c, &f, key))
+                    .collect::<Result<Vec<_>, _>>()?;
+                Ok(summary_from(totals(c, &f)?, groups))
+            }),
+            ModelStore::Postgres(db) => db
+                .db
+                .block(async {
+                    let mut groups = Vec::with_capacity(GROUPINGS.len());
+                    for key in GROUPINGS {
+                        groups.push(grouped_pg(db, &f, key).await?);
+                    }
+                    Ok(summary_from(totals_pg(db, &f).await?, groups))
+                })
+                .map_err(pg_error),
+        }
     }
 
     /// Spent cost and tokens (input + output) of calls matching `f`, for budget seeding;
-    /// on the database thread, after the writes queued before it.
+    /// on SQLite after the writes queued before it.
     pub async fn spent(&self, f: &UsageFilter) -> Result<(Cost, u64), ModelError> {
         let f = f.clone();
-        let t = self.db.run(move |c| totals(c, &f)).await?;
+        let t = match &self.db {
+            ModelStore::Sqlite(db) => db.run(move |c| totals(c, &f)).await?,
+            ModelStore::Postgres(db) => {
+                let pg = db.clone();
+                db.db
+                    .run(async move { totals_pg(&pg, &f).await })
+                    .await
+                    .map_err(pg_error)?
+            }
+        };
         Ok((t.cost, t.input_tokens.saturating_add(t.output_tokens)))
     }
 
     /// Every entry matching `f`, oldest first (for audits and tests).
     pub fn entries(&self, f: &UsageFilter) -> Result<Vec<LedgerEntry>, ModelError> {
         let f = f.clone();
-        self.db.run_blocking(move |c| entries(c, &f))
+        match &self.db {
+            ModelStore::Sqlite(db) => db.run_blocking(move |c| entries(c, &f)),
+            ModelStore::Postgres(db) => db.db.block(entries_pg(db, &f)).map_err(pg_error),
+        }
     }
 }
 
@@ -239,24 +295,32 @@ fn insert(conn: &Connection, e: &LedgerEntry) -> Result<(), ModelError> {
     Ok(())
 }
 
-fn where_clause(f: &UsageFilter) -> (String, Vec<Box<dyn ToSql>>) {
+/// A filter's value, bound as the backend binds it.
+enum FilterArg {
+    Text(String),
+    Millis(i64),
+}
+
+/// The `WHERE` clause of `f` with numbered placeholders `{mark}1, {mark}2, …` (`?` for
+/// SQLite, `$` for PostgreSQL) and their values.
+fn where_clause(f: &UsageFilter, mark: char) -> (String, Vec<FilterArg>) {
     let mut conds = Vec::new();
-    let mut args: Vec<Box<dyn ToSql>> = Vec::new();
+    let mut args = Vec::new();
+    let mut cond = |column: &str, op: &str, arg: FilterArg| {
+        args.push(arg);
+        conds.push(format!("{column} {op} {mark}{}", args.len()));
+    };
     if let Some(t) = &f.tenant {
-        args.push(Box::new(t.clone()));
-        conds.push(format!("tenant = ?{}", args.len()));
+        cond("tenant", "=", FilterArg::Text(t.clone()));
     }
     if let Some(e) = &f.episode {
-        args.push(Box::new(e.clone()));
-        conds.push(format!("episode = ?{}", args.len()));
+        cond("episode", "=", FilterArg::Text(e.clone()));
     }
     if let Some(s) = f.since {
-        args.push(Box::new(millis(s)));
-        conds.push(format!("at_ms >= ?{}", args.len()));
+        cond("at_ms", ">=", FilterArg::Millis(millis(s)));
     }
     if let Some(u) = f.until {
-        args.push(Box::new(millis(u)));
-        conds.push(format!("at_ms < ?{}", args.len()));
+        cond("at_ms", "<", FilterArg::Millis(millis(u)));
     }
     let w = if conds.is_empty() {
         String::new()
@@ -266,11 +330,172 @@ fn where_clause(f: &UsageFilter) -> (String, Vec<Box<dyn ToSql>>) {
     (w, args)
 }
 
+fn sqlite_args(args: &[FilterArg]) -> Vec<&dyn ToSql> {
+    args.iter()
+        .map(|a| match a {
+            FilterArg::Text(t) => t as &dyn ToSql,
+            FilterArg::Millis(m) => m as &dyn ToSql,
+        })
+        .collect()
+}
+
+fn pg_args(args: &[FilterArg]) -> Vec<&(dyn tokio_postgres::types::ToSql + Sync)> {
+    args.iter()
+        .map(|a| match a {
+            FilterArg::Text(t) => t as &(dyn tokio_postgres::types::ToSql + Sync),
+            FilterArg::Millis(m) => m as &(dyn tokio_postgres::types::ToSql + Sync),
+        })
+        .collect()
+}
+
 fn totals(conn: &Connection, f: &UsageFilter) -> Result<UsageTotals, ModelError> {
-    let (w, args) = where_clause(f);
+    let (w, args) = where_clause(f, '?');
     let sql = format!("SELECT {SUMS} FROM model_calls {w}");
-    let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
-    Ok(conn.query_row(&sql, refs.as_slice(), |r| totals_from_row(r, 0))?)
+    Ok(conn.query_row(&sql, sqlite_args(&args).as_slice(), |r| {
+        totals_from_row(r, 0)
+    })?)
+}
+
+/// [`totals_from_row`] for a PostgreSQL row.
+fn totals_from_pg(r: &tokio_postgres::Row, first: usize) -> Result<UsageTotals, PgError> {
+    let g = |i: usize| -> Result<u64, PgError> {
+        let v: i64 = r.try_get(first + i)?;
+        Ok(u64::try_from(v).unwrap_or(0))
+    };
+    Ok(UsageTotals {
+        calls: g(0)?,
+        cache_hits: g(1)?,
+        failed_calls: g(2)?,
+        input_tokens: g(3)?,
+        cached_input_tokens: g(4)?,
+        output_tokens: g(5)?,
+        cost: Cost(g(6)?),
+        calls_without_usage: g(7)?,
+        saved_input_tokens: g(8)?,
+        saved_output_tokens: g(9)?,
+        saved_cost: Cost(g(10)?),
+        abandoned_attempts: g(11)?,
+        estimated_entries: g(12)?,
+        calls_without_cost: g(13)?,
+    })
+}
+
+async fn totals_pg(db: &PgModelDb, f: &UsageFilter) -> Result<UsageTotals, PgError> {
+    let (w, args) = where_clause(f, '$');
+    let sql = format!("SELECT {SUMS} FROM model_calls {w}");
+    let client = db.db.pool().get().await?;
+    let row = client.query_one(&sql, &pg_args(&args)).await?;
+    totals_from_pg(&row, 0)
+}
+
+async fn grouped_pg(
+    db: &PgModelDb,
+    f: &UsageFilter,
+    column: &str,
+) -> Result<Vec<UsageGroup>, PgError> {
+    let (w, args) = where_clause(f, '$');
+    let sql =
+        format!("SELECT {column}, {SUMS} FROM model_calls {w} GROUP BY {column} ORDER BY {column}");
+    let client = db.db.pool().get().await?;
+    client
+        .query(&sql, &pg_args(&args))
+        .await?
+        .iter()
+        .map(|r| {
+            Ok(UsageGroup {
+                key: r.try_get(0)?,
+                totals: totals_from_pg(r, 1)?,
+            })
+        })
+        .collect()
+}
+
+async fn insert_pg(db: &PgModelDb, e: &LedgerEntry) -> Result<(), PgError> {
+    let client = db.db.pool().get().await?;
+    let stmt = client
+        .prepare_cached(
+            "INSERT INTO model_calls (at_ms, tenant, episode, stage, profile, model,
+                input_tokens, cached_input_tokens, output_tokens, cost_pico, latency_us, attempts,
+                cache_hit, saved_input_tokens, saved_output_tokens, saved_cost_pico, outcome,
+                estimated)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18)",
+        )
+        .await?;
+    client
+        .execute(
+            &stmt,
+            &[
+                &millis(e.at),
+                &e.tenant,
+                &e.episode,
+                &e.stage,
+                &e.profile,
+                &e.model,
+                &to_sql_u64(e.usage.input_tokens),
+                &to_sql_u64(e.usage.cached_input_tokens),
+                &to_sql_u64(e.usage.output_tokens),
+                &to_sql_u64(e.cost.map(|c| c.0)),
+                &i64::try_from(e.latency.as_micros()).unwrap_or(i64::MAX),
+                &i64::from(e.attempts),
+                &e.cache_hit,
+                &to_sql_u64(e.saved_usage.input_tokens),
+                &to_sql_u64(e.saved_usage.output_tokens),
+                &to_sql_u64(e.saved_cost.map(|c| c.0)),
+                &e.outcome,
+                &e.estimated,
+            ],
+        )
+        .await?;
+    Ok(())
+}
+
+async fn entries_pg(db: &PgModelDb, f: &UsageFilter) -> Result<Vec<LedgerEntry>, PgError> {
+    let (w, args) = where_clause(f, '$');
+    let sql = format!("SELECT {ENTRY_COLUMNS} FROM model_calls {w} ORDER BY id");
+    let client = db.db.pool().get().await?;
+    let u = |v: Option<i64>| v.map(|x| u64::try_from(x).unwrap_or(0));
+    client
+        .query(&sql, &pg_args(&args))
+        .await?
+        .iter()
+        .map(|r| {
+            let at_ms: i64 = r.try_get(0)?;
+            let attempts: i64 = r.try_get(11)?;
+            Ok(LedgerEntry {
+                at: at_from_millis(at_ms),
+                tenant: r.try_get(1)?,
+                episode: r.try_get(2)?,
+                stage: r.try_get(3)?,
+                profile: r.try_get(4)?,
+                model: r.try_get(5)?,
+                usage: Usage {
+                    input_tokens: u(r.try_get(6)?),
+                    cached_input_tokens: u(r.try_get(7)?),
+                    output_tokens: u(r.try_get(8)?),
+                },
+                cost: u(r.try_get(9)?).map(Cost),
+                latency: Duration::from_micros(u(r.try_get(10)?).unwrap_or(0)),
+                attempts: u32::try_from(attempts).unwrap_or(u32::MAX),
+                cache_hit: r.try_get(12)?,
+                saved_usage: Usage {
+                    input_tokens: u(r.try_get(13)?),
+                    cached_input_tokens: None,
+                    output_tokens: u(r.try_get(14)?),
+                },
+                saved_cost: u(r.try_get(15)?).map(Cost),
+                outcome: r.try_get(16)?,
+                estimated: r.try_get(17)?,
+            })
+        })
+        .collect()
+}
+
+const ENTRY_COLUMNS: &str = "at_ms, tenant, episode, stage, profile, model, input_tokens,      cached_input_tokens, output_tokens, cost_pico, latency_us, attempts, cache_hit,      saved_input_tokens, saved_output_tokens, saved_cost_pico, outcome, estimated";
+
+fn at_from_millis(at_ms: i64) -> SystemTime {
+    UNIX_EPOCH
+        .checked_add(Duration::from_millis(u64::try_from(at_ms).unwrap_or(0)))
+        .unwrap_or(UNIX_EPOCH)
 }
 
 fn grouped(
@@ -278,13 +503,12 @@ fn grouped(
     f: &UsageFilter,
     column: &str,
 ) -> Result<Vec<UsageGroup>, ModelError> {
-    let (w, args) = where_clause(f);
+    let (w, args) = where_clause(f, '?');
     // `column` is one of our own constants, never request data.
     let sql =
         format!("SELECT {column}, {SUMS} FROM model_calls {w} GROUP BY {column} ORDER BY {column}");
-    let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
     let mut stmt = conn.prepare(&sql)?;
-    let rows = stmt.query_map(refs.as_slice(), |r| {
+    let rows = stmt.query_map(sqlite_args(&args).as_slice(), |r| {
         Ok(UsageGroup {
             key: r.get(0)?,
             totals: totals_from_row(r, 1)?,
@@ -298,22 +522,14 @@ fn grouped(
 }
 
 fn entries(conn: &Connection, f: &UsageFilter) -> Result<Vec<LedgerEntry>, ModelError> {
-    let (w, args) = where_clause(f);
-    let sql = format!(
-        "SELECT at_ms, tenant, episode, stage, profile, model, input_tokens, cached_input_tokens,
-            output_tokens, cost_pico, latency_us, attempts, cache_hit, saved_input_tokens,
-            saved_output_tokens, saved_cost_pico, outcome, estimated FROM model_calls {w}
-            ORDER BY id"
-    );
-    let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
+    let (w, args) = where_clause(f, '?');
+    let sql = format!("SELECT {ENTRY_COLUMNS} FROM model_calls {w} ORDER BY id");
     let mut stmt = conn.prepare(&sql)?;
     let u = |v: Option<i64>| v.map(|x| u64::try_from(x).unwrap_or(0));
-    let rows = stmt.query_map(refs.as_slice(), |r| {
+    let rows = stmt.query_map(sqlite_args(&args).as_slice(), |r| {
         let at_ms: i64 = r.get(0)?;
         Ok(LedgerEntry {
-            at: UNIX_EPOCH
-                .checked_add(Duration::from_millis(u64::try_from(at_ms).unwrap_or(0)))
-                .unwrap_or(UNIX_EPOCH),
+            at: at_from_millis(at_ms),
             tenant: r.get(1)?,
             episode: r.get(2)?,
             stage: r.get(3)?,

@@ -248,7 +248,7 @@ struct Inner {
     metrics: Metrics,
     tokenizer: Tokenizer,
     inflight: Mutex<HashMap<CacheKey, Flight>>,
-    db: ModelDb,
+    db: database::ModelStore,
     /// Upstream calls and abandoned attempts' reads, for shutdown to wait on.
     background: client::Background,
     /// Test hook: the next upstream task panics before calling the provider.
@@ -307,6 +307,29 @@ impl ModelLayer {
     ) -> Result<ModelLayer, ModelError> {
         config.validate()?;
         let db = ModelDb::open(data_dir)?;
+        Self::open_on(config, db.into(), registry)
+    }
+
+    /// As [`ModelLayer::open`], with the cache, ledger and budget book in the PostgreSQL
+    /// database the replicas share.
+    pub fn open_shared(
+        config: ModelsConfig,
+        db: Arc<crate::store::postgres::PgDatabase>,
+        registry: &mut Registry,
+    ) -> Result<ModelLayer, ModelError> {
+        config.validate()?;
+        Self::open_on(
+            config,
+            database::ModelStore::Postgres(database::PgModelDb::new(db)),
+            registry,
+        )
+    }
+
+    fn open_on(
+        config: ModelsConfig,
+        db: database::ModelStore,
+        registry: &mut Registry,
+    ) -> Result<ModelLayer, ModelError> {
         let http = reqwest::Client::builder()
             .build()
             .map_err(|e| ModelError::Config(format!("building the HTTP client: {e}")))?;
@@ -335,7 +358,12 @@ impl ModelLayer {
                     config.disk_cache_entries,
                     config.cache_max_age(),
                 ),
-                budgets: Budgets::new(ledger.clone()),
+                budgets: match &db {
+                    database::ModelStore::Postgres(pg) => {
+                        Budgets::shared(ledger.clone(), pg.clone(), budget::RESERVATION_WAIT)
+                    }
+                    database::ModelStore::Sqlite(_) => Budgets::new(ledger.clone()),
+                },
                 ledger,
                 metrics: Metrics::register(registry),
                 tokenizer: Tokenizer,

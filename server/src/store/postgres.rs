@@ -131,6 +131,11 @@ pub const MIGRATIONS: &[PgMigration] = &[
               );
               CREATE INDEX model_calls_tenant_at ON model_calls (tenant, at_ms);
               CREATE INDEX model_calls_episode ON model_calls (episode);
+              CREATE TABLE budget_accounts (
+                  scope TEXT PRIMARY KEY,
+                  spent_cost_pico BIGINT NOT NULL,
+                  spent_tokens BIGINT NOT NULL
+              );
               CREATE TABLE budget_reservations (
                   id TEXT NOT NULL,
                   scope TEXT NOT NULL,
@@ -229,6 +234,11 @@ impl PgDatabase {
 
     pub fn pool(&self) -> &Pool {
         &self.pool
+    }
+
+    /// The runtime that drives the connections (for work started without waiting on it).
+    pub fn handle(&self) -> &tokio::runtime::Handle {
+        &self.handle
     }
 
     /// Runs `f` to completion on the database runtime, blocking this thread: for the

@@ -34,6 +34,19 @@ async fn replica(dir: &std::path::Path, name: &str, url: &str) -> Replica {
     Replica { server, client }
 }
 
+/// `dir/config.toml` with both stages on the stub at `model_url`, its answers not cached
+/// (episodes with identical requests each ask the model), then `extra` TOML.
+fn write_uncached_config(dir: &std::path::Path, model_url: &str, extra: &str) {
+    std::fs::write(
+        dir.join("config.toml"),
+        format!(
+            "[profiles.stub]\nbase_url = \"{model_url}\"\nmodel = \"stub\"\ncache = \"off\"\n\
+             [stages]\nlanguage_action = \"stub\"\nvision_action = \"stub\"\n{extra}"
+        ),
+    )
+    .unwrap();
+}
+
 async fn get(client: &mut Client, id: &str) -> pb::Episode {
     client
         .get_episode(authed(pb::GetEpisodeRequest {
@@ -169,7 +182,8 @@ async fn a_replica_killed_mid_episode_leaves_the_episode_to_the_other() {
     let delay_ms = Arc::new(AtomicU64::new(0));
     let d = delay_ms.clone();
     let stub = support::model_stub_delayed(move || Duration::from_millis(d.load(Ordering::SeqCst)));
-    write_config(dir.path(), &stub, "");
+    // Uncached: the second episode's decision must ask the (slow) model.
+    write_uncached_config(dir.path(), &stub, "");
     let mut a = replica(dir.path(), "a", &url).await;
     let mut b = replica(dir.path(), "b", &url).await;
 
@@ -230,4 +244,159 @@ async fn a_replica_killed_mid_episode_leaves_the_episode_to_the_other() {
     let got = get(&mut b.client, &ep2.id).await;
     assert_eq!((got.observations, got.decisions), (1, 1));
     drop(b.server);
+}
+
+/// A model answer one replica paid for is a hit on the other: the second replica's memory
+/// misses, the shared table has it.
+#[tokio::test]
+async fn a_model_answer_cached_by_one_replica_is_a_hit_on_the_other() {
+    let Some(url) = support::fresh_database("replicas_cache") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let calls = Arc::new(AtomicU64::new(0));
+    let c = calls.clone();
+    write_config(
+        dir.path(),
+        &support::model_stub_calling(move || {
+            c.fetch_add(1, Ordering::SeqCst);
+        }),
+        "",
+    );
+    let mut a = replica(dir.path(), "a", &url).await;
+    let mut b = replica(dir.path(), "b", &url).await;
+    let first = create_episode(&mut a.client).await;
+    let paid = a
+        .client
+        .observe(authed(observation(&first.id, 0.0, 0)))
+        .await
+        .unwrap()
+        .into_inner();
+    let paid_calls = calls.load(Ordering::SeqCst);
+    assert_eq!(paid_calls, 2, "planner and grounding");
+    assert!(paid.decision.unwrap().usage.iter().all(|u| !u.cache_hit));
+    // A's cache rows are written without the call waiting for them.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while support::query(&url, "SELECT key FROM model_cache").len() < 2 {
+        assert!(
+            Instant::now() < deadline,
+            "A's answers never reached the table"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // The same requests from another episode, on B.
+    let second = create_episode(&mut b.client).await;
+    let hit = b
+        .client
+        .observe(authed(observation(&second.id, 0.0, 0)))
+        .await
+        .unwrap()
+        .into_inner();
+    let usage = hit.decision.unwrap().usage;
+    assert_eq!(usage.len(), 2);
+    assert!(usage.iter().all(|u| u.cache_hit), "{usage:?}");
+    assert_eq!(calls.load(Ordering::SeqCst), paid_calls, "B asked nobody");
+    drop((a.server, b.server));
+}
+
+/// 100 decisions at once, half on each replica, against one tenant token budget: the
+/// reservations are rows both replicas see, so spend stays under the limit (each call
+/// spends less than it reserves); the calls that do not fit are refused with the budget's
+/// error, and the episodes stay active.
+#[tokio::test]
+async fn concurrent_decisions_on_two_replicas_keep_one_tenant_budget() {
+    let Some(url) = support::fresh_database("replicas_budget") else {
+        return;
+    };
+    use sha2::Digest;
+    const LIMIT: i64 = 3000;
+    let dir = tempfile::tempdir().unwrap();
+    let calls = Arc::new(AtomicU64::new(0));
+    let c = calls.clone();
+    let stub = support::model_stub_calling(move || {
+        c.fetch_add(1, Ordering::SeqCst);
+    });
+    // No cache: every episode's identical requests are paid for.
+    write_uncached_config(
+        dir.path(),
+        &stub,
+        &format!(
+            "[[tenants]]\nid = \"t\"\napi_key_sha256 = \"{}\"\ntotal_tokens = {LIMIT}\n",
+            hex::encode(sha2::Sha256::digest(b"dev-key"))
+        ),
+    );
+    let mut a = replica(dir.path(), "a", &url).await;
+    let mut b = replica(dir.path(), "b", &url).await;
+    let mut episodes = Vec::new();
+    for i in 0..100 {
+        let client = if i % 2 == 0 {
+            &mut a.client
+        } else {
+            &mut b.client
+        };
+        episodes.push(create_episode(client).await.id);
+    }
+    let mut tasks = Vec::new();
+    for (i, id) in episodes.iter().enumerate() {
+        let mut client = if i % 2 == 0 {
+            a.client.clone()
+        } else {
+            b.client.clone()
+        };
+        let id = id.clone();
+        tasks.push(tokio::spawn(async move {
+            client.observe(authed(observation(&id, 0.0, 0))).await
+        }));
+    }
+    let (mut decided, mut refused) = (0, 0);
+    for t in tasks {
+        match t.await.unwrap() {
+            Ok(r) => {
+                assert!(r.into_inner().decision.is_some());
+                decided += 1;
+            }
+            Err(e) => {
+                assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e}");
+                assert!(
+                    e.message().contains("tenant \"t\" total token budget"),
+                    "{e}"
+                );
+                refused += 1;
+            }
+        }
+    }
+    assert!(
+        decided > 0 && refused > 0,
+        "{decided} decided, {refused} refused"
+    );
+    // Settlements and ledger rows are written after the answers: wait for them.
+    let spent = || -> (i64, i64) {
+        let rows = support::query(
+            &url,
+            "SELECT (SELECT spent_tokens FROM budget_accounts WHERE scope = 'total/t'),
+                    (SELECT CAST(COALESCE(SUM(input_tokens + output_tokens), 0) AS BIGINT)
+                     FROM model_calls WHERE tenant = 't'),
+                    (SELECT COUNT(*) FROM budget_reservations)",
+        );
+        let pending: i64 = rows[0].get(2);
+        if pending > 0 {
+            return (-1, -1);
+        }
+        (rows[0].get(0), rows[0].get(1))
+    };
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let (account, ledger) = loop {
+        let (account, ledger) = spent();
+        if account >= 0 && ledger == calls.load(Ordering::SeqCst) as i64 * 15 {
+            break (account, ledger);
+        }
+        assert!(Instant::now() < deadline, "settlements never landed");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(account, ledger, "the book agrees with the ledger");
+    assert!(ledger <= LIMIT, "spent {ledger} of {LIMIT}");
+    // Refused for budget, the episodes are still active (a tenant budget does not end them).
+    let got = get(&mut b.client, &episodes[0]).await;
+    assert_eq!(got.status, pb::EpisodeStatus::Active as i32);
+    drop((a.server, b.server));
 }
