@@ -495,6 +495,7 @@ fn trim(
 #[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 mod tests {
     use super::*;
+    use crate::model::database::ModelDb;
     use crate::model::profile::Detail;
     use crate::model::request::Role;
     use bytes::Bytes;

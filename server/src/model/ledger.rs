@@ -570,6 +570,7 @@ pub fn groups_by_key(groups: &[UsageGroup]) -> BTreeMap<&str, &UsageTotals> {
 #[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 mod tests {
     use super::*;
+    use crate::model::database::ModelDb;
 
     fn entry(
         tenant: &str,

@@ -51,7 +51,10 @@ async fn slow_ledger_writes_do_not_delay_a_cache_hit() {
     let layer = layer(dir.path()).await;
     layer.call(&ctx(), request("warm")).await.unwrap();
     layer.flush().await;
-    layer.inner.db.delay_writes(Duration::from_millis(200));
+    let crate::model::database::ModelStore::Sqlite(db) = &layer.inner.db else {
+        panic!("the test layer is on SQLite");
+    };
+    db.delay_writes(Duration::from_millis(200));
 
     // Misses and hits at once: every one of them queues writes that each sleep 200 ms.
     let mut tasks = Vec::new();
