@@ -37,6 +37,30 @@ pub struct Settings {
     pub shutdown_drain_s: f64,
     /// Connection and request limits of the tenant-facing listeners.
     pub limits: Limits,
+    /// How much of the images shown to the models is kept with the decisions.
+    pub decision_media: DecisionMedia,
+}
+
+/// Retention of the decisions' images (the JPEGs each model stage was sent), which the
+/// viewer and `GetDecisionView` serve. Whether an episode keeps them at all is
+/// `[episode_defaults] keep_decision_images` or the episode's own `keep_decision_images`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DecisionMedia {
+    /// Bytes of images one episode may keep; past it its oldest decisions' images go first.
+    pub max_episode_bytes: u64,
+    /// Images older than this are deleted (checked at start-up and hourly), seconds;
+    /// 0: kept as long as their episode.
+    pub max_age_s: f64,
+}
+
+impl Default for DecisionMedia {
+    fn default() -> Self {
+        Self {
+            max_episode_bytes: 64 * 1024 * 1024,
+            max_age_s: 30.0 * 86_400.0,
+        }
+    }
 }
 
 /// What one client (or many) may hold of the server at once.
@@ -118,6 +142,7 @@ impl Default for Settings {
             decision_timeout_s: 120.0,
             shutdown_drain_s: 0.0,
             limits: Limits::default(),
+            decision_media: DecisionMedia::default(),
         }
     }
 }
@@ -296,6 +321,9 @@ pub const ENV_SETTINGS: &[(&str, EnvType)] = &[
     ("episode_defaults.min_progress_m", EnvType::Number),
     ("episode_defaults.turn_after_no_progress", EnvType::Integer),
     ("episode_defaults.preset", EnvType::Text),
+    ("episode_defaults.keep_decision_images", EnvType::Boolean),
+    ("decision_media.max_episode_bytes", EnvType::Integer),
+    ("decision_media.max_age_s", EnvType::Number),
     ("limits.max_connections", EnvType::Integer),
     ("limits.max_requests_in_flight", EnvType::Integer),
     ("limits.header_read_timeout_s", EnvType::Number),
@@ -402,6 +430,13 @@ impl Settings {
             self.decision_timeout_s,
             0.1,
             MAX_ENGINE_S,
+        )?;
+        // Ten years: the largest age cap that still means "old".
+        in_range(
+            "decision_media.max_age_s",
+            self.decision_media.max_age_s,
+            0.0,
+            10.0 * 365.0 * 86_400.0,
         )?;
         let l = &self.limits;
         for (key, v) in [

@@ -149,6 +149,9 @@ pub struct EpisodeDefaults {
     pub turn_after_no_progress: u32,
     /// The method preset of episodes that name none (README, "Presets").
     pub preset: Preset,
+    /// Whether episodes keep the images each model stage was sent (`[decision_media]`
+    /// bounds how much), unless the episode says otherwise.
+    pub keep_decision_images: bool,
 }
 
 impl Default for EpisodeDefaults {
@@ -163,6 +166,7 @@ impl Default for EpisodeDefaults {
             min_progress_m: 1.0,
             turn_after_no_progress: 2,
             preset: Preset::Lavira,
+            keep_decision_images: true,
         }
     }
 }
@@ -202,6 +206,8 @@ pub struct EpisodeConfig {
     /// by `user`) hits on a second identical run.
     pub model_user: Option<String>,
     pub method: MethodSettings,
+    /// Whether the images each model stage was sent are kept with the decisions.
+    pub keep_decision_images: bool,
 }
 
 impl EpisodeConfig {
@@ -708,6 +714,9 @@ pub fn resolve_stored(
         ground_truth: req.ground_truth.clone(),
         model_user: req.model_user.clone(),
         method,
+        keep_decision_images: *req
+            .keep_decision_images
+            .get_or_insert(defaults.keep_decision_images),
     };
     Ok((req, config))
 }

@@ -196,6 +196,7 @@ impl RunningServer {
             shutdown.clone(),
         ));
         let eviction_task = tokio::spawn(evict_idle_episodes(core.clone(), shutdown.clone()));
+        let pruning_task = tokio::spawn(prune_old_views(core.clone(), shutdown.clone()));
         tracing::info!(%grpc_addr, %http_addr, %admin_addr, data_dir = %settings.data_dir.display(), "serving");
         Ok(Self {
             grpc_addr,
@@ -206,7 +207,13 @@ impl RunningServer {
             grace: settings.shutdown_grace(),
             drain: settings.shutdown_drain(),
             health: health_reporter,
-            tasks: vec![grpc_task, http_task, admin_task, eviction_task],
+            tasks: vec![
+                grpc_task,
+                http_task,
+                admin_task,
+                eviction_task,
+                pruning_task,
+            ],
             _data_dir_lock: data_dir_lock,
         })
     }
@@ -248,6 +255,22 @@ impl RunningServer {
 
     pub fn shutdown_token(&self) -> CancellationToken {
         self.shutdown.clone()
+    }
+}
+
+/// Until shutdown: deletes the decisions' images older than `[decision_media] max_age_s`,
+/// at start-up and then hourly.
+async fn prune_old_views(core: Arc<Core>, stop: CancellationToken) {
+    loop {
+        match core.prune_old_views().await {
+            Ok(0) => {}
+            Ok(n) => tracing::info!(deleted = n, "old decision images deleted"),
+            Err(error) => tracing::warn!(%error, "deleting old decision images failed"),
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(Duration::from_secs(3600)) => {}
+            _ = stop.cancelled() => return,
+        }
     }
 }
 

@@ -46,6 +46,16 @@ pub fn model_image(rgb: &RgbImage, max_side: Option<u32>) -> Result<ModelImage, 
     }
 }
 
+/// An image as a model stage was sent it, kept with the decision when the episode's
+/// `keep_decision_images` is on (the viewer's "what the model saw").
+#[derive(Debug, Clone, PartialEq)]
+pub struct SentView {
+    /// The planner's direction (`front`, …) or `grounding`.
+    pub name: String,
+    pub stage: crate::model::Stage,
+    pub image: ModelImage,
+}
+
 /// Resizes packed rgb8 to `w`×`h`: an exact box average when the sides divide evenly (the
 /// thumbnails: a few additions per pixel), a triangle filter otherwise.
 fn shrink(pixels: &[u8], width: u32, height: u32, w: u32, h: u32) -> Result<Vec<u8>, String> {

@@ -25,10 +25,14 @@ mod wire;
 pub use apply::{
     AppliedTarget, Grounded, action_text, apply, camera_model, depth_image, shortfall_of,
 };
-pub use media::{ModelImage, model_image, pack_history_images, thumbnail, unpack_history_images};
+pub use media::{
+    ModelImage, SentView, model_image, pack_history_images, thumbnail, unpack_history_images,
+};
 pub use runtime::{HistoryRecord, Runtime, SnapshotError, robot_config};
 pub use stages::{VisionRetry, reask_vision, run_models};
-pub use wire::{DecisionTimes, decision_record, hold_command, stop_command, to_pb_command};
+pub use wire::{
+    DecisionTimes, decision_record, hold_command, pb_stage, stop_command, to_pb_command,
+};
 
 /// Everything a decision needs, captured under the episode lock.
 pub struct DecisionInput {
@@ -67,6 +71,8 @@ pub struct DecisionOutput {
     pub details: serde_json::Value,
     /// The images this decision leaves in the planner's history (stored with its row).
     pub history_images: Option<bytes::Bytes>,
+    /// The images the stages were sent (empty unless the episode keeps them).
+    pub sent_views: Vec<SentView>,
     /// What asking the Vision Action again takes (a navigate decision grounded by a model).
     pub vision_retry: Option<VisionRetry>,
     /// What the box's target fell short by, when it did and the Vision Action was asked

@@ -1,6 +1,7 @@
 //! The two model stages of a decision: the planner call, the grounding call, the re-ask.
 use super::media::{
-    ModelImage, model_image, off_runtime, pack_history_images, thumbnail, unpack_history_images,
+    ModelImage, SentView, model_image, off_runtime, pack_history_images, thumbnail,
+    unpack_history_images,
 };
 use super::wire::stage_usage;
 use super::{DecisionError, DecisionInput, DecisionOutput};
@@ -170,6 +171,7 @@ struct StageRecords {
     usage: Vec<pb::StageUsage>,
     details: serde_json::Map<String, serde_json::Value>,
     model_wait_ms: f64,
+    sent_views: Vec<SentView>,
 }
 
 impl StageRecords {
@@ -372,6 +374,21 @@ pub async fn run_models(
             },
         },
         Some(profile) => {
+            if input.config.keep_decision_images {
+                records
+                    .sent_views
+                    .extend(
+                        input
+                            .views
+                            .iter()
+                            .zip(&view_images)
+                            .map(|(v, img)| SentView {
+                                name: v.direction.clone(),
+                                stage: Stage::LanguageAction,
+                                image: img.clone(),
+                            }),
+                    );
+            }
             let call = StageCall {
                 models,
                 prompts,
@@ -433,6 +450,7 @@ pub async fn run_models(
         model_wait_ms: records.model_wait_ms,
         details: serde_json::Value::Object(records.details),
         history_images,
+        sent_views: records.sent_views,
         vision_retry: grounding.retry,
         reasked: None,
     })
@@ -627,6 +645,13 @@ async fn ground(
     let want_point = input.config.ablation.pixel == pb::PixelSelection::ModelPoint as i32;
     let conv = convention(&profile);
     let sent = (img.width, img.height);
+    if input.config.keep_decision_images {
+        records.sent_views.push(SentView {
+            name: "grounding".into(),
+            stage: Stage::VisionAction,
+            image: img.clone(),
+        });
+    }
     let request = grounding_request(prompts, input, view, &asked, img, conv, want_point)?;
     // A box must also convert to pixels; otherwise it is as bad as invalid JSON.
     let validator = move |v: &serde_json::Value| {

@@ -184,6 +184,8 @@ pub fn decision_record(
         robot_ms: times.robot_ms,
         details_json: details.to_string(),
         waypoint_id,
+        // Listed by the trace from what is stored when it is read.
+        kept_views: Vec::new(),
     }
 }
 
@@ -197,7 +199,7 @@ fn pb_action(l: &LanguageAction) -> pb::DecisionAction {
 }
 
 /// The trace's form of a model stage.
-fn pb_stage(s: Stage) -> pb::Stage {
+pub fn pb_stage(s: Stage) -> pb::Stage {
     match s {
         Stage::LanguageAction => pb::Stage::LanguageAction,
         Stage::VisionAction => pb::Stage::VisionAction,

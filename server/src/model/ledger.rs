@@ -103,7 +103,12 @@ pub struct UsageSummary {
     pub by_model: Vec<UsageGroup>,
     pub by_stage: Vec<UsageGroup>,
     pub by_profile: Vec<UsageGroup>,
+    /// By UTC day (`YYYY-MM-DD`), oldest first.
+    pub by_day: Vec<UsageGroup>,
 }
+
+/// The UTC day of a call as a grouping column (`at_ms` is unix milliseconds).
+const DAY: &str = "strftime('%Y-%m-%d', at_ms / 1000, 'unixepoch')";
 
 pub(crate) fn millis(t: SystemTime) -> i64 {
     t.duration_since(UNIX_EPOCH)
@@ -189,6 +194,7 @@ impl Ledger {
                 by_model: grouped(c, &f, "model")?,
                 by_stage: grouped(c, &f, "stage")?,
                 by_profile: grouped(c, &f, "profile")?,
+                by_day: grouped(c, &f, DAY)?,
             })
         })
     }
@@ -279,7 +285,7 @@ fn grouped(
     column: &str,
 ) -> Result<Vec<UsageGroup>, ModelError> {
     let (w, args) = where_clause(f);
-    // `column` is one of our own constants, never request data.
+    // `column` is one of our own constants (a column or [`DAY`]), never request data.
     let sql =
         format!("SELECT {column}, {SUMS} FROM model_calls {w} GROUP BY {column} ORDER BY {column}");
     let refs: Vec<&dyn ToSql> = args.iter().map(|a| a.as_ref()).collect();
@@ -379,6 +385,28 @@ mod tests {
             outcome: "ok".into(),
             estimated: false,
         }
+    }
+
+    #[test]
+    fn groups_by_utc_day() {
+        let dir = tempfile::tempdir().unwrap();
+        let l = Ledger::new(ModelDb::open(dir.path()).unwrap());
+        // 2026-12-16 23:59:59 and 2026-12-17 00:00:00 UTC, then later that day.
+        for (at_s, cost) in [(1_797_465_599, 1), (1_797_465_600, 2), (1_797_500_000, 4)] {
+            let mut e = entry("t1", "e1", "language_action", Usage::default(), Some(cost));
+            e.at = UNIX_EPOCH + Duration::from_secs(at_s);
+            l.record(&e).unwrap();
+        }
+        let s = l.summary(&UsageFilter::default()).unwrap();
+        let days: Vec<(&str, u64, Cost)> = s
+            .by_day
+            .iter()
+            .map(|g| (g.key.as_str(), g.totals.calls, g.totals.cost))
+            .collect();
+        assert_eq!(
+            days,
+            [("2026-12-16", 1, Cost(1)), ("2026-12-17", 2, Cost(6))]
+        );
     }
 
     #[test]

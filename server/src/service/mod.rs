@@ -20,6 +20,7 @@ use tokio::sync::OwnedMutexGuard;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
+mod decision_views;
 pub mod live;
 pub mod metrics;
 mod observe;
@@ -467,13 +468,19 @@ impl Core {
     pub async fn trace(&self, tenant: &Tenant, id: &str) -> Result<pb::Trace, ServiceError> {
         let (record, _) = self.summary(tenant, id).await?;
         let e = record.id.clone();
-        let rows = self.blocking(move |s| s.decisions(&e)).await?;
+        let (rows, kept) = self
+            .blocking(move |s| Ok((s.decisions(&e)?, s.view_listing(&e)?)))
+            .await?;
         let mut decisions = Vec::with_capacity(rows.len());
         for r in rows {
-            decisions.push(
-                pb::Decision::decode(r.decision.as_slice())
-                    .map_err(|e| ServiceError::internal_from("stored decision", e))?,
-            );
+            let mut d = pb::Decision::decode(r.decision.as_slice())
+                .map_err(|e| ServiceError::internal_from("stored decision", e))?;
+            d.kept_views = kept
+                .iter()
+                .filter(|v| v.decision == d.index)
+                .map(decision_views::kept_view)
+                .collect();
+            decisions.push(d);
         }
         Ok(pb::Trace {
             episode_id: record.id,

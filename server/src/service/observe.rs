@@ -338,13 +338,20 @@ impl Core {
             outcome,
             state,
             thumbnail,
+            views,
             server_ms,
         } = applied;
         self.metrics
             .decision_server_seconds
             .observe(server_ms / 1000.0);
-        self.commit(ep, record, accepted, outcome, state, thumbnail)
-            .await
+        let episode = record.id.clone();
+        let response = self
+            .commit(ep, record, accepted, outcome, state, thumbnail)
+            .await?;
+        if let Some(d) = &response.decision {
+            self.keep_views(&episode, d.index, views).await;
+        }
+        Ok(response)
     }
 
     /// The episode's own budget refusing a call ends the episode (its row only: the

@@ -373,6 +373,8 @@ pub struct Applied {
     pub outcome: StepOutcome,
     pub state: Vec<u8>,
     pub thumbnail: Option<Vec<u8>>,
+    /// The images the stages were sent, to keep with the decision.
+    pub views: Vec<crate::store::ViewRecord>,
     /// Server time of the decision, waits on model providers excluded.
     pub server_ms: f64,
 }
@@ -393,6 +395,7 @@ pub fn apply_decision(
     let applied = decision::apply(rt, input, &mut out);
     let action = decision::action_text(&out.language, &applied);
     let thumbnail = out.history_images.take();
+    let views = super::decision_views::to_records(std::mem::take(&mut out.sent_views));
     let cut_back = match &out.language.action {
         LanguageAction::Backtrack { waypoint_id } if input.config.method.backtrack_cuts_history => {
             Some(*waypoint_id)
@@ -489,6 +492,7 @@ pub fn apply_decision(
         },
         state: snapshot(rt)?,
         thumbnail: thumbnail.map(|t| t.to_vec()),
+        views,
         server_ms,
     })
 }

@@ -48,6 +48,29 @@ pub struct DecisionRecord {
     pub thumbnail: Option<Vec<u8>>,
 }
 
+/// An image a model stage was sent for a decision: the JPEG exactly as it went out.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewRecord {
+    /// `front`, `left`, `right`, `back` (the planner's views) or `grounding`.
+    pub name: String,
+    /// The stage it was sent to, as the ledger names it: `language_action`, `vision_action`.
+    pub stage: String,
+    pub width: u32,
+    pub height: u32,
+    pub jpeg: Vec<u8>,
+}
+
+/// A kept image without its bytes: what the trace lists.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewListing {
+    pub decision: u32,
+    pub name: String,
+    pub stage: String,
+    pub width: u32,
+    pub height: u32,
+    pub bytes: u64,
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
     #[error("tenant {tenant} already has {limit} open episodes")]
@@ -99,4 +122,26 @@ pub trait EpisodeStore: Send + Sync + 'static {
     /// Only the history thumbnails (decision index, JPEG), in decision order: what restoring
     /// an episode needs, without reading the decisions themselves.
     fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError>;
+    /// Keeps the images of decision `decision` (stored at `at`, unix seconds), then deletes
+    /// the episode's oldest decisions' images while it keeps more than `max_episode_bytes`
+    /// (the new ones too, when they alone are more).
+    fn put_views(
+        &self,
+        episode: &str,
+        decision: u32,
+        views: &[ViewRecord],
+        at: f64,
+        max_episode_bytes: u64,
+    ) -> Result<(), StoreError>;
+    /// One kept image.
+    fn view(
+        &self,
+        episode: &str,
+        decision: u32,
+        name: &str,
+    ) -> Result<Option<ViewRecord>, StoreError>;
+    /// Every kept image of the episode, without bytes, by decision then name.
+    fn view_listing(&self, episode: &str) -> Result<Vec<ViewListing>, StoreError>;
+    /// Deletes the images stored before `before` (unix seconds); returns how many.
+    fn prune_views(&self, before: f64) -> Result<u64, StoreError>;
 }

@@ -1,7 +1,10 @@
 //! SQLite in WAL mode with `synchronous = NORMAL`: a committed transaction survives a killed
 //! process without an fsync per observation (it may be lost only on power failure).
 use super::legacy_rows;
-use super::{DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, Page, StoreError};
+use super::{
+    DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, Page, StoreError, ViewListing,
+    ViewRecord,
+};
 use crate::migrations::{Migration, has_column};
 use rusqlite::{Connection, OptionalExtension, Transaction, params};
 use std::path::Path;
@@ -95,6 +98,28 @@ const MIGRATIONS: &[Migration] = &[
                 legacy_rows::upgrade_response,
             )?;
             rewrite_blobs(tx, "episodes", "config", legacy_rows::upgrade_config)
+        },
+    },
+    Migration {
+        name: "decision_views: the images each model stage was sent",
+        apply: |tx| {
+            // Apart from `decisions`: pruned by size and age without touching the trace.
+            tx.execute_batch(
+                "CREATE TABLE IF NOT EXISTS decision_views (
+                     episode_id TEXT NOT NULL REFERENCES episodes(id),
+                     idx INTEGER NOT NULL,
+                     name TEXT NOT NULL,
+                     stage TEXT NOT NULL,
+                     width INTEGER NOT NULL,
+                     height INTEGER NOT NULL,
+                     bytes INTEGER NOT NULL,
+                     stored_at REAL NOT NULL,
+                     jpeg BLOB NOT NULL,
+                     PRIMARY KEY (episode_id, idx, name)
+                 );
+                 CREATE INDEX IF NOT EXISTS decision_views_stored_at
+                     ON decision_views (stored_at);",
+            )
         },
     },
 ];
@@ -429,6 +454,118 @@ impl EpisodeStore for SqliteStore {
             Ok(rows)
         })
     }
+
+    fn put_views(
+        &self,
+        episode: &str,
+        decision: u32,
+        views: &[ViewRecord],
+        at: f64,
+        max_episode_bytes: u64,
+    ) -> Result<(), StoreError> {
+        self.with(|conn| {
+            let tx = conn.transaction()?;
+            {
+                let mut insert = tx.prepare_cached(
+                    "INSERT OR REPLACE INTO decision_views
+                         (episode_id, idx, name, stage, width, height, bytes, stored_at, jpeg)
+                     VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+                )?;
+                for v in views {
+                    insert.execute(params![
+                        episode,
+                        decision,
+                        v.name,
+                        v.stage,
+                        v.width,
+                        v.height,
+                        v.jpeg.len() as i64,
+                        at,
+                        v.jpeg
+                    ])?;
+                }
+                // Over the cap: the oldest decisions' images go first, whole decisions.
+                let mut sizes = tx.prepare_cached(
+                    "SELECT idx, SUM(bytes) FROM decision_views WHERE episode_id = ?1
+                     GROUP BY idx ORDER BY idx DESC",
+                )?;
+                let per_decision = sizes
+                    .query_map(params![episode], |r| {
+                        Ok((r.get::<_, u32>(0)?, r.get::<_, i64>(1)?))
+                    })?
+                    .collect::<rusqlite::Result<Vec<_>>>()?;
+                let mut kept = 0u64;
+                let first_dropped = per_decision.into_iter().find_map(|(idx, bytes)| {
+                    kept = kept.saturating_add(u64::try_from(bytes).unwrap_or(0));
+                    (kept > max_episode_bytes).then_some(idx)
+                });
+                if let Some(idx) = first_dropped {
+                    tx.execute(
+                        "DELETE FROM decision_views WHERE episode_id = ?1 AND idx <= ?2",
+                        params![episode, idx],
+                    )?;
+                }
+            }
+            tx.commit()
+        })
+    }
+
+    fn view(
+        &self,
+        episode: &str,
+        decision: u32,
+        name: &str,
+    ) -> Result<Option<ViewRecord>, StoreError> {
+        self.with(|conn| {
+            conn.query_row(
+                "SELECT name, stage, width, height, jpeg FROM decision_views
+                 WHERE episode_id = ?1 AND idx = ?2 AND name = ?3",
+                params![episode, decision, name],
+                |r| {
+                    Ok(ViewRecord {
+                        name: r.get(0)?,
+                        stage: r.get(1)?,
+                        width: r.get(2)?,
+                        height: r.get(3)?,
+                        jpeg: r.get(4)?,
+                    })
+                },
+            )
+            .optional()
+        })
+    }
+
+    fn view_listing(&self, episode: &str) -> Result<Vec<ViewListing>, StoreError> {
+        self.with(|conn| {
+            let mut stmt = conn.prepare_cached(
+                "SELECT idx, name, stage, width, height, bytes FROM decision_views
+                 WHERE episode_id = ?1 ORDER BY idx, name",
+            )?;
+            let rows = stmt
+                .query_map(params![episode], |r| {
+                    Ok(ViewListing {
+                        decision: r.get(0)?,
+                        name: r.get(1)?,
+                        stage: r.get(2)?,
+                        width: r.get(3)?,
+                        height: r.get(4)?,
+                        bytes: u64::try_from(r.get::<_, i64>(5)?).unwrap_or(0),
+                    })
+                })?
+                .collect::<rusqlite::Result<Vec<_>>>()?;
+            Ok(rows)
+        })
+    }
+
+    fn prune_views(&self, before: f64) -> Result<u64, StoreError> {
+        self.with(|conn| {
+            conn.execute(
+                "DELETE FROM decision_views WHERE stored_at < ?1",
+                params![before],
+            )
+            .map(|n| n as u64)
+        })
+    }
 }
 
 #[cfg(test)]
@@ -677,5 +814,57 @@ mod tests {
             Some(vec![0xff, 0xd8])
         );
         assert_eq!(store.thumbnails("e0").unwrap(), vec![(0, vec![0xff, 0xd8])]);
+    }
+
+    #[test]
+    fn decision_views_are_capped_per_episode_and_pruned_by_age() {
+        let dir = std::env::temp_dir().join(format!("lavira-store-{}", uuid::Uuid::new_v4()));
+        let store = SqliteStore::open(&dir.join("episodes.sqlite3")).unwrap();
+        store.create_episode(&record("e0", "a"), 10).unwrap();
+        let view = |name: &str, n: usize| ViewRecord {
+            name: name.into(),
+            stage: "language_action".into(),
+            width: 64,
+            height: 48,
+            jpeg: vec![0xd8; n],
+        };
+        // Three decisions of 300 bytes under a 700-byte cap: the first one's go.
+        for (i, at) in [(0, 10.0), (1, 20.0), (2, 30.0)] {
+            store
+                .put_views(
+                    "e0",
+                    i,
+                    &[view("front", 100), view("grounding", 200)],
+                    at,
+                    700,
+                )
+                .unwrap();
+        }
+        let listing = store.view_listing("e0").unwrap();
+        let kept: Vec<(u32, &str)> = listing
+            .iter()
+            .map(|v| (v.decision, v.name.as_str()))
+            .collect();
+        assert_eq!(
+            kept,
+            [
+                (1, "front"),
+                (1, "grounding"),
+                (2, "front"),
+                (2, "grounding")
+            ]
+        );
+        assert_eq!(listing[1].bytes, 200);
+        assert!(store.view("e0", 0, "front").unwrap().is_none());
+        let got = store.view("e0", 2, "grounding").unwrap().unwrap();
+        assert_eq!((got.width, got.height, got.jpeg.len()), (64, 48, 200));
+        // Decisions stored before 25 s are gone; the newer stay.
+        assert_eq!(store.prune_views(25.0).unwrap(), 2);
+        assert_eq!(store.view_listing("e0").unwrap().len(), 2);
+        // A decision larger than the cap alone keeps nothing.
+        store
+            .put_views("e0", 3, &[view("front", 800)], 40.0, 700)
+            .unwrap();
+        assert!(store.view_listing("e0").unwrap().is_empty());
     }
 }

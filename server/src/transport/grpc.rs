@@ -218,4 +218,33 @@ impl pb::navigation_server::Navigation for GrpcApi {
         )
         .await
     }
+
+    async fn get_decision_view(
+        &self,
+        req: Request<pb::GetDecisionViewRequest>,
+    ) -> Result<Response<pb::DecisionView>, Status> {
+        self.unary(
+            "GetDecisionView",
+            req,
+            |r| r.episode_id.clone(),
+            |core, t, r| async move {
+                core.decision_view(&t, &r.episode_id, r.decision_index, &r.name)
+                    .await
+            },
+        )
+        .await
+    }
+
+    async fn get_budgets(
+        &self,
+        req: Request<pb::GetBudgetsRequest>,
+    ) -> Result<Response<pb::BudgetReport>, Status> {
+        self.unary(
+            "GetBudgets",
+            req,
+            |_| String::new(),
+            |core, t, _| async move { core.budgets(&t).await },
+        )
+        .await
+    }
 }

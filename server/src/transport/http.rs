@@ -44,7 +44,13 @@ pub fn router(state: HttpState, max_body: usize, max_in_flight: usize) -> Router
         .route("/v1/episodes/{id}/end", post(end_episode))
         .route("/v1/episodes/{id}/trace", get(trace))
         .route("/v1/episodes/{id}/map.png", get(map_png))
+        .route(
+            "/v1/episodes/{id}/decisions/{index}/views/{file}",
+            get(decision_view),
+        )
         .route("/v1/usage", get(usage))
+        .route("/v1/budgets", get(budgets))
+        .merge(super::ui::router())
         .fallback(|| async { ServiceError::not_found("route").into_response() })
         .layer(DefaultBodyLimit::max(max_body))
         .layer(shed)
@@ -348,21 +354,81 @@ async fn trace(State(s): State<HttpState>, caller: Caller, Path(id): Path<String
     .await
 }
 
-async fn map_png(State(s): State<HttpState>, caller: Caller, Path(id): Path<String>) -> Response {
-    let result = match tenant(&s, &caller) {
-        Ok(t) => s.core.map(&t, &id).await,
+/// A binary answer (an image): authenticated and counted like [`call`], served with its
+/// content type and caching headers.
+async fn binary<Fut>(
+    state: &HttpState,
+    caller: &Caller,
+    method: &'static str,
+    headers: [(header::HeaderName, &'static str); 2],
+    f: impl FnOnce(Arc<Core>, Tenant) -> Fut,
+) -> Response
+where
+    Fut: std::future::Future<Output = Result<Vec<u8>, ServiceError>>,
+{
+    let result = match tenant(state, caller) {
+        Ok(t) => f(state.core.clone(), t).await,
         Err(e) => Err(e),
     };
+    state.core.metrics.count(
+        "http",
+        method,
+        result.as_ref().map_or_else(|e| e.code(), |_| "OK"),
+    );
     match result {
-        Ok(map) => {
-            s.core.metrics.count("http", "GetMap", "OK");
-            ([(header::CONTENT_TYPE, "image/png")], map.png).into_response()
-        }
-        Err(e) => {
-            s.core.metrics.count("http", "GetMap", e.code());
-            e.into_response()
-        }
+        Ok(bytes) => (headers, bytes).into_response(),
+        Err(e) => e.into_response(),
     }
+}
+
+async fn map_png(State(s): State<HttpState>, caller: Caller, Path(id): Path<String>) -> Response {
+    // The map changes with every observation: never cached.
+    let headers = [
+        (header::CONTENT_TYPE, "image/png"),
+        (header::CACHE_CONTROL, "no-store"),
+    ];
+    binary(&s, &caller, "GetMap", headers, |core, t| async move {
+        core.map(&t, &id).await.map(|m| m.png)
+    })
+    .await
+}
+
+/// `GET /v1/episodes/{id}/decisions/{index}/views/{name}.jpg`: one image a model stage was
+/// sent. A decision's images never change once kept, so the browser may keep them.
+async fn decision_view(
+    State(s): State<HttpState>,
+    caller: Caller,
+    Path((id, index, file)): Path<(String, String, String)>,
+) -> Response {
+    let headers = [
+        (header::CONTENT_TYPE, "image/jpeg"),
+        (header::CACHE_CONTROL, "private, max-age=86400, immutable"),
+    ];
+    binary(
+        &s,
+        &caller,
+        "GetDecisionView",
+        headers,
+        |core, t| async move {
+            let index: u32 = index.parse().map_err(|_| {
+                ServiceError::invalid("decision_index", "must be a decision's index (0, 1, …)")
+            })?;
+            let name = file.strip_suffix(".jpg").ok_or_else(|| {
+                ServiceError::not_found(format!("view {file:?}: views are served as NAME.jpg"))
+            })?;
+            core.decision_view(&t, &id, index, name)
+                .await
+                .map(|v| v.jpeg)
+        },
+    )
+    .await
+}
+
+async fn budgets(State(s): State<HttpState>, caller: Caller) -> Response {
+    call(&s, &caller, "GetBudgets", "", |core, t| async move {
+        core.budgets(&t).await
+    })
+    .await
 }
 
 #[derive(Deserialize)]

@@ -5,6 +5,7 @@ pub mod grpc_status;
 pub mod http;
 pub mod http_error;
 pub mod openapi;
+pub mod ui;
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]

@@ -12,8 +12,8 @@ fn error_responses() -> Value {
 
 fn op(summary: &str, request: Option<&str>, response: &str, params: Value) -> Value {
     let mut responses = error_responses();
-    let content = if response == "png" {
-        json!({ "image/png": { "schema": { "type": "string", "format": "binary" } } })
+    let content = if response == "png" || response == "jpeg" {
+        json!({ format!("image/{response}"): { "schema": { "type": "string", "format": "binary" } } })
     } else {
         json!({ "application/json": { "schema": { "$ref": format!("#/components/schemas/{response}") } } })
     };
@@ -90,7 +90,8 @@ pub fn document() -> Value {
                         "ablation": object("lavira.v1.Ablation: the paper's Table III switches"),
                         "cache_mode": { "type": "string" },
                         "labels": { "type": "object", "additionalProperties": { "type": "string" } },
-                        "model_user": { "type": "string", "maxLength": 1024, "description": "the `user` of the episode's model calls; default: the episode id" }
+                        "model_user": { "type": "string", "maxLength": 1024, "description": "the `user` of the episode's model calls; default: the episode id" },
+                        "keep_decision_images": { "type": "boolean", "description": "keep the images each model stage was sent; default: the server's `[episode_defaults] keep_decision_images` (true)" }
                     }
                 },
                 "Episode": object("lavira.v1.Episode: id, tenant_id, status, end_reason, config (defaults resolved), created_at_unix_s, updated_at_unix_s, steps, decisions, observations, last_pose, path_length_m"),
@@ -104,7 +105,8 @@ pub fn document() -> Value {
                 "ObserveRequest": object("lavira.v1.ObserveRequest: pose {x, y, yaw}, timestamp_s, views[] {name, rgb, depth} with images {encoding, width, height, data (base64)}, sequence"),
                 "ObserveResponse": object("lavira.v1.ObserveResponse: command {kind, discrete | velocity | waypoints | primitive, reason}, decision, status, step, sequence"),
                 "Trace": object("lavira.v1.Trace: episode_id, decisions[] {index, time_unix_s, action DECISION_ACTION_NAVIGATE | _BACKTRACK | _STOP, direction, …, usage[] {stage STAGE_LANGUAGE_ACTION | STAGE_VISION_ACTION, cost_usd (absent when unknown), …}}"),
-                "UsageReport": object("lavira.v1.UsageReport: tenant_id, episode_id, totals, groups[]")
+                "UsageReport": object("lavira.v1.UsageReport: tenant_id, episode_id, totals, groups[] (keys stage=, model=, profile=, episode=, day=YYYY-MM-DD in UTC)"),
+                "BudgetReport": object("lavira.v1.BudgetReport: tenant_id, budgets[] {name daily_usd | daily_tokens | total_usd | total_tokens, limit, spent, left}")
             }
         },
         "paths": {
@@ -122,6 +124,12 @@ pub fn document() -> Value {
             "/v1/episodes/{id}/end": { "post": op("End an episode", None, "Episode", id_param()) },
             "/v1/episodes/{id}/trace": { "get": op("The episode's decisions", None, "Trace", id_param()) },
             "/v1/episodes/{id}/map.png": { "get": op("The episode's map as a PNG", None, "png", id_param()) },
+            "/v1/episodes/{id}/decisions/{index}/views/{name}.jpg": { "get": op("One image a model stage was sent for a decision (Decision.kept_views lists them)", None, "jpeg", json!([
+                { "name": "id", "in": "path", "required": true, "schema": { "type": "string" } },
+                { "name": "index", "in": "path", "required": true, "schema": { "type": "integer", "minimum": 0 } },
+                { "name": "name", "in": "path", "required": true, "schema": { "type": "string" }, "description": "front, left, right, back or grounding" }
+            ])) },
+            "/v1/budgets": { "get": op("The tenant's budgets and what is left of them", None, "BudgetReport", json!([])) },
             "/v1/usage": { "get": op("Token and cost totals", None, "UsageReport", json!([
                 { "name": "episode_id", "in": "query", "schema": { "type": "string" } },
                 { "name": "tenant_id", "in": "query", "description": "admins only", "schema": { "type": "string" } },

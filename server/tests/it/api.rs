@@ -14,10 +14,10 @@ use std::path::{Path, PathBuf};
 use tonic::Request;
 use tonic::transport::Channel;
 
-const KEY_A: &str = "key-of-tenant-a";
-const KEY_B: &str = "key-of-tenant-b";
+pub(crate) const KEY_A: &str = "key-of-tenant-a";
+pub(crate) const KEY_B: &str = "key-of-tenant-b";
 
-fn temp_dir() -> PathBuf {
+pub(crate) fn temp_dir() -> PathBuf {
     let d = std::env::temp_dir().join(format!("lavira-api-{}", uuid::Uuid::new_v4()));
     std::fs::create_dir_all(&d).unwrap();
     d
@@ -57,14 +57,14 @@ fn settings(data_dir: &Path) -> Settings {
     }
 }
 
-struct Harness {
-    server: RunningServer,
-    grpc: NavigationClient<Channel>,
-    http: reqwest::Client,
+pub(crate) struct Harness {
+    pub(crate) server: RunningServer,
+    pub(crate) grpc: NavigationClient<Channel>,
+    pub(crate) http: reqwest::Client,
 }
 
 impl Harness {
-    async fn start(dir: &Path) -> Self {
+    pub(crate) async fn start(dir: &Path) -> Self {
         let server = RunningServer::start(settings(dir)).await.unwrap();
         let grpc = NavigationClient::connect(format!("http://{}", server.grpc_addr))
             .await
@@ -78,12 +78,12 @@ impl Harness {
         }
     }
 
-    fn url(&self, path: &str) -> String {
+    pub(crate) fn url(&self, path: &str) -> String {
         format!("http://{}{path}", self.server.http_addr)
     }
 
     /// An HTTP GET of `path` with tenant A's key.
-    async fn get_as_a(&self, path: &str) -> reqwest::Response {
+    pub(crate) async fn get_as_a(&self, path: &str) -> reqwest::Response {
         self.http
             .get(self.url(path))
             .header("authorization", format!("Bearer {KEY_A}"))
@@ -93,14 +93,14 @@ impl Harness {
     }
 }
 
-fn authed<T>(msg: T, key: &str) -> Request<T> {
+pub(crate) fn authed<T>(msg: T, key: &str) -> Request<T> {
     let mut r = Request::new(msg);
     r.metadata_mut()
         .insert("authorization", format!("Bearer {key}").parse().unwrap());
     r
 }
 
-fn create_req(instruction: &str) -> pb::CreateEpisodeRequest {
+pub(crate) fn create_req(instruction: &str) -> pb::CreateEpisodeRequest {
     pb::CreateEpisodeRequest {
         instruction: instruction.into(),
         ..Default::default()

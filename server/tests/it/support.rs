@@ -4,7 +4,8 @@
 use lavira_proto::v1 as pb;
 use lavira_server::store::sqlite::SqliteStore;
 use lavira_server::store::{
-    DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, Page, StoreError,
+    DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, Page, StoreError, ViewListing,
+    ViewRecord,
 };
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
@@ -84,6 +85,32 @@ impl EpisodeStore for HookedStore {
     fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError> {
         self.thumbnail_reads.fetch_add(1, Ordering::SeqCst);
         self.inner.thumbnails(episode)
+    }
+    fn put_views(
+        &self,
+        episode: &str,
+        decision: u32,
+        views: &[ViewRecord],
+        at: f64,
+        max_episode_bytes: u64,
+    ) -> Result<(), StoreError> {
+        self.write();
+        self.inner
+            .put_views(episode, decision, views, at, max_episode_bytes)
+    }
+    fn view(
+        &self,
+        episode: &str,
+        decision: u32,
+        name: &str,
+    ) -> Result<Option<ViewRecord>, StoreError> {
+        self.inner.view(episode, decision, name)
+    }
+    fn view_listing(&self, episode: &str) -> Result<Vec<ViewListing>, StoreError> {
+        self.inner.view_listing(episode)
+    }
+    fn prune_views(&self, before: f64) -> Result<u64, StoreError> {
+        self.inner.prune_views(before)
     }
 }
 
