@@ -355,7 +355,7 @@ function renderDecision(ep, d) {
   const views = el("div", { class: "views" });
   for (const name of d.views || []) {
     const heading = headings.get(name);
-    const caption = name + (heading !== undefined ? " · " + Math.round((num(heading) * 180) / Math.PI) + "°" : "");
+    const caption = name + (heading !== undefined ? " · heading " + Math.round((num(heading) * 180) / Math.PI) + "°" : "");
     const fig = el("figure", { class: "view" + (name === d.direction ? " chosen" : ""), "data-view": name });
     if (kept.has(name)) {
       const img = el("img", { alt: "planner view " + name, class: "planner-view" });
@@ -498,20 +498,21 @@ async function costsPage() {
   const t = report.totals || {};
   const calls = num(t.calls);
   const hitRate = calls ? num(t.cache_hits) / calls : 0;
-  $("cost-cards").replaceChildren(
+  $("cost-cards").replaceChildren(...[
     card("spend", usd(t.cost_usd), "total-cost", num(t.cost_usd)),
     card("model calls", int(calls), "total-calls", calls),
     card("tokens in", int(t.input_tokens), "total-input", num(t.input_tokens)),
     card("of them cached", int(t.cached_input_tokens), "total-cached", num(t.cached_input_tokens)),
     card("tokens out", int(t.output_tokens), "total-output", num(t.output_tokens)),
     card("cache hit rate", (100 * hitRate).toFixed(1) + "%", "hit-rate", hitRate),
-    num(t.calls_without_cost) ? card("calls of unknown cost", int(t.calls_without_cost), "unknown-cost", num(t.calls_without_cost)) : null);
+    num(t.calls_without_cost) ? card("calls of unknown cost", int(t.calls_without_cost), "unknown-cost", num(t.calls_without_cost)) : null,
+  ].filter(Boolean));
 
   const list = budgets.budgets || [];
   $("budgets").replaceChildren(list.length === 0
     ? el("p", { class: "muted", text: "No budgets configured for this tenant." })
     : el("table", { class: "grid", id: "budget-table" },
-      el("tr", {}, ["budget", "limit", "spent", "left", ""].map((h) => el("th", { text: h }))),
+      el("tr", {}, ["budget", "limit", "spent", "left", ""].map((h, i) => el("th", { class: i > 0 && i < 4 ? "num" : "", text: h }))),
       list.map((b) => {
         const isUsd = b.name.endsWith("_usd");
         const fmt = (v) => (isUsd ? usd(v) : int(Math.round(num(v))));

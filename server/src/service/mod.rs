@@ -506,6 +506,12 @@ impl Core {
             )));
         }
         let robot = ep.record.last_pose;
+        let goal = ep
+            .config
+            .ground_truth
+            .as_ref()
+            .and_then(|g| g.goal.as_ref())
+            .map(|g| [g.x, g.y]);
         // The PNG is drawn on the blocking pool, not on the async workers.
         self.on_runtime(&mut ep, move |rt| {
             let map = rt
@@ -520,6 +526,7 @@ impl Core {
                 target: rt.current_target,
                 path: &rt.last_path,
                 robot,
+                goal,
             };
             let (png, width, height) =
                 crate::map_picture::draw(map, &overlay).map_err(ServiceError::internal)?;

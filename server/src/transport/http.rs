@@ -360,7 +360,7 @@ async fn binary<Fut>(
     state: &HttpState,
     caller: &Caller,
     method: &'static str,
-    headers: [(header::HeaderName, &'static str); 2],
+    headers: [(header::HeaderName, &'static str); 3],
     f: impl FnOnce(Arc<Core>, Tenant) -> Fut,
 ) -> Response
 where
@@ -386,6 +386,7 @@ async fn map_png(State(s): State<HttpState>, caller: Caller, Path(id): Path<Stri
     let headers = [
         (header::CONTENT_TYPE, "image/png"),
         (header::CACHE_CONTROL, "no-store"),
+        (header::VARY, "authorization"),
     ];
     binary(&s, &caller, "GetMap", headers, |core, t| async move {
         core.map(&t, &id).await.map(|m| m.png)
@@ -394,7 +395,8 @@ async fn map_png(State(s): State<HttpState>, caller: Caller, Path(id): Path<Stri
 }
 
 /// `GET /v1/episodes/{id}/decisions/{index}/views/{name}.jpg`: one image a model stage was
-/// sent. A decision's images never change once kept, so the browser may keep them.
+/// sent. A decision's images never change once kept, so the browser may keep them — per
+/// key (`Vary`): a browser signed in with another tenant's key must ask again, not reuse.
 async fn decision_view(
     State(s): State<HttpState>,
     caller: Caller,
@@ -403,6 +405,7 @@ async fn decision_view(
     let headers = [
         (header::CONTENT_TYPE, "image/jpeg"),
         (header::CACHE_CONTROL, "private, max-age=86400, immutable"),
+        (header::VARY, "authorization"),
     ];
     binary(
         &s,

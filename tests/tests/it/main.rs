@@ -2,3 +2,4 @@
 
 mod decisions;
 mod simulated_episodes;
+mod viewer;
