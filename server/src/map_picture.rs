@@ -178,9 +178,9 @@ impl Canvas {
 }
 
 /// Height of the legend and scale bar under the map, picture pixels.
-const LEGEND_H: u32 = 132;
+const LEGEND_H: u32 = 180;
 /// The picture is at least this wide, so the legend fits.
-const MIN_W: u32 = 380;
+const MIN_W: u32 = 416;
 
 /// Draws the map cropped to what was explored (plus a margin), as PNG bytes.
 pub fn draw(map: &OccupancyMap, overlay: &Overlay<'_>) -> Result<(Vec<u8>, u32, u32), String> {
@@ -321,10 +321,10 @@ fn legend(cv: &mut Canvas, top: i64, with_goal: bool) {
         if name == "GOAL" && !with_goal {
             continue;
         }
-        let (x, y) = (8 + col * 190, top + 8 + row * 18);
-        cv.rect(x, y, 12, 12, TEXT);
-        cv.rect(x + 1, y + 1, 10, 10, colour);
-        cv.text(x + 18, y + 2, name, 1, TEXT);
+        let (x, y) = (8 + col * 204, top + 10 + row * 22);
+        cv.rect(x, y, 14, 14, TEXT);
+        cv.rect(x + 1, y + 1, 12, 12, colour);
+        cv.text(x + 20, y, name, 2, TEXT);
         col += 1;
         if col == 2 {
             col = 0;
@@ -335,7 +335,7 @@ fn legend(cv: &mut Canvas, top: i64, with_goal: bool) {
     let px_per_m = f64::from(cv.scale) / cv.cell;
     let metres = scale_bar_m(px_per_m, 160.0);
     let len = (metres * px_per_m).round() as i64;
-    let (x, y) = (8, top + LEGEND_H as i64 - 22);
+    let (x, y) = (8, top + LEGEND_H as i64 - 20);
     cv.rect(x, y, len, 4, TEXT);
     cv.rect(x, y - 4, 2, 12, TEXT);
     cv.rect(x + len - 2, y - 4, 2, 12, TEXT);

@@ -12,7 +12,7 @@ use lavira_sim::EpisodeConfig;
 use lavira_sim::eval::{self, EvalConfig, EvalReport, RigChoice};
 use lavira_sim::oracle::{OracleHandle, OracleNoise, OracleServer};
 
-fn settings(dir: &std::path::Path, oracle_url: &str) -> Settings {
+pub(crate) fn settings(dir: &std::path::Path, oracle_url: &str) -> Settings {
     // GPT-4o-like prices so the cost comparison means something.
     let profiles: toml::Table = toml::from_str(&format!(
         "[oracle]\nbase_url = \"{oracle_url}\"\nmodel = \"oracle\"\nprovider = \"oracle\"\n\
@@ -31,7 +31,7 @@ fn settings(dir: &std::path::Path, oracle_url: &str) -> Settings {
     }
 }
 
-fn temp_dir(tag: &str) -> std::path::PathBuf {
+pub(crate) fn temp_dir(tag: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!(
         "lavira-e2e-{tag}-{}-{}",
         std::process::id(),

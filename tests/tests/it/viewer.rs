@@ -21,6 +21,8 @@ use lavira_sim::oracle::{OracleNoise, OracleServer};
 use serde_json::{Value, json};
 use sha2::{Digest, Sha256};
 
+use crate::simulated_episodes::temp_dir;
+
 const CHROMIUM: &str = "/usr/bin/chromium";
 const CHROMEDRIVER: &str = "/usr/bin/chromedriver";
 const KEY_A: &str = "viewer-key-of-tenant-a";
@@ -54,19 +56,6 @@ fn screenshot_dir() -> PathBuf {
     dir
 }
 
-fn temp_dir(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!(
-        "lavira-viewer-{tag}-{}-{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap()
-            .as_nanos()
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 fn tenant(id: &str, key: &str, daily_usd: Option<f64>) -> TenantConfig {
     TenantConfig {
         id: id.into(),
@@ -83,22 +72,11 @@ fn tenant(id: &str, key: &str, daily_usd: Option<f64>) -> TenantConfig {
     }
 }
 
+/// The end-to-end tests' server on the oracle, with two tenants (a with budgets).
 fn settings(dir: &Path, oracle_url: &str) -> Settings {
-    let profiles: toml::Table = toml::from_str(&format!(
-        "[oracle]\nbase_url = \"{oracle_url}\"\nmodel = \"oracle\"\nprovider = \"oracle\"\n\
-         box_format = \"normalized_1000_xyxy\"\n\
-         prices = {{ input = 2.5, cached_input = 1.25, output = 10.0 }}\n"
-    ))
-    .unwrap();
     Settings {
-        grpc_addr: "127.0.0.1:0".parse().unwrap(),
-        http_addr: "127.0.0.1:0".parse().unwrap(),
-        admin_addr: "127.0.0.1:0".parse().unwrap(),
-        data_dir: dir.to_path_buf(),
-        profiles,
         tenants: vec![tenant("a", KEY_A, Some(5.0)), tenant("b", KEY_B, None)],
-        shutdown_grace_s: 2.0,
-        ..Settings::default()
+        ..crate::simulated_episodes::settings(dir, oracle_url)
     }
 }
 
@@ -357,6 +335,23 @@ async fn the_viewer_shows_an_oracle_episode_decision_by_decision_to_its_tenant_o
     );
     let boxed = decisions.iter().filter(|d| d.get("bbox").is_some()).count();
     assert!(boxed >= 1);
+    // map.png reads on its own: legend under the map, start and goal marked.
+    let png = api(format!("/v1/episodes/{id}/map.png"), KEY_A)
+        .await
+        .bytes()
+        .await
+        .unwrap();
+    std::fs::write(screenshot_dir().join("map.png"), &png).unwrap();
+    let map = image::load_from_memory(&png).unwrap().to_rgb8();
+    assert!(map.width() >= 416, "room for the legend: {}", map.width());
+    // In the map itself, above the legend's 180 rows (whose swatches have these colours too).
+    let map_rows = map.height() - 180;
+    let has = |c: [u8; 3]| {
+        map.enumerate_pixels()
+            .any(|(_, y, p)| y < map_rows && p.0 == c)
+    };
+    assert!(has([0, 140, 140]), "the start is marked");
+    assert!(has([230, 170, 0]), "the ground-truth goal is marked");
     let kept_images: usize = decisions
         .iter()
         .map(|d| d["kept_views"].as_array().map_or(0, Vec::len))
