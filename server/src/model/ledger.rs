@@ -107,7 +107,10 @@ pub struct UsageSummary {
     pub by_model: Vec<UsageGroup>,
     pub by_stage: Vec<UsageGroup>,
     pub by_profile: Vec<UsageGroup>,
+    /// By UTC day (`YYYY-MM-DD`), oldest first.
+    pub by_day: Vec<UsageGroup>,
 }
+
 
 pub(crate) fn millis(t: SystemTime) -> i64 {
     t.duration_since(UNIX_EPOCH)
@@ -142,9 +145,32 @@ const SUMS: &str = "CAST(COALESCE(SUM(CASE WHEN outcome <> 'abandoned' THEN 1 EL
     CAST(COALESCE(SUM(CASE WHEN estimated THEN 1 ELSE 0 END), 0) AS BIGINT),
     CAST(COALESCE(SUM(CASE WHEN outcome = 'ok' AND cost_pico IS NULL THEN 1 ELSE 0 END), 0) AS BIGINT)";
 
-/// The breakdowns of a [`UsageSummary`]: the key expression of each grouping (our own
-/// constants, never request data), the same on both backends.
-const GROUPINGS: [&str; 5] = ["episode", "tenant", "model", "stage", "profile"];
+/// A breakdown's key expression in each dialect (our own constants, never request data).
+struct Grouping {
+    sqlite: &'static str,
+    postgres: &'static str,
+}
+
+const fn column(name: &'static str) -> Grouping {
+    Grouping {
+        sqlite: name,
+        postgres: name,
+    }
+}
+
+/// The breakdowns of a [`UsageSummary`], in its field order. Only the UTC day of a call
+/// (`at_ms` is unix milliseconds, the key `YYYY-MM-DD`) is spelled differently.
+const GROUPINGS: [Grouping; 6] = [
+    column("episode"),
+    column("tenant"),
+    column("model"),
+    column("stage"),
+    column("profile"),
+    Grouping {
+        sqlite: "strftime('%Y-%m-%d', at_ms / 1000, 'unixepoch')",
+        postgres: "to_char(to_timestamp(at_ms / 1000.0) AT TIME ZONE 'UTC', 'YYYY-MM-DD')",
+    },
+];
 
 fn summary_from(totals: UsageTotals, mut groups: Vec<Vec<UsageGroup>>) -> UsageSummary {
     let mut take = || groups.remove(0);
@@ -155,6 +181,7 @@ fn summary_from(totals: UsageTotals, mut groups: Vec<Vec<UsageGroup>>) -> UsageS
         by_model: take(),
         by_stage: take(),
         by_profile: take(),
+        by_day: take(),
     }
 }
 
@@ -220,7 +247,7 @@ impl Ledger {
             ModelStore::Sqlite(db) => db.run_blocking(move |c| {
                 let groups = GROUPINGS
                     .iter()
-                    .map(|key| grouped(c, &f, key))
+                    .map(|key| grouped(c, &f, key.sqlite))
                     .collect::<Result<Vec<_>, _>>()?;
                 Ok(summary_from(totals(c, &f)?, groups))
             }),
@@ -229,7 +256,7 @@ impl Ledger {
                 .block(async {
                     let mut groups = Vec::with_capacity(GROUPINGS.len());
                     for key in GROUPINGS {
-                        groups.push(grouped_pg(db, &f, key).await?);
+                        groups.push(grouped_pg(db, &f, key.postgres).await?);
                     }
                     Ok(summary_from(totals_pg(db, &f).await?, groups))
                 })
@@ -504,7 +531,7 @@ fn grouped(
     column: &str,
 ) -> Result<Vec<UsageGroup>, ModelError> {
     let (w, args) = where_clause(f, '?');
-    // `column` is one of our own constants, never request data.
+    // `column` is one of our own constants ([`GROUPINGS`]), never request data.
     let sql =
         format!("SELECT {column}, {SUMS} FROM model_calls {w} GROUP BY {column} ORDER BY {column}");
     let mut stmt = conn.prepare(&sql)?;
@@ -596,6 +623,28 @@ mod tests {
             outcome: "ok".into(),
             estimated: false,
         }
+    }
+
+    #[test]
+    fn groups_by_utc_day() {
+        let dir = tempfile::tempdir().unwrap();
+        let l = Ledger::new(ModelDb::open(dir.path()).unwrap());
+        // 2026-12-16 23:59:59 and 2026-12-17 00:00:00 UTC, then later that day.
+        for (at_s, cost) in [(1_797_465_599, 1), (1_797_465_600, 2), (1_797_500_000, 4)] {
+            let mut e = entry("t1", "e1", "language_action", Usage::default(), Some(cost));
+            e.at = UNIX_EPOCH + Duration::from_secs(at_s);
+            l.record(&e).unwrap();
+        }
+        let s = l.summary(&UsageFilter::default()).unwrap();
+        let days: Vec<(&str, u64, Cost)> = s
+            .by_day
+            .iter()
+            .map(|g| (g.key.as_str(), g.totals.calls, g.totals.cost))
+            .collect();
+        assert_eq!(
+            days,
+            [("2026-12-16", 1, Cost(1)), ("2026-12-17", 2, Cost(6))]
+        );
     }
 
     #[test]

@@ -21,6 +21,7 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
 mod lease;
+mod decision_views;
 pub mod live;
 pub mod metrics;
 mod observe;
@@ -483,13 +484,19 @@ impl Core {
     pub async fn trace(&self, tenant: &Tenant, id: &str) -> Result<pb::Trace, ServiceError> {
         let (record, _) = self.summary(tenant, id).await?;
         let e = record.id.clone();
-        let rows = self.blocking(move |s| s.decisions(&e)).await?;
+        let (rows, kept) = self
+            .blocking(move |s| Ok((s.decisions(&e)?, s.view_listing(&e)?)))
+            .await?;
         let mut decisions = Vec::with_capacity(rows.len());
         for r in rows {
-            decisions.push(
-                pb::Decision::decode(r.decision.as_slice())
-                    .map_err(|e| ServiceError::internal_from("stored decision", e))?,
-            );
+            let mut d = pb::Decision::decode(r.decision.as_slice())
+                .map_err(|e| ServiceError::internal_from("stored decision", e))?;
+            d.kept_views = kept
+                .iter()
+                .filter(|v| v.decision == d.index)
+                .map(decision_views::kept_view)
+                .collect();
+            decisions.push(d);
         }
         Ok(pb::Trace {
             episode_id: record.id,
@@ -517,6 +524,12 @@ impl Core {
             )));
         }
         let robot = ep.record.last_pose;
+        let goal = ep
+            .config
+            .ground_truth
+            .as_ref()
+            .and_then(|g| g.goal.as_ref())
+            .map(|g| [g.x, g.y]);
         // The PNG is drawn on the blocking pool, not on the async workers.
         self.on_runtime(&mut ep, move |rt| {
             let map = rt
@@ -531,6 +544,7 @@ impl Core {
                 target: rt.current_target,
                 path: &rt.last_path,
                 robot,
+                goal,
             };
             let (png, width, height) =
                 crate::map_picture::draw(map, &overlay).map_err(ServiceError::internal)?;

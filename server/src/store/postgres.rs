@@ -14,6 +14,7 @@
 //! token), so a replica whose lease ran out cannot overwrite what another committed since.
 use super::{
     DecisionRecord, EpisodeRecord, EpisodeStore, Lease, ObservationRecord, Page, StoreError,
+    ViewListing, ViewRecord,
 };
 use deadpool_postgres::{Manager, ManagerConfig, Pool, RecyclingMethod};
 use std::future::Future;
@@ -145,6 +146,23 @@ pub const MIGRATIONS: &[PgMigration] = &[
                   PRIMARY KEY (id, scope)
               );
               CREATE INDEX budget_reservations_scope ON budget_reservations (scope);",
+    },
+    PgMigration {
+        // Apart from `decisions`: pruned by size and age without touching the trace.
+        name: "decision_views: the images each model stage was sent",
+        sql: "CREATE TABLE decision_views (
+                  episode_id TEXT NOT NULL REFERENCES episodes(id),
+                  idx BIGINT NOT NULL,
+                  name TEXT NOT NULL,
+                  stage TEXT NOT NULL,
+                  width BIGINT NOT NULL,
+                  height BIGINT NOT NULL,
+                  bytes BIGINT NOT NULL,
+                  stored_at DOUBLE PRECISION NOT NULL,
+                  jpeg BYTEA NOT NULL,
+                  PRIMARY KEY (episode_id, idx, name)
+              );
+              CREATE INDEX decision_views_stored_at ON decision_views (stored_at);",
     },
 ];
 
@@ -709,6 +727,140 @@ impl EpisodeStore for PgStore {
                 )
                 .await?;
             Ok(())
+        })
+    }
+
+    fn put_views(
+        &self,
+        episode: &str,
+        decision: u32,
+        views: &[ViewRecord],
+        at: f64,
+        max_episode_bytes: u64,
+    ) -> Result<(), StoreError> {
+        self.block(async {
+            let mut client = self.client().await?;
+            let tx = client.transaction().await?;
+            let insert = tx
+                .prepare_cached(
+                    "INSERT INTO decision_views
+                         (episode_id, idx, name, stage, width, height, bytes, stored_at, jpeg)
+                     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)
+                     ON CONFLICT (episode_id, idx, name) DO UPDATE SET
+                         stage = EXCLUDED.stage, width = EXCLUDED.width,
+                         height = EXCLUDED.height, bytes = EXCLUDED.bytes,
+                         stored_at = EXCLUDED.stored_at, jpeg = EXCLUDED.jpeg",
+                )
+                .await?;
+            for v in views {
+                let bytes = i64::try_from(v.jpeg.len()).unwrap_or(i64::MAX);
+                tx.execute(
+                    &insert,
+                    &[
+                        &episode,
+                        &i64::from(decision),
+                        &v.name,
+                        &v.stage,
+                        &i64::from(v.width),
+                        &i64::from(v.height),
+                        &bytes,
+                        &at,
+                        &v.jpeg,
+                    ],
+                )
+                .await?;
+            }
+            // Over the cap: the oldest decisions' images go first, whole decisions (the
+            // same rule as the SQLite store).
+            let per_decision = tx
+                .query(
+                    "SELECT idx, CAST(SUM(bytes) AS BIGINT) FROM decision_views
+                     WHERE episode_id = $1 GROUP BY idx ORDER BY idx DESC",
+                    &[&episode],
+                )
+                .await?;
+            let mut kept = 0u64;
+            let mut first_dropped = None;
+            for row in &per_decision {
+                let bytes: i64 = row.try_get(1)?;
+                kept = kept.saturating_add(u64::try_from(bytes).unwrap_or(0));
+                if kept > max_episode_bytes {
+                    first_dropped = Some(row.try_get::<_, i64>(0)?);
+                    break;
+                }
+            }
+            if let Some(idx) = first_dropped {
+                tx.execute(
+                    "DELETE FROM decision_views WHERE episode_id = $1 AND idx <= $2",
+                    &[&episode, &idx],
+                )
+                .await?;
+            }
+            tx.commit().await?;
+            Ok(())
+        })
+    }
+
+    fn view(
+        &self,
+        episode: &str,
+        decision: u32,
+        name: &str,
+    ) -> Result<Option<ViewRecord>, StoreError> {
+        self.block(async {
+            let client = self.client().await?;
+            let rows = query_map(
+                &client,
+                "SELECT name, stage, width, height, jpeg FROM decision_views
+                 WHERE episode_id = $1 AND idx = $2 AND name = $3",
+                &[&episode, &i64::from(decision), &name],
+                |row| {
+                    Ok(ViewRecord {
+                        name: row.try_get(0)?,
+                        stage: row.try_get(1)?,
+                        width: count(row.try_get(2)?),
+                        height: count(row.try_get(3)?),
+                        jpeg: row.try_get(4)?,
+                    })
+                },
+            )
+            .await?;
+            Ok(rows.into_iter().next())
+        })
+    }
+
+    fn view_listing(&self, episode: &str) -> Result<Vec<ViewListing>, StoreError> {
+        self.block(async {
+            let client = self.client().await?;
+            query_map(
+                &client,
+                "SELECT idx, name, stage, width, height, bytes FROM decision_views
+                 WHERE episode_id = $1 ORDER BY idx, name",
+                &[&episode],
+                |row| {
+                    Ok(ViewListing {
+                        decision: count(row.try_get(0)?),
+                        name: row.try_get(1)?,
+                        stage: row.try_get(2)?,
+                        width: count(row.try_get(3)?),
+                        height: count(row.try_get(4)?),
+                        bytes: u64::try_from(row.try_get::<_, i64>(5)?).unwrap_or(0),
+                    })
+                },
+            )
+            .await
+        })
+    }
+
+    fn prune_views(&self, before: f64) -> Result<u64, StoreError> {
+        self.block(async {
+            let client = self.client().await?;
+            Ok(client
+                .execute(
+                    "DELETE FROM decision_views WHERE stored_at < $1",
+                    &[&before],
+                )
+                .await?)
         })
     }
 }

@@ -6,7 +6,7 @@ use crate::support;
 use lavira_server::store::postgres::{MIGRATIONS, PgDatabase, PgStore};
 use lavira_server::store::sqlite::SqliteStore;
 use lavira_server::store::{
-    DecisionRecord, EpisodeRecord, EpisodeStore, Lease, ObservationRecord, StoreError,
+    DecisionRecord, EpisodeRecord, EpisodeStore, Lease, ObservationRecord, StoreError, ViewRecord,
 };
 use std::sync::Arc;
 use std::time::Duration;
@@ -167,6 +167,70 @@ fn postgres_keeps_the_store_contract() {
         return;
     };
     contract(&|| pg(&url));
+}
+
+/// Decision images: capped per episode (whole decisions, oldest first) and pruned by age.
+fn views_contract(store: &dyn EpisodeStore) {
+    store.create_episode(&record("e0", "a"), 10).unwrap();
+    let view = |name: &str, n: usize| ViewRecord {
+        name: name.into(),
+        stage: "language_action".into(),
+        width: 64,
+        height: 48,
+        jpeg: vec![0xd8; n],
+    };
+    // Three decisions of 300 bytes under a 700-byte cap: the first one's go.
+    for (i, at) in [(0, 10.0), (1, 20.0), (2, 30.0)] {
+        store
+            .put_views(
+                "e0",
+                i,
+                &[view("front", 100), view("grounding", 200)],
+                at,
+                700,
+            )
+            .unwrap();
+    }
+    let listing = store.view_listing("e0").unwrap();
+    let kept: Vec<(u32, &str)> = listing
+        .iter()
+        .map(|v| (v.decision, v.name.as_str()))
+        .collect();
+    assert_eq!(
+        kept,
+        [
+            (1, "front"),
+            (1, "grounding"),
+            (2, "front"),
+            (2, "grounding")
+        ]
+    );
+    assert_eq!(listing[1].bytes, 200);
+    assert!(store.view("e0", 0, "front").unwrap().is_none());
+    let got = store.view("e0", 2, "grounding").unwrap().unwrap();
+    assert_eq!((got.width, got.height, got.jpeg.len()), (64, 48, 200));
+    // Decisions stored before 25 s are gone; the newer stay.
+    assert_eq!(store.prune_views(25.0).unwrap(), 2);
+    assert_eq!(store.view_listing("e0").unwrap().len(), 2);
+    // A decision larger than the cap alone keeps nothing.
+    store
+        .put_views("e0", 3, &[view("front", 800)], 40.0, 700)
+        .unwrap();
+    assert!(store.view_listing("e0").unwrap().is_empty());
+}
+
+#[test]
+fn sqlite_keeps_the_decision_views_contract() {
+    let dir = tempfile::tempdir().unwrap();
+    views_contract(&SqliteStore::open(&dir.path().join("episodes.sqlite3")).unwrap());
+}
+
+#[test]
+fn postgres_keeps_the_decision_views_contract() {
+    let Some(url) = support::fresh_database("postgres_keeps_the_decision_views_contract") else {
+        return;
+    };
+    views_contract(pg(&url).as_ref());
 }
 
 /// Two replicas on one database: one holds the lease, the other waits; a commit gives it
