@@ -33,6 +33,14 @@ pub enum BacktrackMode {
     Off,
 }
 
+/// Whether the planner's prompt carries the history's images in this mode.
+pub fn history_has_images(mode: HistoryMode) -> bool {
+    matches!(
+        mode,
+        HistoryMode::ImagesAndActions | HistoryMode::ImagesOnly
+    )
+}
+
 /// One earlier decision as the planner sees it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HistoryEntry<I> {
@@ -171,10 +179,7 @@ pub fn render<I: Clone>(
     let offered_ids: Vec<u32> = offered.iter().map(|w| w.id).collect();
     let actions = actions_line(&directions, &offered_ids, input.allow_stop);
 
-    let with_images = matches!(
-        input.history_mode,
-        HistoryMode::ImagesAndActions | HistoryMode::ImagesOnly
-    );
+    let with_images = history_has_images(input.history_mode);
     let with_actions = matches!(
         input.history_mode,
         HistoryMode::ImagesAndActions | HistoryMode::ActionsOnly | HistoryMode::TextAndActions

@@ -369,6 +369,22 @@ function renderDecision(ep, d) {
   }
   item.append(el("div", { class: "muted", text: "Planner (Language Action) views" }), views);
 
+  // The history images the planner was sent with them (earlier decisions' views).
+  const history = [...kept.keys()].filter((n) => n.startsWith("history-"))
+    .map((n) => ({ n, at: n.slice(8).split("-").map(Number) }))
+    .sort((a, b) => a.at[0] - b.at[0] || (a.at[1] || 0) - (b.at[1] || 0));
+  if (history.length) {
+    const strip = el("div", { class: "views history" });
+    for (const { n, at } of history) {
+      const img = el("img", { alt: "history image " + n, class: "history-view" });
+      loadImage(img, viewUrl(ep.id, index, n));
+      strip.append(el("figure", { class: "view", "data-view": n }, img,
+        el("figcaption", { text: "from decision #" + at[0] + (at.length > 1 ? " (" + (at[1] + 1) + ")" : "") })));
+    }
+    item.append(el("details", { class: "history-images" },
+      el("summary", { text: history.length + " history image" + (history.length > 1 ? "s" : "") + " sent to the planner" }), strip));
+  }
+
   // The chosen view with the grounding box and the chosen pixel.
   const row = el("div", { class: "grounding-row" });
   if (d.bbox) {

@@ -524,6 +524,26 @@ async fn plan(
     };
     let messages = language_action::render(prompts, &la_input)
         .map_err(|e| DecisionError::internal("rendering the planner prompt", e))?;
+    if input.config.keep_decision_images
+        && !la_input.history.is_empty()
+        && language_action::history_has_images(la_input.history_mode)
+    {
+        // The history's images as the planner got them: `history-<decision>`, and
+        // `history-<decision>-<k>` for a decision that left several.
+        for h in &la_input.history {
+            for (k, (_, img)) in h.images.iter().enumerate() {
+                let name = match k {
+                    0 => format!("history-{}", h.index),
+                    _ => format!("history-{}-{k}", h.index),
+                };
+                records.sent_views.push(SentView {
+                    name,
+                    stage: Stage::LanguageAction,
+                    image: img.clone(),
+                });
+            }
+        }
+    }
     let request = ChatRequest {
         messages: to_messages(messages),
         response_format: ResponseFormat::JsonSchema {
