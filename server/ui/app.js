@@ -249,7 +249,7 @@ async function refreshEpisode(id) {
   const decisions = trace.decisions || [];
   const active = ep.status === "EPISODE_STATUS_ACTIVE";
   if (decisions.length !== shownDecisions) {
-    renderTimeline(ep, decisions);
+    renderTimeline(ep, decisions, trace.kept_views || []);
     shownDecisions = decisions.length;
   }
   refreshMap(path);
@@ -329,17 +329,17 @@ function viewUrl(epId, index, name) {
   return "/v1/episodes/" + encodeURIComponent(epId) + "/decisions/" + index + "/views/" + encodeURIComponent(name) + ".jpg";
 }
 
-function renderTimeline(ep, decisions) {
+function renderTimeline(ep, decisions, keptViews) {
   const list = $("timeline");
   list.replaceChildren();
   $("timeline-empty").hidden = decisions.length > 0;
-  for (const d of decisions) list.append(renderDecision(ep, d));
+  for (const d of decisions) list.append(renderDecision(ep, d, keptViews));
 }
 
-function renderDecision(ep, d) {
+function renderDecision(ep, d, keptViews) {
   const index = num(d.index);
   const details = parseDetails(d);
-  const kept = new Map((d.kept_views || []).map((k) => [k.name, k]));
+  const kept = new Map(keptViews.filter((k) => num(k.decision_index) === index).map((k) => [k.name, k]));
   const headings = new Map((details.views || []).map((v) => [v.direction, v.heading]));
   const fallbacks = d.fallbacks || [];
   const item = el("li", { class: "decision" + (fallbacks.length ? " fell-back" : ""), "data-index": index });

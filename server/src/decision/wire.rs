@@ -184,8 +184,6 @@ pub fn decision_record(
         robot_ms: times.robot_ms,
         details_json: details.to_string(),
         waypoint_id,
-        // Listed by the trace from what is stored when it is read.
-        kept_views: Vec::new(),
     }
 }
 

@@ -1,6 +1,6 @@
 //! The images each model stage was sent for a decision: kept after the decision commits
 //! (when the episode's `keep_decision_images` is on, within `[decision_media]`), listed in
-//! the trace, served one by one (`GetDecisionView`, the viewer), pruned by age.
+//! the trace (`Trace.kept_views`, apart from the decisions, which stay as answered), served one by one (`GetDecisionView`, the viewer), pruned by age.
 use super::{Core, now_s};
 use crate::decision::SentView;
 use crate::error::ServiceError;
@@ -37,6 +37,7 @@ pub(super) fn kept_view(v: &ViewListing) -> pb::KeptView {
         width: v.width,
         height: v.height,
         bytes: v.bytes,
+        decision_index: v.decision,
     }
 }
 

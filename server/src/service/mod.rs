@@ -473,18 +473,15 @@ impl Core {
             .await?;
         let mut decisions = Vec::with_capacity(rows.len());
         for r in rows {
-            let mut d = pb::Decision::decode(r.decision.as_slice())
-                .map_err(|e| ServiceError::internal_from("stored decision", e))?;
-            d.kept_views = kept
-                .iter()
-                .filter(|v| v.decision == d.index)
-                .map(decision_views::kept_view)
-                .collect();
-            decisions.push(d);
+            decisions.push(
+                pb::Decision::decode(r.decision.as_slice())
+                    .map_err(|e| ServiceError::internal_from("stored decision", e))?,
+            );
         }
         Ok(pb::Trace {
             episode_id: record.id,
             decisions,
+            kept_views: kept.iter().map(decision_views::kept_view).collect(),
         })
     }
 

@@ -104,7 +104,7 @@ pub fn document() -> Value {
                 },
                 "ObserveRequest": object("lavira.v1.ObserveRequest: pose {x, y, yaw}, timestamp_s, views[] {name, rgb, depth} with images {encoding, width, height, data (base64)}, sequence"),
                 "ObserveResponse": object("lavira.v1.ObserveResponse: command {kind, discrete | velocity | waypoints | primitive, reason}, decision, status, step, sequence"),
-                "Trace": object("lavira.v1.Trace: episode_id, decisions[] {index, time_unix_s, action DECISION_ACTION_NAVIGATE | _BACKTRACK | _STOP, direction, …, usage[] {stage STAGE_LANGUAGE_ACTION | STAGE_VISION_ACTION, cost_usd (absent when unknown), …}}"),
+                "Trace": object("lavira.v1.Trace: episode_id, kept_views[] {decision_index, name, stage, width, height, bytes}, decisions[] {index, time_unix_s, action DECISION_ACTION_NAVIGATE | _BACKTRACK | _STOP, direction, …, usage[] {stage STAGE_LANGUAGE_ACTION | STAGE_VISION_ACTION, cost_usd (absent when unknown), …}}"),
                 "UsageReport": object("lavira.v1.UsageReport: tenant_id, episode_id, totals, groups[] (keys stage=, model=, profile=, episode=, day=YYYY-MM-DD in UTC)"),
                 "BudgetReport": object("lavira.v1.BudgetReport: tenant_id, budgets[] {name daily_usd | daily_tokens | total_usd | total_tokens, limit, spent, left}")
             }
@@ -124,7 +124,7 @@ pub fn document() -> Value {
             "/v1/episodes/{id}/end": { "post": op("End an episode", None, "Episode", id_param()) },
             "/v1/episodes/{id}/trace": { "get": op("The episode's decisions", None, "Trace", id_param()) },
             "/v1/episodes/{id}/map.png": { "get": op("The episode's map as a PNG", None, "png", id_param()) },
-            "/v1/episodes/{id}/decisions/{index}/views/{name}.jpg": { "get": op("One image a model stage was sent for a decision (Decision.kept_views lists them)", None, "jpeg", json!([
+            "/v1/episodes/{id}/decisions/{index}/views/{name}.jpg": { "get": op("One image a model stage was sent for a decision (the trace's kept_views lists them)", None, "jpeg", json!([
                 { "name": "id", "in": "path", "required": true, "schema": { "type": "string" } },
                 { "name": "index", "in": "path", "required": true, "schema": { "type": "integer", "minimum": 0 } },
                 { "name": "name", "in": "path", "required": true, "schema": { "type": "string" }, "description": "front, left, right, back or grounding" }

@@ -46,7 +46,9 @@ async fn decision_images_are_kept_and_served_to_their_tenant_only() {
         .await
         .unwrap()
         .into_inner();
-    let kept: Vec<(String, i32)> = trace.decisions[0]
+    assert_eq!(trace.decisions.len(), 1);
+    assert!(trace.kept_views.iter().all(|k| k.decision_index == index));
+    let kept: Vec<(String, i32)> = trace
         .kept_views
         .iter()
         .map(|k| (k.name.clone(), k.stage))
@@ -63,7 +65,7 @@ async fn decision_images_are_kept_and_served_to_their_tenant_only() {
             ("right".to_string(), la),
         ]
     );
-    let front = &trace.decisions[0].kept_views[1];
+    let front = &trace.kept_views[1];
     assert_eq!((front.width, front.height), (640, 480));
 
     // HTTP and gRPC serve the same JPEG.
@@ -159,7 +161,7 @@ async fn decision_images_are_kept_and_served_to_their_tenant_only() {
         .unwrap()
         .into_inner();
     assert_eq!(trace.decisions.len(), 1);
-    assert!(trace.decisions[0].kept_views.is_empty());
+    assert!(trace.kept_views.is_empty());
     let r = h
         .get_as_a(&format!(
             "/v1/episodes/{}/decisions/0/views/front.jpg",

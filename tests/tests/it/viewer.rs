@@ -353,17 +353,14 @@ async fn the_viewer_shows_an_oracle_episode_decision_by_decision_to_its_tenant_o
     assert!(has([0, 140, 140]), "the start is marked");
     assert!(has([230, 170, 0]), "the ground-truth goal is marked");
     // The second decision's planner got the first one's history thumbnail, kept as sent.
-    let second: Vec<&str> = decisions[1]["kept_views"]
-        .as_array()
-        .unwrap()
+    let kept = trace["kept_views"].as_array().unwrap();
+    let second: Vec<&str> = kept
         .iter()
+        .filter(|k| k["decision_index"] == 1)
         .map(|k| k["name"].as_str().unwrap())
         .collect();
     assert!(second.contains(&"history-0"), "{second:?}");
-    let kept_images: usize = decisions
-        .iter()
-        .map(|d| d["kept_views"].as_array().map_or(0, Vec::len))
-        .sum();
+    let kept_images = kept.len();
 
     let driver = Driver::start(&http).await;
     let browser = Browser::open(&http, &driver).await;
