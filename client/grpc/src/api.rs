@@ -403,6 +403,18 @@ mod tests {
         ) -> Result<Response<pb::MapImage>, Status> {
             Err(Status::unimplemented("stub"))
         }
+        async fn get_decision_view(
+            &self,
+            _: Request<pb::GetDecisionViewRequest>,
+        ) -> Result<Response<pb::DecisionView>, Status> {
+            Err(Status::unimplemented("stub"))
+        }
+        async fn get_budgets(
+            &self,
+            _: Request<pb::GetBudgetsRequest>,
+        ) -> Result<Response<pb::BudgetReport>, Status> {
+            Err(Status::unimplemented("stub"))
+        }
     }
 
     async fn serve(svc: SlowFirst) -> String {
