@@ -249,7 +249,7 @@ async function refreshEpisode(id) {
   const decisions = trace.decisions || [];
   const active = ep.status === "EPISODE_STATUS_ACTIVE";
   if (decisions.length !== shownDecisions) {
-    renderTimeline(ep, decisions);
+    renderTimeline(ep, decisions, trace.kept_views || []);
     shownDecisions = decisions.length;
   }
   refreshMap(path);
@@ -329,17 +329,17 @@ function viewUrl(epId, index, name) {
   return "/v1/episodes/" + encodeURIComponent(epId) + "/decisions/" + index + "/views/" + encodeURIComponent(name) + ".jpg";
 }
 
-function renderTimeline(ep, decisions) {
+function renderTimeline(ep, decisions, keptViews) {
   const list = $("timeline");
   list.replaceChildren();
   $("timeline-empty").hidden = decisions.length > 0;
-  for (const d of decisions) list.append(renderDecision(ep, d));
+  for (const d of decisions) list.append(renderDecision(ep, d, keptViews));
 }
 
-function renderDecision(ep, d) {
+function renderDecision(ep, d, keptViews) {
   const index = num(d.index);
   const details = parseDetails(d);
-  const kept = new Map((d.kept_views || []).map((k) => [k.name, k]));
+  const kept = new Map(keptViews.filter((k) => num(k.decision_index) === index).map((k) => [k.name, k]));
   const headings = new Map((details.views || []).map((v) => [v.direction, v.heading]));
   const fallbacks = d.fallbacks || [];
   const item = el("li", { class: "decision" + (fallbacks.length ? " fell-back" : ""), "data-index": index });
@@ -368,6 +368,22 @@ function renderDecision(ep, d) {
     views.append(fig);
   }
   item.append(el("div", { class: "muted", text: "Planner (Language Action) views" }), views);
+
+  // The history images the planner was sent with them (earlier decisions' views).
+  const history = [...kept.keys()].filter((n) => n.startsWith("history-"))
+    .map((n) => ({ n, at: n.slice(8).split("-").map(Number) }))
+    .sort((a, b) => a.at[0] - b.at[0] || (a.at[1] || 0) - (b.at[1] || 0));
+  if (history.length) {
+    const strip = el("div", { class: "views history" });
+    for (const { n, at } of history) {
+      const img = el("img", { alt: "history image " + n, class: "history-view" });
+      loadImage(img, viewUrl(ep.id, index, n));
+      strip.append(el("figure", { class: "view", "data-view": n }, img,
+        el("figcaption", { text: "from decision #" + at[0] + (at.length > 1 ? " (" + (at[1] + 1) + ")" : "") })));
+    }
+    item.append(el("details", { class: "history-images" },
+      el("summary", { text: history.length + " history image" + (history.length > 1 ? "s" : "") + " sent to the planner" }), strip));
+  }
 
   // The chosen view with the grounding box and the chosen pixel.
   const row = el("div", { class: "grounding-row" });
