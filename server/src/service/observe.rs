@@ -318,10 +318,10 @@ impl Core {
             )));
         }
         if ep.runtime.is_none()
-            || !ep
+            || ep
                 .pending
                 .as_ref()
-                .is_some_and(|p| p.index == accepted.index)
+                .is_none_or(|p| p.index != accepted.index)
         {
             // Reset while the models answered (a failed commit of another observation), or
             // reloaded from a newer row: what this decision would apply to is gone.
