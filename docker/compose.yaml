@@ -1,37 +1,117 @@
-# The server with an OpenTelemetry collector receiving its spans over OTLP/gRPC.
+# The deployment: two lavira-server replicas on one PostgreSQL, behind nginx (gRPC and HTTP);
+# spans to an OpenTelemetry collector, metrics to Prometheus, dashboards in Grafana.
+#   export LAVIRA_TENANT_KEY=... POSTGRES_PASSWORD=... GRAFANA_ADMIN_PASSWORD=...
 #   docker compose -f docker/compose.yaml up --build
+# Robots connect to the load balancer: gRPC on port 50051, HTTP on 8080. Grafana
+# (127.0.0.1:3000) and Prometheus (127.0.0.1:9090) are published on the host's loopback only:
+# the metrics carry every tenant's spend. README.md, "Deployment", describes each part.
+#
+# The replicas' environments are written out in full, not shared through a YAML anchor, so
+# that what each server reads is plain to see (and to `the_compose_environment_*` tests).
 services:
-  lavira:
+  postgres:
+    image: postgres:15-bookworm
+    environment:
+      POSTGRES_USER: lavira
+      POSTGRES_DB: lavira
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD for the lavira database}
+    volumes:
+      - postgres-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "lavira", "-d", "lavira"]
+      interval: 5s
+      retries: 20
+
+  lavira-1:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+    image: lavira-server:local
     environment:
       LAVIRA_CONFIG: /etc/lavira/config.toml
-      OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4317
-      OTEL_SERVICE_NAME: lavira-server
+      LAVIRA_DATABASE_URL: postgres://lavira:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/lavira
       LAVIRA_TENANT_KEY: ${LAVIRA_TENANT_KEY:?set LAVIRA_TENANT_KEY to the API key of tenant "lab"}
       OPENAI_API_KEY: ${OPENAI_API_KEY:-}
+      OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4317
+      OTEL_SERVICE_NAME: lavira-server
+      OTEL_RESOURCE_ATTRIBUTES: service.instance.id=lavira-1
     volumes:
       - ./config.toml:/etc/lavira/config.toml:ro
-      - lavira-data:/var/lib/lavira/data
+      - lavira-1-data:/var/lib/lavira/data
+    depends_on:
+      postgres:
+        condition: service_healthy
+      otel-collector:
+        condition: service_started
+    healthcheck:
+      test: ["CMD", "/usr/local/bin/lavira-server", "health", "--http-addr", "127.0.0.1:8080"]
+      interval: 10s
+
+  lavira-2:
+    image: lavira-server:local
+    environment:
+      LAVIRA_CONFIG: /etc/lavira/config.toml
+      LAVIRA_DATABASE_URL: postgres://lavira:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/lavira
+      LAVIRA_TENANT_KEY: ${LAVIRA_TENANT_KEY:?set LAVIRA_TENANT_KEY to the API key of tenant "lab"}
+      OPENAI_API_KEY: ${OPENAI_API_KEY:-}
+      OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4317
+      OTEL_SERVICE_NAME: lavira-server
+      OTEL_RESOURCE_ATTRIBUTES: service.instance.id=lavira-2
+    volumes:
+      - ./config.toml:/etc/lavira/config.toml:ro
+      - lavira-2-data:/var/lib/lavira/data
+    depends_on:
+      lavira-1:
+        # The first replica builds the image and migrates the database.
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "/usr/local/bin/lavira-server", "health", "--http-addr", "127.0.0.1:8080"]
+      interval: 10s
+
+  # gRPC (HTTP/2, grpc_pass) and HTTP spread over both replicas (nginx.conf).
+  load-balancer:
+    image: nginx:1.27-bookworm
+    volumes:
+      - ./nginx.conf:/etc/nginx/nginx.conf:ro
     ports:
       - "50051:50051"
       - "8080:8080"
-      # Metrics carry every tenant's spend: published on the host's loopback only.
-      - "127.0.0.1:9090:9090"
     depends_on:
-      - otel-collector
-    healthcheck:
-      test: ["CMD", "/usr/local/bin/lavira-server", "health", "--http-addr", "127.0.0.1:8080"]
-      interval: 30s
+      - lavira-1
+      - lavira-2
 
   otel-collector:
     image: otel/opentelemetry-collector-contrib:0.115.0
     command: ["--config=/etc/otelcol/config.yaml"]
     volumes:
       - ./otel-collector.yaml:/etc/otelcol/config.yaml:ro
+
+  prometheus:
+    image: prom/prometheus:v2.53.3
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.retention.time=30d
+    volumes:
+      - ./prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus-data:/prometheus
     ports:
-      - "4317:4317"
+      - "127.0.0.1:9090:9090"
+
+  grafana:
+    image: grafana/grafana-oss:11.3.1
+    environment:
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD}
+      GF_USERS_ALLOW_SIGN_UP: "false"
+    volumes:
+      - ./grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./grafana/dashboards:/var/lib/grafana/dashboards:ro
+    ports:
+      - "127.0.0.1:3000:3000"
+    depends_on:
+      - prometheus
 
 volumes:
-  lavira-data:
+  postgres-data:
+  lavira-1-data:
+  lavira-2-data:
+  prometheus-data:
