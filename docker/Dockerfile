@@ -17,8 +17,8 @@ USER 10001:10001
 WORKDIR /var/lib/lavira
 # Inside a container the server must listen on all interfaces, which requires [[tenants]]
 # in the configuration file (the development tenant is loopback-only).
-# The admin listener (metrics) is reachable from outside the container too; publish it to a
-# private network or the host's loopback only (compose.yaml does).
+# The admin listener (metrics) is reachable from outside the container too; keep it on a
+# private network (compose.yaml publishes it nowhere: Prometheus scrapes it on compose's own).
 ENV LAVIRA_GRPC_ADDR=0.0.0.0:50051 \
     LAVIRA_HTTP_ADDR=0.0.0.0:8080 \
     LAVIRA_ADMIN_ADDR=0.0.0.0:9090 \

@@ -49,13 +49,20 @@ pub fn init_with(
             .with_tonic()
             .with_endpoint(endpoint)
             .build()?;
+        // The resource reads OTEL_SERVICE_NAME and OTEL_RESOURCE_ATTRIBUTES (a replica's
+        // `service.instance.id`); without a service name from either it is lavira-server.
+        let mut resource = opentelemetry_sdk::Resource::builder();
+        let named = std::env::var_os("OTEL_SERVICE_NAME").is_some()
+            || std::env::var("OTEL_RESOURCE_ATTRIBUTES").is_ok_and(|a| {
+                a.split(',')
+                    .any(|kv| kv.trim().starts_with("service.name="))
+            });
+        if !named {
+            resource = resource.with_service_name("lavira-server");
+        }
         let p = opentelemetry_sdk::trace::SdkTracerProvider::builder()
             .with_batch_exporter(exporter)
-            .with_resource(
-                opentelemetry_sdk::Resource::builder()
-                    .with_service_name("lavira-server")
-                    .build(),
-            )
+            .with_resource(resource.build())
             .build();
         let tracer = p.tracer("lavira-server");
         provider = Some(p);

@@ -6,7 +6,11 @@ import grpc
 import pytest
 from google.rpc import error_details_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+from google.protobuf.descriptor_pool import DescriptorPool
+from grpc_reflection.v1alpha import reflection_pb2
+from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
+    ProtoReflectionDescriptorDatabase,
+)
 from grpc_status import rpc_status
 
 from lavira_client import NavigationClient, pb
@@ -45,6 +49,18 @@ def test_reflection_lists_the_services(channel):
     names = {s.name for s in resp.list_services_response.service}
     assert "lavira.v1.Navigation" in names
     assert "grpc.health.v1.Health" in names
+
+
+def test_grpcio_reflection_lists_and_describes_the_services(channel):
+    # grpcio-reflection's own client, as Python tooling uses it: it speaks
+    # grpc.reflection.v1alpha only, which the server serves beside v1.
+    db = ProtoReflectionDescriptorDatabase(channel)
+    services = set(db.get_services())
+    assert "lavira.v1.Navigation" in services
+    assert "grpc.health.v1.Health" in services
+    pool = DescriptorPool(db)
+    navigation = pool.FindServiceByName("lavira.v1.Navigation")
+    assert "Observe" in {m.name for m in navigation.methods}
 
 
 def test_reflection_serves_the_descriptor(channel):

@@ -2,7 +2,7 @@
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
-use prometheus_client::metrics::histogram::Histogram;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, prometheus_client::encoding::EncodeLabelSet)]
@@ -17,6 +17,8 @@ pub struct ServiceMetrics {
     pub requests: Family<RequestLabels, Counter>,
     pub observe_seconds: Histogram,
     pub decision_server_seconds: Histogram,
+    /// Wall time of a decision, model calls and re-asks included (the robot's wait).
+    pub decision_seconds: Histogram,
     /// Resident memory of this process, read at each scrape.
     pub resident_bytes: Gauge,
     /// Episodes held in memory, read at each scrape.
@@ -34,6 +36,8 @@ impl ServiceMetrics {
             decision_server_seconds: Histogram::new([
                 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1,
             ]),
+            // 50 ms … ~205 s: a decision is one or more model calls.
+            decision_seconds: Histogram::new(exponential_buckets(0.05, 2.0, 13)),
             resident_bytes: Gauge::default(),
             live_episodes: Gauge::default(),
         };
@@ -66,6 +70,11 @@ impl ServiceMetrics {
             "lavira_decision_server_duration_seconds",
             "Server time per decision, waits on model providers excluded",
             m.decision_server_seconds.clone(),
+        );
+        registry.register(
+            "lavira_decision_duration_seconds",
+            "Wall time per decision, model calls included",
+            m.decision_seconds.clone(),
         );
         m
     }

@@ -343,6 +343,9 @@ impl Core {
         self.metrics
             .decision_server_seconds
             .observe(server_ms / 1000.0);
+        self.metrics
+            .decision_seconds
+            .observe(decision_started.elapsed().as_secs_f64());
         self.commit(ep, record, accepted, outcome, state, thumbnail)
             .await
     }

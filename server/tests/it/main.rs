@@ -7,6 +7,7 @@ mod support;
 
 mod abuse;
 mod api;
+mod deployment;
 mod engine;
 mod model_layer;
 mod prompt_snapshots;

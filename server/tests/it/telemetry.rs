@@ -25,6 +25,8 @@ use tonic::Request;
 #[derive(Clone, Default)]
 struct Receiver {
     spans: Arc<Mutex<Vec<Span>>>,
+    /// `service.name` of each export's resource.
+    services: Arc<Mutex<Vec<String>>>,
 }
 
 #[tonic::async_trait]
@@ -35,6 +37,20 @@ impl TraceService for Receiver {
     ) -> Result<tonic::Response<ExportTraceServiceResponse>, tonic::Status> {
         let mut spans = self.spans.lock().unwrap();
         for rs in request.into_inner().resource_spans {
+            let service = rs
+                .resource
+                .iter()
+                .flat_map(|r| &r.attributes)
+                .find_map(
+                    |kv| match kv.value.as_ref().and_then(|v| v.value.as_ref()) {
+                        Some(Value::StringValue(s)) if kv.key == "service.name" => Some(s.clone()),
+                        _ => None,
+                    },
+                );
+            self.services
+                .lock()
+                .unwrap()
+                .push(service.unwrap_or_default());
             for ss in rs.scope_spans {
                 spans.extend(ss.spans);
             }
@@ -132,6 +148,8 @@ async fn model_call_spans_reach_an_otlp_receiver() {
             .iter()
             .map(attributes)
             .filter(|a| a.get("gen_ai.operation.name").map(String::as_str) == Some("chat"))
+            // The subscriber is the process's: other tests' model calls are exported too.
+            .filter(|a| a.get("lavira.episode") == Some(&ep.id))
             .collect();
         if calls.len() >= 2 || Instant::now() > deadline {
             break calls;
@@ -147,6 +165,14 @@ async fn model_call_spans_reach_an_otlp_receiver() {
         assert_eq!(a["gen_ai.usage.input_tokens"], "10", "{a:?}");
         assert_eq!(a["gen_ai.usage.output_tokens"], "5", "{a:?}");
         assert_eq!(a["lavira.tenant"], "dev", "{a:?}");
-        assert_eq!(a["lavira.episode"], ep.id, "{a:?}");
+        assert!(
+            a["lavira.profile"] == "stub" && a["lavira.cache_hit"] == "false",
+            "{a:?}"
+        );
     }
+    // The service is named lavira-server unless the environment names it.
+    let expected = std::env::var("OTEL_SERVICE_NAME").unwrap_or_else(|_| "lavira-server".into());
+    let services = receiver.services.lock().unwrap().clone();
+    assert!(!services.is_empty());
+    assert!(services.iter().all(|s| *s == expected), "{services:?}");
 }

@@ -1,0 +1,716 @@
+//! The deployment of `docker/`, checked by what runs without a container engine: each
+//! replica of `compose.yaml` loads `config.toml` with exactly its environment; the load
+//! balancer, Prometheus and the OTLP endpoint name the services and ports compose defines;
+//! every query of the Grafana dashboard names metrics a running server exports, and passes
+//! `promtool`; nginx with the same `nginx.conf` (addresses moved to loopback) spreads gRPC and
+//! HTTP over two real servers.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use crate::support;
+
+use lavira_proto::v1 as pb;
+use lavira_proto::v1::navigation_client::NavigationClient;
+use lavira_server::config::Settings;
+use lavira_server::server::RunningServer;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+fn docker_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../docker")
+}
+
+fn read_docker(file: &str) -> String {
+    std::fs::read_to_string(docker_dir().join(file)).unwrap()
+}
+
+/// One service of `compose.yaml`: its environment (values as written) and volume mounts.
+#[derive(Debug, Default)]
+struct Service {
+    environment: BTreeMap<String, String>,
+    volumes: Vec<String>,
+}
+
+/// The services of a compose file, read for the subset `docker/compose.yaml` uses: services
+/// at two spaces, their keys at four, `environment` as a map and `volumes` as a list at six.
+/// Anything else in that shape (an anchor, a list-form environment) fails the test.
+fn compose_services(text: &str) -> BTreeMap<String, Service> {
+    let mut services = BTreeMap::new();
+    let mut in_services = false;
+    let mut service: Option<String> = None;
+    let mut section = "";
+    for line in text.lines() {
+        let content = line.split(" #").next().unwrap_or_default().trim_end();
+        if content.trim().is_empty() || content.trim_start().starts_with('#') {
+            continue;
+        }
+        let indent = content.len() - content.trim_start().len();
+        let item = content.trim();
+        assert!(
+            !item.contains(['&', '*']) || item.contains("${"),
+            "anchor: {line}"
+        );
+        match indent {
+            0 => {
+                in_services = item == "services:";
+                service = None;
+            }
+            2 if in_services => {
+                let name = item.strip_suffix(':').expect(line).to_string();
+                services.insert(name.clone(), Service::default());
+                service = Some(name);
+            }
+            4 => section = item.strip_suffix(':').unwrap_or_default(),
+            6 => {
+                let Some(s) = service.as_ref().and_then(|n| services.get_mut(n)) else {
+                    continue;
+                };
+                match section {
+                    "environment" => {
+                        let (k, v) = item.split_once(':').expect(line);
+                        assert!(!k.starts_with('-'), "list-form environment: {line}");
+                        s.environment
+                            .insert(k.trim().to_string(), v.trim().to_string());
+                    }
+                    "volumes" => s.volumes.push(item.trim_start_matches("- ").to_string()),
+                    _ => {}
+                }
+            }
+            _ => {}
+        }
+    }
+    services
+}
+
+/// Compose's interpolation of `${NAME:?message}` and `${NAME:-default}` from `shell`: an
+/// unset required variable is an error, as `docker compose` makes it.
+fn interpolate(value: &str, shell: &BTreeMap<&str, &str>) -> Result<String, String> {
+    let mut out = String::new();
+    let mut rest = value;
+    while let Some(start) = rest.find("${") {
+        out.push_str(&rest[..start]);
+        let end = rest[start..].find('}').ok_or(value)? + start;
+        let inner = &rest[start + 2..end];
+        let (name, fallback) = match inner.split_once(":-") {
+            Some((n, d)) => (n, Some(d)),
+            None => (inner.split(":?").next().unwrap_or(inner), None),
+        };
+        match (shell.get(name), fallback) {
+            (Some(v), _) => out.push_str(v),
+            (None, Some(d)) => out.push_str(d),
+            (None, None) => return Err(format!("{name} is required: {value}")),
+        }
+        rest = &rest[end + 1..];
+    }
+    out.push_str(rest);
+    Ok(out.trim_matches('"').to_string())
+}
+
+/// The `ENV` the image sets (`docker/Dockerfile`), which compose's environment adds to.
+fn image_environment() -> BTreeMap<String, String> {
+    let dockerfile = read_docker("Dockerfile");
+    let start = dockerfile.find("\nENV ").unwrap() + 5;
+    dockerfile[start..]
+        .lines()
+        .map(|l| l.trim().trim_end_matches('\\').trim())
+        .take_while(|l| !l.is_empty() && l.contains('='))
+        .map(|l| {
+            let (k, v) = l.split_once('=').unwrap();
+            (k.to_string(), v.to_string())
+        })
+        .collect()
+}
+
+const SHELL: [(&str, &str); 3] = [
+    ("LAVIRA_TENANT_KEY", "lab-key"),
+    ("POSTGRES_PASSWORD", "pg-secret"),
+    ("GRAFANA_ADMIN_PASSWORD", "grafana-secret"),
+];
+
+/// The replicas: the services that run lavira-server (they name its configuration file).
+fn replicas(services: &BTreeMap<String, Service>) -> Vec<(&String, &Service)> {
+    services
+        .iter()
+        .filter(|(_, s)| s.environment.contains_key("LAVIRA_CONFIG"))
+        .collect()
+}
+
+#[test]
+fn each_replica_loads_the_docker_config_with_its_compose_environment() {
+    let services = compose_services(&read_docker("compose.yaml"));
+    let replicas = replicas(&services);
+    assert_eq!(
+        replicas.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(),
+        ["lavira-1", "lavira-2"]
+    );
+    let shell: BTreeMap<&str, &str> = SHELL.into_iter().collect();
+    let image = image_environment();
+    assert!(image.contains_key("LAVIRA_GRPC_ADDR"), "{image:?}");
+    for (name, service) in &replicas {
+        let mut env = image.clone();
+        for (k, v) in &service.environment {
+            env.insert(k.clone(), interpolate(v, &shell).unwrap());
+        }
+        // A required secret left unset stops compose, not a server with an empty key.
+        let without_key: BTreeMap<&str, &str> = SHELL
+            .into_iter()
+            .filter(|(k, _)| *k != "LAVIRA_TENANT_KEY")
+            .collect();
+        assert!(interpolate(&service.environment["LAVIRA_TENANT_KEY"], &without_key).is_err());
+
+        // The file named in the environment is the one mounted from docker/.
+        let config_path = &env["LAVIRA_CONFIG"];
+        let mount = service
+            .volumes
+            .iter()
+            .find(|v| v.split(':').nth(1) == Some(config_path.as_str()))
+            .unwrap_or_else(|| panic!("{name}: {config_path} is not mounted"));
+        let source = docker_dir().join(mount.split(':').next().unwrap());
+        let s =
+            Settings::load(Some(&source), env.clone()).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(s.grpc_addr, "0.0.0.0:50051".parse().unwrap(), "{name}");
+        assert_eq!(s.http_addr, "0.0.0.0:8080".parse().unwrap(), "{name}");
+        assert_eq!(s.admin_addr, "0.0.0.0:9090".parse().unwrap(), "{name}");
+        assert_eq!(s.data_dir, PathBuf::from("/var/lib/lavira/data"), "{name}");
+        assert_eq!(s.tenants.len(), 1, "{name}");
+        assert_eq!(s.tenants[0].id, "lab");
+        // Listening on all interfaces needs real tenants; the key comes from compose.
+        let tenants =
+            lavira_server::tenants::TenantRegistry::from_settings(&s, &|v| env.get(v).cloned())
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert!(!tenants.development, "{name}");
+
+        // The shared database (README.md, "Several replicas on PostgreSQL").
+        assert_eq!(
+            env["LAVIRA_DATABASE_URL"],
+            "postgres://lavira:pg-secret@postgres:5432/lavira"
+        );
+        assert!(services.contains_key("postgres"));
+        // LEAD: once the `database_url` setting is merged, also assert that it is read:
+        // assert_eq!(s.database_url.as_deref(), Some(env["LAVIRA_DATABASE_URL"].as_str()));
+
+        // Spans go to the collector of this compose file, named per replica.
+        let otlp = &env["OTEL_EXPORTER_OTLP_ENDPOINT"];
+        assert_eq!(otlp, "http://otel-collector:4317");
+        assert!(services.contains_key("otel-collector"));
+        assert_eq!(
+            env["OTEL_RESOURCE_ATTRIBUTES"],
+            format!("service.instance.id={name}")
+        );
+    }
+    // Every file mounted from docker/ exists (a typo would make compose mount a directory).
+    for (name, service) in &services {
+        for v in &service.volumes {
+            if let Some(rel) = v.strip_prefix("./") {
+                let src = rel.split(':').next().unwrap();
+                assert!(docker_dir().join(src).exists(), "{name}: {v}");
+            }
+        }
+    }
+    // Every required secret is named in the usage line at the top.
+    let compose = read_docker("compose.yaml");
+    for (k, _) in SHELL {
+        assert!(compose.lines().take(5).any(|l| l.contains(k)), "{k}");
+    }
+}
+
+/// The load balancer and Prometheus reach the replicas by their compose names on the ports
+/// the replicas listen on (gRPC 50051, HTTP 8080, admin 9090).
+#[test]
+fn the_load_balancer_and_prometheus_name_the_replicas_ports() {
+    let services = compose_services(&read_docker("compose.yaml"));
+    let names: Vec<&str> = replicas(&services)
+        .iter()
+        .map(|(n, _)| n.as_str())
+        .collect();
+    let nginx = read_docker("nginx.conf");
+    let upstream = |block: &str| -> Vec<String> {
+        let start = nginx.find(&format!("upstream {block} {{")).unwrap();
+        let body = &nginx[start..start + nginx[start..].find('}').unwrap()];
+        body.lines()
+            .filter_map(|l| l.trim().strip_prefix("server "))
+            .map(|l| l.split_whitespace().next().unwrap().to_string())
+            .collect()
+    };
+    let expect =
+        |port: u16| -> Vec<String> { names.iter().map(|n| format!("{n}:{port}")).collect() };
+    assert_eq!(upstream("lavira_grpc"), expect(50051));
+    assert_eq!(upstream("lavira_http"), expect(8080));
+    assert!(nginx.contains("grpc_pass grpc://lavira_grpc;"));
+    assert!(nginx.contains("proxy_pass http://lavira_http;"));
+    let lb = &services["load-balancer"];
+    assert!(lb.volumes.iter().any(|v| v.starts_with("./nginx.conf:")));
+
+    let prometheus = read_docker("prometheus.yml");
+    let targets: Vec<String> = expect(9090).iter().map(|t| format!("\"{t}\"")).collect();
+    assert!(
+        prometheus.contains(&format!("targets: [{}]", targets.join(", "))),
+        "{prometheus}"
+    );
+    let datasource = read_docker("grafana/provisioning/datasources/prometheus.yaml");
+    assert!(datasource.contains("url: http://prometheus:9090"));
+    assert!(datasource.contains("uid: prometheus"));
+    assert!(services.contains_key("prometheus") && services.contains_key("grafana"));
+}
+
+/// Every PromQL expression of the dashboard (targets' `expr`), in panel order, with an id.
+fn dashboard_queries() -> Vec<(String, String)> {
+    let dashboard: serde_json::Value =
+        serde_json::from_str(&read_docker("grafana/dashboards/lavira.json")).unwrap();
+    let mut out = Vec::new();
+    for panel in dashboard["panels"].as_array().unwrap() {
+        for t in panel["targets"].as_array().into_iter().flatten() {
+            // Every panel reads the provisioned Prometheus.
+            assert_eq!(panel["datasource"]["uid"], "prometheus", "{panel}");
+            out.push((
+                format!("panel_{}_{}", panel["id"], t["refId"].as_str().unwrap()),
+                t["expr"].as_str().unwrap().to_string(),
+            ));
+        }
+    }
+    out
+}
+
+/// Grafana's variables replaced by values Prometheus accepts, so the text is plain PromQL.
+fn as_promql(expr: &str) -> String {
+    let e = expr
+        .replace("$__rate_interval", "5m")
+        .replace("$__interval", "1m")
+        .replace("$__range", "6h")
+        .replace("$tenant", ".*");
+    assert!(!e.contains('$'), "unknown variable in {expr}");
+    e
+}
+
+/// The metric names a PromQL expression reads: identifiers outside label matchers, ranges,
+/// strings and label lists (`by (…)`, `on (…)`) that are neither calls, operators nor
+/// numbers.
+fn metric_names(expr: &str) -> BTreeSet<String> {
+    const NOT_METRICS: &[&str] = &[
+        "bool",
+        "and",
+        "or",
+        "unless",
+        "offset",
+        "sum",
+        "min",
+        "max",
+        "avg",
+        "count",
+        "group",
+        "stddev",
+        "stdvar",
+        "topk",
+        "bottomk",
+        "quantile",
+        "count_values",
+        "inf",
+        "nan",
+    ];
+    const LABEL_LISTS: &[&str] = &[
+        "by",
+        "without",
+        "on",
+        "ignoring",
+        "group_left",
+        "group_right",
+    ];
+    let mut plain = Vec::new();
+    let (mut depth, mut quoted) = (0usize, false);
+    for c in expr.chars() {
+        match c {
+            '"' => quoted = !quoted,
+            _ if quoted => {}
+            '{' | '[' => depth += 1,
+            '}' | ']' => depth -= 1,
+            _ if depth == 0 => plain.push(c),
+            _ => {}
+        }
+    }
+    let word = |c: char| c.is_ascii_alphanumeric() || c == '_' || c == ':';
+    let mut names = BTreeSet::new();
+    let (mut list_next, mut in_list) = (false, false);
+    let mut i = 0;
+    while i < plain.len() {
+        let c = plain[i];
+        if c.is_ascii_alphabetic() || c == '_' || c == ':' {
+            let start = i;
+            while i < plain.len() && word(plain[i]) {
+                i += 1;
+            }
+            let ident: String = plain[start..i].iter().collect();
+            let called = plain[i..].iter().find(|c| !c.is_whitespace()) == Some(&'(');
+            if in_list {
+                continue;
+            }
+            if LABEL_LISTS.contains(&ident.as_str()) {
+                list_next = true;
+            } else if !called && !NOT_METRICS.contains(&ident.as_str()) {
+                names.insert(ident);
+            }
+        } else if c.is_ascii_digit() || c == '.' {
+            // A number: 0.95, 3600, 1e3.
+            while i < plain.len() && (plain[i].is_ascii_alphanumeric() || plain[i] == '.') {
+                i += 1;
+            }
+        } else {
+            if c == '(' && list_next {
+                (in_list, list_next) = (true, false);
+            } else if c == ')' {
+                in_list = false;
+            }
+            i += 1;
+        }
+    }
+    names
+}
+
+#[test]
+fn metric_names_are_read_from_promql() {
+    let names = metric_names(
+        "sum by (le, stage) (rate(a_bucket{x=~\"$t\", y!=\"b c\"}[5m])) / on (x) b_total \
+         * 3600 + histogram_quantile(0.5, sum(c) without (d)) offset 5m",
+    );
+    assert_eq!(
+        names.into_iter().collect::<Vec<_>>(),
+        ["a_bucket", "b_total", "c"]
+    );
+}
+
+fn require(var: &str) -> bool {
+    std::env::var(var).is_ok_and(|v| v == "1")
+}
+
+/// A program found on `PATH` (or in `/usr/sbin`), else a skip message, or a failure when
+/// `require_var` is 1 (CI).
+fn program(name: &str, require_var: &str) -> Option<PathBuf> {
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    let found = std::env::split_paths(&path)
+        .chain([PathBuf::from("/usr/sbin")])
+        .map(|d| d.join(name))
+        .find(|p| p.is_file());
+    if found.is_none() {
+        assert!(
+            !require(require_var),
+            "{name} not found and {require_var}=1"
+        );
+        eprintln!("SKIPPED: {name} is not installed ({require_var}=1 makes this a failure)");
+    }
+    found
+}
+
+#[test]
+fn promtool_accepts_the_prometheus_config_and_every_dashboard_query() {
+    let Some(promtool) = program("promtool", "LAVIRA_REQUIRE_PROMTOOL") else {
+        return;
+    };
+    let run = |args: &[&std::ffi::OsStr]| {
+        let out = std::process::Command::new(&promtool)
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "promtool {args:?}:\n{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let config = docker_dir().join("prometheus.yml");
+    run(&["check".as_ref(), "config".as_ref(), config.as_os_str()]);
+
+    // The dashboard's queries as recording rules: `check rules` parses each expression.
+    let queries = dashboard_queries();
+    assert!(queries.len() >= 10, "{queries:?}");
+    let mut rules = String::from("groups:\n  - name: dashboard\n    rules:\n");
+    for (id, expr) in &queries {
+        let expr = serde_json::to_string(&as_promql(expr)).unwrap();
+        rules.push_str(&format!(
+            "      - record: dashboard:{id}\n        expr: {expr}\n"
+        ));
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("dashboard-rules.yml");
+    std::fs::write(&file, &rules).unwrap();
+    run(&["check".as_ref(), "rules".as_ref(), file.as_os_str()]);
+    // And a broken query would have been refused.
+    std::fs::write(&file, rules.replace("sum by (", "sum by (( ")).unwrap();
+    let out = std::process::Command::new(&promtool)
+        .args(["check".as_ref(), "rules".as_ref(), file.as_os_str()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success(), "promtool accepted a broken query");
+}
+
+fn stub_settings(dir: &Path, model_url: &str) -> Settings {
+    Settings {
+        grpc_addr: "127.0.0.1:0".parse().unwrap(),
+        http_addr: "127.0.0.1:0".parse().unwrap(),
+        admin_addr: "127.0.0.1:0".parse().unwrap(),
+        data_dir: dir.to_path_buf(),
+        // Prices, so that spend is counted.
+        profiles: format!(
+            "[stub]\nbase_url = \"{model_url}\"\nmodel = \"stub-model\"\n\
+             [stub.prices]\ninput = 2.5\ncached_input = 1.25\noutput = 10.0\n"
+        )
+        .parse()
+        .unwrap(),
+        stages: "language_action = \"stub\"\nvision_action = \"stub\"\n"
+            .parse()
+            .unwrap(),
+        ..Settings::default()
+    }
+}
+
+fn authed<T>(m: T) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(m);
+    r.metadata_mut()
+        .insert("authorization", "Bearer dev-key".parse().unwrap());
+    r
+}
+
+async fn scrape(server: &RunningServer) -> String {
+    reqwest::get(format!("http://{}/metrics", server.admin_addr))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
+/// The names of the series in a Prometheus text scrape (`_bucket`, `_total`… included).
+fn scraped_names(text: &str) -> BTreeSet<String> {
+    text.lines()
+        .filter(|l| !l.starts_with('#') && !l.is_empty())
+        .map(|l| l.split(['{', ' ']).next().unwrap().to_string())
+        .collect()
+}
+
+/// A server that ran two identical decisions (the second from the cache) and refused one
+/// request exports every metric the dashboard's queries read.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_reads_only_metrics_the_server_exports() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(stub_settings(dir.path(), &support::model_stub()))
+        .await
+        .unwrap();
+    let mut c = NavigationClient::connect(format!("http://{}", server.grpc_addr))
+        .await
+        .unwrap()
+        .max_encoding_message_size(64 << 20);
+    for _ in 0..2 {
+        let ep = c
+            .create_episode(authed(pb::CreateEpisodeRequest {
+                instruction: "walk to the armchair".into(),
+                ..Default::default()
+            }))
+            .await
+            .unwrap()
+            .into_inner();
+        let r = c
+            .observe(authed(support::observation(&ep.id, 0.0, Some(0))))
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(r.decision.is_some());
+    }
+    let missing = c
+        .get_episode(authed(pb::GetEpisodeRequest {
+            episode_id: "no-such-episode".into(),
+        }))
+        .await
+        .unwrap_err();
+    assert_eq!(missing.code(), tonic::Code::NotFound);
+
+    let text = scrape(&server).await;
+    let exported = scraped_names(&text);
+    let mut read = BTreeSet::new();
+    for (id, expr) in dashboard_queries() {
+        let names = metric_names(&as_promql(&expr));
+        assert!(!names.is_empty(), "{id}: no metric in {expr}");
+        for n in names {
+            assert!(
+                exported.contains(&n),
+                "{id} reads {n}, which /metrics does not export:\n{text}"
+            );
+            read.insert(n);
+        }
+    }
+    // The panels the deployment promises: spend and tokens per tenant, profile and stage;
+    // cache hit rate; decision latency; errors by code; episodes in progress.
+    for family in [
+        "lavira_model_cost_usd_total",
+        "lavira_model_tokens_total",
+        "lavira_model_cache_hits_total",
+        "lavira_model_cache_misses_total",
+        "lavira_decision_duration_seconds_bucket",
+        "lavira_requests_total",
+        "lavira_live_episodes",
+    ] {
+        assert!(read.contains(family), "no panel reads {family}: {read:?}");
+    }
+    // The template variable's query too.
+    let dashboard = read_docker("grafana/dashboards/lavira.json");
+    assert!(dashboard.contains("label_values(lavira_model_tokens_total, tenant)"));
+    // The samples behind them: the cache answered the second decision, the refusal is
+    // counted by its code, and spend is per tenant, profile and stage.
+    for needle in [
+        "lavira_model_cache_hits_total{profile=\"stub\",stage=\"language_action\"} 1",
+        "code=\"NOT_FOUND\"} 1",
+        "lavira_model_cost_usd_total{tenant=\"dev\",profile=\"stub\",stage=\"vision_action\"}",
+        "lavira_decision_duration_seconds_count 2",
+    ] {
+        assert!(text.contains(needle), "no {needle} in\n{text}");
+    }
+    server.shutdown().await;
+}
+
+/// A free loopback port for a program that binds by number (nginx cannot take a socket).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// The count of `method`'s OK answers on `transport` in a scrape.
+fn ok_count(text: &str, transport: &str, method: &str) -> u64 {
+    let prefix = format!(
+        "lavira_requests_total{{transport=\"{transport}\",method=\"{method}\",code=\"OK\"}} "
+    );
+    text.lines()
+        .find_map(|l| l.strip_prefix(&prefix))
+        .map_or(0, |v| v.trim().parse().unwrap())
+}
+
+/// nginx with `docker/nginx.conf` (only the addresses moved to loopback, and its scratch
+/// paths to a temporary directory) in front of two servers: gRPC and HTTP pass through and
+/// both replicas answer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nginx_spreads_grpc_and_http_over_two_replicas() {
+    let Some(nginx) = program("nginx", "LAVIRA_REQUIRE_NGINX") else {
+        return;
+    };
+    let model = support::model_stub();
+    let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
+    let mut servers = Vec::new();
+    for d in &dirs {
+        servers.push(
+            RunningServer::start(stub_settings(d.path(), &model))
+                .await
+                .unwrap(),
+        );
+    }
+    let (grpc_port, http_port) = (free_port(), free_port());
+    let mut conf = read_docker("nginx.conf");
+    for (i, s) in servers.iter().enumerate() {
+        let n = i + 1;
+        conf = conf
+            .replace(&format!("lavira-{n}:50051"), &s.grpc_addr.to_string())
+            .replace(&format!("lavira-{n}:8080"), &s.http_addr.to_string());
+    }
+    let scratch = tempfile::tempdir().unwrap();
+    let temp_paths: String = ["client_body", "proxy", "fastcgi", "uwsgi", "scgi"]
+        .iter()
+        .map(|p| format!("    {p}_temp_path {}/{p};\n", scratch.path().display()))
+        .collect();
+    conf = conf
+        .replace("listen 50051 ", &format!("listen 127.0.0.1:{grpc_port} "))
+        .replace("listen 8080;", &format!("listen 127.0.0.1:{http_port};"))
+        .replacen("\nhttp {\n", &format!("\nhttp {{\n{temp_paths}"), 1);
+    assert!(!conf.contains("lavira-"), "{conf}");
+    let conf_file = scratch.path().join("nginx.conf");
+    std::fs::write(&conf_file, &conf).unwrap();
+    let mut child = tokio::process::Command::new(&nginx)
+        .arg("-p")
+        .arg(scratch.path())
+        .arg("-c")
+        .arg(&conf_file)
+        .args(["-e", "stderr", "-g"])
+        .arg(format!(
+            "daemon off; master_process off; pid {}/nginx.pid;",
+            scratch.path().display()
+        ))
+        .kill_on_drop(true)
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while tokio::net::TcpStream::connect(("127.0.0.1", http_port))
+        .await
+        .is_err()
+    {
+        assert!(Instant::now() < deadline, "nginx did not start");
+        assert!(child.try_wait().unwrap().is_none(), "nginx exited");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+
+    let channel = tonic::transport::Channel::from_shared(format!("http://127.0.0.1:{grpc_port}"))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    let status = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "lavira.v1.Navigation".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        status.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    let mut c = NavigationClient::new(channel).max_encoding_message_size(64 << 20);
+    const CALLS: u64 = 6;
+    for _ in 0..CALLS {
+        let ep = c
+            .create_episode(authed(pb::CreateEpisodeRequest {
+                instruction: "walk to the armchair".into(),
+                ..Default::default()
+            }))
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(!ep.id.is_empty());
+    }
+    // A whole observation (four raw views, 9 MiB) passes the balancer's body limit: the
+    // replica it reaches answers for the (unknown) episode, not nginx for the size.
+    let err = c
+        .observe(authed(support::observation(
+            "no-such-episode",
+            0.0,
+            Some(0),
+        )))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), tonic::Code::NotFound, "{err}");
+    let http = reqwest::Client::new();
+    for _ in 0..CALLS {
+        let r = http
+            .post(format!("http://127.0.0.1:{http_port}/v1/episodes"))
+            .bearer_auth("dev-key")
+            .json(&serde_json::json!({"instruction": "walk to the armchair"}))
+            .send()
+            .await
+            .unwrap();
+        assert!(r.status().is_success(), "{}", r.status());
+    }
+    let mut grpc_counts = Vec::new();
+    let mut http_counts = Vec::new();
+    for s in &servers {
+        let text = scrape(s).await;
+        grpc_counts.push(ok_count(&text, "grpc", "CreateEpisode"));
+        http_counts.push(ok_count(&text, "http", "CreateEpisode"));
+    }
+    assert_eq!(grpc_counts.iter().sum::<u64>(), CALLS, "{grpc_counts:?}");
+    assert_eq!(http_counts.iter().sum::<u64>(), CALLS, "{http_counts:?}");
+    assert!(grpc_counts.iter().all(|n| *n > 0), "gRPC {grpc_counts:?}");
+    assert!(http_counts.iter().all(|n| *n > 0), "HTTP {http_counts:?}");
+
+    child.kill().await.unwrap();
+    for s in servers {
+        s.shutdown().await;
+    }
+}
