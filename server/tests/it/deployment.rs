@@ -442,33 +442,6 @@ fn promtool_accepts_the_prometheus_config_and_every_dashboard_query() {
     assert!(!out.status.success(), "promtool accepted a broken query");
 }
 
-fn stub_settings(dir: &Path, model_url: &str) -> Settings {
-    Settings {
-        grpc_addr: "127.0.0.1:0".parse().unwrap(),
-        http_addr: "127.0.0.1:0".parse().unwrap(),
-        admin_addr: "127.0.0.1:0".parse().unwrap(),
-        data_dir: dir.to_path_buf(),
-        // Prices, so that spend is counted.
-        profiles: format!(
-            "[stub]\nbase_url = \"{model_url}\"\nmodel = \"stub-model\"\n\
-             [stub.prices]\ninput = 2.5\ncached_input = 1.25\noutput = 10.0\n"
-        )
-        .parse()
-        .unwrap(),
-        stages: "language_action = \"stub\"\nvision_action = \"stub\"\n"
-            .parse()
-            .unwrap(),
-        ..Settings::default()
-    }
-}
-
-fn authed<T>(m: T) -> tonic::Request<T> {
-    let mut r = tonic::Request::new(m);
-    r.metadata_mut()
-        .insert("authorization", "Bearer dev-key".parse().unwrap());
-    r
-}
-
 async fn scrape(server: &RunningServer) -> String {
     reqwest::get(format!("http://{}/metrics", server.admin_addr))
         .await
@@ -491,7 +464,7 @@ fn scraped_names(text: &str) -> BTreeSet<String> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_dashboard_reads_only_metrics_the_server_exports() {
     let dir = tempfile::tempdir().unwrap();
-    let server = RunningServer::start(stub_settings(dir.path(), &support::model_stub()))
+    let server = RunningServer::start(support::stub_settings(dir.path(), &support::model_stub()))
         .await
         .unwrap();
     let mut c = NavigationClient::connect(format!("http://{}", server.grpc_addr))
@@ -499,23 +472,10 @@ async fn the_dashboard_reads_only_metrics_the_server_exports() {
         .unwrap()
         .max_encoding_message_size(64 << 20);
     for _ in 0..2 {
-        let ep = c
-            .create_episode(authed(pb::CreateEpisodeRequest {
-                instruction: "walk to the armchair".into(),
-                ..Default::default()
-            }))
-            .await
-            .unwrap()
-            .into_inner();
-        let r = c
-            .observe(authed(support::observation(&ep.id, 0.0, Some(0))))
-            .await
-            .unwrap()
-            .into_inner();
-        assert!(r.decision.is_some());
+        support::episode_with_one_decision(&mut c).await;
     }
     let missing = c
-        .get_episode(authed(pb::GetEpisodeRequest {
+        .get_episode(support::dev_authed(pb::GetEpisodeRequest {
             episode_id: "no-such-episode".into(),
         }))
         .await
@@ -565,15 +525,6 @@ async fn the_dashboard_reads_only_metrics_the_server_exports() {
     server.shutdown().await;
 }
 
-/// A free loopback port for a program that binds by number (nginx cannot take a socket).
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 /// The count of `method`'s OK answers on `transport` in a scrape.
 fn ok_count(text: &str, transport: &str, method: &str) -> u64 {
     let prefix = format!(
@@ -597,12 +548,12 @@ async fn nginx_spreads_grpc_and_http_over_two_replicas() {
     let mut servers = Vec::new();
     for d in &dirs {
         servers.push(
-            RunningServer::start(stub_settings(d.path(), &model))
+            RunningServer::start(support::stub_settings(d.path(), &model))
                 .await
                 .unwrap(),
         );
     }
-    let (grpc_port, http_port) = (free_port(), free_port());
+    let (grpc_port, http_port) = (support::free_port(), support::free_port());
     let mut conf = read_docker("nginx.conf");
     for (i, s) in servers.iter().enumerate() {
         let n = i + 1;
@@ -650,35 +601,16 @@ async fn nginx_spreads_grpc_and_http_over_two_replicas() {
         .connect()
         .await
         .unwrap();
-    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
-    let status = health
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: "lavira.v1.Navigation".into(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(
-        status.status,
-        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
-    );
+    support::assert_navigation_serving(channel.clone()).await;
     let mut c = NavigationClient::new(channel).max_encoding_message_size(64 << 20);
     const CALLS: u64 = 6;
     for _ in 0..CALLS {
-        let ep = c
-            .create_episode(authed(pb::CreateEpisodeRequest {
-                instruction: "walk to the armchair".into(),
-                ..Default::default()
-            }))
-            .await
-            .unwrap()
-            .into_inner();
-        assert!(!ep.id.is_empty());
+        assert!(!support::create_dev_episode(&mut c).await.id.is_empty());
     }
     // A whole observation (four raw views, 9 MiB) passes the balancer's body limit: the
     // replica it reaches answers for the (unknown) episode, not nginx for the size.
     let err = c
-        .observe(authed(support::observation(
+        .observe(support::dev_authed(support::observation(
             "no-such-episode",
             0.0,
             Some(0),

@@ -4,20 +4,13 @@
 #![cfg(unix)]
 
 use crate::support;
+use crate::support::free_port;
 
 use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 use tonic::Request;
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 /// Kills the server if the test fails half-way, so no process outlives it.
 struct Server(Child);

@@ -181,3 +181,86 @@ pub fn observation(episode: &str, x: f64, seq: Option<u64>) -> pb::ObserveReques
         sequence: seq,
     }
 }
+
+/// `msg` with the development tenant's key (the tenant of a server without `[[tenants]]`).
+pub fn dev_authed<T>(msg: T) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(msg);
+    r.metadata_mut()
+        .insert("authorization", "Bearer dev-key".parse().unwrap());
+    r
+}
+
+/// A free loopback port, for a program that binds by number (a child process, nginx).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Settings of a server on 127.0.0.1:0 (all three listeners) whose two stages call the model
+/// provider at `model_url` (profile `stub`, model `stub-model`, priced so spend is counted).
+pub fn stub_settings(
+    data_dir: &std::path::Path,
+    model_url: &str,
+) -> lavira_server::config::Settings {
+    lavira_server::config::Settings {
+        grpc_addr: "127.0.0.1:0".parse().unwrap(),
+        http_addr: "127.0.0.1:0".parse().unwrap(),
+        admin_addr: "127.0.0.1:0".parse().unwrap(),
+        data_dir: data_dir.to_path_buf(),
+        profiles: format!(
+            "[stub]\nbase_url = \"{model_url}\"\nmodel = \"stub-model\"\n\
+             [stub.prices]\ninput = 2.5\ncached_input = 1.25\noutput = 10.0\n"
+        )
+        .parse()
+        .unwrap(),
+        stages: "language_action = \"stub\"\nvision_action = \"stub\"\n"
+            .parse()
+            .unwrap(),
+        ..Default::default()
+    }
+}
+
+pub type DevClient =
+    lavira_proto::v1::navigation_client::NavigationClient<tonic::transport::Channel>;
+
+/// Creates an episode of the development tenant.
+pub async fn create_dev_episode(c: &mut DevClient) -> pb::Episode {
+    c.create_episode(dev_authed(pb::CreateEpisodeRequest {
+        instruction: "walk to the armchair".into(),
+        ..Default::default()
+    }))
+    .await
+    .unwrap()
+    .into_inner()
+}
+
+/// Creates an episode and sends its first observation, which takes a decision.
+pub async fn episode_with_one_decision(c: &mut DevClient) -> pb::Episode {
+    let ep = create_dev_episode(c).await;
+    let r = c
+        .observe(dev_authed(observation(&ep.id, 0.0, Some(0))))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(r.decision.is_some());
+    ep
+}
+
+/// Asserts that gRPC health reports `lavira.v1.Navigation` serving over `channel`.
+pub async fn assert_navigation_serving(channel: tonic::transport::Channel) {
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let status = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "lavira.v1.Navigation".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        status.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+}

@@ -5,9 +5,8 @@
 
 use crate::support;
 
-use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;
-use lavira_server::config::{LogFormat, Settings};
+use lavira_server::config::LogFormat;
 use lavira_server::server::RunningServer;
 use opentelemetry_proto::tonic::collector::trace::v1::trace_service_server::{
     TraceService, TraceServiceServer,
@@ -20,7 +19,6 @@ use opentelemetry_proto::tonic::trace::v1::Span;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tonic::Request;
 
 #[derive(Clone, Default)]
 struct Receiver {
@@ -77,13 +75,6 @@ fn attributes(span: &Span) -> HashMap<String, String> {
         .collect()
 }
 
-fn authed<T>(m: T) -> Request<T> {
-    let mut r = Request::new(m);
-    r.metadata_mut()
-        .insert("authorization", "Bearer dev-key".parse().unwrap());
-    r
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn model_call_spans_reach_an_otlp_receiver() {
     let receiver = Receiver::default();
@@ -100,39 +91,15 @@ async fn model_call_spans_reach_an_otlp_receiver() {
         lavira_server::telemetry::init_with(LogFormat::Json, Some(format!("http://{otlp}")))
             .unwrap();
 
-    let url = support::model_stub();
-    let dir = std::env::temp_dir().join(format!("lavira-otlp-{}", uuid::Uuid::new_v4()));
-    let settings = Settings {
-        grpc_addr: "127.0.0.1:0".parse().unwrap(),
-        http_addr: "127.0.0.1:0".parse().unwrap(),
-        data_dir: dir,
-        profiles: format!("[stub]\nbase_url = \"{url}\"\nmodel = \"stub-model\"\n")
-            .parse()
-            .unwrap(),
-        stages: "language_action = \"stub\"\nvision_action = \"stub\"\n"
-            .parse()
-            .unwrap(),
-        ..Settings::default()
-    };
-    let server = RunningServer::start(settings).await.unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(support::stub_settings(dir.path(), &support::model_stub()))
+        .await
+        .unwrap();
     let mut c = NavigationClient::connect(format!("http://{}", server.grpc_addr))
         .await
         .unwrap()
         .max_encoding_message_size(64 << 20);
-    let ep = c
-        .create_episode(authed(pb::CreateEpisodeRequest {
-            instruction: "walk to the armchair".into(),
-            ..Default::default()
-        }))
-        .await
-        .unwrap()
-        .into_inner();
-    let r = c
-        .observe(authed(support::observation(&ep.id, 0.0, Some(0))))
-        .await
-        .unwrap()
-        .into_inner();
-    assert!(r.decision.is_some());
+    let ep = support::episode_with_one_decision(&mut c).await;
     server.shutdown().await;
     // Flushing the batch exporter blocks: off the async workers.
     tokio::task::spawn_blocking(move || drop(guard))
