@@ -9,7 +9,6 @@
 use crate::support;
 
 use lavira_proto::v1 as pb;
-use lavira_proto::v1::navigation_client::NavigationClient;
 use lavira_server::config::Settings;
 use lavira_server::server::RunningServer;
 use std::collections::{BTreeMap, BTreeSet};
@@ -467,10 +466,7 @@ async fn the_dashboard_reads_only_metrics_the_server_exports() {
     let server = RunningServer::start(support::stub_settings(dir.path(), &support::model_stub()))
         .await
         .unwrap();
-    let mut c = NavigationClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap()
-        .max_encoding_message_size(64 << 20);
+    let mut c = support::dev_client(server.grpc_addr).await;
     for _ in 0..2 {
         support::episode_with_one_decision(&mut c).await;
     }
@@ -602,7 +598,7 @@ async fn nginx_spreads_grpc_and_http_over_two_replicas() {
         .await
         .unwrap();
     support::assert_navigation_serving(channel.clone()).await;
-    let mut c = NavigationClient::new(channel).max_encoding_message_size(64 << 20);
+    let mut c = support::DevClient::new(channel).max_encoding_message_size(64 << 20);
     const CALLS: u64 = 6;
     for _ in 0..CALLS {
         assert!(!support::create_dev_episode(&mut c).await.id.is_empty());

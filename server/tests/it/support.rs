@@ -264,3 +264,11 @@ pub async fn assert_navigation_serving(channel: tonic::transport::Channel) {
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
     );
 }
+
+/// A client of the server at `addr`, allowed to send four raw views in one message.
+pub async fn dev_client(addr: std::net::SocketAddr) -> DevClient {
+    DevClient::connect(format!("http://{addr}"))
+        .await
+        .unwrap()
+        .max_encoding_message_size(64 << 20)
+}

@@ -5,7 +5,6 @@
 
 use crate::support;
 
-use lavira_proto::v1::navigation_client::NavigationClient;
 use lavira_server::config::LogFormat;
 use lavira_server::server::RunningServer;
 use opentelemetry_proto::tonic::collector::trace::v1::trace_service_server::{
@@ -95,10 +94,7 @@ async fn model_call_spans_reach_an_otlp_receiver() {
     let server = RunningServer::start(support::stub_settings(dir.path(), &support::model_stub()))
         .await
         .unwrap();
-    let mut c = NavigationClient::connect(format!("http://{}", server.grpc_addr))
-        .await
-        .unwrap()
-        .max_encoding_message_size(64 << 20);
+    let mut c = support::dev_client(server.grpc_addr).await;
     let ep = support::episode_with_one_decision(&mut c).await;
     server.shutdown().await;
     // Flushing the batch exporter blocks: off the async workers.
