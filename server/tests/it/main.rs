@@ -8,6 +8,7 @@ mod support;
 mod abuse;
 mod api;
 mod decision_media;
+mod deployment;
 mod engine;
 mod model_layer;
 mod prompt_snapshots;

@@ -5,9 +5,9 @@
 #![cfg(unix)]
 
 use crate::sigkill::{
-    Server, authed, connect, create_episode, free_port, observation, spawn_with, write_config,
+    Server, authed, connect, create_episode, observation, spawn_with, write_config,
 };
-use crate::support;
+use crate::support::{self, free_port};
 use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;
 use std::sync::Arc;

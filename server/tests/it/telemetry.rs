@@ -5,9 +5,7 @@
 
 use crate::support;
 
-use lavira_proto::v1 as pb;
-use lavira_proto::v1::navigation_client::NavigationClient;
-use lavira_server::config::{LogFormat, Settings};
+use lavira_server::config::LogFormat;
 use lavira_server::server::RunningServer;
 use opentelemetry_proto::tonic::collector::trace::v1::trace_service_server::{
     TraceService, TraceServiceServer,
@@ -20,11 +18,12 @@ use opentelemetry_proto::tonic::trace::v1::Span;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tonic::Request;
 
 #[derive(Clone, Default)]
 struct Receiver {
     spans: Arc<Mutex<Vec<Span>>>,
+    /// `service.name` of each export's resource.
+    services: Arc<Mutex<Vec<String>>>,
 }
 
 #[tonic::async_trait]
@@ -35,6 +34,20 @@ impl TraceService for Receiver {
     ) -> Result<tonic::Response<ExportTraceServiceResponse>, tonic::Status> {
         let mut spans = self.spans.lock().unwrap();
         for rs in request.into_inner().resource_spans {
+            let service = rs
+                .resource
+                .iter()
+                .flat_map(|r| &r.attributes)
+                .find_map(
+                    |kv| match kv.value.as_ref().and_then(|v| v.value.as_ref()) {
+                        Some(Value::StringValue(s)) if kv.key == "service.name" => Some(s.clone()),
+                        _ => None,
+                    },
+                );
+            self.services
+                .lock()
+                .unwrap()
+                .push(service.unwrap_or_default());
             for ss in rs.scope_spans {
                 spans.extend(ss.spans);
             }
@@ -61,13 +74,6 @@ fn attributes(span: &Span) -> HashMap<String, String> {
         .collect()
 }
 
-fn authed<T>(m: T) -> Request<T> {
-    let mut r = Request::new(m);
-    r.metadata_mut()
-        .insert("authorization", "Bearer dev-key".parse().unwrap());
-    r
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn model_call_spans_reach_an_otlp_receiver() {
     let receiver = Receiver::default();
@@ -84,39 +90,12 @@ async fn model_call_spans_reach_an_otlp_receiver() {
         lavira_server::telemetry::init_with(LogFormat::Json, Some(format!("http://{otlp}")))
             .unwrap();
 
-    let url = support::model_stub();
-    let dir = std::env::temp_dir().join(format!("lavira-otlp-{}", uuid::Uuid::new_v4()));
-    let settings = Settings {
-        grpc_addr: "127.0.0.1:0".parse().unwrap(),
-        http_addr: "127.0.0.1:0".parse().unwrap(),
-        data_dir: dir,
-        profiles: format!("[stub]\nbase_url = \"{url}\"\nmodel = \"stub-model\"\n")
-            .parse()
-            .unwrap(),
-        stages: "language_action = \"stub\"\nvision_action = \"stub\"\n"
-            .parse()
-            .unwrap(),
-        ..Settings::default()
-    };
-    let server = RunningServer::start(settings).await.unwrap();
-    let mut c = NavigationClient::connect(format!("http://{}", server.grpc_addr))
+    let dir = tempfile::tempdir().unwrap();
+    let server = RunningServer::start(support::stub_settings(dir.path(), &support::model_stub()))
         .await
-        .unwrap()
-        .max_encoding_message_size(64 << 20);
-    let ep = c
-        .create_episode(authed(pb::CreateEpisodeRequest {
-            instruction: "walk to the armchair".into(),
-            ..Default::default()
-        }))
-        .await
-        .unwrap()
-        .into_inner();
-    let r = c
-        .observe(authed(support::observation(&ep.id, 0.0, Some(0))))
-        .await
-        .unwrap()
-        .into_inner();
-    assert!(r.decision.is_some());
+        .unwrap();
+    let mut c = support::dev_client(server.grpc_addr).await;
+    let ep = support::episode_with_one_decision(&mut c).await;
     server.shutdown().await;
     // Flushing the batch exporter blocks: off the async workers.
     tokio::task::spawn_blocking(move || drop(guard))
@@ -132,6 +111,8 @@ async fn model_call_spans_reach_an_otlp_receiver() {
             .iter()
             .map(attributes)
             .filter(|a| a.get("gen_ai.operation.name").map(String::as_str) == Some("chat"))
+            // The subscriber is the process's: other tests' model calls are exported too.
+            .filter(|a| a.get("lavira.episode") == Some(&ep.id))
             .collect();
         if calls.len() >= 2 || Instant::now() > deadline {
             break calls;
@@ -147,6 +128,14 @@ async fn model_call_spans_reach_an_otlp_receiver() {
         assert_eq!(a["gen_ai.usage.input_tokens"], "10", "{a:?}");
         assert_eq!(a["gen_ai.usage.output_tokens"], "5", "{a:?}");
         assert_eq!(a["lavira.tenant"], "dev", "{a:?}");
-        assert_eq!(a["lavira.episode"], ep.id, "{a:?}");
+        assert!(
+            a["lavira.profile"] == "stub" && a["lavira.cache_hit"] == "false",
+            "{a:?}"
+        );
     }
+    // The service is named lavira-server unless the environment names it.
+    let expected = std::env::var("OTEL_SERVICE_NAME").unwrap_or_else(|_| "lavira-server".into());
+    let services = receiver.services.lock().unwrap().clone();
+    assert!(!services.is_empty());
+    assert!(services.iter().all(|s| *s == expected), "{services:?}");
 }
