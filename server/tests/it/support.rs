@@ -193,7 +193,11 @@ pub fn fresh_database(test: &str) -> Option<String> {
             std::env::var("LAVIRA_REQUIRE_POSTGRES").as_deref() != Ok("1"),
             "{test}: LAVIRA_REQUIRE_POSTGRES=1 but LAVIRA_TEST_DATABASE_URL is unset"
         );
-        eprintln!(
+        // Written to stderr itself, not through `eprintln!`, which the test harness
+        // captures: the skip shows in every run's output.
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
             "SKIPPED {test}: needs PostgreSQL; set LAVIRA_TEST_DATABASE_URL \
              (eval \"$(.ci/postgres-start)\" starts one)"
         );
