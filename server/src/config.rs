@@ -644,8 +644,14 @@ mod tests {
             .filter_map(|l| {
                 let (k, _) = l.trim().split_once(':')?;
                 let k = k.trim();
+                // A URL where the setting is checked as one.
+                let value = if k == "LAVIRA_DATABASE_URL" {
+                    "postgres://lavira:secret@postgres:5432/lavira"
+                } else {
+                    "value-from-compose"
+                };
                 (k.starts_with("LAVIRA_") || k.starts_with("OTEL_") || k.ends_with("_API_KEY"))
-                    .then(|| (k.to_string(), "value-from-compose".to_string()))
+                    .then(|| (k.to_string(), value.to_string()))
             })
             .collect();
         assert!(env.iter().any(|(k, _)| k == "LAVIRA_TENANT_KEY"), "{env:?}");
