@@ -111,7 +111,6 @@ pub struct UsageSummary {
     pub by_day: Vec<UsageGroup>,
 }
 
-
 pub(crate) fn millis(t: SystemTime) -> i64 {
     t.duration_since(UNIX_EPOCH)
         .map(|d| i64::try_from(d.as_millis()).unwrap_or(i64::MAX))
@@ -185,11 +184,9 @@ fn summary_from(totals: UsageTotals, mut groups: Vec<Vec<UsageGroup>>) -> UsageS
     }
 }
 
-fn totals_from_row(r: &rusqlite::Row<'_>, first: usize) -> rusqlite::Result<UsageTotals> {
-    let g = |i: usize| -> rusqlite::Result<u64> {
-        let v: i64 = r.get(first + i)?;
-        Ok(u64::try_from(v).unwrap_or(0))
-    };
+/// The [`SUMS`] columns from `first` on, each read by `get` (either backend's row).
+fn totals_from<E>(first: usize, get: impl Fn(usize) -> Result<i64, E>) -> Result<UsageTotals, E> {
+    let g = |i: usize| -> Result<u64, E> { Ok(u64::try_from(get(first + i)?).unwrap_or(0)) };
     Ok(UsageTotals {
         calls: g(0)?,
         cache_hits: g(1)?,
@@ -206,6 +203,10 @@ fn totals_from_row(r: &rusqlite::Row<'_>, first: usize) -> rusqlite::Result<Usag
         estimated_entries: g(12)?,
         calls_without_cost: g(13)?,
     })
+}
+
+fn totals_from_row(r: &rusqlite::Row<'_>, first: usize) -> rusqlite::Result<UsageTotals> {
+    totals_from(first, |i| r.get(i))
 }
 
 impl Ledger {
@@ -385,26 +386,7 @@ fn totals(conn: &Connection, f: &UsageFilter) -> Result<UsageTotals, ModelError>
 
 /// [`totals_from_row`] for a PostgreSQL row.
 fn totals_from_pg(r: &tokio_postgres::Row, first: usize) -> Result<UsageTotals, PgError> {
-    let g = |i: usize| -> Result<u64, PgError> {
-        let v: i64 = r.try_get(first + i)?;
-        Ok(u64::try_from(v).unwrap_or(0))
-    };
-    Ok(UsageTotals {
-        calls: g(0)?,
-        cache_hits: g(1)?,
-        failed_calls: g(2)?,
-        input_tokens: g(3)?,
-        cached_input_tokens: g(4)?,
-        output_tokens: g(5)?,
-        cost: Cost(g(6)?),
-        calls_without_usage: g(7)?,
-        saved_input_tokens: g(8)?,
-        saved_output_tokens: g(9)?,
-        saved_cost: Cost(g(10)?),
-        abandoned_attempts: g(11)?,
-        estimated_entries: g(12)?,
-        calls_without_cost: g(13)?,
-    })
+    totals_from(first, |i| Ok(r.try_get(i)?))
 }
 
 async fn totals_pg(db: &PgModelDb, f: &UsageFilter) -> Result<UsageTotals, PgError> {

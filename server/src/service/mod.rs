@@ -20,8 +20,8 @@ use tokio::sync::OwnedMutexGuard;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
-mod lease;
 mod decision_views;
+mod lease;
 pub mod live;
 pub mod metrics;
 mod observe;

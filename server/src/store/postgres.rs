@@ -194,10 +194,10 @@ impl Drop for PgDatabase {
 pub fn redacted(url: &str) -> String {
     match url.split_once("://") {
         Some((scheme, rest)) => match rest.rsplit_once('@') {
-            Some((credentials, host)) => {
-                let user = credentials.split(':').next().unwrap_or("");
-                format!("{scheme}://{user}:***@{host}")
-            }
+            Some((credentials, host)) => match credentials.split_once(':') {
+                Some((user, _password)) => format!("{scheme}://{user}:***@{host}"),
+                None => url.to_owned(),
+            },
             None => url.to_owned(),
         },
         // The key=value form: drop it whole rather than parse it.
@@ -284,14 +284,21 @@ async fn migrate(pool: &Pool) -> Result<(), PgError> {
     let tx = client.transaction().await?;
     tx.execute("SELECT pg_advisory_xact_lock($1)", &[&MIGRATION_LOCK])
         .await?;
-    tx.batch_execute(
-        "CREATE TABLE IF NOT EXISTS schema_migrations (
-             version BIGINT PRIMARY KEY,
-             name TEXT NOT NULL,
-             applied_at TIMESTAMPTZ NOT NULL DEFAULT now()
-         )",
-    )
-    .await?;
+    // Looked up first: `CREATE TABLE IF NOT EXISTS` would log a server notice at every start.
+    let exists: bool = tx
+        .query_one("SELECT to_regclass('schema_migrations') IS NOT NULL", &[])
+        .await?
+        .try_get(0)?;
+    if !exists {
+        tx.batch_execute(
+            "CREATE TABLE schema_migrations (
+                 version BIGINT PRIMARY KEY,
+                 name TEXT NOT NULL,
+                 applied_at TIMESTAMPTZ NOT NULL DEFAULT now()
+             )",
+        )
+        .await?;
+    }
     let found: i64 = tx
         .query_one(
             "SELECT COALESCE(MAX(version), 0) FROM schema_migrations",
@@ -862,5 +869,31 @@ impl EpisodeStore for PgStore {
                 )
                 .await?)
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::redacted;
+
+    #[test]
+    fn a_url_is_shown_without_its_password_and_otherwise_as_it_is() {
+        assert_eq!(
+            redacted("postgres://lavira:s3cret@db:5432/lavira"),
+            "postgres://lavira:***@db:5432/lavira"
+        );
+        // A password holding `@`: everything before the last one is credentials.
+        assert_eq!(
+            redacted("postgres://lavira:p@ss@db/lavira"),
+            "postgres://lavira:***@db/lavira"
+        );
+        assert_eq!(
+            redacted("postgres://postgres@127.0.0.1:5432/lavira"),
+            "postgres://postgres@127.0.0.1:5432/lavira"
+        );
+        assert_eq!(
+            redacted("host=db password=s3cret"),
+            "(key=value connection string)"
+        );
     }
 }
