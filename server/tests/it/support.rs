@@ -232,32 +232,29 @@ pub fn fresh_database(test: &str) -> Option<String> {
     };
     let name = format!("lavira_t_{}", uuid::Uuid::new_v4().simple());
     let create = format!("CREATE DATABASE {name}");
-    let base_for_thread = base.clone();
-    // Its own thread and runtime: callable from sync and async tests alike.
-    std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
-        rt.block_on(async move {
-            let (client, conn) = tokio_postgres::connect(&base_for_thread, tokio_postgres::NoTls)
-                .await
-                .unwrap();
-            let conn = tokio::spawn(conn);
-            client.batch_execute(&create).await.unwrap();
-            drop(client);
-            let _ = conn.await;
-        });
-    })
-    .join()
-    .unwrap();
+    with_client(&base, |client| async move {
+        client.batch_execute(&create).await.unwrap();
+    });
     let (prefix, _) = base.rsplit_once('/').unwrap();
     Some(format!("{prefix}/{name}"))
 }
 
 /// Runs one SQL query on `url` and returns the rows (for checks of what replicas stored).
 pub fn query(url: &str, sql: &str) -> Vec<tokio_postgres::Row> {
-    let (url, sql) = (url.to_owned(), sql.to_owned());
+    let sql = sql.to_owned();
+    with_client(url, |client| async move {
+        client.query(&sql, &[]).await.unwrap()
+    })
+}
+
+/// Runs `f` with a connection to `url` on a thread and runtime of its own, so sync and
+/// async tests alike can call it.
+fn with_client<T, F>(url: &str, f: impl FnOnce(tokio_postgres::Client) -> F + Send + 'static) -> T
+where
+    T: Send + 'static,
+    F: std::future::Future<Output = T>,
+{
+    let url = url.to_owned();
     std::thread::spawn(move || {
         let rt = tokio::runtime::Builder::new_current_thread()
             .enable_all()
@@ -268,7 +265,7 @@ pub fn query(url: &str, sql: &str) -> Vec<tokio_postgres::Row> {
                 .await
                 .unwrap();
             tokio::spawn(conn);
-            client.query(&sql, &[]).await.unwrap()
+            f(client).await
         })
     })
     .join()
