@@ -11,6 +11,22 @@ pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
 /// goes to the observation and to each of its retries (`service::live::PendingDecision`).
 pub type Cause = Arc<dyn std::error::Error + Send + Sync>;
 
+/// Shows an error with its causes, `what: cause: cause's cause` (for logs and messages; an
+/// error's own `Display` leaves its `source` out).
+pub struct WithCauses<'a>(pub &'a (dyn std::error::Error + 'static));
+
+impl std::fmt::Display for WithCauses<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.0)?;
+        let mut cause = self.0.source();
+        while let Some(c) = cause {
+            write!(f, ": {c}")?;
+            cause = c.source();
+        }
+        Ok(())
+    }
+}
+
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum ServiceError {
     /// The request is malformed; `field` is the path of the offending field.
@@ -111,14 +127,7 @@ impl ServiceError {
     /// and the log records. Causes are our own errors' texts, which carry no secrets (model
     /// providers' bodies are masked in the model layer).
     pub fn detail(&self) -> String {
-        let mut text = self.to_string();
-        let mut cause = std::error::Error::source(self);
-        while let Some(c) = cause {
-            text.push_str(": ");
-            text.push_str(&c.to_string());
-            cause = c.source();
-        }
-        text
+        WithCauses(self).to_string()
     }
 
     /// The HTTP error body: `{"error": {"code", "message", "field"}}`.

@@ -27,8 +27,9 @@ fn models_config(settings: &Settings) -> anyhow::Result<crate::model::ModelsConf
             t.insert(k.into(), toml::Value::Table(v.clone()));
         }
     }
-    crate::model::ModelsConfig::from_toml_str(&toml::to_string(&t)?)
-        .map_err(|e| anyhow::anyhow!("model configuration: {e}"))
+    Ok(crate::model::ModelsConfig::from_toml_str(
+        &toml::to_string(&t)?,
+    )?)
 }
 
 /// HTTP/2 flow-control windows of the gRPC server: a stream may send 8 MiB (a four-view

@@ -365,7 +365,7 @@ impl ResponseCache {
     /// the database thread.
     pub fn put(&self, key: CacheKey, answer: Arc<CachedAnswer>) -> Result<(), ModelError> {
         let text = serde_json::to_string(&*answer)
-            .map_err(|e| ModelError::Storage(format!("encoding cache entry: {e}")))?;
+            .map_err(|e| ModelError::storage_from("encoding cache entry", e))?;
         let now_ms = (self.now_ms)();
         self.put_memory(key, now_ms, answer);
         match &self.db {

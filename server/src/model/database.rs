@@ -56,7 +56,7 @@ pub struct PgModelDb {
 
 /// A PostgreSQL failure as the model layer reports it.
 pub fn pg_error(e: PgError) -> ModelError {
-    ModelError::Storage(e.to_string())
+    ModelError::storage_from("PostgreSQL", e)
 }
 
 impl PgModelDb {
@@ -171,22 +171,22 @@ pub struct ModelDb {
 }
 
 fn gone() -> ModelError {
-    ModelError::Storage("the model database thread has stopped".to_owned())
+    ModelError::storage("the model database thread has stopped")
 }
 
 impl ModelDb {
     pub fn open(data_dir: &Path) -> Result<ModelDb, ModelError> {
         std::fs::create_dir_all(data_dir).map_err(|e| {
-            ModelError::Storage(format!("creating data dir {}: {e}", data_dir.display()))
+            ModelError::storage_from(format!("creating data dir {}", data_dir.display()), e)
         })?;
         let path = data_dir.join(FILE_NAME);
         let mut conn = Connection::open(&path)
-            .map_err(|e| ModelError::Storage(format!("opening {}: {e}", path.display())))?;
+            .map_err(|e| ModelError::storage_from(format!("opening {}", path.display()), e))?;
         conn.pragma_update(None, "journal_mode", "WAL")?;
         conn.pragma_update(None, "synchronous", "NORMAL")?;
         conn.busy_timeout(std::time::Duration::from_secs(5))?;
         crate::migrations::migrate(&mut conn, &path.display().to_string(), MIGRATIONS)
-            .map_err(|e| ModelError::Storage(e.to_string()))?;
+            .map_err(|e| ModelError::storage_from("migrating the model database", e))?;
         let (tx, rx) = mpsc::channel::<Job>();
         let thread = std::thread::Builder::new()
             .name("lavira-model-db".to_owned())
@@ -195,7 +195,7 @@ impl ModelDb {
                     job(&mut conn);
                 }
             })
-            .map_err(|e| ModelError::Storage(format!("starting the database thread: {e}")))?;
+            .map_err(|e| ModelError::storage_from("starting the database thread", e))?;
         Ok(ModelDb {
             worker: Arc::new(Worker {
                 jobs: Some(tx),
@@ -375,7 +375,8 @@ mod tests {
             .unwrap()
             .execute_batch("PRAGMA user_version = 99")
             .unwrap();
-        let err = ModelDb::open(dir.path()).err().unwrap().to_string();
+        let err = ModelDb::open(dir.path()).err().unwrap();
+        let err = crate::error::WithCauses(&err).to_string();
         assert!(
             err.contains("model.sqlite3: schema version 99 is newer"),
             "{err}"

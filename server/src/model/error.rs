@@ -1,6 +1,9 @@
 //! The model layer's one error type.
 
+use std::sync::Arc;
 use std::time::Duration;
+
+use crate::error::{BoxError, Cause};
 
 /// What the transports map an error to (gRPC code / HTTP status).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -84,13 +87,53 @@ pub enum ModelError {
     /// A request argument is unusable (e.g. an empty message list).
     #[error("{field}: {reason}")]
     InvalidRequest { field: String, reason: String },
-    #[error("model configuration: {0}")]
-    Config(String),
-    #[error("model store: {0}")]
-    Storage(String),
+    /// The model layer's configuration is unusable; `context` names the setting and why.
+    #[error("model configuration: {context}")]
+    Config {
+        context: String,
+        #[source]
+        source: Option<Cause>,
+    },
+    /// The model layer's store (cache, ledger, budget book) failed; `context` says doing what.
+    #[error("model store: {context}")]
+    Storage {
+        context: String,
+        #[source]
+        source: Option<Cause>,
+    },
 }
 
 impl ModelError {
+    pub fn config(context: impl Into<String>) -> Self {
+        ModelError::Config {
+            context: context.into(),
+            source: None,
+        }
+    }
+
+    /// A configuration error caused by `source` (a parse error, a failed load).
+    pub fn config_from(context: impl Into<String>, source: impl Into<BoxError>) -> Self {
+        ModelError::Config {
+            context: context.into(),
+            source: Some(Arc::from(source.into())),
+        }
+    }
+
+    pub fn storage(context: impl Into<String>) -> Self {
+        ModelError::Storage {
+            context: context.into(),
+            source: None,
+        }
+    }
+
+    /// A store error caused by `source` (the database's own error).
+    pub fn storage_from(context: impl Into<String>, source: impl Into<BoxError>) -> Self {
+        ModelError::Storage {
+            context: context.into(),
+            source: Some(Arc::from(source.into())),
+        }
+    }
+
     pub fn kind(&self) -> ErrorKind {
         match self {
             ModelError::BudgetExceeded { .. } => ErrorKind::ResourceExhausted,
@@ -106,9 +149,9 @@ impl ModelError {
             ModelError::Rejected { status, .. } if !matches!(status, 401 | 403 | 404) => {
                 ErrorKind::Refused
             }
-            ModelError::Rejected { .. } | ModelError::Config(_) | ModelError::Storage(_) => {
-                ErrorKind::Internal
-            }
+            ModelError::Rejected { .. }
+            | ModelError::Config { .. }
+            | ModelError::Storage { .. } => ErrorKind::Internal,
         }
     }
 
@@ -145,19 +188,20 @@ impl ModelError {
             ModelError::UnknownProfile { .. } | ModelError::InvalidRequest { .. } => {
                 "invalid_argument"
             }
-            ModelError::Config(_) => "config_error",
-            ModelError::Storage(_) => "storage_error",
+            ModelError::Config { .. } => "config_error",
+            ModelError::Storage { .. } => "storage_error",
         }
     }
 }
 
 impl From<rusqlite::Error> for ModelError {
     fn from(e: rusqlite::Error) -> Self {
-        ModelError::Storage(e.to_string())
+        ModelError::storage_from("SQLite", e)
     }
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 mod tests {
     use super::*;
 
@@ -177,5 +221,27 @@ mod tests {
         for status in [401, 403, 404] {
             assert_eq!(rejected(status).kind(), ErrorKind::Internal, "{status}");
         }
+    }
+
+    #[test]
+    fn store_and_config_errors_keep_their_cause() {
+        let sqlite = rusqlite::Error::InvalidColumnName("spent_usd".into());
+        let e = ModelError::from(sqlite);
+        assert_eq!(e.to_string(), "model store: SQLite");
+        let cause = std::error::Error::source(&e).map(|c| c.to_string());
+        assert_eq!(cause.as_deref(), Some("Invalid column name: spent_usd"));
+
+        let toml_error = toml::from_str::<toml::Table>("profiles = [").unwrap_err();
+        let e = ModelError::config_from("config", toml_error.clone());
+        assert!(std::error::Error::source(&e).is_some());
+        // The service boundary shows the whole chain, and keeps it as its own source.
+        let service = crate::service::model_error(e);
+        assert_eq!(service.code(), "INTERNAL");
+        let detail = service.detail();
+        assert!(
+            detail.starts_with("internal error: model layer: model configuration: config: "),
+            "{detail}"
+        );
+        assert!(detail.ends_with(&toml_error.to_string()), "{detail}");
     }
 }

@@ -41,6 +41,7 @@ use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
+use crate::error::WithCauses;
 use futures::FutureExt;
 use futures::future::{BoxFuture, Shared};
 use prometheus_client::registry::Registry;
@@ -332,7 +333,7 @@ impl ModelLayer {
     ) -> Result<ModelLayer, ModelError> {
         let http = reqwest::Client::builder()
             .build()
-            .map_err(|e| ModelError::Config(format!("building the HTTP client: {e}")))?;
+            .map_err(|e| ModelError::config_from("building the HTTP client", e))?;
         let background = client::Background::default();
         let profiles = config
             .profiles
@@ -671,7 +672,7 @@ impl Inner {
             let found = match this.cache.lookup(&k).await {
                 Ok(f) => f,
                 Err(e) => {
-                    tracing::warn!(error = %e, "model cache read failed; calling the provider");
+                    tracing::warn!(error = %WithCauses(&e), "model cache read failed; calling the provider");
                     None
                 }
             };
@@ -956,7 +957,7 @@ impl Inner {
         if let (Some(k), true, false) = (key, write_cache, truncated)
             && let Err(e) = self.cache.put(k, answer.clone())
         {
-            tracing::warn!(error = %e, "model cache write failed");
+            tracing::warn!(error = %WithCauses(&e), "model cache write failed");
         }
         Ok(Arc::new(UpstreamAnswer {
             answer,

@@ -365,7 +365,7 @@ impl ModelProfile {
             None => Ok(None),
             Some(var) => match std::env::var(var) {
                 Ok(v) if !v.is_empty() => Ok(Some(v)),
-                _ => Err(ModelError::Config(format!(
+                _ => Err(ModelError::config(format!(
                     "profiles.{profile_name}.api_key_env: environment variable {var} is not set"
                 ))),
             },
@@ -374,7 +374,7 @@ impl ModelProfile {
 
     fn validate(&self, name: &str) -> Result<(), ModelError> {
         let field =
-            |f: &str, why: &str| Err(ModelError::Config(format!("profiles.{name}.{f}: {why}")));
+            |f: &str, why: &str| Err(ModelError::config(format!("profiles.{name}.{f}: {why}")));
         if !(self.base_url.starts_with("http://") || self.base_url.starts_with("https://")) {
             return field("base_url", "must start with http:// or https://");
         }
@@ -562,7 +562,7 @@ impl ModelsConfig {
     /// them to the built-in defaults and validates the result.
     pub fn from_toml_str(s: &str) -> Result<Self, ModelError> {
         let table: toml::Table =
-            toml::from_str(s).map_err(|e| ModelError::Config(format!("config: {e}")))?;
+            toml::from_str(s).map_err(|e| ModelError::config_from("config", e))?;
         Self::from_toml_table(&table)
     }
 
@@ -576,7 +576,7 @@ impl ModelsConfig {
         }
         let cfg: ModelsConfig = toml::Value::Table(models)
             .try_into()
-            .map_err(|e| ModelError::Config(format!("models config: {e}")))?;
+            .map_err(|e| ModelError::config_from("models config", e))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -591,23 +591,23 @@ impl ModelsConfig {
             ("stages.vision_action", &self.stages.vision_action),
         ] {
             if !self.profiles.contains_key(name) {
-                return Err(ModelError::Config(format!(
+                return Err(ModelError::config(format!(
                     "{field}: unknown profile {name:?}"
                 )));
             }
         }
         if self.memory_cache_entries == 0 {
-            return Err(ModelError::Config(
+            return Err(ModelError::config(
                 "model_cache.memory_entries: must be at least 1".to_owned(),
             ));
         }
         if self.disk_cache_entries == 0 {
-            return Err(ModelError::Config(
+            return Err(ModelError::config(
                 "model_cache.disk_entries: must be at least 1".to_owned(),
             ));
         }
         if !(self.cache_max_age_s.is_finite() && self.cache_max_age_s >= 0.0) {
-            return Err(ModelError::Config(
+            return Err(ModelError::config(
                 "model_cache.max_age_s: must be a number of seconds >= 0 (0: never expire)"
                     .to_owned(),
             ));

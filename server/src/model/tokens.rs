@@ -15,6 +15,7 @@ use tiktoken_rs::CoreBPE;
 use super::error::ModelError;
 use super::profile::{Detail, ImagePolicy, QWEN_MAX_PIXELS, QWEN_MIN_PIXELS, TokenFamily};
 use super::request::{ChatRequest, Part};
+use crate::error::{BoxError, Cause};
 
 /// Per-message framing tokens of the chat format (role markers), and the reply priming.
 const TOKENS_PER_MESSAGE: u64 = 3;
@@ -23,12 +24,17 @@ const REPLY_PRIMING: u64 = 3;
 /// The o200k_base vocabulary, parsed on first use (~100 ms and ~30 MB): a server whose calls
 /// are all answered from the cache, and the many short-lived servers of the tests, never pay
 /// for it.
-static BPE: OnceLock<Result<CoreBPE, String>> = OnceLock::new();
+static BPE: OnceLock<Result<CoreBPE, Cause>> = OnceLock::new();
+
+const LOADING: &str = "loading the o200k_base tokenizer";
 
 fn vocabulary() -> Result<&'static CoreBPE, ModelError> {
-    BPE.get_or_init(|| tiktoken_rs::o200k_base().map_err(|e| e.to_string()))
+    BPE.get_or_init(|| tiktoken_rs::o200k_base().map_err(|e| Cause::from(BoxError::from(e))))
         .as_ref()
-        .map_err(|e| ModelError::Config(format!("loading the o200k_base tokenizer: {e}")))
+        .map_err(|e| ModelError::Config {
+            context: LOADING.to_owned(),
+            source: Some(e.clone()),
+        })
 }
 
 /// The o200k_base tokenizer; a handle onto the one vocabulary of the process.
@@ -42,9 +48,7 @@ impl Tokenizer {
         if BPE.get().is_none() {
             tokio::task::spawn_blocking(vocabulary)
                 .await
-                .map_err(|e| {
-                    ModelError::Config(format!("loading the o200k_base tokenizer: {e}"))
-                })??;
+                .map_err(|e| ModelError::config_from(LOADING, e))??;
         }
         vocabulary().map(|_| ())
     }
