@@ -279,7 +279,7 @@ pub struct DatabaseUrl(pub String);
 
 impl DatabaseUrl {
     pub fn redacted(&self) -> String {
-        crate::store::postgres::redacted(&self.0)
+        redacted(&self.0)
     }
 }
 
@@ -589,10 +589,46 @@ const MAX_GRACE_S: f64 = 3600.0;
 /// Longest `episode_defaults.max_wall_time_s`: 30 days.
 const MAX_WALL_TIME_S: f64 = 30.0 * 86400.0;
 
+/// `url` with its password replaced, for logs and errors.
+fn redacted(url: &str) -> String {
+    match url.split_once("://") {
+        Some((scheme, rest)) => match rest.rsplit_once('@') {
+            Some((credentials, host)) => match credentials.split_once(':') {
+                Some((user, _password)) => format!("{scheme}://{user}:***@{host}"),
+                None => url.to_owned(),
+            },
+            None => url.to_owned(),
+        },
+        // The key=value form: drop it whole rather than parse it.
+        None => "(key=value connection string)".to_owned(),
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_url_is_shown_without_its_password_and_otherwise_as_it_is() {
+        assert_eq!(
+            redacted("postgres://lavira:s3cret@db:5432/lavira"),
+            "postgres://lavira:***@db:5432/lavira"
+        );
+        // A password holding `@`: everything before the last one is credentials.
+        assert_eq!(
+            redacted("postgres://lavira:p@ss@db/lavira"),
+            "postgres://lavira:***@db/lavira"
+        );
+        assert_eq!(
+            redacted("postgres://postgres@127.0.0.1:5432/lavira"),
+            "postgres://postgres@127.0.0.1:5432/lavira"
+        );
+        assert_eq!(
+            redacted("host=db password=s3cret"),
+            "(key=value connection string)"
+        );
+    }
 
     #[test]
     fn env_overrides_file_and_nests() {

@@ -4,6 +4,7 @@
 use crate::config::Settings;
 use crate::service::{Core, ServiceMetrics};
 use crate::store::EpisodeStore;
+#[cfg(feature = "postgres")]
 use crate::store::postgres::{PgDatabase, PgStore};
 use crate::store::sqlite::SqliteStore;
 use crate::tenants::TenantRegistry;
@@ -14,6 +15,12 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
+
+/// The database replicas share (`database_url`); none in a build without PostgreSQL.
+#[cfg(feature = "postgres")]
+type SharedDatabase = Arc<PgDatabase>;
+#[cfg(not(feature = "postgres"))]
+type SharedDatabase = std::convert::Infallible;
 
 /// The model part of the settings (`[profiles.*]`, `[stages]`, `[model_cache]`).
 fn models_config(settings: &Settings) -> anyhow::Result<crate::model::ModelsConfig> {
@@ -65,37 +72,43 @@ impl RunningServer {
                 "no tenants configured: development tenant `dev` with key `dev-key` (loopback only)"
             );
         }
-        let (store, data_dir_lock, database): (Arc<dyn EpisodeStore>, _, _) = match &settings
-            .database_url
-        {
-            Some(url) => {
-                let db = PgDatabase::connect(&url.0)
-                    .await
-                    .map_err(|e| anyhow::anyhow!("database {}: {e}", url.redacted()))?;
-                tracing::info!(database = %url.redacted(), "episodes in PostgreSQL");
-                (Arc::new(PgStore::new(db.clone())), None, Some(db))
-            }
-            None => {
-                let lock = crate::store::data_dir_lock::DataDirLock::acquire(&settings.data_dir)?;
-                let store = SqliteStore::open(&settings.data_dir.join("episodes.sqlite3"))?;
-                (Arc::new(store), Some(lock), None)
-            }
-        };
+        let (store, data_dir_lock, database): (Arc<dyn EpisodeStore>, _, Option<SharedDatabase>) =
+            match &settings.database_url {
+                #[cfg(not(feature = "postgres"))]
+                Some(url) => anyhow::bail!(
+                    "database_url {} set, but this build of lavira-server has no PostgreSQL store \
+                 (cargo feature `postgres`)",
+                    url.redacted()
+                ),
+                #[cfg(feature = "postgres")]
+                Some(url) => {
+                    let db = PgDatabase::connect(&url.0)
+                        .await
+                        .map_err(|e| anyhow::anyhow!("database {}: {e}", url.redacted()))?;
+                    tracing::info!(database = %url.redacted(), "episodes in PostgreSQL");
+                    (Arc::new(PgStore::new(db.clone())), None, Some(db))
+                }
+                None => {
+                    let lock =
+                        crate::store::data_dir_lock::DataDirLock::acquire(&settings.data_dir)?;
+                    let store = SqliteStore::open(&settings.data_dir.join("episodes.sqlite3"))?;
+                    (Arc::new(store), Some(lock), None)
+                }
+            };
         let mut registry = prometheus_client::registry::Registry::default();
         let metrics = Arc::new(ServiceMetrics::register(&mut registry));
-        let models = match &database {
-            Some(db) => crate::model::ModelLayer::open_shared(
-                models_config(&settings)?,
-                db.clone(),
-                &mut registry,
-            ),
+        let models = match database {
+            #[cfg(feature = "postgres")]
+            Some(db) => {
+                crate::model::ModelLayer::open_shared(models_config(&settings)?, db, &mut registry)
+            }
             None => crate::model::ModelLayer::open(
                 models_config(&settings)?,
                 &settings.data_dir,
                 &mut registry,
             ),
         }
-        .map_err(|e| anyhow::anyhow!("model layer: {e}"))?;
+        .map_err(|e| anyhow::Error::new(e).context("model layer"))?;
         for t in &settings.tenants {
             models.set_tenant_budget(
                 &t.id,

@@ -6,9 +6,11 @@ use tracing_subscriber::util::SubscriberInitExt;
 use tracing_subscriber::{EnvFilter, Layer};
 
 pub struct TelemetryGuard {
+    #[cfg(feature = "otlp")]
     provider: Option<opentelemetry_sdk::trace::SdkTracerProvider>,
 }
 
+#[cfg(feature = "otlp")]
 impl Drop for TelemetryGuard {
     fn drop(&mut self) {
         if let Some(p) = self.provider.take()
@@ -41,8 +43,40 @@ pub fn init_with(
             .with_current_span(true)
             .boxed(),
     };
+    #[cfg(not(feature = "otlp"))]
+    if let Some(endpoint) = otlp_endpoint {
+        anyhow::bail!(
+            "OTLP endpoint {endpoint} set, but this build of lavira-server has no span export \
+             (cargo feature `otlp`)"
+        );
+    }
+    let registry = tracing_subscriber::registry().with(filter).with(fmt);
+    #[cfg(feature = "otlp")]
+    let (registry, provider) = {
+        let (otel, provider) = otlp_layer(otlp_endpoint)?;
+        (registry.with(otel), provider)
+    };
+    registry.try_init()?;
+    Ok(TelemetryGuard {
+        #[cfg(feature = "otlp")]
+        provider,
+    })
+}
+
+/// The span export layer and its provider (kept to flush at exit), when `endpoint` is set.
+#[cfg(feature = "otlp")]
+#[allow(clippy::type_complexity)]
+fn otlp_layer<S>(
+    endpoint: Option<String>,
+) -> anyhow::Result<(
+    Option<tracing_opentelemetry::OpenTelemetryLayer<S, opentelemetry_sdk::trace::Tracer>>,
+    Option<opentelemetry_sdk::trace::SdkTracerProvider>,
+)>
+where
+    S: tracing::Subscriber + for<'span> tracing_subscriber::registry::LookupSpan<'span>,
+{
     let mut provider = None;
-    let otel = if let Some(endpoint) = otlp_endpoint {
+    let otel = if let Some(endpoint) = endpoint {
         use opentelemetry::trace::TracerProvider as _;
         use opentelemetry_otlp::WithExportConfig as _;
         let exporter = opentelemetry_otlp::SpanExporter::builder()
@@ -70,10 +104,5 @@ pub fn init_with(
     } else {
         None
     };
-    tracing_subscriber::registry()
-        .with(filter)
-        .with(fmt)
-        .with(otel)
-        .try_init()?;
-    Ok(TelemetryGuard { provider })
+    Ok((otel, provider))
 }

@@ -26,10 +26,12 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use serde::Deserialize;
 
+#[cfg(feature = "postgres")]
 use super::database::{PgModelDb, pg_error};
 use super::error::{BudgetScope, ModelError};
 use super::ledger::{Ledger, UsageFilter};
 use super::usage::Cost;
+#[cfg(feature = "postgres")]
 use crate::store::postgres::PgError;
 
 /// A limit in USD and/or tokens (input + output). `None`: unlimited.
@@ -78,6 +80,7 @@ impl Scope {
     }
 
     /// The account's name in the shared book.
+    #[cfg(feature = "postgres")]
     fn key(&self) -> String {
         match self {
             Scope::TenantDay { tenant, day } => format!("day/{day}/{tenant}"),
@@ -124,7 +127,22 @@ struct Inner {
     /// See [`RESERVATION_WAIT`].
     wait: Duration,
     /// The shared book (PostgreSQL); `None`: the accounts above, in this process.
+    #[cfg(feature = "postgres")]
     shared: Option<PgModelDb>,
+}
+
+impl Inner {
+    fn new(ledger: Ledger, wait: Duration) -> Inner {
+        Inner {
+            tenants: Mutex::new(HashMap::new()),
+            accounts: Mutex::new(HashMap::new()),
+            ledger,
+            settled: tokio::sync::Notify::new(),
+            wait,
+            #[cfg(feature = "postgres")]
+            shared: None,
+        }
+    }
 }
 
 /// The budget book.
@@ -145,10 +163,12 @@ pub struct Reservation {
     shared_id: Option<String>,
 }
 
+#[cfg(feature = "postgres")]
 /// How long a reservation in the shared book counts unless settled: longer than any call
 /// may take (`limits.request_timeout_s` is 600 s by default), so only a dead replica's run out.
 pub const SHARED_RESERVATION_TTL: Duration = Duration::from_secs(900);
 
+#[cfg(feature = "postgres")]
 /// How often a call kept out by other replicas' reservations looks again.
 const SHARED_POLL: Duration = Duration::from_millis(25);
 
@@ -226,24 +246,18 @@ impl Budgets {
 
     /// As [`Budgets::new`], waiting at most `wait` for reservations in the way to settle.
     pub fn with_wait(ledger: Ledger, wait: Duration) -> Budgets {
-        Self::build(ledger, wait, None)
+        Budgets {
+            inner: Arc::new(Inner::new(ledger, wait)),
+        }
     }
 
     /// The book in the database replicas share (see the module docs).
+    #[cfg(feature = "postgres")]
     pub fn shared(ledger: Ledger, db: PgModelDb, wait: Duration) -> Budgets {
-        Self::build(ledger, wait, Some(db))
-    }
-
-    fn build(ledger: Ledger, wait: Duration, shared: Option<PgModelDb>) -> Budgets {
+        let mut inner = Inner::new(ledger, wait);
+        inner.shared = Some(db);
         Budgets {
-            inner: Arc::new(Inner {
-                tenants: Mutex::new(HashMap::new()),
-                accounts: Mutex::new(HashMap::new()),
-                ledger,
-                settled: tokio::sync::Notify::new(),
-                wait,
-                shared,
-            }),
+            inner: Arc::new(inner),
         }
     }
 
@@ -313,6 +327,7 @@ impl Budgets {
         if let Some(d) = deadline {
             until = until.min(d.into());
         }
+        #[cfg(feature = "postgres")]
         if let Some(db) = &self.inner.shared {
             return self.reserve_shared(db, scoped, cost, tokens, until).await;
         }
@@ -380,6 +395,7 @@ impl Budgets {
         }
     }
 
+    #[cfg(feature = "postgres")]
     /// [`Budgets::reserve`] in the shared book: checked and written in one transaction,
     /// looked at again every [`SHARED_POLL`] while only reservations are in the way.
     async fn reserve_shared(
@@ -514,6 +530,7 @@ impl Reservation {
             return;
         }
         self.done = true;
+        #[cfg(feature = "postgres")]
         if let (Some(id), Some(db)) = (self.shared_id.take(), self.inner.shared.as_ref()) {
             let pg = db.clone();
             let keys: Vec<String> = self.scopes.iter().map(Scope::key).collect();
@@ -546,6 +563,7 @@ impl Drop for Reservation {
     }
 }
 
+#[cfg(feature = "postgres")]
 /// One attempt at a reservation in the shared book: its id, or why it does not fit (as
 /// [`refusal`] says, on the figures read under the accounts' locks).
 async fn try_reserve(
@@ -643,6 +661,7 @@ async fn try_reserve(
     Ok(Ok(id))
 }
 
+#[cfg(feature = "postgres")]
 /// Moves a reservation into its accounts' spend (or gives it back, at zero) in one
 /// transaction.
 async fn settle_shared(

@@ -18,11 +18,14 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
-use super::database::{ModelStore, PgModelDb, pg_error};
+use super::database::ModelStore;
+#[cfg(feature = "postgres")]
+use super::database::{PgModelDb, pg_error};
 use super::error::ModelError;
 use super::profile::{ModelProfile, Provider};
 use super::request::{ChatRequest, ImagePart, Message, Part, ResponseFormat, Sampling};
 use super::usage::Usage;
+#[cfg(feature = "postgres")]
 use crate::store::postgres::PgError;
 
 /// Bumped when the key layout changes, so old entries stop matching.
@@ -278,6 +281,7 @@ impl ResponseCache {
             ModelStore::Sqlite(db) => {
                 db.write("cache trim", move |c| trim(c, oldest, cap).map(|_| ()))
             }
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => {
                 let pg = db.clone();
                 db.write("cache trim", async move { trim_pg(&pg, oldest, cap).await })
@@ -315,6 +319,7 @@ impl ResponseCache {
         let (k, oldest) = (*key, self.oldest_fresh_ms());
         let row = match &self.db {
             ModelStore::Sqlite(db) => db.run(move |c| read_row(c, &k, oldest)).await?,
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => {
                 let pg = db.clone();
                 db.db
@@ -334,6 +339,7 @@ impl ResponseCache {
         let (k, oldest) = (*key, self.oldest_fresh_ms());
         let row = match &self.db {
             ModelStore::Sqlite(db) => db.run_blocking(move |c| read_row(c, &k, oldest))?,
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => {
                 db.db.block(read_row_pg(db, &k, oldest)).map_err(pg_error)?
             }
@@ -376,6 +382,7 @@ impl ResponseCache {
                 )?;
                 Ok(())
             }),
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => {
                 let pg = db.clone();
                 db.write("cache insert", async move {
@@ -406,6 +413,7 @@ impl ResponseCache {
             ModelStore::Sqlite(db) => db.run_blocking(|c| {
                 Ok(c.query_row("SELECT count(*) FROM model_cache", [], |r| r.get(0))?)
             })?,
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => db
                 .db
                 .block(async {
@@ -435,6 +443,7 @@ fn read_row(
         .optional()?)
 }
 
+#[cfg(feature = "postgres")]
 async fn read_row_pg(
     db: &PgModelDb,
     key: &CacheKey,
@@ -455,6 +464,7 @@ async fn read_row_pg(
     }
 }
 
+#[cfg(feature = "postgres")]
 /// As [`trim`], on PostgreSQL: replicas trimming at once delete the same oldest rows.
 async fn trim_pg(db: &PgModelDb, oldest_fresh_ms: i64, disk_entries: usize) -> Result<(), PgError> {
     let client = db.db.pool().get().await?;

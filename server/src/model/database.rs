@@ -17,6 +17,7 @@ use rusqlite::Connection;
 
 use super::error::ModelError;
 use crate::migrations::{Migration, has_column};
+#[cfg(feature = "postgres")]
 use crate::store::postgres::{PgDatabase, PgError};
 
 pub const FILE_NAME: &str = "model.sqlite3";
@@ -25,6 +26,7 @@ pub const FILE_NAME: &str = "model.sqlite3";
 #[derive(Clone)]
 pub enum ModelStore {
     Sqlite(ModelDb),
+    #[cfg(feature = "postgres")]
     Postgres(PgModelDb),
 }
 
@@ -39,11 +41,13 @@ impl ModelStore {
     pub async fn flush(&self) {
         match self {
             ModelStore::Sqlite(db) => db.flush().await,
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => db.flush().await,
         }
     }
 }
 
+#[cfg(feature = "postgres")]
 /// The model layer's tables in the shared PostgreSQL database (its schema is in
 /// `store::postgres::MIGRATIONS`). Writes (ledger rows, cache rows, trims, budget
 /// settlements) run on the database runtime without the caller waiting; [`PgModelDb::flush`]
@@ -54,11 +58,13 @@ pub struct PgModelDb {
     writes: tokio_util::task::TaskTracker,
 }
 
+#[cfg(feature = "postgres")]
 /// A PostgreSQL failure as the model layer reports it.
 pub fn pg_error(e: PgError) -> ModelError {
     ModelError::storage_from("PostgreSQL", e)
 }
 
+#[cfg(feature = "postgres")]
 impl PgModelDb {
     pub fn new(db: Arc<PgDatabase>) -> Self {
         Self {

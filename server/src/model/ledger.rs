@@ -11,9 +11,12 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use rusqlite::{Connection, ToSql, params};
 
-use super::database::{ModelStore, PgModelDb, pg_error};
+use super::database::ModelStore;
+#[cfg(feature = "postgres")]
+use super::database::{PgModelDb, pg_error};
 use super::error::ModelError;
 use super::usage::{Cost, Usage};
+#[cfg(feature = "postgres")]
 use crate::store::postgres::PgError;
 
 /// One call as recorded.
@@ -147,6 +150,7 @@ const SUMS: &str = "CAST(COALESCE(SUM(CASE WHEN outcome <> 'abandoned' THEN 1 EL
 /// A breakdown's key expression in each dialect (our own constants, never request data).
 struct Grouping {
     sqlite: &'static str,
+    #[cfg_attr(not(feature = "postgres"), allow(dead_code))]
     postgres: &'static str,
 }
 
@@ -219,6 +223,7 @@ impl Ledger {
         let e = e.clone();
         match &self.db {
             ModelStore::Sqlite(db) => db.run_blocking(move |c| insert(c, &e)),
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => db.db.block(insert_pg(db, &e)).map_err(pg_error),
         }
     }
@@ -227,6 +232,7 @@ impl Ledger {
     pub fn record_later(&self, e: LedgerEntry) {
         match &self.db {
             ModelStore::Sqlite(db) => db.write("ledger insert", move |c| insert(c, &e)),
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => {
                 let pg = db.clone();
                 db.write("ledger insert", async move { insert_pg(&pg, &e).await })
@@ -238,6 +244,7 @@ impl Ledger {
         let f = f.clone();
         match &self.db {
             ModelStore::Sqlite(db) => db.run_blocking(move |c| totals(c, &f)),
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => db.db.block(totals_pg(db, &f)).map_err(pg_error),
         }
     }
@@ -252,6 +259,7 @@ impl Ledger {
                     .collect::<Result<Vec<_>, _>>()?;
                 Ok(summary_from(totals(c, &f)?, groups))
             }),
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => db
                 .db
                 .block(async {
@@ -271,6 +279,7 @@ impl Ledger {
         let f = f.clone();
         let t = match &self.db {
             ModelStore::Sqlite(db) => db.run(move |c| totals(c, &f)).await?,
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => {
                 let pg = db.clone();
                 db.db
@@ -287,6 +296,7 @@ impl Ledger {
         let f = f.clone();
         match &self.db {
             ModelStore::Sqlite(db) => db.run_blocking(move |c| entries(c, &f)),
+            #[cfg(feature = "postgres")]
             ModelStore::Postgres(db) => db.db.block(entries_pg(db, &f)).map_err(pg_error),
         }
     }
@@ -367,6 +377,7 @@ fn sqlite_args(args: &[FilterArg]) -> Vec<&dyn ToSql> {
         .collect()
 }
 
+#[cfg(feature = "postgres")]
 fn pg_args(args: &[FilterArg]) -> Vec<&(dyn tokio_postgres::types::ToSql + Sync)> {
     args.iter()
         .map(|a| match a {
@@ -384,11 +395,13 @@ fn totals(conn: &Connection, f: &UsageFilter) -> Result<UsageTotals, ModelError>
     })?)
 }
 
+#[cfg(feature = "postgres")]
 /// [`totals_from_row`] for a PostgreSQL row.
 fn totals_from_pg(r: &tokio_postgres::Row, first: usize) -> Result<UsageTotals, PgError> {
     totals_from(first, |i| Ok(r.try_get(i)?))
 }
 
+#[cfg(feature = "postgres")]
 async fn totals_pg(db: &PgModelDb, f: &UsageFilter) -> Result<UsageTotals, PgError> {
     let (w, args) = where_clause(f, '$');
     let sql = format!("SELECT {SUMS} FROM model_calls {w}");
@@ -397,6 +410,7 @@ async fn totals_pg(db: &PgModelDb, f: &UsageFilter) -> Result<UsageTotals, PgErr
     totals_from_pg(&row, 0)
 }
 
+#[cfg(feature = "postgres")]
 async fn grouped_pg(
     db: &PgModelDb,
     f: &UsageFilter,
@@ -419,6 +433,7 @@ async fn grouped_pg(
         .collect()
 }
 
+#[cfg(feature = "postgres")]
 async fn insert_pg(db: &PgModelDb, e: &LedgerEntry) -> Result<(), PgError> {
     let client = db.db.pool().get().await?;
     let stmt = client
@@ -458,6 +473,7 @@ async fn insert_pg(db: &PgModelDb, e: &LedgerEntry) -> Result<(), PgError> {
     Ok(())
 }
 
+#[cfg(feature = "postgres")]
 async fn entries_pg(db: &PgModelDb, f: &UsageFilter) -> Result<Vec<LedgerEntry>, PgError> {
     let (w, args) = where_clause(f, '$');
     let sql = format!("SELECT {ENTRY_COLUMNS} FROM model_calls {w} ORDER BY id");

@@ -313,6 +313,7 @@ impl ModelLayer {
 
     /// As [`ModelLayer::open`], with the cache, ledger and budget book in the PostgreSQL
     /// database the replicas share.
+    #[cfg(feature = "postgres")]
     pub fn open_shared(
         config: ModelsConfig,
         db: Arc<crate::store::postgres::PgDatabase>,
@@ -360,6 +361,7 @@ impl ModelLayer {
                     config.cache_max_age(),
                 ),
                 budgets: match &db {
+                    #[cfg(feature = "postgres")]
                     database::ModelStore::Postgres(pg) => {
                         Budgets::shared(ledger.clone(), pg.clone(), budget::RESERVATION_WAIT)
                     }

@@ -7,6 +7,7 @@
 use std::time::Duration;
 pub mod data_dir_lock;
 mod legacy_rows;
+#[cfg(feature = "postgres")]
 pub mod postgres;
 pub mod sqlite;
 

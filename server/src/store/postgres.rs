@@ -190,21 +190,6 @@ impl Drop for PgDatabase {
     }
 }
 
-/// `url` with its password replaced, for logs and errors.
-pub fn redacted(url: &str) -> String {
-    match url.split_once("://") {
-        Some((scheme, rest)) => match rest.rsplit_once('@') {
-            Some((credentials, host)) => match credentials.split_once(':') {
-                Some((user, _password)) => format!("{scheme}://{user}:***@{host}"),
-                None => url.to_owned(),
-            },
-            None => url.to_owned(),
-        },
-        // The key=value form: drop it whole rather than parse it.
-        None => "(key=value connection string)".to_owned(),
-    }
-}
-
 impl PgDatabase {
     fn build(url: &str) -> Result<Self, PgError> {
         let config = tokio_postgres::Config::from_str(url).map_err(PgError::Url)?;
@@ -869,31 +854,5 @@ impl EpisodeStore for PgStore {
                 )
                 .await?)
         })
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::redacted;
-
-    #[test]
-    fn a_url_is_shown_without_its_password_and_otherwise_as_it_is() {
-        assert_eq!(
-            redacted("postgres://lavira:s3cret@db:5432/lavira"),
-            "postgres://lavira:***@db:5432/lavira"
-        );
-        // A password holding `@`: everything before the last one is credentials.
-        assert_eq!(
-            redacted("postgres://lavira:p@ss@db/lavira"),
-            "postgres://lavira:***@db/lavira"
-        );
-        assert_eq!(
-            redacted("postgres://postgres@127.0.0.1:5432/lavira"),
-            "postgres://postgres@127.0.0.1:5432/lavira"
-        );
-        assert_eq!(
-            redacted("host=db password=s3cret"),
-            "(key=value connection string)"
-        );
     }
 }
