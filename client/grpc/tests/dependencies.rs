@@ -1,6 +1,7 @@
-//! What a robot integrator compiles with `lavira-client`: the typed gRPC client and nothing of
-//! a server, the simulator or the command line. Read from `cargo tree` on this package's
-//! normal dependencies, with the features they are built with.
+//! What each audience compiles, read from `cargo tree` (normal dependencies, with the features
+//! they are built with): a robot integrator's `lavira-client` is the typed gRPC client and
+//! nothing of a server, the simulator or the command line; the README's demo embeds the server
+//! without what only a deployment uses.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::process::Command;
@@ -26,22 +27,17 @@ const FORBIDDEN_FEATURES: &[(&str, &[&str])] = &[
     ("hyper-util", &["server", "server-auto"]),
 ];
 
-/// `(crate, features)` of every package in the normal dependency tree of `lavira-client`.
-fn tree() -> Vec<(String, Vec<String>)> {
+/// `(crate, features)` of every package in the normal dependency tree of `package` built
+/// with `features`, as `cargo build -p package --features features` would build it.
+fn tree(package: &str, features: &str) -> Vec<(String, Vec<String>)> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let out = Command::new(cargo)
-        .args([
-            "tree",
-            "--offline",
-            "-p",
-            "lavira-client",
-            "-e",
-            "normal",
-            "--prefix",
-            "none",
-            "--format",
-            "{p}|{f}",
-        ])
+    let mut command = Command::new(cargo);
+    command.args(["tree", "--offline", "-p", package]);
+    if !features.is_empty() {
+        command.args(["--features", features]);
+    }
+    let out = command
+        .args(["-e", "normal", "--prefix", "none", "--format", "{p}|{f}"])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .expect("running cargo tree");
@@ -69,7 +65,7 @@ fn tree() -> Vec<(String, Vec<String>)> {
 
 #[test]
 fn the_client_depends_on_no_server_simulator_or_command_line() {
-    let tree = tree();
+    let tree = tree("lavira-client", "");
     assert!(
         tree.iter().any(|(name, _)| name == "tonic"),
         "the tree was not read: {tree:?}"
@@ -92,5 +88,44 @@ fn the_client_depends_on_no_server_simulator_or_command_line() {
     assert!(
         found.is_empty(),
         "lavira-client's dependencies include {found:?}"
+    );
+}
+
+/// What the demo's first build need not compile: the PostgreSQL client, the OpenTelemetry
+/// stack and jemalloc serve a deployed `lavira-server`, not one process on SQLite.
+const DEPLOYMENT_ONLY: &[&str] = &[
+    "tokio-postgres",
+    "deadpool-postgres",
+    "opentelemetry_sdk",
+    "opentelemetry-otlp",
+    "tracing-opentelemetry",
+    "tikv-jemallocator",
+];
+
+#[test]
+fn the_demo_embeds_the_server_without_what_only_a_deployment_uses() {
+    let names = |tree: Vec<(String, Vec<String>)>| -> Vec<String> {
+        tree.into_iter().map(|(name, _)| name).collect()
+    };
+    let demo = names(tree("lavira", "demo"));
+    assert!(
+        demo.iter().any(|n| n == "lavira-server") && demo.iter().any(|n| n == "rusqlite"),
+        "the demo's tree was not read: {demo:?}"
+    );
+    let found: Vec<&&str> = DEPLOYMENT_ONLY
+        .iter()
+        .filter(|c| demo.iter().any(|n| n == **c))
+        .collect();
+    assert!(found.is_empty(), "the demo build compiles {found:?}");
+
+    // The server binary keeps them all: they are its default features.
+    let server = names(tree("lavira-server", ""));
+    let missing: Vec<&&str> = DEPLOYMENT_ONLY
+        .iter()
+        .filter(|c| !server.iter().any(|n| n == **c))
+        .collect();
+    assert!(
+        missing.is_empty(),
+        "lavira-server's defaults lack {missing:?}"
     );
 }
