@@ -82,9 +82,9 @@ impl RunningServer {
                 ),
                 #[cfg(feature = "postgres")]
                 Some(url) => {
-                    let db = PgDatabase::connect(&url.0)
-                        .await
-                        .map_err(|e| anyhow::anyhow!("database {}: {e}", url.redacted()))?;
+                    let db = PgDatabase::connect(&url.0).await.map_err(|e| {
+                        anyhow::Error::new(e).context(format!("database {}", url.redacted()))
+                    })?;
                     tracing::info!(database = %url.redacted(), "episodes in PostgreSQL");
                     (Arc::new(PgStore::new(db.clone())), None, Some(db))
                 }

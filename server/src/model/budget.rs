@@ -601,7 +601,7 @@ async fn try_reserve(
                 let (c, t) = ledger
                     .spent(&scope.filter())
                     .await
-                    .map_err(|e| PgError::Setup(e.to_string()))?;
+                    .map_err(|e| PgError::setup("seeding the budget account from the ledger", e))?;
                 let (c, t) = (
                     i64::try_from(c.0).unwrap_or(i64::MAX),
                     i64::try_from(t).unwrap_or(i64::MAX),

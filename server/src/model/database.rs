@@ -16,6 +16,7 @@ use std::thread::JoinHandle;
 use rusqlite::Connection;
 
 use super::error::ModelError;
+use crate::error::WithCauses;
 use crate::migrations::{Migration, has_column};
 #[cfg(feature = "postgres")]
 use crate::store::postgres::{PgDatabase, PgError};
@@ -82,7 +83,7 @@ impl PgModelDb {
         let tracked = self.writes.track_future(f);
         self.db.handle().spawn(async move {
             if let Err(e) = tracked.await {
-                tracing::error!(error = %e, "model database: {what} failed");
+                tracing::error!(error = %WithCauses(&e), "model database: {what} failed");
             }
         });
     }
@@ -265,18 +266,18 @@ impl ModelDb {
             #[cfg(test)]
             std::thread::sleep(delay);
             if let Err(e) = f(conn) {
-                tracing::error!(error = %e, "model database: {what} failed");
+                tracing::error!(error = %WithCauses(&e), "model database: {what} failed");
             }
         }));
         if let Err(e) = queued {
-            tracing::error!(error = %e, "model database: {what} not queued");
+            tracing::error!(error = %WithCauses(&e), "model database: {what} not queued");
         }
     }
 
     /// Waits until every write queued before this call is done.
     pub async fn flush(&self) {
         if let Err(e) = self.run(|_| Ok(())).await {
-            tracing::error!(error = %e, "flushing the model database");
+            tracing::error!(error = %WithCauses(&e), "flushing the model database");
         }
     }
 

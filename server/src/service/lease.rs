@@ -89,7 +89,7 @@ impl Core {
         }
         let i = id.to_owned();
         if let Err(e) = self.blocking(move |s| s.release_lease(&i)).await {
-            tracing::warn!(episode = %id, error = %e, "giving the episode's lease back failed");
+            tracing::warn!(episode = %id, error = %crate::error::WithCauses(&e), "giving the episode's lease back failed");
         }
     }
 

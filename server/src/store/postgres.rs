@@ -16,6 +16,7 @@ use super::{
     DecisionRecord, EpisodeRecord, EpisodeStore, Lease, ObservationRecord, Page, StoreError,
     ViewListing, ViewRecord,
 };
+use crate::error::BoxError;
 use deadpool_postgres::{Manager, ManagerConfig, Pool, RecyclingMethod};
 use std::future::Future;
 use std::str::FromStr;
@@ -24,28 +25,42 @@ use std::time::Duration;
 use tokio_postgres::NoTls;
 use tokio_postgres::types::ToSql;
 
-/// What failed talking to PostgreSQL.
+/// What failed talking to PostgreSQL; the driver's own error is the source (its text, and
+/// the server's message beneath it, show with [`crate::error::WithCauses`]).
 #[derive(Debug, thiserror::Error)]
 pub enum PgError {
-    #[error("database_url is not a PostgreSQL connection URL: {0}")]
-    Url(tokio_postgres::Error),
-    #[error("postgres: {0}")]
+    #[error("database_url is not a PostgreSQL connection URL")]
+    Url(#[source] tokio_postgres::Error),
+    #[error("postgres query failed")]
     Query(#[from] tokio_postgres::Error),
-    #[error("postgres connection pool: {0}")]
+    #[error("postgres connection pool")]
     Pool(#[from] deadpool_postgres::PoolError),
-    #[error("postgres: {0}")]
-    Setup(String),
+    #[error("postgres: {context}")]
+    Setup {
+        context: &'static str,
+        #[source]
+        source: BoxError,
+    },
     #[error(
         "postgres schema version {found} is newer than this build knows ({known}); \
          refusing to use it (was it written by a newer lavira-server?)"
     )]
     TooNew { found: i64, known: i64 },
-    #[error("postgres schema migration {version} ({name}) failed: {source}")]
+    #[error("postgres schema migration {version} ({name}) failed")]
     Step {
         version: i64,
         name: &'static str,
         source: tokio_postgres::Error,
     },
+}
+
+impl PgError {
+    pub fn setup(context: &'static str, source: impl Into<BoxError>) -> Self {
+        PgError::Setup {
+            context,
+            source: source.into(),
+        }
+    }
 }
 
 /// One step of the schema, SQL run in the migration's transaction.
@@ -205,14 +220,14 @@ impl PgDatabase {
             .thread_name("lavira-pg")
             .enable_all()
             .build()
-            .map_err(|e| PgError::Setup(format!("starting its runtime: {e}")))?;
+            .map_err(|e| PgError::setup("starting its runtime", e))?;
         let pool = Pool::builder(manager)
             .max_size(POOL_SIZE)
             .runtime(deadpool_postgres::Runtime::Tokio1)
             .wait_timeout(Some(Duration::from_secs(10)))
             .create_timeout(Some(Duration::from_secs(10)))
             .build()
-            .map_err(|e| PgError::Setup(format!("building the pool: {e}")))?;
+            .map_err(|e| PgError::setup("building the pool", e))?;
         Ok(Self {
             pool,
             handle: runtime.handle().clone(),
@@ -258,7 +273,7 @@ impl PgDatabase {
         self.handle
             .spawn(f)
             .await
-            .map_err(|e| PgError::Setup(format!("database task failed: {e}")))?
+            .map_err(|e| PgError::setup("a database task failed", e))?
     }
 }
 

@@ -332,3 +332,16 @@ fn postgres_migrations_run_once_when_replicas_start_together() {
         .to_string();
     assert!(err.contains("schema version 999 is newer"), "{err}");
 }
+
+/// A database that cannot be reached is reported with the driver's cause beneath ours, not
+/// flattened into one string (nothing listens on loopback port 1; no server needed).
+#[test]
+fn an_unreachable_database_is_reported_with_its_cause() {
+    let err = PgDatabase::connect_blocking("postgres://lavira@127.0.0.1:1/lavira")
+        .err()
+        .unwrap();
+    let text = lavira_server::error::WithCauses(&err).to_string();
+    assert!(std::error::Error::source(&err).is_some(), "{text}");
+    assert!(text.starts_with("postgres"), "{text}");
+    assert!(text.to_lowercase().contains("refused"), "{text}");
+}
