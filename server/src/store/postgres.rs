@@ -376,6 +376,43 @@ fn row_to_episode(row: &tokio_postgres::Row) -> Result<(EpisodeRecord, i64), PgE
     ))
 }
 
+/// An episode's fields as statement parameters: `$1` the id, `$2`–`$12` what every write of
+/// the row sets; the insert and the fenced update append their own after them.
+struct EpisodeValues {
+    steps: i64,
+    decisions: i64,
+    observations: i64,
+    pose: Option<Vec<f64>>,
+}
+
+impl EpisodeValues {
+    fn of(r: &EpisodeRecord) -> Self {
+        EpisodeValues {
+            steps: i64::from(r.steps),
+            decisions: i64::from(r.decisions),
+            observations: i64::from(r.observations),
+            pose: r.last_pose.map(|p| p.to_vec()),
+        }
+    }
+
+    fn params<'a>(&'a self, r: &'a EpisodeRecord) -> Vec<&'a (dyn ToSql + Sync)> {
+        vec![
+            &r.id,
+            &r.status,
+            &r.end_reason,
+            &r.config,
+            &r.updated_at,
+            &self.steps,
+            &self.decisions,
+            &self.observations,
+            &self.pose,
+            &r.path_length_m,
+            &r.state,
+            &r.last_timestamp_s,
+        ]
+    }
+}
+
 /// Writes the row if this process holds the lease at the version the record was read at;
 /// `keep_lease`: a decision still runs here, the lease stays. Returns whether it wrote.
 async fn write_episode(
@@ -384,7 +421,9 @@ async fn write_episode(
     holder: &str,
     keep_lease: bool,
 ) -> Result<bool, PgError> {
-    let pose = r.last_pose.map(|p| p.to_vec());
+    let values = EpisodeValues::of(r);
+    let mut params = values.params(r);
+    params.extend([&r.version as &(dyn ToSql + Sync), &holder, &keep_lease]);
     let n = tx
         .execute(
             "UPDATE episodes SET status = $2, end_reason = $3, config = $4, updated_at = $5,
@@ -394,23 +433,7 @@ async fn write_episode(
                  lease_holder = CASE WHEN $15 THEN lease_holder END,
                  lease_until = CASE WHEN $15 THEN lease_until END
              WHERE id = $1 AND version = $13 AND lease_holder = $14",
-            &[
-                &r.id,
-                &r.status,
-                &r.end_reason,
-                &r.config,
-                &r.updated_at,
-                &i64::from(r.steps),
-                &i64::from(r.decisions),
-                &i64::from(r.observations),
-                &pose,
-                &r.path_length_m,
-                &r.state,
-                &r.last_timestamp_s,
-                &r.version,
-                &holder,
-                &keep_lease,
-            ],
+            &params,
         )
         .await?;
     Ok(n == 1)
@@ -471,29 +494,15 @@ impl EpisodeStore for PgStore {
             if open >= i64::from(max_open) {
                 return Ok(false);
             }
-            let pose = r.last_pose.map(|p| p.to_vec());
+            let values = EpisodeValues::of(r);
+            let mut params = values.params(r);
+            params.extend([&r.tenant as &(dyn ToSql + Sync), &r.created_at, &r.version]);
             tx.execute(
-                "INSERT INTO episodes (id, tenant, status, end_reason, config, created_at,
-                     updated_at, steps, decisions, observations, last_pose, path_length_m,
-                     state, last_timestamp_s, version)
+                "INSERT INTO episodes (id, status, end_reason, config, updated_at, steps,
+                     decisions, observations, last_pose, path_length_m, state,
+                     last_timestamp_s, tenant, created_at, version)
                  VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15)",
-                &[
-                    &r.id,
-                    &r.tenant,
-                    &r.status,
-                    &r.end_reason,
-                    &r.config,
-                    &r.created_at,
-                    &r.updated_at,
-                    &i64::from(r.steps),
-                    &i64::from(r.decisions),
-                    &i64::from(r.observations),
-                    &pose,
-                    &r.path_length_m,
-                    &r.state,
-                    &r.last_timestamp_s,
-                    &r.version,
-                ],
+                &params,
             )
             .await?;
             tx.commit().await?;
