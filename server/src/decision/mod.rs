@@ -28,7 +28,10 @@ pub use apply::{
 pub use media::{
     ModelImage, SentView, model_image, pack_history_images, thumbnail, unpack_history_images,
 };
-pub use runtime::{HistoryRecord, Runtime, SnapshotError, robot_config};
+pub use runtime::{
+    AwaitedObservation, EntryKind, HistoryRecord, Runtime, RuntimeWrite, SnapshotError,
+    robot_config,
+};
 pub use stages::{VisionRetry, reask_vision, run_models};
 pub use wire::{
     DecisionTimes, decision_record, hold_command, pb_stage, stop_command, to_pb_command,

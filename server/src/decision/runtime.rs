@@ -6,8 +6,11 @@ use crate::robot_action::{
     self, CommandForm, ControllerConfig, PixelSelection, RobotAction, RobotActionConfig,
     RobotActionSnapshot, TargetOutcome,
 };
+use crate::store::{EntryChanges, EntryRow, RuntimeParts};
 use lavira_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
+use std::collections::{HashMap, HashSet};
+use std::hash::{Hash, Hasher};
 
 /// One earlier decision, as kept for the planner's history.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -73,26 +76,37 @@ mod thumbnail_b64 {
 }
 
 /// The snapshot format this server writes. 1: before the field existed (read as 1);
-/// 2: the same fields, versioned. A newer format than this is refused, not misread.
-const FORMAT_VERSION: u32 = 2;
+/// 2: the same fields, versioned; 3: the growing collections (history, waypoints, directions
+/// tried without progress) stored as entry rows beside the snapshot, the trajectory read from
+/// the observations' poses, so a write carries what changed. A newer format than this is
+/// refused, not misread.
+const FORMAT_VERSION: u32 = 3;
+
+/// The first format whose collections live in entry rows.
+const ENTRY_ROWS_FORMAT: u32 = 3;
 
 fn unversioned() -> u32 {
     1
 }
 
-/// What survives a restart (with the map, stored next to it).
+/// What survives a restart (with the map, stored next to it). The collections are empty
+/// here from format 3 on: they are entry rows ([`EntryKind`]).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct PersistedRuntime {
     #[serde(default = "unversioned")]
     format: u32,
     robot: RobotActionSnapshot,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     waypoints: Vec<Waypoint>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     history: Vec<HistoryRecord>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     visited_targets: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     trajectory: Vec<[f32; 2]>,
     current_target: Option<[f64; 2]>,
     last_path: Vec<[f64; 2]>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     no_progress: Vec<NoProgress>,
     #[serde(default)]
     last_decision: Option<LastDecision>,
@@ -102,6 +116,65 @@ struct PersistedRuntime {
     turn_commands: u32,
     #[serde(default)]
     last_fingerprint: Option<u64>,
+    #[serde(default)]
+    awaiting: Option<AwaitedObservation>,
+}
+
+/// The collections of a runtime stored as entry rows, one row per element.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EntryKind {
+    /// A history entry, keyed by its decision index.
+    History = 1,
+    /// A waypoint, keyed by its id.
+    Waypoint = 2,
+    /// A direction tried without progress, keyed by its position in the list.
+    NoProgress = 3,
+}
+
+impl EntryKind {
+    fn of(kind: u8) -> Option<Self> {
+        [Self::History, Self::Waypoint, Self::NoProgress]
+            .into_iter()
+            .find(|k| *k as u8 == kind)
+    }
+}
+
+/// The runtime as it goes to the store: the snapshot, and the entry rows that changed since
+/// the last write.
+#[derive(Debug, Clone, Default)]
+pub struct RuntimeWrite {
+    pub state: Vec<u8>,
+    pub entries: EntryChanges,
+}
+
+/// The observation whose decision is (or was, when it failed) pending: committed in the
+/// snapshots of the observations answered HOLD meanwhile, so that after a failed decision
+/// its resend is recognised, keeps its reserved index and is not refused by the sensor
+/// clock although later observations were answered.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AwaitedObservation {
+    pub index: u32,
+    pub sequence: Option<u64>,
+    pub timestamp_s: f64,
+}
+
+impl AwaitedObservation {
+    /// Whether an upload with this `sequence` and `timestamp_s` is this observation sent
+    /// again: by its sequence number when the client numbers its observations, else by its
+    /// sensor time.
+    pub fn resent_by(&self, sequence: Option<u64>, timestamp_s: f64) -> bool {
+        match (self.sequence, sequence) {
+            (Some(a), Some(b)) => a == b,
+            (None, None) => self.timestamp_s == timestamp_s,
+            _ => false,
+        }
+    }
+}
+
+fn body_hash(body: &[u8]) -> u64 {
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    body.hash(&mut h);
+    h.finish()
 }
 
 /// The per-episode runtime.
@@ -125,6 +198,11 @@ pub struct Runtime {
     pub turn_commands: u32,
     /// [`crate::progress::fingerprint`] of the last decision's requests.
     pub last_fingerprint: Option<u64>,
+    /// The observation whose decision is pending ([`AwaitedObservation`]).
+    pub awaiting: Option<AwaitedObservation>,
+    /// The entry rows as last written (kind, key → hash of the body): a write sends only
+    /// the rows whose body differs, and deletes the ones gone.
+    stored_entries: HashMap<(u8, u32), u64>,
 }
 
 const STATE_MAGIC: &[u8; 4] = b"LVR1";
@@ -142,6 +220,8 @@ pub enum SnapshotError {
     Json(#[from] serde_json::Error),
     #[error("Robot Action state")]
     Robot(#[from] robot_action::RobotActionError),
+    #[error("runtime entry row of unknown kind {0}")]
+    UnknownEntry(u8),
 }
 
 impl Runtime {
@@ -160,35 +240,90 @@ impl Runtime {
             turn_to: None,
             turn_commands: 0,
             last_fingerprint: None,
+            awaiting: None,
+            stored_entries: HashMap::new(),
         }
     }
 
-    /// Encodes the runtime: magic, JSON length, JSON, then the map's own compact bytes.
-    pub fn to_bytes(&self) -> Result<Vec<u8>, SnapshotError> {
+    /// The runtime as the next commit writes it: the snapshot and the entry rows changed
+    /// since the last write. The rows count as written from here on: a commit that fails
+    /// discards this runtime (the episode reloads as committed), so none is skipped.
+    pub fn to_write(&mut self) -> Result<RuntimeWrite, SnapshotError> {
+        let state = self.snapshot_bytes()?;
+        let rows = self.entry_rows()?;
+        let mut entries = EntryChanges::default();
+        let mut present = HashSet::with_capacity(rows.len());
+        for row in rows {
+            let key = (row.kind, row.key);
+            let hash = body_hash(&row.body);
+            present.insert(key);
+            if self.stored_entries.insert(key, hash) != Some(hash) {
+                entries.upserts.push(row);
+            }
+        }
+        self.stored_entries.retain(|key, _| {
+            let keep = present.contains(key);
+            if !keep {
+                entries.deletes.push(*key);
+            }
+            keep
+        });
+        entries.deletes.sort_unstable();
+        Ok(RuntimeWrite { state, entries })
+    }
+
+    /// One row per element of the collections stored as rows.
+    fn entry_rows(&self) -> Result<Vec<EntryRow>, SnapshotError> {
+        let mut rows =
+            Vec::with_capacity(self.history.len() + self.waypoints.len() + self.no_progress.len());
+        for h in &self.history {
+            // The thumbnails are stored once, with their decisions' rows.
+            let entry = HistoryRecord {
+                thumbnail_jpeg: None,
+                ..h.clone()
+            };
+            rows.push(EntryRow {
+                kind: EntryKind::History as u8,
+                key: h.index,
+                body: serde_json::to_vec(&entry)?,
+            });
+        }
+        for w in &self.waypoints {
+            rows.push(EntryRow {
+                kind: EntryKind::Waypoint as u8,
+                key: w.id,
+                body: serde_json::to_vec(w)?,
+            });
+        }
+        for (i, n) in self.no_progress.iter().enumerate() {
+            rows.push(EntryRow {
+                kind: EntryKind::NoProgress as u8,
+                key: u32::try_from(i).unwrap_or(u32::MAX),
+                body: serde_json::to_vec(n)?,
+            });
+        }
+        Ok(rows)
+    }
+
+    /// Encodes the snapshot: magic, JSON length, JSON, then the map's own compact bytes.
+    fn snapshot_bytes(&self) -> Result<Vec<u8>, SnapshotError> {
         let mut robot = self.robot.snapshot()?;
         let map = robot.map.take().unwrap_or_default();
         let state = PersistedRuntime {
             format: FORMAT_VERSION,
             robot,
-            waypoints: self.waypoints.clone(),
-            // The thumbnails are stored once, with their decisions' rows.
-            history: self
-                .history
-                .iter()
-                .map(|h| HistoryRecord {
-                    thumbnail_jpeg: None,
-                    ..h.clone()
-                })
-                .collect(),
-            visited_targets: self.visited_targets.clone(),
-            trajectory: self.trajectory.clone(),
+            waypoints: Vec::new(),
+            history: Vec::new(),
+            visited_targets: Vec::new(),
+            trajectory: Vec::new(),
             current_target: self.current_target,
             last_path: self.last_path.clone(),
-            no_progress: self.no_progress.clone(),
+            no_progress: Vec::new(),
             last_decision: self.last_decision.clone(),
             turn_to: self.turn_to,
             turn_commands: self.turn_commands,
             last_fingerprint: self.last_fingerprint,
+            awaiting: self.awaiting,
         };
         let json = serde_json::to_vec(&state)?;
         let mut out = Vec::with_capacity(8 + json.len() + map.len());
@@ -243,7 +378,12 @@ impl Runtime {
         }
     }
 
-    pub fn from_bytes(config: &EpisodeConfig, bytes: &[u8]) -> Result<Self, SnapshotError> {
+    /// The runtime from its snapshot and the rows stored beside it.
+    pub fn restore(
+        config: &EpisodeConfig,
+        bytes: &[u8],
+        parts: RuntimeParts,
+    ) -> Result<Self, SnapshotError> {
         if bytes.is_empty() {
             return Ok(Self::new(config));
         }
@@ -261,7 +401,7 @@ impl Runtime {
             state.robot.map = Some(map.to_vec());
         }
         let robot = RobotAction::restore(state.robot)?;
-        Ok(Self {
+        let mut rt = Self {
             robot,
             waypoints: state.waypoints,
             history: state.history,
@@ -275,7 +415,33 @@ impl Runtime {
             turn_to: state.turn_to,
             turn_commands: state.turn_commands,
             last_fingerprint: state.last_fingerprint,
-        })
+            awaiting: state.awaiting,
+            stored_entries: HashMap::new(),
+        };
+        // Older snapshots carry their collections inline: nothing is stored as rows yet,
+        // so the first write stores them all.
+        if state.format >= ENTRY_ROWS_FORMAT {
+            for row in parts.entries {
+                let kind = EntryKind::of(row.kind).ok_or(SnapshotError::UnknownEntry(row.kind))?;
+                match kind {
+                    EntryKind::History => rt.history.push(serde_json::from_slice(&row.body)?),
+                    EntryKind::Waypoint => rt.waypoints.push(serde_json::from_slice(&row.body)?),
+                    EntryKind::NoProgress => {
+                        rt.no_progress.push(serde_json::from_slice(&row.body)?)
+                    }
+                }
+                rt.stored_entries
+                    .insert((row.kind, row.key), body_hash(&row.body));
+            }
+            rt.rebuild_visited_targets();
+            rt.trajectory = parts
+                .poses
+                .iter()
+                .map(|p| [p[0] as f32, p[1] as f32])
+                .collect();
+        }
+        rt.attach_thumbnails(parts.thumbnails);
+        Ok(rt)
     }
 }
 
@@ -311,16 +477,39 @@ pub fn robot_config(c: &EpisodeConfig) -> RobotActionConfig {
 mod tests {
     use super::*;
 
+    /// `rt` written and restored as a store does: the snapshot, and the rows its writes
+    /// left (`stored`, updated with this write's changes), plus the trajectory's poses.
+    fn round_trip(rt: &mut Runtime, stored: &mut Vec<EntryRow>) -> Runtime {
+        let write = rt.to_write().unwrap();
+        store_changes(stored, &write.entries);
+        let parts = RuntimeParts {
+            entries: stored.clone(),
+            poses: rt
+                .trajectory
+                .iter()
+                .map(|p| [f64::from(p[0]), f64::from(p[1]), 0.0])
+                .collect(),
+            thumbnails: Vec::new(),
+        };
+        Runtime::restore(&config(), &write.state, parts).unwrap()
+    }
+
+    /// `changes` applied to the rows `stored`, as a store's commit applies them.
+    fn store_changes(stored: &mut Vec<EntryRow>, changes: &EntryChanges) {
+        stored.retain(|r| {
+            !changes.deletes.contains(&(r.kind, r.key))
+                && !changes
+                    .upserts
+                    .iter()
+                    .any(|u| (u.kind, u.key) == (r.kind, r.key))
+        });
+        stored.extend(changes.upserts.iter().cloned());
+        stored.sort_by_key(|r| (r.kind, r.key));
+    }
+
     #[test]
     fn snapshots_without_the_progress_fields_still_load() {
-        let (_, config) = crate::episode_config::resolve(
-            pb::CreateEpisodeRequest {
-                instruction: "go".into(),
-                ..Default::default()
-            },
-            &crate::config::EpisodeDefaults::default(),
-        )
-        .unwrap();
+        let config = config();
         let mut rt = Runtime::new(&config);
         rt.no_progress.push(NoProgress {
             decision: 3,
@@ -331,36 +520,111 @@ mod tests {
         });
         rt.turn_to = Some(0.8);
         rt.last_fingerprint = Some(7);
-        let bytes = rt.to_bytes().unwrap();
-        let back = Runtime::from_bytes(&config, &bytes).unwrap();
+        let back = round_trip(&mut rt, &mut Vec::new());
         assert_eq!(back.no_progress, rt.no_progress);
         assert_eq!((back.turn_to, back.last_fingerprint), (Some(0.8), Some(7)));
-        // The same snapshot as written before these fields existed.
+        // The same snapshot as written before these fields existed (format 1, the
+        // collections inline).
+        let bytes = Runtime::new(&config).to_write().unwrap().state;
         let len = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
         let mut json: serde_json::Value = serde_json::from_slice(&bytes[8..8 + len]).unwrap();
         assert_eq!(json["format"], FORMAT_VERSION);
         for key in [
             "format",
-            "no_progress",
             "last_decision",
             "turn_to",
             "turn_commands",
             "last_fingerprint",
+            "awaiting",
         ] {
             json.as_object_mut().unwrap().remove(key).unwrap();
+        }
+        for key in ["waypoints", "history", "visited_targets", "trajectory"] {
+            json[key] = serde_json::json!([]);
         }
         let json = serde_json::to_vec(&json).unwrap();
         let mut old = STATE_MAGIC.to_vec();
         old.extend_from_slice(&(json.len() as u32).to_le_bytes());
         old.extend_from_slice(&json);
         old.extend_from_slice(&bytes[8 + len..]);
-        let back = Runtime::from_bytes(&config, &old).unwrap();
+        let back = Runtime::restore(&config, &old, RuntimeParts::default()).unwrap();
         assert!(back.no_progress.is_empty() && back.turn_to.is_none());
         assert!(back.last_decision.is_none() && back.last_fingerprint.is_none());
         // A snapshot of a newer format is refused rather than misread.
         let newer = json_with_format(&bytes, len, FORMAT_VERSION + 1).unwrap();
-        let err = Runtime::from_bytes(&config, &newer).err();
+        let err = Runtime::restore(&config, &newer, RuntimeParts::default()).err();
         assert!(matches!(err, Some(SnapshotError::Newer(_))), "{err:?}");
+    }
+
+    /// A format-2 snapshot carries its collections inline: they load from it, and the first
+    /// write stores every one as rows.
+    #[test]
+    fn a_format_2_snapshot_moves_its_collections_into_rows() {
+        let mut rt = runtime_with(3);
+        rt.trajectory = vec![[0.0, 0.0], [0.5, 0.0]];
+        let mut robot = rt.robot.snapshot().unwrap();
+        let map = robot.map.take().unwrap_or_default();
+        let v2 = serde_json::json!({
+            "format": 2,
+            "robot": robot,
+            "waypoints": rt.waypoints,
+            "history": rt.history,
+            "visited_targets": rt.visited_targets,
+            "trajectory": rt.trajectory,
+            "current_target": null,
+            "last_path": [],
+        });
+        let json = serde_json::to_vec(&v2).unwrap();
+        let mut bytes = STATE_MAGIC.to_vec();
+        bytes.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        bytes.extend_from_slice(&json);
+        bytes.extend_from_slice(&map);
+        let mut back = Runtime::restore(&config(), &bytes, RuntimeParts::default()).unwrap();
+        assert_eq!(back.history, rt.history);
+        assert_eq!(back.waypoints, rt.waypoints);
+        assert_eq!(back.trajectory, rt.trajectory);
+        let write = back.to_write().unwrap();
+        assert_eq!(
+            write.entries.upserts.len(),
+            6,
+            "three history entries, three waypoints"
+        );
+        assert!(write.entries.deletes.is_empty());
+    }
+
+    /// A write carries the rows that changed, not the collections: nothing when nothing
+    /// changed, one row for a changed outcome, deletes for a cut.
+    #[test]
+    fn a_write_carries_only_the_changed_rows() {
+        let mut rt = runtime_with(4);
+        rt.trajectory = vec![[0.0, 0.0], [1.0, 0.0]];
+        let mut stored = Vec::new();
+        let first = rt.to_write().unwrap();
+        assert_eq!(first.entries.upserts.len(), 8);
+        stored.extend(first.entries.upserts);
+        let again = rt.to_write().unwrap();
+        assert!(again.entries.is_empty(), "{:?}", again.entries);
+        rt.history[1].outcome = Some(TargetOutcome::TimedOut);
+        let changed = rt.to_write().unwrap();
+        assert_eq!(changed.entries.upserts.len(), 1);
+        assert_eq!(changed.entries.upserts[0].key, 1);
+        store_changes(&mut stored, &changed.entries);
+        rt.cut_back_to(1);
+        let back = round_trip(&mut rt, &mut stored);
+        assert_eq!(back.history, rt.history);
+        assert_eq!(back.waypoints, rt.waypoints);
+        assert_eq!(back.visited_targets, rt.visited_targets);
+        assert_eq!(back.trajectory, rt.trajectory);
+        assert_eq!(
+            stored.len(),
+            4,
+            "two history entries and two waypoints are left"
+        );
+        // The snapshot itself does not grow with the collections.
+        let small = Runtime::new(&config()).to_write().unwrap().state.len();
+        let mut big = runtime_with(40);
+        big.trajectory = vec![[1.0, 2.0]; 5000];
+        assert_eq!(big.to_write().unwrap().state.len(), small);
     }
 
     /// `bytes` (a snapshot whose JSON is `len` long) with its format set to `format`.
@@ -431,7 +695,7 @@ mod tests {
         );
         // Outcomes and waypoints survive a snapshot.
         rt.history[0].outcome = Some(TargetOutcome::Stuck);
-        let back = Runtime::from_bytes(&config(), &rt.to_bytes().unwrap()).unwrap();
+        let back = round_trip(&mut rt, &mut Vec::new());
         assert_eq!(back.history[0].outcome, Some(TargetOutcome::Stuck));
         assert_eq!(back.history[2].waypoint, Some(2));
     }

@@ -1,5 +1,6 @@
-//! The episodes held in memory: the live table, the per-episode lock, the pending decision,
-//! and eviction (an ended episode leaves at once, an idle one after `episode_idle_s`).
+//! The episodes held in memory: the live table, the per-episode lock, the episode's phase
+//! (idle, deciding, ended) and eviction (an ended episode leaves at once, an idle one after
+//! `episode_idle_s`).
 //!
 //! A live episode's runtime is `None` once the episode is evicted or its in-memory state can
 //! no longer be trusted (a failed commit, a failed blocking step): whoever holds the lock
@@ -14,8 +15,10 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
 
-/// An episode loaded in memory: its row, its decoded configuration and its runtime.
+/// An episode loaded in memory: its row, its decoded configuration, its runtime and its
+/// phase.
 pub struct LiveEpisode {
     pub record: EpisodeRecord,
     /// Shared with the work an observation hands off (decoding, the model stages): a
@@ -24,9 +27,23 @@ pub struct LiveEpisode {
     pub resolved: pb::CreateEpisodeRequest,
     /// `None`: evicted or untrusted; reload from the store (see the module docs).
     pub runtime: Option<Runtime>,
-    /// The decision in flight, if any (at most one per episode).
-    pub pending: Option<PendingDecision>,
+    /// Where the episode is in its observation cycle; changed only by the transitions below.
+    phase: Phase,
     pub last_used: Instant,
+}
+
+/// Where an episode is in its observation cycle (ARCHITECTURE.md §2a). The transitions are
+/// [`LiveEpisode::begin_decision`], [`LiveEpisode::finish_decision`] and
+/// [`LiveEpisode::end`]; whether the episode's lease may be given back follows from it
+/// ([`LiveEpisode::lease_needed`]).
+enum Phase {
+    /// No decision in flight: an observation steps the runtime and commits.
+    Idle,
+    /// The model stages run for one observation without the episode's lock; observations
+    /// meanwhile are answered HOLD, and the lease stays with this replica.
+    Deciding(PendingDecision),
+    /// Ended (by the client, a limit, the budget): the episode leaves memory.
+    Ended,
 }
 
 pub type Shared = Arc<tokio::sync::Mutex<LiveEpisode>>;
@@ -43,7 +60,7 @@ impl LiveEpisode {
             config,
             resolved,
             runtime: Some(runtime),
-            pending: None,
+            phase: Phase::Idle,
             last_used: Instant::now(),
         }
     }
@@ -60,11 +77,137 @@ impl LiveEpisode {
     /// panicked or was cancelled without answering) is cleared here, so it cannot hold the
     /// episode in "decision in progress".
     pub fn deciding(&mut self) -> bool {
-        let running = self.pending.as_ref().is_some_and(PendingDecision::running);
-        if !running {
-            self.pending = None;
+        match &self.phase {
+            Phase::Deciding(p) if p.running() => true,
+            Phase::Deciding(_) => {
+                self.phase = Phase::Idle;
+                false
+            }
+            Phase::Idle | Phase::Ended => false,
         }
-        running
+    }
+
+    /// The decision in flight, if one runs.
+    pub fn pending(&mut self) -> Option<&PendingDecision> {
+        if !self.deciding() {
+            return None;
+        }
+        match &self.phase {
+            Phase::Deciding(p) => Some(p),
+            Phase::Idle | Phase::Ended => None,
+        }
+    }
+
+    /// Idle → deciding, for the observation reserved at `index`. The decision's calls run
+    /// until `cancel` (a child of the server's shutdown token) fires: the episode ending or
+    /// this replica losing the lease fire it.
+    pub fn begin_decision(
+        &mut self,
+        index: u32,
+        sequence: Option<u64>,
+        cancel: DecisionCancel,
+    ) -> Result<PendingAnswer, ServiceError> {
+        if self.deciding() {
+            return Err(ServiceError::internal(
+                "a second decision was started while one runs",
+            ));
+        }
+        if matches!(self.phase, Phase::Ended) {
+            return Err(ServiceError::FailedPrecondition(format!(
+                "episode {} is no longer active",
+                self.record.id
+            )));
+        }
+        let (pending, answer) = PendingDecision::new(index, sequence, cancel);
+        self.phase = Phase::Deciding(pending);
+        Ok(answer)
+    }
+
+    /// Deciding → idle, once the decision for `index` has answered (committed or not).
+    /// Whether this call still owned the pending state: a reload during the decision (from
+    /// a newer row) already dropped it.
+    pub fn finish_decision(&mut self, index: u32) -> bool {
+        match &self.phase {
+            Phase::Deciding(p) if p.index == index => {
+                self.phase = Phase::Idle;
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// Whether the decision for `index` is the one pending here.
+    pub fn decides(&self, index: u32) -> bool {
+        matches!(&self.phase, Phase::Deciding(p) if p.index == index)
+    }
+
+    /// Any phase → ended: a decision still running is cancelled (its answer is refused
+    /// as the episode's end says).
+    pub fn end(&mut self) {
+        if let Phase::Deciding(p) = &self.phase {
+            p.cancel.cancel("the episode ended during the decision");
+        }
+        self.phase = Phase::Ended;
+    }
+
+    /// Whether a commit of observation `index` (None: a call that is no observation) must
+    /// keep the episode's lease: a decision other than that observation's is pending here,
+    /// and its commit will need the lease.
+    pub fn lease_needed(&mut self, index: Option<u32>) -> bool {
+        match self.pending() {
+            Some(p) => Some(p.index) != index,
+            None => false,
+        }
+    }
+
+    /// Cancels the decision in flight, if any, saying why.
+    pub fn cancel_decision(&self, why: &str) {
+        if let Phase::Deciding(p) = &self.phase {
+            p.cancel.cancel(why);
+        }
+    }
+
+    /// The phase after a reload from the store: the copy is new, whatever ran on the old
+    /// one (its decision finds itself no longer pending and fails cleanly).
+    pub fn replace_with(&mut self, fresh: LiveEpisode) {
+        self.cancel_decision("the episode was reloaded from a newer row");
+        *self = fresh;
+    }
+}
+
+/// Why a decision stopped early, shared between whoever cancels it and the decision.
+#[derive(Clone, Default)]
+pub struct DecisionCancel {
+    token: CancellationToken,
+    reason: Arc<Mutex<Option<String>>>,
+}
+
+impl DecisionCancel {
+    /// Cancelled also when `parent` is (the server's shutdown).
+    pub fn child_of(parent: &CancellationToken) -> Self {
+        Self {
+            token: parent.child_token(),
+            reason: Arc::default(),
+        }
+    }
+
+    /// Cancels with `why`; the first reason given is the one kept.
+    pub fn cancel(&self, why: &str) {
+        if let Ok(mut reason) = self.reason.lock()
+            && reason.is_none()
+        {
+            *reason = Some(why.to_owned());
+        }
+        self.token.cancel();
+    }
+
+    pub fn token(&self) -> &CancellationToken {
+        &self.token
+    }
+
+    /// The reason given, `None` when the parent (shutdown) cancelled it.
+    pub fn reason(&self) -> Option<String> {
+        self.reason.lock().ok().and_then(|r| r.clone())
     }
 }
 
@@ -81,6 +224,7 @@ pub struct PendingDecision {
     pub index: u32,
     pub sequence: Option<u64>,
     answer: watch::Receiver<Answer>,
+    cancel: DecisionCancel,
 }
 
 /// Held by the task running the decision; dropping it unanswered (panic, cancellation)
@@ -95,13 +239,14 @@ impl PendingAnswer {
 }
 
 impl PendingDecision {
-    pub fn new(index: u32, sequence: Option<u64>) -> (Self, PendingAnswer) {
+    fn new(index: u32, sequence: Option<u64>, cancel: DecisionCancel) -> (Self, PendingAnswer) {
         let (tx, rx) = watch::channel(None);
         (
             Self {
                 index,
                 sequence,
                 answer: rx,
+                cancel,
             },
             PendingAnswer(tx),
         )
@@ -261,8 +406,6 @@ mod tests {
     /// the episode "deciding": the entry clears itself and a waiting retry is told to retry.
     #[tokio::test]
     async fn a_pending_decision_whose_task_died_clears_itself() {
-        let (pending, answer) = PendingDecision::new(3, Some(7));
-        let waiter = tokio::spawn(PendingDecision::wait(pending.subscribe()));
         let (resolved, config) = crate::episode_config::resolve(
             pb::CreateEpisodeRequest {
                 instruction: "walk to the sofa".into(),
@@ -294,7 +437,10 @@ mod tests {
             resolved,
             runtime,
         );
-        ep.pending = Some(pending);
+        let answer = ep
+            .begin_decision(3, Some(7), DecisionCancel::default())
+            .unwrap();
+        let waiter = tokio::spawn(PendingDecision::wait(ep.pending().unwrap().subscribe()));
         assert!(ep.deciding());
         let task = std::thread::spawn(move || {
             let _answer = answer;
@@ -302,7 +448,8 @@ mod tests {
         });
         assert!(task.join().is_err());
         assert!(!ep.deciding(), "no longer deciding");
-        assert!(ep.pending.is_none(), "the entry is gone");
+        assert!(ep.pending().is_none(), "the entry is gone");
+        assert!(!ep.lease_needed(None), "nothing pending keeps the lease");
         match waiter.await.unwrap() {
             Err(e @ ServiceError::Unavailable { .. }) => {
                 assert!(e.to_string().contains("send it again"), "{e}")
@@ -313,7 +460,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_retry_waiting_on_a_decision_gets_its_answer() {
-        let (pending, answer) = PendingDecision::new(0, Some(1));
+        let (pending, answer) = PendingDecision::new(0, Some(1), DecisionCancel::default());
         let waiter = tokio::spawn(PendingDecision::wait(pending.subscribe()));
         let response = pb::ObserveResponse {
             step: 5,

@@ -241,26 +241,32 @@ impl Core {
             .blocking(move |s| s.get_episode(&t, &i))
             .await?
             .ok_or_else(|| ServiceError::not_found(format!("episode {id}")))?;
+        self.restore(record).await
+    }
+
+    /// An episode row with its runtime restored: the snapshot, and the parts stored as
+    /// rows beside it (trajectory, history, waypoints; `decision::runtime`).
+    async fn restore(&self, record: EpisodeRecord) -> Result<LiveEpisode, ServiceError> {
+        let id = record.id.clone();
         let stored = pb::CreateEpisodeRequest::decode(record.config.as_slice())
             .map_err(|e| ServiceError::internal_from(format!("stored config of {id}"), e))?;
         let (resolved, config) =
             episode_config::resolve_stored(stored, &self.settings.episode_defaults)
                 .map_err(|e| ServiceError::internal_from(format!("stored config of {id}"), e))?;
-        let needs_thumbnails = !record.state.is_empty();
-        let i = id.to_string();
+        let parts = if record.state.is_empty() {
+            crate::store::RuntimeParts::default()
+        } else {
+            let i = id.clone();
+            self.blocking(move |s| s.runtime_parts(&i)).await?
+        };
         let (config, record, runtime) = tokio::task::spawn_blocking(move || {
-            let runtime = Runtime::from_bytes(&config, &record.state);
+            let runtime = Runtime::restore(&config, &record.state, parts);
             (config, record, runtime)
         })
         .await
         .map_err(|e| ServiceError::internal_from(format!("restoring {id}"), e))?;
-        let mut runtime =
+        let runtime =
             runtime.map_err(|e| ServiceError::internal_from(format!("stored state of {id}"), e))?;
-        if needs_thumbnails && !runtime.history.is_empty() {
-            // Only the thumbnails: the decisions themselves are read when a trace asks.
-            let thumbnails = self.blocking(move |s| s.thumbnails(&i)).await?;
-            runtime.attach_thumbnails(thumbnails);
-        }
         Ok(LiveEpisode::new(
             record,
             Arc::new(config),
@@ -337,8 +343,8 @@ impl Core {
     /// An ended episode leaves memory at once (a later call reads it from the store).
     fn release_if_ended(&self, ep: &mut LiveEpisode) {
         if ep.record.status != ACTIVE {
+            ep.end();
             ep.runtime = None;
-            ep.pending = None;
             self.live.remove(&ep.record.id);
             self.models.forget_episode(&ep.record.tenant, &ep.record.id);
         }
@@ -429,24 +435,23 @@ impl Core {
         tenant: &Tenant,
         id: &str,
     ) -> Result<pb::Episode, ServiceError> {
-        let (_, mut ep) = self.lock_leased(tenant, id).await?;
+        let mut ep = self.lock_leased(tenant, id).await?;
         if ep.record.status == ACTIVE {
             let mut record = ep.record.clone();
             record.status = pb::EpisodeStatus::Ended as i32;
             record.end_reason = "ended by client".into();
             record.updated_at = now_s();
             let r = record.clone();
-            if let Err(e) = self.blocking(move |s| s.update_episode(&r)).await {
-                self.release_lease(id).await;
-                return Err(e);
-            }
+            // On failure the guard gives the lease back, unless a decision pending here
+            // still needs it.
+            self.blocking(move |s| s.update_episode(&r)).await?;
+            ep.given_back();
             record.version += 1;
             ep.record = record;
             tracing::info!(episode = %id, "episode ended by client");
-        } else {
-            self.release_lease(id).await;
         }
         let episode = to_pb_episode(&ep.record, &ep.resolved);
+        // A decision still running here is cancelled: its calls stop, its answer is refused.
         self.release_if_ended(&mut ep);
         Ok(episode)
     }
@@ -512,47 +517,36 @@ impl Core {
     }
 
     pub async fn map(&self, tenant: &Tenant, id: &str) -> Result<pb::MapImage, ServiceError> {
-        let (_, mut ep) = self.lock_leased(tenant, id).await?;
-        // Drawn from the copy as leased; the lease is not needed for the drawing itself.
-        self.release_lease(id).await;
-        if ep.runtime()?.robot.map().is_none() {
-            return Err(ServiceError::FailedPrecondition(format!(
-                "episode {id} has no map yet: send an observation"
-            )));
+        let picture = self.map_inputs(tenant, id).await?;
+        // The PNG is drawn on the blocking pool, not on the async workers, from a copy: the
+        // episode is neither locked nor leased meanwhile.
+        tokio::task::spawn_blocking(move || picture.draw())
+            .await
+            .map_err(|e| ServiceError::internal_from("map picture task failed", e))?
+    }
+
+    /// What the map picture shows, copied from the episode as committed. A read: on a
+    /// shared store it takes no lease (a decision pending here keeps its own) and reads the
+    /// row, using the live copy only when it is as new as the row.
+    async fn map_inputs(&self, tenant: &Tenant, id: &str) -> Result<MapPicture, ServiceError> {
+        if !self.shared {
+            let (_, ep) = self.lock_live(tenant, id).await?;
+            return MapPicture::of(&ep);
         }
-        let robot = ep.record.last_pose;
-        let goal = ep
-            .config
-            .ground_truth
-            .as_ref()
-            .and_then(|g| g.goal.as_ref())
-            .map(|g| [g.x, g.y]);
-        // The PNG is drawn on the blocking pool, not on the async workers.
-        self.on_runtime(&mut ep, move |rt| {
-            let map = rt
-                .robot
-                .map()
-                .ok_or_else(|| ServiceError::internal("map vanished"))?;
-            let waypoints: Vec<(u32, [f64; 2])> =
-                rt.waypoints.iter().map(|w| (w.id, [w.x, w.y])).collect();
-            let overlay = crate::map_picture::Overlay {
-                trajectory: &rt.trajectory,
-                waypoints: &waypoints,
-                target: rt.current_target,
-                path: &rt.last_path,
-                robot,
-                goal,
-            };
-            let (png, width, height) =
-                crate::map_picture::draw(map, &overlay).map_err(ServiceError::internal)?;
-            Ok(pb::MapImage {
-                png,
-                width,
-                height,
-                resolution_m: map.cell_size(),
-            })
-        })
-        .await
+        crate::field_limits::check_episode_id("episode_id", id)?;
+        let (t, i) = (tenant.id.clone(), id.to_string());
+        let record = self
+            .blocking(move |s| s.get_episode(&t, &i))
+            .await?
+            .ok_or_else(|| ServiceError::not_found(format!("episode {id}")))?;
+        if let Some(arc) = self.live.get(&tenant.id, id) {
+            let ep = arc.lock().await;
+            if ep.record.version == record.version && ep.runtime.is_some() {
+                return MapPicture::of(&ep);
+            }
+        }
+        let ep = self.restore(record).await?;
+        MapPicture::of(&ep)
     }
 
     pub async fn usage(
@@ -594,6 +588,64 @@ impl Core {
             req.episode_id,
             &summary,
         ))
+    }
+}
+
+/// The map picture's inputs, copied out of an episode so it is drawn without its lock.
+struct MapPicture {
+    id: String,
+    map: crate::robot_action::OccupancyMap,
+    trajectory: Vec<[f32; 2]>,
+    waypoints: Vec<(u32, [f64; 2])>,
+    target: Option<[f64; 2]>,
+    path: Vec<[f64; 2]>,
+    robot: Option<[f64; 3]>,
+    goal: Option<[f64; 2]>,
+}
+
+impl MapPicture {
+    fn of(ep: &LiveEpisode) -> Result<Self, ServiceError> {
+        let id = &ep.record.id;
+        let rt = ep.runtime()?;
+        let Some(map) = rt.robot.map() else {
+            return Err(ServiceError::FailedPrecondition(format!(
+                "episode {id} has no map yet: send an observation"
+            )));
+        };
+        Ok(Self {
+            id: id.clone(),
+            map: map.clone(),
+            trajectory: rt.trajectory.clone(),
+            waypoints: rt.waypoints.iter().map(|w| (w.id, [w.x, w.y])).collect(),
+            target: rt.current_target,
+            path: rt.last_path.clone(),
+            robot: ep.record.last_pose,
+            goal: ep
+                .config
+                .ground_truth
+                .as_ref()
+                .and_then(|g| g.goal.as_ref())
+                .map(|g| [g.x, g.y]),
+        })
+    }
+
+    fn draw(self) -> Result<pb::MapImage, ServiceError> {
+        let overlay = crate::map_picture::Overlay {
+            trajectory: &self.trajectory,
+            waypoints: &self.waypoints,
+            target: self.target,
+            path: &self.path,
+            robot: self.robot,
+            goal: self.goal,
+        };
+        let (png, width, height) = crate::map_picture::draw(&self.map, &overlay)
+            .map_err(|e| ServiceError::internal(format!("map of {}: {e}", self.id)))?;
+        Ok(pb::MapImage {
+            png,
+            width,
+            height,
+            resolution_m: self.map.cell_size(),
+        })
     }
 }
 

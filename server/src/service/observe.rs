@@ -15,7 +15,8 @@
 //! (see `live`): the next call reloads the episode as committed, so a failed decision
 //! leaves no waypoint, history entry or target behind, and the client may send the
 //! observation again.
-use super::live::{LiveEpisode, PendingDecision, Shared};
+use super::lease::Leased;
+use super::live::{DecisionCancel, LiveEpisode, PendingDecision};
 use super::step::{self, Applied, DecisionViews, Step, StepOutcome};
 use super::{ACTIVE, Core, model_error};
 use crate::decision::{self, DecisionInput, Runtime};
@@ -27,7 +28,6 @@ use lavira_proto::v1 as pb;
 use prost::Message;
 use std::sync::Arc;
 use std::time::Instant;
-use tokio::sync::OwnedMutexGuard;
 
 /// What identifies an accepted observation in its commit.
 #[derive(Clone, Copy)]
@@ -67,12 +67,7 @@ impl Core {
             &req.episode_id,
             self.settings.limits.max_observations_in_flight_per_episode,
         )?;
-        let id = req.episode_id.clone();
-        let result = self.observe_leased(tenant, req).await;
-        if result.is_err() {
-            self.release_after_failure(&tenant.id, &id).await;
-        }
-        result
+        self.observe_leased(tenant, req).await
     }
 
     async fn observe_leased(
@@ -83,11 +78,9 @@ impl Core {
         let started = Instant::now();
         // Leased before anything is read, so a replay finds the answer another replica
         // committed, and a step never runs on a copy another replica has moved on from.
-        let (arc, mut ep) = self.lock_leased(tenant, &req.episode_id).await?;
+        let mut ep = self.lock_leased(tenant, &req.episode_id).await?;
         if let Some(seq) = req.sequence {
-            if ep.deciding()
-                && let Some(p) = ep.pending.as_ref().filter(|p| p.sequence == Some(seq))
-            {
+            if let Some(p) = ep.pending().filter(|p| p.sequence == Some(seq)) {
                 let rx = p.subscribe();
                 drop(ep);
                 return PendingDecision::wait(rx).await;
@@ -97,9 +90,6 @@ impl Core {
                 .blocking(move |s| s.observation_by_sequence(&id, seq))
                 .await?
             {
-                if !ep.deciding() {
-                    self.release_lease(&ep.record.id).await;
-                }
                 return pb::ObserveResponse::decode(bytes.as_slice())
                     .map_err(|e| ServiceError::internal_from("stored response", e));
             }
@@ -116,19 +106,31 @@ impl Core {
         let obs = tokio::task::spawn_blocking(move || observation::decode(req, &config))
             .await
             .map_err(|e| ServiceError::internal_from("decoding task failed", e))??;
-        step::check_timestamp(&ep.record, obs.timestamp_s)?;
+        let deciding = ep.deciding();
+        // The observation of a decision that failed after later ones were answered HOLD,
+        // sent again: it keeps its reserved index and the sensor clock does not refuse it.
+        let resent = match ep.runtime()?.awaiting {
+            Some(a) if !deciding && a.resent_by(obs.sequence, obs.timestamp_s) => Some(a),
+            _ => None,
+        };
+        let index = match resent {
+            Some(a) => a.index,
+            None => {
+                step::check_timestamp(&ep.record, obs.timestamp_s)?;
+                // Reserved now, so observations answered while this one's decision runs
+                // take the indices after it.
+                ep.record.observations += 1;
+                ep.record.observations - 1
+            }
+        };
         let accepted = Accepted {
-            index: ep.record.observations,
+            index,
             sequence: obs.sequence,
             timestamp_s: obs.timestamp_s,
             pose: obs.pose,
             started,
         };
-        // Reserved now, so observations answered while this one's decision runs take the
-        // indices after it.
-        ep.record.observations += 1;
 
-        let deciding = ep.deciding();
         let mut record = ep.record.clone();
         let config = Arc::clone(&ep.config);
         let step = self
@@ -146,14 +148,13 @@ impl Core {
             Ok((record, Step::Decide(views))) => (record, views),
             Err(e) => return Err(e),
         };
-        self.decide(arc, ep, record, accepted, views, tenant).await
+        self.decide(ep, record, accepted, views, tenant).await
     }
 
     /// Steps 3 and 4: the model stages without the lock, then the decision applied.
     async fn decide(
         &self,
-        arc: Shared,
-        mut ep: OwnedMutexGuard<LiveEpisode>,
+        mut ep: Leased,
         record: EpisodeRecord,
         accepted: Accepted,
         views: DecisionViews,
@@ -194,12 +195,28 @@ impl Core {
             tried_here,
             fingerprint,
         };
-        let (pending, answer) = PendingDecision::new(accepted.index, accepted.sequence);
-        ep.pending = Some(pending);
+        let cancel = DecisionCancel::child_of(&self.stopping);
+        let answer = match ep.begin_decision(accepted.index, accepted.sequence, cancel.clone()) {
+            Ok(answer) => answer,
+            Err(e) => {
+                self.reset(&mut ep);
+                return Err(e);
+            }
+        };
+        // Observations answered HOLD meanwhile commit this mark with their snapshots: if
+        // the decision fails, the resend of this observation is recognised (`observe_leased`).
+        if let Some(rt) = ep.runtime.as_mut() {
+            rt.awaiting = Some(crate::decision::AwaitedObservation {
+                index: accepted.index,
+                sequence: accepted.sequence,
+                timestamp_s: accepted.timestamp_s,
+            });
+        }
         // The step's record (pose, path length, steps) is the episode's now; the
         // observation's row waits for the decision.
         ep.record = record;
-        let _lease = self.renew_lease_while_deciding(&ep.record.id);
+        let renewal = ep.keep_while_deciding(cancel.clone());
+        let arc = ep.shared();
         drop(ep);
 
         let decision_started = Instant::now();
@@ -208,6 +225,7 @@ impl Core {
         let mut result = self
             .models_within(
                 deadline,
+                &cancel,
                 decision::run_models(&self.models, prompts, &input),
             )
             .await;
@@ -219,11 +237,14 @@ impl Core {
         {
             let min = input.config.progress.min_progress_m;
             let reask = decision::reask_vision(&self.models, prompts, out, short, min);
-            if let Err(e) = self.models_within(deadline, reask).await {
+            if let Err(e) = self.models_within(deadline, &cancel, reask).await {
                 result = Err(e);
             }
         }
-        let mut ep = arc.lock_owned().await;
+        let mut ep = self.resume_leased(arc.clone(), arc.lock_owned().await);
+        // The lease, renewed moments ago, outlasts the apply step; a renewal after the
+        // commit has given it back would only find it gone.
+        drop(renewal);
         ep.last_used = Instant::now();
         let response = self
             .apply(
@@ -235,26 +256,23 @@ impl Core {
                 decision_started,
             )
             .await;
-        if ep
-            .pending
-            .as_ref()
-            .is_some_and(|p| p.index == accepted.index)
-        {
-            ep.pending = None;
-        }
-        if response.is_err() && ep.runtime.is_some() {
+        let still_pending = ep.finish_decision(accepted.index);
+        if response.is_err() && still_pending && ep.runtime.is_some() {
             // Nothing of this decision was committed: back to the committed state, so no
             // map update, waypoint or history entry of it stays behind.
             self.reset(&mut ep);
         }
         answer.send(response.clone());
+        // Dropping the guard gives the lease back if the commit did not.
         response
     }
 
-    /// Runs model calls until `deadline` or shutdown, with their errors as the service's.
+    /// Runs model calls until `deadline`, shutdown or `cancel` (the episode ended, the lease
+    /// was lost), with their errors as the service's.
     async fn models_within<T>(
         &self,
         deadline: Instant,
+        cancel: &DecisionCancel,
         calls: impl std::future::Future<Output = Result<T, decision::DecisionError>>,
     ) -> Result<T, (ServiceError, bool)> {
         let limit = self.settings.decision_timeout();
@@ -280,7 +298,15 @@ impl Core {
                     false,
                 )),
             },
-            _ = self.stopping.cancelled() => Err((super::shutting_down(), false)),
+            _ = cancel.token().cancelled() => Err((
+                match cancel.reason() {
+                    Some(why) => ServiceError::unavailable(format!(
+                        "{why}; send the observation again"
+                    )),
+                    None => super::shutting_down(),
+                },
+                false,
+            )),
         }
     }
 
@@ -288,7 +314,7 @@ impl Core {
     /// trouble reaching the runtime is left to the apply step, which reports it.
     async fn shortfall(
         &self,
-        arc: &Shared,
+        arc: &super::live::Shared,
         grounded: decision::Grounded,
     ) -> Option<crate::progress::Shortfall> {
         let mut ep = arc.clone().lock_owned().await;
@@ -303,7 +329,7 @@ impl Core {
 
     async fn apply(
         &self,
-        ep: &mut LiveEpisode,
+        ep: &mut Leased,
         accepted: Accepted,
         input: DecisionInput,
         // The error, and whether it is the episode's own budget running out.
@@ -317,12 +343,7 @@ impl Core {
                 ep.record.id, ep.record.end_reason
             )));
         }
-        if ep.runtime.is_none()
-            || ep
-                .pending
-                .as_ref()
-                .is_none_or(|p| p.index != accepted.index)
-        {
+        if ep.runtime.is_none() || !ep.decides(accepted.index) {
             // Reset while the models answered (a failed commit of another observation), or
             // reloaded from a newer row: what this decision would apply to is gone.
             return Err(ServiceError::unavailable(
@@ -386,16 +407,17 @@ impl Core {
     /// RESOURCE_EXHAUSTED and the episode goes on once the tenant may spend again.
     async fn fail_for_budget(
         &self,
-        ep: &mut LiveEpisode,
+        ep: &mut Leased,
         err: &ServiceError,
     ) -> Result<(), ServiceError> {
+        // The row only: the state stays the last committed snapshot (the decision's
+        // observation is not recorded), consistent with the rows stored beside it.
         let mut record = ep.record.clone();
         record.status = pb::EpisodeStatus::Failed as i32;
         record.end_reason = format!("budget: {err}");
-        let state = step::snapshot(ep.runtime()?)?;
-        record.state = state;
         let r = record.clone();
         self.blocking(move |s| s.update_episode(&r)).await?;
+        ep.given_back();
         record.version += 1;
         ep.record = record;
         self.release_if_ended(ep);
@@ -438,13 +460,14 @@ impl Core {
     /// A failed commit resets the live copy, so memory never runs ahead of the store.
     async fn commit(
         &self,
-        ep: &mut LiveEpisode,
+        ep: &mut Leased,
         mut record: EpisodeRecord,
         accepted: Accepted,
         outcome: StepOutcome,
-        state: Vec<u8>,
+        state: crate::decision::RuntimeWrite,
         thumbnail: Option<Vec<u8>>,
     ) -> Result<pb::ObserveResponse, ServiceError> {
+        let crate::decision::RuntimeWrite { state, entries } = state;
         record.state = state;
         // Later observations may have reserved indices meanwhile; the row keeps the count.
         record.observations = record.observations.max(ep.record.observations);
@@ -452,10 +475,7 @@ impl Core {
         // decision committed meanwhile). The lease stays while another observation's
         // decision runs here.
         record.version = ep.record.version;
-        let keep_lease = ep
-            .pending
-            .as_ref()
-            .is_some_and(|p| p.index != accepted.index);
+        let keep_lease = ep.lease_needed(Some(accepted.index));
         let ended = record.status != ACTIVE;
         let response = pb::ObserveResponse {
             command: Some(outcome.command),
@@ -486,12 +506,21 @@ impl Core {
         let r = record.clone();
         let committed = self
             .blocking(move |s| {
-                s.commit_observation(&r, &observation_row, decision_row.as_ref(), keep_lease)
+                s.commit_observation(
+                    &r,
+                    &observation_row,
+                    decision_row.as_ref(),
+                    &entries,
+                    keep_lease,
+                )
             })
             .await;
         if let Err(e) = committed {
             self.reset(ep);
             return Err(e);
+        }
+        if !keep_lease {
+            ep.given_back();
         }
         record.version += 1;
         ep.record = record;

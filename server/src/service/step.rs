@@ -2,7 +2,7 @@
 //! runtime moved in: the robot step (map update, target rules, look-around) and the
 //! application of a finished decision (projection, target, replanning). Both leave the
 //! runtime snapshot to commit; neither touches the store.
-use crate::decision::{self, DecisionInput, DecisionOutput, Runtime};
+use crate::decision::{self, DecisionInput, DecisionOutput, Runtime, RuntimeWrite};
 use crate::episode_config::EpisodeConfig;
 use crate::error::ServiceError;
 use crate::language_action::LanguageAction;
@@ -26,10 +26,10 @@ pub struct StepOutcome {
 
 /// What the robot step asks for.
 pub enum Step {
-    /// Answer with this outcome; `state` is the runtime snapshot to commit.
+    /// Answer with this outcome; `state` is the runtime to commit.
     Answer {
         outcome: Box<StepOutcome>,
-        state: Vec<u8>,
+        state: RuntimeWrite,
     },
     /// A decision is due, on these views.
     Decide(DecisionViews),
@@ -64,15 +64,16 @@ pub fn finish(record: &mut EpisodeRecord, reason: &str, status: pb::EpisodeStatu
     }
 }
 
-fn answer(rt: &Runtime, outcome: StepOutcome) -> Result<Step, ServiceError> {
+fn answer(rt: &mut Runtime, outcome: StepOutcome) -> Result<Step, ServiceError> {
     Ok(Step::Answer {
         outcome: Box::new(outcome),
         state: snapshot(rt)?,
     })
 }
 
-pub fn snapshot(rt: &Runtime) -> Result<Vec<u8>, ServiceError> {
-    rt.to_bytes()
+/// The runtime as the commit writes it (its snapshot and changed entry rows).
+pub fn snapshot(rt: &mut Runtime) -> Result<RuntimeWrite, ServiceError> {
+    rt.to_write()
         .map_err(|e| ServiceError::internal_from("runtime state", e))
 }
 
@@ -103,7 +104,13 @@ pub fn robot_step(
         record.path_length_m += ((obs.pose.x - x).powi(2) + (obs.pose.y - y).powi(2)).sqrt();
     }
     record.last_pose = Some([obs.pose.x, obs.pose.y, obs.pose.yaw]);
-    record.last_timestamp_s = Some(obs.timestamp_s);
+    // Never back: a failed decision's observation sent again is older than the HOLDs
+    // answered meanwhile.
+    record.last_timestamp_s = Some(
+        record
+            .last_timestamp_s
+            .map_or(obs.timestamp_s, |t| t.max(obs.timestamp_s)),
+    );
     record.updated_at = super::now_s();
     let pose2 = Pose2::new(obs.pose.x, obs.pose.y, obs.pose.yaw);
     let mut cameras: Vec<(CameraModel, DepthImage)> = Vec::with_capacity(obs.views.len());
@@ -371,7 +378,7 @@ fn record_outcome(rt: &mut Runtime, config: &EpisodeConfig, outcome: TargetOutco
 /// A decision applied: the answer, and what to commit with it.
 pub struct Applied {
     pub outcome: StepOutcome,
-    pub state: Vec<u8>,
+    pub state: RuntimeWrite,
     pub thumbnail: Option<Vec<u8>>,
     /// The images the stages were sent, to keep with the decision.
     pub views: Vec<crate::store::ViewRecord>,
@@ -392,6 +399,8 @@ pub fn apply_decision(
     decision_started: Instant,
 ) -> Result<Applied, ServiceError> {
     let robot_started = Instant::now();
+    // Answered: a resend of its observation is a replay from here on.
+    rt.awaiting = None;
     let applied = decision::apply(rt, input, &mut out);
     let action = decision::action_text(&out.language, &applied);
     let thumbnail = out.history_images.take();

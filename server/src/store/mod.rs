@@ -56,6 +56,44 @@ pub struct DecisionRecord {
     pub thumbnail: Option<Vec<u8>>,
 }
 
+/// One entry of a runtime collection stored as rows beside the snapshot, so a write carries
+/// what changed rather than the whole episode (`decision::runtime`): a history entry, a
+/// waypoint, a direction tried without progress.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EntryRow {
+    /// Which collection (`decision::runtime::EntryKind`).
+    pub kind: u8,
+    /// Its key within the collection (a decision index, a waypoint id, a position).
+    pub key: u32,
+    /// The entry, serialised by the runtime.
+    pub body: Vec<u8>,
+}
+
+/// The entry rows a commit changes: written (inserted or replaced) and deleted.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct EntryChanges {
+    pub upserts: Vec<EntryRow>,
+    /// (kind, key) of the entries gone from their collections.
+    pub deletes: Vec<(u8, u32)>,
+}
+
+impl EntryChanges {
+    pub fn is_empty(&self) -> bool {
+        self.upserts.is_empty() && self.deletes.is_empty()
+    }
+}
+
+/// What restoring an episode's runtime reads beside its snapshot.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RuntimeParts {
+    /// Every entry row, by kind then key.
+    pub entries: Vec<EntryRow>,
+    /// The poses of the acknowledged observations, by index: the trajectory.
+    pub poses: Vec<[f64; 3]>,
+    /// The history thumbnails (decision index, JPEG).
+    pub thumbnails: Vec<(u32, Vec<u8>)>,
+}
+
 /// An image a model stage was sent for a decision: the JPEG exactly as it went out.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ViewRecord {
@@ -146,15 +184,16 @@ pub trait EpisodeStore: Send + Sync + 'static {
     /// Replaces the episode row (status changes, state snapshots); on a shared store it
     /// gives the lease back.
     fn update_episode(&self, record: &EpisodeRecord) -> Result<(), StoreError>;
-    /// Atomically: the updated episode row, the observation, and the decision if one was
-    /// taken. On a shared store only under this replica's lease at `record.version`
-    /// ([`StoreError::Fenced`] otherwise), giving the lease back unless `keep_lease` (a
-    /// decision still runs here).
+    /// Atomically: the updated episode row, the observation, the decision if one was
+    /// taken, and the runtime's changed entry rows. On a shared store only under this
+    /// replica's lease at `record.version` ([`StoreError::Fenced`] otherwise), giving the
+    /// lease back unless `keep_lease` (a decision still runs here).
     fn commit_observation(
         &self,
         record: &EpisodeRecord,
         observation: &ObservationRecord,
         decision: Option<&DecisionRecord>,
+        entries: &EntryChanges,
         keep_lease: bool,
     ) -> Result<(), StoreError>;
     /// The stored response to an earlier observation with this client sequence number.
@@ -169,6 +208,18 @@ pub trait EpisodeStore: Send + Sync + 'static {
     /// Only the history thumbnails (decision index, JPEG), in decision order: what restoring
     /// an episode needs, without reading the decisions themselves.
     fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError>;
+    /// The runtime's entry rows, by kind then key.
+    fn entries(&self, episode: &str) -> Result<Vec<EntryRow>, StoreError>;
+    /// The acknowledged observations' poses, by index (the pose columns only).
+    fn poses(&self, episode: &str) -> Result<Vec<[f64; 3]>, StoreError>;
+    /// Everything restoring the runtime reads beside the snapshot.
+    fn runtime_parts(&self, episode: &str) -> Result<RuntimeParts, StoreError> {
+        Ok(RuntimeParts {
+            entries: self.entries(episode)?,
+            poses: self.poses(episode)?,
+            thumbnails: self.thumbnails(episode)?,
+        })
+    }
 
     /// Whether several processes share this store: the core then leases each episode
     /// before it serves it, and reads rows rather than trusting its own copies.

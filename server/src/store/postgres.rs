@@ -13,8 +13,8 @@
 //! only while it still holds the lease at the version it read (the version is the fencing
 //! token), so a replica whose lease ran out cannot overwrite what another committed since.
 use super::{
-    DecisionRecord, EpisodeRecord, EpisodeStore, Lease, ObservationRecord, Page, StoreError,
-    ViewListing, ViewRecord,
+    DecisionRecord, EntryChanges, EntryRow, EpisodeRecord, EpisodeStore, Lease, ObservationRecord,
+    Page, StoreError, ViewListing, ViewRecord,
 };
 use crate::error::BoxError;
 use deadpool_postgres::{Manager, ManagerConfig, Pool, RecyclingMethod};
@@ -179,7 +179,52 @@ pub const MIGRATIONS: &[PgMigration] = &[
               );
               CREATE INDEX decision_views_stored_at ON decision_views (stored_at);",
     },
+    PgMigration {
+        // Written per change, so an observation's write does not grow with the episode.
+        name: "episode_entries: the runtime's growing collections as rows",
+        sql: "CREATE TABLE episode_entries (
+                  episode_id TEXT NOT NULL REFERENCES episodes(id),
+                  kind SMALLINT NOT NULL,
+                  key BIGINT NOT NULL,
+                  body BYTEA NOT NULL,
+                  PRIMARY KEY (episode_id, kind, key)
+              );",
+    },
 ];
+
+/// Applies a commit's entry changes in its transaction.
+async fn write_entries(
+    tx: &deadpool_postgres::Transaction<'_>,
+    episode: &str,
+    changes: &EntryChanges,
+) -> Result<(), PgError> {
+    if changes.is_empty() {
+        return Ok(());
+    }
+    let upsert = tx
+        .prepare_cached(
+            "INSERT INTO episode_entries (episode_id, kind, key, body) VALUES ($1, $2, $3, $4)
+             ON CONFLICT (episode_id, kind, key) DO UPDATE SET body = EXCLUDED.body",
+        )
+        .await?;
+    for e in &changes.upserts {
+        tx.execute(
+            &upsert,
+            &[&episode, &i16::from(e.kind), &i64::from(e.key), &e.body],
+        )
+        .await?;
+    }
+    let delete = tx
+        .prepare_cached(
+            "DELETE FROM episode_entries WHERE episode_id = $1 AND kind = $2 AND key = $3",
+        )
+        .await?;
+    for (kind, key) in &changes.deletes {
+        tx.execute(&delete, &[&episode, &i16::from(*kind), &i64::from(*key)])
+            .await?;
+    }
+    Ok(())
+}
 
 /// The advisory lock key migrations hold (any constant works; this spells "lavira").
 const MIGRATION_LOCK: i64 = 0x6c61_7669_7261;
@@ -563,6 +608,7 @@ impl EpisodeStore for PgStore {
         r: &EpisodeRecord,
         o: &ObservationRecord,
         d: Option<&DecisionRecord>,
+        entries: &EntryChanges,
         keep_lease: bool,
     ) -> Result<(), StoreError> {
         let written = self.block(async {
@@ -572,6 +618,7 @@ impl EpisodeStore for PgStore {
                 // Dropped unfinished: rolled back.
                 return Ok(false);
             }
+            write_entries(&tx, &r.id, entries).await?;
             let sequence = o.sequence.map(|s| s as i64);
             tx.execute(
                 "INSERT INTO observations (episode_id, idx, sequence, timestamp_s, x, y, yaw,
@@ -674,6 +721,39 @@ impl EpisodeStore for PgStore {
                  WHERE episode_id = $1 AND thumbnail IS NOT NULL ORDER BY idx",
                 &[&episode],
                 |row| Ok((count(row.try_get(0)?), row.try_get(1)?)),
+            )
+            .await
+        })
+    }
+
+    fn entries(&self, episode: &str) -> Result<Vec<EntryRow>, StoreError> {
+        self.block(async {
+            let client = self.client().await?;
+            query_map(
+                &client,
+                "SELECT kind, key, body FROM episode_entries WHERE episode_id = $1
+                 ORDER BY kind, key",
+                &[&episode],
+                |row| {
+                    Ok(EntryRow {
+                        kind: u8::try_from(row.try_get::<_, i16>(0)?).unwrap_or(u8::MAX),
+                        key: count(row.try_get(1)?),
+                        body: row.try_get(2)?,
+                    })
+                },
+            )
+            .await
+        })
+    }
+
+    fn poses(&self, episode: &str) -> Result<Vec<[f64; 3]>, StoreError> {
+        self.block(async {
+            let client = self.client().await?;
+            query_map(
+                &client,
+                "SELECT x, y, yaw FROM observations WHERE episode_id = $1 ORDER BY idx",
+                &[&episode],
+                |row| Ok([row.try_get(0)?, row.try_get(1)?, row.try_get(2)?]),
             )
             .await
         })

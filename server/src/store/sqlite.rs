@@ -2,8 +2,8 @@
 //! process without an fsync per observation (it may be lost only on power failure).
 use super::legacy_rows;
 use super::{
-    DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, Page, StoreError, ViewListing,
-    ViewRecord,
+    DecisionRecord, EntryChanges, EntryRow, EpisodeRecord, EpisodeStore, ObservationRecord, Page,
+    StoreError, ViewListing, ViewRecord,
 };
 use crate::migrations::{Migration, has_column};
 use rusqlite::{Connection, OptionalExtension, Transaction, params};
@@ -122,7 +122,43 @@ const MIGRATIONS: &[Migration] = &[
             )
         },
     },
+    Migration {
+        name: "episode_entries: the runtime's growing collections as rows",
+        apply: |tx| {
+            // Written per change, so an observation's write does not grow with the episode.
+            tx.execute_batch(
+                "CREATE TABLE episode_entries (
+                     episode_id TEXT NOT NULL REFERENCES episodes(id),
+                     kind INTEGER NOT NULL,
+                     key INTEGER NOT NULL,
+                     body BLOB NOT NULL,
+                     PRIMARY KEY (episode_id, kind, key)
+                 );",
+            )
+        },
+    },
 ];
+
+/// Applies a commit's entry changes in its transaction.
+fn write_entries(tx: &Connection, episode: &str, changes: &EntryChanges) -> rusqlite::Result<()> {
+    if changes.is_empty() {
+        return Ok(());
+    }
+    let mut upsert = tx.prepare_cached(
+        "INSERT OR REPLACE INTO episode_entries (episode_id, kind, key, body)
+         VALUES (?1, ?2, ?3, ?4)",
+    )?;
+    for e in &changes.upserts {
+        upsert.execute(params![episode, e.kind, e.key, e.body])?;
+    }
+    let mut delete = tx.prepare_cached(
+        "DELETE FROM episode_entries WHERE episode_id = ?1 AND kind = ?2 AND key = ?3",
+    )?;
+    for (kind, key) in &changes.deletes {
+        delete.execute(params![episode, kind, key])?;
+    }
+    Ok(())
+}
 
 /// Rewrites the messages in `table.column` with `upgrade`, in batches by rowid so a large
 /// file is not read into memory at once. A blob that does not decode is left as it is: it
@@ -347,12 +383,14 @@ impl EpisodeStore for SqliteStore {
         r: &EpisodeRecord,
         o: &ObservationRecord,
         d: Option<&DecisionRecord>,
+        entries: &EntryChanges,
         // One process per file: no lease to keep or give back.
         _keep_lease: bool,
     ) -> Result<(), StoreError> {
         self.with(|conn| {
             let tx = conn.transaction()?;
             write_episode(&tx, r)?;
+            write_entries(&tx, &r.id, entries)?;
             tx.execute(
                 "INSERT INTO observations (episode_id, idx, sequence, timestamp_s, x, y, yaw, response)
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
@@ -440,6 +478,39 @@ impl EpisodeStore for SqliteStore {
             )?;
             let rows = stmt
                 .query_map(params![episode], |row| Ok((row.get(0)?, row.get(1)?)))?
+                .collect::<rusqlite::Result<Vec<_>>>()?;
+            Ok(rows)
+        })
+    }
+
+    fn entries(&self, episode: &str) -> Result<Vec<EntryRow>, StoreError> {
+        self.with(|conn| {
+            let mut stmt = conn.prepare_cached(
+                "SELECT kind, key, body FROM episode_entries
+                 WHERE episode_id = ?1 ORDER BY kind, key",
+            )?;
+            let rows = stmt
+                .query_map(params![episode], |row| {
+                    Ok(EntryRow {
+                        kind: row.get(0)?,
+                        key: row.get(1)?,
+                        body: row.get(2)?,
+                    })
+                })?
+                .collect::<rusqlite::Result<Vec<_>>>()?;
+            Ok(rows)
+        })
+    }
+
+    fn poses(&self, episode: &str) -> Result<Vec<[f64; 3]>, StoreError> {
+        self.with(|conn| {
+            let mut stmt = conn.prepare_cached(
+                "SELECT x, y, yaw FROM observations WHERE episode_id = ?1 ORDER BY idx",
+            )?;
+            let rows = stmt
+                .query_map(params![episode], |row| {
+                    Ok([row.get(0)?, row.get(1)?, row.get(2)?])
+                })?
                 .collect::<rusqlite::Result<Vec<_>>>()?;
             Ok(rows)
         })
@@ -618,7 +689,13 @@ mod tests {
             thumbnail: Some(vec![1, 2]),
         };
         store
-            .commit_observation(&record("e1", "a"), &obs, Some(&d), false)
+            .commit_observation(
+                &record("e1", "a"),
+                &obs,
+                Some(&d),
+                &Default::default(),
+                false,
+            )
             .unwrap();
         drop(store);
         // Opening again finds the column and leaves it be.
@@ -656,7 +733,13 @@ mod tests {
                 response: vec![1],
             };
             store
-                .commit_observation(&record("e1", "a"), &obs, Some(&d), false)
+                .commit_observation(
+                    &record("e1", "a"),
+                    &obs,
+                    Some(&d),
+                    &Default::default(),
+                    false,
+                )
                 .unwrap();
         }
         let v = version(&path);

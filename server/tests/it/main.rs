@@ -10,6 +10,7 @@ mod api;
 mod decision_media;
 mod deployment;
 mod engine;
+mod leases;
 mod model_layer;
 mod prompt_snapshots;
 mod replicas;

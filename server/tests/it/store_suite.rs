@@ -6,7 +6,8 @@ use crate::support;
 use lavira_server::store::postgres::{MIGRATIONS, PgDatabase, PgStore};
 use lavira_server::store::sqlite::SqliteStore;
 use lavira_server::store::{
-    DecisionRecord, EpisodeRecord, EpisodeStore, Lease, ObservationRecord, StoreError, ViewRecord,
+    DecisionRecord, EntryChanges, EntryRow, EpisodeRecord, EpisodeStore, Lease, ObservationRecord,
+    StoreError, ViewRecord,
 };
 use std::sync::Arc;
 use std::time::Duration;
@@ -90,17 +91,45 @@ fn contract(open: &dyn Fn() -> Arc<dyn EpisodeStore>) {
         decision: vec![4],
         thumbnail: Some(vec![0xff, 0xd8]),
     };
+    let row = |kind, key, body: &[u8]| EntryRow {
+        kind,
+        key,
+        body: body.to_vec(),
+    };
+    let entries = EntryChanges {
+        upserts: vec![row(1, 0, b"h0"), row(1, 1, b"h1"), row(2, 0, b"w0")],
+        deletes: Vec::new(),
+    };
     store
-        .commit_observation(&r, &observation(0, Some(7), vec![9]), Some(&d), false)
+        .commit_observation(
+            &r,
+            &observation(0, Some(7), vec![9]),
+            Some(&d),
+            &entries,
+            false,
+        )
         .unwrap();
+    assert_eq!(store.entries("e0").unwrap(), entries.upserts);
+    assert_eq!(store.poses("e0").unwrap(), vec![[1.5, -2.0, 0.25]]);
     // The same sequence twice is refused, and leaves the row as it was.
     if store.shared() {
         store.take_lease("a", "e0", Duration::from_secs(5)).unwrap();
         r.version = 1;
     }
+    // Its entry changes are rolled back with it.
+    let refused_changes = EntryChanges {
+        upserts: vec![row(1, 1, b"h1 changed")],
+        deletes: vec![(2, 0)],
+    };
     assert!(
         store
-            .commit_observation(&r, &observation(1, Some(7), vec![8]), None, false)
+            .commit_observation(
+                &r,
+                &observation(1, Some(7), vec![8]),
+                None,
+                &refused_changes,
+                false
+            )
             .is_err()
     );
     // The failed commit kept the lease; given back, as the core does after a failure.
@@ -129,6 +158,10 @@ fn contract(open: &dyn Fn() -> Arc<dyn EpisodeStore>) {
     );
     assert_eq!(store.decisions("e0").unwrap(), vec![d]);
     assert_eq!(store.thumbnails("e0").unwrap(), vec![(0, vec![0xff, 0xd8])]);
+    let parts = store.runtime_parts("e0").unwrap();
+    assert_eq!(parts.entries, entries.upserts, "as first committed");
+    assert_eq!(parts.poses.len(), 1);
+    assert_eq!(parts.thumbnails.len(), 1);
 
     // A status change.
     let mut ended = got.clone();
@@ -148,6 +181,39 @@ fn contract(open: &dyn Fn() -> Arc<dyn EpisodeStore>) {
     );
     // An ended episode no longer counts against the open limit.
     store.create_episode(&record("e5", "a"), 5).unwrap();
+
+    // Entry rows change by the commits' changes: replaced, deleted, added.
+    let mut r = record("e1", "a");
+    for (index, changes) in [
+        (0, entries.clone()),
+        (
+            1,
+            EntryChanges {
+                upserts: vec![row(1, 1, b"h1 changed"), row(3, 0, b"n0")],
+                deletes: vec![(2, 0)],
+            },
+        ),
+    ] {
+        if store.shared() {
+            store.take_lease("a", "e1", Duration::from_secs(5)).unwrap();
+        }
+        r.observations = index + 1;
+        store
+            .commit_observation(
+                &r,
+                &observation(index, None, vec![1]),
+                None,
+                &changes,
+                false,
+            )
+            .unwrap();
+        r.version += i64::from(store.shared());
+    }
+    assert_eq!(
+        store.entries("e1").unwrap(),
+        vec![row(1, 0, b"h0"), row(1, 1, b"h1 changed"), row(3, 0, b"n0")]
+    );
+    assert_eq!(store.poses("e1").unwrap().len(), 2);
 }
 
 #[test]
@@ -260,17 +326,35 @@ fn postgres_leases_serialise_replicas_and_fence_stale_writers() {
     let mut r = record("e", "t");
     r.observations = 1;
     assert!(matches!(
-        b.commit_observation(&r, &observation(0, None, vec![1]), None, false),
+        b.commit_observation(
+            &r,
+            &observation(0, None, vec![1]),
+            None,
+            &Default::default(),
+            false
+        ),
         Err(StoreError::Fenced { .. })
     ));
     // A commits keeping the lease (a decision still runs there): B still waits.
-    a.commit_observation(&r, &observation(0, None, vec![1]), None, true)
-        .unwrap();
+    a.commit_observation(
+        &r,
+        &observation(0, None, vec![1]),
+        None,
+        &Default::default(),
+        true,
+    )
+    .unwrap();
     assert_eq!(b.take_lease("t", "e", ttl).unwrap(), Lease::Busy);
     r.version = 1;
     r.observations = 2;
-    a.commit_observation(&r, &observation(1, None, vec![2]), None, false)
-        .unwrap();
+    a.commit_observation(
+        &r,
+        &observation(1, None, vec![2]),
+        None,
+        &Default::default(),
+        false,
+    )
+    .unwrap();
     // Given back: B takes it and sees the version A left.
     assert_eq!(
         b.take_lease("t", "e", ttl).unwrap(),
@@ -285,7 +369,13 @@ fn postgres_leases_serialise_replicas_and_fence_stale_writers() {
     r.version = 1;
     r.observations = 3;
     assert!(matches!(
-        a.commit_observation(&r, &observation(2, None, vec![3]), None, false),
+        a.commit_observation(
+            &r,
+            &observation(2, None, vec![3]),
+            None,
+            &Default::default(),
+            false
+        ),
         Err(StoreError::Fenced { .. })
     ));
     // A lease that is not renewed runs out, and another replica takes it.

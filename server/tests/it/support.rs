@@ -4,8 +4,8 @@
 use lavira_proto::v1 as pb;
 use lavira_server::store::sqlite::SqliteStore;
 use lavira_server::store::{
-    DecisionRecord, EpisodeRecord, EpisodeStore, ObservationRecord, Page, StoreError, ViewListing,
-    ViewRecord,
+    DecisionRecord, EntryChanges, EntryRow, EpisodeRecord, EpisodeStore, ObservationRecord, Page,
+    StoreError, ViewListing, ViewRecord,
 };
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
@@ -64,10 +64,17 @@ impl EpisodeStore for HookedStore {
         r: &EpisodeRecord,
         o: &ObservationRecord,
         d: Option<&DecisionRecord>,
+        entries: &EntryChanges,
         keep_lease: bool,
     ) -> Result<(), StoreError> {
         self.write();
-        self.inner.commit_observation(r, o, d, keep_lease)
+        self.inner.commit_observation(r, o, d, entries, keep_lease)
+    }
+    fn entries(&self, episode: &str) -> Result<Vec<EntryRow>, StoreError> {
+        self.inner.entries(episode)
+    }
+    fn poses(&self, episode: &str) -> Result<Vec<[f64; 3]>, StoreError> {
+        self.inner.poses(episode)
     }
     fn observation_by_sequence(
         &self,
@@ -134,15 +141,45 @@ pub fn model_stub_calling(on_call: impl Fn() + Clone + Send + Sync + 'static) ->
 pub fn model_stub_delayed(
     delay: impl Fn() -> std::time::Duration + Clone + Send + Sync + 'static,
 ) -> String {
+    model_stub_answering(move |_| StubAnswer {
+        delay: delay(),
+        status: 200,
+    })
+}
+
+/// How the stub answers one request: after `delay`, with `status` (200: the stub's answer;
+/// anything else: that status and an error body).
+#[derive(Debug, Clone, Copy)]
+pub struct StubAnswer {
+    pub delay: std::time::Duration,
+    pub status: u16,
+}
+
+/// Which stage a request to the stub is for.
+pub fn is_grounding(body: &serde_json::Value) -> bool {
+    body["response_format"]["json_schema"]["name"] == "vision_action"
+}
+
+/// As [`model_stub`], answering each request (its JSON body) as `answer` says.
+pub fn model_stub_answering(
+    answer: impl Fn(&serde_json::Value) -> StubAnswer + Clone + Send + Sync + 'static,
+) -> String {
+    use axum::response::IntoResponse;
     use axum::routing::post;
     let app = axum::Router::new().route(
         "/v1/chat/completions",
         post(move |axum::Json(body): axum::Json<serde_json::Value>| async move {
-            let wait = delay();
-            if !wait.is_zero() {
-                tokio::time::sleep(wait).await;
+            let how = answer(&body);
+            if !how.delay.is_zero() {
+                tokio::time::sleep(how.delay).await;
             }
-            let content = if body["response_format"]["json_schema"]["name"] == "vision_action" {
+            if how.status != 200 {
+                let status = axum::http::StatusCode::from_u16(how.status)
+                    .unwrap_or(axum::http::StatusCode::INTERNAL_SERVER_ERROR);
+                let error = serde_json::json!({ "error": { "message": "stub failure" } });
+                return (status, axum::Json(error)).into_response();
+            }
+            let content = if is_grounding(&body) {
                 r#"{"bbox_2d": [450, 500, 550, 800], "description": "floor", "decision": "NAVIGATE"}"#
             } else {
                 r#"{"progress": "", "reasoning": "", "action": "navigate", "direction": "front"}"#
@@ -151,6 +188,7 @@ pub fn model_stub_delayed(
                 "choices": [{ "message": { "role": "assistant", "content": content } }],
                 "usage": { "prompt_tokens": 10, "completion_tokens": 5 }
             }))
+            .into_response()
         }),
     );
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
