@@ -359,3 +359,37 @@ async fn a_resend_after_the_lease_was_lost_decides_on_postgres() {
     };
     a_resend_after_a_failed_decision_decides(Some(url), Failure::LeaseLost).await;
 }
+
+/// `EndEpisode` during a decision cancels it: the decision's observation is answered at
+/// once (FAILED_PRECONDITION, the episode ended) rather than when the planner would have
+/// answered, and the episode is ended.
+#[tokio::test]
+async fn ending_an_episode_cancels_its_pending_decision() {
+    let dir = tempfile::tempdir().unwrap();
+    let stub = stub(Duration::from_secs(20), 200, 1);
+    let mut a = replica(&dir.path().join("a"), &stub.url, None, "").await;
+    let ep = create_episode(&mut a.client).await;
+    let mut deciding = a.client.clone();
+    let first = observation(&ep.id, 0.0, 1);
+    let decision = tokio::spawn(async move { deciding.observe(authed(first)).await });
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let ended_at = Instant::now();
+    let ended = a
+        .client
+        .end_episode(authed(pb::EndEpisodeRequest {
+            episode_id: ep.id.clone(),
+        }))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(ended.status, pb::EpisodeStatus::Ended as i32);
+    let refused = decision.await.unwrap().unwrap_err();
+    assert!(
+        ended_at.elapsed() < Duration::from_secs(5),
+        "answered {:?} after the end",
+        ended_at.elapsed()
+    );
+    assert_eq!(refused.code(), tonic::Code::FailedPrecondition, "{refused:?}");
+    assert!(refused.message().contains("ended"), "{refused:?}");
+    assert_eq!(stub.calls.load(Ordering::SeqCst), 1, "only the planner call was made");
+}
