@@ -1,6 +1,6 @@
 # The deployment: two lavira-server replicas on one PostgreSQL, behind nginx (gRPC and HTTP);
 # spans to an OpenTelemetry collector, metrics to Prometheus, dashboards in Grafana.
-#   export LAVIRA_TENANT_KEY=... POSTGRES_PASSWORD=... GRAFANA_ADMIN_PASSWORD=...
+#   export LAVIRA_TENANT_KEY=... POSTGRES_PASSWORD=... GRAFANA_ADMIN_PASSWORD=... OPENAI_API_KEY=...
 #   docker compose -f docker/compose.yaml up --build
 # Robots connect to the load balancer: gRPC on port 50051, HTTP on 8080. Grafana
 # (127.0.0.1:3000) and Prometheus (127.0.0.1:9090) are published on the host's loopback only:
@@ -8,8 +8,13 @@
 #
 # The replicas' environments are written out in full, not shared through a YAML anchor, so
 # that what each server reads is plain to see (and to `the_compose_environment_*` tests).
+# Every service restarts unless stopped; a replica also waits for PostgreSQL itself
+# (`database_connect_wait_s`, 60 s by default), so a slow first initialisation of the
+# database volume does not leave it down. Each replica's OpenTelemetry `service.instance.id`
+# is its container's host name, so `--scale` gives distinct ids.
 services:
   postgres:
+    restart: unless-stopped
     image: postgres:15-bookworm
     environment:
       POSTGRES_USER: lavira
@@ -18,11 +23,14 @@ services:
     volumes:
       - postgres-data:/var/lib/postgresql/data
     healthcheck:
-      test: ["CMD", "pg_isready", "-U", "lavira", "-d", "lavira"]
+      # Over TCP: during its first initialisation PostgreSQL listens on its socket only,
+      # which a plain `pg_isready` would take for ready.
+      test: ["CMD", "pg_isready", "-h", "127.0.0.1", "-U", "lavira", "-d", "lavira"]
       interval: 5s
       retries: 20
 
   lavira-1:
+    restart: unless-stopped
     build:
       context: ..
       dockerfile: docker/Dockerfile
@@ -31,10 +39,9 @@ services:
       LAVIRA_CONFIG: /etc/lavira/config.toml
       LAVIRA_DATABASE_URL: postgres://lavira:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/lavira
       LAVIRA_TENANT_KEY: ${LAVIRA_TENANT_KEY:?set LAVIRA_TENANT_KEY to the API key of tenant "lab"}
-      OPENAI_API_KEY: ${OPENAI_API_KEY:-}
+      OPENAI_API_KEY: ${OPENAI_API_KEY:?set OPENAI_API_KEY, the model provider's key (config.toml)}
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4317
       OTEL_SERVICE_NAME: lavira-server
-      OTEL_RESOURCE_ATTRIBUTES: service.instance.id=lavira-1
     volumes:
       - ./config.toml:/etc/lavira/config.toml:ro
       - lavira-1-data:/var/lib/lavira/data
@@ -48,15 +55,15 @@ services:
       interval: 10s
 
   lavira-2:
+    restart: unless-stopped
     image: lavira-server:local
     environment:
       LAVIRA_CONFIG: /etc/lavira/config.toml
       LAVIRA_DATABASE_URL: postgres://lavira:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/lavira
       LAVIRA_TENANT_KEY: ${LAVIRA_TENANT_KEY:?set LAVIRA_TENANT_KEY to the API key of tenant "lab"}
-      OPENAI_API_KEY: ${OPENAI_API_KEY:-}
+      OPENAI_API_KEY: ${OPENAI_API_KEY:?set OPENAI_API_KEY, the model provider's key (config.toml)}
       OTEL_EXPORTER_OTLP_ENDPOINT: http://otel-collector:4317
       OTEL_SERVICE_NAME: lavira-server
-      OTEL_RESOURCE_ATTRIBUTES: service.instance.id=lavira-2
     volumes:
       - ./config.toml:/etc/lavira/config.toml:ro
       - lavira-2-data:/var/lib/lavira/data
@@ -68,8 +75,10 @@ services:
       test: ["CMD", "/usr/local/bin/lavira-server", "health", "--http-addr", "127.0.0.1:8080"]
       interval: 10s
 
-  # gRPC (HTTP/2, grpc_pass) and HTTP spread over both replicas (nginx.conf).
+  # gRPC (HTTP/2, grpc_pass) and HTTP over both replicas, each episode's calls to one of
+  # them (nginx.conf).
   load-balancer:
+    restart: unless-stopped
     image: nginx:1.27-bookworm
     volumes:
       - ./nginx.conf:/etc/nginx/nginx.conf:ro
@@ -81,12 +90,14 @@ services:
       - lavira-2
 
   otel-collector:
+    restart: unless-stopped
     image: otel/opentelemetry-collector-contrib:0.115.0
     command: ["--config=/etc/otelcol/config.yaml"]
     volumes:
       - ./otel-collector.yaml:/etc/otelcol/config.yaml:ro
 
   prometheus:
+    restart: unless-stopped
     image: prom/prometheus:v2.53.3
     command:
       - --config.file=/etc/prometheus/prometheus.yml
@@ -98,6 +109,7 @@ services:
       - "127.0.0.1:9090:9090"
 
   grafana:
+    restart: unless-stopped
     image: grafana/grafana-oss:11.3.1
     environment:
       GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD}

@@ -16,6 +16,9 @@ pub struct Settings {
     /// PostgreSQL shared by several replicas (`postgres://user:password@host/db`); unset:
     /// SQLite files in `data_dir`, one process per directory.
     pub database_url: Option<DatabaseUrl>,
+    /// How long the start waits for `database_url` to accept connections, retrying with
+    /// growing pauses (PostgreSQL may still be starting), seconds; 0: one attempt.
+    pub database_connect_wait_s: f64,
     pub log_format: LogFormat,
     /// Largest accepted gRPC message or HTTP body, bytes.
     pub max_message_bytes: usize,
@@ -132,6 +135,7 @@ impl Default for Settings {
             admin_addr: SocketAddr::from(([127, 0, 0, 1], 9090)),
             data_dir: PathBuf::from("./data"),
             database_url: None,
+            database_connect_wait_s: 60.0,
             log_format: LogFormat::Pretty,
             max_message_bytes: 64 * 1024 * 1024,
             shutdown_grace_s: 10.0,
@@ -318,6 +322,26 @@ impl Settings {
     pub fn shutdown_drain(&self) -> std::time::Duration {
         seconds(self.shutdown_drain_s, MAX_ENGINE_S)
     }
+
+    pub fn database_connect_wait(&self) -> std::time::Duration {
+        seconds(self.database_connect_wait_s, MAX_GRACE_S)
+    }
+
+    /// The model part of the settings (`[profiles.*]`, `[stages]`, `[model_cache]`), as
+    /// the model layer reads it: built-in profiles included, validated.
+    pub fn models_config(&self) -> Result<crate::model::ModelsConfig, crate::model::ModelError> {
+        let mut t = toml::Table::new();
+        for (k, v) in [
+            ("profiles", &self.profiles),
+            ("stages", &self.stages),
+            ("model_cache", &self.model_cache),
+        ] {
+            if !v.is_empty() {
+                t.insert(k.into(), toml::Value::Table(v.clone()));
+            }
+        }
+        crate::model::ModelsConfig::from_toml_table(&t)
+    }
 }
 
 /// How an environment variable's value is read.
@@ -338,6 +362,7 @@ pub const ENV_SETTINGS: &[(&str, EnvType)] = &[
     ("admin_addr", EnvType::Text),
     ("data_dir", EnvType::Text),
     ("database_url", EnvType::Text),
+    ("database_connect_wait_s", EnvType::Number),
     ("log_format", EnvType::Text),
     ("max_message_bytes", EnvType::Integer),
     ("shutdown_grace_s", EnvType::Number),
@@ -454,6 +479,12 @@ impl Settings {
             );
         }
         in_range("shutdown_grace_s", self.shutdown_grace_s, 0.0, MAX_GRACE_S)?;
+        in_range(
+            "database_connect_wait_s",
+            self.database_connect_wait_s,
+            0.0,
+            MAX_GRACE_S,
+        )?;
         in_range("shutdown_drain_s", self.shutdown_drain_s, 0.0, MAX_GRACE_S)?;
         in_range("episode_idle_s", self.episode_idle_s, 1.0, MAX_ENGINE_S)?;
         in_range(
@@ -589,19 +620,129 @@ const MAX_GRACE_S: f64 = 3600.0;
 /// Longest `episode_defaults.max_wall_time_s`: 30 days.
 const MAX_WALL_TIME_S: f64 = 30.0 * 86400.0;
 
-/// `url` with its password replaced, for logs and errors.
+/// `url` with every password in it replaced by `***`, for logs and errors: the URL's
+/// `user:password@`, a `password=` (or `sslpassword=`) parameter of its query string, and
+/// the same keys of a libpq `key=value` connection string (`host=db password=s3cret`).
 fn redacted(url: &str) -> String {
     match url.split_once("://") {
-        Some((scheme, rest)) => match rest.rsplit_once('@') {
-            Some((credentials, host)) => match credentials.split_once(':') {
-                Some((user, _password)) => format!("{scheme}://{user}:***@{host}"),
-                None => url.to_owned(),
-            },
-            None => url.to_owned(),
-        },
-        // The key=value form: drop it whole rather than parse it.
-        None => "(key=value connection string)".to_owned(),
+        Some((scheme, rest)) => {
+            // The query string starts at the first `?` after the authority; a `?` in the
+            // password itself sits before the last `@` and is masked with it.
+            let at = rest.rfind('@');
+            let query_at = rest[at.map_or(0, |a| a + 1)..]
+                .find('?')
+                .map(|q| q + at.map_or(0, |a| a + 1));
+            let (before_query, query) = match query_at {
+                Some(q) => (&rest[..q], Some(&rest[q + 1..])),
+                None => (rest, None),
+            };
+            let authority = match before_query.rsplit_once('@') {
+                Some((credentials, host)) => match credentials.split_once(':') {
+                    Some((user, _password)) => format!("{user}:***@{host}"),
+                    None => before_query.to_owned(),
+                },
+                None => before_query.to_owned(),
+            };
+            let mut out = format!("{scheme}://{authority}");
+            if let Some(query) = query {
+                out.push('?');
+                let pairs: Vec<String> = query
+                    .split('&')
+                    .map(|pair| match pair.split_once('=') {
+                        Some((key, _)) if is_password_key(&percent_decoded(key)) => {
+                            format!("{key}=***")
+                        }
+                        _ => pair.to_owned(),
+                    })
+                    .collect();
+                out.push_str(&pairs.join("&"));
+            }
+            out
+        }
+        None => redacted_key_values(url),
     }
+}
+
+/// Whether a connection parameter holds a password (`password`, libpq's `sslpassword`).
+fn is_password_key(key: &str) -> bool {
+    key.trim().to_ascii_lowercase().ends_with("password")
+}
+
+/// `%xx` escapes decoded (a key spelled `pass%77ord` is still a password key); a malformed
+/// escape is kept as written.
+fn percent_decoded(s: &str) -> String {
+    let bytes = s.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        let hex = |b: u8| (b as char).to_digit(16);
+        if bytes[i] == b'%'
+            && let (Some(h), Some(l)) = (
+                bytes.get(i + 1).copied().and_then(hex),
+                bytes.get(i + 2).copied().and_then(hex),
+            )
+        {
+            out.push((h * 16 + l) as u8);
+            i += 3;
+        } else {
+            out.push(bytes[i]);
+            i += 1;
+        }
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+/// A libpq `key=value` connection string with its password values replaced: keys and
+/// other values as written, a value quoted `'…'` (with `\'` escapes) or up to the next
+/// space. Text that does not parse as `key=value` is dropped from there on rather than
+/// shown, since a password may hide in it.
+fn redacted_key_values(s: &str) -> String {
+    let mut out = Vec::new();
+    let mut rest = s.trim_start();
+    while !rest.is_empty() {
+        let Some(eq) = rest.find('=') else {
+            out.push("…".to_owned());
+            break;
+        };
+        let key = rest[..eq].trim();
+        if key.is_empty() || key.contains(char::is_whitespace) {
+            out.push("…".to_owned());
+            break;
+        }
+        let value_start = rest[eq + 1..].trim_start();
+        let (value, next) = if let Some(quoted) = value_start.strip_prefix('\'') {
+            let mut end = None;
+            let mut escaped = false;
+            for (i, c) in quoted.char_indices() {
+                match c {
+                    _ if escaped => escaped = false,
+                    '\\' => escaped = true,
+                    '\'' => {
+                        end = Some(i);
+                        break;
+                    }
+                    _ => {}
+                }
+            }
+            match end {
+                Some(e) => (&value_start[..e + 2], &quoted[e + 1..]),
+                // An unterminated quote: the rest is its value.
+                None => (value_start, ""),
+            }
+        } else {
+            let e = value_start
+                .find(char::is_whitespace)
+                .unwrap_or(value_start.len());
+            (&value_start[..e], &value_start[e..])
+        };
+        if is_password_key(key) {
+            out.push(format!("{key}=***"));
+        } else {
+            out.push(format!("{key}={value}"));
+        }
+        rest = next.trim_start();
+    }
+    out.join(" ")
 }
 
 #[cfg(test)]
@@ -624,10 +765,50 @@ mod tests {
             redacted("postgres://postgres@127.0.0.1:5432/lavira"),
             "postgres://postgres@127.0.0.1:5432/lavira"
         );
+        // In the query string, which the driver reads as well (any case, escaped or not).
         assert_eq!(
-            redacted("host=db password=s3cret"),
-            "(key=value connection string)"
+            redacted("postgres://lavira@db/lavira?password=s3cret"),
+            "postgres://lavira@db/lavira?password=***"
         );
+        assert_eq!(
+            redacted("postgresql://db/l?sslmode=disable&PassWord=s3cret&application_name=a"),
+            "postgresql://db/l?sslmode=disable&PassWord=***&application_name=a"
+        );
+        assert_eq!(
+            redacted("postgres://u:x@db/l?pass%77ord=s3cret&sslpassword=s3cret"),
+            "postgres://u:***@db/l?pass%77ord=***&sslpassword=***"
+        );
+        // A `?` or `@` inside the password is part of the password.
+        assert_eq!(
+            redacted("postgres://u:a?b@c@db/l?x=1"),
+            "postgres://u:***@db/l?x=1"
+        );
+        // libpq's key=value form: the password masked, quoted or not, the rest kept.
+        assert_eq!(
+            redacted("host=db port=5432 password=s3cret dbname=lavira"),
+            "host=db port=5432 password=*** dbname=lavira"
+        );
+        assert_eq!(
+            redacted("host=db password = 'se cr\\'et' user=u"),
+            "host=db password=*** user=u"
+        );
+        assert_eq!(redacted("password='unterminated s3cret"), "password=***");
+        // What does not parse is dropped, not shown.
+        assert_eq!(redacted("host=db s3cret"), "host=db …");
+        for url in [
+            "postgres://u:s3cret@db/l",
+            "postgres://u@db/l?password=s3cret",
+            "host=db password=s3cret",
+            "host=db PASSWORD='s3cret'",
+            "s3cret",
+            "host=db s3cret password=x",
+        ] {
+            assert!(
+                !redacted(url).contains("s3cret"),
+                "{url}: {}",
+                redacted(url)
+            );
+        }
     }
 
     #[test]
@@ -728,6 +909,48 @@ mod tests {
             s.profiles["local"]["base_url"].as_str(),
             Some("http://127.0.0.1:1/v1")
         );
+    }
+
+    /// `LAVIRA_PROFILES__<NAME>__BASE_URL` alone moves a profile: the file's one of that
+    /// name, or the built-in one, keeps its other keys.
+    #[test]
+    fn a_partial_profile_from_the_environment_merges_over_the_file_and_the_built_in() {
+        let file = "[profiles.planner]\nbase_url = \"https://api.openai.com/v1\"\n\
+                    model = \"gpt-4o\"\napi_key_env = \"OPENAI_API_KEY\"\n\
+                    [stages]\nlanguage_action = \"planner\"\n";
+        let env = vec![
+            (
+                "LAVIRA_PROFILES__ORACLE__BASE_URL".to_string(),
+                "http://oracle.lab:8090/v1".to_string(),
+            ),
+            (
+                "LAVIRA_PROFILES__PLANNER__BASE_URL".to_string(),
+                "https://llm.lab/v1".to_string(),
+            ),
+        ];
+        let s = Settings::from_toml("c.toml", file, env).unwrap();
+        let models = s.models_config().unwrap();
+        let oracle = &models.profiles["oracle"];
+        assert_eq!(oracle.base_url, "http://oracle.lab:8090/v1");
+        assert_eq!(oracle.model, "oracle");
+        assert_eq!(oracle.provider, crate::model::profile::Provider::Oracle);
+        let planner = &models.profiles[&models.stages.language_action];
+        assert_eq!(planner.base_url, "https://llm.lab/v1");
+        assert_eq!(planner.model, "gpt-4o");
+        assert_eq!(planner.api_key_env.as_deref(), Some("OPENAI_API_KEY"));
+        // A profile no one defined needs its model too.
+        let err = Settings::from_toml(
+            "c.toml",
+            "",
+            vec![(
+                "LAVIRA_PROFILES__NEW__BASE_URL".into(),
+                "http://a/v1".into(),
+            )],
+        )
+        .unwrap()
+        .models_config()
+        .unwrap_err();
+        assert!(err.to_string().contains("model"), "{err}");
     }
 
     #[test]

@@ -12,15 +12,23 @@ pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
 pub type Cause = Arc<dyn std::error::Error + Send + Sync>;
 
 /// Shows an error with its causes, `what: cause: cause's cause` (for logs and messages; an
-/// error's own `Display` leaves its `source` out).
+/// error's own `Display` leaves its `source` out). Some errors print their source in their
+/// own text as well (deadpool's `PoolError`: "Error occurred while creating a new object:
+/// {source}"); a cause whose text the error above it already shows is left out, so no
+/// cause is told twice.
 pub struct WithCauses<'a>(pub &'a (dyn std::error::Error + 'static));
 
 impl std::fmt::Display for WithCauses<'_> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}", self.0)?;
+        let mut above = self.0.to_string();
+        f.write_str(&above)?;
         let mut cause = self.0.source();
         while let Some(c) = cause {
-            write!(f, ": {c}")?;
+            let text = c.to_string();
+            if !above.contains(&text) {
+                write!(f, ": {text}")?;
+            }
+            above = text;
             cause = c.source();
         }
         Ok(())
@@ -169,5 +177,71 @@ mod tests {
         let e = ServiceError::unavailable("provider");
         assert_eq!(e.detail(), "provider");
         assert!(std::error::Error::source(&e).is_none());
+    }
+
+    /// An error that prints its source into its own text, as deadpool's `PoolError` does.
+    #[derive(Debug)]
+    struct Wrapping(std::io::Error);
+
+    impl std::fmt::Display for Wrapping {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(f, "creating a connection: {}", self.0)
+        }
+    }
+
+    impl std::error::Error for Wrapping {
+        fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+            Some(&self.0)
+        }
+    }
+
+    #[test]
+    fn a_cause_already_in_the_text_above_it_is_told_once() {
+        let refused = || std::io::Error::other("connection refused");
+        let e = ServiceError::unavailable_from("database", Wrapping(refused()));
+        assert_eq!(
+            e.detail(),
+            "database: creating a connection: connection refused"
+        );
+        // A cause below a skipped one is still told when it adds something.
+        let inner = ServiceError::internal_from("opening the pool", refused());
+        let e = ServiceError::unavailable_from("database", inner);
+        assert_eq!(
+            e.detail(),
+            "database: internal error: opening the pool: connection refused"
+        );
+    }
+
+    /// The chain the issue quoted, from the real driver and pool types: a pool that cannot
+    /// reach its server.
+    #[cfg(feature = "postgres")]
+    #[test]
+    fn a_pool_error_tells_its_connection_error_once() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let url = format!("postgres://u@127.0.0.1:{port}/db");
+        let err = rt.block_on(async {
+            let config: tokio_postgres::Config = url.parse().unwrap();
+            let manager = deadpool_postgres::Manager::new(config, tokio_postgres::NoTls);
+            let pool = deadpool_postgres::Pool::builder(manager)
+                .runtime(deadpool_postgres::Runtime::Tokio1)
+                .build()
+                .unwrap();
+            pool.get().await.err().unwrap()
+        });
+        let text = WithCauses(&err).to_string();
+        assert_eq!(
+            text.matches("error connecting to server").count(),
+            1,
+            "{text}"
+        );
+        assert!(text.contains("refused"), "{text}");
     }
 }

@@ -79,7 +79,12 @@ fn main() -> std::process::ExitCode {
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("lavira-server: {e:#}");
+            // The chain told once per cause (anyhow's `{:#}` repeats a cause that an
+            // error also prints in its own text).
+            eprintln!(
+                "lavira-server: {}",
+                lavira_server::error::WithCauses(e.as_ref())
+            );
             std::process::ExitCode::FAILURE
         }
     }

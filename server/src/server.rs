@@ -22,23 +22,6 @@ type SharedDatabase = Arc<PgDatabase>;
 #[cfg(not(feature = "postgres"))]
 type SharedDatabase = std::convert::Infallible;
 
-/// The model part of the settings (`[profiles.*]`, `[stages]`, `[model_cache]`).
-fn models_config(settings: &Settings) -> anyhow::Result<crate::model::ModelsConfig> {
-    let mut t = toml::Table::new();
-    for (k, v) in [
-        ("profiles", &settings.profiles),
-        ("stages", &settings.stages),
-        ("model_cache", &settings.model_cache),
-    ] {
-        if !v.is_empty() {
-            t.insert(k.into(), toml::Value::Table(v.clone()));
-        }
-    }
-    Ok(crate::model::ModelsConfig::from_toml_str(
-        &toml::to_string(&t)?,
-    )?)
-}
-
 /// HTTP/2 flow-control windows of the gRPC server: a stream may send 8 MiB (a four-view
 /// 640×480 raw observation) before waiting for the server, a connection 32 MiB (several
 /// episodes multiplexed on one channel).
@@ -82,7 +65,8 @@ impl RunningServer {
                 ),
                 #[cfg(feature = "postgres")]
                 Some(url) => {
-                    let db = PgDatabase::connect(&url.0).await.map_err(|e| {
+                    let wait = settings.database_connect_wait();
+                    let db = PgDatabase::connect(&url.0, wait).await.map_err(|e| {
                         anyhow::Error::new(e).context(format!("database {}", url.redacted()))
                     })?;
                     tracing::info!(database = %url.redacted(), "episodes in PostgreSQL");
@@ -100,10 +84,10 @@ impl RunningServer {
         let models = match database {
             #[cfg(feature = "postgres")]
             Some(db) => {
-                crate::model::ModelLayer::open_shared(models_config(&settings)?, db, &mut registry)
+                crate::model::ModelLayer::open_shared(settings.models_config()?, db, &mut registry)
             }
             None => crate::model::ModelLayer::open(
-                models_config(&settings)?,
+                settings.models_config()?,
                 &settings.data_dir,
                 &mut registry,
             ),

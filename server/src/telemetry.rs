@@ -94,6 +94,15 @@ where
         if !named {
             resource = resource.with_service_name("lavira-server");
         }
+        // Each replica its own instance id without configuring one: the host name, which
+        // is the container's under compose, distinct for every `--scale`d copy.
+        if let Some(id) = instance_id(
+            std::env::var("OTEL_RESOURCE_ATTRIBUTES").ok().as_deref(),
+            host_name(),
+        ) {
+            resource =
+                resource.with_attribute(opentelemetry::KeyValue::new("service.instance.id", id));
+        }
         let p = opentelemetry_sdk::trace::SdkTracerProvider::builder()
             .with_batch_exporter(exporter)
             .with_resource(resource.build())
@@ -105,4 +114,51 @@ where
         None
     };
     Ok((otel, provider))
+}
+
+/// The `service.instance.id` to add to the resource: `host`, unless `resource_attributes`
+/// (`OTEL_RESOURCE_ATTRIBUTES`) names one itself.
+pub fn instance_id(resource_attributes: Option<&str>, host: Option<String>) -> Option<String> {
+    let named = resource_attributes.is_some_and(|a| {
+        a.split(',')
+            .any(|kv| kv.trim().starts_with("service.instance.id="))
+    });
+    if named {
+        return None;
+    }
+    host.map(|h| h.trim().to_owned()).filter(|h| !h.is_empty())
+}
+
+/// This machine's (or container's) host name: `HOSTNAME`, which shells and container
+/// engines set, else the kernel's.
+pub fn host_name() -> Option<String> {
+    std::env::var("HOSTNAME")
+        .ok()
+        .filter(|h| !h.trim().is_empty())
+        .or_else(|| std::fs::read_to_string("/proc/sys/kernel/hostname").ok())
+        .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
+        .map(|h| h.trim().to_owned())
+        .filter(|h| !h.is_empty())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_instance_id_is_the_host_name_unless_the_environment_names_one() {
+        let host = || Some("3f2c9a1b7d4e\n".to_owned());
+        assert_eq!(instance_id(None, host()).as_deref(), Some("3f2c9a1b7d4e"));
+        assert_eq!(
+            instance_id(Some("deployment.environment=lab"), host()).as_deref(),
+            Some("3f2c9a1b7d4e")
+        );
+        assert_eq!(
+            instance_id(Some("a=b, service.instance.id=lavira-1"), host()),
+            None
+        );
+        assert_eq!(instance_id(None, Some(" ".into())), None);
+        assert!(host_name().is_some_and(|h| !h.is_empty()));
+    }
 }

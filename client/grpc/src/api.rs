@@ -1,6 +1,7 @@
 //! Typed client of the navigation service: a thin layer over the generated gRPC client that
-//! adds the API key to every call (`authorization: Bearer <key>`), TLS for `https://` URLs,
-//! and a step-by-step handle on the `Drive` stream. It needs nothing of the server crate, so
+//! adds the API key to every call (`authorization: Bearer <key>`) and the episode's id to
+//! every call about one ([`EPISODE_HEADER`]), TLS for `https://` URLs, and a step-by-step
+//! handle on the `Drive` stream. It needs nothing of the server crate, so
 //! it is what runs on a robot's computer.
 
 use std::path::Path;
@@ -13,6 +14,12 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::Request;
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
+
+/// The metadata key naming the episode a call is about, sent with every such call: a load
+/// balancer in front of several replicas routes on it (the id is otherwise inside the
+/// protobuf body), so one episode's calls reach the replica that holds it
+/// (`docker/nginx.conf`). Servers ignore it.
+pub const EPISODE_HEADER: &str = "x-lavira-episode";
 
 /// Largest response accepted (trace and map replies can be large).
 const MAX_MESSAGE_BYTES: usize = 64 << 20;
@@ -126,6 +133,19 @@ impl NavClient {
         r
     }
 
+    /// As [`NavClient::request`], for a call about `episode`: with [`EPISODE_HEADER`]. An
+    /// id that cannot be metadata (not visible ASCII) goes without it, and the server
+    /// answers for the id itself.
+    fn episode_request<T>(&self, episode: &str, msg: T) -> Request<T> {
+        let mut r = self.request(msg);
+        if !episode.is_empty()
+            && let Ok(v) = episode.parse::<MetadataValue<Ascii>>()
+        {
+            r.metadata_mut().insert(EPISODE_HEADER, v);
+        }
+        r
+    }
+
     pub async fn create_episode(
         &self,
         req: pb::CreateEpisodeRequest,
@@ -135,9 +155,12 @@ impl NavClient {
     }
 
     pub async fn get_episode(&self, id: &str) -> Result<pb::Episode, ClientError> {
-        let r = self.request(pb::GetEpisodeRequest {
-            episode_id: id.into(),
-        });
+        let r = self.episode_request(
+            id,
+            pb::GetEpisodeRequest {
+                episode_id: id.into(),
+            },
+        );
         Ok(self.inner.clone().get_episode(r).await?.into_inner())
     }
 
@@ -158,38 +181,52 @@ impl NavClient {
         &self,
         req: pb::ObserveRequest,
     ) -> Result<pb::ObserveResponse, ClientError> {
-        let r = self.request(req);
+        let id = req.episode_id.clone();
+        let r = self.episode_request(&id, req);
         Ok(self.inner.clone().observe(r).await?.into_inner())
     }
 
     /// Ends an episode (idempotent).
     pub async fn end_episode(&self, id: &str) -> Result<pb::Episode, ClientError> {
-        let r = self.request(pb::EndEpisodeRequest {
-            episode_id: id.into(),
-        });
+        let r = self.episode_request(
+            id,
+            pb::EndEpisodeRequest {
+                episode_id: id.into(),
+            },
+        );
         Ok(self.inner.clone().end_episode(r).await?.into_inner())
     }
 
     /// Usage of one episode, or of the caller's tenant when `episode_id` is None.
     pub async fn usage(&self, episode_id: Option<&str>) -> Result<pb::UsageReport, ClientError> {
-        let r = self.request(pb::GetUsageRequest {
-            episode_id: episode_id.unwrap_or("").into(),
-            ..Default::default()
-        });
+        let id = episode_id.unwrap_or("");
+        let r = self.episode_request(
+            id,
+            pb::GetUsageRequest {
+                episode_id: id.into(),
+                ..Default::default()
+            },
+        );
         Ok(self.inner.clone().get_usage(r).await?.into_inner())
     }
 
     pub async fn trace(&self, episode_id: &str) -> Result<pb::Trace, ClientError> {
-        let r = self.request(pb::GetTraceRequest {
-            episode_id: episode_id.into(),
-        });
+        let r = self.episode_request(
+            episode_id,
+            pb::GetTraceRequest {
+                episode_id: episode_id.into(),
+            },
+        );
         Ok(self.inner.clone().get_trace(r).await?.into_inner())
     }
 
     pub async fn map(&self, episode_id: &str) -> Result<pb::MapImage, ClientError> {
-        let r = self.request(pb::GetMapRequest {
-            episode_id: episode_id.into(),
-        });
+        let r = self.episode_request(
+            episode_id,
+            pb::GetMapRequest {
+                episode_id: episode_id.into(),
+            },
+        );
         Ok(self.inner.clone().get_map(r).await?.into_inner())
     }
 
@@ -242,9 +279,14 @@ impl DriveSession {
             // Queue the first message before the call, so a server that waits for it
             // before sending headers cannot deadlock us. Cancelled before the call
             // returns, the stream is dropped whole and the next step opens another.
+            // The stream is routed by its first observation's episode: one stream drives
+            // one episode.
             let (tx, rx) = mpsc::channel(4);
+            let episode = req.episode_id.clone();
             tx.send(req).await.map_err(|_| ClientError::StreamClosed)?;
-            let r = self.client.request(ReceiverStream::new(rx));
+            let r = self
+                .client
+                .episode_request(&episode, ReceiverStream::new(rx));
             let streaming = self.client.inner.clone().drive(r).await?.into_inner();
             self.tx = Some(tx);
             self.responses = Some(streaming);
@@ -321,8 +363,22 @@ mod tests {
     use tonic::{Response, Status, Streaming};
 
     /// Answers each Drive observation with its own sequence in `command.reason`, the one
-    /// with sequence 1 only after 300 ms.
-    struct SlowFirst;
+    /// with sequence 1 only after 300 ms; records each call's [`EPISODE_HEADER`].
+    #[derive(Default, Clone)]
+    struct SlowFirst {
+        seen: std::sync::Arc<std::sync::Mutex<Vec<(&'static str, Option<String>)>>>,
+    }
+
+    impl SlowFirst {
+        fn saw<T>(&self, method: &'static str, r: &Request<T>) {
+            let header = r
+                .metadata()
+                .get(EPISODE_HEADER)
+                .and_then(|v| v.to_str().ok())
+                .map(str::to_string);
+            self.seen.lock().unwrap().push((method, header));
+        }
+    }
 
     type DriveStream = ReceiverStream<Result<pb::ObserveResponse, Status>>;
 
@@ -330,32 +386,37 @@ mod tests {
     impl pb::navigation_server::Navigation for SlowFirst {
         async fn create_episode(
             &self,
-            _: Request<pb::CreateEpisodeRequest>,
+            r: Request<pb::CreateEpisodeRequest>,
         ) -> Result<Response<pb::Episode>, Status> {
+            self.saw("CreateEpisode", &r);
             Err(Status::unimplemented("stub"))
         }
         async fn get_episode(
             &self,
-            _: Request<pb::GetEpisodeRequest>,
+            r: Request<pb::GetEpisodeRequest>,
         ) -> Result<Response<pb::Episode>, Status> {
+            self.saw("GetEpisode", &r);
             Err(Status::unimplemented("stub"))
         }
         async fn list_episodes(
             &self,
-            _: Request<pb::ListEpisodesRequest>,
+            r: Request<pb::ListEpisodesRequest>,
         ) -> Result<Response<pb::ListEpisodesResponse>, Status> {
+            self.saw("ListEpisodes", &r);
             Err(Status::unimplemented("stub"))
         }
         async fn end_episode(
             &self,
-            _: Request<pb::EndEpisodeRequest>,
+            r: Request<pb::EndEpisodeRequest>,
         ) -> Result<Response<pb::Episode>, Status> {
+            self.saw("EndEpisode", &r);
             Err(Status::unimplemented("stub"))
         }
         async fn observe(
             &self,
-            _: Request<pb::ObserveRequest>,
+            r: Request<pb::ObserveRequest>,
         ) -> Result<Response<pb::ObserveResponse>, Status> {
+            self.saw("Observe", &r);
             Err(Status::unimplemented("stub"))
         }
         type DriveStream = DriveStream;
@@ -363,6 +424,7 @@ mod tests {
             &self,
             request: Request<Streaming<pb::ObserveRequest>>,
         ) -> Result<Response<DriveStream>, Status> {
+            self.saw("Drive", &request);
             let mut incoming = request.into_inner();
             let (tx, rx) = mpsc::channel(8);
             tokio::spawn(async move {
@@ -387,20 +449,23 @@ mod tests {
         }
         async fn get_usage(
             &self,
-            _: Request<pb::GetUsageRequest>,
+            r: Request<pb::GetUsageRequest>,
         ) -> Result<Response<pb::UsageReport>, Status> {
+            self.saw("GetUsage", &r);
             Err(Status::unimplemented("stub"))
         }
         async fn get_trace(
             &self,
-            _: Request<pb::GetTraceRequest>,
+            r: Request<pb::GetTraceRequest>,
         ) -> Result<Response<pb::Trace>, Status> {
+            self.saw("GetTrace", &r);
             Err(Status::unimplemented("stub"))
         }
         async fn get_map(
             &self,
-            _: Request<pb::GetMapRequest>,
+            r: Request<pb::GetMapRequest>,
         ) -> Result<Response<pb::MapImage>, Status> {
+            self.saw("GetMap", &r);
             Err(Status::unimplemented("stub"))
         }
         async fn get_decision_view(
@@ -442,7 +507,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_step_cancelled_by_a_timeout_does_not_leak_its_answer_into_the_next() {
-        let client = NavClient::connect(&serve(SlowFirst).await, None)
+        let client = NavClient::connect(&serve(SlowFirst::default()).await, None)
             .await
             .unwrap();
         let mut drive = client.drive();
@@ -459,9 +524,49 @@ mod tests {
         assert_eq!(drive.step(obs(3)).await.unwrap().sequence, Some(3));
     }
 
+    /// Every call about an episode names it in [`EPISODE_HEADER`] (the load balancer's
+    /// routing key), the Drive stream by its first observation's; the others do not.
+    #[tokio::test]
+    async fn calls_about_an_episode_carry_its_id_for_the_load_balancer() {
+        let stub = SlowFirst::default();
+        let client = NavClient::connect(&serve(stub.clone()).await, Some("k"))
+            .await
+            .unwrap();
+        let _ = client.create_episode(Default::default()).await;
+        let _ = client.list_episodes(10, "").await;
+        let _ = client.usage(None).await;
+        let _ = client.get_episode("ep-1").await;
+        let _ = client.observe(obs(0)).await;
+        let _ = client.end_episode("ep-1").await;
+        let _ = client.usage(Some("ep-1")).await;
+        let _ = client.trace("ep-1").await;
+        let _ = client.map("ep-1").await;
+        let mut drive = client.drive();
+        drive.step(obs(0)).await.unwrap();
+        drive.step(obs(2)).await.unwrap();
+        let seen = stub.seen.lock().unwrap().clone();
+        let e = || Some("ep-1".to_string());
+        let ep = || Some("e".to_string());
+        assert_eq!(
+            seen,
+            [
+                ("CreateEpisode", None),
+                ("ListEpisodes", None),
+                ("GetUsage", None),
+                ("GetEpisode", e()),
+                ("Observe", ep()),
+                ("EndEpisode", e()),
+                ("GetUsage", e()),
+                ("GetTrace", e()),
+                ("GetMap", e()),
+                ("Drive", ep()),
+            ]
+        );
+    }
+
     #[tokio::test]
     async fn a_cancelled_first_step_leaves_a_usable_session() {
-        let client = NavClient::connect(&serve(SlowFirst).await, None)
+        let client = NavClient::connect(&serve(SlowFirst::default()).await, None)
             .await
             .unwrap();
         let mut drive = client.drive();

@@ -7,13 +7,13 @@
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::error::ModelError;
 
 /// Who serves the endpoint. Used for telemetry (`gen_ai.provider.name`) and for the
 /// few places where providers differ (the oracle keys its answers by episode).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Provider {
     #[default]
@@ -56,7 +56,7 @@ impl Provider {
 }
 
 /// OpenAI's image `detail` setting.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Detail {
     Low,
@@ -76,7 +76,7 @@ impl Detail {
 }
 
 /// Which formula estimates image tokens before a call.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum TokenFamily {
     #[default]
@@ -88,7 +88,7 @@ pub enum TokenFamily {
 }
 
 /// How images are sized and described to this model.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ImagePolicy {
     /// Upper bound on width × height the model processor keeps (Qwen's `max_pixels`).
@@ -114,7 +114,7 @@ impl Default for ImagePolicy {
 }
 
 /// Bounding-box convention of the model's answers. Configured, never guessed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum BoxFormat {
     /// Qwen2.5-VL: absolute pixels of the image after the processor's resize.
@@ -135,7 +135,7 @@ pub enum BoxFormat {
 }
 
 /// Whether the endpoint accepts `response_format`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum StructuredOutput {
     #[default]
@@ -145,7 +145,7 @@ pub enum StructuredOutput {
 }
 
 /// Cache behaviour, per profile and overridable per episode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Serialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum CacheMode {
     #[default]
@@ -165,7 +165,7 @@ impl CacheMode {
 }
 
 /// USD per million tokens.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct Prices {
     pub input: f64,
@@ -174,7 +174,7 @@ pub struct Prices {
 }
 
 /// Retries on 429, 5xx, connection errors and timeouts.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RetryPolicy {
     /// Attempts in total, the first included.
@@ -198,7 +198,7 @@ impl Default for RetryPolicy {
 
 /// Circuit breaker: after `failure_threshold` failed calls in a row the profile fails
 /// fast for `cooldown_s`, then lets one probe through.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct BreakerPolicy {
     pub failure_threshold: u32,
@@ -233,7 +233,7 @@ fn default_max_response_bytes() -> usize {
 }
 
 /// One model endpoint and everything that decides how it is called and billed.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelProfile {
     /// e.g. `https://api.openai.com/v1`; `/chat/completions` is appended.
@@ -468,8 +468,8 @@ impl Default for StagesConfig {
 
 /// The `[profiles.*]` and `[stages]` part of the server config.
 ///
-/// Profiles given in the file are added to (or replace) the built-in ones: `oracle`,
-/// `openai-gpt-4o` and `vllm-qwen2.5-vl-32b`.
+/// Profiles given in the file are added to the built-in ones, `oracle`, `openai-gpt-4o` and
+/// `vllm-qwen2.5-vl-32b`; a table named like a built-in one changes the keys it sets.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModelsConfig {
     pub profiles: BTreeMap<String, ModelProfile>,
@@ -566,12 +566,25 @@ impl ModelsConfig {
         Self::from_toml_table(&table)
     }
 
-    /// As [`ModelsConfig::from_toml_str`], from an already parsed file.
+    /// As [`ModelsConfig::from_toml_str`], from an already parsed file. A profile table
+    /// named like a built-in one is laid over it: the keys it sets replace the built-in's,
+    /// the others keep theirs (`LAVIRA_PROFILES__ORACLE__BASE_URL` alone moves the oracle).
     pub fn from_toml_table(table: &toml::Table) -> Result<Self, ModelError> {
         let mut models = toml::Table::new();
         for key in ["profiles", "stages", "model_cache"] {
             if let Some(v) = table.get(key) {
                 models.insert(key.to_owned(), v.clone());
+            }
+        }
+        if let Some(toml::Value::Table(profiles)) = models.get_mut("profiles") {
+            let built_in = ModelsConfig::default().profiles;
+            for (name, given) in profiles.iter_mut() {
+                if let (Some(base), toml::Value::Table(keys)) = (built_in.get(name), &*given) {
+                    let mut merged = toml::Table::try_from(base)
+                        .map_err(|e| ModelError::config_from("built-in profile", e))?;
+                    lay_over(&mut merged, keys);
+                    *given = toml::Value::Table(merged);
+                }
             }
         }
         let cfg: ModelsConfig = toml::Value::Table(models)
@@ -613,6 +626,19 @@ impl ModelsConfig {
             ));
         }
         Ok(())
+    }
+}
+
+/// `over`'s keys written into `base`, tables merged key by key (`prices.input` alone keeps
+/// the other prices).
+fn lay_over(base: &mut toml::Table, over: &toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => lay_over(b, o),
+            _ => {
+                base.insert(key.clone(), value.clone());
+            }
+        }
     }
 }
 
@@ -672,6 +698,32 @@ mod tests {
         assert_eq!(p.prices.cached_input, 0.0);
         assert!(cfg.profiles.contains_key("oracle"));
         assert_eq!(cfg.stages.vision_action, "local");
+    }
+
+    #[test]
+    fn a_partial_profile_is_laid_over_the_built_in_one_of_its_name() {
+        // Every built-in profile survives the round trip through TOML unchanged.
+        let built_in = ModelsConfig::default().profiles;
+        for name in built_in.keys() {
+            let cfg = ModelsConfig::from_toml_str(&format!("[profiles.\"{name}\"]\n")).unwrap();
+            assert_eq!(cfg.profiles[name], built_in[name], "{name}");
+        }
+        let cfg = ModelsConfig::from_toml_str(
+            "[profiles.oracle]\nbase_url = \"http://oracle.lab:8090/v1\"\n\
+             [profiles.openai-gpt-4o]\nprices = { input = 1.0 }\n",
+        )
+        .unwrap();
+        let mut oracle = ModelProfile::oracle();
+        oracle.base_url = "http://oracle.lab:8090/v1".into();
+        assert_eq!(cfg.profiles["oracle"], oracle);
+        let g = &cfg.profiles["openai-gpt-4o"];
+        assert_eq!(g.prices.input, 1.0);
+        assert_eq!(g.prices.output, 10.0, "the other prices stay");
+        assert_eq!(g.model, "gpt-4o");
+        // A profile of a new name is whole or refused, naming what it lacks.
+        let err =
+            ModelsConfig::from_toml_str("[profiles.x]\nbase_url = \"http://a/v1\"\n").unwrap_err();
+        assert!(err.to_string().contains("model"), "{err}");
     }
 
     #[test]

@@ -52,9 +52,46 @@ pub enum PgError {
         name: &'static str,
         source: tokio_postgres::Error,
     },
+    /// The start's retries ran out ([`PgDatabase::connect`]); the last failure beneath.
+    #[error("not reachable after {attempts} attempts in {waited_s:.1} s")]
+    GaveUp {
+        attempts: u32,
+        waited_s: f64,
+        #[source]
+        source: Box<PgError>,
+    },
 }
 
 impl PgError {
+    /// Whether the same request may succeed a moment later: the server cannot be reached
+    /// (refused, reset, timed out, name not resolved yet) or is starting or stopping
+    /// (SQLSTATE class 57P, too many connections). Not a malformed URL, a refused password
+    /// or a schema too new: retrying those only delays the error.
+    pub fn is_transient(&self) -> bool {
+        fn driver(e: &tokio_postgres::Error) -> bool {
+            match e.as_db_error() {
+                Some(db) => {
+                    let code = db.code().code();
+                    code.starts_with("57P") || code == "53300"
+                }
+                // Connection-level failures carry the socket's error as their source, or
+                // are the connection closing under us.
+                None => {
+                    e.is_closed()
+                        || std::error::Error::source(e)
+                            .is_some_and(|s| s.downcast_ref::<std::io::Error>().is_some())
+                }
+            }
+        }
+        match self {
+            PgError::Query(e) | PgError::Step { source: e, .. } => driver(e),
+            PgError::Pool(deadpool_postgres::PoolError::Backend(e)) => driver(e),
+            PgError::Pool(deadpool_postgres::PoolError::Timeout(_)) => true,
+            PgError::GaveUp { source, .. } => source.is_transient(),
+            _ => false,
+        }
+    }
+
     pub fn setup(context: &'static str, source: impl Into<BoxError>) -> Self {
         PgError::Setup {
             context,
@@ -236,11 +273,43 @@ impl PgDatabase {
     }
 
     /// Connects and brings the schema up to date (from async code: the server's start).
-    pub async fn connect(url: &str) -> Result<Arc<Self>, PgError> {
+    /// While the database cannot be reached yet ([`PgError::is_transient`]: a container
+    /// still starting, PostgreSQL initialising), tries again after pauses of 0.25 s doubling
+    /// up to 5 s, for up to `wait` in all, each failed try logged; then the last error, in
+    /// [`PgError::GaveUp`] when there was more than one try.
+    pub async fn connect(url: &str, wait: Duration) -> Result<Arc<Self>, PgError> {
         let db = Arc::new(Self::build(url)?);
-        let pool = db.pool.clone();
-        db.run(async move { migrate(&pool).await }).await?;
-        Ok(db)
+        let started = std::time::Instant::now();
+        let mut pause = Duration::from_millis(250);
+        let mut attempts = 0u32;
+        loop {
+            attempts += 1;
+            let pool = db.pool.clone();
+            let e = match db.run(async move { migrate(&pool).await }).await {
+                Ok(()) => return Ok(db),
+                Err(e) => e,
+            };
+            let waited = started.elapsed();
+            if !e.is_transient() || waited + pause > wait {
+                return Err(if attempts == 1 {
+                    e
+                } else {
+                    PgError::GaveUp {
+                        attempts,
+                        waited_s: waited.as_secs_f64(),
+                        source: Box::new(e),
+                    }
+                });
+            }
+            tracing::warn!(
+                attempt = attempts,
+                retry_in_s = pause.as_secs_f64(),
+                error = %crate::error::WithCauses(&e),
+                "database not reachable yet; trying again"
+            );
+            tokio::time::sleep(pause).await;
+            pause = (pause * 2).min(Duration::from_secs(5));
+        }
     }
 
     /// As [`PgDatabase::connect`], from a thread outside any runtime (tests, tools).

@@ -3,16 +3,22 @@
 //! balancer, Prometheus and the OTLP endpoint name the services and ports compose defines;
 //! every query of the Grafana dashboard names metrics a running server exports, and passes
 //! `promtool`; nginx with the same `nginx.conf` (addresses moved to loopback) spreads gRPC and
-//! HTTP over two real servers.
+//! HTTP over two real servers, keeps each episode on one of them and moves it to the other
+//! when that one dies.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+use crate::sigkill;
 use crate::support;
 
+use futures::StreamExt;
 use lavira_proto::v1 as pb;
 use lavira_server::config::Settings;
 use lavira_server::server::RunningServer;
 use std::collections::{BTreeMap, BTreeSet};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 fn docker_dir() -> PathBuf {
@@ -23,9 +29,11 @@ fn read_docker(file: &str) -> String {
     std::fs::read_to_string(docker_dir().join(file)).unwrap()
 }
 
-/// One service of `compose.yaml`: its environment (values as written) and volume mounts.
+/// One service of `compose.yaml`: its scalar keys (`image`, `restart`…), environment (values
+/// as written) and volume mounts.
 #[derive(Debug, Default)]
 struct Service {
+    keys: BTreeMap<String, String>,
     environment: BTreeMap<String, String>,
     volumes: Vec<String>,
 }
@@ -59,7 +67,15 @@ fn compose_services(text: &str) -> BTreeMap<String, Service> {
                 services.insert(name.clone(), Service::default());
                 service = Some(name);
             }
-            4 => section = item.strip_suffix(':').unwrap_or_default(),
+            4 => {
+                section = item.strip_suffix(':').unwrap_or_default();
+                if let (Some(s), Some((k, v))) = (
+                    service.as_ref().and_then(|n| services.get_mut(n)),
+                    item.split_once(": "),
+                ) {
+                    s.keys.insert(k.to_string(), v.trim().to_string());
+                }
+            }
             6 => {
                 let Some(s) = service.as_ref().and_then(|n| services.get_mut(n)) else {
                     continue;
@@ -120,11 +136,46 @@ fn image_environment() -> BTreeMap<String, String> {
         .collect()
 }
 
-const SHELL: [(&str, &str); 3] = [
+const SHELL: [(&str, &str); 4] = [
     ("LAVIRA_TENANT_KEY", "lab-key"),
     ("POSTGRES_PASSWORD", "pg-secret"),
     ("GRAFANA_ADMIN_PASSWORD", "grafana-secret"),
+    ("OPENAI_API_KEY", "sk-model-key"),
 ];
+
+/// Whether a URL's host is this machine (a model there is not part of the deployment).
+fn on_loopback(url: &str) -> bool {
+    let rest = url.split_once("://").map_or(url, |(_, r)| r);
+    let authority = rest.split('/').next().unwrap_or_default();
+    let host = authority.rsplit_once('@').map_or(authority, |(_, h)| h);
+    let host = match host.strip_prefix('[') {
+        Some(v6) => v6.split(']').next().unwrap_or_default(),
+        None => host.split(':').next().unwrap_or_default(),
+    };
+    host == "localhost"
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback() || ip.is_unspecified())
+}
+
+#[test]
+fn loopback_urls_are_told_apart() {
+    for url in [
+        "http://127.0.0.1:8090/v1",
+        "http://localhost/v1",
+        "http://[::1]:8000/v1",
+        "http://0.0.0.0:1/v1",
+    ] {
+        assert!(on_loopback(url), "{url}");
+    }
+    for url in [
+        "https://api.openai.com/v1",
+        "http://vllm:8000/v1",
+        "http://10.0.0.5/v1",
+    ] {
+        assert!(!on_loopback(url), "{url}");
+    }
+}
 
 /// The replicas: the services that run lavira-server (they name its configuration file).
 fn replicas(services: &BTreeMap<String, Service>) -> Vec<(&String, &Service)> {
@@ -190,15 +241,66 @@ fn each_replica_loads_the_docker_config_with_its_compose_environment() {
             Some(env["LAVIRA_DATABASE_URL"].as_str())
         );
 
-        // Spans go to the collector of this compose file, named per replica.
+        // Spans go to the collector of this compose file; the instance id is the
+        // container's host name (`telemetry::instance_id`), never one written here, which
+        // `--scale` would copy.
         let otlp = &env["OTEL_EXPORTER_OTLP_ENDPOINT"];
         assert_eq!(otlp, "http://otel-collector:4317");
         assert!(services.contains_key("otel-collector"));
+        assert!(
+            !env.get("OTEL_RESOURCE_ATTRIBUTES")
+                .is_some_and(|a| a.contains("service.instance.id")),
+            "{name}: a fixed service.instance.id"
+        );
+
+        // Both stages decide out of the box: a profile with a model, on an endpoint that is
+        // not the container itself, with its key passed by compose.
+        let models = s.models_config().unwrap_or_else(|e| panic!("{name}: {e}"));
+        for (stage, profile) in [
+            ("language_action", &models.stages.language_action),
+            ("vision_action", &models.stages.vision_action),
+        ] {
+            let p = &models.profiles[profile];
+            assert!(!p.model.is_empty(), "{name}: {stage} → {profile}");
+            assert!(
+                !on_loopback(&p.base_url),
+                "{name}: {stage} → {profile} at {}",
+                p.base_url
+            );
+            let key = p
+                .api_key_env
+                .as_deref()
+                .unwrap_or_else(|| panic!("{name}: {stage} → {profile} has no api_key_env"));
+            assert!(
+                env.get(key).is_some_and(|v| !v.is_empty()),
+                "{name}: compose does not pass {key}"
+            );
+            // And a variable moves one key of it, the others kept.
+            let var = format!("LAVIRA_PROFILES__{}__BASE_URL", profile.to_uppercase());
+            let mut moved = env.clone();
+            moved.insert(var, "http://vllm:8000/v1".into());
+            let m = Settings::load(Some(&source), moved)
+                .unwrap()
+                .models_config()
+                .unwrap_or_else(|e| panic!("{name}: {profile} moved: {e}"));
+            assert_eq!(m.profiles[profile].base_url, "http://vllm:8000/v1");
+            assert_eq!(m.profiles[profile].model, p.model);
+        }
+    }
+    // Every service comes back after a crash or a reboot; PostgreSQL counts as healthy only
+    // once it accepts TCP (its first initialisation listens on the socket alone).
+    for (name, service) in &services {
         assert_eq!(
-            env["OTEL_RESOURCE_ATTRIBUTES"],
-            format!("service.instance.id={name}")
+            service.keys.get("restart").map(String::as_str),
+            Some("unless-stopped"),
+            "{name}"
         );
     }
+    assert!(
+        read_docker("compose.yaml")
+            .contains(r#"test: ["CMD", "pg_isready", "-h", "127.0.0.1", "-U", "lavira""#),
+        "the postgres healthcheck must ask over TCP"
+    );
     // Every file mounted from docker/ exists (a typo would make compose mount a directory).
     for (name, service) in &services {
         for v in &service.volumes {
@@ -533,9 +635,83 @@ fn ok_count(text: &str, transport: &str, method: &str) -> u64 {
         .map_or(0, |v| v.trim().parse().unwrap())
 }
 
-/// nginx with `docker/nginx.conf` (only the addresses moved to loopback, and its scratch
-/// paths to a temporary directory) in front of two servers: gRPC and HTTP pass through and
-/// both replicas answer.
+/// nginx running `docker/nginx.conf`, only the replicas' addresses moved to loopback servers,
+/// its listeners to free loopback ports and its scratch paths to a temporary directory.
+struct Nginx {
+    child: tokio::process::Child,
+    grpc_port: u16,
+    http_port: u16,
+    _scratch: tempfile::TempDir,
+}
+
+impl Nginx {
+    /// `replicas[i]` (gRPC, HTTP) stands in for `lavira-{i+1}`.
+    async fn start(nginx: &Path, replicas: &[(SocketAddr, SocketAddr)]) -> Nginx {
+        let (grpc_port, http_port) = (support::free_port(), support::free_port());
+        let mut conf = read_docker("nginx.conf");
+        for (i, (grpc, http)) in replicas.iter().enumerate() {
+            let n = i + 1;
+            conf = conf
+                .replace(&format!("lavira-{n}:50051"), &grpc.to_string())
+                .replace(&format!("lavira-{n}:8080"), &http.to_string());
+        }
+        let scratch = tempfile::tempdir().unwrap();
+        let temp_paths: String = ["client_body", "proxy", "fastcgi", "uwsgi", "scgi"]
+            .iter()
+            .map(|p| format!("    {p}_temp_path {}/{p};\n", scratch.path().display()))
+            .collect();
+        conf = conf
+            .replace("listen 50051 ", &format!("listen 127.0.0.1:{grpc_port} "))
+            .replace("listen 8080;", &format!("listen 127.0.0.1:{http_port};"))
+            .replacen("\nhttp {\n", &format!("\nhttp {{\n{temp_paths}"), 1);
+        assert!(!conf.contains("lavira-"), "{conf}");
+        let conf_file = scratch.path().join("nginx.conf");
+        std::fs::write(&conf_file, &conf).unwrap();
+        let mut child = tokio::process::Command::new(nginx)
+            .arg("-p")
+            .arg(scratch.path())
+            .arg("-c")
+            .arg(&conf_file)
+            .args(["-e", "stderr", "-g"])
+            .arg(format!(
+                "daemon off; master_process off; pid {}/nginx.pid;",
+                scratch.path().display()
+            ))
+            .kill_on_drop(true)
+            .spawn()
+            .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while tokio::net::TcpStream::connect(("127.0.0.1", http_port))
+            .await
+            .is_err()
+        {
+            assert!(Instant::now() < deadline, "nginx did not start");
+            assert!(child.try_wait().unwrap().is_none(), "nginx exited");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        Nginx {
+            child,
+            grpc_port,
+            http_port,
+            _scratch: scratch,
+        }
+    }
+
+    async fn channel(&self) -> tonic::transport::Channel {
+        tonic::transport::Channel::from_shared(format!("http://127.0.0.1:{}", self.grpc_port))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap()
+    }
+
+    fn http(&self, path: &str) -> String {
+        format!("http://127.0.0.1:{}{path}", self.http_port)
+    }
+}
+
+/// nginx with `docker/nginx.conf` in front of two servers: gRPC and HTTP pass through, and
+/// calls about no episode (here `CreateEpisode`) reach both replicas.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn nginx_spreads_grpc_and_http_over_two_replicas() {
     let Some(nginx) = program("nginx", "LAVIRA_REQUIRE_NGINX") else {
@@ -551,57 +727,14 @@ async fn nginx_spreads_grpc_and_http_over_two_replicas() {
                 .unwrap(),
         );
     }
-    let (grpc_port, http_port) = (support::free_port(), support::free_port());
-    let mut conf = read_docker("nginx.conf");
-    for (i, s) in servers.iter().enumerate() {
-        let n = i + 1;
-        conf = conf
-            .replace(&format!("lavira-{n}:50051"), &s.grpc_addr.to_string())
-            .replace(&format!("lavira-{n}:8080"), &s.http_addr.to_string());
-    }
-    let scratch = tempfile::tempdir().unwrap();
-    let temp_paths: String = ["client_body", "proxy", "fastcgi", "uwsgi", "scgi"]
-        .iter()
-        .map(|p| format!("    {p}_temp_path {}/{p};\n", scratch.path().display()))
-        .collect();
-    conf = conf
-        .replace("listen 50051 ", &format!("listen 127.0.0.1:{grpc_port} "))
-        .replace("listen 8080;", &format!("listen 127.0.0.1:{http_port};"))
-        .replacen("\nhttp {\n", &format!("\nhttp {{\n{temp_paths}"), 1);
-    assert!(!conf.contains("lavira-"), "{conf}");
-    let conf_file = scratch.path().join("nginx.conf");
-    std::fs::write(&conf_file, &conf).unwrap();
-    let mut child = tokio::process::Command::new(&nginx)
-        .arg("-p")
-        .arg(scratch.path())
-        .arg("-c")
-        .arg(&conf_file)
-        .args(["-e", "stderr", "-g"])
-        .arg(format!(
-            "daemon off; master_process off; pid {}/nginx.pid;",
-            scratch.path().display()
-        ))
-        .kill_on_drop(true)
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while tokio::net::TcpStream::connect(("127.0.0.1", http_port))
-        .await
-        .is_err()
-    {
-        assert!(Instant::now() < deadline, "nginx did not start");
-        assert!(child.try_wait().unwrap().is_none(), "nginx exited");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-
-    let channel = tonic::transport::Channel::from_shared(format!("http://127.0.0.1:{grpc_port}"))
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
+    let addrs: Vec<_> = servers.iter().map(|s| (s.grpc_addr, s.http_addr)).collect();
+    let mut lb = Nginx::start(&nginx, &addrs).await;
+    let channel = lb.channel().await;
     support::assert_navigation_serving(channel.clone()).await;
     let mut c = support::DevClient::new(channel).max_encoding_message_size(64 << 20);
-    const CALLS: u64 = 6;
+    // Each call without an episode hashes a fresh request id: with 24 calls all landing on
+    // one of two replicas has odds of about 1 in 10^7.
+    const CALLS: u64 = 24;
     for _ in 0..CALLS {
         assert!(!support::create_dev_episode(&mut c).await.id.is_empty());
     }
@@ -619,7 +752,7 @@ async fn nginx_spreads_grpc_and_http_over_two_replicas() {
     let http = reqwest::Client::new();
     for _ in 0..CALLS {
         let r = http
-            .post(format!("http://127.0.0.1:{http_port}/v1/episodes"))
+            .post(lb.http("/v1/episodes"))
             .bearer_auth("dev-key")
             .json(&serde_json::json!({"instruction": "walk to the armchair"}))
             .send()
@@ -634,13 +767,308 @@ async fn nginx_spreads_grpc_and_http_over_two_replicas() {
         grpc_counts.push(ok_count(&text, "grpc", "CreateEpisode"));
         http_counts.push(ok_count(&text, "http", "CreateEpisode"));
     }
+    eprintln!("CreateEpisode per replica: gRPC {grpc_counts:?}, HTTP {http_counts:?}");
     assert_eq!(grpc_counts.iter().sum::<u64>(), CALLS, "{grpc_counts:?}");
     assert_eq!(http_counts.iter().sum::<u64>(), CALLS, "{http_counts:?}");
     assert!(grpc_counts.iter().all(|n| *n > 0), "gRPC {grpc_counts:?}");
     assert!(http_counts.iter().all(|n| *n > 0), "HTTP {http_counts:?}");
 
-    child.kill().await.unwrap();
+    lb.child.kill().await.unwrap();
     for s in servers {
         s.shutdown().await;
     }
+}
+
+/// The routing key the clients send with every call about an episode
+/// (`lavira_client::api::EPISODE_HEADER`, `EPISODE_HEADER` of the Python client), which
+/// `docker/nginx.conf` reads as `$http_x_lavira_episode`.
+const EPISODE_HEADER: &str = "x-lavira-episode";
+
+/// `msg` as the clients send a call about `episode`: the key and [`EPISODE_HEADER`].
+fn about<T>(episode: &str, msg: T) -> tonic::Request<T> {
+    let mut r = sigkill::authed(msg);
+    r.metadata_mut()
+        .insert(EPISODE_HEADER, episode.parse().unwrap());
+    r
+}
+
+/// A server process of the affinity test, with its three ports.
+struct Process {
+    server: Option<sigkill::Server>,
+    ports: [u16; 3],
+}
+
+/// `method`'s OK answers on `transport` at each replica still running (a killed one: None).
+async fn ok_counts(replicas: &[Process], transport: &str, method: &str) -> Vec<Option<u64>> {
+    let mut out = Vec::new();
+    for r in replicas {
+        if r.server.is_none() {
+            out.push(None);
+            continue;
+        }
+        let text = reqwest::get(format!("http://127.0.0.1:{}/metrics", r.ports[2]))
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        out.push(Some(ok_count(&text, transport, method)));
+    }
+    out
+}
+
+/// The replica whose count went up by `n` between `before` and `after`, the other's not
+/// at all: the one that served all `n` calls.
+fn served_all(before: &[Option<u64>], after: &[Option<u64>], n: u64) -> usize {
+    let deltas: Vec<u64> = before
+        .iter()
+        .zip(after)
+        .map(|(b, a)| a.unwrap_or(0) - b.unwrap_or(0))
+        .collect();
+    let mut sorted = deltas.clone();
+    sorted.sort_unstable();
+    assert_eq!(sorted, [0, n], "calls per replica: {deltas:?}");
+    deltas.iter().position(|d| *d == n).unwrap()
+}
+
+/// Episode-affine routing: nginx with `docker/nginx.conf` in front of two server processes
+/// on one PostgreSQL database. While both are up, every call about an episode reaches one
+/// replica (gRPC by the episode header the clients send, HTTP by the path), unary and
+/// `Drive` alike; when that replica is killed in the middle of a decision, the robot's resend
+/// reaches the other, which takes the episode once the dead replica's lease has run out and
+/// decides, and the episode goes on there with no observation lost or doubled.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nginx_keeps_an_episode_on_one_replica_and_moves_it_when_that_one_dies() {
+    let Some(nginx) = program("nginx", "LAVIRA_REQUIRE_NGINX") else {
+        return;
+    };
+    let Some(url) = support::fresh_database("nginx_affinity") else {
+        return;
+    };
+    let delay_ms = Arc::new(AtomicU64::new(0));
+    let model_calls = Arc::new(AtomicUsize::new(0));
+    let model = {
+        let (delay_ms, model_calls) = (delay_ms.clone(), model_calls.clone());
+        support::model_stub_delayed(move || {
+            model_calls.fetch_add(1, Ordering::SeqCst);
+            Duration::from_millis(delay_ms.load(Ordering::SeqCst))
+        })
+    };
+    let dir = tempfile::tempdir().unwrap();
+    // Uncached: the second episode's identical first decision asks the model again.
+    std::fs::write(
+        dir.path().join("config.toml"),
+        format!(
+            "[profiles.stub]\nbase_url = \"{model}\"\nmodel = \"stub\"\ncache = \"off\"\n\
+             [stages]\nlanguage_action = \"stub\"\nvision_action = \"stub\"\n"
+        ),
+    )
+    .unwrap();
+    let mut replicas = Vec::new();
+    for name in ["a", "b"] {
+        let ports = [
+            support::free_port(),
+            support::free_port(),
+            support::free_port(),
+        ];
+        let data = dir.path().join(name);
+        let server = sigkill::spawn_on(
+            dir.path(),
+            ports,
+            &["--database-url", &url, "--data-dir", data.to_str().unwrap()],
+        );
+        sigkill::connect(ports[0]).await;
+        replicas.push(Process {
+            server: Some(server),
+            ports,
+        });
+    }
+    let addrs: Vec<(SocketAddr, SocketAddr)> = replicas
+        .iter()
+        .map(|r| {
+            (
+                SocketAddr::from(([127, 0, 0, 1], r.ports[0])),
+                SocketAddr::from(([127, 0, 0, 1], r.ports[1])),
+            )
+        })
+        .collect();
+    let mut lb = Nginx::start(&nginx, &addrs).await;
+    let client = pb::navigation_client::NavigationClient::new(lb.channel().await);
+    let http = reqwest::Client::new();
+
+    // Both up: one episode's observations, a Drive stream and HTTP reads, each on one replica.
+    let first = client
+        .clone()
+        .create_episode(sigkill::authed(sigkill::episode_request()))
+        .await
+        .unwrap()
+        .into_inner();
+    let observe_before = ok_counts(&replicas, "grpc", "Observe").await;
+    for seq in 0..8u64 {
+        let obs = sigkill::observation(&first.id, seq as f64 * 0.25, seq);
+        client.clone().observe(about(&first.id, obs)).await.unwrap();
+    }
+    let observe_after = ok_counts(&replicas, "grpc", "Observe").await;
+    let holder = served_all(&observe_before, &observe_after, 8);
+    let steps: Vec<_> = (8..11u64)
+        .map(|seq| sigkill::observation(&first.id, seq as f64 * 0.25, seq))
+        .collect();
+    let answers: Vec<_> = client
+        .clone()
+        .drive(about(&first.id, futures::stream::iter(steps)))
+        .await
+        .unwrap()
+        .into_inner()
+        .collect::<Vec<_>>()
+        .await;
+    assert_eq!(answers.len(), 3);
+    assert!(answers.iter().all(Result::is_ok), "{answers:?}");
+    let drives = ok_counts(&replicas, "grpc", "Drive").await;
+    assert_eq!(
+        drives[holder],
+        Some(3),
+        "Drive at the episode's replica: {drives:?}"
+    );
+    let http_before = ok_counts(&replicas, "http", "GetEpisode").await;
+    for _ in 0..6 {
+        let r = http
+            .get(lb.http(&format!("/v1/episodes/{}", first.id)))
+            .bearer_auth("dev-key")
+            .send()
+            .await
+            .unwrap();
+        assert!(r.status().is_success(), "{}", r.status());
+    }
+    let http_after = ok_counts(&replicas, "http", "GetEpisode").await;
+    let http_holder = served_all(&http_before, &http_after, 6);
+    eprintln!(
+        "episode {}: Observe per replica {observe_after:?}, Drive {drives:?}, \
+         HTTP GetEpisode {http_after:?} (gRPC at replica {holder}, HTTP at {http_holder})",
+        first.id
+    );
+
+    // A second episode, and the replica it hashes to (found by a few reads).
+    let second = client
+        .clone()
+        .create_episode(sigkill::authed(sigkill::episode_request()))
+        .await
+        .unwrap()
+        .into_inner();
+    let reads_before = ok_counts(&replicas, "grpc", "GetEpisode").await;
+    for _ in 0..3 {
+        let get = pb::GetEpisodeRequest {
+            episode_id: second.id.clone(),
+        };
+        client
+            .clone()
+            .get_episode(about(&second.id, get))
+            .await
+            .unwrap();
+    }
+    let reads_after = ok_counts(&replicas, "grpc", "GetEpisode").await;
+    let doomed = served_all(&reads_before, &reads_after, 3);
+    let survivor = 1 - doomed;
+
+    // Its first observation decides slowly there; the replica is killed meanwhile.
+    delay_ms.store(4_000, Ordering::SeqCst);
+    let calls_before = model_calls.load(Ordering::SeqCst);
+    let in_flight = {
+        let (mut c, id) = (client.clone(), second.id.clone());
+        tokio::spawn(async move {
+            c.observe(about(&id, sigkill::observation(&id, 0.0, 0)))
+                .await
+        })
+    };
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while model_calls.load(Ordering::SeqCst) == calls_before {
+        assert!(
+            Instant::now() < deadline,
+            "the decision never called the model"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let mut dead = replicas[doomed].server.take().unwrap();
+    dead.0.kill().unwrap();
+    dead.0.wait().unwrap();
+    let lost = in_flight.await.unwrap();
+    assert!(lost.is_err(), "an answer from a killed replica: {lost:?}");
+    delay_ms.store(0, Ordering::SeqCst);
+
+    // The resend reaches the survivor, which decides once the lease has run out.
+    let survivor_before = ok_counts(&replicas, "grpc", "Observe").await[survivor];
+    let resent_at = Instant::now();
+    let mut refused = Vec::new();
+    let answer = loop {
+        let obs = sigkill::observation(&second.id, 0.0, 0);
+        match client.clone().observe(about(&second.id, obs)).await {
+            Ok(a) => break a.into_inner(),
+            Err(e) => {
+                assert_eq!(e.code(), tonic::Code::Unavailable, "{e}");
+                assert!(resent_at.elapsed() < Duration::from_secs(40), "{e}");
+                refused.push(e.code());
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+        }
+    };
+    assert!(
+        answer.decision.is_some(),
+        "the survivor decides the resent observation"
+    );
+    for seq in 1..5u64 {
+        let obs = sigkill::observation(&second.id, seq as f64 * 0.25, seq);
+        client
+            .clone()
+            .observe(about(&second.id, obs))
+            .await
+            .unwrap();
+    }
+    let steps: Vec<_> = (5..8u64)
+        .map(|seq| sigkill::observation(&second.id, seq as f64 * 0.25, seq))
+        .collect();
+    let answers: Vec<_> = client
+        .clone()
+        .drive(about(&second.id, futures::stream::iter(steps)))
+        .await
+        .unwrap()
+        .into_inner()
+        .collect::<Vec<_>>()
+        .await;
+    assert!(answers.iter().all(Result::is_ok), "{answers:?}");
+    let survivor_after = ok_counts(&replicas, "grpc", "Observe").await[survivor];
+    assert_eq!(
+        survivor_after.unwrap() - survivor_before.unwrap(),
+        5,
+        "every unary observation after the kill at the survivor"
+    );
+    let stored: Vec<i64> = support::query(
+        &url,
+        &format!(
+            "SELECT idx FROM observations WHERE episode_id = '{}' ORDER BY idx",
+            second.id
+        ),
+    )
+    .iter()
+    .map(|r| r.get(0))
+    .collect();
+    assert_eq!(stored, (0..8).collect::<Vec<i64>>());
+    // The first episode goes on too, wherever it was, over gRPC and HTTP.
+    let obs = sigkill::observation(&first.id, 11.0 * 0.25, 11);
+    client.clone().observe(about(&first.id, obs)).await.unwrap();
+    let r = http
+        .get(lb.http(&format!("/v1/episodes/{}", second.id)))
+        .bearer_auth("dev-key")
+        .send()
+        .await
+        .unwrap();
+    assert!(r.status().is_success(), "{}", r.status());
+    eprintln!(
+        "killed replica {doomed} mid-decision; the resend was answered by replica {survivor} \
+         after {} refusal(s) {refused:?}",
+        refused.len()
+    );
+    assert!(
+        read_docker("nginx.conf").contains("$http_x_lavira_episode"),
+        "nginx routes on the header the clients send"
+    );
+    lb.child.kill().await.unwrap();
 }

@@ -34,6 +34,11 @@ fn spawn(dir: &std::path::Path, grpc: u16, http: u16) -> Server {
 /// The server binary on `dir/config.toml` and the given ports, with `extra` flags; its
 /// log goes to `dir/server-<grpc>.log`.
 pub fn spawn_with(dir: &std::path::Path, grpc: u16, http: u16, extra: &[&str]) -> Server {
+    spawn_on(dir, [grpc, http, 0], extra)
+}
+
+/// As [`spawn_with`], the admin listener on a port of the caller's too (0: any).
+pub fn spawn_on(dir: &std::path::Path, [grpc, http, admin]: [u16; 3], extra: &[&str]) -> Server {
     let log = std::fs::File::create(dir.join(format!("server-{grpc}.log"))).unwrap();
     Server(
         Command::new(env!("CARGO_BIN_EXE_lavira-server"))
@@ -45,7 +50,7 @@ pub fn spawn_with(dir: &std::path::Path, grpc: u16, http: u16, extra: &[&str]) -
                 "--http-addr",
                 &format!("127.0.0.1:{http}"),
                 "--admin-addr",
-                "127.0.0.1:0",
+                &format!("127.0.0.1:{admin}"),
             ])
             .args(extra)
             .stdout(Stdio::null())
@@ -115,6 +120,15 @@ pub fn write_config(dir: &std::path::Path, model_url: &str, extra: &str) {
 pub async fn create_episode(
     client: &mut NavigationClient<tonic::transport::Channel>,
 ) -> pb::Episode {
+    client
+        .create_episode(authed(episode_request()))
+        .await
+        .unwrap()
+        .into_inner()
+}
+
+/// The request of [`create_episode`].
+pub fn episode_request() -> pb::CreateEpisodeRequest {
     let rig = pb::CameraRig {
         views: vec![pb::CameraView {
             name: "front".into(),
@@ -127,15 +141,11 @@ pub async fn create_episode(
         directions: vec![],
         look_around_return: None,
     };
-    client
-        .create_episode(authed(pb::CreateEpisodeRequest {
-            instruction: "keep going".into(),
-            rig: Some(rig),
-            ..Default::default()
-        }))
-        .await
-        .unwrap()
-        .into_inner()
+    pb::CreateEpisodeRequest {
+        instruction: "keep going".into(),
+        rig: Some(rig),
+        ..Default::default()
+    }
 }
 
 #[tokio::test]
