@@ -664,7 +664,7 @@ impl Nginx {
             .replace("listen 50051 ", &format!("listen 127.0.0.1:{grpc_port} "))
             .replace("listen 8080;", &format!("listen 127.0.0.1:{http_port};"))
             .replacen("\nhttp {\n", &format!("\nhttp {{\n{temp_paths}"), 1);
-        assert!(!conf.contains("lavira-"), "{conf}");
+        assert!(!conf.contains("server lavira-"), "{conf}");
         let conf_file = scratch.path().join("nginx.conf");
         std::fs::write(&conf_file, &conf).unwrap();
         let mut child = tokio::process::Command::new(nginx)

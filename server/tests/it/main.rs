@@ -7,6 +7,7 @@ mod support;
 
 mod abuse;
 mod api;
+mod database_start;
 mod decision_media;
 mod deployment;
 mod engine;
