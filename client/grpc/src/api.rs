@@ -366,8 +366,11 @@ mod tests {
     /// with sequence 1 only after 300 ms; records each call's [`EPISODE_HEADER`].
     #[derive(Default, Clone)]
     struct SlowFirst {
-        seen: std::sync::Arc<std::sync::Mutex<Vec<(&'static str, Option<String>)>>>,
+        seen: std::sync::Arc<std::sync::Mutex<Vec<Seen>>>,
     }
+
+    /// A call's method and its episode header.
+    type Seen = (&'static str, Option<String>);
 
     impl SlowFirst {
         fn saw<T>(&self, method: &'static str, r: &Request<T>) {
