@@ -947,6 +947,29 @@ async fn nginx_keeps_an_episode_on_one_replica_and_moves_it_when_that_one_dies()
         first.id
     );
 
+    // The control: without the header nginx cannot see the episode (it is inside the
+    // protobuf body) and spreads its observations like any call about no episode (all 16
+    // on one replica: odds of about 1 in 30,000).
+    let unrouted = client
+        .clone()
+        .create_episode(sigkill::authed(sigkill::episode_request()))
+        .await
+        .unwrap()
+        .into_inner();
+    let spread_before = ok_counts(&replicas, "grpc", "Observe").await;
+    for seq in 0..16u64 {
+        let obs = sigkill::observation(&unrouted.id, seq as f64 * 0.25, seq);
+        client.clone().observe(sigkill::authed(obs)).await.unwrap();
+    }
+    let spread_after = ok_counts(&replicas, "grpc", "Observe").await;
+    let spread: Vec<u64> = spread_before
+        .iter()
+        .zip(&spread_after)
+        .map(|(b, a)| a.unwrap() - b.unwrap())
+        .collect();
+    eprintln!("the same without the header: Observe per replica {spread:?}");
+    assert!(spread.iter().all(|n| *n > 0), "{spread:?}");
+
     // A second episode, and the replica it hashes to (found by a few reads).
     let second = client
         .clone()
