@@ -24,23 +24,74 @@ pub const EPISODE_HEADER: &str = "x-lavira-episode";
 /// Largest response accepted (trace and map replies can be large).
 const MAX_MESSAGE_BYTES: usize = 64 << 20;
 
-#[derive(Debug, thiserror::Error)]
+/// What went wrong. A variant's text shows the error it wraps, so its `source` is that
+/// error's own cause, not the error again: a chain printer (`anyhow`'s `{:#}`) tells each
+/// cause once.
+#[derive(Debug)]
 pub enum ClientError {
-    #[error("invalid server URL {url:?}: {message}")]
-    InvalidUrl { url: String, message: String },
-    #[error("the API key cannot be sent as metadata (it must be visible ASCII)")]
+    InvalidUrl {
+        url: String,
+        message: String,
+    },
     InvalidKey,
-    #[error("reading the CA certificate: {0}")]
-    Io(#[from] std::io::Error),
-    #[error("connecting: {0}")]
-    Transport(#[from] tonic::transport::Error),
-    #[error("{}: {}", .0.code(), .0.message())]
-    Status(#[from] tonic::Status),
-    #[error("the drive stream closed before answering")]
+    Io(std::io::Error),
+    Transport(tonic::transport::Error),
+    Status(tonic::Status),
     StreamClosed,
     /// The stream answered another observation than the one just sent.
-    #[error("the drive stream answered sequence {got:?} to the observation with sequence {sent}")]
-    OutOfOrder { sent: u64, got: Option<u64> },
+    OutOfOrder {
+        sent: u64,
+        got: Option<u64>,
+    },
+}
+
+impl std::fmt::Display for ClientError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ClientError::InvalidUrl { url, message } => {
+                write!(f, "invalid server URL {url:?}: {message}")
+            }
+            ClientError::InvalidKey => {
+                f.write_str("the API key cannot be sent as metadata (it must be visible ASCII)")
+            }
+            ClientError::Io(e) => write!(f, "reading the CA certificate: {e}"),
+            ClientError::Transport(e) => write!(f, "connecting: {e}"),
+            ClientError::Status(s) => write!(f, "{}: {}", s.code(), s.message()),
+            ClientError::StreamClosed => f.write_str("the drive stream closed before answering"),
+            ClientError::OutOfOrder { sent, got } => write!(
+                f,
+                "the drive stream answered sequence {got:?} to the observation with sequence {sent}"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for ClientError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            ClientError::Io(e) => e.source(),
+            ClientError::Transport(e) => std::error::Error::source(e),
+            _ => None,
+        }
+    }
+}
+
+impl From<std::io::Error> for ClientError {
+    fn from(e: std::io::Error) -> Self {
+        ClientError::Io(e)
+    }
+}
+
+impl From<tonic::transport::Error> for ClientError {
+    fn from(e: tonic::transport::Error) -> Self {
+        ClientError::Transport(e)
+    }
+}
+
+impl From<tonic::Status> for ClientError {
+    fn from(e: tonic::Status) -> Self {
+        ClientError::Status(e)
+    }
 }
 
 /// How to reach the service.
@@ -565,6 +616,38 @@ mod tests {
                 ("Drive", ep()),
             ]
         );
+    }
+
+    /// The chain `anyhow`'s `{:#}` prints (every source's text after the error's own).
+    fn chain(e: &dyn std::error::Error) -> String {
+        let mut out = e.to_string();
+        let mut cause = e.source();
+        while let Some(c) = cause {
+            out.push_str(&format!(": {c}"));
+            cause = c.source();
+        }
+        out
+    }
+
+    #[tokio::test]
+    async fn an_error_tells_its_cause_once() {
+        let status = ClientError::from(Status::unavailable("the provider is down"));
+        assert_eq!(
+            chain(&status),
+            "The service is currently unavailable: the provider is down"
+        );
+        let io = ClientError::from(std::io::Error::other("no such file"));
+        assert_eq!(chain(&io), "reading the CA certificate: no such file");
+        // Nothing listens on port 1.
+        let refused = NavClient::connect("http://127.0.0.1:1", None)
+            .await
+            .err()
+            .unwrap();
+        let text = chain(&refused);
+        assert!(text.starts_with("connecting: transport error: "), "{text}");
+        assert_eq!(text.matches("transport error").count(), 1, "{text}");
+        // What lies beneath is still told.
+        assert!(text.to_lowercase().contains("refused"), "{text}");
     }
 
     #[tokio::test]
