@@ -83,8 +83,8 @@ where
             .with_tonic()
             .with_endpoint(endpoint)
             .build()?;
-        // The resource reads OTEL_SERVICE_NAME and OTEL_RESOURCE_ATTRIBUTES (a replica's
-        // `service.instance.id`); without a service name from either it is lavira-server.
+        // The resource reads OTEL_SERVICE_NAME and OTEL_RESOURCE_ATTRIBUTES; without a
+        // service name from either it is lavira-server.
         let mut resource = opentelemetry_sdk::Resource::builder();
         let named = std::env::var_os("OTEL_SERVICE_NAME").is_some()
             || std::env::var("OTEL_RESOURCE_ATTRIBUTES").is_ok_and(|a| {
