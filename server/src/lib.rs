@@ -28,3 +28,4 @@ pub mod telemetry;
 pub mod tenants;
 pub mod transport;
 pub mod vision_action;
+pub mod whole_image;

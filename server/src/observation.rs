@@ -200,7 +200,6 @@ fn decode_bounded(
         Container::Jpeg => (image::ImageFormat::Jpeg, "JPEG"),
         Container::Png => (image::ImageFormat::Png, "PNG"),
     };
-    check_complete(&img.data, container).map_err(|m| bad(format!("{name} {m}")))?;
     // Reading the decoder's header allocates nothing in proportion to the image.
     let mut decoder = image::ImageReader::with_format(std::io::Cursor::new(&img.data), format)
         .into_decoder()
@@ -212,6 +211,8 @@ fn decode_bounded(
             img.width, img.height
         )));
     }
+    // Only after the size check: the JPEG walk visits every block of the declared size.
+    check_complete(&img.data, container).map_err(|m| bad(format!("{name} {m}")))?;
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(spec.width);
     limits.max_image_height = Some(spec.height);
@@ -225,20 +226,15 @@ fn decode_bounded(
         .map_err(|e| bad(format!("cannot decode {name}: {e}")))
 }
 
-/// Whether `data` ends where the format says the image ends: a JPEG with its end-of-image
-/// marker, a PNG with its `IEND` chunk, and nothing after either.
-fn check_complete(data: &[u8], container: Container) -> Result<(), &'static str> {
+/// Whether `data` holds the whole image: a JPEG every block of its frame coded before its
+/// end-of-image marker, and nothing after it (`whole_image`); a PNG ending with its `IEND`
+/// chunk (image data that ends early is the PNG decoder's own error).
+fn check_complete(data: &[u8], container: Container) -> Result<(), String> {
     const PNG_IEND: [u8; 12] = [0, 0, 0, 0, b'I', b'E', b'N', b'D', 0xAE, 0x42, 0x60, 0x82];
-    let ok = match container {
-        // Entropy-coded JPEG data never holds an unstuffed 0xFF, so the last two bytes
-        // being EOI means the scan was not cut short.
-        Container::Jpeg => data.ends_with(&[0xFF, 0xD9]),
-        Container::Png => data.ends_with(&PNG_IEND),
-    };
-    if ok {
-        Ok(())
-    } else {
-        Err("is truncated or has bytes after its end")
+    match container {
+        Container::Jpeg => crate::whole_image::check_jpeg(data),
+        Container::Png if data.ends_with(&PNG_IEND) => Ok(()),
+        Container::Png => Err("is truncated or has bytes after its end".into()),
     }
 }
 
