@@ -24,13 +24,26 @@ pub enum Target {
     HttpJson,
     /// `Settings::from_toml` with environment overrides.
     Config,
+    /// `observation::decode` of small JPEGs (baseline, progressive, with restart markers)
+    /// and PNGs (RGB, 16-bit depth) cut at every byte, each cut sent bare, with the end
+    /// marker appended and with more bytes and the end marker: every case must be refused
+    /// (case `n` is cut `n` modulo their number, so `--cases` at least that covers all).
+    Truncation,
 }
 
-pub const TARGETS: [Target; 4] = [
+impl Target {
+    /// A target whose every case must be refused: one accepted is a failure.
+    pub fn refuses_every_case(self) -> bool {
+        self == Target::Truncation
+    }
+}
+
+pub const TARGETS: [Target; 5] = [
     Target::Observation,
     Target::ModelAnswer,
     Target::HttpJson,
     Target::Config,
+    Target::Truncation,
 ];
 
 #[derive(Debug)]
@@ -64,6 +77,7 @@ pub fn run(target: Target, cases: u64, seed: u64) -> Result<Report, String> {
             Target::ModelAnswer => model_answer_case(&mut rng),
             Target::HttpJson => http_json_case(&mut rng, &seeds),
             Target::Config => config_case(&mut rng),
+            Target::Truncation => truncation_case(case, &seeds),
         }));
         match outcome {
             Ok(true) => report.accepted += 1,
@@ -93,6 +107,9 @@ struct Seeds {
     png_depth: Vec<u8>,
     create_json: String,
     observe_json: String,
+    /// Whole images for the truncation target: the file, whether it is the depth image,
+    /// and how many bytes at its end may go without losing image data (the end marker).
+    whole: Vec<(pb::ImageEncoding, Vec<u8>, bool, usize)>,
 }
 
 const W: u32 = 16;
@@ -153,7 +170,26 @@ impl Seeds {
             }],
             sequence: Some(3),
         };
+        let jpeg_encoded = |progressive: bool, restart: u16| {
+            let mut out = Vec::new();
+            let mut e = jpeg_encoder::Encoder::new(&mut out, 90);
+            e.set_progressive(progressive);
+            e.set_restart_interval(restart);
+            let px: Vec<u8> = (0..W * H * 3).map(|i| (i * 53 % 241) as u8).collect();
+            e.encode(&px, W as u16, H as u16, jpeg_encoder::ColorType::Rgb)
+                .map(|()| out)
+                .map_err(|e| format!("encoding a seed JPEG: {e}"))
+        };
+        let iend = 12;
+        let whole = vec![
+            (pb::ImageEncoding::Jpeg, jpeg.clone(), false, 2),
+            (pb::ImageEncoding::Jpeg, jpeg_encoded(false, 1)?, false, 2),
+            (pb::ImageEncoding::Jpeg, jpeg_encoded(true, 0)?, false, 2),
+            (pb::ImageEncoding::Png, png_rgb.clone(), false, iend),
+            (pb::ImageEncoding::Png, png_depth.clone(), true, iend),
+        ];
         Ok(Self {
+            whole,
             config,
             create_json: serde_json::to_string(&create).map_err(|e| e.to_string())?,
             observe_json: serde_json::to_string(&observe).map_err(|e| e.to_string())?,
@@ -344,6 +380,70 @@ fn observation_case(rng: &mut StdRng, seeds: &Seeds) -> bool {
     crate::observation::decode(req, &seeds.config).is_ok()
 }
 
+/// What may follow a cut: nothing, the end marker, or more bytes and the end marker.
+fn truncation_tails(encoding: pb::ImageEncoding) -> [Vec<u8>; 3] {
+    match encoding {
+        pb::ImageEncoding::Jpeg => [vec![], vec![0xFF, 0xD9], vec![0, 0, 0, 0, 0xFF, 0xD9]],
+        _ => {
+            const IEND: [u8; 12] = [0, 0, 0, 0, b'I', b'E', b'N', b'D', 0xAE, 0x42, 0x60, 0x82];
+            // An empty IDAT chunk before the IEND: more "image data" of nothing.
+            const EMPTY_IDAT: [u8; 12] =
+                [0, 0, 0, 0, b'I', b'D', b'A', b'T', 0x35, 0xAF, 0x06, 0x1E];
+            [vec![], IEND.to_vec(), [EMPTY_IDAT, IEND].concat()]
+        }
+    }
+}
+
+/// Cases of the truncation target: every cut of every seed image, with each tail.
+pub fn truncation_cases() -> Result<u64, String> {
+    let seeds = Seeds::new()?;
+    Ok(seeds
+        .whole
+        .iter()
+        .map(|(_, data, _, tail)| 3 * (data.len() - tail) as u64)
+        .sum())
+}
+
+fn truncation_case(case: u64, seeds: &Seeds) -> bool {
+    let total: u64 = seeds
+        .whole
+        .iter()
+        .map(|(_, data, _, tail)| 3 * (data.len() - tail) as u64)
+        .sum();
+    let mut n = case % total.max(1);
+    for (encoding, data, depth, tail) in &seeds.whole {
+        let cuts = (data.len() - tail) as u64;
+        if n >= 3 * cuts {
+            n -= 3 * cuts;
+            continue;
+        }
+        let (cut, tail_kind) = ((n / 3) as usize, (n % 3) as usize);
+        let mut cut_file = data[..cut].to_vec();
+        cut_file.extend_from_slice(&truncation_tails(*encoding)[tail_kind]);
+        let raw_rgb = image_msg(pb::ImageEncoding::Rgb8, vec![9; (W * H * 3) as usize]);
+        let raw_depth = image_msg(pb::ImageEncoding::DepthU16, vec![9; (W * H * 2) as usize]);
+        let candidate = image_msg(*encoding, cut_file);
+        let (rgb, depth) = if *depth {
+            (raw_rgb, candidate)
+        } else {
+            (candidate, raw_depth)
+        };
+        let req = pb::ObserveRequest {
+            episode_id: "e".into(),
+            pose: Some(pb::Pose::default()),
+            timestamp_s: 1.0,
+            views: vec![pb::ViewImages {
+                name: "front".into(),
+                rgb: Some(rgb),
+                depth: Some(depth),
+            }],
+            sequence: None,
+        };
+        return crate::observation::decode(req, &seeds.config).is_ok();
+    }
+    false
+}
+
 const JSON_TOKENS: [&str; 22] = [
     "{",
     "}",
@@ -506,13 +606,50 @@ mod tests {
     /// A few hundred cases per target in the normal test run; the command runs more.
     #[test]
     fn every_target_runs_without_panics() {
-        for target in TARGETS {
+        for target in TARGETS.into_iter().filter(|t| !t.refuses_every_case()) {
             let report = run(target, 300, 1).unwrap();
             assert_eq!(report.panics, 0, "{report:?}");
             assert!(
                 report.accepted > 0 && report.accepted < report.cases,
                 "mutations both accepted and refused: {report:?}"
             );
+        }
+    }
+
+    /// Every cut of every seed image, bare or with an end marker appended: none accepted,
+    /// while the whole images are.
+    #[test]
+    fn no_cut_image_is_accepted() {
+        let cases = truncation_cases().unwrap();
+        assert!(cases > 1000, "{cases}");
+        let report = run(Target::Truncation, cases, 1).unwrap();
+        assert_eq!((report.accepted, report.panics), (0, 0), "{report:?}");
+        let seeds = Seeds::new().unwrap();
+        for (encoding, data, depth, _) in &seeds.whole {
+            let whole = image_msg(*encoding, data.clone());
+            let (rgb, depth) = if *depth {
+                (
+                    image_msg(pb::ImageEncoding::Rgb8, vec![9; (W * H * 3) as usize]),
+                    whole,
+                )
+            } else {
+                (
+                    whole,
+                    image_msg(pb::ImageEncoding::DepthU16, vec![9; (W * H * 2) as usize]),
+                )
+            };
+            let req = pb::ObserveRequest {
+                episode_id: "e".into(),
+                pose: Some(pb::Pose::default()),
+                timestamp_s: 1.0,
+                views: vec![pb::ViewImages {
+                    name: "front".into(),
+                    rgb: Some(rgb),
+                    depth: Some(depth),
+                }],
+                sequence: None,
+            };
+            crate::observation::decode(req, &seeds.config).unwrap();
         }
     }
 }

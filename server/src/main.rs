@@ -57,7 +57,8 @@ enum Command {
     Fmm(lavira_server::robot_action::FmmArgs),
     /// Exit 0 when the server at --http-addr answers /healthz (for container health checks).
     Health,
-    /// Run a fuzz target for a number of cases; exits 1 if any case panicked.
+    /// Run a fuzz target for a number of cases; exits 1 if any case panicked (or, for
+    /// `truncation`, was accepted).
     Fuzz {
         /// The target; all of them when unset.
         #[arg(long, value_enum)]
@@ -192,10 +193,10 @@ fn fuzz(target: Option<lavira_server::fuzz::Target>, cases: u64, seed: u64) -> a
                 .map(|(case, m)| format!("; first at case {case}: {m}"))
                 .unwrap_or_default()
         );
-        failed |= r.panics > 0;
+        failed |= r.panics > 0 || (t.refuses_every_case() && r.accepted > 0);
     }
     if failed {
-        anyhow::bail!("a fuzz target panicked");
+        anyhow::bail!("a fuzz target panicked or accepted what it must refuse");
     }
     Ok(())
 }

@@ -624,23 +624,33 @@ mod tests {
             depth_u16(128, 96),
         );
         decode(request(good), &c).unwrap();
+        // Cut, and cut with the end-of-image marker appended (which decoders take as the
+        // end and paint the rest grey).
         for percent in (50..=95).step_by(5) {
-            let cut = full[..full.len() * percent / 100].to_vec();
-            let view = encoded_view(
-                image(pb::ImageEncoding::Jpeg, 128, 96, cut),
-                depth_u16(128, 96),
-            );
-            let err = decode(request(view), &c).unwrap_err();
-            assert_eq!(err.field(), Some("views[0].rgb.data"), "{percent} %: {err}");
+            for tail in [&[][..], &[0xFF, 0xD9]] {
+                let mut cut = full[..full.len() * percent / 100].to_vec();
+                cut.extend_from_slice(tail);
+                let view = encoded_view(
+                    image(pb::ImageEncoding::Jpeg, 128, 96, cut),
+                    depth_u16(128, 96),
+                );
+                let err = decode(request(view), &c).unwrap_err();
+                assert_eq!(err.field(), Some("views[0].rgb.data"), "{percent} %: {err}");
+                assert!(err.to_string().contains("JPEG"), "{err}");
+            }
         }
         let mut padded = full.clone();
         padded.extend_from_slice(b"trailing");
         let png = zero_png(128, 96, 2, 8);
         let mut png_padded = png.clone();
         png_padded.push(0);
+        // A PNG whose image data ends early, with its IEND chunk appended.
+        let mut png_cut = png[..png.len() / 2].to_vec();
+        png_cut.extend_from_slice(&png[png.len() - 12..]);
         for (encoding, data) in [
             (pb::ImageEncoding::Jpeg, padded),
             (pb::ImageEncoding::Png, png[..png.len() / 2].to_vec()),
+            (pb::ImageEncoding::Png, png_cut),
             (pb::ImageEncoding::Png, png_padded),
         ] {
             let view = encoded_view(image(encoding, 128, 96, data), depth_u16(128, 96));

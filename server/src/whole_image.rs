@@ -72,6 +72,8 @@ struct Bits<'a> {
 }
 
 const CUT: &str = "ends before all of its image was coded (truncated)";
+const PADDING: &str =
+    "has data after the end of a scan that no block used (truncated and made up to length?)";
 
 impl Bits<'_> {
     fn bit(&mut self) -> Result<u32, Refusal> {
@@ -247,12 +249,15 @@ pub fn check_jpeg(data: &[u8]) -> Result<(), Refusal> {
                     left: 0,
                 };
                 walk_scan(body, f, c, &dc, &ac, restart_interval, &mut bits)?;
-                // Past the scan's last padded byte, to the next marker.
+                // The scan ends in its last byte, padded with 1-bits (F.1.2.3), and a marker
+                // follows at once: anything else is data no block used, as when a cut file
+                // was made up to length.
+                if bits.left > 0 && bits.byte | (0xFF << bits.left) != 0xFF {
+                    return Err(PADDING.into());
+                }
                 pos = bits.pos;
-                while data.get(pos).is_some_and(|b| *b != 0xFF)
-                    || (data.get(pos) == Some(&0xFF) && data.get(pos + 1) == Some(&0))
-                {
-                    pos += 1;
+                if data.get(pos).is_some_and(|b| *b != 0xFF) {
+                    return Err(PADDING.into());
                 }
             }
             _ => {} // DQT, APPn, COM, DNL: nothing to check here.
