@@ -43,6 +43,9 @@ services:
         condition: service_healthy
       otel-collector:
         condition: service_started
+    # `edge`: the load balancer's network, whose peers the replicas trust for the client's
+    # address (config.toml, trusted_proxies); `default`: the database, collector, Prometheus.
+    networks: [default, edge]
     healthcheck:
       test: ["CMD", "/usr/local/bin/lavira-server", "health", "--http-addr", "127.0.0.1:8080"]
       interval: 10s
@@ -64,6 +67,7 @@ services:
       lavira-1:
         # The first replica builds the image and migrates the database.
         condition: service_healthy
+    networks: [default, edge]
     healthcheck:
       test: ["CMD", "/usr/local/bin/lavira-server", "health", "--http-addr", "127.0.0.1:8080"]
       interval: 10s
@@ -73,9 +77,13 @@ services:
     image: nginx:1.27-bookworm
     volumes:
       - ./nginx.conf:/etc/nginx/nginx.conf:ro
+    # Only the tenant listeners are published. The replicas' admin listener (metrics, every
+    # tenant's spend) binds 0.0.0.0 inside its container so Prometheus can scrape it over
+    # compose's network, and no port of any service maps to it (a deployment test checks).
     ports:
       - "50051:50051"
       - "8080:8080"
+    networks: [edge]
     depends_on:
       - lavira-1
       - lavira-2
@@ -109,6 +117,14 @@ services:
       - "127.0.0.1:3000:3000"
     depends_on:
       - prometheus
+
+networks:
+  default:
+  # The load balancer and the replicas only; its fixed block is config.toml's trusted_proxies.
+  edge:
+    ipam:
+      config:
+        - subnet: 172.30.0.0/24
 
 volumes:
   postgres-data:

@@ -1,5 +1,6 @@
 //! Server settings: built-in defaults, then the TOML file, then `LAVIRA_*` environment
 //! variables, then command-line flags (later wins).
+use crate::transport::client_address::Cidr;
 use serde::Deserialize;
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -42,6 +43,10 @@ pub struct Settings {
     pub limits: Limits,
     /// How much of the images shown to the models is kept with the decisions.
     pub decision_media: DecisionMedia,
+    /// Load balancers (addresses or CIDR blocks, `["10.0.0.0/8"]`) whose
+    /// `X-Forwarded-For` / `Forwarded` headers name the client; from any other peer they
+    /// are ignored. Per-address limits count the client so found. Empty: the TCP peer.
+    pub trusted_proxies: Vec<String>,
 }
 
 /// Retention of the decisions' images (the JPEGs each model stage was sent), which the
@@ -89,9 +94,14 @@ pub struct Limits {
     /// Observations of one episode in flight at once (the one deciding included); more
     /// are refused RESOURCE_EXHAUSTED rather than queued with their bodies.
     pub max_observations_in_flight_per_episode: u32,
-    /// Failed authentications per peer address per minute; beyond it the address is
-    /// refused RESOURCE_EXHAUSTED until the minute is over.
+    /// Failed authentications per client address per minute; beyond them the address's
+    /// failures are answered RESOURCE_EXHAUSTED until the minute is over (a valid key is
+    /// still admitted).
     pub auth_failures_per_minute: u32,
+    /// A request body (HTTP), or each message of a gRPC request, must arrive within this
+    /// once begun, seconds; a slower one is refused INVALID_ARGUMENT. Bodies are read only
+    /// after the key was accepted.
+    pub body_read_timeout_s: f64,
 }
 
 impl Default for Limits {
@@ -105,6 +115,7 @@ impl Default for Limits {
             request_timeout_s: 600.0,
             max_observations_in_flight_per_episode: 4,
             auth_failures_per_minute: 30,
+            body_read_timeout_s: 60.0,
         }
     }
 }
@@ -121,6 +132,9 @@ impl Limits {
     }
     pub fn request_timeout(&self) -> std::time::Duration {
         seconds(self.request_timeout_s, MAX_ENGINE_S)
+    }
+    pub fn body_read_timeout(&self) -> std::time::Duration {
+        seconds(self.body_read_timeout_s, MAX_GRACE_S)
     }
 }
 
@@ -147,6 +161,7 @@ impl Default for Settings {
             shutdown_drain_s: 0.0,
             limits: Limits::default(),
             decision_media: DecisionMedia::default(),
+            trusted_proxies: Vec::new(),
         }
     }
 }
@@ -266,8 +281,20 @@ impl Settings {
                 url.redacted()
             )));
         }
+        for (i, p) in self.trusted_proxies.iter().enumerate() {
+            p.parse::<Cidr>()
+                .map_err(|e| ConfigError::Invalid(format!("trusted_proxies[{i}]: {e}")))?;
+        }
         self.validate_numbers()?;
         Ok(())
+    }
+
+    /// `trusted_proxies` parsed (checked at load; an entry that slipped past is skipped).
+    pub fn trusted_proxies(&self) -> Vec<Cidr> {
+        self.trusted_proxies
+            .iter()
+            .filter_map(|p| p.parse().ok())
+            .collect()
     }
 }
 
@@ -366,6 +393,7 @@ pub const ENV_SETTINGS: &[(&str, EnvType)] = &[
         EnvType::Integer,
     ),
     ("limits.auth_failures_per_minute", EnvType::Integer),
+    ("limits.body_read_timeout_s", EnvType::Number),
     ("model_cache.memory_entries", EnvType::Integer),
     ("model_cache.disk_entries", EnvType::Integer),
     ("model_cache.max_age_s", EnvType::Number),
@@ -514,6 +542,12 @@ impl Settings {
             l.request_timeout_s,
             0.1,
             MAX_ENGINE_S,
+        )?;
+        in_range(
+            "limits.body_read_timeout_s",
+            l.body_read_timeout_s,
+            0.1,
+            MAX_GRACE_S,
         )?;
         if self.max_open_episodes_per_tenant == 0 {
             return bad("max_open_episodes_per_tenant", "must be at least 1");
@@ -788,6 +822,11 @@ mod tests {
                 "0",
                 "limits.auth_failures_per_minute",
             ),
+            (
+                "LIMITS__BODY_READ_TIMEOUT_S",
+                "0",
+                "limits.body_read_timeout_s",
+            ),
             ("MAX_MESSAGE_BYTES", "4294967296000", "max_message_bytes"),
             (
                 "MAX_OPEN_EPISODES_PER_TENANT",
@@ -826,6 +865,22 @@ mod tests {
         assert!(
             Settings::load(None, vec![("LAVIRA_SHUTDOWN_GRACE_S".into(), "2.5".into())]).is_ok()
         );
+    }
+
+    #[test]
+    fn trusted_proxies_are_address_blocks_named_by_index_when_not() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("c.toml");
+        std::fs::write(&file, "trusted_proxies = [\"10.0.0.0/8\", \"192.0.2.7\"]\n").unwrap();
+        let s = Settings::load(Some(&file), Vec::new()).unwrap();
+        assert_eq!(s.trusted_proxies().len(), 2);
+        for bad in ["\"10.0.0.0/33\"", "\"load-balancer\""] {
+            std::fs::write(&file, format!("trusted_proxies = [\"::1\", {bad}]\n")).unwrap();
+            let err = Settings::load(Some(&file), Vec::new())
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("trusted_proxies[1]"), "{bad}: {err}");
+        }
     }
 
     #[test]

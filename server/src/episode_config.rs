@@ -223,7 +223,12 @@ pub(crate) fn finite_in(field: &str, v: f64, lo: f64, hi: f64) -> Result<f64, Se
     if v < lo || v > hi {
         return Err(ServiceError::invalid(
             field,
-            format!("{v} is out of range [{lo}, {hi}]"),
+            format!(
+                "{} is out of range [{}, {}]",
+                crate::field_limits::number(v),
+                crate::field_limits::number(lo),
+                crate::field_limits::number(hi)
+            ),
         ));
     }
     Ok(v)

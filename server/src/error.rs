@@ -27,6 +27,9 @@ impl std::fmt::Display for WithCauses<'_> {
     }
 }
 
+/// The wait sent with a RESOURCE_EXHAUSTED or UNAVAILABLE that knows no better one.
+pub const DEFAULT_RETRY_AFTER: std::time::Duration = std::time::Duration::from_secs(1);
+
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum ServiceError {
     /// The request is malformed; `field` is the path of the offending field.
@@ -42,6 +45,14 @@ pub enum ServiceError {
     /// A limit or a budget; the message names it.
     #[error("{0}")]
     ResourceExhausted(String),
+    /// Refused for now, and known until when: failed-auth throttling, a tenant's request
+    /// rate. RESOURCE_EXHAUSTED like the above, with the wait as `Retry-After` (HTTP) and
+    /// `RetryInfo` (gRPC).
+    #[error("{message}")]
+    Throttled {
+        message: String,
+        retry_after: std::time::Duration,
+    },
     /// The request is well-formed but the episode's state forbids it (e.g. it has ended).
     #[error("{0}")]
     FailedPrecondition(String),
@@ -109,10 +120,21 @@ impl ServiceError {
             Self::NotFound { .. } => "NOT_FOUND",
             Self::Unauthenticated(_) => "UNAUTHENTICATED",
             Self::PermissionDenied(_) => "PERMISSION_DENIED",
-            Self::ResourceExhausted(_) => "RESOURCE_EXHAUSTED",
+            Self::ResourceExhausted(_) | Self::Throttled { .. } => "RESOURCE_EXHAUSTED",
             Self::FailedPrecondition(_) => "FAILED_PRECONDITION",
             Self::Unavailable { .. } => "UNAVAILABLE",
             Self::Internal { .. } => "INTERNAL",
+        }
+    }
+
+    /// When a client may try again: the known wait of a throttled request, otherwise
+    /// [`DEFAULT_RETRY_AFTER`] for the errors a retry can cure (RESOURCE_EXHAUSTED,
+    /// UNAVAILABLE; the message says what else must change); `None` for the rest.
+    pub fn retry_after(&self) -> Option<std::time::Duration> {
+        match self {
+            Self::Throttled { retry_after, .. } => Some(*retry_after),
+            Self::ResourceExhausted(_) | Self::Unavailable { .. } => Some(DEFAULT_RETRY_AFTER),
+            _ => None,
         }
     }
 

@@ -48,6 +48,17 @@ pub fn echo(s: &str) -> String {
     }
 }
 
+/// A number for an error message, short: exponent form outside 1e-4..1e9 (`1e300`, not
+/// three hundred digits), the shortest exact decimal inside.
+pub fn number(v: f64) -> String {
+    let a = v.abs();
+    if a.is_finite() && a != 0.0 && !(1e-4..1e9).contains(&a) {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
+    }
+}
+
 /// Refuses a string longer than `max` bytes.
 pub fn check_bytes(field: &str, s: &str, max: usize) -> Result<(), ServiceError> {
     if s.len() > max {

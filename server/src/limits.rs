@@ -1,6 +1,12 @@
-//! Per-caller limits checked on every request: failed authentications per peer address,
+//! Per-caller limits checked on every request: failed authentications per client address,
 //! requests per second per tenant, and decisions running at once per tenant. All refuse
 //! with RESOURCE_EXHAUSTED and a message saying when to come back; none queues.
+//!
+//! Failed authentications are counted and refused only as failures: a request with a
+//! valid key is never refused by them, so clients sharing an address (behind a NAT, or a
+//! proxy that forwards no address) cannot lock each other out. What the throttle bounds is
+//! the work and noise of wrong keys; guessing one is hopeless anyway (keys are compared by
+//! their SHA-256, and should be long random strings, README.md "Tenants").
 use crate::error::ServiceError;
 use crate::tenants::Tenant;
 use std::collections::HashMap;
@@ -33,36 +39,33 @@ impl Guards {
         }
     }
 
-    /// Refuses an address that failed authentication too often in its current window
-    /// (whatever key it presents now: that is what stops guessing).
-    pub fn check_peer(&self, peer: IpAddr) -> Result<(), ServiceError> {
-        let failures = self.auth_failures.lock().unwrap_or_else(|e| e.into_inner());
-        match failures.get(&peer) {
-            Some((start, n))
-                if *n >= self.auth_failures_per_window && start.elapsed() < AUTH_WINDOW =>
-            {
-                let wait = AUTH_WINDOW.saturating_sub(start.elapsed()).as_secs() + 1;
-                Err(ServiceError::ResourceExhausted(format!(
-                    "too many failed authentications from this address; retry in {wait} s"
-                )))
-            }
-            _ => Ok(()),
-        }
-    }
-
-    pub fn auth_failed(&self, peer: IpAddr) {
+    /// Counts a failed authentication from `client` and answers what the request gets:
+    /// `Ok` (the caller answers UNAUTHENTICATED) within `auth_failures_per_minute`, past it
+    /// RESOURCE_EXHAUSTED with the rest of the minute to wait.
+    pub fn auth_failed(&self, client: IpAddr) -> Result<(), ServiceError> {
         let mut failures = self.auth_failures.lock().unwrap_or_else(|e| e.into_inner());
-        if failures.len() >= MAX_TRACKED_PEERS && !failures.contains_key(&peer) {
+        if failures.len() >= MAX_TRACKED_PEERS && !failures.contains_key(&client) {
             failures.retain(|_, (start, _)| start.elapsed() < AUTH_WINDOW);
             if failures.len() >= MAX_TRACKED_PEERS {
-                return;
+                return Ok(());
             }
         }
-        let entry = failures.entry(peer).or_insert((Instant::now(), 0));
+        let entry = failures.entry(client).or_insert((Instant::now(), 0));
         if entry.0.elapsed() >= AUTH_WINDOW {
             *entry = (Instant::now(), 0);
         }
         entry.1 = entry.1.saturating_add(1);
+        if entry.1 <= self.auth_failures_per_window {
+            return Ok(());
+        }
+        let wait = AUTH_WINDOW.saturating_sub(entry.0.elapsed());
+        let secs = crate::transport::http_error::retry_after_seconds(wait);
+        Err(ServiceError::Throttled {
+            message: format!(
+                "too many failed authentications from this address; retry in {secs} s"
+            ),
+            retry_after: Duration::from_secs(secs),
+        })
     }
 
     /// Takes one request from the tenant's bucket (one second's worth of requests, refilled
@@ -82,10 +85,13 @@ impl Guards {
             Ok(())
         } else {
             let wait_ms = ((1.0 - *tokens) / rate * 1000.0).ceil();
-            Err(ServiceError::ResourceExhausted(format!(
-                "tenant {} is over its limit of {rate} requests/s; retry in {wait_ms} ms",
-                tenant.id
-            )))
+            Err(ServiceError::Throttled {
+                message: format!(
+                    "tenant {} is over its limit of {rate} requests/s; retry in {wait_ms} ms",
+                    tenant.id
+                ),
+                retry_after: Duration::from_secs_f64(wait_ms / 1000.0),
+            })
         }
     }
 
@@ -135,13 +141,17 @@ mod tests {
         let g = Guards::new(3);
         let (a, b): (IpAddr, IpAddr) = ("10.0.0.1".parse().unwrap(), "10.0.0.2".parse().unwrap());
         for _ in 0..3 {
-            g.check_peer(a).unwrap();
-            g.auth_failed(a);
+            g.auth_failed(a).unwrap();
         }
-        let err = g.check_peer(a).unwrap_err();
-        assert!(matches!(err, ServiceError::ResourceExhausted(_)), "{err}");
+        let err = g.auth_failed(a).unwrap_err();
+        assert!(matches!(err, ServiceError::Throttled { .. }), "{err}");
         assert!(err.to_string().contains("retry in"), "{err}");
-        g.check_peer(b).unwrap();
+        let wait = err.retry_after().unwrap();
+        assert!(
+            wait > Duration::from_secs(55) && wait <= AUTH_WINDOW,
+            "{wait:?}"
+        );
+        g.auth_failed(b).unwrap();
     }
 
     #[test]

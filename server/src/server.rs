@@ -163,13 +163,15 @@ impl RunningServer {
             .max_encoding_message_size(max);
         let token = shutdown.clone();
         let grpc_limits = limits.clone();
+        let grpc_core = core.clone();
         let grpc_task = tokio::spawn(async move {
             // The incoming stream caps open connections and sets TCP_NODELAY itself
             // (serve_with_incoming ignores the builder's TCP options): without it Nagle's
             // algorithm holds the small responses back until the client's delayed ACK,
             // some 40 ms per observation. Windows sized for image uploads: with HTTP/2's
             // 64 KiB default a 1–8 MB observation waits for dozens of WINDOW_UPDATE round
-            // trips. Requests past `max_requests_in_flight` are shed RESOURCE_EXHAUSTED.
+            // trips. Requests past `max_requests_in_flight` are shed RESOURCE_EXHAUSTED
+            // (answered by the front door, with a RetryInfo).
             let l = grpc_limits;
             let incoming =
                 connections::grpc_incoming(grpc_listener, l.max_connections, token.clone());
@@ -188,6 +190,9 @@ impl RunningServer {
                 .layer(tower::util::MapResponseLayer::new(
                     crate::transport::grpc_status::promised_response::<tonic::body::Body>,
                 ))
+                // Authentication before tonic decodes a message, and outside the in-flight
+                // cap: a refused request never takes a slot.
+                .layer(crate::transport::front_door::GrpcLayer::new(grpc_core))
                 .layer(shed)
                 .add_service(health_service)
                 .add_service(reflection)
@@ -214,6 +219,9 @@ impl RunningServer {
             .layer(tower_http::timeout::TimeoutLayer::with_status_code(
                 axum::http::StatusCode::SERVICE_UNAVAILABLE,
                 limits.request_timeout(),
+            ))
+            .layer(axum::middleware::from_fn(
+                crate::transport::http_error::ensure_retry_after,
             ))
             .layer(tower_http::trace::TraceLayer::new_for_http());
         let http_task = tokio::spawn(connections::serve_http(

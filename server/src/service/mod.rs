@@ -51,6 +51,8 @@ pub struct Core {
     drain_started: CancellationToken,
     /// Failed-auth throttling, tenant request rates and concurrent decisions.
     pub guards: crate::limits::Guards,
+    /// The load balancers whose forwarded client addresses are believed.
+    pub proxies: crate::transport::client_address::TrustedProxies,
 }
 
 pub fn now_s() -> f64 {
@@ -102,6 +104,9 @@ impl Core {
             draining: AtomicBool::new(false),
             drain_started: CancellationToken::new(),
             guards: crate::limits::Guards::new(settings.limits.auth_failures_per_minute),
+            proxies: crate::transport::client_address::TrustedProxies::new(
+                settings.trusted_proxies(),
+            ),
             settings,
         }
     }
@@ -158,24 +163,24 @@ impl Core {
             .await
     }
 
-    /// The caller's tenant, within its request rate. `peer`: the caller's address, whose
-    /// failed attempts are counted and, past `limits.auth_failures_per_minute`, refused.
+    /// The caller's tenant, within its request rate. The key is checked first: a valid one
+    /// is admitted whatever others sent from the same address. `client`: the caller's
+    /// address (through a trusted proxy, the one it forwarded), whose failures are counted
+    /// and, past `limits.auth_failures_per_minute`, answered RESOURCE_EXHAUSTED instead of
+    /// UNAUTHENTICATED.
     pub fn authenticate(
         &self,
         authorization: Option<&str>,
-        peer: Option<std::net::IpAddr>,
+        client: Option<std::net::IpAddr>,
     ) -> Result<Tenant, ServiceError> {
-        if let Some(ip) = peer {
-            self.guards.check_peer(ip)?;
-        }
         match self.tenants.authenticate(authorization) {
             Ok(tenant) => {
                 self.guards.admit_request(&tenant)?;
                 Ok(tenant)
             }
             Err(e) => {
-                if let Some(ip) = peer {
-                    self.guards.auth_failed(ip);
+                if let Some(ip) = client {
+                    self.guards.auth_failed(ip)?;
                 }
                 Err(e)
             }
@@ -608,7 +613,15 @@ fn unix_time(field: &str, s: f64) -> Result<Option<SystemTime>, ServiceError> {
         .and_then(|d| UNIX_EPOCH.checked_add(d))
         .filter(|_| s.is_finite())
         .map(Some)
-        .ok_or_else(|| ServiceError::invalid(field, format!("{s} is not unix seconds in range")))
+        .ok_or_else(|| {
+            ServiceError::invalid(
+                field,
+                format!(
+                    "{} is not unix seconds in range",
+                    crate::field_limits::number(s)
+                ),
+            )
+        })
 }
 
 /// Maps a model-layer failure to the service boundary.

@@ -18,7 +18,12 @@ impl GrpcApi {
         Self { core }
     }
 
+    /// The tenant the front door (`front_door::GrpcLayer`) admitted before the message was
+    /// decoded; a service served without it authenticates here, by the TCP peer.
     fn tenant<T>(&self, req: &Request<T>) -> Result<Tenant, ServiceError> {
+        if let Some(super::front_door::Admitted(outcome)) = req.extensions().get() {
+            return outcome.clone();
+        }
         let header = req
             .metadata()
             .get("authorization")

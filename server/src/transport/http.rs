@@ -1,20 +1,18 @@
 //! HTTP handlers (axum): health, readiness, the JSON mirror of the API under `/v1/` and the
 //! OpenAPI document on the tenant listener; metrics (every tenant's spend) and health on
 //! the admin listener only. Bodies are the proto messages in proto3 JSON form.
+use super::front_door::Admitted;
 use crate::error::ServiceError;
 use crate::service::Core;
 use crate::tenants::Tenant;
 use axum::body::Bytes;
-use axum::extract::{
-    ConnectInfo, DefaultBodyLimit, FromRequest, FromRequestParts, Path, Query, State,
-};
+use axum::extract::{DefaultBodyLimit, FromRequest, FromRequestParts, Path, Query, State};
 use axum::http::{StatusCode, header, request::Parts};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use lavira_proto::v1 as pb;
 use prometheus_client::registry::Registry;
-use serde::Deserialize;
 use serde::de::DeserializeOwned;
 use std::sync::Arc;
 use tracing::Instrument;
@@ -54,6 +52,11 @@ pub fn router(state: HttpState, max_body: usize, max_in_flight: usize) -> Router
         .fallback(|| async { ServiceError::not_found("route").into_response() })
         .layer(DefaultBodyLimit::max(max_body))
         .layer(shed)
+        // Outside the in-flight cap: a refused request never takes a slot.
+        .layer(axum::middleware::from_fn_with_state(
+            state.core.clone(),
+            super::front_door::http,
+        ))
         .with_state(state)
 }
 
@@ -80,34 +83,26 @@ async fn overloaded(_: tower::BoxError) -> Response {
         .into_response()
 }
 
-/// Who is calling: the `authorization` header and the peer address (for failed-auth
-/// throttling; absent when the router is served without connection info, as in tests).
-pub struct Caller {
-    authorization: Option<String>,
-    peer: Option<std::net::IpAddr>,
-}
+/// Who is calling, as the front door (`front_door::http`) found before the body was read:
+/// the tenant, or why the request is refused.
+pub struct Caller(Result<Tenant, ServiceError>);
 
 impl<S: Send + Sync> FromRequestParts<S> for Caller {
     type Rejection = std::convert::Infallible;
 
     async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
-        Ok(Caller {
-            authorization: parts
-                .headers
-                .get(header::AUTHORIZATION)
-                .map(|v| v.to_str().unwrap_or_default().to_owned()),
-            peer: parts
-                .extensions
-                .get::<ConnectInfo<std::net::SocketAddr>>()
-                .map(|c| c.0.ip()),
-        })
+        Ok(Caller(match parts.extensions.get::<Admitted>() {
+            Some(Admitted(outcome)) => outcome.clone(),
+            // Only a router built without the front door gets here.
+            None => Err(ServiceError::internal(
+                "the request bypassed authentication",
+            )),
+        }))
     }
 }
 
-fn tenant(state: &HttpState, caller: &Caller) -> Result<Tenant, ServiceError> {
-    state
-        .core
-        .authenticate(caller.authorization.as_deref(), caller.peer)
+fn tenant(_: &HttpState, caller: &Caller) -> Result<Tenant, ServiceError> {
+    caller.0.clone()
 }
 
 /// A request body, refused in the API's error shape: 413 RESOURCE_EXHAUSTED over
@@ -123,6 +118,10 @@ impl<S: Send + Sync> FromRequest<S> for RawBody {
             .await
             .map(RawBody)
             .map_err(|e| {
+                // Cut off by the front door's deadline or size (`body_guard`).
+                if let Some(r) = super::front_door::body_refusal(Some(&e)) {
+                    return r.error().into_response();
+                }
                 if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
                     let err = ServiceError::ResourceExhausted(format!(
                         "the body is larger than the server's limit: {}",
@@ -252,44 +251,53 @@ async fn create_episode(
     .await
 }
 
-/// Refuses a query key the endpoint does not read, naming it: an old or misspelt key
-/// (`since` for `since_unix_s`) would otherwise be dropped and widen the answer silently.
-fn known_query_keys(
-    pairs: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
-    known: &[&str],
-) -> Result<(), ServiceError> {
+/// A query string's parameters, read one by one so each error names its parameter.
+type QueryPairs = Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>;
+
+/// The query's parameters, refusing a key the endpoint does not read (an old or misspelt
+/// one, `since` for `since_unix_s`, would otherwise be dropped and widen the answer
+/// silently) or a key given twice, naming it.
+fn query_params(pairs: QueryPairs, known: &[&str]) -> Result<Vec<(String, String)>, ServiceError> {
     let Query(pairs) = pairs.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
-    match pairs.iter().find(|(k, _)| !known.contains(&k.as_str())) {
-        Some((key, _)) => Err(ServiceError::invalid(
-            key.as_str(),
-            format!("unknown query parameter; expected {}", known.join(", ")),
-        )),
-        None => Ok(()),
+    for (i, (key, _)) in pairs.iter().enumerate() {
+        if !known.contains(&key.as_str()) {
+            return Err(ServiceError::invalid(
+                crate::field_limits::echo(key),
+                format!("unknown query parameter; expected {}", known.join(", ")),
+            ));
+        }
+        if pairs[..i].iter().any(|(k, _)| k == key) {
+            return Err(ServiceError::invalid(key.as_str(), "given more than once"));
+        }
+    }
+    Ok(pairs)
+}
+
+/// Parameter `key` read as a `T` (`what` says what it must be); absent: the default.
+fn query_value<T: std::str::FromStr + Default>(
+    pairs: &[(String, String)],
+    key: &str,
+    what: &str,
+) -> Result<T, ServiceError> {
+    match pairs.iter().find(|(k, _)| k == key) {
+        None => Ok(T::default()),
+        Some((_, v)) => v.parse().map_err(|_| {
+            ServiceError::invalid(
+                key,
+                format!("{:?} is not {what}", crate::field_limits::echo(v)),
+            )
+        }),
     }
 }
 
-#[derive(Deserialize)]
-struct ListQuery {
-    #[serde(default)]
-    page_size: u32,
-    #[serde(default)]
-    page_token: String,
-}
-
-async fn list_episodes(
-    State(s): State<HttpState>,
-    caller: Caller,
-    pairs: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
-    query: Result<Query<ListQuery>, axum::extract::rejection::QueryRejection>,
-) -> Response {
+async fn list_episodes(State(s): State<HttpState>, caller: Caller, pairs: QueryPairs) -> Response {
     call(&s, &caller, "ListEpisodes", "", |core, t| async move {
-        known_query_keys(pairs, &["page_size", "page_token"])?;
-        let Query(q) = query.map_err(|e| ServiceError::invalid("page_size", e.body_text()))?;
+        let q = query_params(pairs, &["page_size", "page_token"])?;
         core.list_episodes(
             &t,
             pb::ListEpisodesRequest {
-                page_size: q.page_size,
-                page_token: q.page_token,
+                page_size: query_value(&q, "page_size", "a whole number 1..=500")?,
+                page_token: query_value(&q, "page_token", "a page token")?,
             },
         )
         .await
@@ -434,37 +442,19 @@ async fn budgets(State(s): State<HttpState>, caller: Caller) -> Response {
     .await
 }
 
-#[derive(Deserialize)]
-struct UsageQuery {
-    #[serde(default)]
-    episode_id: String,
-    #[serde(default)]
-    tenant_id: String,
-    #[serde(default)]
-    since_unix_s: f64,
-    #[serde(default)]
-    until_unix_s: f64,
-}
-
-async fn usage(
-    State(s): State<HttpState>,
-    caller: Caller,
-    pairs: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
-    query: Result<Query<UsageQuery>, axum::extract::rejection::QueryRejection>,
-) -> Response {
+async fn usage(State(s): State<HttpState>, caller: Caller, pairs: QueryPairs) -> Response {
     call(&s, &caller, "GetUsage", "", |core, t| async move {
-        known_query_keys(
+        let q = query_params(
             pairs,
             &["episode_id", "tenant_id", "since_unix_s", "until_unix_s"],
         )?;
-        let Query(q) = query.map_err(|e| ServiceError::invalid("query", e.body_text()))?;
         core.usage(
             &t,
             pb::GetUsageRequest {
-                episode_id: q.episode_id,
-                tenant_id: q.tenant_id,
-                since_unix_s: q.since_unix_s,
-                until_unix_s: q.until_unix_s,
+                episode_id: query_value(&q, "episode_id", "an episode id")?,
+                tenant_id: query_value(&q, "tenant_id", "a tenant id")?,
+                since_unix_s: query_value(&q, "since_unix_s", "a number of unix seconds")?,
+                until_unix_s: query_value(&q, "until_unix_s", "a number of unix seconds")?,
             },
         )
         .await

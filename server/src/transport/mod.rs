@@ -1,5 +1,9 @@
-//! The two transports. Each handler authenticates, translates, calls the core, translates back.
+//! The two transports. The front door authenticates each request before its body is read;
+//! each handler then translates, calls the core, translates back.
+pub mod body_guard;
+pub mod client_address;
 pub mod connections;
+pub mod front_door;
 pub mod grpc;
 pub mod grpc_status;
 pub mod http;
@@ -21,6 +25,10 @@ mod tests {
             ServiceError::Unauthenticated("no key".into()),
             ServiceError::PermissionDenied("admin only".into()),
             ServiceError::ResourceExhausted("budget".into()),
+            ServiceError::Throttled {
+                message: "slow down".into(),
+                retry_after: std::time::Duration::from_secs(7),
+            },
             ServiceError::FailedPrecondition("ended".into()),
             ServiceError::unavailable("provider"),
             ServiceError::internal("bug"),
@@ -31,12 +39,30 @@ mod tests {
             (401, tonic::Code::Unauthenticated),
             (403, tonic::Code::PermissionDenied),
             (429, tonic::Code::ResourceExhausted),
+            (429, tonic::Code::ResourceExhausted),
             (409, tonic::Code::FailedPrecondition),
             (503, tonic::Code::Unavailable),
             (500, tonic::Code::Internal),
         ];
         for (e, (http, grpc)) in all.into_iter().zip(expected) {
             assert_eq!(super::http_error::http_status(&e).as_u16(), http, "{e:?}");
+            // Every 429 and 503 says when to come back, in both transports.
+            let wait = e.retry_after();
+            assert_eq!(wait.is_some(), http == 429 || http == 503, "{e:?}");
+            let response = axum::response::IntoResponse::into_response(e.clone());
+            let header = response
+                .headers()
+                .get("retry-after")
+                .map(|v| v.to_str().unwrap().to_owned());
+            let retry = tonic::Status::from(e.clone()).get_details_retry_info();
+            match wait {
+                Some(w) => {
+                    let secs = w.as_secs().max(1).to_string();
+                    assert_eq!(header.as_deref(), Some(secs.as_str()), "{e:?}");
+                    assert_eq!(retry.and_then(|r| r.retry_delay), Some(w), "{e:?}");
+                }
+                None => assert!(header.is_none() && retry.is_none(), "{e:?}"),
+            }
             assert_eq!(super::grpc_status::grpc_code(&e), grpc, "{e:?}");
             assert_eq!(e.body()["error"]["code"], e.code());
             let field = e.field().map(str::to_owned);

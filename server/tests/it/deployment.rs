@@ -23,11 +23,14 @@ fn read_docker(file: &str) -> String {
     std::fs::read_to_string(docker_dir().join(file)).unwrap()
 }
 
-/// One service of `compose.yaml`: its environment (values as written) and volume mounts.
+/// One service of `compose.yaml`: its environment (values as written), volume mounts,
+/// published ports and networks.
 #[derive(Debug, Default)]
 struct Service {
     environment: BTreeMap<String, String>,
     volumes: Vec<String>,
+    ports: Vec<String>,
+    networks: Vec<String>,
 }
 
 /// The services of a compose file, read for the subset `docker/compose.yaml` uses: services
@@ -59,7 +62,20 @@ fn compose_services(text: &str) -> BTreeMap<String, Service> {
                 services.insert(name.clone(), Service::default());
                 service = Some(name);
             }
-            4 => section = item.strip_suffix(':').unwrap_or_default(),
+            4 => {
+                section = item.strip_suffix(':').unwrap_or_default();
+                // The inline list form, `networks: [default, edge]`.
+                if let (Some(list), Some(s)) = (
+                    item.strip_prefix("networks: ["),
+                    service.as_ref().and_then(|n| services.get_mut(n)),
+                ) {
+                    s.networks = list
+                        .trim_end_matches(']')
+                        .split(',')
+                        .map(|n| n.trim().to_string())
+                        .collect();
+                }
+            }
             6 => {
                 let Some(s) = service.as_ref().and_then(|n| services.get_mut(n)) else {
                     continue;
@@ -72,6 +88,9 @@ fn compose_services(text: &str) -> BTreeMap<String, Service> {
                             .insert(k.trim().to_string(), v.trim().to_string());
                     }
                     "volumes" => s.volumes.push(item.trim_start_matches("- ").to_string()),
+                    "ports" => s
+                        .ports
+                        .push(item.trim_start_matches("- ").trim_matches('"').to_string()),
                     _ => {}
                 }
             }
@@ -190,6 +209,11 @@ fn each_replica_loads_the_docker_config_with_its_compose_environment() {
             Some(env["LAVIRA_DATABASE_URL"].as_str())
         );
 
+        // The client's address is believed from the load balancer's network only: the
+        // replica and nginx share `edge`, whose block is the one trusted.
+        assert_eq!(s.trusted_proxies, [edge_subnet()], "{name}");
+        assert!(service.networks.contains(&"edge".to_string()), "{name}");
+
         // Spans go to the collector of this compose file, named per replica.
         let otlp = &env["OTEL_EXPORTER_OTLP_ENDPOINT"];
         assert_eq!(otlp, "http://otel-collector:4317");
@@ -212,6 +236,55 @@ fn each_replica_loads_the_docker_config_with_its_compose_environment() {
     let compose = read_docker("compose.yaml");
     for (k, _) in SHELL {
         assert!(compose.lines().take(5).any(|l| l.contains(k)), "{k}");
+    }
+}
+
+/// The block of compose's `edge` network (the load balancer and the replicas).
+fn edge_subnet() -> String {
+    let compose = read_docker("compose.yaml");
+    let edge = compose.find("\n  edge:").expect("an edge network");
+    compose[edge..]
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("- subnet: "))
+        .expect("edge has a subnet")
+        .to_string()
+}
+
+/// The admin listener (metrics: every tenant's spend) binds 0.0.0.0 inside the replicas'
+/// containers, reachable on compose's networks only: no service publishes a port that
+/// reaches it, the load balancer publishes the tenant listeners alone and proxies no
+/// admin port, and the load balancer is on `edge` only.
+#[test]
+fn no_published_port_reaches_the_admin_listener() {
+    let services = compose_services(&read_docker("compose.yaml"));
+    let admin_port = image_environment()["LAVIRA_ADMIN_ADDR"]
+        .rsplit(':')
+        .next()
+        .unwrap()
+        .to_string();
+    assert_eq!(admin_port, "9090");
+    for (name, replica) in replicas(&services) {
+        assert!(
+            replica.ports.is_empty(),
+            "{name} publishes {:?}",
+            replica.ports
+        );
+    }
+    let lb = &services["load-balancer"];
+    assert_eq!(lb.ports, ["50051:50051", "8080:8080"]);
+    assert_eq!(lb.networks, ["edge"]);
+    let nginx = read_docker("nginx.conf");
+    assert!(
+        !nginx.contains(&format!(":{admin_port}")),
+        "nginx proxies the admin port"
+    );
+    // What else is published is on the host's loopback only (Grafana, Prometheus).
+    for (name, s) in &services {
+        if name != "load-balancer" {
+            for p in &s.ports {
+                assert!(p.starts_with("127.0.0.1:"), "{name} publishes {p}");
+            }
+        }
     }
 }
 
