@@ -606,6 +606,72 @@ fn ok_count(text: &str, transport: &str, method: &str) -> u64 {
         .map_or(0, |v| v.trim().parse().unwrap())
 }
 
+/// nginx running `docker/nginx.conf` with only the addresses moved to loopback (its
+/// listeners on free ports of 127.0.0.1, `lavira-N` to the Nth server) and its scratch paths
+/// in a temporary directory; stopped when dropped.
+struct Nginx {
+    _child: tokio::process::Child,
+    grpc_port: u16,
+    http_port: u16,
+    _scratch: tempfile::TempDir,
+}
+
+impl Nginx {
+    async fn start(nginx: &Path, servers: &[&RunningServer]) -> Self {
+        let (grpc_port, http_port) = (support::free_port(), support::free_port());
+        let mut conf = read_docker("nginx.conf");
+        // Both upstreams name two replicas; with one server, both are it.
+        for n in 1..=2 {
+            let s = servers[(n - 1) % servers.len()];
+            conf = conf
+                .replace(&format!("lavira-{n}:50051"), &s.grpc_addr.to_string())
+                .replace(&format!("lavira-{n}:8080"), &s.http_addr.to_string());
+        }
+        let scratch = tempfile::tempdir().unwrap();
+        let temp_paths: String = ["client_body", "proxy", "fastcgi", "uwsgi", "scgi"]
+            .iter()
+            .map(|p| format!("    {p}_temp_path {}/{p};\n", scratch.path().display()))
+            .collect();
+        conf = conf
+            .replace("listen 50051 ", &format!("listen 127.0.0.1:{grpc_port} "))
+            .replace("listen 8080;", &format!("listen 127.0.0.1:{http_port};"))
+            .replacen("\nhttp {\n", &format!("\nhttp {{\n{temp_paths}"), 1);
+        assert!(!conf.contains("lavira-"), "{conf}");
+        let conf_file = scratch.path().join("nginx.conf");
+        std::fs::write(&conf_file, &conf).unwrap();
+        let mut child = tokio::process::Command::new(nginx)
+            .arg("-p")
+            .arg(scratch.path())
+            .arg("-c")
+            .arg(&conf_file)
+            .args(["-e", "stderr", "-g"])
+            .arg(format!(
+                "daemon off; master_process off; pid {}/nginx.pid;",
+                scratch.path().display()
+            ))
+            .kill_on_drop(true)
+            .spawn()
+            .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        for port in [http_port, grpc_port] {
+            while tokio::net::TcpStream::connect(("127.0.0.1", port))
+                .await
+                .is_err()
+            {
+                assert!(Instant::now() < deadline, "nginx did not start");
+                assert!(child.try_wait().unwrap().is_none(), "nginx exited");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+        Nginx {
+            _child: child,
+            grpc_port,
+            http_port,
+            _scratch: scratch,
+        }
+    }
+}
+
 /// nginx with `docker/nginx.conf` (only the addresses moved to loopback, and its scratch
 /// paths to a temporary directory) in front of two servers: gRPC and HTTP pass through and
 /// both replicas answer.
@@ -624,49 +690,8 @@ async fn nginx_spreads_grpc_and_http_over_two_replicas() {
                 .unwrap(),
         );
     }
-    let (grpc_port, http_port) = (support::free_port(), support::free_port());
-    let mut conf = read_docker("nginx.conf");
-    for (i, s) in servers.iter().enumerate() {
-        let n = i + 1;
-        conf = conf
-            .replace(&format!("lavira-{n}:50051"), &s.grpc_addr.to_string())
-            .replace(&format!("lavira-{n}:8080"), &s.http_addr.to_string());
-    }
-    let scratch = tempfile::tempdir().unwrap();
-    let temp_paths: String = ["client_body", "proxy", "fastcgi", "uwsgi", "scgi"]
-        .iter()
-        .map(|p| format!("    {p}_temp_path {}/{p};\n", scratch.path().display()))
-        .collect();
-    conf = conf
-        .replace("listen 50051 ", &format!("listen 127.0.0.1:{grpc_port} "))
-        .replace("listen 8080;", &format!("listen 127.0.0.1:{http_port};"))
-        .replacen("\nhttp {\n", &format!("\nhttp {{\n{temp_paths}"), 1);
-    assert!(!conf.contains("lavira-"), "{conf}");
-    let conf_file = scratch.path().join("nginx.conf");
-    std::fs::write(&conf_file, &conf).unwrap();
-    let mut child = tokio::process::Command::new(&nginx)
-        .arg("-p")
-        .arg(scratch.path())
-        .arg("-c")
-        .arg(&conf_file)
-        .args(["-e", "stderr", "-g"])
-        .arg(format!(
-            "daemon off; master_process off; pid {}/nginx.pid;",
-            scratch.path().display()
-        ))
-        .kill_on_drop(true)
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while tokio::net::TcpStream::connect(("127.0.0.1", http_port))
-        .await
-        .is_err()
-    {
-        assert!(Instant::now() < deadline, "nginx did not start");
-        assert!(child.try_wait().unwrap().is_none(), "nginx exited");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-
+    let proxy = Nginx::start(&nginx, &servers.iter().collect::<Vec<_>>()).await;
+    let (grpc_port, http_port) = (proxy.grpc_port, proxy.http_port);
     let channel = tonic::transport::Channel::from_shared(format!("http://127.0.0.1:{grpc_port}"))
         .unwrap()
         .connect()
@@ -712,8 +737,157 @@ async fn nginx_spreads_grpc_and_http_over_two_replicas() {
     assert!(grpc_counts.iter().all(|n| *n > 0), "gRPC {grpc_counts:?}");
     assert!(http_counts.iter().all(|n| *n > 0), "HTTP {http_counts:?}");
 
-    child.kill().await.unwrap();
+    drop(proxy);
     for s in servers {
         s.shutdown().await;
     }
+}
+
+/// An HTTP client whose connections come from `local` (a loopback address of its own).
+fn http_from(local: &str) -> reqwest::Client {
+    reqwest::Client::builder()
+        .local_address(local.parse::<std::net::IpAddr>().unwrap())
+        .build()
+        .unwrap()
+}
+
+/// The statuses of `n` `GET /v1/episodes` with `key` and optionally a forged
+/// `X-Forwarded-For`, each 429 checked for its `Retry-After`.
+async fn list_statuses(
+    http: &reqwest::Client,
+    base: &str,
+    key: &str,
+    forged: Option<&str>,
+    n: usize,
+) -> BTreeMap<u16, usize> {
+    let mut counts = BTreeMap::new();
+    for _ in 0..n {
+        let mut r = http.get(format!("{base}/v1/episodes")).bearer_auth(key);
+        if let Some(f) = forged {
+            r = r.header("x-forwarded-for", f);
+        }
+        let r = r.send().await.unwrap();
+        if r.status() == 429 {
+            let wait: u64 = r.headers()["retry-after"]
+                .to_str()
+                .unwrap()
+                .parse()
+                .unwrap();
+            assert!((1..=61).contains(&wait), "{wait}");
+        }
+        *counts.entry(r.status().as_u16()).or_default() += 1;
+    }
+    counts
+}
+
+/// Behind nginx with `docker/nginx.conf`, every client's TCP peer is nginx. With nginx's
+/// address trusted, client X's 100 wrong keys throttle X only: client Y's valid key answers
+/// at once and Y's own wrong key is still told UNAUTHENTICATED, over HTTP and gRPC. A
+/// forged `X-Forwarded-For` is believed from no one but nginx: sent straight to the server
+/// it is ignored, and through nginx only the address nginx appended counts.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn behind_nginx_wrong_keys_throttle_their_client_only() {
+    let Some(nginx) = program("nginx", "LAVIRA_REQUIRE_NGINX") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let mut settings = support::stub_settings(dir.path(), &support::model_stub());
+    // nginx reaches the server from 127.0.0.1; the clients come from 127.0.0.4 and up.
+    settings.trusted_proxies = vec!["127.0.0.1".into()];
+    let limit = settings.limits.auth_failures_per_minute as usize;
+    let server = RunningServer::start(settings).await.unwrap();
+    let proxy = Nginx::start(&nginx, &[&server]).await;
+    let via_nginx = format!("http://127.0.0.1:{}", proxy.http_port);
+
+    // HTTP: X (127.0.0.5) sends 100 wrong keys; past the limit they are 429.
+    let x = list_statuses(&http_from("127.0.0.5"), &via_nginx, "wrong", None, 100).await;
+    assert_eq!(x.get(&401), Some(&limit), "{x:?}");
+    assert_eq!(x.get(&429), Some(&(100 - limit)), "{x:?}");
+    // Y (127.0.0.4): the valid key answers at once, every time; a wrong one is 401.
+    let y_http = http_from("127.0.0.4");
+    let started = Instant::now();
+    let y = list_statuses(&y_http, &via_nginx, "dev-key", None, 20).await;
+    let y_elapsed = started.elapsed();
+    assert_eq!(y, BTreeMap::from([(200, 20)]), "{y:?}");
+    let y_wrong = list_statuses(&y_http, &via_nginx, "wrong", None, 1).await;
+    assert_eq!(y_wrong, BTreeMap::from([(401, 1)]));
+
+    // gRPC: the same through nginx's gRPC listener, X from 127.0.0.6.
+    let channel = |local: &str| {
+        tonic::transport::Endpoint::from_shared(format!("http://127.0.0.1:{}", proxy.grpc_port))
+            .unwrap()
+            .local_address(Some(local.parse().unwrap()))
+            .connect_lazy()
+    };
+    let list = |key: &str| {
+        let mut r = tonic::Request::new(pb::ListEpisodesRequest::default());
+        r.metadata_mut()
+            .insert("authorization", format!("Bearer {key}").parse().unwrap());
+        r
+    };
+    let mut gx = support::DevClient::new(channel("127.0.0.6"));
+    let mut codes = BTreeMap::new();
+    for _ in 0..100 {
+        let e = gx.list_episodes(list("wrong")).await.unwrap_err();
+        if e.code() == tonic::Code::ResourceExhausted {
+            use tonic_types::StatusExt;
+            let retry = e.get_details_retry_info().and_then(|r| r.retry_delay);
+            assert!(retry.is_some_and(|d| d > Duration::ZERO), "{e:?}");
+        }
+        *codes.entry(format!("{:?}", e.code())).or_insert(0usize) += 1;
+    }
+    assert_eq!(codes.get("Unauthenticated"), Some(&limit), "{codes:?}");
+    assert_eq!(
+        codes.get("ResourceExhausted"),
+        Some(&(100 - limit)),
+        "{codes:?}"
+    );
+    let mut gy = support::DevClient::new(channel("127.0.0.4"));
+    for _ in 0..20 {
+        gy.list_episodes(list("dev-key")).await.unwrap();
+    }
+    let e = gy.list_episodes(list("wrong")).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e:?}");
+
+    // Forged: straight to the server from 127.0.0.7 (not a trusted proxy), claiming to be
+    // 127.0.0.8. The failures are 127.0.0.7's; 127.0.0.8 through nginx is not throttled.
+    let direct = format!("http://{}", server.http_addr);
+    let f = list_statuses(
+        &http_from("127.0.0.7"),
+        &direct,
+        "wrong",
+        Some("127.0.0.8"),
+        limit + 5,
+    )
+    .await;
+    assert_eq!(f.get(&429), Some(&5), "{f:?}");
+    let other = list_statuses(&http_from("127.0.0.8"), &via_nginx, "wrong", None, 1).await;
+    assert_eq!(
+        other,
+        BTreeMap::from([(401, 1)]),
+        "the forged header was believed"
+    );
+    // Through nginx, from 127.0.0.9 claiming 127.0.0.4: nginx appends .9, which counts.
+    let f = list_statuses(
+        &http_from("127.0.0.9"),
+        &via_nginx,
+        "wrong",
+        Some("127.0.0.4"),
+        limit + 5,
+    )
+    .await;
+    assert_eq!(f.get(&429), Some(&5), "{f:?}");
+    let y_wrong = list_statuses(&y_http, &via_nginx, "wrong", None, 1).await;
+    assert_eq!(
+        y_wrong,
+        BTreeMap::from([(401, 1)]),
+        "Y was throttled for .9's failures"
+    );
+
+    eprintln!(
+        "behind nginx: X's 100 wrong keys: {x:?} (HTTP), {codes:?} (gRPC); Y's 20 valid keys: \
+         {y:?} in {y_elapsed:?}, 0 refused over gRPC"
+    );
+    drop(proxy);
+    server.shutdown().await;
 }
