@@ -5,6 +5,7 @@
 
 use crate::support;
 
+use futures::StreamExt;
 use lavira_proto::v1 as pb;
 use lavira_proto::v1::navigation_client::NavigationClient;
 use lavira_server::config::{Settings, TenantConfig};
@@ -162,10 +163,12 @@ async fn half_sent_requests_are_closed_after_the_header_timeout_and_block_nobody
     server.shutdown().await;
 }
 
-/// Past `auth_failures_per_minute` wrong keys from one address, that address is refused
-/// RESOURCE_EXHAUSTED, even with a right key, over gRPC and HTTP alike.
+/// Past `auth_failures_per_minute` wrong keys from one address, that address's wrong
+/// keys are answered RESOURCE_EXHAUSTED with the wait (gRPC `RetryInfo`, HTTP
+/// `Retry-After`) instead of UNAUTHENTICATED; a right key from it is still served.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn failed_authentications_are_throttled_per_address() {
+    use tonic_types::StatusExt;
     let mut s = settings(Duration::ZERO);
     s.limits.auth_failures_per_minute = 5;
     let server = RunningServer::start(s).await.unwrap();
@@ -177,16 +180,279 @@ async fn failed_authentications_are_throttled_per_address() {
     }
     let e = c.list_episodes(authed("wrong", list())).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
-    let e = c.list_episodes(authed(KEY_A, list())).await.unwrap_err();
-    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
     assert!(e.message().contains("failed authentications"), "{e:?}");
-    let r = reqwest::Client::new()
-        .get(format!("http://{}/v1/episodes", server.http_addr))
+    let wait = e
+        .get_details_retry_info()
+        .and_then(|r| r.retry_delay)
+        .unwrap();
+    assert!(wait > Duration::from_secs(50), "{wait:?}");
+    // The right key is admitted: failures never refuse it.
+    c.list_episodes(authed(KEY_A, list())).await.unwrap();
+    let http = reqwest::Client::new();
+    let get = |key: &'static str| {
+        http.get(format!("http://{}/v1/episodes", server.http_addr))
+            .header("authorization", format!("Bearer {key}"))
+            .send()
+    };
+    let r = get("wrong").await.unwrap();
+    assert_eq!(r.status(), 429);
+    let secs: u64 = r.headers()["retry-after"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!((50..=60).contains(&secs), "{secs}");
+    assert_eq!(get(KEY_A).await.unwrap().status(), 200);
+    server.shutdown().await;
+}
+
+/// A raw HTTP/2 connection to the gRPC listener, for requests whose body is trickled.
+async fn h2_connection(
+    addr: std::net::SocketAddr,
+) -> hyper::client::conn::http2::SendRequest<
+    http_body_util::StreamBody<
+        std::pin::Pin<
+            Box<
+                dyn futures::Stream<
+                        Item = Result<hyper::body::Frame<bytes::Bytes>, std::convert::Infallible>,
+                    > + Send,
+            >,
+        >,
+    >,
+> {
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let (send, conn) = hyper::client::conn::http2::handshake(
+        hyper_util::rt::TokioExecutor::new(),
+        hyper_util::rt::TokioIo::new(tcp),
+    )
+    .await
+    .unwrap();
+    tokio::spawn(conn);
+    send
+}
+
+/// An `Observe` whose message declares `declared` bytes and then arrives `chunk` bytes
+/// every `gap`, `chunks` times at most: the gRPC status (or the connection's error) and
+/// when it came.
+async fn trickled_observe(
+    addr: std::net::SocketAddr,
+    key: Option<&str>,
+    declared: u32,
+    chunks: usize,
+    gap: Duration,
+) -> (String, Duration) {
+    let mut send = h2_connection(addr).await;
+    let mut prefix = vec![0u8];
+    prefix.extend_from_slice(&declared.to_be_bytes());
+    let first =
+        futures::stream::once(
+            async move { Ok(hyper::body::Frame::data(bytes::Bytes::from(prefix))) },
+        );
+    let rest = futures::stream::iter(0..chunks).then(move |_| async move {
+        tokio::time::sleep(gap).await;
+        Ok(hyper::body::Frame::data(bytes::Bytes::from_static(
+            &[0x0a; 16],
+        )))
+    });
+    let body: std::pin::Pin<Box<dyn futures::Stream<Item = _> + Send>> =
+        Box::pin(first.chain(rest));
+    let mut req = hyper::Request::post(format!("http://{addr}/lavira.v1.Navigation/Observe"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers");
+    if let Some(k) = key {
+        req = req.header("authorization", format!("Bearer {k}"));
+    }
+    let started = Instant::now();
+    let response = send
+        .send_request(req.body(http_body_util::StreamBody::new(body)).unwrap())
+        .await;
+    let status = match response {
+        Err(e) => format!("error: {e}"),
+        Ok(r) => match r.headers().get("grpc-status") {
+            Some(s) => s.to_str().unwrap().to_string(),
+            None => {
+                // The status comes in the trailers once the server gave up on the body.
+                use http_body_util::BodyExt;
+                match r.into_body().collect().await {
+                    Ok(b) => b
+                        .trailers()
+                        .and_then(|t| t.get("grpc-status"))
+                        .map(|s| s.to_str().unwrap().to_string())
+                        .unwrap_or_default(),
+                    Err(e) => format!("error: {e}"),
+                }
+            }
+        },
+    };
+    (status, started.elapsed())
+}
+
+/// An HTTP/1 `POST` of an observation declaring `declared` bytes of body, then sent
+/// `chunk` bytes every `gap` (`chunks` times at most) until the server answers: the status
+/// line it answered (empty when it only closed) and when.
+async fn trickled_post(
+    addr: std::net::SocketAddr,
+    key: Option<&str>,
+    declared: usize,
+    chunks: usize,
+    gap: Duration,
+) -> (String, Duration) {
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let auth = key.map_or(String::new(), |k| format!("Authorization: Bearer {k}\r\n"));
+    let head = format!(
+        "POST /v1/episodes/0123456789abcdef0123456789abcdef/observations HTTP/1.1\r\n\
+         Host: lavira\r\nContent-Type: application/json\r\n{auth}\
+         Content-Length: {declared}\r\n\r\n{{"
+    );
+    let started = Instant::now();
+    tcp.write_all(head.as_bytes()).await.unwrap();
+    let mut buf = vec![0u8; 4096];
+    for _ in 0..chunks {
+        tokio::select! {
+            read = tcp.read(&mut buf) => {
+                let n = read.unwrap_or(0);
+                let text = String::from_utf8_lossy(&buf[..n]);
+                return (text.lines().next().unwrap_or_default().to_string(), started.elapsed());
+            }
+            () = tokio::time::sleep(gap) => {
+                if tcp.write_all(b"\"aaaaaaaaaaaaaa").await.is_err() {
+                    break;
+                }
+            }
+        }
+    }
+    let n = tokio::time::timeout(Duration::from_secs(5), tcp.read(&mut buf))
+        .await
+        .map_or(0, |r| r.unwrap_or(0));
+    let text = String::from_utf8_lossy(&buf[..n]);
+    (
+        text.lines().next().unwrap_or_default().to_string(),
+        started.elapsed(),
+    )
+}
+
+/// 512 connections per listener send an observation's headers without a (right) key and
+/// then trickle its body, declared 64 MiB: each is answered at once, its body unread, and
+/// holds nothing. An authenticated observation beside them answers within 100 ms (the
+/// assertion allows for a loaded machine; the figure is printed) and the server's RSS
+/// grows less than 64 MiB. Loopback only; every loop is bounded (200 chunks at most).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unauthenticated_slow_bodies_are_answered_unread_and_hold_nothing() {
+    const SLOW: usize = 512;
+    let server = RunningServer::start(settings(Duration::ZERO))
+        .await
+        .unwrap();
+    let mut c = grpc(&server).await;
+    let (e_http, e_grpc) = (create(&mut c, KEY_A).await, create(&mut c, KEY_A).await);
+    let http = reqwest::Client::new();
+    let observe_http = |id: &str, x: f64, seq: u64| {
+        let body = serde_json::to_vec(&support::observation(id, x, Some(seq))).unwrap();
+        http.post(format!(
+            "http://{}/v1/episodes/{id}/observations",
+            server.http_addr
+        ))
         .header("authorization", format!("Bearer {KEY_A}"))
+        .header("content-type", "application/json")
+        .body(body)
+        .send()
+    };
+    // One of each first, so the baseline holds an episode's state and the first decision.
+    assert_eq!(observe_http(&e_http, 0.0, 0).await.unwrap().status(), 200);
+    c.observe(authed(KEY_A, support::observation(&e_grpc, 0.0, Some(0))))
+        .await
+        .unwrap();
+    let rss = lavira_server::service::metrics::resident_bytes;
+    let before = rss().unwrap_or(0);
+
+    let gap = Duration::from_millis(50);
+    let mut slow = Vec::with_capacity(2 * SLOW);
+    for i in 0..SLOW {
+        let key = (i % 2 == 0).then_some("wrong");
+        let (h, g) = (server.http_addr, server.grpc_addr);
+        slow.push(tokio::spawn(async move {
+            ("http", trickled_post(h, key, 64 << 20, 200, gap).await)
+        }));
+        slow.push(tokio::spawn(async move {
+            ("grpc", trickled_observe(g, key, 64 << 20, 200, gap).await)
+        }));
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let t = Instant::now();
+    assert_eq!(observe_http(&e_http, 0.1, 1).await.unwrap().status(), 200);
+    let http_beside = t.elapsed();
+    let t = Instant::now();
+    c.observe(authed(KEY_A, support::observation(&e_grpc, 0.1, Some(1))))
+        .await
+        .unwrap();
+    let grpc_beside = t.elapsed();
+    let after = rss().unwrap_or(0);
+
+    let mut answers: std::collections::BTreeMap<(String, String), usize> = Default::default();
+    let mut slowest = Duration::ZERO;
+    for task in slow {
+        let (listener, (answer, took)) = task.await.unwrap();
+        slowest = slowest.max(took);
+        *answers.entry((listener.to_string(), answer)).or_default() += 1;
+    }
+    let grown = after.saturating_sub(before);
+    eprintln!(
+        "{SLOW} slow unauthenticated bodies per listener: answers {answers:?}, the slowest \
+         after {slowest:?}; an observation beside them: HTTP {http_beside:?}, gRPC \
+         {grpc_beside:?}; RSS {} -> {} MiB (+{} MiB)",
+        before >> 20,
+        after >> 20,
+        grown >> 20
+    );
+    // Wrong key or none: UNAUTHENTICATED (HTTP 401, gRPC 16), or past the failures the
+    // address may make (all come from 127.0.0.1 here) RESOURCE_EXHAUSTED (429, 8): every
+    // connection answered, none by a timeout.
+    let answered = |listener: &str, refusals: [&str; 2]| {
+        answers
+            .iter()
+            .filter(|((l, a), _)| l == listener && refusals.iter().any(|r| a.starts_with(r)))
+            .map(|(_, n)| n)
+            .sum::<usize>()
+    };
+    assert_eq!(
+        answered("http", ["HTTP/1.1 401", "HTTP/1.1 429"]),
+        SLOW,
+        "{answers:?}"
+    );
+    assert_eq!(answered("grpc", ["16", "8"]), SLOW, "{answers:?}");
+    assert!(slowest < Duration::from_secs(5), "{slowest:?}");
+    assert!(grown < 64 << 20, "RSS grew {grown} bytes");
+    assert!(http_beside < Duration::from_millis(500), "{http_beside:?}");
+    assert!(grpc_beside < Duration::from_millis(500), "{grpc_beside:?}");
+    server.shutdown().await;
+}
+
+/// With a key, a body (HTTP) or a message (gRPC) must still arrive within
+/// `limits.body_read_timeout_s` once begun: one trickled slower is refused
+/// INVALID_ARGUMENT naming `body`, soon after the deadline.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_authenticated_body_past_its_read_deadline_is_refused() {
+    let mut s = settings(Duration::ZERO);
+    s.limits.body_read_timeout_s = 1.0;
+    let server = RunningServer::start(s).await.unwrap();
+    let gap = Duration::from_millis(100);
+    let (line, took) = trickled_post(server.http_addr, Some(KEY_A), 100_000, 60, gap).await;
+    assert!(line.starts_with("HTTP/1.1 400"), "{line}");
+    assert!(took < Duration::from_secs(3), "{took:?}");
+    let (status, took) = trickled_observe(server.grpc_addr, Some(KEY_A), 100_000, 60, gap).await;
+    assert_eq!(status, "3", "INVALID_ARGUMENT");
+    assert!(took < Duration::from_secs(3), "{took:?}");
+    // And a body that is merely large, sent at once with a wrong key, is answered 401.
+    let r = reqwest::Client::new()
+        .post(format!(
+            "http://{}/v1/episodes/0123456789abcdef0123456789abcdef/observations",
+            server.http_addr
+        ))
+        .header("authorization", "Bearer wrong")
+        .body(vec![b' '; 1 << 20])
         .send()
         .await
         .unwrap();
-    assert_eq!(r.status(), 429);
+    assert_eq!(r.status(), 401);
     server.shutdown().await;
 }
 
@@ -281,8 +547,14 @@ async fn tenant_rate_and_decision_limits() {
         match c.list_episodes(authed(KEY_A, list())).await {
             Ok(_) => {}
             Err(e) => {
+                use tonic_types::StatusExt;
                 assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{e:?}");
                 assert!(e.message().contains("requests/s"), "{e:?}");
+                let wait = e.get_details_retry_info().and_then(|r| r.retry_delay);
+                assert!(
+                    wait.is_some_and(|w| w <= Duration::from_millis(250)),
+                    "{e:?}"
+                );
                 refused += 1;
             }
         }

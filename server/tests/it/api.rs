@@ -768,6 +768,29 @@ async fn unknown_query_keys_are_refused_naming_the_key() {
         assert_eq!(body["error"]["code"], "INVALID_ARGUMENT", "{body}");
         assert_eq!(body["error"]["field"], key, "{body}");
     }
+    // A value that is not of its parameter's type names the parameter, and a number in
+    // the message is written short.
+    for (path, key) in [
+        ("/v1/usage?since_unix_s=abc", "since_unix_s"),
+        ("/v1/usage?until_unix_s=1e300", "until_unix_s"),
+        ("/v1/usage?since_unix_s=1e300", "since_unix_s"),
+        ("/v1/usage?since_unix_s=1&since_unix_s=2", "since_unix_s"),
+        ("/v1/episodes?page_size=-3", "page_size"),
+        ("/v1/episodes?page_size=lots", "page_size"),
+    ] {
+        let r = h.get_as_a(path).await;
+        assert_eq!(r.status(), 400, "{path}");
+        let body: serde_json::Value = r.json().await.unwrap();
+        assert_eq!(body["error"]["field"], key, "{path}: {body}");
+        let message = body["error"]["message"].as_str().unwrap();
+        assert!(message.len() < 120, "{path}: {message}");
+    }
+    let r = h.get_as_a("/v1/usage?since_unix_s=1e300").await;
+    let body: serde_json::Value = r.json().await.unwrap();
+    assert!(
+        body["error"]["message"].as_str().unwrap().contains("1e300"),
+        "{body}"
+    );
     for path in [
         "/v1/usage?since_unix_s=0&until_unix_s=0&episode_id=&tenant_id=",
         "/v1/episodes?page_size=10&page_token=",
@@ -801,6 +824,17 @@ async fn malformed_requests_are_invalid_argument() {
         .await
         .unwrap_err();
     assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err}");
+    // With the BadRequest every INVALID_ARGUMENT carries, naming the request as a whole.
+    {
+        use tonic_types::StatusExt;
+        let violations = err.get_details_bad_request().unwrap().field_violations;
+        assert_eq!(violations.len(), 1, "{violations:?}");
+        assert_eq!(violations[0].field, "request");
+        assert!(
+            violations[0].description.contains("decode"),
+            "{violations:?}"
+        );
+    }
     let r = h
         .http
         .post(h.url("/v1/episodes"))
