@@ -200,7 +200,6 @@ fn decode_bounded(
         Container::Jpeg => (image::ImageFormat::Jpeg, "JPEG"),
         Container::Png => (image::ImageFormat::Png, "PNG"),
     };
-    check_complete(&img.data, container).map_err(|m| bad(format!("{name} {m}")))?;
     // Reading the decoder's header allocates nothing in proportion to the image.
     let mut decoder = image::ImageReader::with_format(std::io::Cursor::new(&img.data), format)
         .into_decoder()
@@ -212,6 +211,8 @@ fn decode_bounded(
             img.width, img.height
         )));
     }
+    // Only after the size check: the JPEG walk visits every block of the declared size.
+    check_complete(&img.data, container).map_err(|m| bad(format!("{name} {m}")))?;
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(spec.width);
     limits.max_image_height = Some(spec.height);
@@ -225,20 +226,15 @@ fn decode_bounded(
         .map_err(|e| bad(format!("cannot decode {name}: {e}")))
 }
 
-/// Whether `data` ends where the format says the image ends: a JPEG with its end-of-image
-/// marker, a PNG with its `IEND` chunk, and nothing after either.
-fn check_complete(data: &[u8], container: Container) -> Result<(), &'static str> {
+/// Whether `data` holds the whole image: a JPEG every block of its frame coded before its
+/// end-of-image marker, and nothing after it (`whole_image`); a PNG ending with its `IEND`
+/// chunk (image data that ends early is the PNG decoder's own error).
+fn check_complete(data: &[u8], container: Container) -> Result<(), String> {
     const PNG_IEND: [u8; 12] = [0, 0, 0, 0, b'I', b'E', b'N', b'D', 0xAE, 0x42, 0x60, 0x82];
-    let ok = match container {
-        // Entropy-coded JPEG data never holds an unstuffed 0xFF, so the last two bytes
-        // being EOI means the scan was not cut short.
-        Container::Jpeg => data.ends_with(&[0xFF, 0xD9]),
-        Container::Png => data.ends_with(&PNG_IEND),
-    };
-    if ok {
-        Ok(())
-    } else {
-        Err("is truncated or has bytes after its end")
+    match container {
+        Container::Jpeg => crate::whole_image::check_jpeg(data),
+        Container::Png if data.ends_with(&PNG_IEND) => Ok(()),
+        Container::Png => Err("is truncated or has bytes after its end".into()),
     }
 }
 
@@ -628,23 +624,33 @@ mod tests {
             depth_u16(128, 96),
         );
         decode(request(good), &c).unwrap();
+        // Cut, and cut with the end-of-image marker appended (which decoders take as the
+        // end and paint the rest grey).
         for percent in (50..=95).step_by(5) {
-            let cut = full[..full.len() * percent / 100].to_vec();
-            let view = encoded_view(
-                image(pb::ImageEncoding::Jpeg, 128, 96, cut),
-                depth_u16(128, 96),
-            );
-            let err = decode(request(view), &c).unwrap_err();
-            assert_eq!(err.field(), Some("views[0].rgb.data"), "{percent} %: {err}");
+            for tail in [&[][..], &[0xFF, 0xD9]] {
+                let mut cut = full[..full.len() * percent / 100].to_vec();
+                cut.extend_from_slice(tail);
+                let view = encoded_view(
+                    image(pb::ImageEncoding::Jpeg, 128, 96, cut),
+                    depth_u16(128, 96),
+                );
+                let err = decode(request(view), &c).unwrap_err();
+                assert_eq!(err.field(), Some("views[0].rgb.data"), "{percent} %: {err}");
+                assert!(err.to_string().contains("JPEG"), "{err}");
+            }
         }
         let mut padded = full.clone();
         padded.extend_from_slice(b"trailing");
         let png = zero_png(128, 96, 2, 8);
         let mut png_padded = png.clone();
         png_padded.push(0);
+        // A PNG whose image data ends early, with its IEND chunk appended.
+        let mut png_cut = png[..png.len() / 2].to_vec();
+        png_cut.extend_from_slice(&png[png.len() - 12..]);
         for (encoding, data) in [
             (pb::ImageEncoding::Jpeg, padded),
             (pb::ImageEncoding::Png, png[..png.len() / 2].to_vec()),
+            (pb::ImageEncoding::Png, png_cut),
             (pb::ImageEncoding::Png, png_padded),
         ] {
             let view = encoded_view(image(encoding, 128, 96, data), depth_u16(128, 96));

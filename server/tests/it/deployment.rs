@@ -30,12 +30,14 @@ fn read_docker(file: &str) -> String {
 }
 
 /// One service of `compose.yaml`: its scalar keys (`image`, `restart`…), environment (values
-/// as written) and volume mounts.
+/// as written), volume mounts, published ports and networks.
 #[derive(Debug, Default)]
 struct Service {
     keys: BTreeMap<String, String>,
     environment: BTreeMap<String, String>,
     volumes: Vec<String>,
+    ports: Vec<String>,
+    networks: Vec<String>,
 }
 
 /// The services of a compose file, read for the subset `docker/compose.yaml` uses: services
@@ -69,7 +71,17 @@ fn compose_services(text: &str) -> BTreeMap<String, Service> {
             }
             4 => {
                 section = item.strip_suffix(':').unwrap_or_default();
-                if let (Some(s), Some((k, v))) = (
+                // The inline list form, `networks: [default, edge]`.
+                if let (Some(list), Some(s)) = (
+                    item.strip_prefix("networks: ["),
+                    service.as_ref().and_then(|n| services.get_mut(n)),
+                ) {
+                    s.networks = list
+                        .trim_end_matches(']')
+                        .split(',')
+                        .map(|n| n.trim().to_string())
+                        .collect();
+                } else if let (Some(s), Some((k, v))) = (
                     service.as_ref().and_then(|n| services.get_mut(n)),
                     item.split_once(": "),
                 ) {
@@ -88,6 +100,9 @@ fn compose_services(text: &str) -> BTreeMap<String, Service> {
                             .insert(k.trim().to_string(), v.trim().to_string());
                     }
                     "volumes" => s.volumes.push(item.trim_start_matches("- ").to_string()),
+                    "ports" => s
+                        .ports
+                        .push(item.trim_start_matches("- ").trim_matches('"').to_string()),
                     _ => {}
                 }
             }
@@ -241,6 +256,11 @@ fn each_replica_loads_the_docker_config_with_its_compose_environment() {
             Some(env["LAVIRA_DATABASE_URL"].as_str())
         );
 
+        // The client's address is believed from the load balancer's network only: the
+        // replica and nginx share `edge`, whose block is the one trusted.
+        assert_eq!(s.trusted_proxies, [edge_subnet()], "{name}");
+        assert!(service.networks.contains(&"edge".to_string()), "{name}");
+
         // Spans go to the collector of this compose file; the instance id is the
         // container's host name (`telemetry::instance_id`), never one written here, which
         // `--scale` would copy.
@@ -314,6 +334,55 @@ fn each_replica_loads_the_docker_config_with_its_compose_environment() {
     let compose = read_docker("compose.yaml");
     for (k, _) in SHELL {
         assert!(compose.lines().take(5).any(|l| l.contains(k)), "{k}");
+    }
+}
+
+/// The block of compose's `edge` network (the load balancer and the replicas).
+fn edge_subnet() -> String {
+    let compose = read_docker("compose.yaml");
+    let edge = compose.find("\n  edge:").expect("an edge network");
+    compose[edge..]
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("- subnet: "))
+        .expect("edge has a subnet")
+        .to_string()
+}
+
+/// The admin listener (metrics: every tenant's spend) binds 0.0.0.0 inside the replicas'
+/// containers, reachable on compose's networks only: no service publishes a port that
+/// reaches it, the load balancer publishes the tenant listeners alone and proxies no
+/// admin port, and the load balancer is on `edge` only.
+#[test]
+fn no_published_port_reaches_the_admin_listener() {
+    let services = compose_services(&read_docker("compose.yaml"));
+    let admin_port = image_environment()["LAVIRA_ADMIN_ADDR"]
+        .rsplit(':')
+        .next()
+        .unwrap()
+        .to_string();
+    assert_eq!(admin_port, "9090");
+    for (name, replica) in replicas(&services) {
+        assert!(
+            replica.ports.is_empty(),
+            "{name} publishes {:?}",
+            replica.ports
+        );
+    }
+    let lb = &services["load-balancer"];
+    assert_eq!(lb.ports, ["50051:50051", "8080:8080"]);
+    assert_eq!(lb.networks, ["edge"]);
+    let nginx = read_docker("nginx.conf");
+    assert!(
+        !nginx.contains(&format!(":{admin_port}")),
+        "nginx proxies the admin port"
+    );
+    // What else is published is on the host's loopback only (Grafana, Prometheus).
+    for (name, s) in &services {
+        if name != "load-balancer" {
+            for p in &s.ports {
+                assert!(p.starts_with("127.0.0.1:"), "{name} publishes {p}");
+            }
+        }
     }
 }
 
@@ -681,13 +750,15 @@ impl Nginx {
             .spawn()
             .unwrap();
         let deadline = Instant::now() + Duration::from_secs(10);
-        while tokio::net::TcpStream::connect(("127.0.0.1", http_port))
-            .await
-            .is_err()
-        {
-            assert!(Instant::now() < deadline, "nginx did not start");
-            assert!(child.try_wait().unwrap().is_none(), "nginx exited");
-            tokio::time::sleep(Duration::from_millis(50)).await;
+        for port in [http_port, grpc_port] {
+            while tokio::net::TcpStream::connect(("127.0.0.1", port))
+                .await
+                .is_err()
+            {
+                assert!(Instant::now() < deadline, "nginx did not start");
+                assert!(child.try_wait().unwrap().is_none(), "nginx exited");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
         }
         Nginx {
             child,
@@ -1094,4 +1165,153 @@ async fn nginx_keeps_an_episode_on_one_replica_and_moves_it_when_that_one_dies()
         "nginx routes on the header the clients send"
     );
     lb.child.kill().await.unwrap();
+}
+
+/// An HTTP client whose connections come from `local` (a loopback address of its own).
+fn http_from(local: &str) -> reqwest::Client {
+    reqwest::Client::builder()
+        .local_address(local.parse::<std::net::IpAddr>().unwrap())
+        .build()
+        .unwrap()
+}
+
+/// The statuses of `n` `GET /v1/episodes` with `key` and optionally a forged
+/// `X-Forwarded-For`, each 429 checked for its `Retry-After`.
+async fn list_statuses(
+    http: &reqwest::Client,
+    base: &str,
+    key: &str,
+    forged: Option<&str>,
+    n: usize,
+) -> BTreeMap<u16, usize> {
+    let mut counts = BTreeMap::new();
+    for _ in 0..n {
+        let mut r = http.get(format!("{base}/v1/episodes")).bearer_auth(key);
+        if let Some(f) = forged {
+            r = r.header("x-forwarded-for", f);
+        }
+        let r = r.send().await.unwrap();
+        if r.status() == 429 {
+            let wait: u64 = r.headers()["retry-after"]
+                .to_str()
+                .unwrap()
+                .parse()
+                .unwrap();
+            assert!((1..=61).contains(&wait), "{wait}");
+        }
+        *counts.entry(r.status().as_u16()).or_default() += 1;
+    }
+    counts
+}
+
+/// Behind nginx with `docker/nginx.conf`, every client's TCP peer is nginx. With nginx's
+/// address trusted, client X's 100 wrong keys throttle X only: client Y's valid key answers
+/// at once and Y's own wrong key is still told UNAUTHENTICATED, over HTTP and gRPC. A
+/// forged `X-Forwarded-For` is believed from no one but nginx: sent straight to the server
+/// it is ignored, and through nginx only the address nginx appended counts.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn behind_nginx_wrong_keys_throttle_their_client_only() {
+    let Some(nginx) = program("nginx", "LAVIRA_REQUIRE_NGINX") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let mut settings = support::stub_settings(dir.path(), &support::model_stub());
+    // nginx reaches the server from 127.0.0.1; the clients come from 127.0.0.4 and up.
+    settings.trusted_proxies = vec!["127.0.0.1".into()];
+    let limit = settings.limits.auth_failures_per_minute as usize;
+    let server = RunningServer::start(settings).await.unwrap();
+    let proxy = Nginx::start(&nginx, &[(server.grpc_addr, server.http_addr); 2]).await;
+    let via_nginx = format!("http://127.0.0.1:{}", proxy.http_port);
+
+    // HTTP: X (127.0.0.5) sends 100 wrong keys; past the limit they are 429.
+    let x = list_statuses(&http_from("127.0.0.5"), &via_nginx, "wrong", None, 100).await;
+    assert_eq!(x.get(&401), Some(&limit), "{x:?}");
+    assert_eq!(x.get(&429), Some(&(100 - limit)), "{x:?}");
+    // Y (127.0.0.4): the valid key answers at once, every time; a wrong one is 401.
+    let y_http = http_from("127.0.0.4");
+    let started = Instant::now();
+    let y = list_statuses(&y_http, &via_nginx, "dev-key", None, 20).await;
+    let y_elapsed = started.elapsed();
+    assert_eq!(y, BTreeMap::from([(200, 20)]), "{y:?}");
+    let y_wrong = list_statuses(&y_http, &via_nginx, "wrong", None, 1).await;
+    assert_eq!(y_wrong, BTreeMap::from([(401, 1)]));
+
+    // gRPC: the same through nginx's gRPC listener, X from 127.0.0.6.
+    let channel = |local: &str| {
+        tonic::transport::Endpoint::from_shared(format!("http://127.0.0.1:{}", proxy.grpc_port))
+            .unwrap()
+            .local_address(Some(local.parse().unwrap()))
+            .connect_lazy()
+    };
+    let list = |key: &str| {
+        let mut r = tonic::Request::new(pb::ListEpisodesRequest::default());
+        r.metadata_mut()
+            .insert("authorization", format!("Bearer {key}").parse().unwrap());
+        r
+    };
+    let mut gx = support::DevClient::new(channel("127.0.0.6"));
+    let mut codes = BTreeMap::new();
+    for _ in 0..100 {
+        let e = gx.list_episodes(list("wrong")).await.unwrap_err();
+        if e.code() == tonic::Code::ResourceExhausted {
+            use tonic_types::StatusExt;
+            let retry = e.get_details_retry_info().and_then(|r| r.retry_delay);
+            assert!(retry.is_some_and(|d| d > Duration::ZERO), "{e:?}");
+        }
+        *codes.entry(format!("{:?}", e.code())).or_insert(0usize) += 1;
+    }
+    assert_eq!(codes.get("Unauthenticated"), Some(&limit), "{codes:?}");
+    assert_eq!(
+        codes.get("ResourceExhausted"),
+        Some(&(100 - limit)),
+        "{codes:?}"
+    );
+    let mut gy = support::DevClient::new(channel("127.0.0.4"));
+    for _ in 0..20 {
+        gy.list_episodes(list("dev-key")).await.unwrap();
+    }
+    let e = gy.list_episodes(list("wrong")).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e:?}");
+
+    // Forged: straight to the server from 127.0.0.7 (not a trusted proxy), claiming to be
+    // 127.0.0.8. The failures are 127.0.0.7's; 127.0.0.8 through nginx is not throttled.
+    let direct = format!("http://{}", server.http_addr);
+    let f = list_statuses(
+        &http_from("127.0.0.7"),
+        &direct,
+        "wrong",
+        Some("127.0.0.8"),
+        limit + 5,
+    )
+    .await;
+    assert_eq!(f.get(&429), Some(&5), "{f:?}");
+    let other = list_statuses(&http_from("127.0.0.8"), &via_nginx, "wrong", None, 1).await;
+    assert_eq!(
+        other,
+        BTreeMap::from([(401, 1)]),
+        "the forged header was believed"
+    );
+    // Through nginx, from 127.0.0.9 claiming 127.0.0.4: nginx appends .9, which counts.
+    let f = list_statuses(
+        &http_from("127.0.0.9"),
+        &via_nginx,
+        "wrong",
+        Some("127.0.0.4"),
+        limit + 5,
+    )
+    .await;
+    assert_eq!(f.get(&429), Some(&5), "{f:?}");
+    let y_wrong = list_statuses(&y_http, &via_nginx, "wrong", None, 1).await;
+    assert_eq!(
+        y_wrong,
+        BTreeMap::from([(401, 1)]),
+        "Y was throttled for .9's failures"
+    );
+
+    eprintln!(
+        "behind nginx: X's 100 wrong keys: {x:?} (HTTP), {codes:?} (gRPC); Y's 20 valid keys: \
+         {y:?} in {y_elapsed:?}, 0 refused over gRPC"
+    );
+    drop(proxy);
+    server.shutdown().await;
 }

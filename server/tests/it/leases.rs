@@ -389,7 +389,15 @@ async fn ending_an_episode_cancels_its_pending_decision() {
         "answered {:?} after the end",
         ended_at.elapsed()
     );
-    assert_eq!(refused.code(), tonic::Code::FailedPrecondition, "{refused:?}");
+    assert_eq!(
+        refused.code(),
+        tonic::Code::FailedPrecondition,
+        "{refused:?}"
+    );
     assert!(refused.message().contains("ended"), "{refused:?}");
-    assert_eq!(stub.calls.load(Ordering::SeqCst), 1, "only the planner call was made");
+    assert_eq!(
+        stub.calls.load(Ordering::SeqCst),
+        1,
+        "only the planner call was made"
+    );
 }
