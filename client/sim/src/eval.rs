@@ -511,6 +511,38 @@ async fn drive_episode(
     }
     let created = client.create_episode(create).await?;
     result.episode_id = created.id.clone();
+    let driven = drive_steps(
+        client,
+        oracle,
+        cfg,
+        ep,
+        rig,
+        model_user,
+        &created.id,
+        result,
+        on_decision,
+    )
+    .await;
+    // However the drive ended, what the episode's calls cost is read from the server and
+    // the episode is ended: an errored episode was paid for too.
+    let accounted = account_episode(client, &created.id, result).await;
+    driven.and(accounted)
+}
+
+/// Observations and commands until STOP, the episode's end, `max_observations` or an error.
+#[allow(clippy::too_many_arguments)]
+async fn drive_steps(
+    client: &NavClient,
+    oracle: Option<&OracleHandle>,
+    cfg: &EvalConfig,
+    ep: &EvalEpisode,
+    rig: &Rig,
+    model_user: &str,
+    episode_id: &str,
+    result: &mut EpisodeResult,
+    on_decision: Option<&DecisionSink>,
+) -> Result<(), ClientError> {
+    let sim = &ep.episode;
     let motion_cfg = MotionConfig::default();
     let mut pose = sim.start;
     let mut drive = client.drive();
@@ -522,7 +554,7 @@ async fn drive_episode(
         }
         let scene = ep.scene.clone();
         let rig_c = rig.clone();
-        let id = created.id.clone();
+        let id = episode_id.to_owned();
         let mut r = std::mem::take(&mut renderer);
         let (req, r) = tokio::task::spawn_blocking(move || {
             let req = observation(&scene, &rig_c, &mut r, &id, pose, seq);
@@ -563,34 +595,64 @@ async fn drive_episode(
     }
     drive.close();
     result.status = status_name(last_status).to_string();
-    let episode = client.get_episode(&created.id).await?;
-    result.status = status_name(api::episode_status(episode.status)).to_string();
-    result.end_reason = episode.end_reason.clone();
-    result.decisions = episode.decisions;
-    result.steps = episode.steps;
-    let trace = client.trace(&created.id).await?;
-    for d in &trace.decisions {
-        for u in d.usage.iter().filter(|u| !u.cache_hit) {
-            match u.stage() {
-                pb::Stage::LanguageAction => result.la_calls += 1,
-                pb::Stage::VisionAction => result.va_calls += 1,
-                pb::Stage::Unspecified => {}
+    Ok(())
+}
+
+/// Reads the episode's status, trace and usage into `result`, and ends it if it is still
+/// active. Every step is tried; the first error is returned.
+async fn account_episode(
+    client: &NavClient,
+    episode_id: &str,
+    result: &mut EpisodeResult,
+) -> Result<(), ClientError> {
+    let mut first_error = None;
+    let mut active = true;
+    match client.get_episode(episode_id).await {
+        Ok(episode) => {
+            result.status = status_name(api::episode_status(episode.status)).to_string();
+            result.end_reason = episode.end_reason.clone();
+            result.decisions = episode.decisions;
+            result.steps = episode.steps;
+            active = api::episode_status(episode.status) == pb::EpisodeStatus::Active;
+        }
+        Err(e) => first_error = Some(e),
+    }
+    match client.trace(episode_id).await {
+        Ok(trace) => {
+            for d in &trace.decisions {
+                for u in d.usage.iter().filter(|u| !u.cache_hit) {
+                    match u.stage() {
+                        pb::Stage::LanguageAction => result.la_calls += 1,
+                        pb::Stage::VisionAction => result.va_calls += 1,
+                        pb::Stage::Unspecified => {}
+                    }
+                }
             }
         }
+        Err(e) => {
+            first_error.get_or_insert(e);
+        }
     }
-    let usage = client.usage(Some(&created.id)).await?;
-    if let Some(t) = usage.totals {
-        result.calls = t.calls;
-        result.cache_hits = t.cache_hits;
-        result.input_tokens = t.input_tokens;
-        result.cached_input_tokens = t.cached_input_tokens;
-        result.output_tokens = t.output_tokens;
-        result.cost_usd = t.cost_usd;
+    if active && let Err(e) = client.end_episode(episode_id).await {
+        first_error.get_or_insert(e);
     }
-    if api::episode_status(episode.status) == pb::EpisodeStatus::Active {
-        client.end_episode(&created.id).await?;
+    // After the end: calls of a failed decision may have been settled meanwhile.
+    match client.usage(Some(episode_id)).await {
+        Ok(usage) => {
+            if let Some(t) = usage.totals {
+                result.calls = t.calls;
+                result.cache_hits = t.cache_hits;
+                result.input_tokens = t.input_tokens;
+                result.cached_input_tokens = t.cached_input_tokens;
+                result.output_tokens = t.output_tokens;
+                result.cost_usd = t.cost_usd;
+            }
+        }
+        Err(e) => {
+            first_error.get_or_insert(e);
+        }
     }
-    Ok(())
+    first_error.map_or(Ok(()), Err)
 }
 
 fn repeat_label(r: usize) -> String {

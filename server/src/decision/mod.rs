@@ -53,6 +53,11 @@ pub struct DecisionInput {
     pub tried_here: Vec<(String, String)>,
     /// [`crate::progress::fingerprint`] of this decision's requests.
     pub fingerprint: u64,
+    /// No model call or retry of the decision's stages runs past it.
+    pub deadline: std::time::Instant,
+    /// Cancelled when the decision is abandoned (the episode ended, its lease was lost, the
+    /// server stops): the calls in flight stop, still billed for what they cost.
+    pub cancel: tokio_util::sync::CancellationToken,
 }
 
 /// What the model stages produced; applied to the runtime under the lock afterwards.

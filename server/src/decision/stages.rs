@@ -12,8 +12,8 @@ use crate::language_action::{
 };
 use crate::look_around::CapturedView;
 use crate::model::{
-    self, CallContext, ChatRequest, ImagePart, Message, ModelError, ModelLayer, Part,
-    ResponseFormat, Role, Stage, StructuredOutcome,
+    self, CallContext, ChatRequest, DecisionBudget, ImagePart, Message, ModelError, ModelLayer,
+    Part, PlannedCall, ResponseFormat, Role, Stage, StructuredOutcome,
 };
 use crate::progress::Shortfall;
 use crate::prompts::PromptSet;
@@ -49,29 +49,13 @@ pub async fn reask_vision(
     let Some(retry) = out.vision_retry.take() else {
         return Ok(());
     };
-    let vars = std::collections::BTreeMap::from([
-        ("reason", short.reason.clone()),
-        ("min_progress", format!("{min_progress_m:.1}")),
-    ]);
-    let text: String = prompts
-        .vision_retry
-        .render(&vars, &[])
-        .map_err(|e| DecisionError::internal("rendering the vision retry prompt", e))?
-        .into_iter()
-        .filter_map(|p| match p {
-            crate::prompts::Piece::Text(t) => Some(t),
-            crate::prompts::Piece::Slot(_) => None,
-        })
-        .collect();
-    let mut request = retry.request;
-    request.messages.push(Message {
-        role: Role::Assistant,
-        parts: vec![Part::Text(retry.answer_text)],
-    });
-    request.messages.push(Message {
-        role: Role::User,
-        parts: vec![Part::Text(text)],
-    });
+    let request = reask_request(
+        prompts,
+        retry.request,
+        retry.answer_text,
+        &short.reason,
+        min_progress_m,
+    )?;
     let (conv, sent, original, want_point) =
         (retry.conv, retry.sent, retry.original, retry.want_point);
     let validator = move |v: &serde_json::Value| {
@@ -124,6 +108,43 @@ pub async fn reask_vision(
     out.reasked = Some(short);
     Ok(())
 }
+
+/// The grounding request asked again: its answer, then the retry prompt with the reason.
+fn reask_request(
+    prompts: &PromptSet,
+    mut request: ChatRequest,
+    answer_text: String,
+    reason: &str,
+    min_progress_m: f64,
+) -> Result<ChatRequest, DecisionError> {
+    let vars = std::collections::BTreeMap::from([
+        ("reason", reason.to_owned()),
+        ("min_progress", format!("{min_progress_m:.1}")),
+    ]);
+    let text: String = prompts
+        .vision_retry
+        .render(&vars, &[])
+        .map_err(|e| DecisionError::internal("rendering the vision retry prompt", e))?
+        .into_iter()
+        .filter_map(|p| match p {
+            crate::prompts::Piece::Text(t) => Some(t),
+            crate::prompts::Piece::Slot(_) => None,
+        })
+        .collect();
+    request.messages.push(Message {
+        role: Role::Assistant,
+        parts: vec![Part::Text(answer_text)],
+    });
+    request.messages.push(Message {
+        role: Role::User,
+        parts: vec![Part::Text(text)],
+    });
+    Ok(request)
+}
+
+/// Tokens allowed for the reason a re-ask quotes ("target 0.3 m away", "blocked 0.4 m
+/// ahead": a few words), in the decision's reservation.
+const REASK_REASON_TOKENS: u64 = 64;
 
 fn history_mode(c: &EpisodeConfig) -> HistoryMode {
     match pb::HistoryMode::try_from(c.ablation.history) {
@@ -243,9 +264,17 @@ fn cache_mode(c: &EpisodeConfig) -> Option<model::CacheMode> {
     }
 }
 
-fn context(input: &DecisionInput, stage: Stage, profile: Option<String>) -> CallContext {
+fn context(
+    input: &DecisionInput,
+    stage: Stage,
+    profile: Option<String>,
+    decision: Option<&DecisionBudget>,
+) -> CallContext {
     let mut ctx = CallContext::new(input.tenant.clone(), input.episode.clone(), stage);
     ctx.profile = profile;
+    ctx.deadline = Some(input.deadline);
+    ctx.cancel = input.cancel.clone();
+    ctx.decision = decision.cloned();
     ctx.cache_mode = cache_mode(&input.config);
     ctx.episode_budget = Some(model::BudgetLimits {
         usd: input.config.budget_usd,
@@ -338,10 +367,11 @@ pub async fn run_models(
     let la_started = Instant::now();
     let la_mode = pb::LanguageActionMode::try_from(input.config.ablation.language_action)
         .unwrap_or(pb::LanguageActionMode::Model);
-    let la_ctx = context(
+    let mut la_ctx = context(
         input,
         Stage::LanguageAction,
         input.config.language_profile.clone(),
+        None,
     );
     let la_profile = if la_mode == pb::LanguageActionMode::AlwaysFront {
         None
@@ -361,8 +391,28 @@ pub async fn run_models(
         "image_encoding_ms".into(),
         serde_json::json!(encoding.elapsed().as_secs_f64() * 1000.0),
     );
-    let language = match la_profile {
-        None => LanguageDecision {
+    let planner = match &la_profile {
+        Some(_) => Some(planner_request(
+            prompts,
+            input,
+            &view_images,
+            user.clone(),
+            &mut records,
+        )?),
+        None => None,
+    };
+    // The decision's calls are reserved for before the first is made.
+    let decision =
+        reserve_decision(models, prompts, input, &la_ctx, planner.as_ref(), &user).await?;
+    la_ctx.decision = decision.clone();
+    if let Some(d) = &decision {
+        records.details.insert(
+            "budget_reserved".into(),
+            serde_json::json!({ "usd": d.reserved.0.usd(), "tokens": d.reserved.1 }),
+        );
+    }
+    let language = match (la_profile, planner) {
+        (None, _) | (_, None) => LanguageDecision {
             progress: String::new(),
             reasoning: "ablation: no Language Action".into(),
             action: LanguageAction::Navigate {
@@ -373,30 +423,14 @@ pub async fn run_models(
                     .unwrap_or_else(|| "front".into()),
             },
         },
-        Some(profile) => {
-            if input.config.keep_decision_images {
-                records
-                    .sent_views
-                    .extend(
-                        input
-                            .views
-                            .iter()
-                            .zip(&view_images)
-                            .map(|(v, img)| SentView {
-                                name: v.direction.clone(),
-                                stage: Stage::LanguageAction,
-                                image: img.clone(),
-                            }),
-                    );
-            }
+        (Some(profile), Some(planner)) => {
             let call = StageCall {
                 models,
                 prompts,
                 ctx: la_ctx,
                 profile,
-                user: user.clone(),
             };
-            plan(&call, input, &view_images, &mut records).await?
+            plan(&call, planner, &mut records).await?
         }
     };
     let language_ms = la_started.elapsed().as_secs_f64() * 1000.0;
@@ -422,7 +456,16 @@ pub async fn run_models(
                 progress: &language.progress,
                 user,
             };
-            ground(models, prompts, input, asked, planned, &mut records).await?
+            ground(
+                models,
+                prompts,
+                input,
+                asked,
+                planned,
+                decision.as_ref(),
+                &mut records,
+            )
+            .await?
         }
         _ => Grounding::default(),
     };
@@ -463,7 +506,6 @@ struct StageCall<'a> {
     ctx: CallContext,
     /// The profile's name and settings, as resolved for `ctx`.
     profile: (String, model::ModelProfile),
-    user: Option<String>,
 }
 
 /// The waypoints offered for backtracking: the ablation's choice, less those the robot is at.
@@ -476,15 +518,35 @@ fn offered_waypoints(input: &DecisionInput) -> Vec<Waypoint> {
         .collect()
 }
 
-/// The Language Action call: one image per direction, the history, the waypoints. An answer
-/// invalid even after the repair round-trip falls back to navigating front.
-async fn plan(
-    call: &StageCall<'_>,
+/// The Language Action's request and what validates its answer.
+struct PlannerRequest {
+    request: ChatRequest,
+    directions: Vec<String>,
+    offered_ids: Vec<u32>,
+    allow_stop: bool,
+}
+
+/// The Language Action's request: one image per direction, the history, the waypoints.
+fn planner_request(
+    prompts: &PromptSet,
     input: &DecisionInput,
     view_images: &[ModelImage],
+    user: Option<String>,
     records: &mut StageRecords,
-) -> Result<LanguageDecision, DecisionError> {
-    let prompts = call.prompts;
+) -> Result<PlannerRequest, DecisionError> {
+    if input.config.keep_decision_images {
+        records.sent_views.extend(
+            input
+                .views
+                .iter()
+                .zip(view_images)
+                .map(|(v, img)| SentView {
+                    name: v.direction.clone(),
+                    stage: Stage::LanguageAction,
+                    image: img.clone(),
+                }),
+        );
+    }
     let directions: Vec<String> = input.views.iter().map(|v| v.direction.clone()).collect();
     let offered = offered_waypoints(input);
     let offered_ids: Vec<u32> = offered.iter().map(|w| w.id).collect();
@@ -552,9 +614,143 @@ async fn plan(
             strict: true,
         },
         sampling: sampling(input.config.method.language_sampling),
-        user: call.user.clone(),
+        user,
         prompt_version: prompts.language_version(),
     };
+    Ok(PlannerRequest {
+        request,
+        directions,
+        offered_ids,
+        allow_stop,
+    })
+}
+
+/// Reserves for the decision's calls: the planner's request as it is, the grounding's as
+/// it will be at most (the largest view at the grounding profile's size, quoting the
+/// planner's output), and the re-ask's (the grounding's, its answer and the reason).
+/// `None` when no budget applies or no model is called.
+async fn reserve_decision(
+    models: &ModelLayer,
+    prompts: &PromptSet,
+    input: &DecisionInput,
+    la_ctx: &CallContext,
+    planner: Option<&PlannerRequest>,
+    user: &Option<String>,
+) -> Result<Option<DecisionBudget>, DecisionError> {
+    let va_mode = pb::VisionActionMode::try_from(input.config.ablation.vision_action)
+        .unwrap_or(pb::VisionActionMode::Model);
+    let va_ctx = context(
+        input,
+        Stage::VisionAction,
+        input.config.vision_profile.clone(),
+        None,
+    );
+    let mut grounding = None;
+    let largest = input
+        .views
+        .iter()
+        .max_by_key(|v| u64::from(v.obs.rgb.width) * u64::from(v.obs.rgb.height));
+    if va_mode == pb::VisionActionMode::Model
+        && let Some(view) = largest
+    {
+        let (_, profile) = models.resolve_profile(&va_ctx)?;
+        let (w, h) = sent_size(
+            (view.obs.rgb.width, view.obs.rgb.height),
+            profile.image_policy.max_side,
+        );
+        // Only the size counts towards the estimate: no pixels are encoded for it.
+        let image = ModelImage {
+            jpeg: bytes::Bytes::new(),
+            width: w,
+            height: h,
+        };
+        let want_point = input.config.ablation.pixel == pb::PixelSelection::ModelPoint as i32;
+        let asked = GroundingAsk {
+            direction: &view.direction,
+            progress: "",
+            user: user.clone(),
+        };
+        let request = grounding_request(
+            prompts,
+            input,
+            view,
+            &asked,
+            image,
+            convention(profile),
+            want_point,
+        )?;
+        grounding = Some(request);
+    }
+    let mut planned = Vec::new();
+    if let Some(p) = planner {
+        planned.push(PlannedCall {
+            ctx: la_ctx,
+            request: &p.request,
+            quotes: vec![],
+            extra_input_tokens: 0,
+        });
+    }
+    // The grounding quotes the planner's progress note; the re-ask, the grounding's answer.
+    let planner_quote: Vec<&CallContext> = planner.iter().map(|_| la_ctx).collect();
+    let reask;
+    if let Some(g) = &grounding {
+        planned.push(PlannedCall {
+            ctx: &va_ctx,
+            request: g,
+            quotes: planner_quote.clone(),
+            extra_input_tokens: 0,
+        });
+        if input.config.progress.min_progress_m > 0.0 {
+            reask = reask_request(
+                prompts,
+                g.clone(),
+                String::new(),
+                "",
+                input.config.progress.min_progress_m,
+            )?;
+            let mut quotes = planner_quote;
+            quotes.push(&va_ctx);
+            planned.push(PlannedCall {
+                ctx: &va_ctx,
+                request: &reask,
+                quotes,
+                extra_input_tokens: REASK_REASON_TOKENS,
+            });
+        }
+    }
+    Ok(models.reserve_decision(&planned).await?)
+}
+
+/// The size an image of `size` is sent at to a profile whose longest side is `max_side`
+/// (as [`model_image`] scales it).
+fn sent_size(size: (u32, u32), max_side: Option<u32>) -> (u32, u32) {
+    let (w, h) = size;
+    match max_side {
+        Some(m) if w.max(h) > m => {
+            let scale = f64::from(m) / f64::from(w.max(h));
+            (
+                ((f64::from(w) * scale).round() as u32).max(1),
+                ((f64::from(h) * scale).round() as u32).max(1),
+            )
+        }
+        _ => (w, h),
+    }
+}
+
+/// The Language Action call. An answer invalid even after the repair round-trip falls back
+/// to navigating front.
+async fn plan(
+    call: &StageCall<'_>,
+    planner: PlannerRequest,
+    records: &mut StageRecords,
+) -> Result<LanguageDecision, DecisionError> {
+    let prompts = call.prompts;
+    let PlannerRequest {
+        request,
+        directions,
+        offered_ids,
+        allow_stop,
+    } = planner;
     let dirs = directions.clone();
     let validator =
         move |v: &serde_json::Value| language_action::validate(v, &dirs, &offered_ids, allow_stop);
@@ -620,6 +816,7 @@ async fn ground(
     input: &DecisionInput,
     asked: GroundingAsk<'_>,
     planned: PlannedImages<'_>,
+    decision: Option<&DecisionBudget>,
     records: &mut StageRecords,
 ) -> Result<Grounding, DecisionError> {
     let direction = asked.direction;
@@ -650,6 +847,7 @@ async fn ground(
         input,
         Stage::VisionAction,
         input.config.vision_profile.clone(),
+        decision,
     );
     let (profile_name, profile) = models
         .resolve_profile(&ctx)

@@ -1,38 +1,34 @@
 //! Budgets per tenant (per UTC day and in total) and per episode, in USD and tokens.
 //!
-//! A call reserves an upper bound of its spend before it is made (see
-//! `ModelLayer`'s estimate: the input estimate with a margin plus `max_tokens`) and settles
-//! the reported figure after (or releases the reservation when it fails without using
-//! tokens). A call is admitted only when what is spent, plus what is reserved, plus its own
-//! reservation fits under every applicable limit: however many calls race, spend stays
-//! under the limit as long as each call spends at most its reservation. A call kept out
-//! only by other calls' reservations waits (a while) for them to settle, so calls are
-//! refused once spend itself is within a reservation of the limit.
+//! Spend is reserved before it can happen and settled at the reported figure after. A
+//! reservation is admitted only when what is spent, plus what is reserved, plus the
+//! reservation itself fits under every applicable limit: however many calls race, spend
+//! stays under the limit as long as each call spends at most what it reserved. A
+//! reservation kept out only by others' reservations waits (a while, never past the
+//! caller's deadline) for them to settle, so requests are refused once spend itself is
+//! within a reservation of the limit.
 //!
-//! Spend survives a restart: an account is seeded from the ledger the first time it is
-//! touched.
+//! A decision reserves for all of its model calls at once ([`Budgets::reserve`]), then
+//! each call takes its share out of that reservation ([`Reservation::split`]): the shares
+//! move within what is already admitted, and only what the decision's reservation does not
+//! cover (a repair, an attempt after an abandoned one) is admitted anew. So a decision is
+//! either refused before its first call or its planned calls are paid for in advance.
 //!
-//! On PostgreSQL (replicas sharing one database) the book is rows, not memory: accounts in
-//! `budget_accounts`, reservations in `budget_reservations` with an expiry (a killed
-//! replica's reservations run out after [`SHARED_RESERVATION_TTL`]). A reservation is checked
-//! and written in one transaction holding the accounts' advisory locks, so replicas admit
-//! calls one after another against the same figures: no more overshoot across replicas
-//! than within one. A settlement moves the reservation into the account's spend in one
-//! transaction, so spend is never in neither.
+//! Where the book lives is a [`BudgetBook`]: accounts in this process (SQLite: one
+//! replica), or rows in the PostgreSQL database replicas share (`budget_pg`), each seeded
+//! from the ledger the first time it is touched, so spend survives a restart.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
+use futures::FutureExt;
+use futures::future::BoxFuture;
 use serde::Deserialize;
 
-#[cfg(feature = "postgres")]
-use super::database::{PgModelDb, pg_error};
 use super::error::{BudgetScope, ModelError};
 use super::ledger::{Ledger, UsageFilter};
 use super::usage::Cost;
-#[cfg(feature = "postgres")]
-use crate::store::postgres::PgError;
 
 /// A limit in USD and/or tokens (input + output). `None`: unlimited.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Deserialize)]
@@ -56,8 +52,9 @@ pub struct TenantBudget {
     pub total: BudgetLimits,
 }
 
+/// One account of the book.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
-enum Scope {
+pub enum Scope {
     TenantDay { tenant: String, day: u64 },
     TenantTotal { tenant: String },
     Episode { tenant: String, episode: String },
@@ -79,9 +76,8 @@ impl Scope {
         }
     }
 
-    /// The account's name in the shared book.
-    #[cfg(feature = "postgres")]
-    fn key(&self) -> String {
+    /// The account's name in a book of rows.
+    pub fn key(&self) -> String {
         match self {
             Scope::TenantDay { tenant, day } => format!("day/{day}/{tenant}"),
             Scope::TenantTotal { tenant } => format!("total/{tenant}"),
@@ -89,7 +85,8 @@ impl Scope {
         }
     }
 
-    fn filter(&self) -> UsageFilter {
+    /// The ledger rows an account's spend is seeded from.
+    pub fn filter(&self) -> UsageFilter {
         match self {
             Scope::TenantDay { tenant, day } => UsageFilter {
                 tenant: Some(tenant.clone()),
@@ -110,75 +107,61 @@ impl Scope {
     }
 }
 
+/// An account's figures, as one admission reads them.
 #[derive(Debug, Clone, Copy, Default)]
-struct Account {
-    spent_cost: u64,
-    spent_tokens: u64,
-    reserved_cost: u64,
-    reserved_tokens: u64,
+pub struct Account {
+    pub spent_cost: u64,
+    pub spent_tokens: u64,
+    pub reserved_cost: u64,
+    pub reserved_tokens: u64,
 }
 
-struct Inner {
-    tenants: Mutex<HashMap<String, TenantBudget>>,
-    accounts: Mutex<HashMap<Scope, Account>>,
-    ledger: Ledger,
-    /// Woken whenever a reservation is settled or released.
-    settled: tokio::sync::Notify,
-    /// See [`RESERVATION_WAIT`].
-    wait: Duration,
-    /// The shared book (PostgreSQL); `None`: the accounts above, in this process.
-    #[cfg(feature = "postgres")]
-    shared: Option<PgModelDb>,
+/// What an admission asks of the book.
+pub struct Admission<'a> {
+    pub scoped: &'a [(Scope, BudgetLimits)],
+    /// Admitted anew: checked against the limits.
+    pub cost: Cost,
+    pub tokens: u64,
+    /// Moved out of an existing reservation (its id) into the new one: already admitted.
+    pub from: Option<(&'a str, Cost, u64)>,
+    /// How long the new reservation counts unless settled (in a book of rows: a dead
+    /// replica's reservations run out then).
+    pub expires_in: Duration,
 }
 
-impl Inner {
-    fn new(ledger: Ledger, wait: Duration) -> Inner {
-        Inner {
-            tenants: Mutex::new(HashMap::new()),
-            accounts: Mutex::new(HashMap::new()),
-            ledger,
-            settled: tokio::sync::Notify::new(),
-            wait,
-            #[cfg(feature = "postgres")]
-            shared: None,
-        }
+/// An admission's answer.
+pub enum Admitted {
+    /// The new reservation's id.
+    Yes(String),
+    /// The first budget refusing it, and whether it would fit once the reservations in
+    /// flight on that budget settle at zero (then it is worth waiting).
+    No(ModelError, bool),
+}
+
+/// Where the accounts and reservations are kept.
+pub trait BudgetBook: Send + Sync {
+    /// Checks and writes one reservation as one step: two admissions never read the same
+    /// figures.
+    fn admit<'a>(&'a self, a: Admission<'a>) -> BoxFuture<'a, Result<Admitted, ModelError>>;
+    /// Moves reservation `id` (`reserved` of it is left) into the accounts' spend at
+    /// `spent` (zero: given back). Returns at once; the book sees it through.
+    fn settle(&self, id: String, scopes: Vec<Scope>, reserved: (Cost, u64), spent: (Cost, u64));
+    /// Waits until some reservation may have settled, or `until`.
+    fn settled(&self, until: tokio::time::Instant) -> BoxFuture<'_, ()>;
+    /// The settled spend of an account this process holds.
+    fn spent(&self, _scope: &Scope) -> Option<(Cost, u64)> {
+        None
+    }
+    /// An episode left memory: its account need not be held (rebuilt from the ledger).
+    fn forget(&self, _scope: &Scope) {}
+    /// Accounts held in memory.
+    fn held(&self) -> usize {
+        0
     }
 }
 
-/// The budget book.
-#[derive(Clone)]
-pub struct Budgets {
-    inner: Arc<Inner>,
-}
-
-/// Reserved spend; settle it with the real figure, or drop it to release. Only the
-/// first settle or release counts.
-pub struct Reservation {
-    inner: Arc<Inner>,
-    scopes: Vec<Scope>,
-    cost: Cost,
-    tokens: u64,
-    done: bool,
-    /// Its id in the shared book, when there is one.
-    shared_id: Option<String>,
-}
-
-#[cfg(feature = "postgres")]
-/// How long a reservation in the shared book counts unless settled: longer than any call
-/// may take (`limits.request_timeout_s` is 600 s by default), so only a dead replica's run out.
-pub const SHARED_RESERVATION_TTL: Duration = Duration::from_secs(900);
-
-#[cfg(feature = "postgres")]
-/// How often a call kept out by other replicas' reservations looks again.
-const SHARED_POLL: Duration = Duration::from_millis(25);
-
-/// How long a call whose reservation does not fit only because of other calls'
-/// reservations waits for them to settle before it is refused.
-pub const RESERVATION_WAIT: Duration = Duration::from_secs(30);
-
-/// Why a reservation does not fit, if it does not: the first budget refusing it, and
-/// whether it would fit once the reservations in flight on that budget settle at zero.
-fn refusal(
+/// Why a reservation does not fit, if it does not (see [`Admitted::No`]).
+pub fn refusal(
     accounts: &HashMap<Scope, Account>,
     scoped: &[(Scope, BudgetLimits)],
     cost: Cost,
@@ -239,6 +222,159 @@ fn today() -> u64 {
         .unwrap_or(0)
 }
 
+/// The book of one process: accounts in memory, seeded from the ledger.
+pub struct MemoryBook {
+    accounts: Mutex<HashMap<Scope, Account>>,
+    ledger: Ledger,
+    /// Woken whenever a reservation is settled or released.
+    settled: tokio::sync::Notify,
+}
+
+/// How long a waiting admission sleeps at most before it looks again (a settlement
+/// between its check and its wait is then seen this late at worst).
+const LOOK_AGAIN: Duration = Duration::from_millis(25);
+
+impl MemoryBook {
+    pub fn new(ledger: Ledger) -> MemoryBook {
+        MemoryBook {
+            accounts: Mutex::new(HashMap::new()),
+            ledger,
+            settled: tokio::sync::Notify::new(),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<Scope, Account>> {
+        self.accounts.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Accounts not yet held are seeded from the ledger (without holding the lock).
+    async fn seed(&self, scoped: &[(Scope, BudgetLimits)]) -> Result<(), ModelError> {
+        let missing: Vec<Scope> = {
+            let accounts = self.lock();
+            scoped
+                .iter()
+                .map(|(s, _)| s)
+                .filter(|s| !accounts.contains_key(*s))
+                .cloned()
+                .collect()
+        };
+        let mut seeds = Vec::with_capacity(missing.len());
+        for scope in missing {
+            let spent = self.ledger.spent(&scope.filter()).await?;
+            seeds.push((scope, spent));
+        }
+        let day = today();
+        let mut accounts = self.lock();
+        // Yesterday's daily accounts are done with.
+        accounts.retain(|s, _| !matches!(s, Scope::TenantDay { day: d, .. } if *d < day));
+        // A racing call may have seeded the same account meanwhile: the first seed stays
+        // (it may carry spend settled since).
+        for (scope, (spent_cost, spent_tokens)) in seeds {
+            accounts.entry(scope).or_insert(Account {
+                spent_cost: spent_cost.0,
+                spent_tokens,
+                ..Default::default()
+            });
+        }
+        Ok(())
+    }
+}
+
+impl BudgetBook for MemoryBook {
+    fn admit<'a>(&'a self, a: Admission<'a>) -> BoxFuture<'a, Result<Admitted, ModelError>> {
+        async move {
+            self.seed(a.scoped).await?;
+            let mut accounts = self.lock();
+            if (a.cost.0 > 0 || a.tokens > 0)
+                && let Some((error, would_fit)) = refusal(&accounts, a.scoped, a.cost, a.tokens)
+            {
+                return Ok(Admitted::No(error, would_fit));
+            }
+            // What is moved from another reservation is reserved already.
+            for (scope, _) in a.scoped {
+                if let Some(acc) = accounts.get_mut(scope) {
+                    acc.reserved_cost = acc.reserved_cost.saturating_add(a.cost.0);
+                    acc.reserved_tokens = acc.reserved_tokens.saturating_add(a.tokens);
+                }
+            }
+            Ok(Admitted::Yes(String::new()))
+        }
+        .boxed()
+    }
+
+    fn settle(&self, _id: String, scopes: Vec<Scope>, reserved: (Cost, u64), spent: (Cost, u64)) {
+        let mut accounts = self.lock();
+        for s in &scopes {
+            if let Some(a) = accounts.get_mut(s) {
+                a.reserved_cost = a.reserved_cost.saturating_sub(reserved.0.0);
+                a.reserved_tokens = a.reserved_tokens.saturating_sub(reserved.1);
+                a.spent_cost = a.spent_cost.saturating_add(spent.0.0);
+                a.spent_tokens = a.spent_tokens.saturating_add(spent.1);
+            }
+        }
+        drop(accounts);
+        self.settled.notify_waiters();
+    }
+
+    fn settled(&self, until: tokio::time::Instant) -> BoxFuture<'_, ()> {
+        let until = until.min(tokio::time::Instant::now() + LOOK_AGAIN);
+        async move {
+            let _ = tokio::time::timeout_at(until, self.settled.notified()).await;
+        }
+        .boxed()
+    }
+
+    fn spent(&self, scope: &Scope) -> Option<(Cost, u64)> {
+        self.lock()
+            .get(scope)
+            .map(|a| (Cost(a.spent_cost), a.spent_tokens))
+    }
+
+    fn forget(&self, scope: &Scope) {
+        let mut accounts = self.lock();
+        if accounts
+            .get(scope)
+            .is_some_and(|a| a.reserved_cost == 0 && a.reserved_tokens == 0)
+        {
+            accounts.remove(scope);
+        }
+    }
+
+    fn held(&self) -> usize {
+        self.lock().len()
+    }
+}
+
+struct Inner {
+    tenants: Mutex<HashMap<String, TenantBudget>>,
+    book: Arc<dyn BudgetBook>,
+    /// See [`RESERVATION_WAIT`].
+    wait: Duration,
+}
+
+/// The budget book.
+#[derive(Clone)]
+pub struct Budgets {
+    inner: Arc<Inner>,
+}
+
+/// Reserved spend; settle it with the real figure, or drop it to release. Only the
+/// first settle or release counts. Shares split off it ([`Reservation::split`]) settle
+/// on their own.
+pub struct Reservation {
+    book: Arc<dyn BudgetBook>,
+    scoped: Vec<(Scope, BudgetLimits)>,
+    cost: Cost,
+    tokens: u64,
+    id: String,
+    done: bool,
+    wait: Duration,
+}
+
+/// How long a request whose reservation does not fit only because of other reservations
+/// waits for them to settle before it is refused.
+pub const RESERVATION_WAIT: Duration = Duration::from_secs(30);
+
 impl Budgets {
     pub fn new(ledger: Ledger) -> Budgets {
         Budgets::with_wait(ledger, RESERVATION_WAIT)
@@ -246,18 +382,17 @@ impl Budgets {
 
     /// As [`Budgets::new`], waiting at most `wait` for reservations in the way to settle.
     pub fn with_wait(ledger: Ledger, wait: Duration) -> Budgets {
-        Budgets {
-            inner: Arc::new(Inner::new(ledger, wait)),
-        }
+        Budgets::on(Arc::new(MemoryBook::new(ledger)), wait)
     }
 
-    /// The book in the database replicas share (see the module docs).
-    #[cfg(feature = "postgres")]
-    pub fn shared(ledger: Ledger, db: PgModelDb, wait: Duration) -> Budgets {
-        let mut inner = Inner::new(ledger, wait);
-        inner.shared = Some(db);
+    /// Budgets kept in `book`.
+    pub fn on(book: Arc<dyn BudgetBook>, wait: Duration) -> Budgets {
         Budgets {
-            inner: Arc::new(inner),
+            inner: Arc::new(Inner {
+                tenants: Mutex::new(HashMap::new()),
+                book,
+                wait,
+            }),
         }
     }
 
@@ -279,27 +414,29 @@ impl Budgets {
             .unwrap_or_default()
     }
 
-    /// Reserves `cost` and `tokens` against every budget that applies, or names the first
-    /// budget it does not fit in (after waiting, until `deadline` at most, when only other
-    /// calls' reservations are in the way). An account not yet tracked is first seeded from the ledger
-    /// (on the database thread, without holding the accounts' lock).
-    pub async fn reserve(
+    /// The accounts that apply, the episode's first (when both refuse, the episode is done).
+    fn scoped(
         &self,
         tenant: &str,
         episode: &str,
         episode_limits: Option<BudgetLimits>,
-        cost: Cost,
-        tokens: u64,
-        deadline: Option<std::time::Instant>,
-    ) -> Result<Reservation, ModelError> {
+    ) -> Vec<(Scope, BudgetLimits)> {
         let tb = self.tenant_budget(tenant);
-        let day = today();
         let mut scoped: Vec<(Scope, BudgetLimits)> = Vec::new();
+        if let Some(l) = episode_limits.filter(|l| !l.is_unlimited()) {
+            scoped.push((
+                Scope::Episode {
+                    tenant: tenant.to_owned(),
+                    episode: episode.to_owned(),
+                },
+                l,
+            ));
+        }
         if !tb.daily.is_unlimited() {
             scoped.push((
                 Scope::TenantDay {
                     tenant: tenant.to_owned(),
-                    day,
+                    day: today(),
                 },
                 tb.daily,
             ));
@@ -312,171 +449,105 @@ impl Budgets {
                 tb.total,
             ));
         }
-        if let Some(l) = episode_limits.filter(|l| !l.is_unlimited()) {
-            scoped.push((
-                Scope::Episode {
-                    tenant: tenant.to_owned(),
-                    episode: episode.to_owned(),
-                },
-                l,
-            ));
-        }
-        // The episode's own budget is checked first: when both refuse, the episode is done.
-        scoped.sort_by_key(|(s, _)| s.owner() != BudgetScope::Episode);
-        let mut until = tokio::time::Instant::now() + self.inner.wait;
-        if let Some(d) = deadline {
-            until = until.min(d.into());
-        }
-        #[cfg(feature = "postgres")]
-        if let Some(db) = &self.inner.shared {
-            return self.reserve_shared(db, scoped, cost, tokens, until).await;
-        }
-        let missing: Vec<Scope> = {
-            let accounts = self.lock_accounts();
-            scoped
-                .iter()
-                .map(|(s, _)| s)
-                .filter(|s| !accounts.contains_key(*s))
-                .cloned()
-                .collect()
-        };
-        let mut seeds = Vec::with_capacity(missing.len());
-        for scope in missing {
-            let spent = self.inner.ledger.spent(&scope.filter()).await?;
-            seeds.push((scope, spent));
-        }
-        {
-            let mut accounts = self.lock_accounts();
-            // Yesterday's daily accounts are done with.
-            accounts.retain(|s, _| !matches!(s, Scope::TenantDay { day: d, .. } if *d < day));
-            // A racing call may have seeded the same account meanwhile: the first seed
-            // stays (it may carry spend settled since).
-            for (scope, (spent_cost, spent_tokens)) in seeds {
-                accounts.entry(scope).or_insert(Account {
-                    spent_cost: spent_cost.0,
-                    spent_tokens,
-                    ..Default::default()
-                });
-            }
-        }
-        loop {
-            // Registered before the check, so a settle between the check and the wait
-            // is not missed.
-            let settled = self.inner.settled.notified();
-            tokio::pin!(settled);
-            settled.as_mut().enable();
-            let refusal = {
-                let mut accounts = self.lock_accounts();
-                match refusal(&accounts, &scoped, cost, tokens) {
-                    None => {
-                        for (scope, _) in &scoped {
-                            if let Some(a) = accounts.get_mut(scope) {
-                                a.reserved_cost = a.reserved_cost.saturating_add(cost.0);
-                                a.reserved_tokens = a.reserved_tokens.saturating_add(tokens);
-                            }
-                        }
-                        return Ok(Reservation {
-                            inner: self.inner.clone(),
-                            scopes: scoped.into_iter().map(|(s, _)| s).collect(),
-                            cost,
-                            tokens,
-                            done: false,
-                            shared_id: None,
-                        });
-                    }
-                    Some(r) => r,
-                }
-            };
-            // Only other calls' reservations are in the way: their settles may leave room
-            // (they usually spend less than they reserved), so wait for them a while.
-            if !refusal.1 || tokio::time::timeout_at(until, settled).await.is_err() {
-                return Err(refusal.0);
-            }
-        }
+        scoped
     }
 
-    #[cfg(feature = "postgres")]
-    /// [`Budgets::reserve`] in the shared book: checked and written in one transaction,
-    /// looked at again every [`SHARED_POLL`] while only reservations are in the way.
-    async fn reserve_shared(
+    /// Reserves `cost` and `tokens` against every budget that applies, or names the first
+    /// budget it does not fit in (after waiting, until `deadline` at most, when only other
+    /// reservations are in the way). `expires_in`: how long the reservation may be held
+    /// (in a shared book, a dead replica's run out then).
+    #[allow(clippy::too_many_arguments)]
+    pub async fn reserve(
         &self,
-        db: &PgModelDb,
-        scoped: Vec<(Scope, BudgetLimits)>,
+        tenant: &str,
+        episode: &str,
+        episode_limits: Option<BudgetLimits>,
         cost: Cost,
         tokens: u64,
-        until: tokio::time::Instant,
+        deadline: Option<std::time::Instant>,
+        expires_in: Duration,
     ) -> Result<Reservation, ModelError> {
-        let scoped = Arc::new(scoped);
-        loop {
-            let (pg, s, ledger) = (db.clone(), scoped.clone(), self.inner.ledger.clone());
-            let attempt = db
-                .db
-                .run(async move { try_reserve(&pg, &ledger, &s, cost, tokens).await })
-                .await
-                .map_err(pg_error)?;
-            let (error, would_fit) = match attempt {
-                Ok(id) => {
-                    return Ok(Reservation {
-                        inner: self.inner.clone(),
-                        scopes: scoped.iter().map(|(s, _)| s.clone()).collect(),
-                        cost,
-                        tokens,
-                        done: false,
-                        shared_id: Some(id),
-                    });
-                }
-                Err(refused) => refused,
-            };
-            if !would_fit || tokio::time::Instant::now() + SHARED_POLL > until {
-                return Err(error);
-            }
-            tokio::time::sleep(SHARED_POLL).await;
-        }
+        let scoped = self.scoped(tenant, episode, episode_limits);
+        let until = wait_until(self.inner.wait, deadline);
+        let id = admit_waiting(
+            self.inner.book.as_ref(),
+            &scoped,
+            (cost, tokens),
+            None,
+            expires_in,
+            until,
+        )
+        .await?;
+        Ok(Reservation {
+            book: self.inner.book.clone(),
+            scoped,
+            cost,
+            tokens,
+            id,
+            done: false,
+            wait: self.inner.wait,
+        })
     }
 
-    fn lock_accounts(&self) -> std::sync::MutexGuard<'_, HashMap<Scope, Account>> {
-        self.inner
-            .accounts
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-    }
-
-    /// Spent (settled) cost and tokens of a tenant's total account, if it is tracked.
+    /// Spent (settled) cost and tokens of a tenant's total account, if it is held here.
     pub fn tenant_spent(&self, tenant: &str) -> Option<(Cost, u64)> {
-        let accounts = self
-            .inner
-            .accounts
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
-        accounts
-            .get(&Scope::TenantTotal {
-                tenant: tenant.to_owned(),
-            })
-            .map(|a| (Cost(a.spent_cost), a.spent_tokens))
+        self.inner.book.spent(&Scope::TenantTotal {
+            tenant: tenant.to_owned(),
+        })
     }
-}
 
-impl Budgets {
     /// Drops the episode's account once the episode has left memory. One with spend still
     /// reserved (a call in flight) stays until a later call; the ledger has the rest, so a
     /// dropped account is rebuilt from it if the episode ever spends again.
     pub fn forget_episode(&self, tenant: &str, episode: &str) {
-        let scope = Scope::Episode {
+        self.inner.book.forget(&Scope::Episode {
             tenant: tenant.to_owned(),
             episode: episode.to_owned(),
-        };
-        let mut accounts = self.lock_accounts();
-        if accounts
-            .get(&scope)
-            .is_some_and(|a| a.reserved_cost == 0 && a.reserved_tokens == 0)
-        {
-            accounts.remove(&scope);
-        }
+        });
     }
 
     /// Accounts held in memory (tenants' and episodes').
     pub fn accounts(&self) -> usize {
-        self.lock_accounts().len()
+        self.inner.book.held()
+    }
+}
+
+fn wait_until(wait: Duration, deadline: Option<std::time::Instant>) -> tokio::time::Instant {
+    let until = tokio::time::Instant::now() + wait;
+    deadline.map_or(until, |d| until.min(d.into()))
+}
+
+/// Admits `need` (moving `from` along), waiting until `until` while only other
+/// reservations are in the way.
+async fn admit_waiting(
+    book: &dyn BudgetBook,
+    scoped: &[(Scope, BudgetLimits)],
+    need: (Cost, u64),
+    from: Option<(&str, Cost, u64)>,
+    expires_in: Duration,
+    until: tokio::time::Instant,
+) -> Result<String, ModelError> {
+    loop {
+        let answer = book
+            .admit(Admission {
+                scoped,
+                cost: need.0,
+                tokens: need.1,
+                from,
+                expires_in,
+            })
+            .await?;
+        match answer {
+            Admitted::Yes(id) => return Ok(id),
+            Admitted::No(error, would_fit) => {
+                // Only others' reservations are in the way: their settlements may leave
+                // room (they usually spend less than they reserved), so wait for them.
+                if !would_fit || tokio::time::Instant::now() >= until {
+                    return Err(error);
+                }
+                book.settled(until).await;
+            }
+        }
     }
 }
 
@@ -488,210 +559,75 @@ impl Reservation {
     /// Replaces the reservation by what was really spent. Unknown figures (the provider
     /// did not report usage) are settled at the estimate.
     pub fn settle(&mut self, cost: Option<Cost>, tokens: Option<u64>) {
-        let cost = cost.unwrap_or(self.cost).0;
+        let cost = cost.unwrap_or(self.cost);
         let tokens = tokens.unwrap_or(self.tokens);
         self.apply(cost, tokens);
     }
 
-    /// A second reservation of the same estimate on the same accounts, admitted whatever
-    /// the limits say: for spend already incurred at the provider (an abandoned attempt)
-    /// that is settled once its figure is known.
-    pub fn sibling(&self) -> Reservation {
-        let mut accounts = self
-            .inner
-            .accounts
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
-        for s in &self.scopes {
-            if let Some(a) = accounts.get_mut(s) {
-                a.reserved_cost = a.reserved_cost.saturating_add(self.cost.0);
-                a.reserved_tokens = a.reserved_tokens.saturating_add(self.tokens);
-            }
-        }
-        // In the shared book the sibling has no row of its own: its spend is added when it
-        // settles (while the abandoned answer is read, other replicas do not see it).
-        Reservation {
-            inner: self.inner.clone(),
-            scopes: self.scopes.clone(),
-            cost: self.cost,
-            tokens: self.tokens,
-            done: false,
-            shared_id: self.shared_id.as_ref().map(|_| String::new()),
-        }
-    }
-
     /// Gives the reservation back (the call failed without using tokens).
     pub fn release(&mut self) {
-        self.apply(0, 0);
+        self.apply(Cost::ZERO, 0);
     }
 
-    fn apply(&mut self, cost: u64, tokens: u64) {
+    /// A share of `cost` and `tokens` on the same accounts, for one call: taken out of
+    /// this reservation as far as it holds them; the rest is admitted anew (and may be
+    /// refused, naming the budget; waiting until `deadline` at most).
+    pub async fn split(
+        &mut self,
+        cost: Cost,
+        tokens: u64,
+        deadline: Option<std::time::Instant>,
+        expires_in: Duration,
+    ) -> Result<Reservation, ModelError> {
+        let taken = (Cost(cost.0.min(self.cost.0)), tokens.min(self.tokens));
+        let need = (Cost(cost.0 - taken.0.0), tokens - taken.1);
+        let from = (!self.done).then_some((self.id.as_str(), taken.0, taken.1));
+        let taken = if from.is_some() {
+            taken
+        } else {
+            (Cost::ZERO, 0)
+        };
+        let need = if from.is_some() { need } else { (cost, tokens) };
+        let id = admit_waiting(
+            self.book.as_ref(),
+            &self.scoped,
+            need,
+            from,
+            expires_in,
+            wait_until(self.wait, deadline),
+        )
+        .await?;
+        self.cost = Cost(self.cost.0 - taken.0.0);
+        self.tokens -= taken.1;
+        Ok(Reservation {
+            book: self.book.clone(),
+            scoped: self.scoped.clone(),
+            cost: Cost(taken.0.0 + need.0.0),
+            tokens: taken.1 + need.1,
+            id,
+            done: false,
+            wait: self.wait,
+        })
+    }
+
+    fn apply(&mut self, cost: Cost, tokens: u64) {
         if self.done {
             return;
         }
         self.done = true;
-        #[cfg(feature = "postgres")]
-        if let (Some(id), Some(db)) = (self.shared_id.take(), self.inner.shared.as_ref()) {
-            let pg = db.clone();
-            let keys: Vec<String> = self.scopes.iter().map(Scope::key).collect();
-            db.write("budget settlement", async move {
-                settle_shared(&pg, &id, &keys, cost, tokens).await
-            });
-            return;
-        }
-        let mut accounts = self
-            .inner
-            .accounts
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
-        for s in &self.scopes {
-            if let Some(a) = accounts.get_mut(s) {
-                a.reserved_cost = a.reserved_cost.saturating_sub(self.cost.0);
-                a.reserved_tokens = a.reserved_tokens.saturating_sub(self.tokens);
-                a.spent_cost = a.spent_cost.saturating_add(cost);
-                a.spent_tokens = a.spent_tokens.saturating_add(tokens);
-            }
-        }
-        drop(accounts);
-        self.inner.settled.notify_waiters();
+        self.book.settle(
+            std::mem::take(&mut self.id),
+            self.scoped.iter().map(|(s, _)| s.clone()).collect(),
+            (self.cost, self.tokens),
+            (cost, tokens),
+        );
     }
 }
 
 impl Drop for Reservation {
     fn drop(&mut self) {
-        self.apply(0, 0);
+        self.apply(Cost::ZERO, 0);
     }
-}
-
-#[cfg(feature = "postgres")]
-/// One attempt at a reservation in the shared book: its id, or why it does not fit (as
-/// [`refusal`] says, on the figures read under the accounts' locks).
-async fn try_reserve(
-    db: &PgModelDb,
-    ledger: &Ledger,
-    scoped: &[(Scope, BudgetLimits)],
-    cost: Cost,
-    tokens: u64,
-) -> Result<Result<String, (ModelError, bool)>, PgError> {
-    let mut client = db.db.pool().get().await?;
-    let tx = client.transaction().await?;
-    let mut keys: Vec<String> = scoped.iter().map(|(s, _)| s.key()).collect();
-    // Locked in one order by every replica: no deadlock between two calls' scopes.
-    keys.sort();
-    for k in &keys {
-        tx.execute(
-            "SELECT pg_advisory_xact_lock(hashtext('budget:' || $1))",
-            &[k],
-        )
-        .await?;
-    }
-    let mut accounts = HashMap::new();
-    for (scope, _) in scoped {
-        let k = scope.key();
-        let row = tx
-            .query_opt(
-                "SELECT spent_cost_pico, spent_tokens FROM budget_accounts WHERE scope = $1",
-                &[&k],
-            )
-            .await?;
-        let (spent_cost, spent_tokens) = match row {
-            Some(r) => (r.try_get::<_, i64>(0)?, r.try_get::<_, i64>(1)?),
-            None => {
-                // First use: seeded from the ledger, as on one replica.
-                let (c, t) = ledger
-                    .spent(&scope.filter())
-                    .await
-                    .map_err(|e| PgError::setup("seeding the budget account from the ledger", e))?;
-                let (c, t) = (
-                    i64::try_from(c.0).unwrap_or(i64::MAX),
-                    i64::try_from(t).unwrap_or(i64::MAX),
-                );
-                tx.execute(
-                    "INSERT INTO budget_accounts (scope, spent_cost_pico, spent_tokens)
-                     VALUES ($1, $2, $3)",
-                    &[&k, &c, &t],
-                )
-                .await?;
-                (c, t)
-            }
-        };
-        tx.execute(
-            "DELETE FROM budget_reservations WHERE scope = $1 AND expires_at < clock_timestamp()",
-            &[&k],
-        )
-        .await?;
-        let reserved = tx
-            .query_one(
-                "SELECT CAST(COALESCE(SUM(cost_pico), 0) AS BIGINT),
-                        CAST(COALESCE(SUM(tokens), 0) AS BIGINT)
-                 FROM budget_reservations WHERE scope = $1",
-                &[&k],
-            )
-            .await?;
-        let u = |v: i64| u64::try_from(v).unwrap_or(0);
-        accounts.insert(
-            scope.clone(),
-            Account {
-                spent_cost: u(spent_cost),
-                spent_tokens: u(spent_tokens),
-                reserved_cost: u(reserved.try_get(0)?),
-                reserved_tokens: u(reserved.try_get(1)?),
-            },
-        );
-    }
-    if let Some(refused) = refusal(&accounts, scoped, cost, tokens) {
-        // Dropped unfinished: rolled back.
-        return Ok(Err(refused));
-    }
-    let id = uuid::Uuid::new_v4().simple().to_string();
-    let ttl = SHARED_RESERVATION_TTL.as_secs_f64();
-    let (c, t) = (
-        i64::try_from(cost.0).unwrap_or(i64::MAX),
-        i64::try_from(tokens).unwrap_or(i64::MAX),
-    );
-    for k in &keys {
-        tx.execute(
-            "INSERT INTO budget_reservations (id, scope, cost_pico, tokens, expires_at)
-             VALUES ($1, $2, $3, $4, clock_timestamp() + make_interval(secs => $5))",
-            &[&id, k, &c, &t, &ttl],
-        )
-        .await?;
-    }
-    tx.commit().await?;
-    Ok(Ok(id))
-}
-
-#[cfg(feature = "postgres")]
-/// Moves a reservation into its accounts' spend (or gives it back, at zero) in one
-/// transaction.
-async fn settle_shared(
-    db: &PgModelDb,
-    id: &str,
-    keys: &[String],
-    cost: u64,
-    tokens: u64,
-) -> Result<(), PgError> {
-    let mut client = db.db.pool().get().await?;
-    let tx = client.transaction().await?;
-    tx.execute("DELETE FROM budget_reservations WHERE id = $1", &[&id])
-        .await?;
-    let (c, t) = (
-        i64::try_from(cost).unwrap_or(i64::MAX),
-        i64::try_from(tokens).unwrap_or(i64::MAX),
-    );
-    if c > 0 || t > 0 {
-        for k in keys {
-            tx.execute(
-                "UPDATE budget_accounts SET spent_cost_pico = spent_cost_pico + $2,
-                     spent_tokens = spent_tokens + $3
-                 WHERE scope = $1",
-                &[k, &c, &t],
-            )
-            .await?;
-        }
-    }
-    tx.commit().await?;
-    Ok(())
 }
 
 #[cfg(test)]
@@ -699,6 +635,8 @@ async fn settle_shared(
 mod tests {
     use super::*;
     use crate::model::database::ModelDb;
+
+    const TTL: Duration = Duration::from_secs(60);
 
     fn budgets() -> (tempfile::TempDir, Budgets) {
         let dir = tempfile::tempdir().unwrap();
@@ -723,17 +661,17 @@ mod tests {
             },
         );
         let mut r = b
-            .reserve("t", "e", None, Cost::from_usd(0.4), 10, None)
+            .reserve("t", "e", None, Cost::from_usd(0.4), 10, None, TTL)
             .await
             .unwrap();
         // 0.8 committed with this one, under 1.0: admitted.
         let mut r2 = b
-            .reserve("t", "e", None, Cost::from_usd(0.4), 10, None)
+            .reserve("t", "e", None, Cost::from_usd(0.4), 10, None, TTL)
             .await
             .unwrap();
         // 1.2 with this one: it does not fit, refused naming the budget and its owner.
         let err = b
-            .reserve("t", "e", None, Cost::from_usd(0.4), 10, None)
+            .reserve("t", "e", None, Cost::from_usd(0.4), 10, None, TTL)
             .await
             .err()
             .unwrap();
@@ -745,13 +683,13 @@ mod tests {
         r.settle(Some(Cost::from_usd(0.1)), Some(5));
         r2.release();
         assert_eq!(b.tenant_spent("t"), Some((Cost::from_usd(0.1), 5)));
-        b.reserve("t", "e", None, Cost::from_usd(0.6), 10, None)
+        b.reserve("t", "e", None, Cost::from_usd(0.6), 10, None, TTL)
             .await
             .unwrap()
             .release();
         // 0.1 spent + 0.95 does not fit in 1.0.
         assert!(
-            b.reserve("t", "e", None, Cost::from_usd(0.95), 10, None)
+            b.reserve("t", "e", None, Cost::from_usd(0.95), 10, None, TTL)
                 .await
                 .is_err()
         );
@@ -765,17 +703,17 @@ mod tests {
             tokens: Some(100),
         });
         assert!(
-            b.reserve("t", "e", lim, Cost::ZERO, 101, None)
+            b.reserve("t", "e", lim, Cost::ZERO, 101, None, TTL)
                 .await
                 .is_err()
         );
         {
             let _r = b
-                .reserve("t", "e", lim, Cost::ZERO, 60, None)
+                .reserve("t", "e", lim, Cost::ZERO, 60, None, TTL)
                 .await
                 .unwrap();
             let err = b
-                .reserve("t", "e", lim, Cost::ZERO, 60, None)
+                .reserve("t", "e", lim, Cost::ZERO, 60, None, TTL)
                 .await
                 .err()
                 .unwrap();
@@ -786,13 +724,21 @@ mod tests {
             assert!(err.episode_budget_spent());
         }
         // Dropped unresolved: released.
-        b.reserve("t", "e", lim, Cost::ZERO, 1, None)
+        b.reserve("t", "e", lim, Cost::ZERO, 1, None, TTL)
             .await
             .unwrap()
             .settle(None, Some(100));
-        assert!(b.reserve("t", "e", lim, Cost::ZERO, 1, None).await.is_err());
+        assert!(
+            b.reserve("t", "e", lim, Cost::ZERO, 1, None, TTL)
+                .await
+                .is_err()
+        );
         // Another episode has its own account.
-        assert!(b.reserve("t", "e2", lim, Cost::ZERO, 1, None).await.is_ok());
+        assert!(
+            b.reserve("t", "e2", lim, Cost::ZERO, 1, None, TTL)
+                .await
+                .is_ok()
+        );
     }
 
     #[tokio::test]
@@ -803,7 +749,7 @@ mod tests {
             tokens: Some(100),
         });
         let mut r = b
-            .reserve("t", "e", lim, Cost::ZERO, 80, None)
+            .reserve("t", "e", lim, Cost::ZERO, 80, None, TTL)
             .await
             .unwrap();
         let settle = tokio::spawn(async move {
@@ -811,7 +757,7 @@ mod tests {
             r.settle(None, Some(30));
         });
         // Admitted once the first settles at 30 (30 + 60 fits in 100).
-        b.reserve("t", "e", lim, Cost::ZERO, 60, None)
+        b.reserve("t", "e", lim, Cost::ZERO, 60, None, TTL)
             .await
             .unwrap()
             .release();
@@ -819,7 +765,7 @@ mod tests {
         // What is spent leaves no room: refused at once, without waiting.
         let started = std::time::Instant::now();
         assert!(
-            b.reserve("t", "e", lim, Cost::ZERO, 71, None)
+            b.reserve("t", "e", lim, Cost::ZERO, 71, None, TTL)
                 .await
                 .is_err()
         );
@@ -844,16 +790,67 @@ mod tests {
             tokens: Some(10),
         });
         let err = b
-            .reserve("t", "e", lim, Cost::ZERO, 20, None)
+            .reserve("t", "e", lim, Cost::ZERO, 20, None, TTL)
             .await
             .err()
             .unwrap();
         assert!(err.episode_budget_spent(), "{err}");
         let err = b
-            .reserve("t", "e", None, Cost::ZERO, 20, None)
+            .reserve("t", "e", None, Cost::ZERO, 20, None, TTL)
             .await
             .err()
             .unwrap();
         assert!(!err.episode_budget_spent(), "{err}");
+    }
+
+    #[tokio::test]
+    async fn a_share_moves_within_what_is_reserved_and_only_the_rest_is_admitted() {
+        let (_d, b) = budgets();
+        let lim = Some(BudgetLimits {
+            usd: None,
+            tokens: Some(100),
+        });
+        // The decision's reservation: 90 of 100.
+        let mut decision = b
+            .reserve("t", "e", lim, Cost::ZERO, 90, None, TTL)
+            .await
+            .unwrap();
+        // Another decision does not fit beside it.
+        assert!(
+            b.reserve("t", "e", lim, Cost::ZERO, 20, None, TTL)
+                .await
+                .is_err()
+        );
+        // Its first call's share comes out of it, whatever else is reserved.
+        let mut call = decision.split(Cost::ZERO, 60, None, TTL).await.unwrap();
+        assert_eq!(call.estimate(), (Cost::ZERO, 60));
+        assert_eq!(decision.estimate(), (Cost::ZERO, 30));
+        call.settle(None, Some(50));
+        // A share larger than what is left: 30 moved, 5 admitted anew (50 + 30 + 5 ≤ 100).
+        let mut second = decision.split(Cost::ZERO, 35, None, TTL).await.unwrap();
+        assert_eq!(second.estimate(), (Cost::ZERO, 35));
+        assert_eq!(decision.estimate(), (Cost::ZERO, 0));
+        // Beyond the limit the rest is refused, naming the budget.
+        let err = decision
+            .split(Cost::ZERO, 20, None, TTL)
+            .await
+            .err()
+            .unwrap();
+        assert!(
+            err.to_string().contains("episode \"e\" token budget"),
+            "{err}"
+        );
+        second.settle(None, Some(35));
+        drop(decision);
+        // 85 spent, nothing reserved: 15 fit, 16 do not.
+        b.reserve("t", "e", lim, Cost::ZERO, 15, None, TTL)
+            .await
+            .unwrap()
+            .release();
+        assert!(
+            b.reserve("t", "e", lim, Cost::ZERO, 16, None, TTL)
+                .await
+                .is_err()
+        );
     }
 }

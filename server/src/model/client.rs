@@ -9,6 +9,7 @@ use std::task::{Context, Poll};
 use std::time::{Duration, Instant, SystemTime};
 
 use bytes::Bytes;
+use futures::future::BoxFuture;
 use reqwest::StatusCode;
 use reqwest::header::{AUTHORIZATION, CONTENT_TYPE, HeaderMap, RETRY_AFTER};
 use serde_json::Value;
@@ -27,18 +28,22 @@ struct Attempt {
     body: Bytes,
     api_key: Option<String>,
     timeout: Duration,
+    /// The caller's cancellation (the episode ended): stop waiting, like a timeout.
+    cancel: CancellationToken,
 }
 
 /// What one attempt came to.
 enum AttemptOutcome {
     Ok(Value),
-    /// Worth retrying: 429, 5xx, connection error, timeout.
+    /// Worth retrying: 429, 5xx, a 2xx body that is not JSON, connection error, timeout.
     Retryable {
         reason: String,
         retry_after: Option<Duration>,
         timed_out: bool,
+        /// A 429: without a `retry_after` it backs off by the rate-limit schedule.
+        rate_limited: bool,
     },
-    /// Not worth retrying (other 4xx, a 2xx body that is not JSON). `body` says what
+    /// Not worth retrying (other 4xx, a body over the size cap). `body` says what
     /// went wrong without the provider's words (see `provider_error`).
     Fatal {
         status: u16,
@@ -138,6 +143,7 @@ impl HttpService {
                                 .to_owned(),
                             retry_after: None,
                             timed_out: true,
+                            rate_limited: false,
                         },
                         None,
                     );
@@ -157,6 +163,7 @@ impl HttpService {
                             reason: format!("model request task failed: {e}"),
                             retry_after: None,
                             timed_out: false,
+                            rate_limited: false,
                         },
                         None,
                     ),
@@ -164,12 +171,14 @@ impl HttpService {
             }
             () = tokio::time::sleep(a.timeout) => "timed out",
             () = self.background.stop.cancelled() => "cancelled by shutdown",
+            () = a.cancel.cancelled() => CANCELLED,
         };
         (
             AttemptOutcome::Retryable {
                 reason: reason.to_owned(),
                 retry_after: None,
                 timed_out: true,
+                rate_limited: false,
             },
             Some(Abandoned { started, exchange }),
         )
@@ -183,7 +192,7 @@ async fn exchange(rb: reqwest::RequestBuilder, max_bytes: usize) -> Exchange {
         Err(e) => return Exchange::Failed(e),
     };
     let status = resp.status();
-    let retry_after = retry_after(resp.headers());
+    let retry_after = retry_after(resp.headers(), status == StatusCode::TOO_MANY_REQUESTS);
     let mut body = bytes::BytesMut::new();
     loop {
         match resp.chunk().await {
@@ -222,28 +231,34 @@ fn outcome(x: Exchange) -> AttemptOutcome {
     if status.is_success() {
         return match serde_json::from_slice::<Value>(&body) {
             Ok(v) => AttemptOutcome::Ok(v),
-            Err(e) => AttemptOutcome::Fatal {
-                status: status.as_u16(),
-                body: format!("response body is not JSON: {e}"),
-            },
+            // A gateway's or proxy's error page under a 2xx: the provider is failing, not
+            // our request. Logged under an id the tenant's message carries.
+            Err(e) => {
+                let request_id = log_provider_body(
+                    status,
+                    &body,
+                    "model provider answered 2xx with a body that is not JSON",
+                );
+                AttemptOutcome::Retryable {
+                    reason: format!(
+                        "HTTP {} with a body that is not JSON ({e}); request id {request_id}",
+                        status.as_u16()
+                    ),
+                    retry_after,
+                    timed_out: false,
+                    rate_limited: false,
+                }
+            }
         };
     }
-    // The body is for the operator's log only, masked: it may quote our key or org id.
-    let text = String::from_utf8_lossy(&body);
-    let snippet: String = text.chars().take(300).collect();
-    let request_id = provider_error::new_request_id();
-    tracing::warn!(
-        status = status.as_u16(),
-        request_id = %request_id,
-        body = %provider_error::mask_secrets(&snippet),
-        "model provider answered an error"
-    );
+    let request_id = log_provider_body(status, &body, "model provider answered an error");
     let detail = provider_error::describe(status.as_u16(), &request_id);
     if status == StatusCode::TOO_MANY_REQUESTS || status.is_server_error() {
         AttemptOutcome::Retryable {
             reason: format!("HTTP {}: {detail}", status.as_u16()),
             retry_after,
             timed_out: false,
+            rate_limited: status == StatusCode::TOO_MANY_REQUESTS,
         }
     } else {
         AttemptOutcome::Fatal {
@@ -251,6 +266,21 @@ fn outcome(x: Exchange) -> AttemptOutcome {
             body: detail,
         }
     }
+}
+
+/// Logs the first bytes of a provider's body, masked (it may quote our key or org id),
+/// under a new request id, and returns the id.
+fn log_provider_body(status: StatusCode, body: &[u8], what: &'static str) -> String {
+    let text = String::from_utf8_lossy(body);
+    let snippet: String = text.chars().take(300).collect();
+    let request_id = provider_error::new_request_id();
+    tracing::warn!(
+        status = status.as_u16(),
+        request_id = %request_id,
+        body = %provider_error::mask_secrets(&snippet),
+        "{what}"
+    );
+    request_id
 }
 
 fn transport_error(e: &reqwest::Error) -> AttemptOutcome {
@@ -265,12 +295,40 @@ fn transport_error(e: &reqwest::Error) -> AttemptOutcome {
         },
         retry_after: None,
         timed_out: e.is_timeout(),
+        rate_limited: false,
     }
 }
 
-/// `Retry-After` as seconds or an HTTP date.
-pub fn retry_after(headers: &HeaderMap) -> Option<Duration> {
-    let v = headers.get(RETRY_AFTER)?.to_str().ok()?.trim();
+/// How long the provider (or a gateway in front of it) asks us to wait: the longest of
+/// `retry-after-ms`, `Retry-After` and LiteLLM's `llm_provider-retry-after` (seconds or an
+/// HTTP date); on a 429 without any of them, the longer of OpenAI's
+/// `x-ratelimit-reset-requests` / `-tokens` (`1s`, `6m0s`, `20ms`, or seconds).
+pub fn retry_after(headers: &HeaderMap, rate_limited: bool) -> Option<Duration> {
+    let text = |name: &str| {
+        headers
+            .get(name)
+            .and_then(|v| v.to_str().ok())
+            .map(str::trim)
+    };
+    let explicit = [
+        text("retry-after-ms")
+            .and_then(|v| v.parse::<f64>().ok())
+            .and_then(|ms| Duration::try_from_secs_f64(ms / 1000.0).ok()),
+        text(RETRY_AFTER.as_str()).and_then(seconds_or_date),
+        text("llm_provider-retry-after").and_then(seconds_or_date),
+    ];
+    let hint = explicit.into_iter().flatten().max();
+    if hint.is_some() || !rate_limited {
+        return hint;
+    }
+    ["x-ratelimit-reset-requests", "x-ratelimit-reset-tokens"]
+        .into_iter()
+        .filter_map(|h| text(h).and_then(reset_duration))
+        .max()
+}
+
+/// `Retry-After`'s forms: seconds (integer or decimal) or an HTTP date.
+fn seconds_or_date(v: &str) -> Option<Duration> {
     if let Ok(s) = v.parse::<u64>() {
         return Some(Duration::from_secs(s));
     }
@@ -282,6 +340,39 @@ pub fn retry_after(headers: &HeaderMap) -> Option<Duration> {
         at.duration_since(SystemTime::now())
             .unwrap_or(Duration::ZERO),
     )
+}
+
+/// A rate-limit reset as OpenAI writes it: Go-style `1h2m3.5s`, `20ms`, or bare seconds.
+fn reset_duration(v: &str) -> Option<Duration> {
+    if let Ok(s) = v.parse::<f64>() {
+        return Duration::try_from_secs_f64(s).ok();
+    }
+    let mut total = 0.0f64;
+    let mut rest = v;
+    if rest.is_empty() {
+        return None;
+    }
+    while !rest.is_empty() {
+        let digits = rest
+            .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+            .unwrap_or(rest.len());
+        let number: f64 = rest.get(..digits)?.parse().ok()?;
+        rest = rest.get(digits..)?;
+        let (unit, scale) = if rest.starts_with("ms") {
+            ("ms", 0.001)
+        } else if rest.starts_with('h') {
+            ("h", 3600.0)
+        } else if rest.starts_with('m') {
+            ("m", 60.0)
+        } else if rest.starts_with('s') {
+            ("s", 1.0)
+        } else {
+            return None;
+        };
+        total += number * scale;
+        rest = rest.get(unit.len()..)?;
+    }
+    Duration::try_from_secs_f64(total).ok()
 }
 
 /// `now + d`, never panicking: `d` is capped at a year, and a sum past `Instant`'s range
@@ -409,16 +500,33 @@ pub struct ClientResponse {
     pub attempts: u32,
     /// Time spent on the provider: the attempts and the waits between them.
     pub waited: Duration,
-    /// Earlier attempts we stopped waiting for, still being read.
-    pub abandoned: Vec<Abandoned>,
 }
 
 /// A failed call: the error and how many attempts were made.
 pub struct ClientFailure {
     pub error: ModelError,
     pub attempts: u32,
-    /// Attempts we stopped waiting for, still being read.
-    pub abandoned: Vec<Abandoned>,
+}
+
+/// Why an attempt stopped when the caller's token was cancelled.
+pub const CANCELLED: &str = "cancelled (the episode ended or the server is stopping)";
+
+/// What bounds one call: the decision's deadline and its cancellation.
+#[derive(Clone, Default)]
+pub struct CallLimits {
+    pub deadline: Option<Instant>,
+    pub cancel: CancellationToken,
+}
+
+/// The budget side of a call's attempts: every attempt that may be billed holds a
+/// reservation of its own, taken before it is sent.
+pub trait AttemptGate: Send {
+    /// An attempt we stopped waiting for (it may still be billed) takes the reservation
+    /// the call held for it.
+    fn abandoned(&mut self, attempt: Abandoned);
+    /// Before an attempt that follows an abandoned one: reserve for it, or say why not
+    /// (the call then ends with that error).
+    fn reserve_next(&mut self) -> BoxFuture<'_, Result<(), ModelError>>;
 }
 
 /// The client of one profile.
@@ -463,19 +571,19 @@ impl ProfileClient {
         &self.breaker
     }
 
-    /// Posts the JSON `body` with retries. `deadline` caps the whole call (retries and waits).
+    /// Posts the JSON `body` with retries. `limits` bound the whole call (retries and
+    /// waits): nothing is sent after the deadline or once the token is cancelled. `gate`
+    /// reserves for each attempt after an abandoned one before it is sent.
     // Long by design: the retry loop handles each outcome (answer, retryable status,
-    // transport error, deadline) in place, with the breaker and backoff it feeds.
+    // transport error, deadline, cancellation) in place, with the breaker and backoff it
+    // feeds.
     pub async fn post(
         &self,
         body: Bytes,
-        deadline: Option<Instant>,
+        limits: &CallLimits,
+        gate: &mut dyn AttemptGate,
     ) -> Result<ClientResponse, ClientFailure> {
-        let fail = |error, attempts| ClientFailure {
-            error,
-            attempts,
-            abandoned: Vec::new(),
-        };
+        let fail = |error, attempts| ClientFailure { error, attempts };
         let admission = self.breaker.admit().map_err(|retry_in| {
             fail(
                 ModelError::BreakerOpen {
@@ -495,14 +603,29 @@ impl ProfileClient {
         let started = Instant::now();
         let policy = &self.profile.retry;
         let own_deadline = later(started, secs(policy.max_total_s));
-        let deadline = deadline.map_or(own_deadline, |d| d.min(own_deadline));
+        let deadline = limits
+            .deadline
+            .map_or(own_deadline, |d| d.min(own_deadline));
         let mut attempts = 0u32;
-        let mut abandoned = Vec::new();
         let mut last_reason = String::new();
         let mut last_timed_out = false;
+        let mut rate_limited_in_a_row = 0u32;
+        let mut needs_reservation = false;
         loop {
+            if Instant::now() >= deadline || limits.cancel.is_cancelled() {
+                break;
+            }
+            if needs_reservation {
+                // The last attempt is still out there and may be billed: this one needs
+                // a reservation of its own before it is sent.
+                if let Err(e) = gate.reserve_next().await {
+                    admission.neutral();
+                    return Err(fail(e, attempts));
+                }
+                needs_reservation = false;
+            }
             let now = Instant::now();
-            if now >= deadline {
+            if now >= deadline || limits.cancel.is_cancelled() {
                 break;
             }
             attempts += 1;
@@ -514,10 +637,14 @@ impl ProfileClient {
                     .profile
                     .timeout()
                     .min(deadline.saturating_duration_since(now)),
+                cancel: limits.cancel.clone(),
             };
             let outcome = match self.service.clone().oneshot(attempt).await {
                 Ok((o, gone)) => {
-                    abandoned.extend(gone);
+                    if let Some(gone) = gone {
+                        gate.abandoned(gone);
+                        needs_reservation = true;
+                    }
                     o
                 }
                 Err(never) => match never {},
@@ -529,7 +656,6 @@ impl ProfileClient {
                         body,
                         attempts,
                         waited: started.elapsed(),
-                        abandoned,
                     });
                 }
                 AttemptOutcome::Fatal { status, body } => {
@@ -541,13 +667,13 @@ impl ProfileClient {
                             body,
                         },
                         attempts,
-                        abandoned,
                     });
                 }
                 AttemptOutcome::Retryable {
                     reason,
                     retry_after,
                     timed_out,
+                    rate_limited,
                 } => {
                     tracing::debug!(profile = %self.name, attempt = attempts, %reason, "model call attempt failed");
                     last_reason = reason;
@@ -555,10 +681,21 @@ impl ProfileClient {
                     if attempts >= policy.max_attempts
                         || self.breaker.is_open()
                         || self.background.stop.is_cancelled()
+                        || limits.cancel.is_cancelled()
                     {
                         break;
                     }
-                    let wait = retry_after.unwrap_or_else(|| backoff(policy, attempts));
+                    rate_limited_in_a_row = if rate_limited {
+                        rate_limited_in_a_row + 1
+                    } else {
+                        0
+                    };
+                    let wait = match retry_after {
+                        Some(w) => w,
+                        None if rate_limited => rate_limited_backoff(policy, rate_limited_in_a_row)
+                            .max(backoff(policy, attempts)),
+                        None => backoff(policy, attempts),
+                    };
                     // A wait past the deadline (however long the provider asks for) means
                     // giving up now, not sleeping into the caller's timeout.
                     if wait >= deadline.saturating_duration_since(Instant::now()) {
@@ -569,17 +706,29 @@ impl ProfileClient {
                         }
                         break;
                     }
-                    tokio::time::sleep(wait).await;
+                    tracing::info!(profile = %self.name, attempt = attempts, wait_ms = wait.as_millis() as u64, told = retry_after.is_some(), "model call retrying after a wait");
+                    tokio::select! {
+                        () = tokio::time::sleep(wait) => {}
+                        () = limits.cancel.cancelled() => break,
+                    }
                 }
             }
         }
-        if attempts == 0 {
-            // The deadline had passed before any attempt: nothing learnt about the provider.
+        let cancelled = limits.cancel.is_cancelled();
+        if attempts == 0 || cancelled {
+            // Nothing learnt about the provider: the deadline had passed before any
+            // attempt, or the caller went away.
             admission.neutral();
         } else {
             admission.failure();
         }
-        let error = if last_timed_out || attempts == 0 {
+        let error = if cancelled {
+            ModelError::Unavailable {
+                profile: self.name.clone(),
+                attempts,
+                reason: CANCELLED.to_owned(),
+            }
+        } else if last_timed_out || attempts == 0 {
             ModelError::Timeout {
                 profile: self.name.clone(),
                 after: started.elapsed(),
@@ -592,12 +741,20 @@ impl ProfileClient {
                 reason: last_reason,
             }
         };
-        Err(ClientFailure {
-            error,
-            attempts,
-            abandoned,
-        })
+        Err(ClientFailure { error, attempts })
     }
+}
+
+/// The wait after the `n`-th 429 in a row that named no wait: the profile's
+/// `rate_limited_backoff_ms` doubled per 429, capped, with equal jitter.
+fn rate_limited_backoff(policy: &super::profile::RetryPolicy, n: u32) -> Duration {
+    let exp = policy
+        .rate_limited_backoff_ms
+        .saturating_mul(1u64 << n.saturating_sub(1).min(20));
+    let cap = super::profile::RetryPolicy::RATE_LIMITED_MAX_BACKOFF.as_millis() as u64;
+    let step = exp.min(cap) as f64;
+    let jitter: f64 = rand::random::<f64>();
+    Duration::from_millis((step * (0.5 + 0.5 * jitter)) as u64)
 }
 
 /// Exponential backoff with equal jitter: half the step fixed, half random.
@@ -623,33 +780,82 @@ mod tests {
     fn retry_after_seconds_and_date() {
         let mut h = HeaderMap::new();
         h.insert(RETRY_AFTER, HeaderValue::from_static("3"));
-        assert_eq!(retry_after(&h), Some(Duration::from_secs(3)));
+        assert_eq!(retry_after(&h, false), Some(Duration::from_secs(3)));
         let later = SystemTime::now() + Duration::from_secs(120);
         h.insert(
             RETRY_AFTER,
             HeaderValue::from_str(&httpdate::fmt_http_date(later)).unwrap(),
         );
-        let d = retry_after(&h).unwrap();
+        let d = retry_after(&h, false).unwrap();
         assert!(
             d > Duration::from_secs(115) && d <= Duration::from_secs(120),
             "{d:?}"
         );
         h.insert(RETRY_AFTER, HeaderValue::from_static("soon"));
-        assert_eq!(retry_after(&h), None);
+        assert_eq!(retry_after(&h, false), None);
         // Absurd values parse without panicking; the retry loop caps them at the deadline.
         h.insert(
             RETRY_AFTER,
             HeaderValue::from_static("18446744073709551615"),
         );
-        assert_eq!(retry_after(&h), Some(Duration::from_secs(u64::MAX)));
+        assert_eq!(retry_after(&h, false), Some(Duration::from_secs(u64::MAX)));
         h.insert(RETRY_AFTER, HeaderValue::from_static("1e400"));
-        assert_eq!(retry_after(&h), None);
+        assert_eq!(retry_after(&h, false), None);
         h.insert(
             RETRY_AFTER,
             HeaderValue::from_static("Fri, 31 Dec 9999 23:59:59 GMT"),
         );
-        assert!(retry_after(&h).unwrap() > Duration::from_secs(200 * 365 * 86_400));
+        assert!(retry_after(&h, false).unwrap() > Duration::from_secs(200 * 365 * 86_400));
         assert!(super::later(Instant::now(), Duration::MAX) > Instant::now());
+    }
+
+    #[test]
+    fn gateway_and_rate_limit_headers_say_how_long_to_wait() {
+        let mut h = HeaderMap::new();
+        h.insert("llm_provider-retry-after", HeaderValue::from_static("60"));
+        assert_eq!(retry_after(&h, true), Some(Duration::from_secs(60)));
+        h.insert("retry-after-ms", HeaderValue::from_static("1500"));
+        // The longest hint wins: the gateway's 60 s over the provider's 1.5 s.
+        assert_eq!(retry_after(&h, true), Some(Duration::from_secs(60)));
+        let mut h = HeaderMap::new();
+        h.insert("retry-after-ms", HeaderValue::from_static("1500"));
+        assert_eq!(retry_after(&h, false), Some(Duration::from_millis(1500)));
+        // Reset headers count only on a 429 without an explicit hint.
+        let mut h = HeaderMap::new();
+        h.insert(
+            "x-ratelimit-reset-requests",
+            HeaderValue::from_static("6m0s"),
+        );
+        h.insert("x-ratelimit-reset-tokens", HeaderValue::from_static("20ms"));
+        assert_eq!(retry_after(&h, false), None);
+        assert_eq!(retry_after(&h, true), Some(Duration::from_secs(360)));
+        h.insert(
+            "x-ratelimit-reset-requests",
+            HeaderValue::from_static("1.5s"),
+        );
+        assert_eq!(retry_after(&h, true), Some(Duration::from_millis(1500)));
+        h.insert(
+            "x-ratelimit-reset-requests",
+            HeaderValue::from_static("1h2m3s"),
+        );
+        assert_eq!(retry_after(&h, true), Some(Duration::from_secs(3723)));
+        h.insert("x-ratelimit-reset-requests", HeaderValue::from_static("2"));
+        h.insert("x-ratelimit-reset-tokens", HeaderValue::from_static("soon"));
+        assert_eq!(retry_after(&h, true), Some(Duration::from_secs(2)));
+        assert_eq!(reset_duration("3x"), None);
+        assert_eq!(reset_duration(""), None);
+    }
+
+    #[test]
+    fn a_429_without_a_hint_backs_off_for_seconds() {
+        let p = super::super::profile::RetryPolicy::default();
+        for _ in 0..20 {
+            let first = rate_limited_backoff(&p, 1);
+            assert!(first >= Duration::from_millis(2500), "{first:?}");
+            let fourth = rate_limited_backoff(&p, 4);
+            assert!(fourth >= Duration::from_secs(20), "{fourth:?}");
+            assert!(rate_limited_backoff(&p, 30) <= Duration::from_secs(60));
+        }
     }
 
     #[test]
@@ -659,6 +865,7 @@ mod tests {
             initial_backoff_ms: 100,
             max_backoff_ms: 1000,
             max_total_s: 60.0,
+            ..Default::default()
         };
         for _ in 0..50 {
             let b1 = backoff(&p, 1).as_millis();

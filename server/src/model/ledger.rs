@@ -411,6 +411,20 @@ async fn totals_pg(db: &PgModelDb, f: &UsageFilter) -> Result<UsageTotals, PgErr
 }
 
 #[cfg(feature = "postgres")]
+/// Spent cost and tokens of calls matching `f`, read on `client` (the budget book seeds an
+/// account on the admission's own transaction).
+pub(crate) async fn spent_pg(
+    client: &impl tokio_postgres::GenericClient,
+    f: &UsageFilter,
+) -> Result<(Cost, u64), PgError> {
+    let (w, args) = where_clause(f, '$');
+    let sql = format!("SELECT {SUMS} FROM model_calls {w}");
+    let row = client.query_one(&sql, &pg_args(&args)).await?;
+    let t = totals_from_pg(&row, 0)?;
+    Ok((t.cost, t.input_tokens.saturating_add(t.output_tokens)))
+}
+
+#[cfg(feature = "postgres")]
 async fn grouped_pg(
     db: &PgModelDb,
     f: &UsageFilter,

@@ -17,6 +17,8 @@
 //! ```
 
 pub mod budget;
+#[cfg(feature = "postgres")]
+mod budget_pg;
 pub mod cache;
 pub mod client;
 pub mod database;
@@ -46,6 +48,7 @@ use futures::FutureExt;
 use futures::future::{BoxFuture, Shared};
 use prometheus_client::registry::Registry;
 use serde_json::Value;
+use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
 
 pub use budget::{BudgetLimits, Budgets, TenantBudget};
@@ -63,6 +66,13 @@ use ledger::Ledger;
 use telemetry::{CallLabels, Metrics};
 use tokens::Tokenizer;
 use usage::TokenPrices;
+
+/// Gives back a reservation that may not be there.
+fn release(r: &mut Option<budget::Reservation>) {
+    if let Some(r) = r.as_mut() {
+        r.release();
+    }
+}
 
 /// The two model stages of a LaViRA decision.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -110,6 +120,12 @@ pub struct CallContext {
     pub episode_budget: Option<BudgetLimits>,
     /// Deadline of the whole decision: no call or retry runs past it.
     pub deadline: Option<Instant>,
+    /// Cancelled when the decision is abandoned (the episode ended, the server stops): no
+    /// attempt is sent after it, the ones in flight are abandoned (and still billed).
+    pub cancel: CancellationToken,
+    /// The decision's reservation, which the call takes its share from (see
+    /// [`ModelLayer::reserve_decision`]); `None`: the call reserves on its own.
+    pub decision: Option<DecisionBudget>,
 }
 
 impl CallContext {
@@ -122,6 +138,8 @@ impl CallContext {
             cache_mode: None,
             episode_budget: None,
             deadline: None,
+            cancel: CancellationToken::new(),
+            decision: None,
         }
     }
 }
@@ -170,26 +188,31 @@ pub struct StructuredOutcome<T> {
 pub struct Estimate {
     /// The tokenizer's count with [`INPUT_MARGIN`], scaled by the profile's calibration.
     pub input_tokens: u64,
-    /// The call's `max_tokens` (the worst case), scaled by the profile's calibration.
+    /// The output the profile's recent calls produced (a high percentile of them), or
+    /// the call's `max_tokens` before there are any.
     pub output_tokens: u64,
     /// Upper bound: all input uncached, all of `output_tokens` produced.
     pub cost: Cost,
-    /// The reservation before calibration (margin included): what the profile's
-    /// calibration compares reported usage with.
+    /// The reservation before calibration (margin included, output at `max_tokens`).
     pub uncalibrated_tokens: u64,
+    /// The input part of it: what the profile's calibration compares reported input with.
+    pub uncalibrated_input: u64,
 }
 
 /// Input is reserved this much above the tokenizer's count: providers frame messages and
 /// count images their own way, and a reservation must be an upper bound.
 pub const INPUT_MARGIN: f64 = 1.25;
 
-/// How far reported usage has run over the uncalibrated reservation on one profile, over
-/// its last [`Calibration::WINDOW`] settled calls: reservations are scaled by the largest
-/// ratio seen, so a provider that counts tokens very differently from our estimate is
-/// still reserved for in full. In memory; a restart learns it again.
+/// What one profile's settled calls said about its reservations, over the last
+/// [`Calibration::WINDOW`] of them: how far reported input ran over our count (reservations
+/// are scaled by the largest ratio seen, so a provider that counts tokens very differently
+/// is still reserved for in full), and how much output the calls produced (reserved at a
+/// high percentile of it instead of the output cap, which real answers rarely approach).
+/// In memory; a restart learns it again.
 #[derive(Default)]
 struct Calibration {
     ratios: Mutex<std::collections::VecDeque<f64>>,
+    outputs: Mutex<std::collections::VecDeque<u64>>,
     /// Held by the one call that learns the ratio while a budgeted tenant has none yet, so
     /// a burst of calls is not all admitted at an estimate nobody has checked.
     probe: Arc<tokio::sync::Mutex<()>>,
@@ -199,8 +222,10 @@ impl Calibration {
     const WINDOW: usize = 64;
     /// A provider reporting more than this over our estimate is reserved at this.
     const MAX_FACTOR: f64 = 100.0;
+    /// The percentile of recent outputs a call's output is reserved at.
+    const OUTPUT_PERCENTILE: f64 = 0.95;
 
-    /// The factor reservations are scaled by; `None` before any call reported usage.
+    /// The factor input reservations are scaled by; `None` before any call reported usage.
     fn factor(&self) -> Option<f64> {
         let ratios = self.ratios.lock().unwrap_or_else(|e| e.into_inner());
         ratios
@@ -210,14 +235,68 @@ impl Calibration {
             .map(|r| r.clamp(1.0, Self::MAX_FACTOR))
     }
 
-    fn record(&self, reported_tokens: u64, uncalibrated_tokens: u64) {
-        let ratio = reported_tokens as f64 / uncalibrated_tokens.max(1) as f64;
-        let mut ratios = self.ratios.lock().unwrap_or_else(|e| e.into_inner());
-        if ratios.len() == Self::WINDOW {
-            ratios.pop_front();
-        }
-        ratios.push_back(ratio);
+    /// The output to reserve for: [`Calibration::OUTPUT_PERCENTILE`] of recent outputs
+    /// (nearest rank); `None` before any.
+    fn output(&self) -> Option<u64> {
+        let outputs = self.outputs.lock().unwrap_or_else(|e| e.into_inner());
+        let mut sorted: Vec<u64> = outputs.iter().copied().collect();
+        sorted.sort_unstable();
+        let rank = ((sorted.len() as f64 * Self::OUTPUT_PERCENTILE).ceil() as usize).max(1);
+        sorted.get(rank - 1).copied()
     }
+
+    fn record(&self, usage: &Usage, estimate: &Estimate) {
+        let reported_input = usage.input_tokens.or_else(|| {
+            usage
+                .total_tokens()
+                .map(|t| t.saturating_sub(estimate.output_tokens))
+        });
+        if let Some(input) = reported_input {
+            let ratio = input as f64 / estimate.uncalibrated_input.max(1) as f64;
+            push_window(&self.ratios, ratio);
+        }
+        if let Some(output) = usage.output_tokens {
+            push_window(&self.outputs, output);
+        }
+    }
+}
+
+fn push_window<T>(window: &Mutex<std::collections::VecDeque<T>>, v: T) {
+    let mut w = window.lock().unwrap_or_else(|e| e.into_inner());
+    if w.len() == Calibration::WINDOW {
+        w.pop_front();
+    }
+    w.push_back(v);
+}
+
+/// A decision's reservation for all its model calls; each call takes its share out of it.
+/// What is left goes back when the last clone is dropped.
+#[derive(Clone)]
+pub struct DecisionBudget {
+    reservation: Arc<tokio::sync::Mutex<budget::Reservation>>,
+    /// Calibration probes this decision holds (its profiles had no calibration yet).
+    _probes: Arc<Vec<tokio::sync::OwnedMutexGuard<()>>>,
+    /// What was reserved, for the decision's trace.
+    pub reserved: (Cost, u64),
+}
+
+impl fmt::Debug for DecisionBudget {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("DecisionBudget")
+            .field("reserved", &self.reserved)
+            .finish_non_exhaustive()
+    }
+}
+
+/// One call a decision may make, as it reserves for them: the call's context and request,
+/// and what the request will carry beyond what it holds now: the answers of earlier calls
+/// (`quotes`: their contexts, each reserved at its profile's output) and `extra_input_tokens`
+/// of other text.
+pub struct PlannedCall<'a> {
+    pub ctx: &'a CallContext,
+    pub request: &'a ChatRequest,
+    pub quotes: Vec<&'a CallContext>,
+    pub extra_input_tokens: u64,
 }
 
 /// What an upstream call produced, shared by single-flight followers.
@@ -238,6 +317,74 @@ struct ProfileEntry {
     prices: TokenPrices,
     client: ProfileClient,
     calibration: Calibration,
+}
+
+impl ProfileEntry {
+    /// The calibration probe, if the profile still has no calibration once it is had
+    /// (waiting at most a call's timeout, and not past `deadline`: a stuck probe does not
+    /// hold the others).
+    async fn probe(&self, deadline: Option<Instant>) -> Option<tokio::sync::OwnedMutexGuard<()>> {
+        let mut wait = self.profile.timeout();
+        if let Some(d) = deadline {
+            wait = wait.min(d.saturating_duration_since(Instant::now()));
+        }
+        let lock = self.calibration.probe.clone().lock_owned();
+        let guard = tokio::time::timeout(wait, lock).await.ok()?;
+        self.calibration.factor().is_none().then_some(guard)
+    }
+}
+
+/// The budget side of one upstream call's attempts: the attempt in flight holds
+/// `current`; an abandoned attempt takes it along to be settled when its answer is read,
+/// and the next attempt reserves anew before it is sent.
+struct CallGate {
+    inner: Arc<Inner>,
+    /// The ledger row an abandoned attempt's is made from.
+    row: LedgerEntry,
+    estimate: Estimate,
+    current: Option<budget::Reservation>,
+    source: ReserveSource,
+    deadline: Option<Instant>,
+    expires_in: Duration,
+}
+
+impl client::AttemptGate for CallGate {
+    fn abandoned(&mut self, attempt: client::Abandoned) {
+        let reservation = self.current.take();
+        self.inner
+            .account_abandoned(attempt, &self.row, self.estimate, reservation);
+    }
+
+    fn reserve_next(&mut self) -> BoxFuture<'_, Result<(), ModelError>> {
+        async move {
+            let est = self.estimate;
+            let tokens = est.input_tokens.saturating_add(est.output_tokens);
+            let r = match &self.source {
+                ReserveSource::Decision(d) => {
+                    let mut pool = d.reservation.lock().await;
+                    pool.split(est.cost, tokens, self.deadline, self.expires_in)
+                        .await?
+                }
+                ReserveSource::Book { episode_budget } => {
+                    self.inner
+                        .budgets
+                        .reserve(
+                            &self.row.tenant,
+                            &self.row.episode,
+                            *episode_budget,
+                            est.cost,
+                            tokens,
+                            self.deadline,
+                            self.expires_in,
+                        )
+                        .await?
+                }
+            };
+            self.current = Some(r);
+            Ok(())
+        }
+        .boxed()
+    }
 }
 
 struct Inner {
@@ -274,9 +421,30 @@ struct UpstreamJob {
     write_cache: bool,
     reservation: budget::Reservation,
     estimate: Estimate,
-    deadline: Option<Instant>,
+    limits: client::CallLimits,
+    /// Where an attempt after an abandoned one reserves.
+    source: ReserveSource,
     /// The calibration probe, when this call is it: released once its usage is recorded.
     probe: Option<tokio::sync::OwnedMutexGuard<()>>,
+}
+
+/// Where a call reserves beyond its first reservation.
+#[derive(Clone)]
+enum ReserveSource {
+    Decision(DecisionBudget),
+    Book {
+        episode_budget: Option<BudgetLimits>,
+    },
+}
+
+/// How long a call's reservations may be held: to its deadline (or the profile's
+/// `retry.max_total_s`), plus one attempt and the read of an abandoned answer.
+fn reservation_expiry(deadline: Option<Instant>, profile: &ModelProfile) -> Duration {
+    let own = Duration::from_secs_f64(profile.retry.max_total_s.max(0.0));
+    let call = deadline.map_or(own, |d| {
+        d.saturating_duration_since(Instant::now()).min(own)
+    });
+    call + profile.timeout() + client::ABANDONED_READ + Duration::from_secs(60)
 }
 
 /// Takes a flight's single-flight entry out when dropped. Dropped after the cache write
@@ -363,7 +531,7 @@ impl ModelLayer {
                 budgets: match &db {
                     #[cfg(feature = "postgres")]
                     database::ModelStore::Postgres(pg) => {
-                        Budgets::shared(ledger.clone(), pg.clone(), budget::RESERVATION_WAIT)
+                        budget_pg::shared(pg.clone(), budget::RESERVATION_WAIT)
                     }
                     database::ModelStore::Sqlite(_) => Budgets::new(ledger.clone()),
                 },
@@ -466,6 +634,79 @@ impl ModelLayer {
         let (_, entry) = self.inner.entry(ctx)?;
         let req = self.inner.prepare(ctx, entry, request.clone())?;
         self.inner.estimate(entry, &req)
+    }
+
+    /// Reserves for all the calls a decision may make (`planned`: the first names the
+    /// tenant, episode and deadline), before the first is made: either the decision's
+    /// calls are paid for in advance or it is refused naming the budget, and no call of it
+    /// is made. `None` when no budget applies. Put the result in the calls' contexts
+    /// ([`CallContext::decision`]); what they do not use goes back when it is dropped.
+    pub async fn reserve_decision(
+        &self,
+        planned: &[PlannedCall<'_>],
+    ) -> Result<Option<DecisionBudget>, ModelError> {
+        let Some(first) = planned.first() else {
+            return Ok(None);
+        };
+        let inner = &self.inner;
+        if !inner.budgeted(first.ctx) {
+            return Ok(None);
+        }
+        inner.tokenizer.ready().await?;
+        // A profile without calibration learns it from this decision first.
+        let mut probes = Vec::new();
+        let mut seen = std::collections::BTreeSet::new();
+        for p in planned {
+            let (name, entry) = inner.entry(p.ctx)?;
+            if seen.insert(name)
+                && entry.calibration.factor().is_none()
+                && let Some(g) = entry.probe(p.ctx.deadline).await
+            {
+                probes.push(g);
+            }
+        }
+        let (mut cost, mut tokens, mut expires_in) = (Cost::ZERO, 0u64, Duration::ZERO);
+        for p in planned {
+            let (_, entry) = inner.entry(p.ctx)?;
+            let req = inner.prepare(p.ctx, entry, p.request.clone())?;
+            let est = inner.estimate(entry, &req)?;
+            let k = entry.calibration.factor().unwrap_or(1.0);
+            let mut quoted = p.extra_input_tokens;
+            for q in &p.quotes {
+                quoted = quoted.saturating_add(self.reserved_output(q)?);
+            }
+            let extra = (quoted as f64 * INPUT_MARGIN * k).ceil() as u64;
+            let input = est.input_tokens.saturating_add(extra);
+            cost = cost.saturating_add(entry.prices.estimate(input, est.output_tokens));
+            tokens = tokens.saturating_add(input.saturating_add(est.output_tokens));
+            expires_in = expires_in.max(reservation_expiry(p.ctx.deadline, &entry.profile));
+        }
+        let reservation = inner
+            .budgets
+            .reserve(
+                &first.ctx.tenant,
+                &first.ctx.episode,
+                first.ctx.episode_budget,
+                cost,
+                tokens,
+                first.ctx.deadline,
+                expires_in,
+            )
+            .await?;
+        Ok(Some(DecisionBudget {
+            reservation: Arc::new(tokio::sync::Mutex::new(reservation)),
+            _probes: Arc::new(probes),
+            reserved: (cost, tokens),
+        }))
+    }
+
+    /// The output tokens a call of `ctx`'s profile is reserved at now.
+    pub fn reserved_output(&self, ctx: &CallContext) -> Result<u64, ModelError> {
+        let (_, entry) = self.inner.entry(ctx)?;
+        Ok(entry
+            .calibration
+            .output()
+            .unwrap_or(u64::from(entry.profile.output_cap())))
     }
 
     /// One round-trip (or cache hit), returning the model's text.
@@ -618,19 +859,21 @@ impl Inner {
             .tokenizer
             .estimate_input(req, &entry.profile.image_policy)?;
         let input = (counted as f64 * INPUT_MARGIN).ceil();
-        let output = f64::from(
+        let cap = u64::from(
             req.sampling
                 .max_tokens
                 .unwrap_or(entry.profile.output_cap()),
         );
         let k = entry.calibration.factor().unwrap_or(1.0);
         // Float to integer saturates: no overflow whatever the factor.
-        let (input_tokens, output_tokens) = ((input * k).ceil() as u64, (output * k).ceil() as u64);
+        let input_tokens = (input * k).ceil() as u64;
+        let output_tokens = entry.calibration.output().unwrap_or(cap);
         Ok(Estimate {
             input_tokens,
             output_tokens,
             cost: entry.prices.estimate(input_tokens, output_tokens),
-            uncalibrated_tokens: (input + output) as u64,
+            uncalibrated_tokens: (input as u64).saturating_add(cap),
+            uncalibrated_input: input as u64,
         })
     }
 
@@ -685,29 +928,35 @@ impl Inner {
 
         // Before the profile's calibration is known, one budgeted call at a time learns it
         // (waiting at most a call's timeout: a stuck probe does not hold the others).
+        // A decision's calls learn it under the decision's probe (`reserve_decision`).
         let mut probe = None;
-        if entry.calibration.factor().is_none() && this.budgeted(ctx) {
-            let lock = entry.calibration.probe.clone().lock_owned();
-            if let Ok(guard) = tokio::time::timeout(entry.profile.timeout(), lock).await
-                && entry.calibration.factor().is_none()
-            {
-                probe = Some(guard);
-            }
+        if ctx.decision.is_none() && entry.calibration.factor().is_none() && this.budgeted(ctx) {
+            probe = entry.probe(ctx.deadline).await;
         }
         this.tokenizer.ready().await?;
         let est = this.estimate(entry, &req)?;
-        let reservation = match this
-            .budgets
-            .reserve(
-                &ctx.tenant,
-                &ctx.episode,
-                ctx.episode_budget,
-                est.cost,
-                est.input_tokens.saturating_add(est.output_tokens),
-                ctx.deadline,
-            )
-            .await
-        {
+        let tokens = est.input_tokens.saturating_add(est.output_tokens);
+        let expires_in = reservation_expiry(ctx.deadline, &entry.profile);
+        let reserved = match &ctx.decision {
+            Some(d) => {
+                let mut pool = d.reservation.lock().await;
+                pool.split(est.cost, tokens, ctx.deadline, expires_in).await
+            }
+            None => {
+                this.budgets
+                    .reserve(
+                        &ctx.tenant,
+                        &ctx.episode,
+                        ctx.episode_budget,
+                        est.cost,
+                        tokens,
+                        ctx.deadline,
+                        expires_in,
+                    )
+                    .await
+            }
+        };
+        let reservation = match reserved {
             Ok(r) => r,
             Err(e) => {
                 this.metrics
@@ -727,7 +976,16 @@ impl Inner {
             write_cache: mode.writes(),
             reservation,
             estimate: est,
-            deadline: ctx.deadline,
+            limits: client::CallLimits {
+                deadline: ctx.deadline,
+                cancel: ctx.cancel.clone(),
+            },
+            source: match &ctx.decision {
+                Some(d) => ReserveSource::Decision(d.clone()),
+                None => ReserveSource::Book {
+                    episode_budget: ctx.episode_budget,
+                },
+            },
             probe,
         };
         // Identical requests in flight share one upstream call (when the cache may be
@@ -847,9 +1105,10 @@ impl Inner {
             request,
             key,
             write_cache,
-            mut reservation,
+            reservation,
             estimate,
-            deadline,
+            limits,
+            source,
             probe,
         } = job;
         let span = tracing::Span::current();
@@ -865,12 +1124,6 @@ impl Inner {
             stage: stage.as_str(),
         };
         let body = request.wire_body(&entry.profile);
-        let mut posted = entry.client.post(body, deadline).await;
-        let latency = started.elapsed();
-        let abandoned = match &mut posted {
-            Ok(r) => std::mem::take(&mut r.abandoned),
-            Err(f) => std::mem::take(&mut f.abandoned),
-        };
         let mut entry_row = LedgerEntry {
             at: SystemTime::now(),
             tenant: tenant.clone(),
@@ -880,7 +1133,7 @@ impl Inner {
             model: entry.profile.model.clone(),
             usage: Usage::default(),
             cost: None,
-            latency,
+            latency: Duration::ZERO,
             attempts: 0,
             cache_hit: false,
             saved_usage: Usage::default(),
@@ -888,9 +1141,20 @@ impl Inner {
             outcome: "ok".to_owned(),
             estimated: false,
         };
-        for ab in abandoned {
-            self.account_abandoned(ab, &entry_row, estimate, reservation.sibling());
-        }
+        let mut gate = CallGate {
+            inner: self.clone(),
+            row: entry_row.clone(),
+            estimate,
+            current: Some(reservation),
+            source,
+            deadline: limits.deadline,
+            expires_in: reservation_expiry(limits.deadline, &entry.profile),
+        };
+        let posted = entry.client.post(body, &limits, &mut gate).await;
+        let latency = started.elapsed();
+        entry_row.latency = latency;
+        // The reservation of the last attempt (none when the next could not be reserved).
+        let mut reservation = gate.current.take();
         let response = match posted {
             Ok(r) => r,
             Err(f) => {
@@ -905,7 +1169,9 @@ impl Inner {
                     .record_request(&labels, f.error.outcome(), latency);
                 span.record("error.type", f.error.outcome());
                 span.record("lavira.attempts", f.attempts);
-                reservation.release();
+                if let Some(r) = reservation.as_mut() {
+                    r.release();
+                }
                 return Err(f.error);
             }
         };
@@ -916,12 +1182,10 @@ impl Inner {
         entry_row.usage = usage;
         entry_row.cost = cost;
         // Billed whether or not the body is usable.
-        reservation.settle(cost, usage.total_tokens());
-        if let Some(reported) = usage.total_tokens() {
-            entry
-                .calibration
-                .record(reported, estimate.uncalibrated_tokens);
+        if let Some(r) = reservation.as_mut() {
+            r.settle(cost, usage.total_tokens());
         }
+        entry.calibration.record(&usage, &estimate);
         drop(probe);
         self.metrics.record_usage(&labels, &usage, cost);
         let parsed = match parsed {
@@ -980,7 +1244,7 @@ impl Inner {
         ab: client::Abandoned,
         call_row: &LedgerEntry,
         estimate: Estimate,
-        mut reservation: budget::Reservation,
+        mut reservation: Option<budget::Reservation>,
     ) {
         let inner = self.clone();
         let mut row = call_row.clone();
@@ -998,9 +1262,9 @@ impl Inner {
                 }
             };
             let reported = match &read {
-                Some(x) if x.never_sent() => return reservation.release(),
+                Some(x) if x.never_sent() => return release(&mut reservation),
                 Some(client::Exchange::Answered { status, .. }) if !status.is_success() => {
-                    return reservation.release();
+                    return release(&mut reservation);
                 }
                 Some(client::Exchange::Answered { body, .. }) => {
                     serde_json::from_slice::<Value>(body)
@@ -1011,7 +1275,7 @@ impl Inner {
                 _ => None,
             };
             let Some(entry) = inner.profiles.get(&row.profile) else {
-                return reservation.release();
+                return release(&mut reservation);
             };
             let (usage, cost, estimated) = match reported {
                 Some(u) => (u, entry.prices.cost(&u), false),
@@ -1025,7 +1289,9 @@ impl Inner {
                     true,
                 ),
             };
-            reservation.settle(cost, usage.total_tokens());
+            if let Some(r) = reservation.as_mut() {
+                r.settle(cost, usage.total_tokens());
+            }
             let labels = CallLabels {
                 tenant: &row.tenant,
                 profile: &row.profile,

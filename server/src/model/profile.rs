@@ -183,6 +183,15 @@ pub struct RetryPolicy {
     pub max_backoff_ms: u64,
     /// Cap on the time spent in one call, retries and waits included.
     pub max_total_s: f64,
+    /// First wait after a 429 that names no wait (no `Retry-After` or rate-limit reset
+    /// header), doubling per attempt up to [`RetryPolicy::RATE_LIMITED_MAX_BACKOFF`]: rate
+    /// limits are counted per minute, so the ordinary backoff would spend every attempt in
+    /// the same window.
+    pub rate_limited_backoff_ms: u64,
+}
+
+impl RetryPolicy {
+    pub const RATE_LIMITED_MAX_BACKOFF: std::time::Duration = std::time::Duration::from_secs(60);
 }
 
 impl Default for RetryPolicy {
@@ -192,6 +201,7 @@ impl Default for RetryPolicy {
             initial_backoff_ms: 250,
             max_backoff_ms: 8_000,
             max_total_s: 120.0,
+            rate_limited_backoff_ms: 5_000,
         }
     }
 }

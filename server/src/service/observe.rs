@@ -193,6 +193,8 @@ impl Core {
             visited_targets: rt.visited_targets.clone(),
             tried_here,
             fingerprint,
+            deadline: Instant::now() + self.settings.decision_timeout(),
+            cancel: self.stopping.child_token(),
         };
         let (pending, answer) = PendingDecision::new(accepted.index, accepted.sequence);
         ep.pending = Some(pending);
@@ -203,7 +205,7 @@ impl Core {
         drop(ep);
 
         let decision_started = Instant::now();
-        let deadline = decision_started + self.settings.decision_timeout();
+        let deadline = input.deadline;
         let prompts = self.prompts.for_preset(input.config.method.prompts);
         let mut result = self
             .models_within(

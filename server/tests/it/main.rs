@@ -11,6 +11,7 @@ mod decision_media;
 mod deployment;
 mod engine;
 mod model_layer;
+mod money;
 mod prompt_snapshots;
 mod replicas;
 mod robot_action;

@@ -262,7 +262,7 @@ where
 
 /// Runs the future `make` returns on a new thread with a current-thread runtime of its own,
 /// independent of the calling test's runtime (if any).
-fn on_own_runtime<T, F>(make: impl FnOnce() -> F + Send + 'static) -> std::thread::JoinHandle<T>
+pub fn on_own_runtime<T, F>(make: impl FnOnce() -> F + Send + 'static) -> std::thread::JoinHandle<T>
 where
     T: Send + 'static,
     F: std::future::Future<Output = T>,
