@@ -63,7 +63,7 @@ pub fn stage_answer(request: &Value, prompt: u64, completion: u64) -> Answer {
 /// A provider stub on its own runtime; `answer` decides each reply.
 pub struct Provider {
     pub url: String,
-    seen: Arc<Mutex<Vec<Seen>>>,
+    pub seen: Arc<Mutex<Vec<Seen>>>,
 }
 
 impl Provider {
@@ -545,4 +545,338 @@ async fn the_decision_deadline_bounds_every_retry() {
         "a request {after:?} after the observation, past 2 s + one attempt timeout"
     );
     drop(r.servers);
+}
+
+// The model layer on its own, against the same provider stub.
+
+mod layer {
+    use super::{Answer, Provider, stage_answer};
+    use lavira_server::model::profile::{ModelProfile, Prices, Provider as Kind};
+    use lavira_server::model::{
+        BudgetLimits, CacheMode, CallContext, ChatRequest, ErrorKind, ImagePart, Message,
+        ModelLayer, ModelsConfig, Part, ResponseFormat, Role, Stage, TenantBudget, UsageFilter,
+    };
+    use serde_json::json;
+    use std::sync::{Arc, Mutex};
+    use std::time::{Duration, Instant};
+
+    fn profile(provider: &Provider) -> ModelProfile {
+        let mut p = ModelProfile::new(provider.url.clone(), "stub-model");
+        p.provider = Kind::Vllm;
+        p.prices = Prices {
+            input: 2.50,
+            cached_input: 1.25,
+            output: 10.00,
+        };
+        p.cache = CacheMode::Off;
+        p.max_tokens = Some(100);
+        p.timeout_s = 5.0;
+        p.retry.initial_backoff_ms = 10;
+        p.retry.max_backoff_ms = 50;
+        p
+    }
+
+    fn open(p: ModelProfile, dir: &std::path::Path) -> ModelLayer {
+        let mut cfg = ModelsConfig::default();
+        cfg.profiles.insert("stub".into(), p);
+        cfg.stages.language_action = "stub".into();
+        cfg.stages.vision_action = "stub".into();
+        let mut reg = prometheus_client::registry::Registry::default();
+        ModelLayer::open(cfg, dir, &mut reg).unwrap()
+    }
+
+    fn request() -> ChatRequest {
+        ChatRequest {
+            messages: vec![
+                Message::text(Role::System, "You ground navigation targets."),
+                Message {
+                    role: Role::User,
+                    parts: vec![
+                        Part::Text("find the door".into()),
+                        Part::Image(ImagePart {
+                            bytes: bytes::Bytes::from_static(&[0xff, 0xd8, 0xff, 0xe0]),
+                            mime: "image/jpeg".into(),
+                            width: 640,
+                            height: 480,
+                            detail: None,
+                        }),
+                    ],
+                },
+            ],
+            response_format: ResponseFormat::JsonSchema {
+                name: "vision_action".into(),
+                schema: json!({"type": "object"}),
+                strict: true,
+            },
+            ..Default::default()
+        }
+    }
+
+    fn ctx() -> CallContext {
+        CallContext::new("t", "ep", Stage::VisionAction)
+    }
+
+    /// A provider hanging past the attempt timeout and answering later, four attempts, a
+    /// budget of two calls: each attempt after an abandoned one reserves before it is sent,
+    /// so the third is refused; what is spent stays within the limit, and the ledger, the
+    /// book and the provider agree.
+    #[tokio::test]
+    async fn every_attempt_is_reserved_before_it_is_sent() {
+        let dir = tempfile::tempdir().unwrap();
+        // What the estimate will be, learnt from a layer that makes no call.
+        let probe_provider = Provider::start(|_, r| stage_answer(r, 1, 1));
+        let est = open(profile(&probe_provider), dir.path())
+            .estimate(&ctx(), &request())
+            .unwrap();
+        let reservation = est.input_tokens + est.output_tokens;
+        // An accurate provider: it reports what we estimated, 1.2 s after each request.
+        let (input, output) = (est.input_tokens, est.output_tokens);
+        let provider = Provider::start(move |_, r| Answer {
+            delay: Duration::from_millis(1200),
+            ..stage_answer(r, input, output)
+        });
+        let mut p = profile(&provider);
+        p.timeout_s = 0.4;
+        p.retry.max_attempts = 4;
+        let dir = tempfile::tempdir().unwrap();
+        let layer = open(p, dir.path());
+        let limit = reservation * 5 / 2;
+        layer.set_tenant_budget(
+            "t",
+            TenantBudget {
+                total: BudgetLimits {
+                    usd: None,
+                    tokens: Some(limit),
+                },
+                ..Default::default()
+            },
+        );
+        let err = layer.call(&ctx(), request()).await.unwrap_err();
+        assert_eq!(err.kind(), ErrorKind::ResourceExhausted, "{err}");
+        layer.flush().await;
+        let sent = provider.seen().len() as u64;
+        let reported = sent * reservation;
+        let t = layer.usage(&UsageFilter::default()).unwrap().totals;
+        let ledger = t.input_tokens + t.output_tokens;
+        eprintln!(
+            "attempts: {sent} sent, {ledger} tokens in the ledger, limit {limit}, one reservation {reservation}: {err}"
+        );
+        assert_eq!(sent, 2, "the third attempt did not fit and was not sent");
+        assert_eq!(ledger, reported, "the ledger agrees with the provider");
+        assert!(ledger <= limit + reservation);
+        // The book: the next call is refused on exactly that spend, nothing reserved.
+        let refused = layer.call(&ctx(), request()).await.unwrap_err().to_string();
+        assert!(
+            refused.contains(&format!("({ledger} spent, 0 reserved)")),
+            "{refused}"
+        );
+    }
+
+    /// Cancelling the call context: no attempt is sent after it, the call ends at once as
+    /// UNAVAILABLE, and an attempt in flight is still billed when its answer comes.
+    #[tokio::test]
+    async fn cancelling_the_context_stops_the_calls_and_bills_the_attempt_in_flight() {
+        let provider = Provider::start(|_, _| Answer {
+            status: 503,
+            headers: vec![],
+            body: "{}".into(),
+            delay: Duration::from_millis(50),
+        });
+        let mut p = profile(&provider);
+        p.retry.max_attempts = 1000;
+        p.retry.max_total_s = 60.0;
+        p.breaker.failure_threshold = 1000;
+        let dir = tempfile::tempdir().unwrap();
+        let layer = open(p, dir.path());
+        let ctx = ctx();
+        let cancel = ctx.cancel.clone();
+        let seen = provider.seen.clone();
+        let cancelled_at = Arc::new(Mutex::new(None));
+        let at = cancelled_at.clone();
+        // Cancelled half a second into the retries (the tokenizer loads before the first).
+        tokio::spawn(async move {
+            while seen.lock().unwrap().is_empty() {
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            *at.lock().unwrap() = Some(Instant::now());
+            cancel.cancel();
+        });
+        let err = layer.call(&ctx, request()).await.unwrap_err();
+        let ended = cancelled_at.lock().unwrap().unwrap().elapsed();
+        assert_eq!(err.kind(), ErrorKind::Unavailable, "{err}");
+        assert!(err.to_string().contains("cancelled"), "{err}");
+        assert!(
+            ended < Duration::from_millis(100),
+            "ended {ended:?} after the cancel"
+        );
+        let before = provider.seen().len();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        assert!(before > 2, "it was retrying: {before} requests, {err}");
+        assert_eq!(
+            provider.seen().len(),
+            before,
+            "nothing sent after the cancel"
+        );
+
+        // An answer on its way when the call is cancelled is read and billed.
+        let provider = Provider::start(|_, r| Answer {
+            delay: Duration::from_millis(800),
+            ..stage_answer(r, 700, 30)
+        });
+        let dir = tempfile::tempdir().unwrap();
+        let layer = open(profile(&provider), dir.path());
+        let ctx = super::layer::ctx();
+        let cancel = ctx.cancel.clone();
+        let seen = provider.seen.clone();
+        tokio::spawn(async move {
+            while seen.lock().unwrap().is_empty() {
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            cancel.cancel();
+        });
+        let err = layer.call(&ctx, request()).await.unwrap_err();
+        assert!(err.to_string().contains("cancelled"), "{err}");
+        layer.flush().await;
+        let entries = layer.ledger_entries(&UsageFilter::default()).unwrap();
+        assert!(
+            entries
+                .iter()
+                .any(|e| e.outcome == "abandoned" && e.usage.input_tokens == Some(700)),
+            "{entries:?}"
+        );
+    }
+
+    /// A log writer into a shared buffer.
+    #[derive(Clone, Default)]
+    struct Logs(Arc<Mutex<Vec<u8>>>);
+
+    impl std::io::Write for Logs {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().unwrap().extend_from_slice(buf);
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    /// A 200 whose body is a gateway's HTML page is the provider failing: retried, and
+    /// UNAVAILABLE when it lasts, logged under the request id the error names, the body's
+    /// first bytes masked.
+    #[tokio::test]
+    async fn a_2xx_that_is_not_json_is_a_retryable_provider_fault() {
+        let page = "<html><body>Bad gateway; key sk-proj-Zx81Secret9 rejected</body></html>";
+        let provider = Provider::start(move |n, r| {
+            if n < 2 {
+                Answer {
+                    status: 200,
+                    headers: vec![("content-type", "text/html".into())],
+                    body: page.into(),
+                    delay: Duration::ZERO,
+                }
+            } else {
+                stage_answer(r, 100, 10)
+            }
+        });
+        let dir = tempfile::tempdir().unwrap();
+        let layer = open(profile(&provider), dir.path());
+        let out = layer.call(&ctx(), request()).await.unwrap();
+        assert_eq!(out.attempts, 3, "two HTML pages, then the answer");
+
+        let provider = Provider::start(move |_, _| Answer {
+            status: 200,
+            headers: vec![("content-type", "text/html".into())],
+            body: page.into(),
+            delay: Duration::ZERO,
+        });
+        let logs = Logs::default();
+        let writer = logs.clone();
+        let subscriber = tracing_subscriber::fmt()
+            .with_writer(move || writer.clone())
+            .with_ansi(false)
+            .finish();
+        let _guard = tracing::subscriber::set_default(subscriber);
+        let dir = tempfile::tempdir().unwrap();
+        let layer = open(profile(&provider), dir.path());
+        let err = layer.call(&ctx(), request()).await.unwrap_err();
+        assert_eq!(err.kind(), ErrorKind::Unavailable, "{err}");
+        let message = err.to_string();
+        assert!(!message.contains("Zx81Secret9"), "{message}");
+        let id = message
+            .split("request id ")
+            .nth(1)
+            .and_then(|s| s.split(|c: char| !c.is_ascii_alphanumeric()).next())
+            .unwrap_or_else(|| panic!("no request id in {message}"));
+        let log = String::from_utf8(logs.0.lock().unwrap().clone()).unwrap();
+        let line = log
+            .lines()
+            .find(|l| l.contains("not JSON") && l.contains(id))
+            .unwrap_or_else(|| panic!("no log line for {id}: {log}"));
+        assert!(line.contains("<html><body>Bad gateway"), "{line}");
+        assert!(!log.contains("Zx81Secret9"), "{log}");
+    }
+
+    /// The gaps between the provider's requests when its first answers are `first`.
+    async fn gaps_after(first: Answer, p: impl FnOnce(&mut ModelProfile)) -> Vec<Duration> {
+        let first = Arc::new(Mutex::new(Some(first)));
+        let provider = Provider::start(move |n, r| match first.lock().unwrap().as_ref() {
+            Some(a) if n < 2 => Answer {
+                status: a.status,
+                headers: a.headers.clone(),
+                body: a.body.clone(),
+                delay: a.delay,
+            },
+            _ => stage_answer(r, 100, 10),
+        });
+        let mut prof = profile(&provider);
+        p(&mut prof);
+        let dir = tempfile::tempdir().unwrap();
+        let layer = open(prof, dir.path());
+        layer.call(&ctx(), request()).await.unwrap();
+        let seen = provider.seen();
+        seen.windows(2).map(|w| w[1].at - w[0].at).collect()
+    }
+
+    /// The waits gateways and providers ask for are kept: LiteLLM's
+    /// `llm_provider-retry-after`, `retry-after-ms`, OpenAI's reset headers on a 429; a 429
+    /// naming no wait backs off by the rate-limit schedule, not the 10 ms backoff.
+    #[tokio::test]
+    async fn the_service_waits_as_a_gateway_tells_it() {
+        let limited = |headers: Vec<(&'static str, String)>| Answer {
+            status: 429,
+            headers,
+            body: r#"{"error": {"message": "rate limited"}}"#.into(),
+            delay: Duration::ZERO,
+        };
+        for (name, headers, at_least) in [
+            (
+                "llm_provider-retry-after",
+                vec![("llm_provider-retry-after", "1".to_owned())],
+                Duration::from_millis(1000),
+            ),
+            (
+                "retry-after-ms",
+                vec![("retry-after-ms", "700".to_owned())],
+                Duration::from_millis(700),
+            ),
+            (
+                "x-ratelimit-reset-requests",
+                vec![("x-ratelimit-reset-requests", "0.6s".to_owned())],
+                Duration::from_millis(600),
+            ),
+        ] {
+            let gaps = gaps_after(limited(headers), |_| {}).await;
+            eprintln!("{name}: gaps {gaps:?}");
+            assert_eq!(gaps.len(), 2, "{name}");
+            assert!(gaps.iter().all(|g| *g >= at_least), "{name}: {gaps:?}");
+            assert!(gaps.iter().all(|g| *g < at_least * 3), "{name}: {gaps:?}");
+        }
+        let gaps = gaps_after(limited(vec![]), |p| p.retry.rate_limited_backoff_ms = 400).await;
+        eprintln!("429 without a hint: gaps {gaps:?}");
+        // Equal jitter: at least half of 400 ms, then of 800 ms.
+        assert!(gaps[0] >= Duration::from_millis(200), "{gaps:?}");
+        assert!(gaps[1] >= Duration::from_millis(400), "{gaps:?}");
+    }
 }
