@@ -28,7 +28,6 @@ pub struct Seen {
     pub at: Instant,
     /// The request's `user`: the episode (or its `model_user`).
     pub user: String,
-    pub stage: String,
 }
 
 /// How the stub answers the `n`-th request.
@@ -82,10 +81,6 @@ impl Provider {
                         log.push(Seen {
                             at: Instant::now(),
                             user: body["user"].as_str().unwrap_or_default().to_owned(),
-                            stage: body["response_format"]["json_schema"]["name"]
-                                .as_str()
-                                .unwrap_or_default()
-                                .to_owned(),
                         });
                         log.len() - 1
                     };
@@ -522,8 +517,7 @@ async fn the_decision_deadline_bounds_every_retry() {
     let err = c
         .observe(authed(observation(&id, 0.0, 0)))
         .await
-        .err()
-        .expect("the decision fails");
+        .expect_err("the decision fails");
     let answered = sent.elapsed();
     assert_eq!(err.code(), tonic::Code::Unavailable, "{err}");
     assert!(

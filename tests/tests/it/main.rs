@@ -1,5 +1,6 @@
 //! The end-to-end tests, one binary (one link of the server and the clients) for all of them.
 
+mod accounting;
 mod decisions;
 mod simulated_episodes;
 mod viewer;
