@@ -874,3 +874,67 @@ mod layer {
         assert!(gaps[1] >= Duration::from_millis(400), "{gaps:?}");
     }
 }
+
+/// 32 episodes with budgets of their own take their first decisions at once on one
+/// replica whose PostgreSQL pool holds 16 connections: every admission needs one
+/// connection only, so all are answered, none after waiting out the pool's 10 s timeout.
+#[tokio::test]
+async fn budgeted_first_decisions_at_once_do_not_exhaust_the_pool() {
+    let Some(url) = support::fresh_database("money_pool") else {
+        return;
+    };
+    const EPISODES: usize = 32;
+    let dir = tempfile::tempdir().unwrap();
+    let provider = Provider::start(|_, req| stage_answer(req, PROMPT_TOKENS, COMPLETION_TOKENS));
+    write_config(dir.path(), &provider.url, "daily_tokens = 10000000", "");
+    let (grpc, http) = (free_port(), free_port());
+    let data = dir.path().join("a");
+    let server = spawn_with(
+        dir.path(),
+        grpc,
+        http,
+        &["--data-dir", data.to_str().unwrap(), "--database-url", &url],
+    );
+    let mut client = connect(grpc).await;
+    let mut ids = Vec::new();
+    for _ in 0..EPISODES {
+        let ep = client
+            .create_episode(authed(pb::CreateEpisodeRequest {
+                instruction: "keep going".into(),
+                rig: create_rig(),
+                budget: Some(pb::Budget {
+                    max_cost_usd: None,
+                    max_tokens: Some(100_000),
+                }),
+                ..Default::default()
+            }))
+            .await
+            .unwrap()
+            .into_inner();
+        ids.push(ep.id);
+    }
+    let started = Instant::now();
+    let tasks: Vec<_> = ids
+        .iter()
+        .map(|id| {
+            let (mut c, id) = (client.clone(), id.clone());
+            tokio::spawn(async move {
+                let t = Instant::now();
+                let r = c.observe(authed(observation(&id, 0.0, 0))).await;
+                (r.map(|_| ()), t.elapsed())
+            })
+        })
+        .collect();
+    let mut slowest = Duration::ZERO;
+    for t in tasks {
+        let (r, took) = t.await.unwrap();
+        r.unwrap();
+        slowest = slowest.max(took);
+    }
+    eprintln!(
+        "pool: {EPISODES} budgeted first decisions in {:?}, the slowest {slowest:?}",
+        started.elapsed()
+    );
+    assert!(slowest < Duration::from_secs(8), "waited {slowest:?}");
+    drop(server);
+}
