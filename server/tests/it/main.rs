@@ -13,6 +13,7 @@ mod deployment;
 mod engine;
 mod leases;
 mod model_layer;
+mod money;
 mod prompt_snapshots;
 mod replicas;
 mod robot_action;
