@@ -179,6 +179,9 @@ impl Core {
             Some((turns, trace)) => (turns, Some(trace)),
             None => (0, None),
         };
+        // The pending decision's cancellation reaches its model calls: the episode ending,
+        // the lease lost or shutdown stop them where they are.
+        let cancel = DecisionCancel::child_of(&self.stopping);
         let rt = ep.runtime()?;
         let input = DecisionInput {
             tenant: tenant.id.clone(),
@@ -195,9 +198,8 @@ impl Core {
             tried_here,
             fingerprint,
             deadline: Instant::now() + self.settings.decision_timeout(),
-            cancel: self.stopping.child_token(),
+            cancel: cancel.token().clone(),
         };
-        let cancel = DecisionCancel::child_of(&self.stopping);
         let answer = match ep.begin_decision(accepted.index, accepted.sequence, cancel.clone()) {
             Ok(answer) => answer,
             Err(e) => {
