@@ -177,6 +177,36 @@ impl Canvas {
     }
 }
 
+/// The map's cells in ROS's occupancy-grid convention (the layout `MapGrid` documents):
+/// obstacles and collisions 100, explored floor 0, the rest unknown (255, ROS's -1).
+pub fn grid(map: &OccupancyMap) -> lavira_proto::v1::MapGrid {
+    use crate::robot_action::mapping::{COLLISION, EXPLORED, OBSTACLE};
+    let cells = map
+        .cells()
+        .iter()
+        .map(|&bits| {
+            if bits & (OBSTACLE | COLLISION) != 0 {
+                100
+            } else if bits & EXPLORED != 0 {
+                0
+            } else {
+                255
+            }
+        })
+        .collect();
+    let origin = map.origin();
+    lavira_proto::v1::MapGrid {
+        origin: Some(lavira_proto::v1::Point2 {
+            x: origin[0],
+            y: origin[1],
+        }),
+        resolution_m: map.cell_size(),
+        width: map.cols() as u32,
+        height: map.rows() as u32,
+        cells,
+    }
+}
+
 /// Height of the legend and scale bar under the map, picture pixels.
 const LEGEND_H: u32 = 180;
 /// The picture is at least this wide, so the legend fits.

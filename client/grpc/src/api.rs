@@ -189,6 +189,16 @@ impl NavClient {
     pub async fn map(&self, episode_id: &str) -> Result<pb::MapImage, ClientError> {
         let r = self.request(pb::GetMapRequest {
             episode_id: episode_id.into(),
+            include_grid: false,
+        });
+        Ok(self.inner.clone().get_map(r).await?.into_inner())
+    }
+
+    /// The map picture and its cells (`MapImage.grid`), e.g. for an occupancy grid.
+    pub async fn map_with_grid(&self, episode_id: &str) -> Result<pb::MapImage, ClientError> {
+        let r = self.request(pb::GetMapRequest {
+            episode_id: episode_id.into(),
+            include_grid: true,
         });
         Ok(self.inner.clone().get_map(r).await?.into_inner())
     }

@@ -511,7 +511,13 @@ impl Core {
         self.blocking(move |s| s.observations(&e)).await
     }
 
-    pub async fn map(&self, tenant: &Tenant, id: &str) -> Result<pb::MapImage, ServiceError> {
+    /// The map picture; with `include_grid` the cells as well (`MapImage.grid`).
+    pub async fn map(
+        &self,
+        tenant: &Tenant,
+        id: &str,
+        include_grid: bool,
+    ) -> Result<pb::MapImage, ServiceError> {
         let (_, mut ep) = self.lock_leased(tenant, id).await?;
         // Drawn from the copy as leased; the lease is not needed for the drawing itself.
         self.release_lease(id).await;
@@ -545,11 +551,22 @@ impl Core {
             };
             let (png, width, height) =
                 crate::map_picture::draw(map, &overlay).map_err(ServiceError::internal)?;
+            let point = |p: [f64; 2]| pb::Point2 { x: p[0], y: p[1] };
             Ok(pb::MapImage {
                 png,
                 width,
                 height,
                 resolution_m: map.cell_size(),
+                grid: include_grid.then(|| crate::map_picture::grid(map)),
+                path: rt.last_path.iter().copied().map(point).collect(),
+                target: rt.current_target.map(point),
+                waypoints: waypoints
+                    .iter()
+                    .map(|&(id, p)| pb::MapWaypoint {
+                        id,
+                        position: Some(point(p)),
+                    })
+                    .collect(),
             })
         })
         .await

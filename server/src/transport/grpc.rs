@@ -214,7 +214,7 @@ impl pb::navigation_server::Navigation for GrpcApi {
             "GetMap",
             req,
             |r| r.episode_id.clone(),
-            |core, t, r| async move { core.map(&t, &r.episode_id).await },
+            |core, t, r| async move { core.map(&t, &r.episode_id, r.include_grid).await },
         )
         .await
     }

@@ -389,7 +389,7 @@ async fn map_png(State(s): State<HttpState>, caller: Caller, Path(id): Path<Stri
         (header::VARY, "authorization"),
     ];
     binary(&s, &caller, "GetMap", headers, |core, t| async move {
-        core.map(&t, &id).await.map(|m| m.png)
+        core.map(&t, &id, false).await.map(|m| m.png)
     })
     .await
 }

@@ -442,11 +442,29 @@ async fn navigate_then_stop_calls_each_stage_as_expected() {
     let map = grpc
         .get_map(authed(pb::GetMapRequest {
             episode_id: run.episode.id.clone(),
+            include_grid: true,
         }))
         .await
         .unwrap()
         .into_inner();
     assert!(map.png.starts_with(&[0x89, b'P', b'N', b'G']));
+    // The cells in ROS's layout: explored floor around the robot, unknown beyond.
+    let grid = map.grid.expect("the grid asked for");
+    assert_eq!(grid.cells.len(), (grid.width * grid.height) as usize);
+    assert!((grid.resolution_m - map.resolution_m).abs() < 1e-12);
+    assert!(grid.cells.iter().all(|c| [0u8, 100, 255].contains(c)));
+    let origin = grid.origin.unwrap();
+    let cell = |x: f64, y: f64| {
+        let col = ((x - origin.x) / grid.resolution_m).floor() as usize;
+        let row = ((y - origin.y) / grid.resolution_m).floor() as usize;
+        grid.cells[row * grid.width as usize + col]
+    };
+    assert_eq!(cell(t.x, t.y), 0, "the first target's cell is seen free floor");
+    assert!(grid.cells.contains(&255));
+    // The waypoints are the decisions'.
+    let ids: Vec<u32> = map.waypoints.iter().map(|w| w.id).collect();
+    let made: Vec<u32> = run.decisions.iter().filter_map(|d| d.waypoint_id).collect();
+    assert_eq!(ids, made);
     let usage = grpc
         .get_usage(authed(pb::GetUsageRequest {
             episode_id: run.episode.id.clone(),
