@@ -6,6 +6,8 @@
 //! `sim_robot --seed S --index I --width W --height H` prints one JSON line describing the
 //! episode (the oracle's URL, the instruction, the cameras, the `model_user` to configure
 //! the bridge with), then answers one JSON request per input line:
+//! - `{"cmd": "reset", "user": u}`: the robot back at the start, the oracle guiding the
+//!   episode whose model calls carry `user` (the service's default: the episode id);
 //! - `{"cmd": "render"}`: the views at the robot's pose (and the oracle told that pose): a
 //!   JSON line with the pose and sizes, then per view the rgb8 bytes and the uint16
 //!   millimetre depth bytes;
@@ -23,7 +25,7 @@ use std::sync::Arc;
 
 use lavira_client::api::{self, NavClient};
 use lavira_proto::v1 as pb;
-use lavira_sim::eval::{oracle_config, EvalConfig, RigChoice};
+use lavira_sim::eval::{EvalConfig, RigChoice, oracle_config};
 use lavira_sim::motion::Motion;
 use lavira_sim::oracle::{OracleEpisode, OracleNoise, OracleServer};
 use lavira_sim::{MotionConfig, Rig, SimRun, wire};
@@ -75,11 +77,14 @@ async fn main() {
     };
     let ep = lavira_sim::eval::episodes(&cfg).swap_remove(index);
     let rig: Rig = RigChoice::Four.rig(width, height);
-    let oracle = OracleServer::bind("127.0.0.1:0".parse().unwrap(), oracle_config(&OracleNoise::default()))
-        .await
-        .unwrap();
+    let oracle = OracleServer::bind(
+        "127.0.0.1:0".parse().unwrap(),
+        oracle_config(&OracleNoise::default()),
+    )
+    .await
+    .unwrap();
     let handle = oracle.handle();
-    let ros_user = format!("ros2-interop-s{seed}-e{index}");
+    let mut ros_user = format!("ros2-interop-s{seed}-e{index}");
     let grpc_user = format!("{ros_user}-grpc");
     let register = |user: &str| {
         let oe = OracleEpisode::from_episode(ep.scene.clone(), &ep.episode, rig.clone(), 1)
@@ -87,7 +92,12 @@ async fn main() {
         handle.register(user, oe);
     };
     register(&ros_user);
-    let mut run = SimRun::new(ep.scene.clone(), ep.episode.clone(), rig.clone(), MotionConfig::default());
+    let mut run = SimRun::new(
+        ep.scene.clone(),
+        ep.episode.clone(),
+        rig.clone(),
+        MotionConfig::default(),
+    );
 
     let mut out = tokio::io::stdout();
     let views: Vec<Value> = wire::rig_to_proto(&rig)
@@ -115,6 +125,17 @@ async fn main() {
     while let Ok(Some(line)) = lines.next_line().await {
         let req: Value = serde_json::from_str(&line).unwrap();
         match req["cmd"].as_str().unwrap_or("") {
+            "reset" => {
+                ros_user = req["user"].as_str().unwrap().to_string();
+                register(&ros_user);
+                run = SimRun::new(
+                    ep.scene.clone(),
+                    ep.episode.clone(),
+                    rig.clone(),
+                    MotionConfig::default(),
+                );
+                write_line(&mut out, &metrics_json(&run)).await;
+            }
             "render" => {
                 handle.set_pose(&ros_user, run.pose);
                 let frames = run.observe();
@@ -152,7 +173,16 @@ async fn main() {
                 let client = NavClient::connect(req["server"].as_str().unwrap(), Some("dev-key"))
                     .await
                     .unwrap();
-                let r = baseline(&client, &ep, &rig, &grpc_user, &handle, control_period_s, cfg.scene.robot_radius).await;
+                let r = baseline(
+                    &client,
+                    &ep,
+                    &rig,
+                    &grpc_user,
+                    &handle,
+                    control_period_s,
+                    cfg.scene.robot_radius,
+                )
+                .await;
                 write_line(&mut out, &r).await;
             }
             "map" => {
@@ -165,7 +195,8 @@ async fn main() {
                     .unwrap();
                 let grid = map.grid.unwrap_or_default();
                 let origin = grid.origin.unwrap_or_default();
-                let pts = |p: &[pb::Point2]| p.iter().map(|p| json!([p.x, p.y])).collect::<Vec<_>>();
+                let pts =
+                    |p: &[pb::Point2]| p.iter().map(|p| json!([p.x, p.y])).collect::<Vec<_>>();
                 write_line(
                     &mut out,
                     &json!({"origin": [origin.x, origin.y], "resolution": grid.resolution_m,
@@ -181,7 +212,10 @@ async fn main() {
                 let client = NavClient::connect(req["server"].as_str().unwrap(), Some("dev-key"))
                     .await
                     .unwrap();
-                let e = client.get_episode(req["episode_id"].as_str().unwrap()).await.unwrap();
+                let e = client
+                    .get_episode(req["episode_id"].as_str().unwrap())
+                    .await
+                    .unwrap();
                 write_line(
                     &mut out,
                     &json!({"status": e.status, "steps": e.steps, "observations": e.observations,
@@ -237,7 +271,14 @@ async fn baseline(
     let mut last = pb::ObserveResponse::default();
     for seq in 0..2000u64 {
         handle.set_pose(user, run.pose);
-        let req = lavira_sim::eval::observation(&ep.scene, rig, &mut renderer, &created.id, run.pose, seq);
+        let req = lavira_sim::eval::observation(
+            &ep.scene,
+            rig,
+            &mut renderer,
+            &created.id,
+            run.pose,
+            seq,
+        );
         last = drive.step(req).await.unwrap();
         let cmd = last.command.clone().unwrap_or_default();
         if api::command_kind(&cmd) == pb::CommandKind::Stop

@@ -373,7 +373,10 @@ impl Config {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(invalid(field, format!("must be a positive number, not {v}")))
+                Err(invalid(
+                    field,
+                    format!("must be a positive number, not {v}"),
+                ))
             }
         };
         positive("episode.rate_hz", self.episode.rate_hz)?;
@@ -438,7 +441,11 @@ mod tests {
     fn mistakes_name_the_field() {
         let e = Config::parse("[episode]\nrate_hz = 0\n[[views]]\nname = \"front\"\ncolour_topic = \"/c\"\ndepth_topic = \"/d\"\ncamera_info_topic = \"/i\"\n", "t").unwrap_err();
         assert!(e.to_string().starts_with("episode.rate_hz:"), "{e}");
-        let e = Config::parse("[[views]]\nname = \"front\"\ncolour_topic = \"/c\"\ndepth_topic = \"/d\"\n", "t").unwrap_err();
+        let e = Config::parse(
+            "[[views]]\nname = \"front\"\ncolour_topic = \"/c\"\ndepth_topic = \"/d\"\n",
+            "t",
+        )
+        .unwrap_err();
         assert!(e.to_string().starts_with("views[0]:"), "{e}");
         let e = Config::parse("[dds]\nonly_networks = [\"lo\"]\n[[views]]\nname = \"front\"\ncolour_topic = \"/c\"\ndepth_topic = \"/d\"\ncamera_info_topic = \"/i\"\n", "t").unwrap_err();
         assert!(e.to_string().starts_with("dds.only_networks[0]:"), "{e}");

@@ -222,11 +222,7 @@ pub fn planar_pose(p: &msgs::Pose) -> pb::Pose {
 }
 
 /// The pose in a TF message: the transform from `parent` to `child`, if the message has it.
-pub fn tf_pose(
-    msg: &msgs::TfMessage,
-    parent: &str,
-    child: &str,
-) -> Option<(msgs::Time, pb::Pose)> {
+pub fn tf_pose(msg: &msgs::TfMessage, parent: &str, child: &str) -> Option<(msgs::Time, pb::Pose)> {
     let trim = |s: &str| s.trim_start_matches('/').to_string();
     let (parent, child) = (trim(parent), trim(child));
     msg.transforms
@@ -279,7 +275,10 @@ mod tests {
     fn a_wrong_encoding_names_view_stream_and_encoding() {
         let e = colour_image("left", &image("16UC1", 2, 2, 2, 0)).unwrap_err();
         assert_eq!(e.view, "left");
-        assert!(e.to_string().starts_with("view left colour image: encoding \"16UC1\""));
+        assert!(
+            e.to_string()
+                .starts_with("view left colour image: encoding \"16UC1\"")
+        );
         let e = depth_image("left", &image("rgb8", 2, 2, 3, 0)).unwrap_err();
         assert!(e.to_string().contains("not a depth encoding"), "{e}");
         let mut short = image("rgb8", 4, 4, 3, 2);
@@ -332,7 +331,10 @@ mod tests {
             ..Default::default()
         };
         let v = camera_view(&view, Some(&info));
-        assert_eq!((v.fx, v.fy, v.cx, v.cy), (Some(320.0), Some(321.0), Some(319.5), Some(239.5)));
+        assert_eq!(
+            (v.fx, v.fy, v.cx, v.cy),
+            (Some(320.0), Some(321.0), Some(319.5), Some(239.5))
+        );
         assert_eq!((v.width, v.height), (Some(640), Some(480)));
         assert_eq!(v.yaw_offset_rad, Some(1.5));
     }
@@ -356,7 +358,11 @@ mod tests {
                     },
                     child_frame_id: "/base_link".into(),
                     transform: msgs::Transform {
-                        translation: msgs::Vector3 { x: 1.0, y: 2.0, z: 0.0 },
+                        translation: msgs::Vector3 {
+                            x: 1.0,
+                            y: 2.0,
+                            z: 0.0,
+                        },
                         rotation: msgs::Quaternion::from_yaw(0.7),
                     },
                 },

@@ -5,7 +5,11 @@ use std::path::PathBuf;
 use clap::Parser;
 
 #[derive(Parser)]
-#[command(name = "lavira-ros2", version, about = "ROS 2 bridge of the LaViRA navigation service")]
+#[command(
+    name = "lavira-ros2",
+    version,
+    about = "ROS 2 bridge of the LaViRA navigation service"
+)]
 struct Args {
     /// The bridge's TOML configuration (README, "ROS 2 robots").
     #[arg(long, env = "LAVIRA_ROS2_CONFIG")]
@@ -31,8 +35,9 @@ async fn run(args: Args) -> Result<(), String> {
 async fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,rustdds=warn,ros2_client=warn")),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+                tracing_subscriber::EnvFilter::new("info,rustdds=error,ros2_client=warn")
+            }),
         )
         .with_writer(std::io::stderr)
         .init();

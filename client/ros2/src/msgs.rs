@@ -399,7 +399,10 @@ mod tests {
     #[test]
     fn yaw_survives_a_quaternion() {
         for yaw in [-3.0, -1.0, 0.0, 0.5, 1.5707963267948966, 3.1] {
-            assert!((Quaternion::from_yaw(yaw).yaw() - yaw).abs() < 1e-12, "{yaw}");
+            assert!(
+                (Quaternion::from_yaw(yaw).yaw() - yaw).abs() < 1e-12,
+                "{yaw}"
+            );
         }
     }
 

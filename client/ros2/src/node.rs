@@ -193,27 +193,43 @@ impl Bridge {
         for (i, v) in cfg.views.iter().enumerate() {
             let s = shared.clone();
             if v.colour_compressed {
-                subscribe(&mut node, &v.colour_topic, &sensor_qos, move |m: msgs::CompressedImage| {
-                    let stamp = m.header.stamp.seconds();
-                    if let Some(view) = lock(&s.sensors).views.get_mut(i) {
-                        view.colour.push(stamp, Instant::now(), Colour::Compressed(m));
-                    }
-                })?;
+                subscribe(
+                    &mut node,
+                    &v.colour_topic,
+                    &sensor_qos,
+                    move |m: msgs::CompressedImage| {
+                        let stamp = m.header.stamp.seconds();
+                        if let Some(view) = lock(&s.sensors).views.get_mut(i) {
+                            view.colour
+                                .push(stamp, Instant::now(), Colour::Compressed(m));
+                        }
+                    },
+                )?;
             } else {
-                subscribe(&mut node, &v.colour_topic, &sensor_qos, move |m: msgs::Image| {
-                    let stamp = m.header.stamp.seconds();
-                    if let Some(view) = lock(&s.sensors).views.get_mut(i) {
-                        view.colour.push(stamp, Instant::now(), Colour::Raw(m));
-                    }
-                })?;
+                subscribe(
+                    &mut node,
+                    &v.colour_topic,
+                    &sensor_qos,
+                    move |m: msgs::Image| {
+                        let stamp = m.header.stamp.seconds();
+                        if let Some(view) = lock(&s.sensors).views.get_mut(i) {
+                            view.colour.push(stamp, Instant::now(), Colour::Raw(m));
+                        }
+                    },
+                )?;
             }
             let s = shared.clone();
-            subscribe(&mut node, &v.depth_topic, &sensor_qos, move |m: msgs::Image| {
-                let stamp = m.header.stamp.seconds();
-                if let Some(view) = lock(&s.sensors).views.get_mut(i) {
-                    view.depth.push(stamp, Instant::now(), m);
-                }
-            })?;
+            subscribe(
+                &mut node,
+                &v.depth_topic,
+                &sensor_qos,
+                move |m: msgs::Image| {
+                    let stamp = m.header.stamp.seconds();
+                    if let Some(view) = lock(&s.sensors).views.get_mut(i) {
+                        view.depth.push(stamp, Instant::now(), m);
+                    }
+                },
+            )?;
             if let Some(t) = &v.camera_info_topic {
                 let s = shared.clone();
                 subscribe(&mut node, t, &sensor_qos, move |m: msgs::CameraInfo| {
@@ -226,22 +242,32 @@ impl Bridge {
         let s = shared.clone();
         match cfg.pose.source {
             PoseSource::Odometry => {
-                subscribe(&mut node, &cfg.pose.topic, &sensor_qos, move |m: msgs::Odometry| {
-                    let pose = crate::convert::planar_pose(&m.pose.pose);
-                    lock(&s.sensors)
-                        .pose
-                        .push(m.header.stamp.seconds(), Instant::now(), pose);
-                })?;
+                subscribe(
+                    &mut node,
+                    &cfg.pose.topic,
+                    &sensor_qos,
+                    move |m: msgs::Odometry| {
+                        let pose = crate::convert::planar_pose(&m.pose.pose);
+                        lock(&s.sensors)
+                            .pose
+                            .push(m.header.stamp.seconds(), Instant::now(), pose);
+                    },
+                )?;
             }
             PoseSource::Tf => {
                 let (parent, child) = (cfg.pose.odom_frame.clone(), cfg.pose.base_frame.clone());
-                subscribe(&mut node, &cfg.pose.topic, &sensor_qos, move |m: msgs::TfMessage| {
-                    if let Some((stamp, pose)) = crate::convert::tf_pose(&m, &parent, &child) {
-                        lock(&s.sensors)
-                            .pose
-                            .push(stamp.seconds(), Instant::now(), pose);
-                    }
-                })?;
+                subscribe(
+                    &mut node,
+                    &cfg.pose.topic,
+                    &sensor_qos,
+                    move |m: msgs::TfMessage| {
+                        if let Some((stamp, pose)) = crate::convert::tf_pose(&m, &parent, &child) {
+                            lock(&s.sensors)
+                                .pose
+                                .push(stamp.seconds(), Instant::now(), pose);
+                        }
+                    },
+                )?;
             }
         }
         let s = shared.clone();
@@ -360,7 +386,10 @@ impl Driver {
             self.start_episode_if_asked().await;
             if self.episode.is_some() {
                 self.observe_once().await;
-            } else if self.last_idle.is_none_or(|t| t.elapsed() > Duration::from_secs(1)) {
+            } else if self
+                .last_idle
+                .is_none_or(|t| t.elapsed() > Duration::from_secs(1))
+            {
                 self.last_idle = Some(Instant::now());
                 self.outputs.status(&Status {
                     state: "idle",
@@ -410,7 +439,10 @@ impl Driver {
         }
         let missing = lock(&self.shared.sensors).missing_camera_info();
         if !missing.is_empty() {
-            let msg = format!("waiting for the camera info of view(s) {}", missing.join(", "));
+            let msg = format!(
+                "waiting for the camera info of view(s) {}",
+                missing.join(", ")
+            );
             self.note("waiting_for_sensors", msg, None);
             return;
         }
@@ -433,12 +465,15 @@ impl Driver {
                 info!("episode {} started: {instruction:?}", ep.id);
                 let client = self.client.clone();
                 let Some(client) = client else { return };
+                // Frames from before the episode are not its observations (the robot may
+                // have been somewhere else then).
+                let last_stamp = lock(&self.shared.sensors).newest_reference();
                 self.episode = Some(Episode {
                     id: ep.id.clone(),
                     instruction,
                     drive: client.drive(),
                     sequence: 0,
-                    last_stamp: None,
+                    last_stamp,
                     last_map: Instant::now(),
                     map_busy: Arc::default(),
                 });
@@ -497,7 +532,9 @@ impl Driver {
     }
 
     async fn observe_once(&mut self) {
-        let Some(ep) = self.episode.as_ref() else { return };
+        let Some(ep) = self.episode.as_ref() else {
+            return;
+        };
         let (id, after) = (ep.id.clone(), ep.last_stamp);
         let paired = lock(&self.shared.sensors).pair(&self.cfg, after, Instant::now());
         let paired = match paired {
@@ -523,7 +560,9 @@ impl Driver {
             }
         };
         let stamp = paired.stamp;
-        let Some(ep) = self.episode.as_mut() else { return };
+        let Some(ep) = self.episode.as_mut() else {
+            return;
+        };
         ep.last_stamp = Some(stamp);
         let req = paired.request(&ep.id, ep.sequence);
         ep.sequence += 1;
@@ -543,14 +582,15 @@ impl Driver {
         loop {
             let ep = self.episode.as_mut()?;
             let id = ep.id.clone();
-            let (failure, err) = match tokio::time::timeout(timeout, ep.drive.step(req.clone())).await {
-                Ok(Ok(resp)) => return Some(resp),
-                Ok(Err(e)) => (failure(&e), e.to_string()),
-                Err(_) => (
-                    Failure::Retry,
-                    format!("no answer within {} s", timeout.as_secs_f64()),
-                ),
-            };
+            let (failure, err) =
+                match tokio::time::timeout(timeout, ep.drive.step(req.clone())).await {
+                    Ok(Ok(resp)) => return Some(resp),
+                    Ok(Err(e)) => (failure(&e), e.to_string()),
+                    Err(_) => (
+                        Failure::Retry,
+                        format!("no answer within {} s", timeout.as_secs_f64()),
+                    ),
+                };
             self.outputs.stop_robot();
             let message = format!("observation {sequence} of episode {id}: {err}");
             match failure {
@@ -596,7 +636,9 @@ impl Driver {
     }
 
     fn answer(&mut self, stamp: f64, resp: pb::ObserveResponse) {
-        let Some(ep) = self.episode.as_mut() else { return };
+        let Some(ep) = self.episode.as_mut() else {
+            return;
+        };
         let cmd = resp.command.clone().unwrap_or_default();
         let ros_stamp = msgs::Time::from_seconds(stamp);
         let mut status = Status {
@@ -641,7 +683,13 @@ impl Driver {
         if refresh {
             ep.last_map = Instant::now();
             let (id, busy) = (ep.id.clone(), ep.map_busy.clone());
-            refresh_map(self.client.clone(), self.outputs.clone(), id, busy, ros_stamp);
+            refresh_map(
+                self.client.clone(),
+                self.outputs.clone(),
+                id,
+                busy,
+                ros_stamp,
+            );
         }
         if !active {
             self.outputs.stop_robot();
@@ -649,10 +697,11 @@ impl Driver {
                 && let Some(p) = lock(&self.shared.sensors).pose.newest()
             {
                 // Nav2 has reached a goal at the robot's own pose: it stops driving.
-                let _ = self
-                    .outputs
-                    .goal
-                    .publish(outputs::goal(&p.value, &self.outputs.frame, ros_stamp));
+                let _ = self.outputs.goal.publish(outputs::goal(
+                    &p.value,
+                    &self.outputs.frame,
+                    ros_stamp,
+                ));
             }
             status.state = "ended";
             status.end_reason = Some(resp.end_reason.clone());
@@ -706,9 +755,10 @@ fn failure(e: &ClientError) -> Failure {
     use tonic::Code;
     match e {
         ClientError::Status(s) => match s.code() {
-            Code::NotFound | Code::FailedPrecondition | Code::PermissionDenied | Code::Unauthenticated => {
-                Failure::Final
-            }
+            Code::NotFound
+            | Code::FailedPrecondition
+            | Code::PermissionDenied
+            | Code::Unauthenticated => Failure::Final,
             Code::InvalidArgument | Code::ResourceExhausted | Code::OutOfRange => Failure::Refused,
             _ => Failure::Retry,
         },

@@ -109,15 +109,14 @@ impl Sensors {
         }
     }
 
-    /// The newest complete observation whose reference frame is newer than `after`.
+    /// The newest complete observation whose reference frame is newer than `after`. A set
+    /// whose other messages have not all arrived yet is waited for (`NoNewFrame`) until its
+    /// reference frame is `stale_after` old; then the stream that never paired is named.
     pub fn pair(&self, cfg: &Config, after: Option<f64>, now: Instant) -> Result<Paired, NotReady> {
         let (tol, stale) = (self.tolerance_s, self.stale_after);
         let Some(first) = self.views.first() else {
             return Err(NotReady::NoNewFrame);
         };
-        let reference = pairing::check(&first.colour, None, tol, stale, now)
-            .map_err(NotReady::Missing)?
-            .stamp;
         // Every stream must be fresh, whether or not the reference is new: a dropped topic
         // is reported even while the other cameras keep streaming.
         for v in &self.views {
@@ -125,18 +124,41 @@ impl Sensors {
             pairing::check(&v.depth, None, tol, stale, now).map_err(NotReady::Missing)?;
         }
         pairing::check(&self.pose, None, tol, stale, now).map_err(NotReady::Missing)?;
-        if after.is_some_and(|a| reference <= a) {
-            return Err(NotReady::NoNewFrame);
+        let mut unpaired = None;
+        for reference in first.colour.newest_first() {
+            if after.is_some_and(|a| reference.stamp <= a) {
+                break;
+            }
+            match self.pair_at(cfg, reference.stamp, now) {
+                Ok(p) => return Ok(p),
+                Err(NotReady::Missing(m)) => {
+                    if unpaired.is_none()
+                        && now.saturating_duration_since(reference.received) > stale
+                    {
+                        unpaired = Some(m);
+                    }
+                }
+                Err(e) => return Err(e),
+            }
         }
+        Err(unpaired.map_or(NotReady::NoNewFrame, NotReady::Missing))
+    }
+
+    fn pair_at(&self, cfg: &Config, reference: f64, now: Instant) -> Result<Paired, NotReady> {
+        let (tol, stale) = (self.tolerance_s, self.stale_after);
         let pose = pairing::check(&self.pose, Some(reference), tol, stale, now)
             .map_err(NotReady::Missing)?
             .value;
-        let mut views = Vec::with_capacity(self.views.len());
-        for (vs, vc) in self.views.iter().zip(&cfg.views) {
+        let mut pairs = Vec::with_capacity(self.views.len());
+        for vs in &self.views {
             let colour = pairing::check(&vs.colour, Some(reference), tol, stale, now)
                 .map_err(NotReady::Missing)?;
             let depth = pairing::check(&vs.depth, Some(reference), tol, stale, now)
                 .map_err(NotReady::Missing)?;
+            pairs.push((colour, depth));
+        }
+        let mut views = Vec::with_capacity(self.views.len());
+        for ((vs, vc), (colour, depth)) in self.views.iter().zip(&cfg.views).zip(pairs) {
             let rgb = match &colour.value {
                 Colour::Raw(img) => convert::colour_image(&vs.name, img),
                 Colour::Compressed(img) => convert::compressed_image(
@@ -158,6 +180,14 @@ impl Sensors {
             pose,
             views,
         })
+    }
+
+    /// The stamp of the newest reference frame (frames up to it belong to the past).
+    pub fn newest_reference(&self) -> Option<f64> {
+        self.views
+            .first()
+            .and_then(|v| v.colour.newest())
+            .map(|s| s.stamp)
     }
 }
 
@@ -228,7 +258,15 @@ height = 2
                 v.depth.push(stamp + 0.01, now, depth());
             }
         }
-        s.pose.push(stamp - 0.02, now, pb::Pose { x: stamp, y: 0.0, yaw: 0.0 });
+        s.pose.push(
+            stamp - 0.02,
+            now,
+            pb::Pose {
+                x: stamp,
+                y: 0.0,
+                yaw: 0.0,
+            },
+        );
     }
 
     #[test]
@@ -245,7 +283,45 @@ height = 2
         let req = p.request("ep", 7);
         assert_eq!(req.sequence, Some(7));
         assert_eq!(req.timestamp_s, 1.0);
-        assert_eq!(s.pair(&cfg, Some(1.0), now).unwrap_err(), NotReady::NoNewFrame);
+        assert_eq!(
+            s.pair(&cfg, Some(1.0), now).unwrap_err(),
+            NotReady::NoNewFrame
+        );
+    }
+
+    #[test]
+    fn a_set_still_arriving_is_waited_for_then_named() {
+        let cfg = cfg();
+        let mut s = Sensors::new(&cfg);
+        let t0 = Instant::now();
+        feed(&mut s, 1.0, t0, false);
+        // The next reference frame is in, its odometry not yet: the older set pairs... but
+        // it was sent, so there is nothing new to send.
+        s.views[0].colour.push(1.2, t0, colour("rgb8"));
+        assert_eq!(
+            s.pair(&cfg, Some(1.0), t0).unwrap_err(),
+            NotReady::NoNewFrame
+        );
+        // Half a second on, the rest of the set still missing but everything fresh: waiting.
+        let t1 = t0 + Duration::from_millis(500);
+        for v in &mut s.views {
+            v.colour.push(1.4, t1, colour("rgb8"));
+            v.depth.push(1.4, t1, depth());
+        }
+        s.pose.push(1.0, t1, pb::Pose::default());
+        assert_eq!(
+            s.pair(&cfg, Some(1.0), t1).unwrap_err(),
+            NotReady::NoNewFrame
+        );
+        // A frame that never pairs in `stale_after` is reported, naming the stream.
+        let t2 = t0 + Duration::from_millis(1300);
+        s.pose.push(1.0, t2, pb::Pose::default());
+        let e = s.pair(&cfg, Some(1.0), t2).unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("pose (/odom): no message within the pairing"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -127,7 +127,9 @@ pub fn path(points: &[pb::Point2], frame: &str, stamp: msgs::Time) -> msgs::Path
         .iter()
         .enumerate()
         .map(|(i, p)| {
-            let next = points.get(i + 1).or(i.checked_sub(1).and_then(|j| points.get(j)));
+            let next = points
+                .get(i + 1)
+                .or(i.checked_sub(1).and_then(|j| points.get(j)));
             let yaw = match next {
                 Some(n) if i + 1 < points.len() => (n.y - p.y).atan2(n.x - p.x),
                 Some(prev) => (p.y - prev.y).atan2(p.x - prev.x),
@@ -329,12 +331,27 @@ mod tests {
         let wp = pb::Command {
             kind: pb::CommandKind::Move as i32,
             body: Some(pb::command::Body::Waypoints(pb::WaypointsCommand {
-                poses: vec![pb::Pose { x: 1.0, y: 0.0, yaw: 0.0 }],
-                target: Some(pb::Pose { x: 2.0, y: 1.0, yaw: 0.5 }),
+                poses: vec![pb::Pose {
+                    x: 1.0,
+                    y: 0.0,
+                    yaw: 0.0,
+                }],
+                target: Some(pb::Pose {
+                    x: 2.0,
+                    y: 1.0,
+                    yaw: 0.5,
+                }),
             })),
             reason: String::new(),
         };
-        assert_eq!(motion(&wp), Motion::Goal(pb::Pose { x: 2.0, y: 1.0, yaw: 0.5 }));
+        assert_eq!(
+            motion(&wp),
+            Motion::Goal(pb::Pose {
+                x: 2.0,
+                y: 1.0,
+                yaw: 0.5
+            })
+        );
     }
 
     #[test]

@@ -57,13 +57,16 @@ impl<T> Stream<T> {
         self.samples.back()
     }
 
+    /// The messages, newest first.
+    pub fn newest_first(&self) -> impl Iterator<Item = &Stamped<T>> {
+        self.samples.iter().rev()
+    }
+
     /// The message nearest in stamp to `stamp`.
     pub fn nearest(&self, stamp: f64) -> Option<&Stamped<T>> {
-        self.samples.iter().min_by(|a, b| {
-            (a.stamp - stamp)
-                .abs()
-                .total_cmp(&(b.stamp - stamp).abs())
-        })
+        self.samples
+            .iter()
+            .min_by(|a, b| (a.stamp - stamp).abs().total_cmp(&(b.stamp - stamp).abs()))
     }
 
     /// Forgets everything (e.g. after a message that could not be used).
@@ -98,7 +101,11 @@ impl std::fmt::Display for Missing {
         match self {
             Missing::NoMessage { stream } => write!(f, "{stream}: no message received yet"),
             Missing::Stale { stream, age } => {
-                write!(f, "{stream}: stale, last message {:.1} s ago", age.as_secs_f64())
+                write!(
+                    f,
+                    "{stream}: stale, last message {:.1} s ago",
+                    age.as_secs_f64()
+                )
             }
             Missing::Unpaired { stream, offset_s } => write!(
                 f,
@@ -161,7 +168,11 @@ mod tests {
         assert_eq!(s.newest().unwrap().stamp, 1.4);
         let e = check(&s, Some(1.3), 0.05, stale, t0).unwrap_err();
         assert!(matches!(e, Missing::Unpaired { .. }), "{e:?}");
-        assert!(e.to_string().starts_with("view front depth (/d): no message within"), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("view front depth (/d): no message within"),
+            "{e}"
+        );
     }
 
     #[test]

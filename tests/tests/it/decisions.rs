@@ -459,7 +459,11 @@ async fn navigate_then_stop_calls_each_stage_as_expected() {
         let row = ((y - origin.y) / grid.resolution_m).floor() as usize;
         grid.cells[row * grid.width as usize + col]
     };
-    assert_eq!(cell(t.x, t.y), 0, "the first target's cell is seen free floor");
+    assert_eq!(
+        cell(t.x, t.y),
+        0,
+        "the first target's cell is seen free floor"
+    );
     assert!(grid.cells.contains(&255));
     // The waypoints are the decisions'.
     let ids: Vec<u32> = map.waypoints.iter().map(|w| w.id).collect();
