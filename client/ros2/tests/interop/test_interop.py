@@ -391,7 +391,9 @@ def test_an_episode_over_ros2_matches_the_same_episode_over_grpc(world):
           f"ROS 2: success {ros['success']} NE {ros['ne']} steps {end['step']}")
     assert end["episode_status"] in ("stopped", "failed"), end
     assert ros["success"] == baseline["success"], (ros, baseline)
-    assert abs(end["step"] - baseline["service_steps"]) <= max(2, baseline["service_steps"] // 10), (end, baseline)
+    # Same images, same poses (through a quaternion and back), same answers: the same walk.
+    assert end["step"] == baseline["service_steps"], (end, baseline)
+    assert abs(ros["ne"] - baseline["ne"]) < 0.05, (ros, baseline)
     # The robot got a zero Twist when the episode ended.
     zeros = robot.wait_for(lambda: [tw for _, tw in robot.twists[-3:] if tw.linear.x == 0 and tw.angular.z == 0], 2)
     assert zeros, "no zero Twist at the end"
