@@ -398,7 +398,7 @@ mod tests {
 
     #[test]
     fn yaw_survives_a_quaternion() {
-        for yaw in [-3.0, -1.0, 0.0, 0.5, 1.5707963267948966, 3.1] {
+        for yaw in [-3.0, -1.0, 0.0, 0.5, std::f64::consts::FRAC_PI_2, 3.1] {
             assert!(
                 (Quaternion::from_yaw(yaw).yaw() - yaw).abs() < 1e-12,
                 "{yaw}"

@@ -338,7 +338,7 @@ impl Bridge {
     }
 }
 
-/// Publishes a zero Twist when a moving command outlived its validity or the timeout.
+/// Publishes a zero Twist when no new command followed a moving one within the timeout.
 fn spawn_watchdog(outputs: Arc<Outputs>) {
     tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_millis(20));
@@ -399,14 +399,21 @@ impl Driver {
         }
     }
 
-    /// Says a problem once (log and status) until it changes.
-    fn note(&mut self, state: &'static str, message: String, episode: Option<String>) {
-        if self.last_note.as_deref() != Some(message.as_str()) {
+    /// Says a problem: in the status every time, in the log once until it changes (`key`
+    /// names the problem without what changes as it lasts, such as a stream's age).
+    fn note_keyed(
+        &mut self,
+        state: &'static str,
+        key: String,
+        message: String,
+        episode: Option<String>,
+    ) {
+        if self.last_note.as_deref() != Some(key.as_str()) {
             match state {
                 "bad_input" => error!("{message}: nothing sent"),
                 _ => warn!("{message}: holding the robot"),
             }
-            self.last_note = Some(message.clone());
+            self.last_note = Some(key);
         }
         self.outputs.status(&Status {
             state,
@@ -414,6 +421,10 @@ impl Driver {
             message: Some(message),
             ..Default::default()
         });
+    }
+
+    fn note(&mut self, state: &'static str, message: String, episode: Option<String>) {
+        self.note_keyed(state, message.clone(), message, episode);
     }
 
     async fn connect(&mut self) -> Result<NavClient, ClientError> {
@@ -542,7 +553,8 @@ impl Driver {
             Err(NotReady::NoNewFrame) => return,
             Err(NotReady::Missing(m)) => {
                 self.outputs.stop_robot();
-                self.note("waiting_for_sensors", m.to_string(), Some(id));
+                let key = format!("{:?} {}", std::mem::discriminant(&m), m.stream());
+                self.note_keyed("waiting_for_sensors", key, m.to_string(), Some(id));
                 return;
             }
             Err(NotReady::BadInput(e)) => {

@@ -117,13 +117,13 @@ impl std::fmt::Display for Missing {
 }
 
 /// The stream that must be fresh and, when a reference stamp is given, near it.
-pub fn check<'a, T>(
-    stream: &'a Stream<T>,
+pub fn check<T>(
+    stream: &Stream<T>,
     reference: Option<f64>,
     tolerance_s: f64,
     stale_after: Duration,
     now: Instant,
-) -> Result<&'a Stamped<T>, Missing> {
+) -> Result<&Stamped<T>, Missing> {
     let Some(newest) = stream.newest() else {
         return Err(Missing::NoMessage {
             stream: stream.label.clone(),

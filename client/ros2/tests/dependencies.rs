@@ -5,8 +5,8 @@
 
 use std::process::Command;
 
-/// The normal dependencies of `package`, by name.
-fn tree(package: &str) -> Vec<String> {
+/// The dependencies of `package` along `edges` (`normal`, or `normal,build,dev`), by name.
+fn tree(package: &str, edges: &str) -> Vec<String> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let out = Command::new(cargo)
         .args([
@@ -15,7 +15,7 @@ fn tree(package: &str) -> Vec<String> {
             "-p",
             package,
             "-e",
-            "normal",
+            edges,
             "--prefix",
             "none",
         ])
@@ -51,10 +51,11 @@ fn no_other_crate_compiles_the_dds_stack() {
         "lavira",
         "lavira-e2e",
     ] {
-        let names = tree(package);
+        // Their tests and build scripts too: nothing of theirs needs DDS.
+        let names = tree(package, "normal,build,dev");
         assert!(
-            names.iter().any(|n| n == "prost"),
-            "the tree of {package} was not read"
+            names.iter().any(|n| n == package) && names.len() > 5,
+            "the tree of {package} was not read: {names:?}"
         );
         let found: Vec<&&str> = DDS_ONLY
             .iter()
@@ -66,7 +67,7 @@ fn no_other_crate_compiles_the_dds_stack() {
 
 #[test]
 fn the_bridge_compiles_no_server_or_simulator() {
-    let names = tree("lavira-ros2");
+    let names = tree("lavira-ros2", "normal");
     assert!(
         names.iter().any(|n| n == "rustdds"),
         "the tree was not read: {names:?}"
