@@ -92,7 +92,7 @@ async fn a_restored_episode_reads_only_thumbnails_and_goes_on() {
     // Reading the row loads nothing; a call that needs the runtime (the map) restores it.
     assert!(core.live.get(crate::tenants::DEV_TENANT, &id).is_none());
     assert_eq!(store.thumbnail_reads.load(Ordering::SeqCst), 0);
-    core.map(&tenant, &id).await.unwrap();
+    core.map(&tenant, &id, false).await.unwrap();
     assert_eq!(
         history(&core, &id).await,
         before,
