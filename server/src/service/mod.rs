@@ -521,11 +521,17 @@ impl Core {
         self.blocking(move |s| s.observations(&e)).await
     }
 
-    pub async fn map(&self, tenant: &Tenant, id: &str) -> Result<pb::MapImage, ServiceError> {
+    /// The map picture; with `include_grid` the cells as well (`MapImage.grid`).
+    pub async fn map(
+        &self,
+        tenant: &Tenant,
+        id: &str,
+        include_grid: bool,
+    ) -> Result<pb::MapImage, ServiceError> {
         let picture = self.map_inputs(tenant, id).await?;
         // The PNG is drawn on the blocking pool, not on the async workers, from a copy: the
         // episode is neither locked nor leased meanwhile.
-        tokio::task::spawn_blocking(move || picture.draw())
+        tokio::task::spawn_blocking(move || picture.draw(include_grid))
             .await
             .map_err(|e| ServiceError::internal_from("map picture task failed", e))?
     }
@@ -634,7 +640,7 @@ impl MapPicture {
         })
     }
 
-    fn draw(self) -> Result<pb::MapImage, ServiceError> {
+    fn draw(self, include_grid: bool) -> Result<pb::MapImage, ServiceError> {
         let overlay = crate::map_picture::Overlay {
             trajectory: &self.trajectory,
             waypoints: &self.waypoints,
@@ -645,11 +651,23 @@ impl MapPicture {
         };
         let (png, width, height) = crate::map_picture::draw(&self.map, &overlay)
             .map_err(|e| ServiceError::internal(format!("map of {}: {e}", self.id)))?;
+        let point = |p: [f64; 2]| pb::Point2 { x: p[0], y: p[1] };
         Ok(pb::MapImage {
             png,
             width,
             height,
             resolution_m: self.map.cell_size(),
+            grid: include_grid.then(|| crate::map_picture::grid(&self.map)),
+            path: self.path.iter().copied().map(point).collect(),
+            target: self.target.map(point),
+            waypoints: self
+                .waypoints
+                .iter()
+                .map(|&(id, p)| pb::MapWaypoint {
+                    id,
+                    position: Some(point(p)),
+                })
+                .collect(),
         })
     }
 }
