@@ -94,6 +94,7 @@ async fn poll_like_a_viewer(
             let map = client
                 .get_map(authed(pb::GetMapRequest {
                     episode_id: id.clone(),
+                    include_grid: true,
                 }))
                 .await;
             // Before the first commit there may be no map yet: refused, as it should be.
