@@ -637,6 +637,9 @@ async fn reserve_decision(
     planner: Option<&PlannerRequest>,
     user: &Option<String>,
 ) -> Result<Option<DecisionBudget>, DecisionError> {
+    if !models.budgeted(la_ctx) {
+        return Ok(None);
+    }
     let va_mode = pb::VisionActionMode::try_from(input.config.ablation.vision_action)
         .unwrap_or(pb::VisionActionMode::Model);
     let va_ctx = context(

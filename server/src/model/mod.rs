@@ -700,6 +700,11 @@ impl ModelLayer {
         }))
     }
 
+    /// Whether a budget applies to calls with `ctx` (only then is anything reserved).
+    pub fn budgeted(&self, ctx: &CallContext) -> bool {
+        self.inner.budgeted(ctx)
+    }
+
     /// The output tokens a call of `ctx`'s profile is reserved at now.
     pub fn reserved_output(&self, ctx: &CallContext) -> Result<u64, ModelError> {
         let (_, entry) = self.inner.entry(ctx)?;

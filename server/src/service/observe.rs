@@ -260,8 +260,24 @@ impl Core {
         calls: impl std::future::Future<Output = Result<T, decision::DecisionError>>,
     ) -> Result<T, (ServiceError, bool)> {
         let limit = self.settings.decision_timeout();
+        let past_deadline = || {
+            (
+                ServiceError::unavailable(format!(
+                    "the decision did not finish within decision_timeout_s ({} s); send \
+                     the observation again",
+                    limit.as_secs_f64()
+                )),
+                false,
+            )
+        };
         tokio::select! {
             r = tokio::time::timeout_at(deadline.into(), calls) => match r {
+                // The model layer gave up at the decision's deadline (it bounds every call).
+                Ok(Err(decision::DecisionError::Model(crate::model::ModelError::Timeout { .. })))
+                    if Instant::now() >= deadline =>
+                {
+                    Err(past_deadline())
+                }
                 Ok(r) => r.map_err(|e| match e {
                     decision::DecisionError::Model(m) => {
                         // Only the episode's own budget ends it; a tenant budget refusal
@@ -273,14 +289,7 @@ impl Core {
                         (ServiceError::internal_from("decision", e), false)
                     }
                 }),
-                Err(_) => Err((
-                    ServiceError::unavailable(format!(
-                        "the decision did not finish within decision_timeout_s ({} s); send \
-                         the observation again",
-                        limit.as_secs_f64()
-                    )),
-                    false,
-                )),
+                Err(_) => Err(past_deadline()),
             },
             _ = self.stopping.cancelled() => Err((super::shutting_down(), false)),
         }

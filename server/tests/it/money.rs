@@ -199,6 +199,7 @@ pub struct Row {
     pub wasted: u64,
     /// Refusals' messages.
     pub refusals: Vec<String>,
+    pub refused_ids: Vec<String>,
 }
 
 /// `episodes` first decisions of tenant `t`, all at once over the replicas.
@@ -224,6 +225,7 @@ async fn concurrent_decisions(r: &Replicas, provider: &Provider, episodes: usize
         spent: 0,
         wasted: 0,
         refusals: Vec::new(),
+        refused_ids: Vec::new(),
     };
     for t in tasks {
         let (id, got) = t.await.unwrap();
@@ -249,6 +251,7 @@ async fn concurrent_decisions(r: &Replicas, provider: &Provider, episodes: usize
         .map(|id| by_user.get(id).copied().unwrap_or(0))
         .sum::<u64>()
         * CALL_TOKENS;
+    row.refused_ids = refused_ids;
     row
 }
 
@@ -321,6 +324,15 @@ async fn whole_decisions_under_a_token_budget(backend: Backend) {
         assert!(row.spent <= limit, "spent {} of {limit}", row.spent);
         // Every admitted decision made both its calls (and nothing was refused half-way).
         assert_eq!(row.spent, row.decided * 2 * CALL_TOKENS, "{row:?}");
+        // Refused for a tenant budget, an episode stays active (the tenant may spend again).
+        let mut c = r.clients[r.clients.len() - 1].clone();
+        let id = row.refused_ids.first().unwrap().clone();
+        let got = c
+            .get_episode(authed(pb::GetEpisodeRequest { episode_id: id }))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(got.status, pb::EpisodeStatus::Active as i32);
         if let Some(url) = &r.url {
             let (book, ledger) = book_and_ledger(url).await;
             assert_eq!(book, ledger, "the book agrees with the ledger");
