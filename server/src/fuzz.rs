@@ -404,6 +404,34 @@ pub fn truncation_cases() -> Result<u64, String> {
         .sum())
 }
 
+/// `observation::decode` of one view whose RGB (or, with `depth`, depth) image is `image`
+/// and whose other image is raw and valid.
+fn decode_one_image(
+    image: pb::Image,
+    depth: bool,
+    seeds: &Seeds,
+) -> Result<crate::observation::Observation, crate::error::ServiceError> {
+    let raw_rgb = image_msg(pb::ImageEncoding::Rgb8, vec![9; (W * H * 3) as usize]);
+    let raw_depth = image_msg(pb::ImageEncoding::DepthU16, vec![9; (W * H * 2) as usize]);
+    let (rgb, depth) = if depth {
+        (raw_rgb, image)
+    } else {
+        (image, raw_depth)
+    };
+    let req = pb::ObserveRequest {
+        episode_id: "e".into(),
+        pose: Some(pb::Pose::default()),
+        timestamp_s: 1.0,
+        views: vec![pb::ViewImages {
+            name: "front".into(),
+            rgb: Some(rgb),
+            depth: Some(depth),
+        }],
+        sequence: None,
+    };
+    crate::observation::decode(req, &seeds.config)
+}
+
 fn truncation_case(case: u64, seeds: &Seeds) -> bool {
     let total: u64 = seeds
         .whole
@@ -420,26 +448,7 @@ fn truncation_case(case: u64, seeds: &Seeds) -> bool {
         let (cut, tail_kind) = ((n / 3) as usize, (n % 3) as usize);
         let mut cut_file = data[..cut].to_vec();
         cut_file.extend_from_slice(&truncation_tails(*encoding)[tail_kind]);
-        let raw_rgb = image_msg(pb::ImageEncoding::Rgb8, vec![9; (W * H * 3) as usize]);
-        let raw_depth = image_msg(pb::ImageEncoding::DepthU16, vec![9; (W * H * 2) as usize]);
-        let candidate = image_msg(*encoding, cut_file);
-        let (rgb, depth) = if *depth {
-            (raw_rgb, candidate)
-        } else {
-            (candidate, raw_depth)
-        };
-        let req = pb::ObserveRequest {
-            episode_id: "e".into(),
-            pose: Some(pb::Pose::default()),
-            timestamp_s: 1.0,
-            views: vec![pb::ViewImages {
-                name: "front".into(),
-                rgb: Some(rgb),
-                depth: Some(depth),
-            }],
-            sequence: None,
-        };
-        return crate::observation::decode(req, &seeds.config).is_ok();
+        return decode_one_image(image_msg(*encoding, cut_file), *depth, seeds).is_ok();
     }
     false
 }
@@ -626,30 +635,7 @@ mod tests {
         assert_eq!((report.accepted, report.panics), (0, 0), "{report:?}");
         let seeds = Seeds::new().unwrap();
         for (encoding, data, depth, _) in &seeds.whole {
-            let whole = image_msg(*encoding, data.clone());
-            let (rgb, depth) = if *depth {
-                (
-                    image_msg(pb::ImageEncoding::Rgb8, vec![9; (W * H * 3) as usize]),
-                    whole,
-                )
-            } else {
-                (
-                    whole,
-                    image_msg(pb::ImageEncoding::DepthU16, vec![9; (W * H * 2) as usize]),
-                )
-            };
-            let req = pb::ObserveRequest {
-                episode_id: "e".into(),
-                pose: Some(pb::Pose::default()),
-                timestamp_s: 1.0,
-                views: vec![pb::ViewImages {
-                    name: "front".into(),
-                    rgb: Some(rgb),
-                    depth: Some(depth),
-                }],
-                sequence: None,
-            };
-            crate::observation::decode(req, &seeds.config).unwrap();
+            decode_one_image(image_msg(*encoding, data.clone()), *depth, &seeds).unwrap();
         }
     }
 }

@@ -211,33 +211,25 @@ mod tests {
 
     use futures::StreamExt;
 
+    fn guarded<B>(body: B, framing: Framing, ms: u64, cap: Option<usize>) -> GuardedBody<B> {
+        GuardedBody::new(body, framing, Duration::from_millis(ms), cap, refusal)
+    }
+
     #[tokio::test]
     async fn a_slow_http_body_is_cut_off_at_its_deadline() {
         let body = trickle(vec![b"a"; 50], Duration::from_millis(20));
-        let guarded = GuardedBody::new(
-            body,
-            Framing::Whole,
-            Duration::from_millis(200),
-            None,
-            refusal,
-        );
+        let g = guarded(body, Framing::Whole, 200, None);
         let started = std::time::Instant::now();
-        let err = guarded.collect().await.err().unwrap();
+        let err = g.collect().await.err().unwrap();
         assert!(err.to_string().contains("did not arrive"), "{err}");
         assert!(started.elapsed() < Duration::from_millis(400));
         // Quick enough: read whole.
         let body = trickle(vec![b"a"; 5], Duration::from_millis(5));
-        let guarded = GuardedBody::new(body, Framing::Whole, Duration::from_secs(2), None, refusal);
-        assert_eq!(guarded.collect().await.unwrap().to_bytes().len(), 5);
+        let g = guarded(body, Framing::Whole, 2000, None);
+        assert_eq!(g.collect().await.unwrap().to_bytes().len(), 5);
         let body = trickle(vec![b"abcdef"; 3], Duration::ZERO);
-        let guarded = GuardedBody::new(
-            body,
-            Framing::Whole,
-            Duration::from_secs(2),
-            Some(10),
-            refusal,
-        );
-        let err = guarded.collect().await.err().unwrap();
+        let g = guarded(body, Framing::Whole, 2000, Some(10));
+        let err = g.collect().await.err().unwrap();
         assert!(
             err.to_string().contains("larger than the 10 bytes"),
             "{err}"
@@ -249,34 +241,16 @@ mod tests {
         // Two whole messages with a pause between them longer than the deadline.
         let msg: &'static [u8] = &[0, 0, 0, 0, 2, 7, 7];
         let body = trickle(vec![msg, msg], Duration::from_millis(300));
-        let guarded = GuardedBody::new(
-            body,
-            Framing::GrpcMessages,
-            Duration::from_millis(200),
-            None,
-            refusal,
-        );
-        assert_eq!(guarded.collect().await.unwrap().to_bytes().len(), 14);
+        let g = guarded(body, Framing::GrpcMessages, 200, None);
+        assert_eq!(g.collect().await.unwrap().to_bytes().len(), 14);
         // One message whose halves are further apart than the deadline.
         let body = trickle(vec![&[0, 0, 0, 0, 2, 7], &[7]], Duration::from_millis(300));
-        let guarded = GuardedBody::new(
-            body,
-            Framing::GrpcMessages,
-            Duration::from_millis(200),
-            None,
-            refusal,
-        );
-        assert!(guarded.collect().await.is_err());
+        let g = guarded(body, Framing::GrpcMessages, 200, None);
+        assert!(g.collect().await.is_err());
         // A declared length over the cap is refused from its prefix.
         let body = trickle(vec![&[0, 0, 1, 0, 0]], Duration::ZERO);
-        let guarded = GuardedBody::new(
-            body,
-            Framing::GrpcMessages,
-            Duration::from_secs(1),
-            Some(1024),
-            refusal,
-        );
-        let err = guarded.collect().await.err().unwrap();
+        let g = guarded(body, Framing::GrpcMessages, 1000, Some(1024));
+        let err = g.collect().await.err().unwrap();
         assert!(err.to_string().contains("1024"), "{err}");
     }
 }

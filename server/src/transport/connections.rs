@@ -2,7 +2,9 @@
 //! (past it the listener stops accepting, so waiting clients cost the kernel's backlog, not
 //! our file descriptors), TCP_NODELAY on each, and for HTTP the header-read timeout that
 //! closes half-sent requests and idle keep-alive connections. The peer address travels with
-//! every request (failed-auth throttling is per address).
+//! every request: the front door takes the client's address from it (or, from a trusted
+//! proxy, from the address it forwarded) for failed-auth throttling. Bodies are read under
+//! the front door's deadline (`body_guard`), not here.
 use axum::Router;
 use axum::extract::ConnectInfo;
 use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};

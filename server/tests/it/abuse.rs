@@ -404,21 +404,33 @@ async fn unauthenticated_slow_bodies_are_answered_unread_and_hold_nothing() {
         grown >> 20
     );
     // Wrong key or none: UNAUTHENTICATED (HTTP 401, gRPC 16), or past the failures the
-    // address may make (all come from 127.0.0.1 here) RESOURCE_EXHAUSTED (429, 8): every
-    // connection answered, none by a timeout.
-    let answered = |listener: &str, refusals: [&str; 2]| {
+    // address may make (all come from 127.0.0.1 here) RESOURCE_EXHAUSTED (429, 8). A client
+    // still writing when the server answers and closes may lose the answer to the reset
+    // (HTTP: nothing read; gRPC: a connection error); that too is the server letting go.
+    // No connection was kept open to trickle on: each would have taken 10 s.
+    let count = |listener: &str, outcomes: &[&str]| {
         answers
             .iter()
-            .filter(|((l, a), _)| l == listener && refusals.iter().any(|r| a.starts_with(r)))
+            .filter(|((l, a), _)| l == listener && outcomes.iter().any(|o| a.starts_with(o)))
             .map(|(_, n)| n)
             .sum::<usize>()
     };
-    assert_eq!(
-        answered("http", ["HTTP/1.1 401", "HTTP/1.1 429"]),
-        SLOW,
-        "{answers:?}"
-    );
-    assert_eq!(answered("grpc", ["16", "8"]), SLOW, "{answers:?}");
+    for (listener, refused, closed) in [
+        ("http", ["HTTP/1.1 401", "HTTP/1.1 429"], ""),
+        ("grpc", ["16", "8"], "error: "),
+    ] {
+        let refused = count(listener, &refused);
+        let lost = answers
+            .iter()
+            .filter(|((l, a), _)| {
+                l == listener
+                    && (a.as_str() == closed || (!closed.is_empty() && a.starts_with(closed)))
+            })
+            .map(|(_, n)| n)
+            .sum::<usize>();
+        assert_eq!(refused + lost, SLOW, "{listener}: {answers:?}");
+        assert!(refused >= SLOW * 9 / 10, "{listener}: {answers:?}");
+    }
     assert!(slowest < Duration::from_secs(5), "{slowest:?}");
     assert!(grown < 64 << 20, "RSS grew {grown} bytes");
     assert!(http_beside < Duration::from_millis(500), "{http_beside:?}");
