@@ -39,6 +39,14 @@ struct Accepted {
     started: Instant,
 }
 
+/// The answer of a decision cancelled by `cancel`: why, or shutdown when no reason was given.
+fn cancelled(cancel: &DecisionCancel) -> ServiceError {
+    match cancel.reason() {
+        Some(why) => ServiceError::unavailable(format!("{why}; send the observation again")),
+        None => super::shutting_down(),
+    }
+}
+
 impl Core {
     /// Runs `observe` in its own task, so a client that disconnects mid-call does not cancel
     /// an observation (or a decision) half-way; shutdown waits for these tasks.
@@ -290,7 +298,7 @@ impl Core {
                 false,
             )
         };
-        tokio::select! {
+        let outcome = tokio::select! {
             r = tokio::time::timeout_at(deadline.into(), calls) => match r {
                 // The model layer gave up at the decision's deadline (it bounds every call).
                 Ok(Err(decision::DecisionError::Model(crate::model::ModelError::Timeout { .. })))
@@ -311,15 +319,13 @@ impl Core {
                 }),
                 Err(_) => Err(past_deadline()),
             },
-            _ = cancel.token().cancelled() => Err((
-                match cancel.reason() {
-                    Some(why) => ServiceError::unavailable(format!(
-                        "{why}; send the observation again"
-                    )),
-                    None => super::shutting_down(),
-                },
-                false,
-            )),
+            _ = cancel.token().cancelled() => Err((cancelled(cancel), false)),
+        };
+        // The model layer honours the same token and may answer first with its own
+        // "cancelled": why the decision was cancelled is what the client needs to hear.
+        match outcome {
+            Err(_) if cancel.token().is_cancelled() => Err((cancelled(cancel), false)),
+            other => other,
         }
     }
 
