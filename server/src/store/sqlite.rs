@@ -234,6 +234,22 @@ impl SqliteStore {
     }
 }
 
+impl SqliteStore {
+    /// The rows `sql` (one `?1`: the episode id) selects, each read with `row`.
+    fn episode_rows<T>(
+        &self,
+        sql: &str,
+        episode: &str,
+        row: impl FnMut(&rusqlite::Row<'_>) -> rusqlite::Result<T>,
+    ) -> Result<Vec<T>, StoreError> {
+        self.with(|conn| {
+            let mut stmt = conn.prepare_cached(sql)?;
+            stmt.query_map(params![episode], row)?
+                .collect::<rusqlite::Result<Vec<_>>>()
+        })
+    }
+}
+
 fn pose_text(p: Option<[f64; 3]>) -> Option<String> {
     p.map(|[x, y, yaw]| format!("{x:?},{y:?},{yaw:?}"))
 }
@@ -432,88 +448,66 @@ impl EpisodeStore for SqliteStore {
     }
 
     fn observations(&self, episode: &str) -> Result<Vec<ObservationRecord>, StoreError> {
-        self.with(|conn| {
-            let mut stmt = conn.prepare_cached(
-                "SELECT idx, sequence, timestamp_s, x, y, yaw, response FROM observations
-                 WHERE episode_id = ?1 ORDER BY idx",
-            )?;
-            let rows = stmt
-                .query_map(params![episode], |row| {
-                    Ok(ObservationRecord {
-                        index: row.get(0)?,
-                        sequence: row.get::<_, Option<i64>>(1)?.map(|s| s as u64),
-                        timestamp_s: row.get(2)?,
-                        pose: [row.get(3)?, row.get(4)?, row.get(5)?],
-                        response: row.get(6)?,
-                    })
-                })?
-                .collect::<rusqlite::Result<Vec<_>>>()?;
-            Ok(rows)
-        })
+        self.episode_rows(
+            "SELECT idx, sequence, timestamp_s, x, y, yaw, response FROM observations
+             WHERE episode_id = ?1 ORDER BY idx",
+            episode,
+            |row| {
+                Ok(ObservationRecord {
+                    index: row.get(0)?,
+                    sequence: row.get::<_, Option<i64>>(1)?.map(|s| s as u64),
+                    timestamp_s: row.get(2)?,
+                    pose: [row.get(3)?, row.get(4)?, row.get(5)?],
+                    response: row.get(6)?,
+                })
+            },
+        )
     }
 
     fn decisions(&self, episode: &str) -> Result<Vec<DecisionRecord>, StoreError> {
-        self.with(|conn| {
-            let mut stmt = conn.prepare_cached(
-                "SELECT idx, decision, thumbnail FROM decisions WHERE episode_id = ?1 ORDER BY idx",
-            )?;
-            let rows = stmt
-                .query_map(params![episode], |row| {
-                    Ok(DecisionRecord {
-                        index: row.get(0)?,
-                        decision: row.get(1)?,
-                        thumbnail: row.get(2)?,
-                    })
-                })?
-                .collect::<rusqlite::Result<Vec<_>>>()?;
-            Ok(rows)
-        })
+        self.episode_rows(
+            "SELECT idx, decision, thumbnail FROM decisions WHERE episode_id = ?1 ORDER BY idx",
+            episode,
+            |row| {
+                Ok(DecisionRecord {
+                    index: row.get(0)?,
+                    decision: row.get(1)?,
+                    thumbnail: row.get(2)?,
+                })
+            },
+        )
     }
 
     fn thumbnails(&self, episode: &str) -> Result<Vec<(u32, Vec<u8>)>, StoreError> {
-        self.with(|conn| {
-            let mut stmt = conn.prepare_cached(
-                "SELECT idx, thumbnail FROM decisions
-                 WHERE episode_id = ?1 AND thumbnail IS NOT NULL ORDER BY idx",
-            )?;
-            let rows = stmt
-                .query_map(params![episode], |row| Ok((row.get(0)?, row.get(1)?)))?
-                .collect::<rusqlite::Result<Vec<_>>>()?;
-            Ok(rows)
-        })
+        self.episode_rows(
+            "SELECT idx, thumbnail FROM decisions
+             WHERE episode_id = ?1 AND thumbnail IS NOT NULL ORDER BY idx",
+            episode,
+            |row| Ok((row.get(0)?, row.get(1)?)),
+        )
     }
 
     fn entries(&self, episode: &str) -> Result<Vec<EntryRow>, StoreError> {
-        self.with(|conn| {
-            let mut stmt = conn.prepare_cached(
-                "SELECT kind, key, body FROM episode_entries
-                 WHERE episode_id = ?1 ORDER BY kind, key",
-            )?;
-            let rows = stmt
-                .query_map(params![episode], |row| {
-                    Ok(EntryRow {
-                        kind: row.get(0)?,
-                        key: row.get(1)?,
-                        body: row.get(2)?,
-                    })
-                })?
-                .collect::<rusqlite::Result<Vec<_>>>()?;
-            Ok(rows)
-        })
+        self.episode_rows(
+            "SELECT kind, key, body FROM episode_entries
+             WHERE episode_id = ?1 ORDER BY kind, key",
+            episode,
+            |row| {
+                Ok(EntryRow {
+                    kind: row.get(0)?,
+                    key: row.get(1)?,
+                    body: row.get(2)?,
+                })
+            },
+        )
     }
 
     fn poses(&self, episode: &str) -> Result<Vec<[f64; 3]>, StoreError> {
-        self.with(|conn| {
-            let mut stmt = conn.prepare_cached(
-                "SELECT x, y, yaw FROM observations WHERE episode_id = ?1 ORDER BY idx",
-            )?;
-            let rows = stmt
-                .query_map(params![episode], |row| {
-                    Ok([row.get(0)?, row.get(1)?, row.get(2)?])
-                })?
-                .collect::<rusqlite::Result<Vec<_>>>()?;
-            Ok(rows)
-        })
+        self.episode_rows(
+            "SELECT x, y, yaw FROM observations WHERE episode_id = ?1 ORDER BY idx",
+            episode,
+            |row| Ok([row.get(0)?, row.get(1)?, row.get(2)?]),
+        )
     }
 
     fn put_views(
@@ -597,25 +591,21 @@ impl EpisodeStore for SqliteStore {
     }
 
     fn view_listing(&self, episode: &str) -> Result<Vec<ViewListing>, StoreError> {
-        self.with(|conn| {
-            let mut stmt = conn.prepare_cached(
-                "SELECT idx, name, stage, width, height, bytes FROM decision_views
-                 WHERE episode_id = ?1 ORDER BY idx, name",
-            )?;
-            let rows = stmt
-                .query_map(params![episode], |r| {
-                    Ok(ViewListing {
-                        decision: r.get(0)?,
-                        name: r.get(1)?,
-                        stage: r.get(2)?,
-                        width: r.get(3)?,
-                        height: r.get(4)?,
-                        bytes: u64::try_from(r.get::<_, i64>(5)?).unwrap_or(0),
-                    })
-                })?
-                .collect::<rusqlite::Result<Vec<_>>>()?;
-            Ok(rows)
-        })
+        self.episode_rows(
+            "SELECT idx, name, stage, width, height, bytes FROM decision_views
+             WHERE episode_id = ?1 ORDER BY idx, name",
+            episode,
+            |r| {
+                Ok(ViewListing {
+                    decision: r.get(0)?,
+                    name: r.get(1)?,
+                    stage: r.get(2)?,
+                    width: r.get(3)?,
+                    height: r.get(4)?,
+                    bytes: u64::try_from(r.get::<_, i64>(5)?).unwrap_or(0),
+                })
+            },
+        )
     }
 
     fn prune_views(&self, before: f64) -> Result<u64, StoreError> {
